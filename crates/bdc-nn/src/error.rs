@@ -1,0 +1,27 @@
+//! Typed errors of the training-graph library.
+use thiserror::Error;
+
+/// Everything that can go wrong while building a module, reading weights or loading them.
+#[derive(Debug, Error)]
+pub enum NnError {
+    /// A module was asked for a shape the authors' code (or ours) cannot build.
+    #[error("invalid module configuration: {0}")]
+    Config(String),
+    /// A weights file could not be read or parsed.
+    #[error("cannot read weights file {path}: {reason}")]
+    Read { path: String, reason: String },
+    /// A key the module needs is not in the state dict.
+    #[error("missing key `{key}` (the module expects shape {expected:?})")]
+    MissingKey { key: String, expected: Vec<usize> },
+    /// A key exists with another shape than the module's parameter.
+    #[error("shape mismatch for key `{key}`: checkpoint has {found:?}, module expects {expected:?}")]
+    ShapeMismatch { key: String, found: Vec<usize>, expected: Vec<usize> },
+    /// The state dict has keys the module does not know.
+    #[error("unexpected key(s) not used by the module: {}", .0.join(", "))]
+    UnexpectedKeys(Vec<String>),
+    /// Writing a weights file failed.
+    #[error("cannot write weights file {path}: {reason}")]
+    Write { path: String, reason: String },
+}
+
+pub type Result<T> = std::result::Result<T, NnError>;

@@ -1,0 +1,73 @@
+//! `nn.BatchNorm2d` with PyTorch's exact running-statistics rule.
+//!
+//! burn's own `BatchNorm` updates `running_var` with the biased batch variance; PyTorch (and so
+//! the authors' checkpoints and the fixtures' `state_after.*`) uses the *unbiased* one
+//! (fixtures README §3). Keys follow PyTorch: `weight`, `bias`, `running_mean`, `running_var`,
+//! `num_batches_tracked`.
+use burn::module::{Flag, Module, Param, RunningState};
+use burn::tensor::module::{batch_norm, batch_norm_train};
+use burn::tensor::{Device, Tensor};
+
+pub const BN_EPS: f64 = 1e-5;
+pub const BN_MOMENTUM: f64 = 0.1;
+
+#[derive(Module, Debug)]
+pub struct BatchNorm2d {
+    pub weight: Param<Tensor<1>>,
+    pub bias: Param<Tensor<1>>,
+    pub running_mean: RunningState<Tensor<1>>,
+    pub running_var: RunningState<Tensor<1>>,
+    /// A count, kept as a one-element float buffer; checkpoints store it as a 0-dim int64, which
+    /// the state-dict code converts in both directions.
+    pub num_batches_tracked: RunningState<Tensor<1>>,
+    pub training: Param<Flag>,
+}
+
+impl BatchNorm2d {
+    pub fn new(channels: usize, device: &Device) -> Self {
+        Self {
+            weight: Param::from_tensor(Tensor::ones([channels], device)),
+            bias: Param::from_tensor(Tensor::zeros([channels], device)),
+            running_mean: RunningState::new(Tensor::zeros([channels], device)),
+            running_var: RunningState::new(Tensor::ones([channels], device)),
+            num_batches_tracked: RunningState::new(Tensor::zeros([1], device)),
+            training: Param::from_bool(true),
+        }
+    }
+
+    /// Batch statistics when the input takes part in autodiff and the layer is in training
+    /// mode (PyTorch `train()`), running statistics otherwise (`eval()`).
+    pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        if x.device().is_autodiff() && self.training.is_enabled() {
+            self.forward_train(x)
+        } else {
+            let device = x.device();
+            batch_norm(
+                x,
+                self.weight.val(),
+                self.bias.val(),
+                self.running_mean.value().to_device(&device),
+                self.running_var.value().to_device(&device),
+                BN_EPS,
+            )
+        }
+    }
+
+    fn forward_train(&self, x: Tensor<4>) -> Tensor<4> {
+        let [b, _, h, w] = x.dims();
+        let n = (b * h * w) as f64;
+        let out = batch_norm_train(x, self.weight.val(), self.bias.val(), BN_EPS);
+        let unbiased = out.variance.detach() * (n / (n - 1.0).max(1.0));
+        let mean = out.mean.detach();
+        let rm = self.running_mean.value_sync();
+        let rv = self.running_var.value_sync();
+        let nb = self.num_batches_tracked.value_sync();
+        self.running_mean.update((rm * (1.0 - BN_MOMENTUM) + mean * BN_MOMENTUM).detach());
+        self.running_var.update((rv * (1.0 - BN_MOMENTUM) + unbiased * BN_MOMENTUM).detach());
+        self.num_batches_tracked.update(nb + 1.0);
+        // burn keeps updates per thread until a sync; fold ours in now so that a visitor (state
+        // dict, checkpoint) sees the stats of this step.
+        let _ = (self.running_mean.value_sync(), self.running_var.value_sync(), self.num_batches_tracked.value_sync());
+        out.output
+    }
+}

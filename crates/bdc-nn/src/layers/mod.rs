@@ -1,0 +1,13 @@
+//! Primitive layers of the binarized units (spec §1.1), one file per concept.
+pub mod act_binarizer;
+pub mod batch_norm;
+pub mod binary_conv;
+pub mod learnable_bias;
+pub mod ops;
+pub mod rprelu;
+
+pub use act_binarizer::{ActBinarizer, ActBinarizerKind};
+pub use batch_norm::BatchNorm2d;
+pub use binary_conv::{BinaryConv2d, WeightBinarizer};
+pub use learnable_bias::{LearnableBias, PreSignShift, ReDistribution};
+pub use rprelu::{PRelu, RPRelu};

@@ -1,0 +1,368 @@
+//! State dicts by the authors' key names: read from PyTorch `.pth` (zip, possibly nested under
+//! `state_dict`, as mmcv and EMA checkpoints are, spec §5) or safetensors, applied to a module by
+//! walking its tree (field names and `Vec` indices *are* the keys), collected back, and saved
+//! as safetensors atomically.
+use crate::error::{NnError, Result};
+use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
+use burn::tensor::{Device, Tensor, TensorData};
+use burn_store::pytorch_reader::{DType as PtDType, PytorchReader};
+use std::collections::BTreeMap;
+use std::path::Path;
+
+/// One stored tensor, kept as f32 values (integers converted exactly while below 2^24).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Entry {
+    pub shape: Vec<usize>,
+    pub values: Vec<f32>,
+    /// True when the file stored an integer tensor (`num_batches_tracked`).
+    pub integer: bool,
+}
+
+/// Name → tensor, ordered by name.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct StateDict {
+    pub entries: BTreeMap<String, Entry>,
+}
+
+fn read_err(path: &Path, reason: impl std::fmt::Display) -> NnError {
+    NnError::Read { path: path.display().to_string(), reason: reason.to_string() }
+}
+
+/// Converts raw little-endian bytes of a PyTorch tensor to f32.
+fn bytes_to_f32(bytes: &[u8], dtype: PtDType) -> Option<Vec<f32>> {
+    let n = dtype.size();
+    if bytes.len() % n != 0 {
+        return None;
+    }
+    let chunks = bytes.chunks_exact(n);
+    Some(match dtype {
+        PtDType::F32 => chunks.map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect(),
+        PtDType::F64 => chunks.map(|c| f64::from_le_bytes(c.try_into().unwrap()) as f32).collect(),
+        PtDType::I64 => chunks.map(|c| i64::from_le_bytes(c.try_into().unwrap()) as f32).collect(),
+        PtDType::I32 => chunks.map(|c| i32::from_le_bytes(c.try_into().unwrap()) as f32).collect(),
+        PtDType::U8 | PtDType::Bool => chunks.map(|c| c[0] as f32).collect(),
+        PtDType::I8 => chunks.map(|c| c[0] as i8 as f32).collect(),
+        _ => return None,
+    })
+}
+
+impl StateDict {
+    pub fn len(&self) -> usize {
+        self.entries.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.entries.is_empty()
+    }
+
+    pub fn get(&self, key: &str) -> Option<&Entry> {
+        self.entries.get(key)
+    }
+
+    pub fn insert(&mut self, key: impl Into<String>, shape: Vec<usize>, values: Vec<f32>) {
+        self.entries.insert(key.into(), Entry { shape, values, integer: false });
+    }
+
+    /// Reads the dict under `top_level_key` of a `.pth` file (`None`: the whole file, nested
+    /// keys joined with dots).
+    pub fn from_pth_key(path: &Path, top_level_key: Option<&str>) -> Result<Self> {
+        if !path.is_file() {
+            return Err(read_err(path, "no such file"));
+        }
+        let reader = match top_level_key {
+            Some(key) => PytorchReader::with_top_level_key(path, key),
+            None => PytorchReader::new(path),
+        }
+        .map_err(|e| read_err(path, e))?;
+        let mut entries = BTreeMap::new();
+        for (name, tensor) in reader.tensors() {
+            let bytes = tensor.read().map_err(|e| read_err(path, format!("tensor `{name}`: {e}")))?;
+            let dtype = tensor.dtype();
+            if bytes.len() != tensor.byte_len() {
+                return Err(read_err(path, format!("tensor `{name}` is truncated")));
+            }
+            let values = bytes_to_f32(&bytes, dtype)
+                .ok_or_else(|| read_err(path, format!("tensor `{name}` has unsupported dtype {dtype:?}")))?;
+            let integer = !matches!(dtype, PtDType::F32 | PtDType::F64 | PtDType::F16 | PtDType::BF16);
+            entries.insert(name.clone(), Entry { shape: tensor.shape().to_vec(), values, integer });
+        }
+        Ok(Self { entries })
+    }
+
+    /// A model's weights from a `.pth`: the `state_dict` entry of an mmcv or EMA checkpoint,
+    /// or the file itself when it is a plain state dict.
+    pub fn from_pth(path: &Path) -> Result<Self> {
+        match Self::from_pth_key(path, Some("state_dict")) {
+            Ok(sd) if !sd.is_empty() => Ok(sd),
+            first => {
+                let whole = Self::from_pth_key(path, None);
+                match (first, whole) {
+                    (_, Ok(sd)) if !sd.is_empty() => Ok(sd),
+                    (Err(e), _) => Err(e),
+                    (_, Err(e)) => Err(e),
+                    (Ok(_), Ok(_)) => Err(read_err(path, "the file holds no tensors")),
+                }
+            }
+        }
+    }
+
+    pub fn from_safetensors(path: &Path) -> Result<Self> {
+        let bytes = std::fs::read(path).map_err(|e| read_err(path, e))?;
+        let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| read_err(path, e))?;
+        let mut entries = BTreeMap::new();
+        for (name, view) in st.tensors() {
+            let (dtype, integer) = match view.dtype() {
+                safetensors::Dtype::F32 => (PtDType::F32, false),
+                safetensors::Dtype::F64 => (PtDType::F64, false),
+                safetensors::Dtype::I64 => (PtDType::I64, true),
+                safetensors::Dtype::I32 => (PtDType::I32, true),
+                other => return Err(read_err(path, format!("tensor `{name}` has unsupported dtype {other:?}"))),
+            };
+            let values = bytes_to_f32(view.data(), dtype)
+                .ok_or_else(|| read_err(path, format!("tensor `{name}` is malformed")))?;
+            entries.insert(name.clone(), Entry { shape: view.shape().to_vec(), values, integer });
+        }
+        Ok(Self { entries })
+    }
+
+    /// By extension: `.safetensors`, else PyTorch.
+    pub fn from_file(path: &Path) -> Result<Self> {
+        match path.extension().and_then(|e| e.to_str()) {
+            Some("safetensors") => Self::from_safetensors(path),
+            _ => Self::from_pth(path),
+        }
+    }
+
+    /// Writes safetensors through a temporary file and a rename, so a crash never leaves a
+    /// half-written file under the final name. Integer entries are written as int64.
+    pub fn save_safetensors(&self, path: &Path) -> Result<()> {
+        let werr = |e: &dyn std::fmt::Display| NnError::Write { path: path.display().to_string(), reason: e.to_string() };
+        let mut buffers: Vec<(String, safetensors::Dtype, Vec<usize>, Vec<u8>)> = Vec::new();
+        for (name, e) in &self.entries {
+            let (dtype, bytes) = if e.integer {
+                (safetensors::Dtype::I64, e.values.iter().flat_map(|v| (*v as i64).to_le_bytes()).collect())
+            } else {
+                (safetensors::Dtype::F32, e.values.iter().flat_map(|v| v.to_le_bytes()).collect())
+            };
+            buffers.push((name.clone(), dtype, e.shape.clone(), bytes));
+        }
+        let views: Vec<(String, safetensors::tensor::TensorView)> = buffers
+            .iter()
+            .map(|(n, d, s, b)| Ok((n.clone(), safetensors::tensor::TensorView::new(*d, s.clone(), b).map_err(|e| werr(&e))?)))
+            .collect::<Result<_>>()?;
+        let data = safetensors::serialize(views, None).map_err(|e| werr(&e))?;
+        let tmp = path.with_extension("safetensors.tmp");
+        std::fs::write(&tmp, &data).map_err(|e| werr(&e))?;
+        std::fs::rename(&tmp, path).map_err(|e| werr(&e))?;
+        Ok(())
+    }
+}
+
+/// Tracks the dotted key path while burn walks a module. Enum variants add no segment, so an
+/// enum that holds "conv or BN or RPReLU" inside a `Vec` gives `binary_conv_relu.0.weight`.
+#[derive(Default)]
+struct PathTracker {
+    segments: Vec<Option<String>>,
+}
+
+impl PathTracker {
+    fn enter(&mut self, name: &str, container: &str) {
+        let enum_variant = container.starts_with("Enum:");
+        self.segments.push((!enum_variant).then(|| name.to_string()));
+    }
+    fn exit(&mut self) {
+        self.segments.pop();
+    }
+    fn key(&self) -> String {
+        self.segments.iter().flatten().cloned().collect::<Vec<_>>().join(".")
+    }
+}
+
+/// Shapes as checkpoints store them: BN's `num_batches_tracked` is 0-dim.
+fn stored_shape(key: &str, shape: Vec<usize>) -> Vec<usize> {
+    if key.ends_with("num_batches_tracked") { Vec::new() } else { shape }
+}
+
+/// The module's key list with shapes, in tree order.
+pub fn module_keys<M: Module>(module: &M) -> Vec<(String, Vec<usize>)> {
+    struct Keys {
+        path: PathTracker,
+        out: Vec<(String, Vec<usize>)>,
+    }
+    impl ModuleVisitor for Keys {
+        fn enter_module(&mut self, name: &str, container: &str) {
+            self.path.enter(name, container)
+        }
+        fn exit_module(&mut self, _: &str, _: &str) {
+            self.path.exit()
+        }
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            let key = self.path.key();
+            let shape = stored_shape(&key, param.lazy_shape().dims::<D>().to_vec());
+            self.out.push((key, shape));
+        }
+    }
+    let mut v = Keys { path: PathTracker::default(), out: Vec::new() };
+    module.visit(&mut v);
+    v.out
+}
+
+/// Collects every parameter and buffer with its key (values copied to the host).
+pub fn collect<M: Module>(module: &M) -> StateDict {
+    named_values(module, |t: Vec<f32>, _| Some(t))
+}
+
+/// Collects the gradient of every tracked parameter (`None` entries are left out).
+pub fn collect_grads<M: Module>(module: &M, grads: &burn::tensor::Gradients) -> StateDict {
+    struct Grads<'a> {
+        path: PathTracker,
+        grads: &'a burn::tensor::Gradients,
+        out: StateDict,
+    }
+    impl ModuleVisitor for Grads<'_> {
+        fn enter_module(&mut self, name: &str, container: &str) {
+            self.path.enter(name, container)
+        }
+        fn exit_module(&mut self, _: &str, _: &str) {
+            self.path.exit()
+        }
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            if let Some(g) = param.val().grad(self.grads) {
+                let shape = g.dims().to_vec();
+                let values = g.into_data().convert::<f32>().try_into_vec::<f32>().unwrap_or_default();
+                self.out.insert(self.path.key(), shape, values);
+            }
+        }
+    }
+    let mut v = Grads { path: PathTracker::default(), grads, out: StateDict::default() };
+    module.visit(&mut v);
+    v.out
+}
+
+fn named_values<M: Module>(module: &M, f: impl Fn(Vec<f32>, &str) -> Option<Vec<f32>>) -> StateDict {
+    struct Values<F> {
+        path: PathTracker,
+        f: F,
+        out: StateDict,
+    }
+    impl<F: Fn(Vec<f32>, &str) -> Option<Vec<f32>>> ModuleVisitor for Values<F> {
+        fn enter_module(&mut self, name: &str, container: &str) {
+            self.path.enter(name, container)
+        }
+        fn exit_module(&mut self, _: &str, _: &str) {
+            self.path.exit()
+        }
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            let key = self.path.key();
+            let t = param.val();
+            let shape = stored_shape(&key, t.dims().to_vec());
+            let values = t.into_data().convert::<f32>().try_into_vec::<f32>().unwrap_or_default();
+            if let Some(values) = (self.f)(values, &key) {
+                let integer = key.ends_with("num_batches_tracked");
+                self.out.entries.insert(key, Entry { shape, values, integer });
+            }
+        }
+    }
+    let mut v = Values { path: PathTracker::default(), f, out: StateDict::default() };
+    module.visit(&mut v);
+    v.out
+}
+
+/// How strict a load is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum LoadMode {
+    /// Every key of the module must be present with its shape, and no other key may exist.
+    #[default]
+    Strict,
+    /// Load what matches by name and shape; report the rest (like mmcv's `load_from`).
+    MatchingOnly,
+}
+
+/// What a load did.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct LoadReport {
+    pub loaded: Vec<String>,
+    /// Module keys not in the file.
+    pub missing: Vec<(String, Vec<usize>)>,
+    /// Keys present with another shape: (key, file shape, module shape).
+    pub mismatched: Vec<(String, Vec<usize>, Vec<usize>)>,
+    /// File keys the module does not have.
+    pub unexpected: Vec<String>,
+}
+
+impl LoadReport {
+    pub fn summary(&self) -> String {
+        format!(
+            "{} loaded, {} missing, {} shape-mismatched, {} unexpected",
+            self.loaded.len(),
+            self.missing.len(),
+            self.mismatched.len(),
+            self.unexpected.len()
+        )
+    }
+}
+
+/// Shapes agree, with the one checkpoint convention we store differently (0-dim counters).
+fn shapes_agree(file: &[usize], module: &[usize]) -> bool {
+    file == module || (file.iter().product::<usize>() == 1 && module.iter().product::<usize>() == 1 && file.len() <= 1)
+}
+
+/// Applies `sd` to `module` on `device`. Loaded parameters keep the module's `require_grad`.
+pub fn load<M: Module>(module: M, sd: &StateDict, mode: LoadMode, device: &Device) -> Result<(M, LoadReport)> {
+    struct Loader<'a> {
+        path: PathTracker,
+        sd: &'a StateDict,
+        device: Device,
+        report: LoadReport,
+    }
+    impl ModuleMapper for Loader<'_> {
+        fn enter_module(&mut self, name: &str, container: &str) {
+            self.path.enter(name, container)
+        }
+        fn exit_module(&mut self, _: &str, _: &str) {
+            self.path.exit()
+        }
+        fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+            let key = self.path.key();
+            let module_shape: Vec<usize> = param.lazy_shape().dims::<D>().to_vec();
+            let Some(entry) = self.sd.get(&key) else {
+                self.report.missing.push((key.clone(), stored_shape(&key, module_shape)));
+                return param;
+            };
+            if !shapes_agree(&entry.shape, &module_shape) {
+                self.report.mismatched.push((key, entry.shape.clone(), stored_shape(&self.path.key(), module_shape)));
+                return param;
+            }
+            let (id, old, mapper) = param.consume();
+            let require_grad = old.is_require_grad();
+            let mut t = Tensor::<D>::from_data(TensorData::new(entry.values.clone(), module_shape), &self.device);
+            if require_grad {
+                t = t.require_grad();
+            }
+            self.report.loaded.push(key);
+            Param::from_mapped_value(id, t, mapper)
+        }
+    }
+    let mut loader = Loader { path: PathTracker::default(), sd, device: device.clone(), report: LoadReport::default() };
+    let module = module.map(&mut loader);
+    let mut report = loader.report;
+    let known: std::collections::HashSet<&str> = report
+        .loaded
+        .iter()
+        .map(|s| s.as_str())
+        .chain(report.mismatched.iter().map(|m| m.0.as_str()))
+        .collect();
+    report.unexpected = sd.entries.keys().filter(|k| !known.contains(k.as_str())).cloned().collect();
+    if mode == LoadMode::Strict {
+        if let Some((key, found, expected)) = report.mismatched.first() {
+            return Err(NnError::ShapeMismatch { key: key.clone(), found: found.clone(), expected: expected.clone() });
+        }
+        if let Some((key, expected)) = report.missing.first() {
+            return Err(NnError::MissingKey { key: key.clone(), expected: expected.clone() });
+        }
+        if !report.unexpected.is_empty() {
+            return Err(NnError::UnexpectedKeys(report.unexpected.clone()));
+        }
+    }
+    Ok((module, report))
+}

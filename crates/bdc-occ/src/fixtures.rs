@@ -1,0 +1,222 @@
+//! `bdc-occ check-fixtures`: runs the golden fixtures made by the authors' PyTorch modules
+//! (`shared/fixtures/README.md`) through our modules and compares outputs, gradients and the BN
+//! running statistics after a train-mode step.
+use anyhow::{anyhow, bail, Context, Result};
+use bdc_nn::burn::tensor::{Device, Tensor, TensorData};
+use bdc_nn::spec::{DescribedModule, ModuleSpec};
+use bdc_nn::state_dict::{Entry, LoadMode, StateDict};
+use serde_json::Value;
+use std::path::{Path, PathBuf};
+
+/// Elementwise check `|got − ref| ≤ abs + rel·|ref|`.
+#[derive(Debug, Clone, Copy)]
+pub struct Tolerance {
+    pub abs: f64,
+    pub rel: f64,
+}
+
+/// The worst deviation of one compared tensor.
+#[derive(Debug, Clone, Default)]
+pub struct Deviation {
+    pub max_abs: f64,
+    pub max_rel: f64,
+    pub violations: usize,
+}
+
+impl Deviation {
+    fn merge(&mut self, other: &Deviation) {
+        self.max_abs = self.max_abs.max(other.max_abs);
+        self.max_rel = self.max_rel.max(other.max_rel);
+        self.violations += other.violations;
+    }
+}
+
+/// Compares `got` with `reference` elementwise.
+pub fn compare(got: &[f32], reference: &[f32], tol: Tolerance) -> Deviation {
+    let mut d = Deviation::default();
+    for (&g, &r) in got.iter().zip(reference) {
+        let (g, r) = (g as f64, r as f64);
+        let diff = (g - r).abs();
+        let bad = !(diff <= tol.abs + tol.rel * r.abs());
+        if bad {
+            d.violations += 1;
+        }
+        d.max_abs = d.max_abs.max(if diff.is_nan() { f64::INFINITY } else { diff });
+        if r.abs() > tol.abs {
+            d.max_rel = d.max_rel.max(diff / r.abs());
+        }
+    }
+    d
+}
+
+/// The verdict on one fixture.
+#[derive(Debug, Clone)]
+pub enum Outcome {
+    Passed(Deviation),
+    /// What failed, and the worst deviation seen.
+    Failed(String, Deviation),
+    /// A kind a later part of the project builds (whole networks); never counted as passed.
+    Skipped(String),
+}
+
+#[derive(Debug, Clone)]
+pub struct FixtureResult {
+    pub name: String,
+    pub outcome: Outcome,
+}
+
+/// Lists the fixtures (`NAME.json` with a `NAME.pth` beside it) in the given folders or files,
+/// sorted by name.
+pub fn discover(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
+    let mut out = Vec::new();
+    for p in paths {
+        if p.is_dir() {
+            let mut found: Vec<PathBuf> = std::fs::read_dir(p)
+                .with_context(|| format!("cannot list {}", p.display()))?
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|f| f.extension().is_some_and(|x| x == "json"))
+                .collect();
+            found.sort();
+            out.extend(found);
+        } else if p.is_file() {
+            out.push(p.with_extension("json"));
+        } else {
+            bail!("{} is neither a fixture folder nor a fixture file", p.display());
+        }
+    }
+    Ok(out)
+}
+
+fn to_tensor(e: &Entry, device: &Device) -> Tensor<4> {
+    let mut shape = e.shape.clone();
+    while shape.len() < 4 {
+        shape.insert(0, 1);
+    }
+    Tensor::from_data(TensorData::new(e.values.clone(), shape), device)
+}
+
+fn host(t: Tensor<4>) -> Vec<f32> {
+    t.into_data().convert::<f32>().try_into_vec::<f32>().unwrap_or_default()
+}
+
+fn tolerance(json: &Value) -> Tolerance {
+    let t = json.get("tolerance");
+    let get = |k: &str, d: f64| t.and_then(|t| t.get(k)).and_then(Value::as_f64).unwrap_or(d);
+    Tolerance { abs: get("abs", 1e-5), rel: get("rel", 1e-4) }
+}
+
+/// Runs one fixture given its JSON path.
+pub fn check_one(json_path: &Path) -> FixtureResult {
+    let name = json_path.file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_default();
+    let outcome = match run_fixture(json_path) {
+        Ok(o) => o,
+        Err(e) => Outcome::Failed(format!("{e:#}"), Deviation::default()),
+    };
+    FixtureResult { name, outcome }
+}
+
+fn run_fixture(json_path: &Path) -> Result<Outcome> {
+    let text = std::fs::read_to_string(json_path).with_context(|| format!("cannot read {}", json_path.display()))?;
+    let json: Value = serde_json::from_str(&text).with_context(|| format!("{} is not valid JSON", json_path.display()))?;
+    let kind = json.get("kind").and_then(Value::as_str).unwrap_or("");
+    if kind == "BEVDetOCC" {
+        return Ok(Outcome::Skipped("whole-network fixture (built by the network issue)".into()));
+    }
+    let pth = json_path.with_extension("pth");
+    let spec = ModuleSpec::from_json(&json)?;
+    let train = json.get("mode").and_then(Value::as_str) == Some("train");
+    let device = if train { Device::flex().autodiff() } else { Device::flex() };
+    let weights = StateDict::from_pth_key(&pth, Some("state_dict"))?;
+    let inputs = StateDict::from_pth_key(&pth, Some("inputs"))?;
+    let outputs = StateDict::from_pth_key(&pth, Some("outputs"))?;
+    let (module, _) = DescribedModule::build(&spec, &device)?.load(&weights, LoadMode::Strict)?;
+    let tol = tolerance(&json);
+
+    let x_entry = inputs.get("x").ok_or_else(|| anyhow!("{}: inputs lack `x`", pth.display()))?;
+    let mut x = to_tensor(x_entry, &device);
+    if train {
+        x = x.require_grad();
+    }
+    let y = module.forward(x.clone());
+    let y_ref = outputs.get("y").ok_or_else(|| anyhow!("{}: outputs lack `y`", pth.display()))?;
+    if y.dims().to_vec() != y_ref.shape {
+        bail!("output shape {:?}, reference {:?}", y.dims(), y_ref.shape);
+    }
+    let mut c = Checker { tol, failures: Vec::new(), total: Deviation::default() };
+    c.check("y", &host(y.clone()), y_ref);
+
+    if train {
+        let grads_ref = StateDict::from_pth_key(&pth, Some("grads"))?;
+        let r = inputs.get("R").ok_or_else(|| anyhow!("{}: inputs lack `R`", pth.display()))?;
+        let loss = (y * to_tensor(r, &device)).sum();
+        let grads = loss.backward();
+        let dx = x.grad(&grads).ok_or_else(|| anyhow!("no gradient reached the input"))?;
+        let dx_ref = grads_ref.get("input.x").ok_or_else(|| anyhow!("grads lack `input.x`"))?;
+        c.check("grad input.x", &host(dx), dx_ref);
+        let ours = module.grads(&grads);
+        for (key, reference) in grads_ref.entries.iter().filter_map(|(k, v)| Some((k.strip_prefix("param.")?, v))) {
+            match ours.get(key) {
+                Some(g) if g.values.len() == reference.values.len() => c.check(&format!("grad {key}"), &g.values, reference),
+                Some(g) => c.failures.push(format!("grad {key}: shape {:?}, reference {:?}", g.shape, reference.shape)),
+                None => c.failures.push(format!("grad {key}: no gradient")),
+            }
+        }
+        let state = module.state();
+        for (key, reference) in outputs.entries.iter().filter_map(|(k, v)| Some((k.strip_prefix("state_after.")?, v))) {
+            match state.get(key) {
+                Some(s) => c.check(&format!("state_after {key}"), &s.values, reference),
+                None => c.failures.push(format!("state_after {key}: no such buffer")),
+            }
+        }
+    }
+    Ok(if c.failures.is_empty() { Outcome::Passed(c.total) } else { Outcome::Failed(c.failures.join("; "), c.total) })
+}
+
+/// Accumulates the comparisons of one fixture.
+struct Checker {
+    tol: Tolerance,
+    failures: Vec<String>,
+    total: Deviation,
+}
+
+impl Checker {
+    fn check(&mut self, what: &str, got: &[f32], reference: &Entry) {
+        if got.len() != reference.values.len() {
+            self.failures.push(format!("{what}: {} values, reference has {}", got.len(), reference.values.len()));
+            return;
+        }
+        let d = compare(got, &reference.values, self.tol);
+        if d.violations > 0 {
+            self.failures.push(format!("{what}: {} element(s) out of tolerance, max abs {:.3e}", d.violations, d.max_abs));
+        }
+        self.total.merge(&d);
+    }
+}
+
+/// Runs all fixtures, printing one line each and the totals; returns (passed, failed, skipped).
+pub fn check_all(paths: &[PathBuf], out: &mut dyn std::io::Write) -> Result<(usize, usize, usize)> {
+    let fixtures = discover(paths)?;
+    let (mut passed, mut failed, mut skipped) = (0, 0, 0);
+    for f in &fixtures {
+        let r = check_one(f);
+        match &r.outcome {
+            Outcome::Passed(d) => {
+                passed += 1;
+                writeln!(out, "ok      {:<40} max abs {:.2e}  max rel {:.2e}", r.name, d.max_abs, d.max_rel)?;
+            }
+            Outcome::Failed(why, d) => {
+                failed += 1;
+                writeln!(out, "FAILED  {:<40} max abs {:.2e}  max rel {:.2e}  {why}", r.name, d.max_abs, d.max_rel)?;
+            }
+            Outcome::Skipped(why) => {
+                skipped += 1;
+                writeln!(out, "skipped {:<40} {why}", r.name)?;
+            }
+        }
+    }
+    if skipped > 0 {
+        writeln!(out, "{skipped} skipped")?;
+    }
+    writeln!(out, "{passed} passed, {failed} failed")?;
+    Ok((passed, failed, skipped))
+}

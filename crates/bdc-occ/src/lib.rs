@@ -1,0 +1,2 @@
+//! Library side of the `bdc-occ` command, so that tests can call what the subcommands do.
+pub mod fixtures;
