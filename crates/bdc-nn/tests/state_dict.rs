@@ -1,0 +1,111 @@
+//! Reading, applying and saving state dicts: the authors' key names, clear errors on bad files.
+use bdc_nn::burn::tensor::Device;
+use bdc_nn::state_dict::{collect, load, module_keys, LoadMode, StateDict};
+use bdc_nn::units::{BdcConfig, BdcUnit};
+use bdc_nn::NnError;
+use std::path::PathBuf;
+
+fn fixture(name: &str) -> PathBuf {
+    let dir = std::env::var("BDC_FIXTURES")
+        .map(PathBuf::from)
+        .unwrap_or_else(|_| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/fixtures"));
+    let p = dir.join(name);
+    assert!(p.is_file(), "fixture {} not found (set BDC_FIXTURES)", p.display());
+    p
+}
+
+fn unit(with_bn: bool) -> BdcUnit {
+    BdcUnit::new(&BdcConfig::v3(with_bn), 16, 16, 1, &Device::flex()).unwrap()
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("bdc-nn-test-{}", std::process::id()));
+    std::fs::create_dir_all(&d).unwrap();
+    d.join(name)
+}
+
+#[test]
+fn bdc_unit_keys_are_the_authors_keys() {
+    // spec §1.4: 31 tensors with BN, 16 without.
+    assert_eq!(module_keys(&unit(true)).len(), 31);
+    assert_eq!(module_keys(&unit(false)).len(), 16);
+    let sd = StateDict::from_pth_key(&fixture("bdc_unit_c16_s1_bn.pth"), Some("state_dict")).unwrap();
+    let ours: Vec<(String, Vec<usize>)> = module_keys(&unit(true));
+    let mut theirs: Vec<(String, Vec<usize>)> = sd.entries.iter().map(|(k, e)| (k.clone(), e.shape.clone())).collect();
+    let mut sorted = ours.clone();
+    sorted.sort();
+    theirs.sort();
+    assert_eq!(sorted, theirs);
+    assert!(ours.iter().any(|(k, s)| k == "binary_conv_relu.1.num_batches_tracked" && s.is_empty()));
+}
+
+#[test]
+fn nested_state_dict_of_an_mmcv_checkpoint_is_found() {
+    // A fixture nests its weights under `state_dict` beside `inputs` / `outputs`.
+    let sd = StateDict::from_pth(&fixture("bdc_unit_c16_s1_bn.pth")).unwrap();
+    assert!(sd.get("move0.k").is_some());
+    assert!(sd.get("x").is_none(), "inputs must not leak into the state dict");
+}
+
+#[test]
+fn truncated_pth_is_an_error_not_a_panic() {
+    let bytes = std::fs::read(fixture("bdc_unit_c16_s1_bn.pth")).unwrap();
+    for cut in [0, 10, bytes.len() / 3, bytes.len() - 30] {
+        let p = tmp(&format!("truncated_{cut}.pth"));
+        std::fs::write(&p, &bytes[..cut]).unwrap();
+        let err = StateDict::from_pth(&p).expect_err("truncated file must be refused");
+        assert!(matches!(err, NnError::Read { .. }), "{err}");
+        assert!(err.to_string().contains(&p.display().to_string()), "error names the file: {err}");
+    }
+    let missing = StateDict::from_pth(&tmp("does_not_exist.pth")).unwrap_err();
+    assert!(missing.to_string().contains("no such file"), "{missing}");
+}
+
+#[test]
+fn missing_and_misshaped_keys_are_named_with_both_shapes() {
+    let device = Device::flex();
+    let mut sd = StateDict::from_pth_key(&fixture("bdc_unit_c16_s1_bn.pth"), Some("state_dict")).unwrap();
+    sd.entries.remove("se_block.fc.2.weight");
+    match load(unit(true), &sd, LoadMode::Strict, &device) {
+        Err(NnError::MissingKey { key, expected }) => {
+            assert_eq!(key, "se_block.fc.2.weight");
+            assert_eq!(expected, vec![16, 16, 1, 1]);
+        }
+        other => panic!("expected a missing-key error, got {:?}", other.map(|r| r.1)),
+    }
+    let mut sd = StateDict::from_pth_key(&fixture("bdc_unit_c16_s1_bn.pth"), Some("state_dict")).unwrap();
+    sd.insert("binary_conv_relu.0.weight", vec![16, 8, 3, 3], vec![0.0; 16 * 8 * 9]);
+    let err = load(unit(true), &sd, LoadMode::Strict, &device).map(|r| r.1).unwrap_err();
+    let text = err.to_string();
+    assert!(text.contains("binary_conv_relu.0.weight") && text.contains("[16, 8, 3, 3]") && text.contains("[16, 16, 3, 3]"), "{text}");
+    // Matching-only loads the rest and reports what it skipped.
+    sd.insert("extra.weight", vec![1], vec![1.0]);
+    let (_, report) = load(unit(true), &sd, LoadMode::MatchingOnly, &device).unwrap();
+    assert_eq!(report.mismatched.len(), 1);
+    assert_eq!(report.unexpected, vec!["extra.weight".to_string()]);
+    assert_eq!(report.loaded.len(), 30);
+}
+
+#[test]
+fn safetensors_round_trip_keeps_values_and_counter_dtype() {
+    let device = Device::flex();
+    let sd = StateDict::from_pth_key(&fixture("bdc_unit_c16_s1_bn.pth"), Some("state_dict")).unwrap();
+    let (module, _) = load(unit(true), &sd, LoadMode::Strict, &device).unwrap();
+    let collected = collect(&module);
+    assert_eq!(collected.len(), sd.len());
+    for (k, e) in &sd.entries {
+        assert_eq!(collected.get(k).map(|c| &c.values), Some(&e.values), "{k}");
+    }
+    let p = tmp("unit.safetensors");
+    collected.save_safetensors(&p).unwrap();
+    assert!(!p.with_extension("safetensors.tmp").exists(), "temporary file renamed away");
+    let back = StateDict::from_safetensors(&p).unwrap();
+    assert_eq!(back, collected);
+    let counter = back.get("bn_fp.num_batches_tracked").unwrap();
+    assert!(counter.integer && counter.shape.is_empty());
+    // A corrupt safetensors file is refused.
+    let mut bytes = std::fs::read(&p).unwrap();
+    bytes.truncate(bytes.len() / 2);
+    std::fs::write(&p, bytes).unwrap();
+    assert!(StateDict::from_safetensors(&p).is_err());
+}
