@@ -95,11 +95,17 @@ impl ModuleSpec {
         self.args.get(name).and_then(Value::as_bool).unwrap_or(default)
     }
 
-    fn check_groups(&self) -> Result<()> {
-        match self.args.get("groups").and_then(Value::as_u64) {
-            None | Some(1) => Ok(()),
-            Some(g) => Err(NnError::Config(format!("{}: groups = {g} is not supported (configs use 1)", self.kind))),
+    /// `groups` for the families whose convs take it; an error for the others. A conv bias is
+    /// never used by the configs (`bias=False`), so asking for one is an error, not ignored.
+    fn groups(&self, family_has_groups: bool) -> Result<usize> {
+        if self.bool_arg("bias", false) {
+            return Err(NnError::Config(format!("{}: binary convs with bias are not supported (configs use bias=False)", self.kind)));
         }
+        let g = self.usize_arg(&["groups"], Some(1))?;
+        if g != 1 && !family_has_groups {
+            return Err(NnError::Config(format!("{}: this family has no grouped convs (groups = {g})", self.kind)));
+        }
+        Ok(g)
     }
 
     fn bdc_config(&self) -> Result<BdcConfig> {
@@ -112,6 +118,7 @@ impl ModuleSpec {
         };
         let mut cfg = BdcConfig::variant(variant, self.bool_arg("with_bn", false));
         cfg.mul_biconv_n = self.usize_arg(&["mul_biconv_n"], Some(2))?;
+        cfg.groups = self.groups(true)?;
         if let Some(k) = self.args.get("kernels").and_then(Value::as_str) {
             cfg.kernels = KernelPlan::parse(k)?;
         }
@@ -152,7 +159,6 @@ fn pair_channels(shape: PairShape, ci: usize, co: usize) -> usize {
 
 /// Builds the module a description names, with fresh parameters.
 pub fn build(spec: &ModuleSpec, device: &Device) -> Result<AnyModule> {
-    spec.check_groups()?;
     let family = spec.family.as_str();
     let unknown = || NnError::Config(format!("unknown module kind `{}` for family `{}`", spec.kind, spec.family));
     match family {
@@ -197,7 +203,10 @@ pub fn build(spec: &ModuleSpec, device: &Device) -> Result<AnyModule> {
                     Some(Value::Null) => k / 2,
                     _ => spec.usize_arg(&["padding"], Some(default_pad))?,
                 };
-                let cfg = BasicUnitConfig::new(fam, k).with_padding(pad).with_norm(spec.bool_arg("with_norm", false));
+                let cfg = BasicUnitConfig::new(fam, k)
+                    .with_padding(pad)
+                    .with_norm(spec.bool_arg("with_norm", false))
+                    .with_groups(spec.groups(fam == BasicFamily::BiSRNet)?);
                 if rest.is_empty() {
                     return Ok(AnyModule::Unit(AnyUnit::Basic(BasicUnit::new(&cfg, ci, co, stride, device)?)));
                 }
@@ -228,7 +237,7 @@ pub fn build(spec: &ModuleSpec, device: &Device) -> Result<AnyModule> {
                 let shape = match rest {
                     "" => {
                         let k = spec.usize_arg(&["kernel_size"], Some(3))?;
-                        let cfg = BasicUnitConfig::new(BasicFamily::Bbcu, k);
+                        let cfg = BasicUnitConfig::new(BasicFamily::Bbcu, k).with_groups(spec.groups(true)?);
                         return Ok(AnyModule::Unit(AnyUnit::Basic(BasicUnit::new(&cfg, ci, co, stride, device)?)));
                     }
                     "_Down" => BbcuShape::Down,
@@ -237,7 +246,7 @@ pub fn build(spec: &ModuleSpec, device: &Device) -> Result<AnyModule> {
                     "_Fusion_Increase" => BbcuShape::FusionIncrease,
                     _ => return Err(unknown()),
                 };
-                return Ok(AnyModule::Unit(AnyUnit::BbcuShape(BbcuShapeModule::new(shape, ci, co, stride, device)?)));
+                return Ok(AnyModule::Unit(AnyUnit::BbcuShape(BbcuShapeModule::new(shape, ci, co, stride, spec.groups(true)?, device)?)));
             }
             let ci = spec.usize_arg(&["channels_in"], None)?;
             let co = spec.usize_arg(&["channels_out"], None)?;
@@ -246,13 +255,14 @@ pub fn build(spec: &ModuleSpec, device: &Device) -> Result<AnyModule> {
             let c1 = match spec.kind.as_str() {
                 "BasicBinaryBlockBBCU" => AnyUnit::Basic(BasicUnit::new(&cfg, ci, co, stride, device)?),
                 "DownsampleBinaryBlockBBCU" => {
-                    AnyUnit::BbcuShape(BbcuShapeModule::new(BbcuShape::Down, ci, co, stride, device)?)
+                    AnyUnit::BbcuShape(BbcuShapeModule::new(BbcuShape::Down, ci, co, stride, 1, device)?)
                 }
                 _ => return Err(unknown()),
             };
             spec.block(c1, c2, co, device)
         }
         "BiMatting" => match spec.kind.as_str() {
+            _ if spec.args.get("groups").is_some_and(|g| g.as_u64() != Some(1)) => Err(NnError::Config(format!("{}: no grouped convs", spec.kind))),
             "BinaryConv2dBiMatting" => {
                 let ci = spec.usize_arg(&["inplanes", "in_channels"], None)?;
                 let co = spec.usize_arg(&["planes", "out_channels"], None)?;

@@ -60,3 +60,17 @@ fn impossible_shapes_are_errors() {
     assert!(BdcUnit::new(&BdcConfig::v3(false), 8, 8, 3, &d).is_err());
     assert!(BiMattingUnit::new(8, 24, 1, &d).is_err());
 }
+
+#[test]
+fn grouped_units_run() {
+    let d = Device::flex();
+    let mut cfg = BdcConfig::v3(true);
+    cfg.groups = 4;
+    let u = BdcUnit::new(&cfg, 8, 16, 2, &d).unwrap();
+    let w = module_keys(&u).into_iter().find(|(k, _)| k == "binary_conv_relu.0.weight").unwrap().1;
+    assert_eq!(w, vec![8, 2, 3, 3]);
+    let x = Tensor::<4>::random([1, 8, 6, 6], Distribution::Normal(0.0, 1.0), &d);
+    assert_eq!(u.forward(x).dims(), [1, 16, 3, 3]);
+    cfg.groups = 3;
+    assert!(BdcUnit::new(&cfg, 8, 16, 1, &d).is_err());
+}

@@ -108,9 +108,20 @@ fn tolerance(json: &Value) -> Tolerance {
 /// Runs one fixture given its JSON path.
 pub fn check_one(json_path: &Path) -> FixtureResult {
     let name = json_path.file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_default();
-    let outcome = match run_fixture(json_path) {
-        Ok(o) => o,
-        Err(e) => Outcome::Failed(format!("{e:#}"), Deviation::default()),
+    // A module that cannot run the fixture's input (e.g. a channel count the description does
+    // not match) must be a failed fixture, not an aborted run.
+    let run = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| run_fixture(json_path)));
+    let outcome = match run {
+        Ok(Ok(o)) => o,
+        Ok(Err(e)) => Outcome::Failed(format!("{e:#}"), Deviation::default()),
+        Err(panic) => {
+            let msg = panic
+                .downcast_ref::<String>()
+                .cloned()
+                .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()))
+                .unwrap_or_else(|| "unknown panic".into());
+            Outcome::Failed(format!("the module could not run the fixture's input: {msg}"), Deviation::default())
+        }
     };
     FixtureResult { name, outcome }
 }

@@ -3,7 +3,7 @@
 //! (redistribution or learnable bias), the activation binarizer, an optional BN, and whether
 //! the residual is added before or after the RPReLU. Keys: `move0.*`, `binary_activation.*`,
 //! `binary_conv.weight`, `batch_norm.*` (ReActNet `with_norm`), `relu.*`.
-use super::{check_unit_shape, Forward, UnitConfig};
+use super::{check_groups, check_unit_shape, Forward, UnitConfig};
 use crate::error::{NnError, Result};
 use crate::layers::ops::residual;
 use crate::layers::{
@@ -31,15 +31,22 @@ pub struct BasicUnitConfig {
     pub padding: usize,
     /// ReActNet's `with_norm`; the other families have no BN.
     pub with_norm: bool,
+    /// Conv groups (BiSRNet and BBCU accept them; 1 in every config).
+    pub groups: usize,
 }
 
 impl BasicUnitConfig {
     pub fn new(family: BasicFamily, kernel: usize) -> Self {
-        Self { family, kernel, padding: kernel / 2, with_norm: false }
+        Self { family, kernel, padding: kernel / 2, with_norm: false, groups: 1 }
     }
 
     pub fn with_norm(mut self, with_norm: bool) -> Self {
         self.with_norm = with_norm;
+        self
+    }
+
+    pub fn with_groups(mut self, groups: usize) -> Self {
+        self.groups = groups;
         self
     }
 
@@ -72,6 +79,7 @@ impl BasicUnit {
         // ReActNet's halving units crash in the authors' code (C-channel identity added to a C/2
         // output, spec §2); ours average the two channel halves for the identity, as BiMatting does.
         check_unit_shape(&name, ci, co, stride, config.family == BasicFamily::ReActNet)?;
+        check_groups(&name, ci, co, config.groups)?;
         if config.kernel == 0 || config.padding != config.kernel / 2 {
             return Err(NnError::Config(format!(
                 "{name} unit: kernel {} with padding {} changes the spatial size, so the residual cannot be added (use padding = kernel/2)",
@@ -92,7 +100,7 @@ impl BasicUnit {
             move0,
             binary_activation: ActBinarizer::new(act, device),
             binary_conv: BinaryConv2d::new(
-                ci, co, config.kernel, stride, config.padding, 1, WeightBinarizer::ScaledSign, device,
+                ci, co, config.kernel, stride, config.padding, config.groups, WeightBinarizer::ScaledSign, device,
             ),
             batch_norm: with_norm.then(|| BatchNorm2d::new(co, device)),
             relu: RPRelu::new(co, device),

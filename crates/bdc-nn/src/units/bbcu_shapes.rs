@@ -31,11 +31,12 @@ pub struct BbcuShapeModule {
 
 impl BbcuShapeModule {
     /// Unlike BDC's, BBCU's shapes use both `inplanes` and `planes` as given.
-    pub fn new(shape: BbcuShape, ci: usize, co: usize, stride: usize, device: &Device) -> Result<Self> {
+    pub fn new(shape: BbcuShape, ci: usize, co: usize, stride: usize, groups: usize, device: &Device) -> Result<Self> {
         if ci == 0 || co == 0 || !(stride == 1 || stride == 2) {
             return Err(NnError::Config(format!("BBCU {shape:?}: bad channels/stride {ci} -> {co}, s{stride}")));
         }
-        let conv = |k: usize| BinaryConv2d::new(ci, co, k, stride, k / 2, 1, WeightBinarizer::ScaledSign, device);
+        super::check_groups("BBCU", ci, co, groups)?;
+        let conv = |k: usize| BinaryConv2d::new(ci, co, k, stride, k / 2, groups, WeightBinarizer::ScaledSign, device);
         let spatial = matches!(shape, BbcuShape::Down | BbcuShape::Up);
         Ok(Self {
             move0: LearnableBias::new(ci, device),

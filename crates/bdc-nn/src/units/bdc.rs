@@ -9,7 +9,7 @@
 //! Only one sign per unit, on `k·x + b` before the first conv; every later binary conv sees real
 //! activations with binary weights (spec §1.2, pitfall 1). The authors ignore the `kernel_size`
 //! and `padding` arguments: the unit is always 3×3 (pad 1) then 1×1 (spec pitfall 2).
-use super::{check_unit_shape, Forward, UnitConfig};
+use super::{check_groups, check_unit_shape, Forward, UnitConfig};
 use crate::error::{NnError, Result};
 use crate::layers::ops::{global_avg_pool, residual};
 use crate::layers::{
@@ -69,16 +69,19 @@ pub struct BdcConfig {
     /// V3 weight branch. N = 0 leaves the V3 branch without weights (`σ(AvgPool(X))·X`).
     pub mul_biconv_n: usize,
     pub kernels: KernelPlan,
+    /// Groups of the main-path binary convs (the authors' `groups`, 1 in every config); the
+    /// weight branch is never grouped.
+    pub groups: usize,
 }
 
 impl BdcConfig {
     /// The final unit of the paper and of the authors' code: V3, N = 2, 3→1.
     pub fn v3(with_bn: bool) -> Self {
-        Self { variant: BdcVariant::V3, with_bn, mul_biconv_n: 2, kernels: KernelPlan(vec![3, 1]) }
+        Self { variant: BdcVariant::V3, with_bn, mul_biconv_n: 2, kernels: KernelPlan(vec![3, 1]), groups: 1 }
     }
 
     pub fn variant(variant: BdcVariant, with_bn: bool) -> Self {
-        Self { variant, with_bn, mul_biconv_n: 2, kernels: KernelPlan::default_for(variant) }
+        Self { variant, with_bn, mul_biconv_n: 2, kernels: KernelPlan::default_for(variant), groups: 1 }
     }
 }
 
@@ -153,6 +156,7 @@ impl BdcUnit {
     /// 3×3 keeps `ci` channels; the last conv of the main path maps `ci → co`.
     pub fn new(config: &BdcConfig, ci: usize, co: usize, stride: usize, device: &Device) -> Result<Self> {
         check_unit_shape("BDC", ci, co, stride, false)?;
+        check_groups("BDC", ci, co, config.groups)?;
         let mut kernels = config.kernels.0.clone();
         if config.variant == BdcVariant::V2 {
             kernels.extend(std::iter::repeat_n(1, config.mul_biconv_n));
@@ -166,7 +170,7 @@ impl BdcUnit {
             let (cin, cout) = (ci, if i == last { co } else { ci });
             let s = if i == 0 { stride } else { 1 };
             layers.push(MainPathLayer::Conv(BinaryConv2d::new(
-                cin, cout, k, s, k / 2, 1, WeightBinarizer::ScaledSign, device,
+                cin, cout, k, s, k / 2, config.groups, WeightBinarizer::ScaledSign, device,
             )));
             layers.push(MainPathLayer::Norm(config.with_bn.then(|| BatchNorm2d::new(cout, device))));
             layers.push(MainPathLayer::Act(RPRelu::new(cout, device)));

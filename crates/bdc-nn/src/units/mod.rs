@@ -42,3 +42,13 @@ pub(crate) fn check_unit_shape(family: &str, ci: usize, co: usize, stride: usize
     }
     Ok(())
 }
+
+/// Grouped convs need both channel counts divisible by the groups.
+pub(crate) fn check_groups(family: &str, ci: usize, co: usize, groups: usize) -> Result<()> {
+    if groups == 0 || ci % groups != 0 || co % groups != 0 {
+        return Err(crate::error::NnError::Config(format!(
+            "{family} unit {ci} -> {co}: groups = {groups} must divide both channel counts"
+        )));
+    }
+    Ok(())
+}
