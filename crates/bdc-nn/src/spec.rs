@@ -20,6 +20,7 @@ pub enum AnyUnit {
     BdcPair(PairModule<BdcUnit>),
     BasicPair(PairModule<BasicUnit>),
     BbcuShape(BbcuShapeModule),
+    BiMattingPair(PairModule<BiMattingUnit>),
 }
 
 /// A unit, a shape or a residual block: what a module description can name.
@@ -56,6 +57,7 @@ impl Forward for AnyUnit {
             Self::BdcPair(m) => m.forward(x),
             Self::BasicPair(m) => m.forward(x),
             Self::BbcuShape(m) => m.forward(x),
+            Self::BiMattingPair(m) => m.forward(x),
         }
     }
 }
@@ -261,16 +263,39 @@ pub fn build(spec: &ModuleSpec, device: &Device) -> Result<AnyModule> {
             };
             spec.block(c1, c2, co, device)
         }
-        "BiMatting" => match spec.kind.as_str() {
-            _ if spec.args.get("groups").is_some_and(|g| g.as_u64() != Some(1)) => Err(NnError::Config(format!("{}: no grouped convs", spec.kind))),
-            "BinaryConv2dBiMatting" => {
+        "BiMatting" => {
+            if spec.args.get("groups").is_some_and(|g| g.as_u64() != Some(1)) {
+                return Err(NnError::Config(format!("{}: BiMatting has no grouped convs", spec.kind)));
+            }
+            let stride = spec.usize_arg(&["stride"], Some(1))?;
+            if let Some(rest) = spec.kind.strip_prefix("BinaryConv2dBiMatting") {
                 let ci = spec.usize_arg(&["inplanes", "in_channels"], None)?;
                 let co = spec.usize_arg(&["planes", "out_channels"], None)?;
-                let stride = spec.usize_arg(&["stride"], Some(1))?;
-                Ok(AnyModule::Unit(AnyUnit::BiMatting(BiMattingUnit::new(ci, co, stride, device)?)))
+                if rest.is_empty() {
+                    return Ok(AnyModule::Unit(AnyUnit::BiMatting(BiMattingUnit::new(ci, co, stride, device)?)));
+                }
+                // The authors' BiMatting file has only the unit; these shapes are ours, the same
+                // two-unit compositions as BDC's (spec §1.3).
+                let shape = pair_shape(rest).ok_or_else(unknown)?;
+                let cfg = crate::units::BiMattingConfig;
+                return Ok(AnyModule::Unit(AnyUnit::BiMattingPair(PairModule::new(&cfg, shape, pair_channels(shape, ci, co), stride, device)?)));
             }
-            _ => Err(unknown()),
-        },
+            let ci = spec.usize_arg(&["channels_in"], None)?;
+            let co = spec.usize_arg(&["channels_out"], None)?;
+            let c2 = AnyUnit::BiMatting(BiMattingUnit::new(co, co, 1, device)?);
+            let c1 = match spec.kind.as_str() {
+                "BasicBinaryBlockBiMatting" => AnyUnit::BiMatting(BiMattingUnit::new(ci, co, stride, device)?),
+                "DownsampleBinaryBlockBiMatting" => AnyUnit::BiMattingPair(PairModule::new(
+                    &crate::units::BiMattingConfig,
+                    PairShape::Down,
+                    ci,
+                    stride,
+                    device,
+                )?),
+                _ => return Err(unknown()),
+            };
+            spec.block(c1, c2, co, device)
+        }
         _ => Err(unknown()),
     }
 }

@@ -1,0 +1,76 @@
+//! The four module shapes and both residual blocks exist for every family and give the
+//! shapes of spec §1.3 (basic C→C, down C→2C H/2, up H→2H, channel reduction C→C/2).
+use bdc_nn::burn::tensor::{Device, Distribution, Tensor};
+use bdc_nn::spec::{build, ModuleSpec};
+use bdc_nn::units::Forward;
+use serde_json::json;
+
+fn run(family: &str, kind: &str, args: serde_json::Value, input: [usize; 4]) -> [usize; 4] {
+    let d = Device::flex();
+    let spec = ModuleSpec { family: family.into(), kind: kind.into(), args };
+    let m = build(&spec, &d).unwrap_or_else(|e| panic!("{family} {kind}: {e}"));
+    m.forward(Tensor::random(input, Distribution::Normal(0.0, 1.0), &d)).dims()
+}
+
+/// The constructor arguments each family's code names.
+fn unit_args(family: &str, ci: usize, co: usize) -> serde_json::Value {
+    match family {
+        "BBCU" | "BiMatting" => json!({"inplanes": ci, "planes": co, "kernel_size": 3, "stride": 1}),
+        _ => json!({"in_channels": ci, "out_channels": co, "kernel_size": 3, "stride": 1, "padding": 1, "with_bn": true}),
+    }
+}
+
+#[test]
+fn four_shapes_for_every_family() {
+    let x = [2, 16, 6, 10];
+    for family in ["BDC", "BiSRNet", "BBCU", "ReActNet", "BiMatting"] {
+        let unit = format!("BinaryConv2d{family}");
+        assert_eq!(run(family, &unit, unit_args(family, 16, 16), x), [2, 16, 6, 10], "{family} basic");
+        assert_eq!(run(family, &format!("{unit}_Down"), unit_args(family, 16, 32), x), [2, 32, 3, 5], "{family} down");
+        assert_eq!(run(family, &format!("{unit}_Up"), unit_args(family, 16, 16), x), [2, 16, 12, 20], "{family} up");
+        let reduce = if family == "BBCU" { unit_args(family, 16, 8) } else { unit_args(family, 32, 8) };
+        assert_eq!(run(family, &format!("{unit}_Fusion_Decrease"), reduce, x), [2, 8, 6, 10], "{family} reduction");
+        // A stride-2 doubling unit (the first unit of a BEV stage).
+        let mut s2 = unit_args(family, 16, 32);
+        s2["stride"] = json!(2);
+        assert_eq!(run(family, &unit, s2, x), [2, 32, 3, 5], "{family} stride 2");
+    }
+}
+
+#[test]
+fn residual_blocks_for_every_family() {
+    let x = [1, 8, 6, 10];
+    for family in ["BDC", "BiSRNet", "BBCU", "ReActNet", "BiMatting"] {
+        let unit = format!("BinaryConv2d{family}");
+        let mut ds = unit_args(family, 8, 16);
+        ds["stride"] = json!(2);
+        let basic = json!({"channels_in": 8, "channels_out": 16, "stride": 2, "with_bn": false,
+                           "downsample": {"family": family, "kind": unit, "args": ds}});
+        assert_eq!(run(family, &format!("BasicBinaryBlock{family}"), basic, x), [1, 16, 3, 5], "{family} basic block");
+        let down_kind = format!("{unit}_Down");
+        let down = json!({"channels_in": 8, "channels_out": 16, "stride": 1,
+                          "downsample": {"family": family, "kind": down_kind, "args": unit_args(family, 8, 16)}});
+        assert_eq!(run(family, &format!("DownsampleBinaryBlock{family}"), down, x), [1, 16, 3, 5], "{family} downsample block");
+    }
+}
+
+#[test]
+fn reactnet_halving_unit_works_where_the_authors_crash() {
+    // spec §2 known bug: C → C/2 adds a C-channel identity; ours averages the channel halves.
+    assert_eq!(run("ReActNet", "BinaryConv2dReActNet", unit_args("ReActNet", 16, 8), [1, 16, 4, 4]), [1, 8, 4, 4]);
+}
+
+#[test]
+fn unknown_kinds_and_bad_arguments_are_errors() {
+    let d = Device::flex();
+    for (family, kind, args) in [
+        ("BDC", "BinaryConv2dBDC_Sideways", json!({"in_channels": 8, "out_channels": 8})),
+        ("BDC", "BinaryConv2dBDC", json!({"in_channels": 8})),
+        ("BDC", "BinaryConv2dBDC", json!({"in_channels": 8, "out_channels": 8, "bias": true})),
+        ("Nope", "BinaryConv2dBDC", json!({})),
+        ("BiSRNet", "BinaryConv2dBiSRNet", json!({"in_channels": 8, "out_channels": 8, "kernel_size": 3, "padding": 0})),
+    ] {
+        let spec = ModuleSpec { family: family.into(), kind: kind.into(), args };
+        assert!(build(&spec, &d).is_err(), "{family} {kind} must be refused");
+    }
+}
