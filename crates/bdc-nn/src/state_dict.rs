@@ -183,13 +183,29 @@ fn stored_shape(key: &str, shape: Vec<usize>) -> Vec<usize> {
     if key.ends_with("num_batches_tracked") { Vec::new() } else { shape }
 }
 
-/// The module's key list with shapes, in tree order.
-pub fn module_keys<M: Module>(module: &M) -> Vec<(String, Vec<usize>)> {
-    struct Keys {
+/// What a walk over the module's leaves reads from each one.
+enum Read<'a> {
+    Shapes,
+    Values,
+    Grads(&'a burn::tensor::Gradients),
+}
+
+/// One leaf (parameter or buffer) as a walk saw it.
+struct Leaf {
+    key: String,
+    shape: Vec<usize>,
+    values: Option<Vec<f32>>,
+}
+
+/// Visits every leaf with its key; the single walk behind `module_keys`, `collect` and
+/// `collect_grads`.
+fn walk<M: Module>(module: &M, read: Read<'_>) -> Vec<Leaf> {
+    struct Walker<'a> {
         path: PathTracker,
-        out: Vec<(String, Vec<usize>)>,
+        read: Read<'a>,
+        out: Vec<Leaf>,
     }
-    impl ModuleVisitor for Keys {
+    impl ModuleVisitor for Walker<'_> {
         fn enter_module(&mut self, name: &str, container: &str) {
             self.path.enter(name, container)
         }
@@ -198,74 +214,51 @@ pub fn module_keys<M: Module>(module: &M) -> Vec<(String, Vec<usize>)> {
         }
         fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
             let key = self.path.key();
-            let shape = stored_shape(&key, param.lazy_shape().dims::<D>().to_vec());
-            self.out.push((key, shape));
+            let host = |t: Tensor<D>| t.into_data().convert::<f32>().try_into_vec::<f32>().unwrap_or_default();
+            let (shape, values) = match self.read {
+                Read::Shapes => (param.lazy_shape().dims::<D>().to_vec(), None),
+                Read::Values => {
+                    let t = param.val();
+                    (t.dims().to_vec(), Some(host(t)))
+                }
+                Read::Grads(grads) => match param.val().grad(grads) {
+                    Some(g) => (g.dims().to_vec(), Some(host(g))),
+                    None => return,
+                },
+            };
+            self.out.push(Leaf { shape: stored_shape(&key, shape), key, values });
         }
     }
-    let mut v = Keys { path: PathTracker::default(), out: Vec::new() };
-    module.visit(&mut v);
-    v.out
+    let mut w = Walker { path: PathTracker::default(), read, out: Vec::new() };
+    module.visit(&mut w);
+    w.out
+}
+
+fn into_state_dict(leaves: Vec<Leaf>) -> StateDict {
+    let mut sd = StateDict::default();
+    for leaf in leaves {
+        let integer = leaf.key.ends_with("num_batches_tracked");
+        sd.entries.insert(leaf.key, Entry { shape: leaf.shape, values: leaf.values.unwrap_or_default(), integer });
+    }
+    sd
+}
+
+/// The module's key list with shapes (as checkpoints store them), in tree order.
+pub fn module_keys<M: Module>(module: &M) -> Vec<(String, Vec<usize>)> {
+    walk(module, Read::Shapes).into_iter().map(|l| (l.key, l.shape)).collect()
 }
 
 /// Collects every parameter and buffer with its key (values copied to the host).
 pub fn collect<M: Module>(module: &M) -> StateDict {
-    named_values(module, |t: Vec<f32>, _| Some(t))
+    into_state_dict(walk(module, Read::Values))
 }
 
-/// Collects the gradient of every tracked parameter (`None` entries are left out).
+/// Collects the gradient of every parameter that has one, by key.
 pub fn collect_grads<M: Module>(module: &M, grads: &burn::tensor::Gradients) -> StateDict {
-    struct Grads<'a> {
-        path: PathTracker,
-        grads: &'a burn::tensor::Gradients,
-        out: StateDict,
-    }
-    impl ModuleVisitor for Grads<'_> {
-        fn enter_module(&mut self, name: &str, container: &str) {
-            self.path.enter(name, container)
-        }
-        fn exit_module(&mut self, _: &str, _: &str) {
-            self.path.exit()
-        }
-        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-            if let Some(g) = param.val().grad(self.grads) {
-                let shape = g.dims().to_vec();
-                let values = g.into_data().convert::<f32>().try_into_vec::<f32>().unwrap_or_default();
-                self.out.insert(self.path.key(), shape, values);
-            }
-        }
-    }
-    let mut v = Grads { path: PathTracker::default(), grads, out: StateDict::default() };
-    module.visit(&mut v);
-    v.out
-}
-
-fn named_values<M: Module>(module: &M, f: impl Fn(Vec<f32>, &str) -> Option<Vec<f32>>) -> StateDict {
-    struct Values<F> {
-        path: PathTracker,
-        f: F,
-        out: StateDict,
-    }
-    impl<F: Fn(Vec<f32>, &str) -> Option<Vec<f32>>> ModuleVisitor for Values<F> {
-        fn enter_module(&mut self, name: &str, container: &str) {
-            self.path.enter(name, container)
-        }
-        fn exit_module(&mut self, _: &str, _: &str) {
-            self.path.exit()
-        }
-        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-            let key = self.path.key();
-            let t = param.val();
-            let shape = stored_shape(&key, t.dims().to_vec());
-            let values = t.into_data().convert::<f32>().try_into_vec::<f32>().unwrap_or_default();
-            if let Some(values) = (self.f)(values, &key) {
-                let integer = key.ends_with("num_batches_tracked");
-                self.out.entries.insert(key, Entry { shape, values, integer });
-            }
-        }
-    }
-    let mut v = Values { path: PathTracker::default(), f, out: StateDict::default() };
-    module.visit(&mut v);
-    v.out
+    let mut sd = into_state_dict(walk(module, Read::Grads(grads)));
+    // Gradients are real-valued even for integer buffers.
+    sd.entries.values_mut().for_each(|e| e.integer = false);
+    sd
 }
 
 /// How strict a load is.
