@@ -109,3 +109,13 @@ fn safetensors_round_trip_keeps_values_and_counter_dtype() {
     std::fs::write(&p, bytes).unwrap();
     assert!(StateDict::from_safetensors(&p).is_err());
 }
+
+#[test]
+fn mmcv_checkpoint_with_meta_and_optimizer_loads_its_state_dict() {
+    // `{meta, state_dict, optimizer}` with strings, lists and numbers beside the tensors.
+    let ckpt = StateDict::from_pth(&fixture("net_bdc_t_ckpt.pth")).unwrap();
+    let plain = StateDict::from_pth_key(&fixture("net_bdc_t.pth"), Some("state_dict")).unwrap();
+    assert_eq!(ckpt.len(), 1004, "BDC-T has 1004 state-dict keys");
+    assert_eq!(ckpt, plain, "the checkpoint's state_dict is bit-identical to the fixture's");
+    assert!(ckpt.get("img_bev_encoder_backbone.layers.0.0.conv1.se_block.fc.0.weight").is_some());
+}

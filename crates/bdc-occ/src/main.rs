@@ -1,5 +1,5 @@
 //! The `bdc-occ` command.
-use anyhow::Result;
+use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
 
@@ -21,6 +21,12 @@ enum Command {
         #[arg(required = true)]
         dirs: Vec<PathBuf>,
     },
+    /// Print the state-dict keys (and shapes) that a module description expects, in the order
+    /// the authors' code declares them. Takes a fixture-style JSON (`family`, `kind`, `args`).
+    Keys {
+        /// A JSON file describing one module.
+        description: PathBuf,
+    },
     /// Synthesize a small world, train, evaluate and render (arrives with the training issue).
     Demo,
 }
@@ -32,6 +38,17 @@ fn main() -> Result<()> {
             let (_, failed, _) = bdc_occ::fixtures::check_all(&dirs, &mut std::io::stdout())?;
             if failed > 0 {
                 std::process::exit(1);
+            }
+        }
+        Command::Keys { description } => {
+            let text = std::fs::read_to_string(&description)
+                .with_context(|| format!("cannot read {}", description.display()))?;
+            let json: serde_json::Value = serde_json::from_str(&text)
+                .with_context(|| format!("{} is not valid JSON", description.display()))?;
+            let spec = bdc_nn::spec::ModuleSpec::from_json(&json)?;
+            let module = bdc_nn::spec::DescribedModule::build(&spec, &bdc_nn::burn::tensor::Device::flex())?;
+            for (key, shape) in module.keys() {
+                println!("{key} {shape:?}");
             }
         }
         Command::Demo => {

@@ -61,8 +61,9 @@ pub struct BasicUnit {
     pub move0: PreSignShift,
     pub binary_activation: ActBinarizer,
     pub binary_conv: BinaryConv2d,
-    pub batch_norm: Option<BatchNorm2d>,
     pub relu: RPRelu,
+    /// After `relu` in key order, as the authors declare it (it runs before the RPReLU).
+    pub batch_norm: Option<BatchNorm2d>,
     #[module(skip)]
     pub in_channels: usize,
     #[module(skip)]
@@ -102,8 +103,8 @@ impl BasicUnit {
             binary_conv: BinaryConv2d::new(
                 ci, co, config.kernel, stride, config.padding, config.groups, WeightBinarizer::ScaledSign, device,
             ),
-            batch_norm: with_norm.then(|| BatchNorm2d::new(co, device)),
             relu: RPRelu::new(co, device),
+            batch_norm: with_norm.then(|| BatchNorm2d::new(co, device)),
             in_channels: ci,
             out_channels: co,
             stride,

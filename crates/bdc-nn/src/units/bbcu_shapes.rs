@@ -18,12 +18,12 @@ pub enum BbcuShape {
 
 #[derive(Module, Debug)]
 pub struct BbcuShapeModule {
-    pub move0: LearnableBias,
-    pub binary_activation: ActBinarizer,
-    /// `_Down` / `_Up`.
+    /// `_Down` / `_Up` (declared first by the authors, so first in key order).
     pub binary_3x3: Option<BinaryConv2d>,
     /// `_Fusion_*`.
     pub binary_1x1: Option<BinaryConv2d>,
+    pub move0: LearnableBias,
+    pub binary_activation: ActBinarizer,
     pub relu: RPRelu,
     #[module(skip)]
     pub shape: BbcuShape,
