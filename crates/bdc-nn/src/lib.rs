@@ -6,6 +6,7 @@ pub use burn;
 pub mod blocks;
 pub mod error;
 pub mod layers;
+pub mod net;
 pub mod shapes;
 pub mod spec;
 pub mod state_dict;

@@ -63,6 +63,17 @@ impl StateDict {
         self.entries.insert(key.into(), Entry { shape, values, integer: false });
     }
 
+    /// The entries under `prefix.` with the prefix removed (one part of a whole network).
+    pub fn sub(&self, prefix: &str) -> StateDict {
+        let p = format!("{prefix}.");
+        let entries = self
+            .entries
+            .iter()
+            .filter_map(|(k, e)| Some((k.strip_prefix(p.as_str())?.to_string(), e.clone())))
+            .collect();
+        StateDict { entries }
+    }
+
     /// Reads the dict under `top_level_key` of a `.pth` file (`None`: the whole file, nested
     /// keys joined with dots).
     pub fn from_pth_key(path: &Path, top_level_key: Option<&str>) -> Result<Self> {

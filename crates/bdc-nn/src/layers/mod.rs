@@ -2,6 +2,7 @@
 pub mod act_binarizer;
 pub mod batch_norm;
 pub mod binary_conv;
+pub mod conv;
 pub mod learnable_bias;
 pub mod ops;
 pub mod rprelu;
@@ -9,5 +10,6 @@ pub mod rprelu;
 pub use act_binarizer::{ActBinarizer, ActBinarizerKind};
 pub use batch_norm::BatchNorm2d;
 pub use binary_conv::{BinaryConv2d, WeightBinarizer};
+pub use conv::Conv2d;
 pub use learnable_bias::{LearnableBias, PreSignShift, ReDistribution};
 pub use rprelu::{PRelu, RPRelu};

@@ -1,0 +1,34 @@
+//! Full-precision `nn.Conv2d` with PyTorch's key names (`weight`, optional `bias`).
+use burn::module::{Module, Param};
+use burn::tensor::module::conv2d;
+use burn::tensor::ops::ConvOptions;
+use burn::tensor::{Device, Distribution, Tensor};
+
+#[derive(Module, Debug)]
+pub struct Conv2d {
+    pub weight: Param<Tensor<4>>,
+    pub bias: Option<Param<Tensor<1>>>,
+    #[module(skip)]
+    pub stride: usize,
+    #[module(skip)]
+    pub padding: usize,
+}
+
+impl Conv2d {
+    /// PyTorch's default init: weights and bias U(±1/√fan_in).
+    pub fn new(ci: usize, co: usize, kernel: usize, stride: usize, padding: usize, bias: bool, device: &Device) -> Self {
+        let bound = 1.0 / ((ci * kernel * kernel) as f64).sqrt();
+        let dist = Distribution::Uniform(-bound, bound);
+        Self {
+            weight: Param::from_tensor(Tensor::random([co, ci, kernel, kernel], dist, device)),
+            bias: bias.then(|| Param::from_tensor(Tensor::random([co], dist, device))),
+            stride,
+            padding,
+        }
+    }
+
+    pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        let options = ConvOptions::new([self.stride; 2], [self.padding; 2], [1, 1], 1);
+        conv2d(x, self.weight.val(), self.bias.as_ref().map(|b| b.val()), options)
+    }
+}

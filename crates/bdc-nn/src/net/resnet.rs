@@ -1,0 +1,169 @@
+//! The image backbone: mmdet's `ResNet` (style `pytorch`: the stride sits on the 3×3 of a
+//! bottleneck), depth 18/34 (basic blocks) or 50 (bottlenecks), with `base_channels` and
+//! `out_indices` (spec §3.3). Keys as in torchvision / mmdet: `conv1`, `bn1`,
+//! `layerK.i.{conv1..3, bn1..3}`, `layerK.0.downsample.{0,1}`.
+use crate::error::{NnError, Result};
+use crate::layers::{BatchNorm2d, Conv2d};
+use burn::module::Module;
+use burn::tensor::activation::relu;
+use burn::tensor::module::max_pool2d;
+use burn::tensor::ops::MaxPoolOptions;
+use burn::tensor::{Device, Tensor};
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct ResNetConfig {
+    pub depth: usize,
+    /// Channels of the stem; stage k has `base_channels·2^k` planes (×4 out for bottlenecks).
+    pub base_channels: usize,
+    /// Which stages (0-based) are returned, e.g. `[2, 3]` for C4 and C5.
+    pub out_indices: Vec<usize>,
+    pub in_channels: usize,
+}
+
+impl ResNetConfig {
+    pub fn resnet50() -> Self {
+        Self { depth: 50, base_channels: 64, out_indices: vec![2, 3], in_channels: 3 }
+    }
+
+    fn layout(&self) -> Result<(bool, [usize; 4])> {
+        match self.depth {
+            18 => Ok((false, [2, 2, 2, 2])),
+            34 => Ok((false, [3, 4, 6, 3])),
+            50 => Ok((true, [3, 4, 6, 3])),
+            d => Err(NnError::Config(format!("ResNet depth {d} is not supported (18, 34 or 50)"))),
+        }
+    }
+
+    /// Output channels of stage `k`.
+    pub fn stage_channels(&self, k: usize) -> usize {
+        let expansion = if self.depth >= 50 { 4 } else { 1 };
+        self.base_channels * (1 << k) * expansion
+    }
+}
+
+/// `downsample = Sequential(Conv1x1(stride), BN)`: an enum so that the `Vec` numbers its keys.
+#[derive(Module, Debug)]
+pub enum ConvOrNorm {
+    Conv(Conv2d),
+    Norm(BatchNorm2d),
+}
+
+/// A residual block: basic (two 3×3) or bottleneck (1×1, 3×3 with the stride, 1×1 ×4).
+#[derive(Module, Debug)]
+pub struct ResBlock {
+    pub conv1: Conv2d,
+    pub bn1: BatchNorm2d,
+    pub conv2: Conv2d,
+    pub bn2: BatchNorm2d,
+    pub conv3: Option<Conv2d>,
+    pub bn3: Option<BatchNorm2d>,
+    pub downsample: Option<Vec<ConvOrNorm>>,
+}
+
+impl ResBlock {
+    fn new(bottleneck: bool, ci: usize, planes: usize, stride: usize, device: &Device) -> Self {
+        let co = if bottleneck { planes * 4 } else { planes };
+        let downsample = (stride != 1 || ci != co).then(|| {
+            vec![ConvOrNorm::Conv(Conv2d::new(ci, co, 1, stride, 0, false, device)), ConvOrNorm::Norm(BatchNorm2d::new(co, device))]
+        });
+        if bottleneck {
+            Self {
+                conv1: Conv2d::new(ci, planes, 1, 1, 0, false, device),
+                bn1: BatchNorm2d::new(planes, device),
+                conv2: Conv2d::new(planes, planes, 3, stride, 1, false, device),
+                bn2: BatchNorm2d::new(planes, device),
+                conv3: Some(Conv2d::new(planes, co, 1, 1, 0, false, device)),
+                bn3: Some(BatchNorm2d::new(co, device)),
+                downsample,
+            }
+        } else {
+            Self {
+                conv1: Conv2d::new(ci, planes, 3, stride, 1, false, device),
+                bn1: BatchNorm2d::new(planes, device),
+                conv2: Conv2d::new(planes, planes, 3, 1, 1, false, device),
+                bn2: BatchNorm2d::new(planes, device),
+                conv3: None,
+                bn3: None,
+                downsample,
+            }
+        }
+    }
+
+    pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        let identity = match &self.downsample {
+            Some(layers) => layers.iter().fold(x.clone(), |h, l| match l {
+                ConvOrNorm::Conv(c) => c.forward(h),
+                ConvOrNorm::Norm(n) => n.forward(h),
+            }),
+            None => x.clone(),
+        };
+        let mut h = relu(self.bn1.forward(self.conv1.forward(x)));
+        h = self.bn2.forward(self.conv2.forward(h));
+        if let (Some(c3), Some(b3)) = (&self.conv3, &self.bn3) {
+            h = b3.forward(c3.forward(relu(h)));
+        }
+        relu(h + identity)
+    }
+}
+
+#[derive(Module, Debug)]
+pub struct ResNet {
+    pub conv1: Conv2d,
+    pub bn1: BatchNorm2d,
+    pub layer1: Vec<ResBlock>,
+    pub layer2: Vec<ResBlock>,
+    pub layer3: Vec<ResBlock>,
+    pub layer4: Vec<ResBlock>,
+    #[module(skip)]
+    pub out_indices: Vec<usize>,
+}
+
+impl ResNet {
+    pub fn new(config: &ResNetConfig, device: &Device) -> Result<Self> {
+        let (bottleneck, blocks) = config.layout()?;
+        if config.out_indices.is_empty() || config.out_indices.iter().any(|&i| i > 3) {
+            return Err(NnError::Config(format!("ResNet out_indices {:?} must be within 0..=3", config.out_indices)));
+        }
+        let base = config.base_channels;
+        let mut ci = base;
+        let mut stages: Vec<Vec<ResBlock>> = Vec::new();
+        for (k, &n) in blocks.iter().enumerate() {
+            let planes = base << k;
+            let stride = if k == 0 { 1 } else { 2 };
+            let mut stage = Vec::new();
+            for i in 0..n {
+                stage.push(ResBlock::new(bottleneck, ci, planes, if i == 0 { stride } else { 1 }, device));
+                ci = config.stage_channels(k);
+            }
+            stages.push(stage);
+        }
+        let mut stages = stages.into_iter();
+        Ok(Self {
+            conv1: Conv2d::new(config.in_channels, base, 7, 2, 3, false, device),
+            bn1: BatchNorm2d::new(base, device),
+            layer1: stages.next().unwrap_or_default(),
+            layer2: stages.next().unwrap_or_default(),
+            layer3: stages.next().unwrap_or_default(),
+            layer4: stages.next().unwrap_or_default(),
+            out_indices: config.out_indices.clone(),
+        })
+    }
+
+    /// The feature maps of the `out_indices` stages, in stage order.
+    pub fn forward(&self, x: Tensor<4>) -> Vec<Tensor<4>> {
+        let mut h = relu(self.bn1.forward(self.conv1.forward(x)));
+        let pool = MaxPoolOptions::new([3, 3]).with_stride([2, 2]).with_padding([1, 1]);
+        h = max_pool2d(h, pool);
+        let mut outs = Vec::new();
+        for (k, stage) in [&self.layer1, &self.layer2, &self.layer3, &self.layer4].iter().enumerate() {
+            h = stage.iter().fold(h, |h, b| b.forward(h));
+            if self.out_indices.contains(&k) {
+                outs.push(h.clone());
+            }
+            if self.out_indices.iter().all(|&i| i <= k) {
+                break;
+            }
+        }
+        outs
+    }
+}
