@@ -1,7 +1,8 @@
-//! The image backbone: the real checkpoint's key list, and parity with the authors' network on
+//! The image encoder (ResNet backbone, float CustomFPN neck): the real checkpoint's key lists,
+//! and parity with the authors' network on
 //! the whole-network fixtures' `img_backbone.*` intermediates.
 use bdc_nn::burn::tensor::{Device, Tensor, TensorData};
-use bdc_nn::net::{ResNet, ResNetConfig};
+use bdc_nn::net::{CustomFpn, ResNet, ResNetConfig};
 use bdc_nn::state_dict::{load, module_keys, LoadMode, StateDict};
 use std::path::PathBuf;
 
@@ -49,4 +50,30 @@ fn backbone_matches_the_authors_network_on_fixtures() {
             assert!(worst <= 0.0, "{name} img_backbone.{i}: out of tolerance by {worst}");
         }
     }
+}
+
+#[test]
+fn float_image_neck_matches_the_authors_network() {
+    let device = Device::flex();
+    let pth = shared("fixtures/net_fp_flashocc.pth");
+    let sd = StateDict::from_pth_key(&pth, Some("state_dict")).unwrap();
+    let outputs = StateDict::from_pth_key(&pth, Some("outputs")).unwrap();
+    let (neck, _) = load(CustomFpn::new(&[64, 128], 16, &device).unwrap(), &sd.sub("img_neck"), LoadMode::Strict, &device).unwrap();
+    let feat = |k: &str| {
+        let e = outputs.get(k).unwrap();
+        Tensor::<4>::from_data(TensorData::new(e.values.clone(), [e.shape[0], e.shape[1], e.shape[2], e.shape[3]]), &device)
+    };
+    let y = neck.forward(vec![feat("img_backbone.0"), feat("img_backbone.1")]);
+    let reference = outputs.get("neck").unwrap();
+    assert_eq!(y.dims().to_vec(), reference.shape);
+    let got = y.into_data().convert::<f32>().try_into_vec::<f32>().unwrap();
+    let worst = got.iter().zip(&reference.values).map(|(g, r)| (g - r).abs() - (2e-3 + 2e-3 * r.abs())).fold(f32::MIN, f32::max);
+    assert!(worst <= 0.0, "neck out of tolerance by {worst}");
+    let keys: Vec<String> = bdc_nn::state_dict::module_keys(&CustomFpn::new(&[1024, 2048], 256, &device).unwrap())
+        .into_iter()
+        .map(|(k, s)| format!("img_neck.{k}\t{s:?}"))
+        .collect();
+    let text = std::fs::read_to_string(shared("spec/keys/flashocc-r50.keys.txt")).unwrap();
+    let theirs: Vec<String> = text.lines().filter(|l| l.starts_with("img_neck.")).map(str::to_string).collect();
+    assert_eq!(keys, theirs);
 }
