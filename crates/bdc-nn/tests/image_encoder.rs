@@ -1,6 +1,5 @@
 //! The image encoder (ResNet backbone, float CustomFPN neck): the real checkpoint's key lists,
-//! and parity with the authors' network on
-//! the whole-network fixtures' `img_backbone.*` intermediates.
+//! and parity with the authors' network on the whole-network fixtures' intermediates.
 use bdc_nn::burn::tensor::{Device, Tensor, TensorData};
 use bdc_nn::net::{CustomFpn, ResNet, ResNetConfig};
 use bdc_nn::state_dict::{load, module_keys, LoadMode, StateDict};

@@ -3,6 +3,7 @@
 //! running statistics after a train-mode step.
 use anyhow::{anyhow, bail, Context, Result};
 use bdc_nn::burn::tensor::{Device, Tensor, TensorData};
+use bdc_nn::net::{BevDetOcc, CameraGeometry, NetConfig};
 use bdc_nn::spec::{DescribedModule, ModuleSpec};
 use bdc_nn::state_dict::{Entry, LoadMode, StateDict};
 use serde_json::Value;
@@ -130,10 +131,10 @@ fn run_fixture(json_path: &Path) -> Result<Outcome> {
     let text = std::fs::read_to_string(json_path).with_context(|| format!("cannot read {}", json_path.display()))?;
     let json: Value = serde_json::from_str(&text).with_context(|| format!("{} is not valid JSON", json_path.display()))?;
     let kind = json.get("kind").and_then(Value::as_str).unwrap_or("");
-    if kind == "BEVDetOCC" {
-        return Ok(Outcome::Skipped("whole-network fixture (built by the network issue)".into()));
-    }
     let pth = json_path.with_extension("pth");
+    if kind == "BEVDetOCC" {
+        return run_network_fixture(&json, &pth);
+    }
     let spec = ModuleSpec::from_json(&json)?;
     let train = json.get("mode").and_then(Value::as_str) == Some("train");
     let device = if train { Device::flex().autodiff() } else { Device::flex() };
@@ -178,6 +179,100 @@ fn run_fixture(json_path: &Path) -> Result<Outcome> {
                 Some(s) => c.check(&format!("state_after {key}"), &s.values, reference),
                 None => c.failures.push(format!("state_after {key}: no such buffer")),
             }
+        }
+    }
+    Ok(if c.failures.is_empty() { Outcome::Passed(c.total) } else { Outcome::Failed(c.failures.join("; "), c.total) })
+}
+
+fn mat<const R: usize, const C: usize>(values: &[f32]) -> [[f64; C]; R] {
+    let mut m = [[0.0; C]; R];
+    for (i, row) in m.iter_mut().enumerate() {
+        for (j, v) in row.iter_mut().enumerate() {
+            *v = values[i * C + j] as f64;
+        }
+    }
+    m
+}
+
+/// Splits a `(B, N, …)` entry into per-sample, per-camera blocks of `block` values.
+fn per_camera<T>(e: &Entry, block: usize, f: impl Fn(&[f32]) -> T) -> Vec<Vec<T>> {
+    let (b, n) = (e.shape[0], e.shape[1]);
+    (0..b).map(|bi| (0..n).map(|ni| f(&e.values[(bi * n + ni) * block..(bi * n + ni + 1) * block])).collect()).collect()
+}
+
+/// The seven `img_inputs` of a whole-network fixture as our calibration struct.
+pub fn geometry_from_inputs(inputs: &StateDict) -> Result<CameraGeometry> {
+    let get = |k: &str| inputs.get(k).ok_or_else(|| anyhow!("inputs lack `{k}`"));
+    let bda = get("bda")?;
+    Ok(CameraGeometry {
+        sensor2egos: per_camera(get("sensor2egos")?, 16, mat::<4, 4>),
+        ego2globals: per_camera(get("ego2globals")?, 16, mat::<4, 4>),
+        intrins: per_camera(get("intrins")?, 9, mat::<3, 3>),
+        post_rots: per_camera(get("post_rots")?, 9, mat::<3, 3>),
+        post_trans: per_camera(get("post_trans")?, 3, |v| [v[0] as f64, v[1] as f64, v[2] as f64]),
+        bda: (0..bda.shape[0]).map(|b| mat::<3, 3>(&bda.values[b * 9..(b + 1) * 9])).collect(),
+    })
+}
+
+fn host_any<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data().convert::<f32>().try_into_vec::<f32>().unwrap_or_default()
+}
+
+/// A whole network (`BEVDetOCC`): built from the reduced config in the JSON, every recorded
+/// intermediate compared, and the argmax compared except at near-ties.
+fn run_network_fixture(json: &Value, pth: &Path) -> Result<Outcome> {
+    let cfg = NetConfig::from_fixture_args(json.get("args").unwrap_or(&Value::Null))?;
+    let device = Device::flex();
+    let weights = StateDict::from_pth_key(pth, Some("state_dict"))?;
+    let inputs = StateDict::from_pth_key(pth, Some("inputs"))?;
+    let outputs = StateDict::from_pth_key(pth, Some("outputs"))?;
+    let net = BevDetOcc::new(&cfg.model, &device)?;
+    let (net, _) = bdc_nn::state_dict::load(net, &weights, LoadMode::Strict, &device)?;
+    let imgs = inputs.get("imgs").ok_or_else(|| anyhow!("inputs lack `imgs`"))?;
+    let s = &imgs.shape;
+    if s.len() != 5 {
+        bail!("imgs must be (B, N, 3, H, W), got {s:?}");
+    }
+    let imgs_t = Tensor::<5>::from_data(TensorData::new(imgs.values.clone(), [s[0], s[1], s[2], s[3], s[4]]), &device);
+    let geometry = geometry_from_inputs(&inputs)?;
+    let out = net.forward(imgs_t, &geometry)?;
+    let mut c = Checker { tol: tolerance(json), failures: Vec::new(), total: Deviation::default() };
+    let compare_named = |c: &mut Checker, name: &str, got: Vec<f32>| match outputs.get(name) {
+        Some(reference) => c.check(name, &got, reference),
+        None => {}
+    };
+    let s2k: Vec<f32> = out.lifted.sensor2keyego.iter().flatten().flat_map(|m| m.iter().flatten().map(|v| *v as f32)).collect();
+    compare_named(&mut c, "sensor2keyego", s2k);
+    for (i, f) in out.img_backbone.iter().enumerate() {
+        compare_named(&mut c, &format!("img_backbone.{i}"), host(f.clone()));
+    }
+    compare_named(&mut c, "neck", host(out.neck.clone()));
+    compare_named(&mut c, "depth_net", host(out.depth_net.clone()));
+    compare_named(&mut c, "depth", host(out.depth.clone()));
+    let ego: Vec<f32> = out.lifted.ego_coor.iter().flat_map(|p| p.map(|v| v as f32)).collect();
+    compare_named(&mut c, "ego_coor", ego);
+    compare_named(&mut c, "bev", host(out.bev.clone()));
+    for (i, f) in out.bev_backbone.iter().enumerate() {
+        compare_named(&mut c, &format!("bev_backbone.{i}"), host(f.clone()));
+    }
+    compare_named(&mut c, "bev_neck", host(out.bev_neck.clone()));
+    compare_named(&mut c, "occ_head.final_conv", host(out.final_conv.clone()));
+    let logits = host_any(out.logits.clone());
+    compare_named(&mut c, "occ_logits", logits.clone());
+    if let (Some(ref_logits), Some(ref_argmax)) = (outputs.get("occ_logits"), outputs.get("occ_argmax")) {
+        let classes = *ref_logits.shape.last().unwrap_or(&1);
+        let mut bad = 0;
+        for (v, (ours, theirs)) in logits.chunks(classes).zip(ref_logits.values.chunks(classes)).enumerate() {
+            let mine = ours.iter().enumerate().max_by(|a, b| a.1.total_cmp(b.1)).map(|x| x.0).unwrap_or(0);
+            let reference = ref_argmax.values.get(v).copied().unwrap_or(-1.0) as usize;
+            // A near-tie in the reference (gap within tolerance) may flip either way.
+            let gap = (theirs[reference.min(classes - 1)] - theirs[mine]).abs() as f64;
+            if mine != reference && gap > c.tol.abs + c.tol.rel * theirs[mine].abs() as f64 {
+                bad += 1;
+            }
+        }
+        if bad > 0 {
+            c.failures.push(format!("occ_argmax: {bad} voxel(s) differ beyond near-ties"));
         }
     }
     Ok(if c.failures.is_empty() { Outcome::Passed(c.total) } else { Outcome::Failed(c.failures.join("; "), c.total) })

@@ -12,19 +12,17 @@ fn fixtures_dir() -> PathBuf {
 }
 
 #[test]
-fn every_fixture_passes_or_is_a_network_skipped() {
+fn every_fixture_passes_whole_networks_included() {
     let dir = fixtures_dir();
     let mut out = Vec::new();
     let (passed, failed, skipped) = check_all(&[dir.clone()], &mut out).unwrap();
     let text = String::from_utf8(out).unwrap();
     assert_eq!(failed, 0, "failures:\n{text}");
-    assert!(passed >= 72, "expected at least the 72 unit/module/gradient fixtures, got {passed}\n{text}");
+    assert_eq!(skipped, 0, "nothing may be skipped:\n{text}");
+    let jsons = std::fs::read_dir(&dir).unwrap().filter(|e| e.as_ref().unwrap().path().extension().is_some_and(|x| x == "json")).count();
+    assert_eq!(passed, jsons, "every fixture is run\n{text}");
     assert!(text.trim_end().ends_with(&format!("{passed} passed, 0 failed")));
-    for line in text.lines().filter(|l| l.starts_with("skipped")) {
-        assert!(line.contains("net_"), "only whole networks may be skipped: {line}");
-    }
-    let nets = std::fs::read_dir(&dir).unwrap().filter(|e| e.as_ref().unwrap().file_name().to_string_lossy().starts_with("net_") && e.as_ref().unwrap().path().extension().is_some_and(|x| x == "json")).count();
-    assert_eq!(skipped, nets);
+    assert!(text.lines().any(|l| l.starts_with("ok") && l.contains("net_bdc_t ")), "{text}");
 }
 
 fn copy_fixture(name: &str, to: &Path) -> PathBuf {

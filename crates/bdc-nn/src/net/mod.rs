@@ -1,6 +1,18 @@
-//! Parts of the occupancy network (spec §3.3), one file per part.
+//! Parts of the occupancy network (spec §3.3), one file per part, and the whole network.
+pub mod bev_backbone;
+pub mod bev_neck;
+pub mod bevdet_occ;
+pub mod binary_fpn;
+pub mod config;
+pub mod family;
 pub mod fpn;
+pub mod head;
+pub mod lss;
 pub mod resnet;
 
+pub use bevdet_occ::{BevDetOcc, NetOutput};
+pub use config::{ModelConfig, NetConfig};
+pub use family::{BinaryRecipe, Family};
 pub use fpn::CustomFpn;
+pub use lss::CameraGeometry;
 pub use resnet::{ResNet, ResNetConfig};

@@ -1,0 +1,136 @@
+//! The single-frame occupancy network `BEVDetOCC` (paper eq. 1, spec §3.3):
+//! `O = H(E_BEV(T(E_2D(I))))`, float or binarized part by part as its config says.
+use super::bev_backbone::{BevBackbone, BevBackboneConfig};
+use super::bev_neck::{BevNeck, BevNeckConfig};
+use super::binary_fpn::BinaryCustomFpn;
+use super::config::ModelConfig;
+use super::fpn::CustomFpn;
+use super::head::OccHead;
+use super::lss::{CameraGeometry, Lifted, LssConfig, LssViewTransformer};
+use super::resnet::{ResNet, ResNetConfig};
+use crate::error::{NnError, Result};
+use burn::module::Module;
+use burn::tensor::{Device, Tensor};
+
+#[derive(Module, Debug)]
+pub enum ImgNeck {
+    Float(CustomFpn),
+    Binary(BinaryCustomFpn),
+}
+
+impl ImgNeck {
+    fn forward(&self, feats: Vec<Tensor<4>>) -> Tensor<4> {
+        match self {
+            ImgNeck::Float(n) => n.forward(feats),
+            ImgNeck::Binary(n) => n.forward(feats),
+        }
+    }
+}
+
+#[derive(Module, Debug)]
+pub struct BevDetOcc {
+    pub img_backbone: ResNet,
+    pub img_neck: ImgNeck,
+    pub img_view_transformer: LssViewTransformer,
+    pub img_bev_encoder_backbone: BevBackbone,
+    pub img_bev_encoder_neck: BevNeck,
+    pub occ_head: OccHead,
+    #[module(skip)]
+    pub lss: LssConfig,
+}
+
+/// Every intermediate the whole-network fixtures record.
+pub struct NetOutput {
+    pub lifted: Lifted,
+    pub img_backbone: Vec<Tensor<4>>,
+    pub neck: Tensor<4>,
+    pub depth_net: Tensor<4>,
+    pub depth: Tensor<4>,
+    pub bev: Tensor<4>,
+    pub bev_backbone: Vec<Tensor<4>>,
+    pub bev_neck: Tensor<4>,
+    pub final_conv: Tensor<4>,
+    /// `(B, Dx, Dy, Dz, classes)`.
+    pub logits: Tensor<5>,
+}
+
+impl BevDetOcc {
+    pub fn new(cfg: &ModelConfig, device: &Device) -> Result<Self> {
+        let b = &cfg.img_backbone;
+        if b.kind != "ResNet" {
+            return Err(NnError::Config(format!("image backbone `{}`: only ResNet is built so far", b.kind)));
+        }
+        let resnet_cfg = ResNetConfig { depth: b.depth, base_channels: b.base_channels, out_indices: b.out_indices.clone(), in_channels: 3 };
+        let n = &cfg.img_neck;
+        let img_neck = match cfg.img_neck_recipe()? {
+            None => ImgNeck::Float(CustomFpn::new(&n.in_channels, n.out_channels, device)?),
+            Some(r) => ImgNeck::Binary(BinaryCustomFpn::new(&r, &n.in_channels, n.out_channels, device)?),
+        };
+        let lss = cfg.lss();
+        let bb = &cfg.img_bev_encoder_backbone;
+        let bev_backbone_cfg = BevBackboneConfig {
+            in_channels: bb.num_c_input,
+            num_channels: bb.num_channels.clone(),
+            num_layer: bb.num_layer.clone(),
+            stride: bb.stride.clone(),
+        };
+        let nk = &cfg.img_bev_encoder_neck;
+        let deepest = *bb.num_channels.last().ok_or_else(|| NnError::Config("BEV backbone has no stages".into()))?;
+        let neck_recipe = cfg.bev_neck_recipe()?;
+        // The binary neck computes its upsampling width as int(in·0.8) (spec §3.3); it must be
+        // the deepest stage's width.
+        let in_channels_up = if neck_recipe.is_some() { (nk.in_channels as f64 * 0.8) as usize } else { deepest };
+        if in_channels_up != deepest || nk.in_channels != bb.num_channels[0] + deepest {
+            return Err(NnError::Config(format!(
+                "BEV neck in_channels {} must be first stage {} + deepest stage {} (binary neck: int(0.8·in) = deepest)",
+                nk.in_channels, bb.num_channels[0], deepest
+            )));
+        }
+        let h = &cfg.occ_head;
+        Ok(Self {
+            img_backbone: ResNet::new(&resnet_cfg, device)?,
+            img_neck,
+            img_view_transformer: LssViewTransformer::new(&lss, device),
+            img_bev_encoder_backbone: BevBackbone::new(&bev_backbone_cfg, cfg.bev_backbone_recipe()?.as_ref(), device)?,
+            img_bev_encoder_neck: BevNeck::new(
+                &BevNeckConfig { in_channels: nk.in_channels, out_channels: nk.out_channels, in_channels_up },
+                neck_recipe.as_ref(),
+                device,
+            )?,
+            occ_head: OccHead::new(h.in_dim, h.out_dim, h.dz, h.num_classes, cfg.head_recipe()?.as_ref(), device)?,
+            lss,
+        })
+    }
+
+    /// `imgs`: `(B, N, 3, H, W)`, normalised, BGR (spec §3.2).
+    pub fn forward(&self, imgs: Tensor<5>, geometry: &CameraGeometry) -> Result<NetOutput> {
+        let [b, n, c, h, w] = imgs.dims();
+        if [h, w] != self.lss.input_size {
+            return Err(NnError::Config(format!("images are {h}×{w}, the config expects {:?}", self.lss.input_size)));
+        }
+        if geometry.sensor2egos.len() != b || geometry.sensor2egos.iter().any(|r| r.len() != n) {
+            return Err(NnError::Config(format!("camera geometry does not match the {b}×{n} images")));
+        }
+        let lifted = self.lss.lift(geometry)?;
+        let img_backbone = self.img_backbone.forward(imgs.reshape([b * n, c, h, w]));
+        let neck = self.img_neck.forward(img_backbone.clone());
+        let lss = self.img_view_transformer.forward(neck.clone(), &lifted, b);
+        let bev_backbone = self.img_bev_encoder_backbone.forward(lss.bev.clone());
+        let first = bev_backbone[0].clone();
+        let deepest = bev_backbone[bev_backbone.len() - 1].clone();
+        let bev_neck = self.img_bev_encoder_neck.forward(first, deepest);
+        let head = self.occ_head.forward(bev_neck.clone());
+        Ok(NetOutput {
+            lifted,
+            img_backbone,
+            neck,
+            depth_net: lss.depth_net,
+            depth: lss.depth,
+            bev: lss.bev,
+            bev_backbone,
+            bev_neck,
+            final_conv: head.final_conv,
+            logits: head.logits,
+        })
+    }
+}
