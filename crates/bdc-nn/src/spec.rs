@@ -6,7 +6,7 @@ use crate::shapes::{PairModule, PairShape};
 use crate::state_dict::{self, LoadMode, LoadReport, StateDict};
 use crate::units::basic::BasicFamily;
 use crate::units::bbcu_shapes::{BbcuShape, BbcuShapeModule};
-use crate::units::{BasicUnit, BasicUnitConfig, BdcConfig, BdcUnit, BdcVariant, BiMattingUnit, Forward, KernelPlan};
+use crate::units::{BasicUnit, BasicUnitConfig, BbcuUnit, BdcConfig, BdcUnit, BdcVariant, BiMattingUnit, Forward, KernelPlan};
 use burn::module::Module;
 use burn::tensor::{Device, Gradients, Tensor};
 use serde_json::Value;
@@ -16,6 +16,7 @@ use serde_json::Value;
 pub enum AnyUnit {
     Bdc(BdcUnit),
     Basic(BasicUnit),
+    Bbcu(BbcuUnit),
     BiMatting(BiMattingUnit),
     BdcPair(PairModule<BdcUnit>),
     BasicPair(PairModule<BasicUnit>),
@@ -53,6 +54,7 @@ impl Forward for AnyUnit {
         match self {
             Self::Bdc(m) => m.forward(x),
             Self::Basic(m) => m.forward(x),
+            Self::Bbcu(m) => m.forward(x),
             Self::BiMatting(m) => m.forward(x),
             Self::BdcPair(m) => m.forward(x),
             Self::BasicPair(m) => m.forward(x),
@@ -239,8 +241,7 @@ pub fn build(spec: &ModuleSpec, device: &Device) -> Result<AnyModule> {
                 let shape = match rest {
                     "" => {
                         let k = spec.usize_arg(&["kernel_size"], Some(3))?;
-                        let cfg = BasicUnitConfig::new(BasicFamily::Bbcu, k).with_groups(spec.groups(true)?);
-                        return Ok(AnyModule::Unit(AnyUnit::Basic(BasicUnit::new(&cfg, ci, co, stride, device)?)));
+                        return Ok(AnyModule::Unit(AnyUnit::Bbcu(BbcuUnit::new(k, spec.groups(true)?, ci, co, stride, device)?)));
                     }
                     "_Down" => BbcuShape::Down,
                     "_Up" => BbcuShape::Up,
@@ -252,10 +253,9 @@ pub fn build(spec: &ModuleSpec, device: &Device) -> Result<AnyModule> {
             }
             let ci = spec.usize_arg(&["channels_in"], None)?;
             let co = spec.usize_arg(&["channels_out"], None)?;
-            let cfg = BasicUnitConfig::new(BasicFamily::Bbcu, 3);
-            let c2 = AnyUnit::Basic(BasicUnit::new(&cfg, co, co, 1, device)?);
+            let c2 = AnyUnit::Bbcu(BbcuUnit::new(3, 1, co, co, 1, device)?);
             let c1 = match spec.kind.as_str() {
-                "BasicBinaryBlockBBCU" => AnyUnit::Basic(BasicUnit::new(&cfg, ci, co, stride, device)?),
+                "BasicBinaryBlockBBCU" => AnyUnit::Bbcu(BbcuUnit::new(3, 1, ci, co, stride, device)?),
                 "DownsampleBinaryBlockBBCU" => {
                     AnyUnit::BbcuShape(BbcuShapeModule::new(BbcuShape::Down, ci, co, stride, 1, device)?)
                 }

@@ -6,7 +6,7 @@ use crate::shapes::{PairModule, PairShape};
 use crate::spec::AnyUnit;
 use crate::units::basic::BasicFamily;
 use crate::units::bbcu_shapes::{BbcuShape, BbcuShapeModule};
-use crate::units::{BasicUnit, BasicUnitConfig, BdcConfig, BdcUnit, BiMattingConfig, BiMattingUnit};
+use crate::units::{BasicUnit, BasicUnitConfig, BbcuUnit, BdcConfig, BdcUnit, BiMattingConfig, BiMattingUnit};
 use burn::tensor::Device;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -81,7 +81,7 @@ impl BinaryRecipe {
         Ok(match self.family {
             Family::Bdc => AnyUnit::Bdc(BdcUnit::new(&self.bdc, ci, co, stride, device)?),
             Family::BiSRNet => AnyUnit::Basic(BasicUnit::new(&self.basic(BasicFamily::BiSRNet, kernel), ci, co, stride, device)?),
-            Family::Bbcu => AnyUnit::Basic(BasicUnit::new(&self.basic(BasicFamily::Bbcu, kernel), ci, co, stride, device)?),
+            Family::Bbcu => AnyUnit::Bbcu(BbcuUnit::new(kernel, 1, ci, co, stride, device)?),
             Family::ReActNet => AnyUnit::Basic(BasicUnit::new(&self.basic(BasicFamily::ReActNet, kernel), ci, co, stride, device)?),
             Family::BiMatting => AnyUnit::BiMatting(BiMattingUnit::new(ci, co, stride, device)?),
         })

@@ -134,3 +134,43 @@ impl UnitConfig for BasicUnitConfig {
         BasicUnit::new(self, ci, co, stride, device)
     }
 }
+
+/// BBCU's unit: the composition of [`BasicUnit`] for `BasicFamily::Bbcu`, declared in the
+/// authors' order (`binary_conv` before `move0`) so that its keys come out in checkpoint order.
+#[derive(Module, Debug)]
+pub struct BbcuUnit {
+    pub binary_conv: BinaryConv2d,
+    pub move0: PreSignShift,
+    pub binary_activation: ActBinarizer,
+    pub relu: RPRelu,
+    #[module(skip)]
+    pub in_channels: usize,
+    #[module(skip)]
+    pub out_channels: usize,
+    #[module(skip)]
+    pub stride: usize,
+}
+
+impl BbcuUnit {
+    pub fn new(kernel: usize, groups: usize, ci: usize, co: usize, stride: usize, device: &Device) -> Result<Self> {
+        let cfg = BasicUnitConfig::new(BasicFamily::Bbcu, kernel).with_groups(groups);
+        let b = BasicUnit::new(&cfg, ci, co, stride, device)?;
+        Ok(Self {
+            binary_conv: b.binary_conv,
+            move0: b.move0,
+            binary_activation: b.binary_activation,
+            relu: b.relu,
+            in_channels: ci,
+            out_channels: co,
+            stride,
+        })
+    }
+}
+
+impl Forward for BbcuUnit {
+    fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        let identity = residual(x.clone(), self.in_channels, self.out_channels, self.stride);
+        let h = self.binary_conv.forward(self.binary_activation.forward(self.move0.forward(x)));
+        self.relu.forward(h) + identity
+    }
+}

@@ -5,7 +5,7 @@ pub mod bdc;
 pub mod bbcu_shapes;
 pub mod bimatting;
 
-pub use basic::{BasicUnit, BasicUnitConfig};
+pub use basic::{BasicUnit, BasicUnitConfig, BbcuUnit};
 pub use bdc::{BdcConfig, BdcUnit, BdcVariant, KernelPlan};
 pub use bimatting::{BiMattingConfig, BiMattingUnit};
 
