@@ -4,6 +4,7 @@
 pub use burn;
 
 pub mod blocks;
+pub mod cost;
 pub mod error;
 pub mod layers;
 pub mod net;

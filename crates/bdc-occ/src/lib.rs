@@ -1,2 +1,3 @@
 //! Library side of the `bdc-occ` command, so that tests can call what the subcommands do.
+pub mod cost;
 pub mod fixtures;

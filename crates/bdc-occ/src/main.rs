@@ -27,6 +27,17 @@ enum Command {
         /// A JSON file describing one module.
         description: PathBuf,
     },
+    /// Params and OPs of a network config per part, in the paper's convention (mmcv: float
+    /// modules only, binary convs and loose parameters not counted — this reproduces Table 1)
+    /// and the true one (float + binary MACs/64, float + binary params/32).
+    Cost {
+        /// A network config, e.g. configs/bdc-t.toml.
+        #[arg(long)]
+        config: PathBuf,
+        /// Print JSON instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
     /// Synthesize a small world, train, evaluate and render (arrives with the training issue).
     Demo,
 }
@@ -49,6 +60,15 @@ fn main() -> Result<()> {
             let module = bdc_nn::spec::DescribedModule::build(&spec, &bdc_nn::burn::tensor::Device::flex())?;
             for (key, shape) in module.keys() {
                 println!("{key} {shape:?}");
+            }
+        }
+        Command::Cost { config, json } => {
+            let cfg = bdc_nn::net::NetConfig::from_file(&config)?;
+            let report = bdc_occ::cost::report(&cfg)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&report.to_json())?);
+            } else {
+                print!("{}", report.table());
             }
         }
         Command::Demo => {
