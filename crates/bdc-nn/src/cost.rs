@@ -384,6 +384,22 @@ impl ResNet {
     }
 }
 
+impl crate::net::resnet::BinaryResNet {
+    pub fn cost(&self, x: Shape, c: &mut Counter) -> Vec<Shape> {
+        let h = relu(self.bn1.cost(self.conv1.cost(x, c), c), c);
+        let pooled = [h[0], h[1], (h[2] + 2 - 3) / 2 + 1, (h[3] + 2 - 3) / 2 + 1];
+        let mut h = pool(h, c, pooled);
+        let mut outs = Vec::new();
+        for (k, stage) in [&self.layer1, &self.layer2, &self.layer3, &self.layer4].iter().enumerate() {
+            h = stage.iter().fold(h, |h, b| b.cost(h, c));
+            if self.out_indices.contains(&k) {
+                outs.push(h);
+            }
+        }
+        outs
+    }
+}
+
 impl CustomFpn {
     pub fn cost(&self, feats: &[Shape], c: &mut Counter) -> Shape {
         let outs: Vec<Shape> = self.lateral_convs.iter().zip(feats).map(|(l, &f)| l.conv.cost(f, c)).collect();
@@ -529,7 +545,12 @@ pub fn network_cost(net: &BevDetOcc, cameras: usize) -> NetworkCost {
         parts.push((name.to_string(), c.counts));
     };
     let mut feats = Vec::new();
-    part("image backbone", &mut |c| feats = net.img_backbone.cost([cameras, 3, h, w], c));
+    part("image backbone", &mut |c| {
+        feats = match &net.img_backbone {
+            crate::net::resnet::ImgBackbone::Float(r) => r.cost([cameras, 3, h, w], c),
+            crate::net::resnet::ImgBackbone::Binary(r) => r.cost([cameras, 3, h, w], c),
+        }
+    });
     let mut neck = [0; 4];
     part("image neck", &mut |c| {
         neck = match &net.img_neck {

@@ -119,13 +119,15 @@ fn binary_block(r: &BinaryRecipe, i: usize, j: usize, ci: usize, co: usize, stri
         return Ok(AnyModule::Unit(r.unit(ci, co, stride, 3, device)?));
     }
     let no_bn = r.without_bn();
+    // ReActNet's block units use BN (`with_norm=True`), its downsample does not.
+    let norm = r.family == Family::ReActNet;
     if j > 0 {
-        return Ok(block(r.unit(co, co, 1, 3, device)?, r.unit(co, co, 1, 3, device)?, None));
+        return Ok(block(r.unit_norm(co, co, 1, 3, norm, device)?, r.unit_norm(co, co, 1, 3, norm, device)?, None));
     }
     // ReActNet has no `_Down` backbone in the authors' code; it uses strided basic blocks.
     if i == 0 || r.family == Family::ReActNet {
         let ds = no_bn.unit(ci, co, stride, 3, device)?;
-        return Ok(block(r.unit(ci, co, stride, 3, device)?, r.unit(co, co, 1, 3, device)?, Some(ds)));
+        return Ok(block(r.unit_norm(ci, co, stride, 3, norm, device)?, r.unit_norm(co, co, 1, 3, norm, device)?, Some(ds)));
     }
     if stride != 2 {
         return Err(NnError::Config(format!("binary BEV stage {i} must halve the resolution (stride 2), got {stride}")));

@@ -101,6 +101,21 @@ impl BevNeck {
                     NeckLayer::Conv(Conv2d::new(co, co, 1, 1, 0, true, device)),
                 ],
             },
+            Some(r) if r.interpolating_neck() => Self {
+                // `Binary_FPN_LSS_ReActNet` / `_BiMatting_Up`: nn.Upsample like the float neck.
+                up: Vec::new(),
+                conv: vec![
+                    NeckLayer::Conv(Conv2d::new(ci, mid, 3, 1, 1, false, device)),
+                    NeckLayer::Norm(BatchNorm2d::new(mid, device)),
+                    relu_step(),
+                    NeckLayer::Unit(r.unit_norm(mid, mid, 1, 3, true, device)?),
+                ],
+                up2: vec![
+                    NeckLayer::Step(Step { kind: StepKind::Upsample2 }),
+                    NeckLayer::Unit(r.unit_norm(mid, co, 1, 3, true, device)?),
+                    NeckLayer::Unit(r.unit_norm(co, co, 1, 1, false, device)?),
+                ],
+            },
             Some(r) => {
                 let up_c = config.in_channels_up;
                 if up_c >= ci {

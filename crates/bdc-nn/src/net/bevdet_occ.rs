@@ -7,7 +7,7 @@ use super::config::ModelConfig;
 use super::fpn::CustomFpn;
 use super::head::OccHead;
 use super::lss::{CameraGeometry, Lifted, LssConfig, LssViewTransformer};
-use super::resnet::{ResNet, ResNetConfig};
+use super::resnet::{BinaryResNet, ImgBackbone, ResNet, ResNetConfig};
 use crate::error::{NnError, Result};
 use burn::module::Module;
 use burn::tensor::{Device, Tensor};
@@ -29,7 +29,7 @@ impl ImgNeck {
 
 #[derive(Module, Debug)]
 pub struct BevDetOcc {
-    pub img_backbone: ResNet,
+    pub img_backbone: ImgBackbone,
     pub img_neck: ImgNeck,
     pub img_view_transformer: LssViewTransformer,
     pub img_bev_encoder_backbone: BevBackbone,
@@ -57,10 +57,12 @@ pub struct NetOutput {
 impl BevDetOcc {
     pub fn new(cfg: &ModelConfig, device: &Device) -> Result<Self> {
         let b = &cfg.img_backbone;
-        if b.kind != "ResNet" {
-            return Err(NnError::Config(format!("image backbone `{}`: only ResNet is built so far", b.kind)));
-        }
         let resnet_cfg = ResNetConfig { depth: b.depth, base_channels: b.base_channels, out_indices: b.out_indices.clone(), in_channels: 3 };
+        let img_backbone = match cfg.img_backbone_recipe()? {
+            None if b.kind == "ResNet" => ImgBackbone::Float(ResNet::new(&resnet_cfg, device)?),
+            None => return Err(NnError::Config(format!("image backbone `{}`: expected ResNet or a binary ResNet", b.kind))),
+            Some(r) => ImgBackbone::Binary(BinaryResNet::new(&resnet_cfg, &r, device)?),
+        };
         let n = &cfg.img_neck;
         let img_neck = match cfg.img_neck_recipe()? {
             None => ImgNeck::Float(CustomFpn::new(&n.in_channels, n.out_channels, device)?),
@@ -79,7 +81,8 @@ impl BevDetOcc {
         let neck_recipe = cfg.bev_neck_recipe()?;
         // The binary neck computes its upsampling width as int(in·0.8) (spec §3.3); it must be
         // the deepest stage's width.
-        let in_channels_up = if neck_recipe.is_some() { (nk.in_channels as f64 * 0.8) as usize } else { deepest };
+        let shapes_neck = neck_recipe.as_ref().is_some_and(|r| !r.interpolating_neck());
+        let in_channels_up = if shapes_neck { (nk.in_channels as f64 * 0.8) as usize } else { deepest };
         if in_channels_up != deepest || nk.in_channels != bb.num_channels[0] + deepest {
             return Err(NnError::Config(format!(
                 "BEV neck in_channels {} must be first stage {} + deepest stage {} (binary neck: int(0.8·in) = deepest)",
@@ -88,7 +91,7 @@ impl BevDetOcc {
         }
         let h = &cfg.occ_head;
         Ok(Self {
-            img_backbone: ResNet::new(&resnet_cfg, device)?,
+            img_backbone,
             img_neck,
             img_view_transformer: LssViewTransformer::new(&lss, device),
             img_bev_encoder_backbone: BevBackbone::new(&bev_backbone_cfg, cfg.bev_backbone_recipe()?.as_ref(), device)?,

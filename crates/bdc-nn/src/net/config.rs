@@ -39,6 +39,8 @@ pub struct ImgBackboneCfg {
     pub base_channels: usize,
     #[serde(default = "default_out_indices")]
     pub out_indices: Vec<usize>,
+    #[serde(default)]
+    pub with_bn: bool,
 }
 
 fn resnet() -> String {
@@ -200,6 +202,9 @@ impl ModelConfig {
         Ok(Some(r))
     }
 
+    pub fn img_backbone_recipe(&self) -> Result<Option<BinaryRecipe>> {
+        self.recipe(&self.img_backbone.kind, self.img_backbone.with_bn)
+    }
     pub fn img_neck_recipe(&self) -> Result<Option<BinaryRecipe>> {
         self.recipe(&self.img_neck.kind, self.img_neck.with_bn)
     }

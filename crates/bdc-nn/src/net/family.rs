@@ -71,20 +71,37 @@ impl BinaryRecipe {
     }
 
     fn basic(&self, family: BasicFamily, kernel: usize) -> BasicUnitConfig {
-        // ReActNet's BN is its `with_norm`; the network configs tie it to `with_bn`.
-        BasicUnitConfig::new(family, kernel).with_norm(family == BasicFamily::ReActNet && self.with_bn())
+        BasicUnitConfig::new(family, kernel)
     }
 
     /// One unit `ci → co` at `stride`. `kernel` is the size the authors pass (BiSRNet, BBCU and
     /// ReActNet honour it; BDC is always 3×3 → 1×1; BiMatting is always 3×3 + 1×1).
     pub fn unit(&self, ci: usize, co: usize, stride: usize, kernel: usize, device: &Device) -> Result<AnyUnit> {
+        self.unit_norm(ci, co, stride, kernel, false, device)
+    }
+
+    /// As [`unit`](Self::unit), with ReActNet's per-call `with_norm` (its residual blocks and
+    /// BEV neck convs use BN, its downsamples, FPN and head do not). Other families ignore it.
+    pub fn unit_norm(&self, ci: usize, co: usize, stride: usize, kernel: usize, norm: bool, device: &Device) -> Result<AnyUnit> {
         Ok(match self.family {
             Family::Bdc => AnyUnit::Bdc(BdcUnit::new(&self.bdc, ci, co, stride, device)?),
+            Family::ReActNet => AnyUnit::Basic(BasicUnit::new(
+                &self.basic(BasicFamily::ReActNet, kernel).with_norm(norm),
+                ci,
+                co,
+                stride,
+                device,
+            )?),
             Family::BiSRNet => AnyUnit::Basic(BasicUnit::new(&self.basic(BasicFamily::BiSRNet, kernel), ci, co, stride, device)?),
             Family::Bbcu => AnyUnit::Bbcu(BbcuUnit::new(kernel, 1, ci, co, stride, device)?),
-            Family::ReActNet => AnyUnit::Basic(BasicUnit::new(&self.basic(BasicFamily::ReActNet, kernel), ci, co, stride, device)?),
             Family::BiMatting => AnyUnit::BiMatting(BiMattingUnit::new(ci, co, stride, device)?),
         })
+    }
+
+    /// ReActNet and BiMatting build their BEV necks like the float `FPN_LSS` (`nn.Upsample`
+    /// instead of `_Up` shapes, single units instead of pairs); the others use `_Up` shapes.
+    pub fn interpolating_neck(&self) -> bool {
+        matches!(self.family, Family::ReActNet | Family::BiMatting)
     }
 
     fn pair(&self, shape: PairShape, channels: usize, device: &Device) -> Result<AnyUnit> {
@@ -98,9 +115,13 @@ impl BinaryRecipe {
     }
 
     /// Channel reduction `ci → co` (`_Fusion_Decrease`, `co = ci/2` except for BBCU's 1×1).
+    /// ReActNet and BiMatting reduce with one halving unit, as their image FPNs do.
     pub fn reduction(&self, ci: usize, co: usize, device: &Device) -> Result<AnyUnit> {
         if self.family == Family::Bbcu {
             return Ok(AnyUnit::BbcuShape(BbcuShapeModule::new(BbcuShape::FusionDecrease, ci, co, 1, 1, device)?));
+        }
+        if self.interpolating_neck() {
+            return self.unit(ci, co, 1, 3, device);
         }
         if ci != 2 * co {
             return Err(NnError::Config(format!("{} channel reduction needs in = 2·out, got {ci} -> {co}", self.family.name())));

@@ -167,3 +167,96 @@ impl ResNet {
         outs
     }
 }
+
+/// The binarized image backbone of BDC-S (paper appendix, "-S": the image backbone binarized
+/// too). The authors did not release it; this design is ours and is documented in
+/// BENCHMARKS.md with its Params/OPs against the appendix: the float stem (7×7 conv, BN, ReLU,
+/// max-pool: first layers stay float, as in every BNN of the comparison), then four stages of
+/// binary residual blocks with ResNet-50's widths (4·base·2^k) and depths (3, 4, 6, 3), laid out
+/// like the binary BEV backbone: a stage opens with basic blocks that double the channels (twice
+/// for stage 0, 64 → 128 → 256) and, from stage 1 on, a downsample block (`_Down`: C → 2C, H/2).
+/// Keys mirror mmdet's ResNet: `conv1`, `bn1`, `layer{1..4}.{i}.…`.
+#[derive(Module, Debug)]
+pub struct BinaryResNet {
+    pub conv1: Conv2d,
+    pub bn1: BatchNorm2d,
+    pub layer1: Vec<crate::spec::AnyModule>,
+    pub layer2: Vec<crate::spec::AnyModule>,
+    pub layer3: Vec<crate::spec::AnyModule>,
+    pub layer4: Vec<crate::spec::AnyModule>,
+    #[module(skip)]
+    pub out_indices: Vec<usize>,
+}
+
+impl BinaryResNet {
+    pub fn new(config: &ResNetConfig, recipe: &crate::net::BinaryRecipe, device: &Device) -> Result<Self> {
+        use crate::blocks::BinaryBlock;
+        use crate::spec::AnyModule;
+        if config.depth != 50 {
+            return Err(NnError::Config(format!("binary image backbone: depth {} (only the ResNet-50 layout)", config.depth)));
+        }
+        let base = config.base_channels;
+        let no_bn = recipe.without_bn();
+        let block = |c1, c2, ds, co| AnyModule::Block(BinaryBlock::new(c1, c2, ds, co, device));
+        let mut stages: Vec<Vec<AnyModule>> = Vec::new();
+        let mut ci = base;
+        for (k, &n) in [3usize, 4, 6, 3].iter().enumerate() {
+            let co = config.stage_channels(k);
+            let mut stage = Vec::new();
+            if k > 0 {
+                // C → 2C at half resolution.
+                stage.push(block(recipe.down(ci, co, device)?, recipe.unit(co, co, 1, 3, device)?, Some(no_bn.down(ci, co, device)?), co));
+                ci = co;
+            }
+            while ci < co {
+                let next = (2 * ci).min(co);
+                stage.push(block(recipe.unit(ci, next, 1, 3, device)?, recipe.unit(next, next, 1, 3, device)?, Some(no_bn.unit(ci, next, 1, 3, device)?), next));
+                ci = next;
+            }
+            while stage.len() < n {
+                stage.push(block(recipe.unit(co, co, 1, 3, device)?, recipe.unit(co, co, 1, 3, device)?, None, co));
+            }
+            stages.push(stage);
+        }
+        let mut stages = stages.into_iter();
+        Ok(Self {
+            conv1: Conv2d::new(config.in_channels, base, 7, 2, 3, false, device),
+            bn1: BatchNorm2d::new(base, device),
+            layer1: stages.next().unwrap_or_default(),
+            layer2: stages.next().unwrap_or_default(),
+            layer3: stages.next().unwrap_or_default(),
+            layer4: stages.next().unwrap_or_default(),
+            out_indices: config.out_indices.clone(),
+        })
+    }
+
+    pub fn forward(&self, x: Tensor<4>) -> Vec<Tensor<4>> {
+        use crate::units::Forward;
+        let h = relu(self.bn1.forward(self.conv1.forward(x)));
+        let mut h = max_pool2d(h, MaxPoolOptions::new([3, 3]).with_stride([2, 2]).with_padding([1, 1]));
+        let mut outs = Vec::new();
+        for (k, stage) in [&self.layer1, &self.layer2, &self.layer3, &self.layer4].iter().enumerate() {
+            h = stage.iter().fold(h, |h, b| b.forward(h));
+            if self.out_indices.contains(&k) {
+                outs.push(h.clone());
+            }
+        }
+        outs
+    }
+}
+
+/// The image backbone: float ResNet, or the binarized one of BDC-S.
+#[derive(Module, Debug)]
+pub enum ImgBackbone {
+    Float(ResNet),
+    Binary(BinaryResNet),
+}
+
+impl ImgBackbone {
+    pub fn forward(&self, x: Tensor<4>) -> Vec<Tensor<4>> {
+        match self {
+            ImgBackbone::Float(r) => r.forward(x),
+            ImgBackbone::Binary(r) => r.forward(x),
+        }
+    }
+}
