@@ -101,8 +101,21 @@ impl StateDict {
     }
 
     /// A model's weights from a `.pth`: the `state_dict` entry of an mmcv or EMA checkpoint,
-    /// or the file itself when it is a plain state dict.
+    /// or the file itself when it is a plain state dict. A `module.` prefix on every key (a
+    /// checkpoint saved from a DataParallel wrapper) is removed.
     pub fn from_pth(path: &Path) -> Result<Self> {
+        Self::from_pth_nested(path).map(Self::without_wrapper_prefix)
+    }
+
+    fn without_wrapper_prefix(self) -> Self {
+        if !self.entries.is_empty() && self.entries.keys().all(|k| k.starts_with("module.")) {
+            let entries = self.entries.into_iter().map(|(k, e)| (k["module.".len()..].to_string(), e)).collect();
+            return Self { entries };
+        }
+        self
+    }
+
+    fn from_pth_nested(path: &Path) -> Result<Self> {
         match Self::from_pth_key(path, Some("state_dict")) {
             Ok(sd) if !sd.is_empty() => Ok(sd),
             first => {

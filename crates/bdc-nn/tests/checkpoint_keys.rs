@@ -2,7 +2,7 @@
 //! order) of the authors' real checkpoints, dumped in `shared/spec/keys/`.
 use bdc_nn::burn::tensor::Device;
 use bdc_nn::net::{BevDetOcc, NetConfig};
-use bdc_nn::state_dict::module_keys;
+use bdc_nn::state_dict::{load, module_keys, LoadMode, StateDict};
 use std::path::PathBuf;
 
 fn repo(rel: &str) -> PathBuf {
@@ -48,4 +48,38 @@ fn bbcu_and_bisrnet_keys() {
     check("bbcu-t", "flashocc-r50_BBCU-T");
     check("bisrnet-b", "flashocc-r50_BiSRNet-B");
     check("bisrnet-t", "flashocc-r50_BiSRNet-T");
+}
+
+fn reduced_bdc_t() -> (BevDetOcc, StateDict) {
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(repo("../shared/fixtures/net_bdc_t.json")).unwrap()).unwrap();
+    let cfg = NetConfig::from_fixture_args(&json["args"]).unwrap();
+    let net = BevDetOcc::new(&cfg.model, &Device::flex()).unwrap();
+    let sd = StateDict::from_pth(&repo("../shared/fixtures/net_bdc_t_ckpt.pth")).unwrap();
+    (net, sd)
+}
+
+#[test]
+fn mmcv_checkpoint_loads_strictly_and_bad_ones_are_refused_clearly() {
+    let device = Device::flex();
+    let (net, sd) = reduced_bdc_t();
+    let (net, report) = load(net, &sd, LoadMode::Strict, &device).unwrap();
+    assert_eq!(report.loaded.len(), 1004);
+    // Mis-keyed: one key renamed.
+    let mut bad = sd.clone();
+    let e = bad.entries.remove("occ_head.predicter.2.weight").unwrap();
+    bad.entries.insert("occ_head.predictor.2.weight".into(), e);
+    let err = load(net, &bad, LoadMode::Strict, &device).map(|_| ()).unwrap_err().to_string();
+    assert!(err.contains("occ_head.predicter.2.weight") && err.contains("[288, 32]"), "{err}");
+    // Matching-only loads the rest and names both.
+    let (net, _) = reduced_bdc_t();
+    let (_, report) = load(net, &bad, LoadMode::MatchingOnly, &device).unwrap();
+    assert_eq!(report.loaded.len(), 1003);
+    assert_eq!(report.unexpected, vec!["occ_head.predictor.2.weight".to_string()]);
+    // Truncated checkpoint.
+    let bytes = std::fs::read(repo("../shared/fixtures/net_bdc_t_ckpt.pth")).unwrap();
+    let p = std::env::temp_dir().join(format!("bdc-truncated-{}.pth", std::process::id()));
+    std::fs::write(&p, &bytes[..bytes.len() * 2 / 3]).unwrap();
+    let err = StateDict::from_pth(&p).unwrap_err();
+    assert!(err.to_string().contains("bdc-truncated"), "{err}");
 }

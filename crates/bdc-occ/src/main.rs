@@ -38,6 +38,18 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Load a checkpoint (mmcv `.pth` with meta/optimizer, EMA `.pth`, plain state dict, or our
+    /// safetensors) into a config's network and report what was loaded. Strict by default: a
+    /// missing, unexpected or mis-shaped key is an error naming the key (and both shapes).
+    Load {
+        #[arg(long)]
+        config: PathBuf,
+        #[arg(long)]
+        checkpoint: PathBuf,
+        /// Load only the keys whose names and shapes match, and list what was skipped.
+        #[arg(long)]
+        matching_only: bool,
+    },
     /// Synthesize a small world, train, evaluate and render (arrives with the training issue).
     Demo,
 }
@@ -69,6 +81,25 @@ fn main() -> Result<()> {
                 println!("{}", serde_json::to_string_pretty(&report.to_json())?);
             } else {
                 print!("{}", report.table());
+            }
+        }
+        Command::Load { config, checkpoint, matching_only } => {
+            let cfg = bdc_nn::net::NetConfig::from_file(&config)?;
+            let device = bdc_nn::burn::tensor::Device::flex();
+            let net = bdc_nn::net::BevDetOcc::new(&cfg.model, &device)?;
+            let sd = bdc_nn::state_dict::StateDict::from_file(&checkpoint)?;
+            let mode = if matching_only { bdc_nn::state_dict::LoadMode::MatchingOnly } else { bdc_nn::state_dict::LoadMode::Strict };
+            let (_, report) = bdc_nn::state_dict::load(net, &sd, mode, &device)
+                .with_context(|| format!("loading {} into {}", checkpoint.display(), config.display()))?;
+            println!("{}: {}", checkpoint.display(), report.summary());
+            for (k, s) in &report.missing {
+                println!("  missing    {k} {s:?}");
+            }
+            for (k, found, expected) in &report.mismatched {
+                println!("  mismatched {k}: checkpoint {found:?}, model {expected:?}");
+            }
+            for k in &report.unexpected {
+                println!("  unexpected {k}");
             }
         }
         Command::Demo => {

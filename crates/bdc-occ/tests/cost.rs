@@ -1,0 +1,80 @@
+//! The paper-convention Params/OPs reproduce Table 1 (spec §6) and the appendix's per-part
+//! table; the true convention adds the binary layers at 1/64 and 1/32.
+use bdc_nn::net::NetConfig;
+use bdc_occ::cost::report;
+use std::path::PathBuf;
+
+fn cost(config: &str) -> bdc_occ::cost::CostReport {
+    let p = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(format!("../../configs/{config}.toml"));
+    report(&NetConfig::from_file(&p).unwrap()).unwrap()
+}
+
+#[test]
+fn table_1_params_and_ops_within_0_02() {
+    // (config, paper Params M, paper OPs G); BDC-B's row is the with_bn = false build (spec §6).
+    let table = [
+        ("flashocc-r50", 44.74, 248.57),
+        ("bdc-t", 26.82, 129.90),
+        ("bdc-b-nobn", 28.19, 134.02),
+        ("bbcu-t", 26.79, 129.69),
+        ("bbcu-b", 28.16, 133.84),
+        ("bisrnet-t", 26.79, 129.70),
+        ("bisrnet-b", 28.16, 133.85),
+        ("bimatting-t", 26.82, 129.95),
+        ("bimatting-b", 28.17, 134.05),
+        ("reactnet-t", 26.80, 129.74),
+        ("reactnet-b", 28.17, 133.89),
+    ];
+    for (config, params, ops) in table {
+        let (p, o) = cost(config).total().paper();
+        assert!((p - params).abs() <= 0.02 && (o - ops).abs() <= 0.02, "{config}: {p:.3} M / {o:.3} G vs paper {params} / {ops}");
+    }
+}
+
+#[test]
+fn committed_bdc_b_counts_its_bn_layers() {
+    // spec §6: the committed with_bn = true build reproduces as 28.22 M / 134.51 G.
+    let (p, o) = cost("bdc-b").total().paper();
+    assert!((p - 28.22).abs() < 0.005 && (o - 134.51).abs() < 0.005, "{p} {o}");
+}
+
+#[test]
+fn per_part_counts_match_the_appendix() {
+    let part = |r: &bdc_occ::cost::CostReport, name: &str| r.cost.parts.iter().find(|(n, _)| n == name).unwrap().1.paper();
+    let close = |a: (f64, f64), params: f64, ops: f64| (a.0 - params).abs() < 0.0006 && (a.1 - ops).abs() < 0.0006;
+    // Float column (FlashOcc). The appendix prints the image neck's OPs and Params swapped.
+    let fp = cost("flashocc-r50");
+    for (name, ops, params) in [
+        ("image backbone", 88.785, 23.508),
+        ("image neck", 4.155, 1.377),
+        ("view transformer", 0.165, 0.039),
+        ("BEV backbone", 17.724, 12.394),
+        ("BEV neck", 102.989, 6.556),
+        ("occupancy head", 34.755, 0.869),
+    ] {
+        assert!(close(part(&fp, name), params, ops), "FlashOcc {name}: {:?}", part(&fp, name));
+    }
+    // Binarized column: the BEV parts with BN (BDC-B as committed), the image neck of BDC-T.
+    let b = cost("bdc-b");
+    for (name, ops, params) in [("BEV backbone", 0.098, 0.036), ("BEV neck", 30.071, 2.975), ("occupancy head", 11.233, 0.282)] {
+        assert!(close(part(&b, name), params, ops), "BDC-B {name}: {:?}", part(&b, name));
+    }
+    let t = cost("bdc-t");
+    assert!(close(part(&t, "image neck"), 0.016, 0.034), "{:?}", part(&t, "image neck"));
+    // spec §6: BDC-T has 69.17 M latent binary weights and 278.4 G binary MACs.
+    let total = t.total();
+    assert!((total.binary_params as f64 / 1e6 - 69.17).abs() < 0.01);
+    assert!((total.binary_macs as f64 / 1e9 - 278.4).abs() < 0.1);
+    // True cost: float + binary/64 OPs, float + binary/32 params.
+    let (tp, to) = total.true_cost();
+    assert!((to - (129.897 + 278.372 / 64.0)).abs() < 0.01, "{to}");
+    assert!(tp > 26.82 + 69.16 / 32.0, "{tp}");
+}
+
+#[test]
+fn json_has_both_conventions_and_parts() {
+    let v = cost("bdc-t").to_json();
+    assert!(v["paper"]["params_m"].as_f64().is_some() && v["paper"]["ops_g"].as_f64().is_some());
+    assert!(v["true"]["params_m"].as_f64().unwrap() > v["paper"]["params_m"].as_f64().unwrap());
+    assert_eq!(v["parts"].as_object().unwrap().len(), 6);
+}

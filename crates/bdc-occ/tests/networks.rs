@@ -1,0 +1,50 @@
+//! Every shipped config builds and runs: each is shrunk to the fixtures' reduced geometry
+//! (their `model` with our config's part types and `with_bn`), loaded with nothing but its own
+//! fresh weights, and run on a fixture's real camera inputs.
+use bdc_nn::burn::tensor::{Device, Tensor, TensorData};
+use bdc_nn::net::{BevDetOcc, NetConfig};
+use bdc_nn::state_dict::StateDict;
+use bdc_occ::fixtures::geometry_from_inputs;
+use std::path::PathBuf;
+
+fn shared(rel: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared").join(rel)
+}
+
+#[test]
+fn every_config_runs_at_reduced_size() {
+    let fixture: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(shared("fixtures/net_bdc_t.json")).unwrap()).unwrap();
+    let reduced = NetConfig::from_fixture_args(&fixture["args"]).unwrap();
+    let inputs = StateDict::from_pth_key(&shared("fixtures/net_bdc_t.pth"), Some("inputs")).unwrap();
+    let geometry = geometry_from_inputs(&inputs).unwrap();
+    let imgs = inputs.get("imgs").unwrap();
+    let s = imgs.shape.clone();
+    let device = Device::flex();
+    let configs = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../configs");
+    let mut seen = 0;
+    for entry in std::fs::read_dir(&configs).unwrap() {
+        let path = entry.unwrap().path();
+        if path.extension().is_none_or(|e| e != "toml") {
+            continue;
+        }
+        let full = NetConfig::from_file(&path).unwrap();
+        let mut m = reduced.model.clone();
+        m.img_backbone.kind = full.model.img_backbone.kind.clone();
+        m.img_neck.kind = full.model.img_neck.kind.clone();
+        m.img_neck.with_bn = full.model.img_neck.with_bn;
+        m.img_bev_encoder_backbone.kind = full.model.img_bev_encoder_backbone.kind.clone();
+        m.img_bev_encoder_backbone.with_bn = full.model.img_bev_encoder_backbone.with_bn;
+        m.img_bev_encoder_neck.kind = full.model.img_bev_encoder_neck.kind.clone();
+        m.img_bev_encoder_neck.with_bn = full.model.img_bev_encoder_neck.with_bn;
+        m.occ_head.kind = full.model.occ_head.kind.clone();
+        m.occ_head.with_bn = full.model.occ_head.with_bn;
+        let net = BevDetOcc::new(&m, &device).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        let x = Tensor::<5>::from_data(TensorData::new(imgs.values.clone(), [s[0], s[1], s[2], s[3], s[4]]), &device);
+        let out = net.forward(x, &geometry).unwrap();
+        assert_eq!(out.logits.dims(), [1, 40, 24, 16, 18], "{}", path.display());
+        let v = out.logits.into_data().convert::<f32>().try_into_vec::<f32>().unwrap();
+        assert!(v.iter().all(|x| x.is_finite()), "{}: non-finite logits", path.display());
+        seen += 1;
+    }
+    assert!(seen >= 13, "expected the 13 shipped configs, found {seen}");
+}
