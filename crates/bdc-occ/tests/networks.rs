@@ -48,3 +48,34 @@ fn every_config_runs_at_reduced_size() {
     }
     assert!(seen >= 13, "expected the 13 shipped configs, found {seen}");
 }
+
+#[test]
+fn the_whole_network_trains_gradients_reach_every_part() {
+    // Train mode on the autodiff device: BN uses batch statistics, the STEs carry gradients,
+    // and the BEV pooling scatter-add passes them back to the depth net and the image encoder.
+    let fixture: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(shared("fixtures/net_bdc_t.json")).unwrap()).unwrap();
+    let cfg = NetConfig::from_fixture_args(&fixture["args"]).unwrap();
+    let inputs = StateDict::from_pth_key(&shared("fixtures/net_bdc_t.pth"), Some("inputs")).unwrap();
+    let geometry = geometry_from_inputs(&inputs).unwrap();
+    let imgs = inputs.get("imgs").unwrap();
+    let s = imgs.shape.clone();
+    let device = Device::flex().autodiff();
+    let net = BevDetOcc::new(&cfg.model, &device).unwrap();
+    let x = Tensor::<5>::from_data(TensorData::new(imgs.values.clone(), [s[0], s[1], s[2], s[3], s[4]]), &device);
+    let out = net.forward(x, &geometry).unwrap();
+    let grads = out.logits.powi_scalar(2).mean().backward();
+    let g = bdc_nn::state_dict::collect_grads(&net, &grads);
+    for key in [
+        "img_backbone.conv1.weight",
+        "img_neck.fpn_convs.0.move0.k",
+        "img_view_transformer.depth_net.weight",
+        "img_bev_encoder_backbone.layers.0.0.conv1.binary_conv_relu.0.weight",
+        "img_bev_encoder_backbone.layers.0.0.conv1.binary_activation.beta",
+        "img_bev_encoder_neck.conv.0.weight",
+        "occ_head.final_conv.se_block.fc.0.weight",
+        "occ_head.predicter.2.bias",
+    ] {
+        let e = g.get(key).unwrap_or_else(|| panic!("no gradient for {key}"));
+        assert!(e.values.iter().all(|v| v.is_finite()) && e.values.iter().any(|v| *v != 0.0), "{key}: zero or non-finite gradient");
+    }
+}
