@@ -364,39 +364,38 @@ impl Cost for ResBlock {
     }
 }
 
+/// The float stem's cost: 7×7/2 conv, BN, ReLU, 3×3/2 max-pool.
+fn stem_cost(conv1: &Conv2d, bn1: &BatchNorm2d, x: Shape, c: &mut Counter) -> Shape {
+    let h = relu(bn1.cost(conv1.cost(x, c), c), c);
+    pool(h, c, [h[0], h[1], (h[2] + 2 - 3) / 2 + 1, (h[3] + 2 - 3) / 2 + 1])
+}
+
+fn stages_cost<B: Cost>(stages: [&Vec<B>; 4], out_indices: &[usize], mut h: Shape, c: &mut Counter) -> Vec<Shape> {
+    let mut outs = Vec::new();
+    for (k, stage) in stages.iter().enumerate() {
+        h = stage.iter().fold(h, |h, b| b.cost(h, c));
+        if out_indices.contains(&k) {
+            outs.push(h);
+        }
+        if out_indices.iter().all(|&i| i <= k) {
+            break;
+        }
+    }
+    outs
+}
+
 impl ResNet {
     /// Shapes of the returned stages.
     pub fn cost(&self, x: Shape, c: &mut Counter) -> Vec<Shape> {
-        let h = relu(self.bn1.cost(self.conv1.cost(x, c), c), c);
-        let pooled = [h[0], h[1], (h[2] + 2 - 3) / 2 + 1, (h[3] + 2 - 3) / 2 + 1];
-        let mut h = pool(h, c, pooled);
-        let mut outs = Vec::new();
-        for (k, stage) in [&self.layer1, &self.layer2, &self.layer3, &self.layer4].iter().enumerate() {
-            h = stage.iter().fold(h, |h, b| b.cost(h, c));
-            if self.out_indices.contains(&k) {
-                outs.push(h);
-            }
-            if self.out_indices.iter().all(|&i| i <= k) {
-                break;
-            }
-        }
-        outs
+        let h = stem_cost(&self.conv1, &self.bn1, x, c);
+        stages_cost([&self.layer1, &self.layer2, &self.layer3, &self.layer4], &self.out_indices, h, c)
     }
 }
 
 impl crate::net::resnet::BinaryResNet {
     pub fn cost(&self, x: Shape, c: &mut Counter) -> Vec<Shape> {
-        let h = relu(self.bn1.cost(self.conv1.cost(x, c), c), c);
-        let pooled = [h[0], h[1], (h[2] + 2 - 3) / 2 + 1, (h[3] + 2 - 3) / 2 + 1];
-        let mut h = pool(h, c, pooled);
-        let mut outs = Vec::new();
-        for (k, stage) in [&self.layer1, &self.layer2, &self.layer3, &self.layer4].iter().enumerate() {
-            h = stage.iter().fold(h, |h, b| b.cost(h, c));
-            if self.out_indices.contains(&k) {
-                outs.push(h);
-            }
-        }
-        outs
+        let h = stem_cost(&self.conv1, &self.bn1, x, c);
+        stages_cost([&self.layer1, &self.layer2, &self.layer3, &self.layer4], &self.out_indices, h, c)
     }
 }
 

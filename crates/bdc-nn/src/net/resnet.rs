@@ -89,7 +89,10 @@ impl ResBlock {
         }
     }
 
-    pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+}
+
+impl crate::units::Forward for ResBlock {
+    fn forward(&self, x: Tensor<4>) -> Tensor<4> {
         let identity = match &self.downsample {
             Some(layers) => layers.iter().fold(x.clone(), |h, l| match l {
                 ConvOrNorm::Conv(c) => c.forward(h),
@@ -151,21 +154,30 @@ impl ResNet {
 
     /// The feature maps of the `out_indices` stages, in stage order.
     pub fn forward(&self, x: Tensor<4>) -> Vec<Tensor<4>> {
-        let mut h = relu(self.bn1.forward(self.conv1.forward(x)));
-        let pool = MaxPoolOptions::new([3, 3]).with_stride([2, 2]).with_padding([1, 1]);
-        h = max_pool2d(h, pool);
-        let mut outs = Vec::new();
-        for (k, stage) in [&self.layer1, &self.layer2, &self.layer3, &self.layer4].iter().enumerate() {
-            h = stage.iter().fold(h, |h, b| b.forward(h));
-            if self.out_indices.contains(&k) {
-                outs.push(h.clone());
-            }
-            if self.out_indices.iter().all(|&i| i <= k) {
-                break;
-            }
-        }
-        outs
+        let h = stem(&self.conv1, &self.bn1, x);
+        run_stages([&self.layer1, &self.layer2, &self.layer3, &self.layer4], &self.out_indices, h)
     }
+}
+
+/// The float stem shared by both backbones: 7×7/2 conv, BN, ReLU, 3×3/2 max-pool.
+fn stem(conv1: &Conv2d, bn1: &BatchNorm2d, x: Tensor<4>) -> Tensor<4> {
+    let h = relu(bn1.forward(conv1.forward(x)));
+    max_pool2d(h, MaxPoolOptions::new([3, 3]).with_stride([2, 2]).with_padding([1, 1]))
+}
+
+/// Runs the four stages, keeping the `out_indices` outputs and stopping after the last needed.
+fn run_stages<B: crate::units::Forward>(stages: [&Vec<B>; 4], out_indices: &[usize], mut h: Tensor<4>) -> Vec<Tensor<4>> {
+    let mut outs = Vec::new();
+    for (k, stage) in stages.iter().enumerate() {
+        h = stage.iter().fold(h, |h, b| b.forward(h));
+        if out_indices.contains(&k) {
+            outs.push(h.clone());
+        }
+        if out_indices.iter().all(|&i| i <= k) {
+            break;
+        }
+    }
+    outs
 }
 
 /// The binarized image backbone of BDC-S (paper appendix, "-S": the image backbone binarized
@@ -231,17 +243,8 @@ impl BinaryResNet {
     }
 
     pub fn forward(&self, x: Tensor<4>) -> Vec<Tensor<4>> {
-        use crate::units::Forward;
-        let h = relu(self.bn1.forward(self.conv1.forward(x)));
-        let mut h = max_pool2d(h, MaxPoolOptions::new([3, 3]).with_stride([2, 2]).with_padding([1, 1]));
-        let mut outs = Vec::new();
-        for (k, stage) in [&self.layer1, &self.layer2, &self.layer3, &self.layer4].iter().enumerate() {
-            h = stage.iter().fold(h, |h, b| b.forward(h));
-            if self.out_indices.contains(&k) {
-                outs.push(h.clone());
-            }
-        }
-        outs
+        let h = stem(&self.conv1, &self.bn1, x);
+        run_stages([&self.layer1, &self.layer2, &self.layer3, &self.layer4], &self.out_indices, h)
     }
 }
 
