@@ -1,1 +1,10 @@
-pub fn placeholder() {}
+//! `bdc-data`: Occ3D-nuScenes as users have it on disk (nuScenes tables, camera JPEGs, Occ3D
+//! `labels.npz`), the image pipeline of the reference, and a procedural driving world that
+//! writes the very same files.
+pub mod error;
+pub mod geometry;
+pub mod nuscenes;
+pub mod occ3d;
+pub mod pipeline;
+
+pub use error::{DataError, Result};

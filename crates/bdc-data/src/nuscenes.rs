@@ -1,0 +1,301 @@
+//! The nuScenes tables as users download them (`<root>/<version>/*.json`), indexed by token, and
+//! the per-sample camera set the network consumes (spec §3.2–3.3, §4): six camera images in the
+//! fixed order, each with its intrinsics, sensor→ego and ego→global at that camera's own
+//! timestamp, plus the Occ3D labels path `gts/<scene_name>/<sample_token>/labels.npz`.
+use crate::error::{io_err, DataError, Result};
+use crate::geometry::{pose, Mat3, Mat4};
+use serde::{Deserialize, Serialize};
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+/// Camera order of the network (index 0 = key ego frame; spec §3.2).
+pub const CAMERAS: [&str; 6] = ["CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT"];
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Scene {
+    pub token: String,
+    pub log_token: String,
+    pub nbr_samples: usize,
+    pub first_sample_token: String,
+    pub last_sample_token: String,
+    pub name: String,
+    #[serde(default)]
+    pub description: String,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Sample {
+    pub token: String,
+    pub timestamp: i64,
+    pub prev: String,
+    pub next: String,
+    pub scene_token: String,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct SampleData {
+    pub token: String,
+    pub sample_token: String,
+    pub ego_pose_token: String,
+    pub calibrated_sensor_token: String,
+    pub timestamp: i64,
+    pub fileformat: String,
+    pub is_key_frame: bool,
+    pub height: u32,
+    pub width: u32,
+    pub filename: String,
+    pub prev: String,
+    pub next: String,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct EgoPose {
+    pub token: String,
+    pub timestamp: i64,
+    /// Quaternion w, x, y, z.
+    pub rotation: [f64; 4],
+    pub translation: [f64; 3],
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct CalibratedSensor {
+    pub token: String,
+    pub sensor_token: String,
+    pub translation: [f64; 3],
+    pub rotation: [f64; 4],
+    /// 3×3 for cameras, empty for lidar/radar.
+    #[serde(default)]
+    pub camera_intrinsic: Vec<Vec<f64>>,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Sensor {
+    pub token: String,
+    pub channel: String,
+    pub modality: String,
+}
+
+/// The tables the reader needs, indexed.
+pub struct NuScenes {
+    pub root: PathBuf,
+    pub version: String,
+    pub scenes: Vec<Scene>,
+    pub samples: HashMap<String, Sample>,
+    sample_data: HashMap<String, SampleData>,
+    ego_poses: HashMap<String, EgoPose>,
+    calibrated: HashMap<String, CalibratedSensor>,
+    sensors: HashMap<String, Sensor>,
+    /// sample token → channel → key-frame sample_data token.
+    key_data: HashMap<String, HashMap<String, String>>,
+}
+
+/// One camera of one sample, as the network sees it.
+#[derive(Debug, Clone)]
+pub struct CameraInfo {
+    pub channel: String,
+    pub image: PathBuf,
+    pub width: u32,
+    pub height: u32,
+    pub intrinsic: Mat3,
+    pub sensor2ego: Mat4,
+    /// Ego → global at this camera's timestamp.
+    pub ego2global: Mat4,
+    pub timestamp: i64,
+}
+
+/// A key-frame sample with its six cameras and its labels path.
+#[derive(Debug, Clone)]
+pub struct SampleInfo {
+    pub token: String,
+    pub scene_name: String,
+    pub timestamp: i64,
+    pub cameras: Vec<CameraInfo>,
+    pub labels: PathBuf,
+    /// The lidar sweep, when the sample has one.
+    pub lidar: Option<PathBuf>,
+}
+
+fn read_table<T: for<'de> Deserialize<'de>>(dir: &Path, name: &str) -> Result<Vec<T>> {
+    let path = dir.join(format!("{name}.json"));
+    let text = std::fs::read_to_string(&path).map_err(|e| io_err(&path, e))?;
+    serde_json::from_str(&text).map_err(|e| DataError::Json { path, table: name.into(), reason: e.to_string() })
+}
+
+fn by_token<T>(v: Vec<T>, token: impl Fn(&T) -> String) -> HashMap<String, T> {
+    v.into_iter().map(|r| (token(&r), r)).collect()
+}
+
+fn get<'a, T>(map: &'a HashMap<String, T>, table: &str, token: &str, from: &str) -> Result<&'a T> {
+    map.get(token).ok_or_else(|| DataError::MissingToken { table: table.into(), token: token.into(), from: from.into() })
+}
+
+impl NuScenes {
+    /// Opens `<root>/<version>/`.
+    pub fn open(root: &Path, version: &str) -> Result<Self> {
+        let dir = root.join(version);
+        if !dir.is_dir() {
+            return Err(io_err(&dir, "no such nuScenes table folder (is --data the dataset root, and the version right?)"));
+        }
+        let scenes: Vec<Scene> = read_table(&dir, "scene")?;
+        let samples = by_token(read_table::<Sample>(&dir, "sample")?, |r| r.token.clone());
+        let sample_data = by_token(read_table::<SampleData>(&dir, "sample_data")?, |r| r.token.clone());
+        let ego_poses = by_token(read_table::<EgoPose>(&dir, "ego_pose")?, |r| r.token.clone());
+        let calibrated = by_token(read_table::<CalibratedSensor>(&dir, "calibrated_sensor")?, |r| r.token.clone());
+        let sensors = by_token(read_table::<Sensor>(&dir, "sensor")?, |r| r.token.clone());
+        let mut key_data: HashMap<String, HashMap<String, String>> = HashMap::new();
+        for sd in sample_data.values().filter(|sd| sd.is_key_frame) {
+            let from = format!("sample_data {}", sd.token);
+            let cs = get(&calibrated, "calibrated_sensor", &sd.calibrated_sensor_token, &from)?;
+            let sensor = get(&sensors, "sensor", &cs.sensor_token, &format!("calibrated_sensor {}", cs.token))?;
+            get(&samples, "sample", &sd.sample_token, &from)?;
+            get(&ego_poses, "ego_pose", &sd.ego_pose_token, &from)?;
+            key_data.entry(sd.sample_token.clone()).or_default().insert(sensor.channel.clone(), sd.token.clone());
+        }
+        Ok(Self { root: root.to_path_buf(), version: version.into(), scenes, samples, sample_data, ego_poses, calibrated, sensors, key_data })
+    }
+
+    /// The version folder under `root`: the one given, or the only `v1.0-*` folder there.
+    pub fn detect_version(root: &Path) -> Result<String> {
+        let entries = std::fs::read_dir(root).map_err(|e| io_err(root, e))?;
+        let mut found: Vec<String> = entries
+            .filter_map(|e| e.ok())
+            .filter(|e| e.path().join("sample.json").is_file())
+            .map(|e| e.file_name().to_string_lossy().to_string())
+            .collect();
+        found.sort();
+        match found.len() {
+            1 => Ok(found.remove(0)),
+            0 => Err(io_err(root, "no nuScenes version folder (with sample.json) found")),
+            _ => Err(io_err(root, format!("several versions found ({}); pass one", found.join(", ")))),
+        }
+    }
+
+    /// The key-frame samples of a scene in time order.
+    pub fn scene_samples(&self, scene: &Scene) -> Result<Vec<String>> {
+        let mut out = Vec::new();
+        let mut token = scene.first_sample_token.clone();
+        while !token.is_empty() {
+            let s = get(&self.samples, "sample", &token, &format!("scene {}", scene.name))?;
+            out.push(token.clone());
+            if out.len() > self.samples.len() {
+                return Err(DataError::Invalid(format!("scene {}: sample chain loops", scene.name)));
+            }
+            token = s.next.clone();
+        }
+        Ok(out)
+    }
+
+    /// Everything the network needs of one sample.
+    pub fn sample_info(&self, sample_token: &str) -> Result<SampleInfo> {
+        let sample = get(&self.samples, "sample", sample_token, "the caller")?;
+        let scene = self
+            .scenes
+            .iter()
+            .find(|s| s.token == sample.scene_token)
+            .ok_or_else(|| DataError::MissingToken { table: "scene".into(), token: sample.scene_token.clone(), from: format!("sample {sample_token}") })?;
+        let data = self.key_data.get(sample_token);
+        let mut cameras = Vec::new();
+        for channel in CAMERAS {
+            let sd_token = data.and_then(|d| d.get(channel)).ok_or_else(|| {
+                DataError::Invalid(format!("sample {sample_token} has no key-frame {channel} image"))
+            })?;
+            let sd = &self.sample_data[sd_token];
+            let from = format!("sample_data {}", sd.token);
+            let cs = get(&self.calibrated, "calibrated_sensor", &sd.calibrated_sensor_token, &from)?;
+            let ego = get(&self.ego_poses, "ego_pose", &sd.ego_pose_token, &from)?;
+            let k = &cs.camera_intrinsic;
+            if k.len() != 3 || k.iter().any(|r| r.len() != 3) {
+                return Err(DataError::Invalid(format!("calibrated_sensor {}: camera_intrinsic is not 3×3", cs.token)));
+            }
+            cameras.push(CameraInfo {
+                channel: channel.to_string(),
+                image: self.root.join(&sd.filename),
+                width: sd.width,
+                height: sd.height,
+                intrinsic: [[k[0][0], k[0][1], k[0][2]], [k[1][0], k[1][1], k[1][2]], [k[2][0], k[2][1], k[2][2]]],
+                sensor2ego: pose(cs.rotation, cs.translation),
+                ego2global: pose(ego.rotation, ego.translation),
+                timestamp: sd.timestamp,
+            });
+        }
+        let lidar = data.and_then(|d| d.get("LIDAR_TOP")).map(|t| self.root.join(&self.sample_data[t].filename));
+        Ok(SampleInfo {
+            token: sample_token.to_string(),
+            scene_name: scene.name.clone(),
+            timestamp: sample.timestamp,
+            cameras,
+            labels: self.root.join("gts").join(&scene.name).join(sample_token).join("labels.npz"),
+            lidar,
+        })
+    }
+
+    /// The sensor channel of a sample_data record (for tests and tools).
+    pub fn channel_of(&self, sample_data_token: &str) -> Option<&str> {
+        let sd = self.sample_data.get(sample_data_token)?;
+        let cs = self.calibrated.get(&sd.calibrated_sensor_token)?;
+        self.sensors.get(&cs.sensor_token).map(|s| s.channel.as_str())
+    }
+}
+
+/// Which scenes belong to a split: `splits.json` (`{"train": [...], "val": [...]}`, scene
+/// names) beside the tables when present — the synthetic world writes one — else the file the
+/// user gives.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+pub struct SplitFile {
+    #[serde(default)]
+    pub train: Vec<String>,
+    #[serde(default)]
+    pub val: Vec<String>,
+    #[serde(default)]
+    pub mini_train: Vec<String>,
+    #[serde(default)]
+    pub mini_val: Vec<String>,
+}
+
+/// The official nuScenes scene split (700 train / 150 val; mini 8 / 2), as the devkit's
+/// `create_splits_scenes()` gives it.
+pub fn official_split() -> SplitFile {
+    serde_json::from_str(include_str!("../splits/nuscenes_official.json")).expect("bundled split file is valid")
+}
+
+impl SplitFile {
+    pub fn load(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| io_err(path, e))?;
+        serde_json::from_str(&text).map_err(|e| DataError::Json { path: path.into(), table: "splits".into(), reason: e.to_string() })
+    }
+
+    pub fn scenes(&self, split: &str) -> Result<&[String]> {
+        match split {
+            "train" => Ok(&self.train),
+            "val" => Ok(&self.val),
+            "mini_train" => Ok(&self.mini_train),
+            "mini_val" => Ok(&self.mini_val),
+            other => Err(DataError::Invalid(format!("unknown split `{other}` (train, val, mini_train or mini_val)"))),
+        }
+    }
+}
+
+impl NuScenes {
+    /// The key-frame sample tokens of a split, scene by scene in time order: from an explicit
+    /// split file, else `<root>/splits.json` (the synthetic world writes one), else the official
+    /// nuScenes split. Scenes of the split absent from this version are skipped (v1.0-mini has
+    /// 10 of the 850), but a split file that names a missing scene is an error.
+    pub fn split_samples(&self, split: &str, split_file: Option<&Path>) -> Result<Vec<String>> {
+        let local = self.root.join("splits.json");
+        let (splits, path, official) = match split_file {
+            Some(p) => (SplitFile::load(p)?, p.display().to_string(), false),
+            None if local.is_file() => (SplitFile::load(&local)?, local.display().to_string(), false),
+            None => (official_split(), "the official nuScenes split".to_string(), true),
+        };
+        let wanted = splits.scenes(split)?;
+        let mut out = Vec::new();
+        for name in wanted {
+            match self.scenes.iter().find(|s| &s.name == name) {
+                Some(scene) => out.extend(self.scene_samples(scene)?),
+                None if official => {}
+                None => return Err(DataError::Invalid(format!("{path}: split scene `{name}` is not in scene.json"))),
+            }
+        }
+        Ok(out)
+    }
+}

@@ -1,0 +1,95 @@
+//! Occ3D-nuScenes ground truth, `gts/<scene>/<token>/labels.npz` (spec §4): `semantics`,
+//! `mask_lidar`, `mask_camera`, uint8 arrays of shape (X, Y, Z) = (200, 200, 16), axes [x][y][z],
+//! class 17 = free. Reading checks names, dtypes and shapes and names the file on any problem.
+use crate::error::{DataError, Result};
+use npyz::WriterBuilder;
+use std::path::Path;
+
+pub const NUM_CLASSES: usize = 18;
+pub const FREE: u8 = 17;
+
+/// Class names in index order (spec §4).
+pub const CLASS_NAMES: [&str; NUM_CLASSES] = [
+    "others", "barrier", "bicycle", "bus", "car", "construction_vehicle", "motorcycle", "pedestrian",
+    "traffic_cone", "trailer", "truck", "driveable_surface", "other_flat", "sidewalk", "terrain", "manmade",
+    "vegetation", "free",
+];
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Occ3dLabels {
+    pub dims: [usize; 3],
+    pub semantics: Vec<u8>,
+    pub mask_lidar: Vec<u8>,
+    pub mask_camera: Vec<u8>,
+}
+
+impl Occ3dLabels {
+    pub fn index(&self, x: usize, y: usize, z: usize) -> usize {
+        (x * self.dims[1] + y) * self.dims[2] + z
+    }
+
+    /// Reads and validates a `labels.npz`. `expected` (X, Y, Z) is checked when given.
+    pub fn load(path: &Path, expected: Option<[usize; 3]>) -> Result<Self> {
+        let bad = |reason: String| DataError::Labels { path: path.to_path_buf(), reason };
+        if !path.is_file() {
+            return Err(bad("file not found".into()));
+        }
+        let mut npz = npyz::npz::NpzArchive::open(path).map_err(|e| bad(format!("not a readable npz archive ({e})")))?;
+        let mut read = |name: &str| -> Result<(Vec<usize>, Vec<u8>)> {
+            let arr = npz
+                .by_name(name)
+                .map_err(|e| bad(format!("array `{name}` is unreadable ({e})")))?
+                .ok_or_else(|| bad(format!("array `{name}` is missing")))?;
+            let shape: Vec<usize> = arr.shape().iter().map(|&v| v as usize).collect();
+            let dtype = arr.dtype().descr();
+            let n: usize = shape.iter().product();
+            let values: Vec<u8> = if dtype.ends_with("u1") {
+                arr.into_vec::<u8>().map_err(|e| bad(format!("array `{name}` is truncated ({e})")))?
+            } else if dtype.ends_with("b1") {
+                arr.into_vec::<bool>().map_err(|e| bad(format!("array `{name}` is truncated ({e})")))?.into_iter().map(u8::from).collect()
+            } else {
+                return Err(bad(format!("array `{name}` has dtype {dtype}, expected uint8")));
+            };
+            if values.len() != n {
+                return Err(bad(format!("array `{name}` holds {} values for shape {shape:?}", values.len())));
+            }
+            Ok((shape, values))
+        };
+        let (shape, semantics) = read("semantics")?;
+        let (shape_l, mask_lidar) = read("mask_lidar")?;
+        let (shape_c, mask_camera) = read("mask_camera")?;
+        if shape.len() != 3 || shape_l != shape || shape_c != shape {
+            return Err(bad(format!("shapes disagree or are not 3-D: semantics {shape:?}, mask_lidar {shape_l:?}, mask_camera {shape_c:?}")));
+        }
+        let dims = [shape[0], shape[1], shape[2]];
+        if let Some(e) = expected {
+            if e != dims {
+                return Err(bad(format!("shape {dims:?}, the config expects {e:?}")));
+            }
+        }
+        if let Some(v) = semantics.iter().find(|&&v| v as usize >= NUM_CLASSES) {
+            return Err(bad(format!("semantics holds class {v}, classes are 0..17")));
+        }
+        Ok(Self { dims, semantics, mask_lidar, mask_camera })
+    }
+
+    /// Writes a `labels.npz` (deflate-compressed, like `np.savez_compressed`) through a temporary
+    /// file and a rename.
+    pub fn save(&self, path: &Path) -> Result<()> {
+        let err = |e: std::io::Error| DataError::Io { path: path.to_path_buf(), reason: e.to_string() };
+        if let Some(dir) = path.parent() {
+            std::fs::create_dir_all(dir).map_err(err)?;
+        }
+        let tmp = path.with_extension("npz.tmp");
+        {
+            let mut npz = npyz::npz::NpzWriter::create(&tmp).map_err(err)?;
+            let shape: Vec<u64> = self.dims.iter().map(|&d| d as u64).collect();
+            for (name, data) in [("semantics", &self.semantics), ("mask_lidar", &self.mask_lidar), ("mask_camera", &self.mask_camera)] {
+                let mut w = npz.array::<u8>(name, Default::default()).map_err(err)?.default_dtype().shape(&shape).begin_nd().map_err(err)?;
+                w.extend(data.iter().copied()).map_err(err)?;
+                w.finish().map_err(err)?;
+            }
+        }
+        std::fs::rename(&tmp, path).map_err(err)
+    }
+}
