@@ -6,5 +6,6 @@ pub mod geometry;
 pub mod nuscenes;
 pub mod occ3d;
 pub mod pipeline;
+pub mod synth;
 
 pub use error::{DataError, Result};

@@ -50,6 +50,35 @@ enum Command {
         #[arg(long)]
         matching_only: bool,
     },
+    /// Write a procedural driving world in the nuScenes + Occ3D layout (tables, six camera
+    /// JPEGs and a lidar sweep per sample, gts/<scene>/<token>/labels.npz, splits.json).
+    Synth {
+        /// Output folder (the dataset root).
+        #[arg(long)]
+        out: PathBuf,
+        /// `tiny`: small, coarse (400×225 images, 40×40×16 voxels); `occ3d`: full geometry.
+        #[arg(long, default_value = "tiny")]
+        preset: String,
+        #[arg(long, default_value_t = 4)]
+        scenes: usize,
+        #[arg(long, default_value_t = 8)]
+        samples_per_scene: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+    /// Print what the dataset reader sees (per sample: the six cameras with image path,
+    /// intrinsics, sensor→ego and ego→global, and the labels path) as JSON.
+    DataInfo {
+        /// Dataset root (nuScenes layout).
+        #[arg(long)]
+        data: PathBuf,
+        /// Table version folder; detected when there is only one.
+        #[arg(long)]
+        version: Option<String>,
+        /// train, val, mini_train or mini_val; all scenes when absent.
+        #[arg(long)]
+        split: Option<String>,
+    },
     /// Synthesize a small world, train, evaluate and render (arrives with the training issue).
     Demo,
 }
@@ -101,6 +130,65 @@ fn main() -> Result<()> {
             for k in &report.unexpected {
                 println!("  unexpected {k}");
             }
+        }
+        Command::Synth { out, preset, scenes, samples_per_scene, seed } => {
+            let preset = bdc_data::synth::Preset::parse(&preset)
+                .ok_or_else(|| anyhow::anyhow!("unknown preset `{preset}` (tiny or occ3d)"))?;
+            if scenes == 0 || samples_per_scene == 0 {
+                anyhow::bail!("--scenes and --samples-per-scene must be at least 1");
+            }
+            let opts = bdc_data::synth::SynthOptions { preset, scenes, samples_per_scene, seed, val_fraction: 0.25 };
+            let bar = indicatif::ProgressBar::new((scenes * samples_per_scene) as u64);
+            bar.set_style(
+                indicatif::ProgressStyle::with_template("synth {bar:40} {pos}/{len} samples [{elapsed_precise}<{eta_precise}]")
+                    .expect("valid template"),
+            );
+            let t0 = std::time::Instant::now();
+            bdc_data::synth::synthesize(&out, &opts, &|done, _| bar.set_position(done as u64))?;
+            bar.finish();
+            let n = scenes * samples_per_scene;
+            println!(
+                "wrote {n} samples ({scenes} scenes) to {} in {:.1} s ({:.2} s/sample)",
+                out.display(),
+                t0.elapsed().as_secs_f64(),
+                t0.elapsed().as_secs_f64() / n as f64
+            );
+        }
+        Command::DataInfo { data, version, split } => {
+            let version = match version {
+                Some(v) => v,
+                None => bdc_data::nuscenes::NuScenes::detect_version(&data)?,
+            };
+            let ns = bdc_data::nuscenes::NuScenes::open(&data, &version)?;
+            let tokens = match split {
+                Some(s) => ns.split_samples(&s, None)?,
+                None => {
+                    let mut all = Vec::new();
+                    for scene in &ns.scenes {
+                        all.extend(ns.scene_samples(scene)?);
+                    }
+                    all
+                }
+            };
+            let mut out = Vec::new();
+            for t in tokens {
+                let info = ns.sample_info(&t)?;
+                let cams: Vec<serde_json::Value> = info
+                    .cameras
+                    .iter()
+                    .map(|c| {
+                        serde_json::json!({
+                            "channel": c.channel, "image": c.image, "timestamp": c.timestamp,
+                            "intrinsic": c.intrinsic, "sensor2ego": c.sensor2ego, "ego2global": c.ego2global,
+                        })
+                    })
+                    .collect();
+                out.push(serde_json::json!({
+                    "token": info.token, "scene": info.scene_name, "timestamp": info.timestamp,
+                    "labels": info.labels, "lidar": info.lidar, "cameras": cams,
+                }));
+            }
+            println!("{}", serde_json::to_string_pretty(&out)?);
         }
         Command::Demo => {
             eprintln!("`demo` is not built yet: it arrives with the training and evaluation issue (#5).");
