@@ -3,6 +3,7 @@
 //! writes the very same files.
 pub mod error;
 pub mod geometry;
+pub mod loader;
 pub mod nuscenes;
 pub mod occ3d;
 pub mod pipeline;

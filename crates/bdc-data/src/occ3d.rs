@@ -41,7 +41,7 @@ impl Occ3dLabels {
                 .map_err(|e| bad(format!("array `{name}` is unreadable ({e})")))?
                 .ok_or_else(|| bad(format!("array `{name}` is missing")))?;
             let shape: Vec<usize> = arr.shape().iter().map(|&v| v as usize).collect();
-            let dtype = arr.dtype().descr();
+            let dtype = arr.dtype().descr().trim_matches(|c| c == '\'' || c == '"').to_string();
             let n: usize = shape.iter().product();
             let values: Vec<u8> = if dtype.ends_with("u1") {
                 arr.into_vec::<u8>().map_err(|e| bad(format!("array `{name}` is truncated ({e})")))?

@@ -1,0 +1,168 @@
+//! The synthetic world reads back through the reader used for real data; broken inputs give
+//! errors that name the file; the pipeline reproduces the reference's augmentation matrices.
+use bdc_data::loader::{prepare, Prefetcher, PrepareOptions};
+use bdc_data::nuscenes::NuScenes;
+use bdc_data::occ3d::Occ3dLabels;
+use bdc_data::pipeline::{AugConfig, BevAug};
+use bdc_data::synth::{synthesize, Preset, SynthOptions};
+use bdc_data::DataError;
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, OnceLock};
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("bdc-data-test-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn opts(seed: u64) -> SynthOptions {
+    SynthOptions { preset: Preset::Tiny, scenes: 2, samples_per_scene: 2, seed, val_fraction: 0.5 }
+}
+
+/// One small world shared by the tests (written once).
+fn world() -> &'static Path {
+    static DIR: OnceLock<PathBuf> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let d = tmp("world");
+        synthesize(&d, &opts(7), &|_, _| {}).unwrap();
+        d
+    })
+}
+
+#[test]
+fn synthetic_world_reads_back_like_real_data() {
+    let root = world();
+    let version = NuScenes::detect_version(root).unwrap();
+    let ns = NuScenes::open(root, &version).unwrap();
+    let train = ns.split_samples("train", None).unwrap();
+    let val = ns.split_samples("val", None).unwrap();
+    assert_eq!((train.len(), val.len()), (2, 2));
+    let info = ns.sample_info(&val[0]).unwrap();
+    assert_eq!(info.cameras.iter().map(|c| c.channel.as_str()).collect::<Vec<_>>(), bdc_data::nuscenes::CAMERAS);
+    for c in &info.cameras {
+        assert!(c.image.is_file(), "{}", c.image.display());
+        assert!(c.timestamp >= info.timestamp, "cameras fire after the sample timestamp");
+    }
+    // Each camera has its own ego pose (the ego moves between shutters).
+    assert_ne!(info.cameras[0].ego2global[0][3], info.cameras[5].ego2global[0][3]);
+    let labels = Occ3dLabels::load(&info.labels, Some([40, 40, 16])).unwrap();
+    assert!(labels.mask_camera.iter().any(|&v| v == 1) && labels.mask_lidar.iter().any(|&v| v == 1));
+    assert!(info.lidar.as_ref().is_some_and(|p| p.is_file() && std::fs::metadata(p).unwrap().len() % 20 == 0));
+    // Network inputs in test mode: 6 × 3 × 64 × 176, the fixtures' reduced geometry.
+    let popts = PrepareOptions { aug: AugConfig::nuscenes((64, 176)), train: false, label_dims: Some([40, 40, 16]), with_labels: true, seed: 0 };
+    let p = prepare(&info, &popts, 0).unwrap();
+    assert_eq!(p.imgs.len(), 6 * 3 * 64 * 176);
+    assert!(p.imgs.iter().all(|v| v.is_finite()));
+    assert!((p.post_rots[0][0][0] - 0.44).abs() < 1e-12 && (p.post_trans[0][1] + 35.0).abs() < 1e-9);
+}
+
+#[test]
+fn same_seed_same_bytes() {
+    let a = world();
+    let b = tmp("again");
+    synthesize(&b, &opts(7), &|_, _| {}).unwrap();
+    for rel in ["v1.0-synth/sample_data.json", "v1.0-synth/ego_pose.json", "splits.json"] {
+        assert_eq!(std::fs::read(a.join(rel)).unwrap(), std::fs::read(b.join(rel)).unwrap(), "{rel}");
+    }
+    let ns = NuScenes::open(a, "v1.0-synth").unwrap();
+    for t in ns.split_samples("val", None).unwrap() {
+        let info = ns.sample_info(&t).unwrap();
+        let other = b.join(info.labels.strip_prefix(a).unwrap());
+        assert_eq!(Occ3dLabels::load(&info.labels, None).unwrap(), Occ3dLabels::load(&other, None).unwrap());
+        let img = &info.cameras[1].image;
+        assert_eq!(std::fs::read(img).unwrap(), std::fs::read(b.join(img.strip_prefix(a).unwrap())).unwrap());
+    }
+}
+
+#[test]
+fn broken_files_give_errors_that_name_them() {
+    let root = world();
+    let ns = NuScenes::open(root, "v1.0-synth").unwrap();
+    let info = ns.sample_info(&ns.split_samples("train", None).unwrap()[0]).unwrap();
+    let dir = tmp("broken");
+    // Truncated labels.npz.
+    let bytes = std::fs::read(&info.labels).unwrap();
+    let cut = dir.join("labels.npz");
+    std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
+    let e = Occ3dLabels::load(&cut, None).unwrap_err();
+    assert!(matches!(e, DataError::Labels { .. }) && e.to_string().contains("labels.npz"), "{e}");
+    // Wrong shape for the config, and a missing array.
+    let e = Occ3dLabels::load(&info.labels, Some([200, 200, 16])).unwrap_err();
+    assert!(e.to_string().contains("[40, 40, 16]") && e.to_string().contains("[200, 200, 16]"), "{e}");
+    let mut l = Occ3dLabels::load(&info.labels, None).unwrap();
+    l.semantics[0] = 40;
+    let bad = dir.join("bad_class.npz");
+    l.save(&bad).unwrap();
+    assert!(Occ3dLabels::load(&bad, None).unwrap_err().to_string().contains("class 40"));
+    // A missing camera image.
+    let mut missing = info.clone();
+    missing.cameras[2].image = dir.join("nope.jpg");
+    let popts = PrepareOptions { aug: AugConfig::nuscenes((64, 176)), train: true, label_dims: None, with_labels: true, seed: 1 };
+    let e = prepare(&missing, &popts, 0).unwrap_err();
+    assert!(matches!(e, DataError::Image { .. }) && e.to_string().contains("nope.jpg"), "{e}");
+    // A corrupt JPEG.
+    let corrupt = dir.join("corrupt.jpg");
+    std::fs::write(&corrupt, b"\xFF\xD8\xFFnot really").unwrap();
+    missing.cameras[2].image = corrupt;
+    assert!(prepare(&missing, &popts, 0).unwrap_err().to_string().contains("corrupt.jpg"));
+    // A table that refers to a missing token, and a table that is not JSON.
+    let copy = tmp("tables");
+    let tables = copy.join("v1.0-synth");
+    std::fs::create_dir_all(&tables).unwrap();
+    for e in std::fs::read_dir(root.join("v1.0-synth")).unwrap() {
+        let e = e.unwrap();
+        std::fs::copy(e.path(), tables.join(e.file_name())).unwrap();
+    }
+    let sd = std::fs::read_to_string(tables.join("sample_data.json")).unwrap();
+    let first_pose = sd.split("\"ego_pose_token\": \"").nth(1).unwrap().split('"').next().unwrap().to_string();
+    std::fs::write(tables.join("sample_data.json"), sd.replacen(&first_pose, "deadbeef", 1)).unwrap();
+    let e = NuScenes::open(&copy, "v1.0-synth").err().unwrap();
+    assert!(e.to_string().contains("ego_pose") && e.to_string().contains("deadbeef"), "{e}");
+    std::fs::write(tables.join("sample.json"), "[{\"token\": ").unwrap();
+    let e = NuScenes::open(&copy, "v1.0-synth").err().unwrap();
+    assert!(e.to_string().contains("sample.json"), "{e}");
+    assert!(NuScenes::open(&copy, "v1.0-trainval").is_err());
+}
+
+#[test]
+fn bev_flips_are_involutions_and_prefetch_keeps_order() {
+    let root = world();
+    let ns = NuScenes::open(root, "v1.0-synth").unwrap();
+    let tokens: Vec<String> = ns.scenes.iter().flat_map(|s| ns.scene_samples(s).unwrap()).collect();
+    let infos: Vec<_> = tokens.iter().map(|t| ns.sample_info(t).unwrap()).collect();
+    let l = Occ3dLabels::load(&infos[0].labels, None).unwrap();
+    let f = BevAug { flip_dx: true, flip_dy: true };
+    assert_eq!(f.apply_labels(&f.apply_labels(&l)), l);
+    assert_ne!(f.apply_labels(&l), l);
+    assert_eq!(l.semantics[l.index(0, 0, 3)], f.apply_labels(&l).semantics[l.index(39, 39, 3)]);
+    let popts = PrepareOptions { aug: AugConfig::nuscenes((64, 176)), train: true, label_dims: Some([40, 40, 16]), with_labels: true, seed: 3 };
+    let order = vec![3, 0, 2, 1, 3];
+    let got: Vec<String> = Prefetcher::new(Arc::new(infos.clone()), order.clone(), popts, 2, 2).map(|r| r.unwrap().token).collect();
+    assert_eq!(got, order.iter().map(|&i| infos[i].token.clone()).collect::<Vec<_>>());
+}
+
+#[test]
+fn every_class_occurs_in_a_default_world() {
+    use bdc_data::synth::render::{camera_mask, camera_rig, ego_pose, voxelize};
+    use bdc_data::synth::world::World;
+    // The default run: 4 scenes × 8 samples, seed 0 (labels only; images do not change them).
+    let mut seen = [0usize; 18];
+    let grid = Preset::Tiny.grid();
+    let cams = camera_rig(400, 225);
+    for s in 0..4u64 {
+        let world = World::generate(s, 8.0 * 8.0 * 0.5 + 20.0);
+        for k in 0..8 {
+            let t = k as f64 * 0.5;
+            let sem = voxelize(&world, &grid, &ego_pose(&world, t, 8.0), t);
+            let vis = camera_mask(&grid, &sem, &cams, 2);
+            for (c, v) in sem.iter().zip(&vis) {
+                if *v == 1 {
+                    seen[*c as usize] += 1;
+                }
+            }
+        }
+    }
+    let missing: Vec<_> = (0..18).filter(|&c| seen[c] == 0).map(|c| bdc_data::occ3d::CLASS_NAMES[c]).collect();
+    assert!(missing.is_empty(), "classes never visible: {missing:?}");
+}
