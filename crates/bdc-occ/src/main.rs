@@ -78,6 +78,10 @@ enum Command {
         /// train, val, mini_train or mini_val; all scenes when absent.
         #[arg(long)]
         split: Option<String>,
+        /// A JSON file `{"train": [scene names], "val": [...]}`; default `<data>/splits.json`,
+        /// else the official nuScenes split.
+        #[arg(long)]
+        split_file: Option<PathBuf>,
     },
     /// Synthesize a small world, train, evaluate and render (arrives with the training issue).
     Demo,
@@ -154,14 +158,14 @@ fn main() -> Result<()> {
                 t0.elapsed().as_secs_f64() / n as f64
             );
         }
-        Command::DataInfo { data, version, split } => {
+        Command::DataInfo { data, version, split, split_file } => {
             let version = match version {
                 Some(v) => v,
                 None => bdc_data::nuscenes::NuScenes::detect_version(&data)?,
             };
             let ns = bdc_data::nuscenes::NuScenes::open(&data, &version)?;
             let tokens = match split {
-                Some(s) => ns.split_samples(&s, None)?,
+                Some(s) => ns.split_samples(&s, split_file.as_deref())?,
                 None => {
                     let mut all = Vec::new();
                     for scene in &ns.scenes {
