@@ -87,7 +87,15 @@ enum Command {
     Demo,
 }
 
-fn main() -> Result<()> {
+fn main() {
+    // Errors are reported as a message with its causes, never as a panic or a backtrace.
+    if let Err(e) = run() {
+        eprintln!("error: {e:#}");
+        std::process::exit(1);
+    }
+}
+
+fn run() -> Result<()> {
     let cli = Cli::parse();
     match cli.command {
         Command::CheckFixtures { dirs } => {
