@@ -4,6 +4,7 @@
 pub mod error;
 pub mod geometry;
 pub mod loader;
+pub mod metric;
 pub mod nuscenes;
 pub mod occ3d;
 pub mod pipeline;

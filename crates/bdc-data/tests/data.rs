@@ -166,3 +166,27 @@ fn every_class_occurs_in_a_default_world() {
     let missing: Vec<_> = (0..18).filter(|&c| seen[c] == 0).map(|c| bdc_data::occ3d::CLASS_NAMES[c]).collect();
     assert!(missing.is_empty(), "classes never visible: {missing:?}");
 }
+
+#[test]
+fn miou_against_a_hand_computed_confusion() {
+    use bdc_data::metric::Confusion;
+    // Five visible voxels and one masked out: gt [car, car, road, free, free, bus(masked)].
+    let gt = [4u8, 4, 11, 17, 17, 3];
+    let pred = [4u8, 11, 11, 4, 17, 3];
+    let mask = [1u8, 1, 1, 1, 1, 0];
+    let mut c = Confusion::default();
+    c.add(&gt, &pred, &mask);
+    // car: tp 1, gt row 2, pred col 2 (one from free) → 1 / 3. road: tp 1, row 1, col 2 → 1/2.
+    // free: tp 1, row 2, col 1 → 1/2 (excluded from the mean). bus: masked → NaN, skipped.
+    let iou = c.iou();
+    assert!((iou[4] - 1.0 / 3.0).abs() < 1e-12 && (iou[11] - 0.5).abs() < 1e-12 && (iou[17] - 0.5).abs() < 1e-12);
+    assert!(iou[3].is_nan() && iou[0].is_nan());
+    assert!((c.miou() - 100.0 * (1.0 / 3.0 + 0.5) / 2.0).abs() < 1e-9);
+    // Accumulating over samples is one confusion, not a mean of per-sample mIoUs.
+    let mut d = Confusion::default();
+    d.add(&[7u8, 7], &[7u8, 16], &[1, 1]);
+    c.merge(&d);
+    assert!((c.iou()[7] - 0.5).abs() < 1e-12 && (c.iou()[16] - 0.0).abs() < 1e-12);
+    assert!((c.miou() - 100.0 * (1.0 / 3.0 + 0.5 + 0.5 + 0.0) / 4.0).abs() < 1e-9);
+    assert!(Confusion::default().miou().is_nan());
+}

@@ -7,6 +7,7 @@ pub mod blocks;
 pub mod cost;
 pub mod error;
 pub mod layers;
+pub mod loss;
 pub mod net;
 pub mod shapes;
 pub mod spec;

@@ -1,0 +1,28 @@
+//! The occupancy loss against a hand-computed example.
+use bdc_nn::burn::tensor::{Device, Int, Tensor, TensorData};
+use bdc_nn::loss::occupancy_loss;
+
+#[test]
+fn masked_cross_entropy_by_hand() {
+    let d = Device::flex().autodiff();
+    // Three voxels, 18 classes. Voxel 0: logit 2 on its class 4; voxel 1: all zeros, label 17;
+    // voxel 2 is masked out (a huge loss that must not count).
+    let mut v = vec![0.0f32; 3 * 18];
+    v[4] = 2.0;
+    v[2 * 18] = 50.0;
+    let logits = Tensor::<5>::from_data(TensorData::new(v, [1, 3, 1, 1, 18]), &d).require_grad();
+    let labels = Tensor::<4, Int>::from_data(TensorData::new(vec![4i64, 17, 9], [1, 3, 1, 1]), &d);
+    let mask = Tensor::<4>::from_data(TensorData::new(vec![1.0f32, 1.0, 0.0], [1, 3, 1, 1]), &d);
+    let loss = occupancy_loss(logits.clone(), labels, mask);
+    let ce0 = -(2.0f64 - (2.0f64.exp() + 17.0).ln());
+    let ce1 = (18.0f64).ln();
+    let want = (ce0 + ce1) / (2.0 + f32::EPSILON as f64);
+    let got = loss.clone().into_data().convert::<f32>().try_into_vec::<f32>().unwrap()[0] as f64;
+    assert!((got - want).abs() < 1e-5, "{got} vs {want}");
+    // Gradient: (softmax − onehot) / 2 on visible voxels, 0 on the masked one.
+    let g = logits.grad(&loss.backward()).unwrap().into_data().convert::<f32>().try_into_vec::<f32>().unwrap();
+    let p4 = 2.0f64.exp() / (2.0f64.exp() + 17.0);
+    assert!((g[4] as f64 - (p4 - 1.0) / 2.0).abs() < 1e-5);
+    assert!((g[18 + 17] as f64 - (1.0 / 18.0 - 1.0) / 2.0).abs() < 1e-5);
+    assert!(g[36..].iter().all(|&x| x == 0.0));
+}
