@@ -17,7 +17,7 @@ use crate::net::binary_fpn::{BinaryCustomFpn, Lateral};
 use crate::net::bevdet_occ::{BevDetOcc, ImgNeck};
 use crate::net::head::{FinalConv, Linear, MlpLayer, OccHead};
 use crate::net::lss::LssViewTransformer;
-use crate::net::resnet::{ConvOrNorm, ResBlock, ResNet};
+use crate::net::resnet::{ConvOrNorm, ResBlock};
 use crate::net::CustomFpn;
 use crate::shapes::{PairModule, PairShape};
 use crate::spec::{AnyModule, AnyUnit};
@@ -384,15 +384,8 @@ fn stages_cost<B: Cost>(stages: [&Vec<B>; 4], out_indices: &[usize], mut h: Shap
     outs
 }
 
-impl ResNet {
+impl<B: Module + Cost> crate::net::resnet::ResNetLayout<B> {
     /// Shapes of the returned stages.
-    pub fn cost(&self, x: Shape, c: &mut Counter) -> Vec<Shape> {
-        let h = stem_cost(&self.conv1, &self.bn1, x, c);
-        stages_cost([&self.layer1, &self.layer2, &self.layer3, &self.layer4], &self.out_indices, h, c)
-    }
-}
-
-impl crate::net::resnet::BinaryResNet {
     pub fn cost(&self, x: Shape, c: &mut Counter) -> Vec<Shape> {
         let h = stem_cost(&self.conv1, &self.bn1, x, c);
         stages_cost([&self.layer1, &self.layer2, &self.layer3, &self.layer4], &self.out_indices, h, c)

@@ -109,17 +109,43 @@ impl crate::units::Forward for ResBlock {
     }
 }
 
+/// The ResNet layout shared by the float backbone and the binarized one of BDC-S: a float stem
+/// (`conv1`, `bn1`) and four stages `layer1..4` of blocks `B`.
 #[derive(Module, Debug)]
-pub struct ResNet {
+pub struct ResNetLayout<B: Module> {
     pub conv1: Conv2d,
     pub bn1: BatchNorm2d,
-    pub layer1: Vec<ResBlock>,
-    pub layer2: Vec<ResBlock>,
-    pub layer3: Vec<ResBlock>,
-    pub layer4: Vec<ResBlock>,
+    pub layer1: Vec<B>,
+    pub layer2: Vec<B>,
+    pub layer3: Vec<B>,
+    pub layer4: Vec<B>,
     #[module(skip)]
     pub out_indices: Vec<usize>,
 }
+
+impl<B: Module + crate::units::Forward> ResNetLayout<B> {
+    fn from_stages(config: &ResNetConfig, stages: Vec<Vec<B>>, device: &Device) -> Self {
+        let mut stages = stages.into_iter();
+        Self {
+            conv1: Conv2d::new(config.in_channels, config.base_channels, 7, 2, 3, false, device),
+            bn1: BatchNorm2d::new(config.base_channels, device),
+            layer1: stages.next().unwrap_or_default(),
+            layer2: stages.next().unwrap_or_default(),
+            layer3: stages.next().unwrap_or_default(),
+            layer4: stages.next().unwrap_or_default(),
+            out_indices: config.out_indices.clone(),
+        }
+    }
+
+    /// The feature maps of the `out_indices` stages, in stage order.
+    pub fn forward(&self, x: Tensor<4>) -> Vec<Tensor<4>> {
+        let h = stem(&self.conv1, &self.bn1, x);
+        run_stages([&self.layer1, &self.layer2, &self.layer3, &self.layer4], &self.out_indices, h)
+    }
+}
+
+/// mmdet's float ResNet.
+pub type ResNet = ResNetLayout<ResBlock>;
 
 impl ResNet {
     pub fn new(config: &ResNetConfig, device: &Device) -> Result<Self> {
@@ -140,23 +166,9 @@ impl ResNet {
             }
             stages.push(stage);
         }
-        let mut stages = stages.into_iter();
-        Ok(Self {
-            conv1: Conv2d::new(config.in_channels, base, 7, 2, 3, false, device),
-            bn1: BatchNorm2d::new(base, device),
-            layer1: stages.next().unwrap_or_default(),
-            layer2: stages.next().unwrap_or_default(),
-            layer3: stages.next().unwrap_or_default(),
-            layer4: stages.next().unwrap_or_default(),
-            out_indices: config.out_indices.clone(),
-        })
+        Ok(Self::from_stages(config, stages, device))
     }
 
-    /// The feature maps of the `out_indices` stages, in stage order.
-    pub fn forward(&self, x: Tensor<4>) -> Vec<Tensor<4>> {
-        let h = stem(&self.conv1, &self.bn1, x);
-        run_stages([&self.layer1, &self.layer2, &self.layer3, &self.layer4], &self.out_indices, h)
-    }
 }
 
 /// The float stem shared by both backbones: 7×7/2 conv, BN, ReLU, 3×3/2 max-pool.
@@ -188,17 +200,7 @@ fn run_stages<B: crate::units::Forward>(stages: [&Vec<B>; 4], out_indices: &[usi
 /// like the binary BEV backbone: a stage opens with basic blocks that double the channels (twice
 /// for stage 0, 64 → 128 → 256) and, from stage 1 on, a downsample block (`_Down`: C → 2C, H/2).
 /// Keys mirror mmdet's ResNet: `conv1`, `bn1`, `layer{1..4}.{i}.…`.
-#[derive(Module, Debug)]
-pub struct BinaryResNet {
-    pub conv1: Conv2d,
-    pub bn1: BatchNorm2d,
-    pub layer1: Vec<crate::spec::AnyModule>,
-    pub layer2: Vec<crate::spec::AnyModule>,
-    pub layer3: Vec<crate::spec::AnyModule>,
-    pub layer4: Vec<crate::spec::AnyModule>,
-    #[module(skip)]
-    pub out_indices: Vec<usize>,
-}
+pub type BinaryResNet = ResNetLayout<crate::spec::AnyModule>;
 
 impl BinaryResNet {
     pub fn new(config: &ResNetConfig, recipe: &crate::net::BinaryRecipe, device: &Device) -> Result<Self> {
@@ -230,22 +232,9 @@ impl BinaryResNet {
             }
             stages.push(stage);
         }
-        let mut stages = stages.into_iter();
-        Ok(Self {
-            conv1: Conv2d::new(config.in_channels, base, 7, 2, 3, false, device),
-            bn1: BatchNorm2d::new(base, device),
-            layer1: stages.next().unwrap_or_default(),
-            layer2: stages.next().unwrap_or_default(),
-            layer3: stages.next().unwrap_or_default(),
-            layer4: stages.next().unwrap_or_default(),
-            out_indices: config.out_indices.clone(),
-        })
+        Ok(Self::from_stages(config, stages, device))
     }
 
-    pub fn forward(&self, x: Tensor<4>) -> Vec<Tensor<4>> {
-        let h = stem(&self.conv1, &self.bn1, x);
-        run_stages([&self.layer1, &self.layer2, &self.layer3, &self.layer4], &self.out_indices, h)
-    }
 }
 
 /// The image backbone: float ResNet, or the binarized one of BDC-S.
