@@ -79,3 +79,38 @@ fn the_whole_network_trains_gradients_reach_every_part() {
         assert!(e.values.iter().all(|v| v.is_finite()) && e.values.iter().any(|v| *v != 0.0), "{key}: zero or non-finite gradient");
     }
 }
+
+#[test]
+fn a_batch_of_two_gives_each_sample_its_own_answer() {
+    // The fixture's sample twice, the second with flipped BEV augmentation: sample 0 must
+    // reproduce the fixture's logits, and sample 1 must differ (its own bda), so no state
+    // leaks across the batch in the view transformer or the pooling.
+    let fixture: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(shared("fixtures/net_bdc_t.json")).unwrap()).unwrap();
+    let cfg = NetConfig::from_fixture_args(&fixture["args"]).unwrap();
+    let pth = shared("fixtures/net_bdc_t.pth");
+    let inputs = StateDict::from_pth_key(&pth, Some("inputs")).unwrap();
+    let outputs = StateDict::from_pth_key(&pth, Some("outputs")).unwrap();
+    let weights = StateDict::from_pth_key(&pth, Some("state_dict")).unwrap();
+    let device = Device::flex();
+    let (net, _) = bdc_nn::state_dict::load(BevDetOcc::new(&cfg.model, &device).unwrap(), &weights, bdc_nn::state_dict::LoadMode::Strict, &device).unwrap();
+    let mut geometry = geometry_from_inputs(&inputs).unwrap();
+    let imgs = inputs.get("imgs").unwrap();
+    let s = imgs.shape.clone();
+    let mut two = imgs.values.clone();
+    two.extend_from_slice(&imgs.values);
+    geometry.sensor2egos.push(geometry.sensor2egos[0].clone());
+    geometry.ego2globals.push(geometry.ego2globals[0].clone());
+    geometry.intrins.push(geometry.intrins[0].clone());
+    geometry.post_rots.push(geometry.post_rots[0].clone());
+    geometry.post_trans.push(geometry.post_trans[0].clone());
+    geometry.bda.push([[-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]);
+    let x = Tensor::<5>::from_data(TensorData::new(two, [2, s[1], s[2], s[3], s[4]]), &device);
+    let out = net.forward(x, &geometry).unwrap();
+    let logits = out.logits.into_data().convert::<f32>().try_into_vec::<f32>().unwrap();
+    let reference = &outputs.get("occ_logits").unwrap().values;
+    let n = reference.len();
+    let worst = logits[..n].iter().zip(reference).map(|(a, b)| (a - b).abs() - (2e-3 + 2e-3 * b.abs())).fold(f32::MIN, f32::max);
+    assert!(worst <= 0.0, "sample 0 out of tolerance by {worst}");
+    let differs = logits[n..].iter().zip(reference).filter(|(a, b)| (*a - *b).abs() > 1e-2).count();
+    assert!(differs > n / 10, "the flipped sample must differ ({differs} of {n})");
+}
