@@ -83,6 +83,60 @@ enum Command {
         #[arg(long)]
         split_file: Option<PathBuf>,
     },
+    /// Train a config on a dataset (spec §3.5): masked cross-entropy, AdamW, warm-up, gradient
+    /// clipping, EMA; a checkpoint each epoch (atomic), `--resume` continues a killed run.
+    Train {
+        #[arg(long)]
+        config: PathBuf,
+        #[arg(long)]
+        data: PathBuf,
+        /// Run folder: checkpoint.safetensors, ema.safetensors, optimizer.bin, state.json,
+        /// config.toml, metrics.jsonl.
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = 24)]
+        epochs: usize,
+        #[arg(long, default_value_t = 4)]
+        batch: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Load the matching keys of a checkpoint first (e.g. a FlashOcc or BEVDet `.pth`).
+        #[arg(long)]
+        init: Option<PathBuf>,
+        /// Continue the run in --out from its last checkpoint.
+        #[arg(long)]
+        resume: bool,
+        #[arg(long, default_value_t = 1e-4)]
+        lr: f64,
+        #[arg(long, default_value_t = 1e-2)]
+        weight_decay: f64,
+        /// Linear warm-up iterations (from 1e-3 of --lr).
+        #[arg(long, default_value_t = 200)]
+        warmup_iters: usize,
+    },
+    /// The Occ3D mIoU of a model over a split (spec §4), per class, as the paper's table.
+    Eval {
+        /// A training run (its config and EMA weights).
+        #[arg(long, conflicts_with_all = ["checkpoint", "config"])]
+        run: Option<PathBuf>,
+        #[arg(long, requires = "config")]
+        checkpoint: Option<PathBuf>,
+        #[arg(long)]
+        config: Option<PathBuf>,
+        #[arg(long)]
+        data: PathBuf,
+        #[arg(long, default_value = "val")]
+        split: String,
+        /// Write the per-class IoU and mIoU as JSON.
+        #[arg(long)]
+        json: Option<PathBuf>,
+        /// Save `<token>/pred.npz` (semantics uint8 (X, Y, Z)) under this folder.
+        #[arg(long)]
+        save_predictions: Option<PathBuf>,
+        /// With --run: use the raw weights instead of the EMA.
+        #[arg(long)]
+        no_ema: bool,
+    },
     /// Synthesize a small world, train, evaluate and render (arrives with the training issue).
     Demo,
 }
@@ -201,6 +255,33 @@ fn run() -> Result<()> {
                 }));
             }
             println!("{}", serde_json::to_string_pretty(&out)?);
+        }
+        Command::Train { config, data, out, epochs, batch, seed, init, resume, lr, weight_decay, warmup_iters } => {
+            let mut o = bdc_occ::train::TrainOptions::new(config, data, out);
+            o.epochs = epochs;
+            o.batch = batch.max(1);
+            o.seed = seed;
+            o.init = init;
+            o.resume = resume;
+            o.lr = lr;
+            o.weight_decay = weight_decay;
+            o.warmup_iters = warmup_iters;
+            let losses = bdc_occ::train::train(&o)?;
+            if let (Some(first), Some(last)) = (losses.first(), losses.last()) {
+                println!("trained {} iterations: loss {first:.4} -> {last:.4}; run in {}", losses.len(), o.out.display());
+            }
+        }
+        Command::Eval { run, checkpoint, config, data, split, json, save_predictions, no_ema } => {
+            let src = match (run, checkpoint, config) {
+                (Some(r), _, _) => bdc_occ::eval::ModelSource::run(&r, !no_ema),
+                (None, Some(checkpoint), Some(config)) => bdc_occ::eval::ModelSource { config, checkpoint },
+                _ => anyhow::bail!("give --run RUN, or --checkpoint F with --config C"),
+            };
+            let r = bdc_occ::eval::evaluate(&src, &data, &split, save_predictions.as_deref())?;
+            print!("{}", r.table());
+            if let Some(p) = json {
+                std::fs::write(&p, serde_json::to_string_pretty(&r.to_json())?).with_context(|| format!("cannot write {}", p.display()))?;
+            }
         }
         Command::Demo => {
             eprintln!("`demo` is not built yet: it arrives with the training and evaluation issue (#5).");

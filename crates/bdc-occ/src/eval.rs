@@ -1,0 +1,102 @@
+//! `bdc-occ eval`: the Occ3D mIoU of spec §4 over a split, per class, with optional saved
+//! predictions (`<token>/pred.npz`, `semantics` uint8 (X, Y, Z)).
+use crate::train::{batch_inputs, label_dims};
+use anyhow::{bail, Context, Result};
+use bdc_data::loader::{PrepareOptions, Prefetcher};
+use bdc_data::metric::Confusion;
+use bdc_data::nuscenes::NuScenes;
+use bdc_data::occ3d::{Occ3dLabels, CLASS_NAMES, NUM_CLASSES};
+use bdc_data::pipeline::AugConfig;
+use bdc_nn::burn::tensor::Device;
+use bdc_nn::net::{BevDetOcc, NetConfig};
+use bdc_nn::state_dict::{self, LoadMode, StateDict};
+use serde_json::json;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+pub struct EvalResult {
+    pub confusion: Confusion,
+    pub samples: usize,
+}
+
+impl EvalResult {
+    pub fn miou(&self) -> f64 {
+        self.confusion.miou()
+    }
+
+    pub fn to_json(&self) -> serde_json::Value {
+        let iou = self.confusion.iou();
+        let per_class: serde_json::Map<String, serde_json::Value> = CLASS_NAMES
+            .iter()
+            .zip(iou.iter())
+            .map(|(n, v)| (n.to_string(), if v.is_nan() { serde_json::Value::Null } else { json!(100.0 * v) }))
+            .collect();
+        json!({"mIoU": self.miou(), "per_class_iou": per_class, "samples": self.samples, "confusion": self.confusion.hist.to_vec()})
+    }
+
+    /// The paper's per-class table (IoU in %, 2 decimals).
+    pub fn table(&self) -> String {
+        let iou = self.confusion.iou();
+        let mut s = String::new();
+        for (c, name) in CLASS_NAMES.iter().enumerate().take(NUM_CLASSES - 1) {
+            let v = if iou[c].is_nan() { "   nan".to_string() } else { format!("{:6.2}", 100.0 * iou[c]) };
+            s += &format!("{name:<22} {v}\n");
+        }
+        s += &format!("{:<22} {:6.2}\n", "mIoU", self.miou());
+        s
+    }
+}
+
+/// Where the weights of an eval come from.
+pub struct ModelSource {
+    pub config: PathBuf,
+    pub checkpoint: PathBuf,
+}
+
+impl ModelSource {
+    /// A training run: its config and (by default) its EMA weights.
+    pub fn run(run: &Path, ema: bool) -> Self {
+        let ckpt = if ema && run.join("ema.safetensors").is_file() { "ema.safetensors" } else { "checkpoint.safetensors" };
+        Self { config: run.join("config.toml"), checkpoint: run.join(ckpt) }
+    }
+}
+
+fn save_prediction(path: &Path, dims: [usize; 3], semantics: Vec<u8>) -> Result<()> {
+    // The labels writer writes all three arrays; a prediction needs `semantics` only, but an
+    // all-visible mask keeps the file readable by the same loader.
+    let n = semantics.len();
+    let l = Occ3dLabels { dims, semantics, mask_lidar: vec![1; n], mask_camera: vec![1; n] };
+    l.save(path).map_err(Into::into)
+}
+
+pub fn evaluate(src: &ModelSource, data: &Path, split: &str, save: Option<&Path>) -> Result<EvalResult> {
+    let cfg = NetConfig::from_file(&src.config)?;
+    let device = Device::flex();
+    let sd = StateDict::from_file(&src.checkpoint)?;
+    let (net, _) = state_dict::load(BevDetOcc::new(&cfg.model, &device)?, &sd, LoadMode::Strict, &device)
+        .with_context(|| format!("loading {}", src.checkpoint.display()))?;
+    let ns = NuScenes::open(data, &NuScenes::detect_version(data)?)?;
+    let tokens = ns.split_samples(split, None)?;
+    if tokens.is_empty() {
+        bail!("{}: the {split} split is empty", data.display());
+    }
+    let infos = Arc::new(tokens.iter().map(|t| ns.sample_info(t)).collect::<Result<Vec<_>, _>>()?);
+    let [h, w] = cfg.model.img_view_transformer.input_size;
+    let dims = label_dims(&cfg);
+    let popts = PrepareOptions { aug: AugConfig::nuscenes((h as u32, w as u32)), train: false, label_dims: Some(dims), with_labels: true, seed: 0 };
+    let mut confusion = Confusion::default();
+    let mut n = 0;
+    for sample in Prefetcher::new(infos.clone(), (0..infos.len()).collect(), popts, 2, 4) {
+        let sample = sample?;
+        let (x, geo) = batch_inputs(std::slice::from_ref(&sample), &device);
+        let logits = net.forward(x, &geo)?.logits;
+        let pred: Vec<u8> = logits.argmax(4).into_data().convert::<i64>().try_into_vec::<i64>().unwrap_or_default().into_iter().map(|v| v as u8).collect();
+        let labels = sample.labels.as_ref().expect("eval loads labels");
+        confusion.add(&labels.semantics, &pred, &labels.mask_camera);
+        if let Some(dir) = save {
+            save_prediction(&dir.join(&sample.token).join("pred.npz"), dims, pred)?;
+        }
+        n += 1;
+    }
+    Ok(EvalResult { confusion, samples: n })
+}

@@ -1,0 +1,290 @@
+//! `bdc-occ train` (spec §3.5): masked cross-entropy, AdamW (lr 1e-4, weight decay 1e-2),
+//! 200-iteration linear warm-up from ratio 1e-3, gradient clipping at global L2 norm 5, an EMA
+//! of all float state with decay 0.999·(1 − exp(−updates/2000)), a checkpoint (safetensors +
+//! config + optimizer state) written atomically each epoch, and `--resume` from it.
+use anyhow::{anyhow, bail, Context, Result};
+use bdc_data::loader::{PrepareOptions, PreparedSample, Prefetcher};
+use bdc_data::nuscenes::NuScenes;
+use bdc_data::pipeline::AugConfig;
+use bdc_data::synth::world::Rng;
+use bdc_nn::burn::module::{Module, ModuleVisitor, Param};
+use bdc_nn::burn::optim::{AdamWConfig, GradientsParams};
+use bdc_nn::burn::tensor::{Device, Int, Tensor, TensorData};
+use bdc_nn::loss::occupancy_loss;
+use bdc_nn::net::{BevDetOcc, CameraGeometry, NetConfig};
+use bdc_nn::state_dict::{self, LoadMode, StateDict};
+use serde::{Deserialize, Serialize};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+#[derive(Debug, Clone)]
+pub struct TrainOptions {
+    pub config: PathBuf,
+    pub data: PathBuf,
+    pub out: PathBuf,
+    pub epochs: usize,
+    pub batch: usize,
+    pub seed: u64,
+    pub init: Option<PathBuf>,
+    pub resume: bool,
+    pub lr: f64,
+    pub weight_decay: f64,
+    pub warmup_iters: usize,
+    pub warmup_ratio: f64,
+    pub clip_norm: f64,
+    pub workers: usize,
+    /// Stop after this many iterations in total (tests); `None` runs every epoch.
+    pub max_iters: Option<usize>,
+    pub quiet: bool,
+}
+
+impl TrainOptions {
+    pub fn new(config: PathBuf, data: PathBuf, out: PathBuf) -> Self {
+        Self {
+            config,
+            data,
+            out,
+            epochs: 24,
+            batch: 4,
+            seed: 0,
+            init: None,
+            resume: false,
+            lr: 1e-4,
+            weight_decay: 1e-2,
+            warmup_iters: 200,
+            warmup_ratio: 1e-3,
+            clip_norm: 5.0,
+            workers: 2,
+            max_iters: None,
+            quiet: false,
+        }
+    }
+}
+
+/// What `state.json` of a run records.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct RunState {
+    pub epoch: usize,
+    pub iteration: usize,
+    pub ema_updates: usize,
+    pub seed: u64,
+}
+
+/// mmcv's linear warm-up: `lr · (1 − (1 − it/warmup)(1 − ratio))` for `it < warmup`.
+pub fn learning_rate(base: f64, it: usize, warmup: usize, ratio: f64) -> f64 {
+    if it >= warmup || warmup == 0 {
+        base
+    } else {
+        base * (1.0 - (1.0 - it as f64 / warmup as f64) * (1.0 - ratio))
+    }
+}
+
+/// MEGVII EMA decay after `updates` updates.
+pub fn ema_decay(updates: usize) -> f64 {
+    0.999 * (1.0 - (-(updates as f64) / 2000.0).exp())
+}
+
+/// Clips gradients to a global L2 norm (PyTorch `clip_grad_norm_`); returns the norm before.
+pub fn clip_global_norm<M: Module>(module: &M, grads: &mut GradientsParams, max_norm: f64) -> f64 {
+    struct Norm<'a> {
+        grads: &'a GradientsParams,
+        sq: f64,
+    }
+    impl ModuleVisitor for Norm<'_> {
+        fn visit_float<const D: usize>(&mut self, p: &Param<Tensor<D>>) {
+            if let Some(g) = self.grads.get::<D>(p.id) {
+                self.sq += g.powi_scalar(2).sum().into_scalar::<f32>() as f64;
+            }
+        }
+    }
+    struct Scale<'a> {
+        grads: &'a mut GradientsParams,
+        factor: f64,
+    }
+    impl ModuleVisitor for Scale<'_> {
+        fn visit_float<const D: usize>(&mut self, p: &Param<Tensor<D>>) {
+            if let Some(g) = self.grads.remove::<D>(p.id) {
+                self.grads.register::<D>(p.id, g * self.factor);
+            }
+        }
+    }
+    let mut n = Norm { grads, sq: 0.0 };
+    module.visit(&mut n);
+    let norm = n.sq.sqrt();
+    if norm > max_norm {
+        let mut s = Scale { grads, factor: max_norm / (norm + 1e-6) };
+        module.visit(&mut s);
+    }
+    norm
+}
+
+/// Stacks prepared samples into the network's inputs.
+pub fn batch_inputs(samples: &[PreparedSample], device: &Device) -> (Tensor<5>, CameraGeometry) {
+    let (h, w) = samples[0].input_size;
+    let mut imgs = Vec::with_capacity(samples.len() * samples[0].imgs.len());
+    for s in samples {
+        imgs.extend_from_slice(&s.imgs);
+    }
+    let x = Tensor::<5>::from_data(TensorData::new(imgs, [samples.len(), 6, 3, h as usize, w as usize]), device);
+    let geo = CameraGeometry {
+        sensor2egos: samples.iter().map(|s| s.sensor2egos.clone()).collect(),
+        ego2globals: samples.iter().map(|s| s.ego2globals.clone()).collect(),
+        intrins: samples.iter().map(|s| s.intrins.clone()).collect(),
+        post_rots: samples.iter().map(|s| s.post_rots.clone()).collect(),
+        post_trans: samples.iter().map(|s| s.post_trans.clone()).collect(),
+        bda: samples.iter().map(|s| s.bda).collect(),
+    };
+    (x, geo)
+}
+
+/// Labels and camera masks of a batch as `(B, X, Y, Z)` tensors.
+pub fn batch_labels(samples: &[PreparedSample], device: &Device) -> Result<(Tensor<4, Int>, Tensor<4>)> {
+    let l0 = samples[0].labels.as_ref().ok_or_else(|| anyhow!("sample {} has no labels", samples[0].token))?;
+    let [x, y, z] = l0.dims;
+    let (mut sem, mut mask) = (Vec::new(), Vec::new());
+    for s in samples {
+        let l = s.labels.as_ref().ok_or_else(|| anyhow!("sample {} has no labels", s.token))?;
+        sem.extend(l.semantics.iter().map(|&v| v as i64));
+        mask.extend(l.mask_camera.iter().map(|&v| v as f32));
+    }
+    let b = samples.len();
+    Ok((
+        Tensor::<4, Int>::from_data(TensorData::new(sem, [b, x, y, z]), device),
+        Tensor::<4>::from_data(TensorData::new(mask, [b, x, y, z]), device),
+    ))
+}
+
+/// The label grid (X, Y, Z) a config predicts.
+pub fn label_dims(cfg: &NetConfig) -> [usize; 3] {
+    let g = &cfg.model.img_view_transformer.grid_config;
+    let n = |a: [f64; 3]| ((a[1] - a[0]) / a[2]).round() as usize;
+    [n(g.x), n(g.y), cfg.model.occ_head.dz]
+}
+
+fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let tmp = path.with_extension("tmp");
+    std::fs::write(&tmp, bytes).with_context(|| format!("cannot write {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("cannot move {} into place", path.display()))
+}
+
+fn ema_update(ema: &mut StateDict, current: &StateDict, decay: f64) {
+    for (k, cur) in &current.entries {
+        match ema.entries.get_mut(k) {
+            Some(e) if e.values.len() == cur.values.len() && !cur.integer => {
+                for (a, b) in e.values.iter_mut().zip(&cur.values) {
+                    *a = (decay * *a as f64 + (1.0 - decay) * *b as f64) as f32;
+                }
+            }
+            _ => {
+                ema.entries.insert(k.clone(), cur.clone());
+            }
+        }
+    }
+}
+
+/// Trains; returns the per-iteration losses of this invocation.
+pub fn train(opts: &TrainOptions) -> Result<Vec<f64>> {
+    let cfg = NetConfig::from_file(&opts.config)?;
+    let device = Device::flex().autodiff();
+    std::fs::create_dir_all(&opts.out).with_context(|| format!("cannot create {}", opts.out.display()))?;
+    let mut net = BevDetOcc::new(&cfg.model, &device)?;
+    let mut optim = AdamWConfig::new().with_weight_decay(opts.weight_decay as f32).with_epsilon(1e-8).init();
+    let state_path = opts.out.join("state.json");
+    let mut state = RunState { epoch: 0, iteration: 0, ema_updates: 0, seed: opts.seed };
+    let mut ema = StateDict::default();
+    if opts.resume && state_path.is_file() {
+        state = serde_json::from_str(&std::fs::read_to_string(&state_path)?).with_context(|| format!("{} is corrupt", state_path.display()))?;
+        let sd = StateDict::from_safetensors(&opts.out.join("checkpoint.safetensors"))?;
+        net = state_dict::load(net, &sd, LoadMode::Strict, &device)?.0;
+        optim = optim.load(opts.out.join("optimizer.bin")).map_err(|e| anyhow!("optimizer state of {}: {e:?}", opts.out.display()))?;
+        ema = StateDict::from_safetensors(&opts.out.join("ema.safetensors"))?;
+        if !opts.quiet {
+            println!("resuming {} after epoch {} (iteration {})", opts.out.display(), state.epoch, state.iteration);
+        }
+    } else if let Some(init) = &opts.init {
+        let sd = StateDict::from_file(init)?;
+        let (n, report) = state_dict::load(net, &sd, LoadMode::MatchingOnly, &device)?;
+        net = n;
+        println!("--init {}: {}", init.display(), report.summary());
+    }
+    std::fs::copy(&opts.config, opts.out.join("config.toml")).with_context(|| "cannot copy the config into the run")?;
+
+    let version = NuScenes::detect_version(&opts.data)?;
+    let ns = NuScenes::open(&opts.data, &version)?;
+    let tokens = ns.split_samples("train", None)?;
+    if tokens.is_empty() {
+        bail!("{}: the train split is empty", opts.data.display());
+    }
+    let infos = Arc::new(tokens.iter().map(|t| ns.sample_info(t)).collect::<Result<Vec<_>, _>>()?);
+    let [h, w] = cfg.model.img_view_transformer.input_size;
+    let popts = PrepareOptions {
+        aug: AugConfig::nuscenes((h as u32, w as u32)),
+        train: true,
+        label_dims: Some(label_dims(&cfg)),
+        with_labels: true,
+        seed: opts.seed,
+    };
+    let mut metrics = std::fs::OpenOptions::new().create(true).append(true).open(opts.out.join("metrics.jsonl"))?;
+    let per_epoch = infos.len().div_ceil(opts.batch);
+    let mut losses = Vec::new();
+    for epoch in state.epoch..opts.epochs {
+        let mut rng = Rng::new(opts.seed ^ (epoch as u64 + 1).wrapping_mul(0x9E37));
+        let mut order: Vec<usize> = (0..infos.len()).collect();
+        for i in (1..order.len()).rev() {
+            order.swap(i, (rng.next_u64() % (i as u64 + 1)) as usize);
+        }
+        let bar = if opts.quiet { indicatif::ProgressBar::hidden() } else { indicatif::ProgressBar::new(per_epoch as u64) };
+        bar.set_style(indicatif::ProgressStyle::with_template("epoch {prefix} {bar:30} {pos}/{len} {msg} [{elapsed_precise}<{eta_precise}]").expect("template"));
+        bar.set_prefix(format!("{}/{}", epoch + 1, opts.epochs));
+        let mut stream = Prefetcher::new(infos.clone(), order, popts.clone(), opts.workers, 2 * opts.batch);
+        loop {
+            let mut batch = Vec::new();
+            for _ in 0..opts.batch {
+                match stream.next() {
+                    Some(s) => batch.push(s?),
+                    None => break,
+                }
+            }
+            if batch.is_empty() {
+                break;
+            }
+            let t0 = std::time::Instant::now();
+            let (x, geo) = batch_inputs(&batch, &device);
+            let (labels, mask) = batch_labels(&batch, &device)?;
+            let out = net.forward(x, &geo)?;
+            let loss = occupancy_loss(out.logits, labels, mask);
+            let value = loss.clone().into_scalar::<f32>() as f64;
+            if !value.is_finite() {
+                bail!("loss became {value} at epoch {}, iteration {}: stopping; the last good checkpoint is in {}", epoch + 1, state.iteration, opts.out.display());
+            }
+            let mut grads = GradientsParams::from_grads(loss.backward(), &net);
+            let norm = clip_global_norm(&net, &mut grads, opts.clip_norm);
+            let lr = learning_rate(opts.lr, state.iteration, opts.warmup_iters, opts.warmup_ratio);
+            net = optim.step(lr, net, grads);
+            state.iteration += 1;
+            state.ema_updates += 1;
+            ema_update(&mut ema, &state_dict::collect(&net), ema_decay(state.ema_updates));
+            let sps = batch.len() as f64 / t0.elapsed().as_secs_f64();
+            losses.push(value);
+            writeln!(metrics, "{}", serde_json::json!({"epoch": epoch + 1, "iter": state.iteration, "loss": value, "lr": lr, "grad_norm": norm, "samples_per_s": sps}))?;
+            bar.set_message(format!("loss {value:.4} lr {lr:.2e} {sps:.2} samples/s"));
+            bar.inc(1);
+            if opts.max_iters.is_some_and(|m| state.iteration >= m) {
+                break;
+            }
+        }
+        bar.finish();
+        state.epoch = epoch + 1;
+        // Model, EMA and optimizer first, the state file last: a run killed in between
+        // resumes from the previous complete epoch.
+        state_dict::collect(&net).save_safetensors(&opts.out.join("checkpoint.safetensors"))?;
+        ema.save_safetensors(&opts.out.join("ema.safetensors"))?;
+        optim.save(opts.out.join("optimizer.bin")).map_err(|e| anyhow!("cannot save the optimizer state: {e:?}"))?;
+        write_atomic(&state_path, serde_json::to_string_pretty(&state)?.as_bytes())?;
+        if opts.max_iters.is_some_and(|m| state.iteration >= m) {
+            break;
+        }
+    }
+    Ok(losses)
+}
