@@ -1,5 +1,7 @@
 //! Library side of the `bdc-occ` command, so that tests can call what the subcommands do.
 pub mod cost;
+pub mod demo;
 pub mod eval;
 pub mod fixtures;
+pub mod render;
 pub mod train;

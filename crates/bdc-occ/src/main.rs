@@ -137,8 +137,18 @@ enum Command {
         #[arg(long)]
         no_ema: bool,
     },
-    /// Synthesize a small world, train, evaluate and render (arrives with the training issue).
-    Demo,
+    /// Synthesize a tiny world, train a small BDC-T on it, evaluate on held-out scenes, render;
+    /// ends with `mIoU: NN.NN`. Lays out DIR/data, DIR/run, DIR/eval.json, DIR/predictions,
+    /// DIR/renders.
+    Demo {
+        #[arg(long, default_value = "demo")]
+        out: PathBuf,
+        /// Training time budget in seconds (whole epochs; checked at each epoch's end).
+        #[arg(long, default_value_t = 300.0)]
+        train_seconds: f64,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
 }
 
 fn main() {
@@ -283,9 +293,8 @@ fn run() -> Result<()> {
                 std::fs::write(&p, serde_json::to_string_pretty(&r.to_json())?).with_context(|| format!("cannot write {}", p.display()))?;
             }
         }
-        Command::Demo => {
-            eprintln!("`demo` is not built yet: it arrives with the training and evaluation issue (#5).");
-            std::process::exit(2);
+        Command::Demo { out, train_seconds, seed } => {
+            bdc_occ::demo::demo(&bdc_occ::demo::DemoOptions { out, train_seconds, seed })?;
         }
     }
     Ok(())

@@ -36,6 +36,8 @@ pub struct TrainOptions {
     pub workers: usize,
     /// Stop after this many iterations in total (tests); `None` runs every epoch.
     pub max_iters: Option<usize>,
+    /// Stop at the end of the first epoch past this many seconds of training.
+    pub max_seconds: Option<f64>,
     pub quiet: bool,
 }
 
@@ -57,6 +59,7 @@ impl TrainOptions {
             clip_norm: 5.0,
             workers: 2,
             max_iters: None,
+            max_seconds: None,
             quiet: false,
         }
     }
@@ -228,6 +231,7 @@ pub fn train(opts: &TrainOptions) -> Result<Vec<f64>> {
     let mut metrics = std::fs::OpenOptions::new().create(true).append(true).open(opts.out.join("metrics.jsonl"))?;
     let per_epoch = infos.len().div_ceil(opts.batch);
     let mut losses = Vec::new();
+    let started = std::time::Instant::now();
     for epoch in state.epoch..opts.epochs {
         let mut rng = Rng::new(opts.seed ^ (epoch as u64 + 1).wrapping_mul(0x9E37));
         let mut order: Vec<usize> = (0..infos.len()).collect();
@@ -282,7 +286,7 @@ pub fn train(opts: &TrainOptions) -> Result<Vec<f64>> {
         ema.save_safetensors(&opts.out.join("ema.safetensors"))?;
         optim.save(opts.out.join("optimizer.bin")).map_err(|e| anyhow!("cannot save the optimizer state: {e:?}"))?;
         write_atomic(&state_path, serde_json::to_string_pretty(&state)?.as_bytes())?;
-        if opts.max_iters.is_some_and(|m| state.iteration >= m) {
+        if opts.max_iters.is_some_and(|m| state.iteration >= m) || opts.max_seconds.is_some_and(|s| started.elapsed().as_secs_f64() >= s) {
             break;
         }
     }

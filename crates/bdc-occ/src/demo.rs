@@ -1,0 +1,96 @@
+//! `bdc-occ demo`: synthesize a tiny world, train the demo BDC-T on its train scenes, evaluate
+//! on the held-out scenes, render, and compare with the best trivial predictor (the majority
+//! class of each voxel height, learned from the training labels).
+use crate::eval::{evaluate, ModelSource};
+use crate::render::render_sample;
+use crate::train::{train, TrainOptions};
+use anyhow::{Context, Result};
+use bdc_data::metric::Confusion;
+use bdc_data::nuscenes::NuScenes;
+use bdc_data::occ3d::{Occ3dLabels, FREE, NUM_CLASSES};
+use bdc_data::synth::{synthesize, Preset, SynthOptions};
+use std::path::Path;
+
+pub const DEMO_CONFIG: &str = include_str!("../../../configs/demo-bdc-t.toml");
+
+/// Per-height majority class over the camera-visible training voxels, scored on `val`.
+pub fn height_majority_baseline(data: &Path) -> Result<f64> {
+    let ns = NuScenes::open(data, &NuScenes::detect_version(data)?)?;
+    let load = |split: &str| -> Result<Vec<Occ3dLabels>> {
+        ns.split_samples(split, None)?.iter().map(|t| Ok(Occ3dLabels::load(&ns.sample_info(t)?.labels, None)?)).collect()
+    };
+    let train = load("train")?;
+    let dz = train.first().map(|l| l.dims[2]).unwrap_or(0);
+    let mut counts = vec![[0u64; NUM_CLASSES]; dz];
+    for l in &train {
+        for (i, (&s, &m)) in l.semantics.iter().zip(&l.mask_camera).enumerate() {
+            if m != 0 {
+                counts[i % dz][s as usize] += 1;
+            }
+        }
+    }
+    let majority: Vec<u8> = counts.iter().map(|c| (0..NUM_CLASSES).max_by_key(|&k| c[k]).unwrap_or(FREE as usize) as u8).collect();
+    let mut conf = Confusion::default();
+    for l in load("val")? {
+        let pred: Vec<u8> = (0..l.semantics.len()).map(|i| majority[i % dz]).collect();
+        conf.add(&l.semantics, &pred, &l.mask_camera);
+    }
+    Ok(conf.miou())
+}
+
+pub struct DemoOptions {
+    pub out: std::path::PathBuf,
+    pub train_seconds: f64,
+    pub seed: u64,
+}
+
+pub fn demo(o: &DemoOptions) -> Result<f64> {
+    let t0 = std::time::Instant::now();
+    let data = o.out.join("data");
+    std::fs::create_dir_all(&o.out).with_context(|| format!("cannot create {}", o.out.display()))?;
+    if !data.join("synth.json").is_file() {
+        println!("[1/4] synthesizing a tiny world in {}", data.display());
+        let opts = SynthOptions { preset: Preset::Tiny, scenes: 4, samples_per_scene: 8, seed: o.seed, val_fraction: 0.25 };
+        let bar = indicatif::ProgressBar::new(32);
+        synthesize(&data, &opts, &|d, _| bar.set_position(d as u64))?;
+        bar.finish();
+    } else {
+        println!("[1/4] reusing the world in {}", data.display());
+    }
+    let config = o.out.join("demo-bdc-t.toml");
+    std::fs::write(&config, DEMO_CONFIG)?;
+    println!("[2/4] training BDC-T (demo size) for about {:.0} s", o.train_seconds);
+    let run = o.out.join("run");
+    let mut t = TrainOptions::new(config, data.clone(), run.clone());
+    t.epochs = 1000;
+    t.batch = 2;
+    t.lr = 2e-3;
+    t.warmup_iters = 20;
+    t.seed = o.seed;
+    t.max_seconds = Some(o.train_seconds);
+    t.resume = true;
+    let losses = train(&t)?;
+    if let (Some(a), Some(b)) = (losses.first(), losses.last()) {
+        println!("      {} iterations, loss {a:.3} -> {b:.3}", losses.len());
+    }
+    println!("[3/4] evaluating on the held-out scenes");
+    let predictions = o.out.join("predictions");
+    let r = evaluate(&ModelSource::run(&run, true), &data, "val", Some(&predictions))?;
+    print!("{}", r.table());
+    std::fs::write(o.out.join("eval.json"), serde_json::to_string_pretty(&r.to_json())?)?;
+    let baseline = height_majority_baseline(&data)?;
+    println!("[4/4] rendering");
+    let renders = o.out.join("renders");
+    let ns = NuScenes::open(&data, &NuScenes::detect_version(&data)?)?;
+    for token in ns.split_samples("val", None)?.iter().take(3) {
+        let info = ns.sample_info(token)?;
+        let pred = Occ3dLabels::load(&predictions.join(token).join("pred.npz"), None)?;
+        render_sample(&info, &pred, &renders.join(format!("{token}.png")))?;
+    }
+    crate::render::plot_losses(&run.join("metrics.jsonl"), &renders.join("training_curve.png"))?;
+    println!("world {}\nrun {}\neval {}\npredictions {}\nrenders {}", data.display(), run.display(), o.out.join("eval.json").display(), predictions.display(), renders.display());
+    println!("trivial baseline (majority class per voxel height): mIoU {baseline:.2}");
+    println!("total time {:.0} s", t0.elapsed().as_secs_f64());
+    println!("mIoU: {:.2}", r.miou());
+    Ok(r.miou())
+}
