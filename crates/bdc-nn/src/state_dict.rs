@@ -383,3 +383,29 @@ pub fn load<M: Module>(module: M, sd: &StateDict, mode: LoadMode, device: &Devic
     }
     Ok((module, report))
 }
+
+/// Gives every parameter an id derived from its key (FNV-1a of the path), so that optimizer
+/// state saved by one process finds its parameters again in another (burn draws fresh random
+/// ids for every new module).
+pub fn with_path_ids<M: Module>(module: M) -> M {
+    struct Ids {
+        path: PathTracker,
+    }
+    impl ModuleMapper for Ids {
+        fn enter_module(&mut self, name: &str, container: &str) {
+            self.path.enter(name, container)
+        }
+        fn exit_module(&mut self, _: &str, _: &str) {
+            self.path.exit()
+        }
+        fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+            let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+            for b in self.path.key().bytes() {
+                h = (h ^ b as u64).wrapping_mul(0x0100_0000_01b3);
+            }
+            let (_, value, mapper) = param.consume();
+            Param::from_mapped_value(burn::module::ParamId::from(h), value, mapper)
+        }
+    }
+    module.map(&mut Ids { path: PathTracker::default() })
+}

@@ -191,7 +191,11 @@ pub fn train(opts: &TrainOptions) -> Result<Vec<f64>> {
     let cfg = NetConfig::from_file(&opts.config)?;
     let device = Device::flex().autodiff();
     std::fs::create_dir_all(&opts.out).with_context(|| format!("cannot create {}", opts.out.display()))?;
-    let mut net = BevDetOcc::new(&cfg.model, &device)?;
+    // Seed the device's generator so that a run (and its resumption) is reproducible.
+    device.seed(opts.seed);
+    // Ids from key paths: the optimizer state saved with a checkpoint must find its
+    // parameters again when a later process resumes the run.
+    let mut net = state_dict::with_path_ids(BevDetOcc::new(&cfg.model, &device)?);
     let mut optim = AdamWConfig::new().with_weight_decay(opts.weight_decay as f32).with_epsilon(1e-8).init();
     let state_path = opts.out.join("state.json");
     let mut state = RunState { epoch: 0, iteration: 0, ema_updates: 0, seed: opts.seed };

@@ -1,0 +1,110 @@
+//! Training: the loss goes down, a resumed run equals an uninterrupted one, the metric of
+//! `eval` is the Occ3D metric on the saved predictions, and a corrupt checkpoint is refused.
+use bdc_data::synth::{synthesize, Preset, SynthOptions};
+use bdc_occ::eval::{evaluate, ModelSource};
+use bdc_occ::train::{train, TrainOptions};
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("bdc-train-test-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+/// Two scenes of two samples: one train scene (one batch of 2), one val scene.
+fn world() -> &'static Path {
+    static DIR: OnceLock<PathBuf> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let d = tmp("world");
+        synthesize(&d, &SynthOptions { preset: Preset::Tiny, scenes: 2, samples_per_scene: 2, seed: 5, val_fraction: 0.5 }, &|_, _| {}).unwrap();
+        d
+    })
+}
+
+/// Weight init draws from the device's generator: runs in one process take turns.
+static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn options(out: &Path) -> TrainOptions {
+    let config = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../configs/demo-bdc-t.toml");
+    let mut o = TrainOptions::new(config, world().to_path_buf(), out.to_path_buf());
+    o.batch = 2;
+    o.lr = 2e-3;
+    o.warmup_iters = 0;
+    o.quiet = true;
+    o.workers = 1;
+    o
+}
+
+#[test]
+fn a_few_steps_lower_the_loss() {
+    let _turn = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let out = tmp("steps");
+    let mut o = options(&out);
+    o.epochs = 3;
+    let losses = train(&o).unwrap();
+    assert_eq!(losses.len(), 3);
+    assert!(losses[2] < losses[0], "loss did not go down: {losses:?}");
+    for f in ["checkpoint.safetensors", "ema.safetensors", "optimizer.bin", "state.json", "config.toml", "metrics.jsonl"] {
+        assert!(out.join(f).is_file(), "{f} missing");
+    }
+    assert_eq!(std::fs::read_to_string(out.join("metrics.jsonl")).unwrap().lines().count(), 3);
+}
+
+#[test]
+fn resume_equals_an_uninterrupted_run() {
+    let _turn = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let (a, b) = (tmp("straight"), tmp("resumed"));
+    let mut o = options(&a);
+    o.epochs = 2;
+    let straight = train(&o).unwrap();
+    let mut o = options(&b);
+    o.epochs = 1;
+    let first = train(&o).unwrap();
+    o.epochs = 2;
+    o.resume = true;
+    let second = train(&o).unwrap();
+    assert_eq!(first.len() + second.len(), straight.len());
+    for (x, y) in straight.iter().zip(first.iter().chain(&second)) {
+        assert!((x - y).abs() < 1e-5, "losses differ: {straight:?} vs {first:?} + {second:?}");
+    }
+    let wa = bdc_nn::state_dict::StateDict::from_safetensors(&a.join("checkpoint.safetensors")).unwrap();
+    let wb = bdc_nn::state_dict::StateDict::from_safetensors(&b.join("checkpoint.safetensors")).unwrap();
+    for (k, ea) in &wa.entries {
+        let eb = wb.get(k).unwrap();
+        let worst = ea.values.iter().zip(&eb.values).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+        assert!(worst < 1e-5, "{k} differs by {worst}");
+    }
+}
+
+#[test]
+fn eval_metric_matches_the_saved_predictions_and_corrupt_checkpoints_are_refused() {
+    let _turn = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let out = tmp("eval");
+    let mut o = options(&out);
+    o.epochs = 1;
+    train(&o).unwrap();
+    let preds = out.join("pred");
+    let r = evaluate(&ModelSource::run(&out, true), world(), "val", Some(&preds)).unwrap();
+    assert_eq!(r.samples, 2);
+    // Recompute the metric independently from the files written.
+    let ns = bdc_data::nuscenes::NuScenes::open(world(), "v1.0-synth").unwrap();
+    let mut hist = [[0u64; 18]; 18];
+    for t in ns.split_samples("val", None).unwrap() {
+        let gt = bdc_data::occ3d::Occ3dLabels::load(&ns.sample_info(&t).unwrap().labels, None).unwrap();
+        let p = bdc_data::occ3d::Occ3dLabels::load(&preds.join(&t).join("pred.npz"), None).unwrap();
+        for i in 0..gt.semantics.len() {
+            if gt.mask_camera[i] == 1 {
+                hist[gt.semantics[i] as usize][p.semantics[i] as usize] += 1;
+            }
+        }
+    }
+    assert_eq!(hist, r.confusion.hist);
+    // A corrupt checkpoint is refused with a clear error.
+    let ckpt = out.join("checkpoint.safetensors");
+    let mut bytes = std::fs::read(&ckpt).unwrap();
+    bytes.truncate(bytes.len() / 3);
+    std::fs::write(&ckpt, bytes).unwrap();
+    let err = evaluate(&ModelSource::run(&out, false), world(), "val", None).err().unwrap();
+    assert!(format!("{err:#}").contains("checkpoint.safetensors"), "{err:#}");
+}
