@@ -144,7 +144,7 @@ enum Command {
         #[arg(long, default_value = "demo")]
         out: PathBuf,
         /// Training time budget in seconds (whole epochs; checked at each epoch's end).
-        #[arg(long, default_value_t = 300.0)]
+        #[arg(long, default_value_t = 420.0)]
         train_seconds: f64,
         #[arg(long, default_value_t = 0)]
         seed: u64,
