@@ -2,7 +2,6 @@
 //! on the held-out scenes, render, and compare with the best trivial predictor (the majority
 //! class of each voxel height, learned from the training labels).
 use crate::eval::{evaluate, ModelSource};
-use crate::render::render_sample;
 use crate::train::{train, TrainOptions};
 use anyhow::{Context, Result};
 use bdc_data::metric::Confusion;
@@ -81,13 +80,7 @@ pub fn demo(o: &DemoOptions) -> Result<f64> {
     let baseline = height_majority_baseline(&data)?;
     println!("[4/4] rendering");
     let renders = o.out.join("renders");
-    let ns = NuScenes::open(&data, &NuScenes::detect_version(&data)?)?;
-    for token in ns.split_samples("val", None)?.iter().take(3) {
-        let info = ns.sample_info(token)?;
-        let pred = Occ3dLabels::load(&predictions.join(token).join("pred.npz"), None)?;
-        render_sample(&info, &pred, &renders.join(format!("{token}.png")))?;
-    }
-    crate::render::plot_losses(&run.join("metrics.jsonl"), &renders.join("training_curve.png"))?;
+    crate::render::viz(&data, &predictions, "val", Some(&run), &renders, 3)?;
     println!("world {}\nrun {}\neval {}\npredictions {}\nrenders {}", data.display(), run.display(), o.out.join("eval.json").display(), predictions.display(), renders.display());
     println!("trivial baseline (majority class per voxel height): mIoU {baseline:.2}");
     println!("total time {:.0} s", t0.elapsed().as_secs_f64());

@@ -137,6 +137,25 @@ enum Command {
         #[arg(long)]
         no_ema: bool,
     },
+    /// PNG renders in the paper's class colours: per sample a BEV map (ground truth beside
+    /// prediction, over the six cameras) and an oblique 3-D voxel view; and the training curve.
+    Viz {
+        #[arg(long)]
+        data: PathBuf,
+        /// Folder of `<token>/pred.npz` (from `eval --save-predictions`).
+        #[arg(long)]
+        predictions: PathBuf,
+        #[arg(long, default_value = "val")]
+        split: String,
+        /// A training run whose loss curve to plot.
+        #[arg(long)]
+        run: Option<PathBuf>,
+        #[arg(long, default_value = "renders")]
+        out: PathBuf,
+        /// At most this many samples.
+        #[arg(long, default_value_t = 8)]
+        limit: usize,
+    },
     /// Synthesize a tiny world, train a small BDC-T on it, evaluate on held-out scenes, render;
     /// ends with `mIoU: NN.NN`. Lays out DIR/data, DIR/run, DIR/eval.json, DIR/predictions,
     /// DIR/renders.
@@ -292,6 +311,10 @@ fn run() -> Result<()> {
             if let Some(p) = json {
                 std::fs::write(&p, serde_json::to_string_pretty(&r.to_json())?).with_context(|| format!("cannot write {}", p.display()))?;
             }
+        }
+        Command::Viz { data, predictions, split, run, out, limit } => {
+            let n = bdc_occ::render::viz(&data, &predictions, &split, run.as_deref(), &out, limit)?;
+            println!("rendered {n} sample(s) into {}", out.display());
         }
         Command::Demo { out, train_seconds, seed } => {
             bdc_occ::demo::demo(&bdc_occ::demo::DemoOptions { out, train_seconds, seed })?;

@@ -92,3 +92,104 @@ pub fn plot_losses(metrics: &Path, out: &Path) -> Result<()> {
     }
     img.save(out).with_context(|| format!("cannot write {}", out.display()))
 }
+
+/// An oblique 3-D view of the occupied voxels (painter's algorithm: far voxels first, each cube
+/// drawn by its top and its two near sides, shaded), in the paper's class colours.
+pub fn oblique_view(labels: &Occ3dLabels, voxel_px: f64) -> RgbImage {
+    let [dx, dy, dz] = labels.dims;
+    let (a, b, c) = (voxel_px * 0.87, voxel_px * 0.5, voxel_px * 0.9);
+    // Screen position of the lattice corner (x, y, z).
+    let project = |x: f64, y: f64, z: f64| -> (f64, f64) { ((x - y) * a, (x + y) * b - z * c) };
+    let (min_x, max_x) = (project(0.0, dy as f64, 0.0).0, project(dx as f64, 0.0, 0.0).0);
+    let (min_y, max_y) = (project(0.0, 0.0, dz as f64).1, project(dx as f64, dy as f64, 0.0).1);
+    let (w, h) = ((max_x - min_x).ceil() as u32 + 4, (max_y - min_y).ceil() as u32 + 4);
+    let mut img = RgbImage::from_pixel(w, h, Rgb([255, 255, 255]));
+    let to_px = |p: (f64, f64)| (p.0 - min_x + 2.0, p.1 - min_y + 2.0);
+    let fill = |img: &mut RgbImage, quad: [(f64, f64); 4], color: [u8; 3]| {
+        let (x0, x1) = quad.iter().fold((f64::MAX, f64::MIN), |(lo, hi), p| (lo.min(p.0), hi.max(p.0)));
+        let (y0, y1) = quad.iter().fold((f64::MAX, f64::MIN), |(lo, hi), p| (lo.min(p.1), hi.max(p.1)));
+        for py in y0.floor().max(0.0) as u32..(y1.ceil() as u32).min(h) {
+            for px in x0.floor().max(0.0) as u32..(x1.ceil() as u32).min(w) {
+                let (fx, fy) = (px as f64 + 0.5, py as f64 + 0.5);
+                // Convex quad: the point is inside when it is on one side of every edge.
+                let side = |i: usize| {
+                    let (p, q) = (quad[i], quad[(i + 1) % 4]);
+                    (q.0 - p.0) * (fy - p.1) - (q.1 - p.1) * (fx - p.0)
+                };
+                let s: Vec<f64> = (0..4).map(side).collect();
+                if s.iter().all(|&v| v >= 0.0) || s.iter().all(|&v| v <= 0.0) {
+                    img.put_pixel(px, py, Rgb(color));
+                }
+            }
+        }
+    };
+    let shade = |c: [u8; 3], f: f64| c.map(|v| (v as f64 * f).min(255.0) as u8);
+    // Far to near: increasing x + y, then bottom to top.
+    let mut order: Vec<(usize, usize)> = (0..dx).flat_map(|x| (0..dy).map(move |y| (x, y))).collect();
+    order.sort_by_key(|&(x, y)| x + y);
+    for (x, y) in order {
+        for z in 0..dz {
+            let cls = labels.semantics[labels.index(x, y, z)];
+            if cls == FREE {
+                continue;
+            }
+            let col = PALETTE[cls as usize];
+            let (xf, yf, zf) = (x as f64, y as f64, z as f64);
+            let p = |x: f64, y: f64, z: f64| to_px(project(x, y, z));
+            // +x face, +y face, top face.
+            fill(&mut img, [p(xf + 1.0, yf, zf), p(xf + 1.0, yf + 1.0, zf), p(xf + 1.0, yf + 1.0, zf + 1.0), p(xf + 1.0, yf, zf + 1.0)], shade(col, 0.75));
+            fill(&mut img, [p(xf, yf + 1.0, zf), p(xf + 1.0, yf + 1.0, zf), p(xf + 1.0, yf + 1.0, zf + 1.0), p(xf, yf + 1.0, zf + 1.0)], shade(col, 0.6));
+            fill(&mut img, [p(xf, yf, zf + 1.0), p(xf + 1.0, yf, zf + 1.0), p(xf + 1.0, yf + 1.0, zf + 1.0), p(xf, yf + 1.0, zf + 1.0)], col);
+        }
+    }
+    img
+}
+
+/// Ground truth beside prediction in the oblique view (GT voxels outside the camera mask are
+/// left out, as the metric ignores them).
+pub fn render_oblique(gt: &Occ3dLabels, pred: &Occ3dLabels, out: &Path) -> Result<()> {
+    let masked = |l: &Occ3dLabels| {
+        let mut m = l.clone();
+        for (s, &v) in m.semantics.iter_mut().zip(&gt.mask_camera) {
+            if v == 0 {
+                *s = FREE;
+            }
+        }
+        m
+    };
+    let px = (400.0 / gt.dims[0].max(gt.dims[1]) as f64).max(2.0);
+    let (a, b) = (oblique_view(&masked(gt), px), oblique_view(&masked(pred), px));
+    let mut canvas = RgbImage::from_pixel(a.width() + b.width() + 8, a.height().max(b.height()), Rgb([255, 255, 255]));
+    image::imageops::overlay(&mut canvas, &a, 0, 0);
+    image::imageops::overlay(&mut canvas, &b, (a.width() + 8) as i64, 0);
+    if let Some(d) = out.parent() {
+        std::fs::create_dir_all(d)?;
+    }
+    canvas.save(out).with_context(|| format!("cannot write {}", out.display()))
+}
+
+/// Renders every sample of a split that has a saved prediction: BEV + cameras, and the
+/// oblique 3-D view; plus the loss curve of a run when given.
+pub fn viz(data: &Path, predictions: &Path, split: &str, run: Option<&Path>, out: &Path, limit: usize) -> Result<usize> {
+    let ns = bdc_data::nuscenes::NuScenes::open(data, &bdc_data::nuscenes::NuScenes::detect_version(data)?)?;
+    let mut n = 0;
+    for token in ns.split_samples(split, None)? {
+        let pred_path = predictions.join(&token).join("pred.npz");
+        if !pred_path.is_file() || n >= limit {
+            continue;
+        }
+        let info = ns.sample_info(&token)?;
+        let pred = Occ3dLabels::load(&pred_path, None)?;
+        let gt = Occ3dLabels::load(&info.labels, None)?;
+        if gt.dims != pred.dims {
+            anyhow::bail!("{}: prediction shape {:?}, labels {:?}", pred_path.display(), pred.dims, gt.dims);
+        }
+        render_sample(&info, &pred, &out.join(format!("{token}_bev.png")))?;
+        render_oblique(&gt, &pred, &out.join(format!("{token}_3d.png")))?;
+        n += 1;
+    }
+    if let Some(run) = run {
+        plot_losses(&run.join("metrics.jsonl"), &out.join("training_curve.png"))?;
+    }
+    Ok(n)
+}

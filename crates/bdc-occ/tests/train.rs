@@ -100,6 +100,12 @@ fn eval_metric_matches_the_saved_predictions_and_corrupt_checkpoints_are_refused
         }
     }
     assert_eq!(hist, r.confusion.hist);
+    // The renders of those predictions.
+    let renders = out.join("renders");
+    let n = bdc_occ::render::viz(world(), &preds, "val", Some(&out), &renders, 8).unwrap();
+    assert_eq!(n, 2);
+    let pngs = std::fs::read_dir(&renders).unwrap().filter(|e| e.as_ref().unwrap().path().extension().is_some_and(|x| x == "png")).count();
+    assert_eq!(pngs, 2 * 2 + 1, "BEV + 3-D per sample, and the training curve");
     // A corrupt checkpoint is refused with a clear error.
     let ckpt = out.join("checkpoint.safetensors");
     let mut bytes = std::fs::read(&ckpt).unwrap();
