@@ -3,8 +3,6 @@
 pub type Mat4 = [[f64; 4]; 4];
 pub type Mat3 = [[f64; 3]; 3];
 
-pub const IDENTITY4: Mat4 = [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]];
-pub const IDENTITY3: Mat3 = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
 
 /// Rotation matrix of a unit quaternion `[w, x, y, z]` (normalised first).
 pub fn quat_to_mat(q: [f64; 4]) -> Mat3 {
@@ -65,26 +63,9 @@ pub fn mat3_vec(m: &Mat3, v: [f64; 3]) -> [f64; 3] {
     [0, 1, 2].map(|i| m[i][0] * v[0] + m[i][1] * v[1] + m[i][2] * v[2])
 }
 
-pub fn transpose3(m: &Mat3) -> Mat3 {
-    [0, 1, 2].map(|i| [m[0][i], m[1][i], m[2][i]])
-}
-
 /// Applies a rigid 4×4 to a point.
 pub fn apply(m: &Mat4, p: [f64; 3]) -> [f64; 3] {
     [0, 1, 2].map(|i| m[i][0] * p[0] + m[i][1] * p[1] + m[i][2] * p[2] + m[i][3])
-}
-
-/// Inverse of a rigid transform.
-pub fn invert_rigid(m: &Mat4) -> Mat4 {
-    let r: Mat3 = [0, 1, 2].map(|i| [m[i][0], m[i][1], m[i][2]]);
-    let rt = transpose3(&r);
-    let t = mat3_vec(&rt, [m[0][3], m[1][3], m[2][3]]);
-    [
-        [rt[0][0], rt[0][1], rt[0][2], -t[0]],
-        [rt[1][0], rt[1][1], rt[1][2], -t[1]],
-        [rt[2][0], rt[2][1], rt[2][2], -t[2]],
-        [0.0, 0.0, 0.0, 1.0],
-    ]
 }
 
 pub fn mat4_mul(a: &Mat4, b: &Mat4) -> Mat4 {

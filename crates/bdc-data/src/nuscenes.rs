@@ -84,7 +84,6 @@ pub struct NuScenes {
     sample_data: HashMap<String, SampleData>,
     ego_poses: HashMap<String, EgoPose>,
     calibrated: HashMap<String, CalibratedSensor>,
-    sensors: HashMap<String, Sensor>,
     /// sample token → channel → key-frame sample_data token.
     key_data: HashMap<String, HashMap<String, String>>,
 }
@@ -151,7 +150,7 @@ impl NuScenes {
             get(&ego_poses, "ego_pose", &sd.ego_pose_token, &from)?;
             key_data.entry(sd.sample_token.clone()).or_default().insert(sensor.channel.clone(), sd.token.clone());
         }
-        Ok(Self { root: root.to_path_buf(), version: version.into(), scenes, samples, sample_data, ego_poses, calibrated, sensors, key_data })
+        Ok(Self { root: root.to_path_buf(), version: version.into(), scenes, samples, sample_data, ego_poses, calibrated, key_data })
     }
 
     /// The version folder under `root`: the one given, or the only `v1.0-*` folder there.
@@ -227,13 +226,6 @@ impl NuScenes {
             labels: self.root.join("gts").join(&scene.name).join(sample_token).join("labels.npz"),
             lidar,
         })
-    }
-
-    /// The sensor channel of a sample_data record (for tests and tools).
-    pub fn channel_of(&self, sample_data_token: &str) -> Option<&str> {
-        let sd = self.sample_data.get(sample_data_token)?;
-        let cs = self.calibrated.get(&sd.calibrated_sensor_token)?;
-        self.sensors.get(&cs.sensor_token).map(|s| s.channel.as_str())
     }
 }
 

@@ -96,7 +96,7 @@ fn to_tensor(e: &Entry, device: &Device) -> Tensor<4> {
     Tensor::from_data(TensorData::new(e.values.clone(), shape), device)
 }
 
-fn host(t: Tensor<4>) -> Vec<f32> {
+fn host<const D: usize>(t: Tensor<D>) -> Vec<f32> {
     t.into_data().convert::<f32>().try_into_vec::<f32>().unwrap_or_default()
 }
 
@@ -214,10 +214,6 @@ pub fn geometry_from_inputs(inputs: &StateDict) -> Result<CameraGeometry> {
     })
 }
 
-fn host_any<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-    t.into_data().convert::<f32>().try_into_vec::<f32>().unwrap_or_default()
-}
-
 /// A whole network (`BEVDetOCC`): built from the reduced config in the JSON, every recorded
 /// intermediate compared, and the argmax compared except at near-ties.
 fn run_network_fixture(json: &Value, pth: &Path) -> Result<Outcome> {
@@ -257,7 +253,7 @@ fn run_network_fixture(json: &Value, pth: &Path) -> Result<Outcome> {
     }
     compare_named(&mut c, "bev_neck", host(out.bev_neck.clone()));
     compare_named(&mut c, "occ_head.final_conv", host(out.final_conv.clone()));
-    let logits = host_any(out.logits.clone());
+    let logits = host(out.logits.clone());
     compare_named(&mut c, "occ_logits", logits.clone());
     if let (Some(ref_logits), Some(ref_argmax)) = (outputs.get("occ_logits"), outputs.get("occ_argmax")) {
         let classes = *ref_logits.shape.last().unwrap_or(&1);

@@ -4,7 +4,7 @@
 //! observed when a sensor ray reaches it before, or as, the first occupied voxel; Occ3D §3).
 use super::world::{class::*, World};
 use crate::geometry::{apply, mat3_vec, rot_z, Mat3, Mat4};
-use crate::occ3d::{Occ3dLabels, FREE};
+use crate::occ3d::FREE;
 use rayon::prelude::*;
 
 /// One camera of the rig: nuScenes-like mounting and intrinsics.
@@ -336,13 +336,4 @@ impl Lidar {
         }
         (points, visible)
     }
-}
-
-/// Everything measured at one sample.
-pub struct SampleRender {
-    pub labels: Occ3dLabels,
-    pub images: Vec<image::RgbImage>,
-    /// Ego → global at each camera's timestamp.
-    pub camera_poses: Vec<Mat4>,
-    pub lidar: Vec<[f32; 5]>,
 }
