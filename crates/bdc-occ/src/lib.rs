@@ -1,6 +1,7 @@
 //! Library side of the `bdc-occ` command, so that tests can call what the subcommands do.
 pub mod cost;
 pub mod demo;
+pub mod devices;
 pub mod eval;
 pub mod fixtures;
 pub mod render;

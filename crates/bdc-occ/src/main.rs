@@ -113,6 +113,14 @@ enum Command {
         /// Linear warm-up iterations (from 1e-3 of --lr).
         #[arg(long, default_value_t = 200)]
         warmup_iters: usize,
+        /// `cpu` (burn's flex backend), or CUDA GPUs: `cuda`, `cuda:0,1` or `0,1`. Several
+        /// GPUs train data-parallel (burn's all-reduce over NCCL), --batch samples each.
+        /// CUDA needs a binary built with `--features cuda`.
+        #[arg(long, default_value = "cpu")]
+        devices: bdc_occ::devices::DeviceChoice,
+        /// Image-loading threads.
+        #[arg(long, default_value_t = 2)]
+        workers: usize,
     },
     /// The Occ3D mIoU of a model over a split (spec §4), per class, as the paper's table.
     Eval {
@@ -285,7 +293,7 @@ fn run() -> Result<()> {
             }
             println!("{}", serde_json::to_string_pretty(&out)?);
         }
-        Command::Train { config, data, out, epochs, batch, seed, init, resume, lr, weight_decay, warmup_iters } => {
+        Command::Train { config, data, out, epochs, batch, seed, init, resume, lr, weight_decay, warmup_iters, devices, workers } => {
             let mut o = bdc_occ::train::TrainOptions::new(config, data, out);
             o.epochs = epochs;
             o.batch = batch.max(1);
@@ -295,6 +303,8 @@ fn run() -> Result<()> {
             o.lr = lr;
             o.weight_decay = weight_decay;
             o.warmup_iters = warmup_iters;
+            o.devices = devices;
+            o.workers = workers.max(1);
             let losses = bdc_occ::train::train(&o)?;
             if let (Some(first), Some(last)) = (losses.first(), losses.last()) {
                 println!("trained {} iterations: loss {first:.4} -> {last:.4}; run in {}", losses.len(), o.out.display());

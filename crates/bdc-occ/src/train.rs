@@ -18,6 +18,11 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
+use crate::devices::DeviceChoice;
+use bdc_nn::burn::module::ModuleMapper;
+use bdc_nn::burn::optim::ModuleOptimizer;
+use bdc_nn::burn::tensor::distributed::{DistributedConfig, DistributedContext, ReduceOperation};
+
 #[derive(Debug, Clone)]
 pub struct TrainOptions {
     pub config: PathBuf,
@@ -39,6 +44,8 @@ pub struct TrainOptions {
     /// Stop at the end of the first epoch past this many seconds of training.
     pub max_seconds: Option<f64>,
     pub quiet: bool,
+    /// `cpu` (default) or CUDA GPUs; several GPUs train data-parallel, `batch` samples each.
+    pub devices: DeviceChoice,
 }
 
 impl TrainOptions {
@@ -61,6 +68,7 @@ impl TrainOptions {
             max_iters: None,
             max_seconds: None,
             quiet: false,
+            devices: DeviceChoice::Cpu,
         }
     }
 }
@@ -186,21 +194,118 @@ fn ema_update(ema: &mut StateDict, current: &StateDict, decay: f64) {
     }
 }
 
+/// What one optimizer step reports to the run's bookkeeping.
+struct StepRecord {
+    loss: f64,
+    lr: f64,
+    grad_norm: f64,
+    samples_per_s: f64,
+}
+
+/// One epoch as every replica runs it: the shuffled sample order (the same on every rank),
+/// how many iterations each replica takes, and the global iteration it starts at.
+#[derive(Clone)]
+struct EpochPlan {
+    epoch: usize,
+    order: Vec<usize>,
+    iterations: usize,
+    start_iteration: usize,
+}
+
+/// Marks every float parameter as distributed, so that burn's autodiff all-reduces its
+/// gradient across the replicas during the backward pass (as burn-train's DDP does).
+struct MarkDistributed;
+
+impl ModuleMapper for MarkDistributed {
+    fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+        let (id, tensor, mapper) = param.consume();
+        Param::from_mapped_value(id, tensor.set_distributed(id), mapper)
+    }
+}
+
+fn new_optimizer(opts: &TrainOptions) -> ModuleOptimizer {
+    AdamWConfig::new().with_weight_decay(opts.weight_decay as f32).with_epsilon(1e-8).init()
+}
+
+/// Rank `rank` of `world` takes every `world`-th sample of the epoch's order.
+fn shard(plan: &EpochPlan, rank: usize, world: usize, batch: usize) -> Vec<usize> {
+    plan.order.iter().copied().skip(rank).step_by(world).take(plan.iterations * batch).collect()
+}
+
+/// Runs one replica through one epoch: forward, masked loss, backward (all-reducing the
+/// gradients when there are several replicas), global-norm clipping, AdamW.
+#[allow(clippy::too_many_arguments)]
+fn run_epoch(
+    mut net: BevDetOcc,
+    optim: &mut ModuleOptimizer,
+    device: &Device,
+    infos: &Arc<Vec<bdc_data::nuscenes::SampleInfo>>,
+    popts: &PrepareOptions,
+    opts: &TrainOptions,
+    plan: &EpochPlan,
+    (rank, world): (usize, usize),
+    on_step: &mut dyn FnMut(&BevDetOcc, StepRecord) -> Result<()>,
+) -> Result<BevDetOcc> {
+    let mut stream = Prefetcher::new(infos.clone(), shard(plan, rank, world, opts.batch), popts.clone(), opts.workers, 2 * opts.batch);
+    for i in 0..plan.iterations {
+        let mut batch = Vec::new();
+        for _ in 0..opts.batch {
+            match stream.next() {
+                Some(s) => batch.push(s?),
+                None => break,
+            }
+        }
+        if batch.is_empty() {
+            break;
+        }
+        let t0 = std::time::Instant::now();
+        let iteration = plan.start_iteration + i;
+        let (x, geo) = batch_inputs(&batch, device);
+        let (labels, mask) = batch_labels(&batch, device)?;
+        let out = net.forward(x, &geo)?;
+        let loss = occupancy_loss(out.logits, labels, mask);
+        let value = loss.clone().into_scalar::<f32>() as f64;
+        if !value.is_finite() {
+            bail!(
+                "loss became {value} at epoch {}, iteration {} (device {rank}): stopping; the last good checkpoint is in {}",
+                plan.epoch + 1,
+                iteration + 1,
+                opts.out.display()
+            );
+        }
+        let mut grads = GradientsParams::from_grads(loss.backward(), &net);
+        let grad_norm = clip_global_norm(&net, &mut grads, opts.clip_norm);
+        let lr = learning_rate(opts.lr, iteration, opts.warmup_iters, opts.warmup_ratio);
+        net = optim.step(lr, net, grads);
+        let samples_per_s = (batch.len() * world) as f64 / t0.elapsed().as_secs_f64();
+        on_step(&net, StepRecord { loss: value, lr, grad_norm, samples_per_s })?;
+    }
+    Ok(net)
+}
+
 /// Trains; returns the per-iteration losses of this invocation.
+///
+/// With several `--devices` each GPU holds a replica and takes `batch` samples per step
+/// (mmdet's `samples_per_gpu`); burn's collective all-reduce averages the gradients during
+/// the backward pass, every replica then clips and steps on the same gradients, and device 0
+/// keeps the EMA, the log and the checkpoints.
 pub fn train(opts: &TrainOptions) -> Result<Vec<f64>> {
     let cfg = NetConfig::from_file(&opts.config)?;
-    let device = Device::flex().autodiff();
+    let devices: Vec<Device> = opts.devices.devices()?.into_iter().map(|d| d.autodiff()).collect();
+    let world = devices.len();
+    let device = devices[0].clone();
     std::fs::create_dir_all(&opts.out).with_context(|| format!("cannot create {}", opts.out.display()))?;
     // Seed the device's generator so that a run (and its resumption) is reproducible.
     device.seed(opts.seed);
     // Ids from key paths: the optimizer state saved with a checkpoint must find its
     // parameters again when a later process resumes the run.
     let mut net = state_dict::with_path_ids(BevDetOcc::new(&cfg.model, &device)?);
-    let mut optim = AdamWConfig::new().with_weight_decay(opts.weight_decay as f32).with_epsilon(1e-8).init();
+    let mut optim = new_optimizer(opts);
     let state_path = opts.out.join("state.json");
     let mut state = RunState { epoch: 0, iteration: 0, ema_updates: 0, seed: opts.seed };
     let mut ema = StateDict::default();
-    if opts.resume && state_path.is_file() {
+    let resuming = opts.resume && state_path.is_file();
+    if resuming {
         state = serde_json::from_str(&std::fs::read_to_string(&state_path)?).with_context(|| format!("{} is corrupt", state_path.display()))?;
         let sd = StateDict::from_safetensors(&opts.out.join("checkpoint.safetensors"))?;
         net = state_dict::load(net, &sd, LoadMode::Strict, &device)?.0;
@@ -232,8 +337,40 @@ pub fn train(opts: &TrainOptions) -> Result<Vec<f64>> {
         with_labels: true,
         seed: opts.seed,
     };
+    // One replica keeps its last partial batch; several drop it, so that every replica
+    // takes the same number of steps (each step is a collective).
+    let per_epoch = if world == 1 { infos.len().div_ceil(opts.batch) } else { infos.len() / (opts.batch * world) };
+    if per_epoch == 0 {
+        bail!("the train split has {} samples, fewer than batch {} × {world} devices", infos.len(), opts.batch);
+    }
+
+    // Replicas 1.. run in their own threads, one epoch plan at a time.
+    let _distributed = (world > 1).then(|| {
+        DistributedContext::init(devices.clone(), DistributedConfig { all_reduce_op: ReduceOperation::Mean })
+    });
+    let mut workers = Vec::new();
+    for (rank, dev) in devices.iter().enumerate().skip(1) {
+        let (tx, rx) = std::sync::mpsc::channel::<EpochPlan>();
+        let replica = net.clone().fork(dev).map(&mut MarkDistributed);
+        let (dev, infos, popts, wopts) = (dev.clone(), infos.clone(), popts.clone(), opts.clone());
+        let handle = std::thread::spawn(move || -> Result<()> {
+            let mut net = replica;
+            let mut optim = new_optimizer(&wopts);
+            if resuming {
+                optim = optim.load(wopts.out.join("optimizer.bin")).map_err(|e| anyhow!("optimizer state: {e:?}"))?;
+            }
+            while let Ok(plan) = rx.recv() {
+                net = run_epoch(net, &mut optim, &dev, &infos, &popts, &wopts, &plan, (rank, world), &mut |_, _| Ok(()))?;
+            }
+            Ok(())
+        });
+        workers.push((tx, handle));
+    }
+    if world > 1 {
+        net = net.map(&mut MarkDistributed);
+    }
+
     let mut metrics = std::fs::OpenOptions::new().create(true).append(true).open(opts.out.join("metrics.jsonl"))?;
-    let per_epoch = infos.len().div_ceil(opts.batch);
     let mut losses = Vec::new();
     let started = std::time::Instant::now();
     for epoch in state.epoch..opts.epochs {
@@ -242,46 +379,28 @@ pub fn train(opts: &TrainOptions) -> Result<Vec<f64>> {
         for i in (1..order.len()).rev() {
             order.swap(i, (rng.next_u64() % (i as u64 + 1)) as usize);
         }
-        let bar = if opts.quiet { indicatif::ProgressBar::hidden() } else { indicatif::ProgressBar::new(per_epoch as u64) };
+        let iterations = opts.max_iters.map_or(per_epoch, |m| per_epoch.min(m.saturating_sub(state.iteration)));
+        let plan = EpochPlan { epoch, order, iterations, start_iteration: state.iteration };
+        for (tx, _) in &workers {
+            tx.send(plan.clone()).map_err(|_| anyhow!("a training replica stopped"))?;
+        }
+        let bar = if opts.quiet { indicatif::ProgressBar::hidden() } else { indicatif::ProgressBar::new(iterations as u64) };
         bar.set_style(indicatif::ProgressStyle::with_template("epoch {prefix} {bar:30} {pos}/{len} {msg} [{elapsed_precise}<{eta_precise}]").expect("template"));
         bar.set_prefix(format!("{}/{}", epoch + 1, opts.epochs));
-        let mut stream = Prefetcher::new(infos.clone(), order, popts.clone(), opts.workers, 2 * opts.batch);
-        loop {
-            let mut batch = Vec::new();
-            for _ in 0..opts.batch {
-                match stream.next() {
-                    Some(s) => batch.push(s?),
-                    None => break,
-                }
-            }
-            if batch.is_empty() {
-                break;
-            }
-            let t0 = std::time::Instant::now();
-            let (x, geo) = batch_inputs(&batch, &device);
-            let (labels, mask) = batch_labels(&batch, &device)?;
-            let out = net.forward(x, &geo)?;
-            let loss = occupancy_loss(out.logits, labels, mask);
-            let value = loss.clone().into_scalar::<f32>() as f64;
-            if !value.is_finite() {
-                bail!("loss became {value} at epoch {}, iteration {}: stopping; the last good checkpoint is in {}", epoch + 1, state.iteration, opts.out.display());
-            }
-            let mut grads = GradientsParams::from_grads(loss.backward(), &net);
-            let norm = clip_global_norm(&net, &mut grads, opts.clip_norm);
-            let lr = learning_rate(opts.lr, state.iteration, opts.warmup_iters, opts.warmup_ratio);
-            net = optim.step(lr, net, grads);
+        net = run_epoch(net, &mut optim, &device, &infos, &popts, opts, &plan, (0, world), &mut |net, r| {
             state.iteration += 1;
             state.ema_updates += 1;
-            ema_update(&mut ema, &state_dict::collect(&net), ema_decay(state.ema_updates));
-            let sps = batch.len() as f64 / t0.elapsed().as_secs_f64();
-            losses.push(value);
-            writeln!(metrics, "{}", serde_json::json!({"epoch": epoch + 1, "iter": state.iteration, "loss": value, "lr": lr, "grad_norm": norm, "samples_per_s": sps}))?;
-            bar.set_message(format!("loss {value:.4} lr {lr:.2e} {sps:.2} samples/s"));
+            ema_update(&mut ema, &state_dict::collect(net), ema_decay(state.ema_updates));
+            losses.push(r.loss);
+            writeln!(
+                metrics,
+                "{}",
+                serde_json::json!({"epoch": epoch + 1, "iter": state.iteration, "loss": r.loss, "lr": r.lr, "grad_norm": r.grad_norm, "samples_per_s": r.samples_per_s})
+            )?;
+            bar.set_message(format!("loss {:.4} lr {:.2e} {:.2} samples/s", r.loss, r.lr, r.samples_per_s));
             bar.inc(1);
-            if opts.max_iters.is_some_and(|m| state.iteration >= m) {
-                break;
-            }
-        }
+            Ok(())
+        })?;
         bar.finish();
         state.epoch = epoch + 1;
         // Model, EMA and optimizer first, the state file last: a run killed in between
@@ -293,6 +412,10 @@ pub fn train(opts: &TrainOptions) -> Result<Vec<f64>> {
         if opts.max_iters.is_some_and(|m| state.iteration >= m) || opts.max_seconds.is_some_and(|s| started.elapsed().as_secs_f64() >= s) {
             break;
         }
+    }
+    for (tx, handle) in workers {
+        drop(tx);
+        handle.join().map_err(|_| anyhow!("a training replica panicked"))??;
     }
     Ok(losses)
 }

@@ -114,3 +114,21 @@ fn eval_metric_matches_the_saved_predictions_and_corrupt_checkpoints_are_refused
     let err = evaluate(&ModelSource::run(&out, false), world(), "val", None).err().unwrap();
     assert!(format!("{err:#}").contains("checkpoint.safetensors"), "{err:#}");
 }
+
+#[test]
+fn devices_parse_and_cuda_needs_the_feature() {
+    use bdc_occ::devices::DeviceChoice;
+    assert_eq!("cpu".parse::<DeviceChoice>().unwrap(), DeviceChoice::Cpu);
+    assert_eq!("cuda".parse::<DeviceChoice>().unwrap(), DeviceChoice::Cuda(vec![0]));
+    assert_eq!("cuda:0,2".parse::<DeviceChoice>().unwrap(), DeviceChoice::Cuda(vec![0, 2]));
+    assert_eq!("1, 3".parse::<DeviceChoice>().unwrap(), DeviceChoice::Cuda(vec![1, 3]));
+    assert!("0,0".parse::<DeviceChoice>().unwrap_err().to_string().contains("twice"));
+    assert!("gpu".parse::<DeviceChoice>().is_err());
+    assert_eq!(DeviceChoice::Cuda(vec![0, 1]).to_string(), "cuda:0,1");
+    assert_eq!(DeviceChoice::Cpu.devices().unwrap().len(), 1);
+    #[cfg(not(feature = "cuda"))]
+    {
+        let err = DeviceChoice::Cuda(vec![0]).devices().unwrap_err().to_string();
+        assert!(err.contains("--features cuda"), "{err}");
+    }
+}
