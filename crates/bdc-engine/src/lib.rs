@@ -1,1 +1,13 @@
-pub fn placeholder() {}
+//! `bdc-engine`: BDC-Occ deployed for real. The paper simulates its 1-bit layers in float; here
+//! activations are sign bits packed along channels (NHWC, u64 words) and binary convolutions
+//! run as XNOR/popcount, with AVX-512 (VPOPCNTDQ), AVX2 and portable paths chosen at run time
+//! (`BDC_ENGINE_ISA` forces one). Every optimized kernel has a plain reference beside it and a
+//! test that compares the two. No burn: a deployment can take this crate alone.
+pub mod bconv;
+pub mod bitpack;
+pub mod isa;
+pub mod kernels;
+pub mod tensor;
+
+pub use isa::Isa;
+pub use tensor::{PackedTensor, Tensor};

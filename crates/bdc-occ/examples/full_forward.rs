@@ -4,52 +4,12 @@
 //!
 //! `cargo run --release -p bdc-occ --example full_forward -- [CONFIG] [RUNS]`
 use bdc_nn::burn::tensor::{Device, Distribution, Tensor};
-use bdc_nn::net::{BevDetOcc, CameraGeometry, NetConfig};
+use bdc_nn::net::{BevDetOcc, NetConfig};
 use std::time::Instant;
 
-fn rig(b: usize, input: [usize; 2]) -> CameraGeometry {
-    let yaws: [f64; 6] = [55.0, 0.0, -55.0, 110.0, 180.0, -110.0];
-    let id4 = [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]];
-    let cam = |yaw: f64| {
-        let (s, c) = yaw.to_radians().sin_cos();
-        // R = Rz(yaw) · R0, R0 maps camera (x right, y down, z forward) to ego (x fwd, y left, z up).
-        let r0 = [[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]];
-        let rz = [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]];
-        let mut m = id4;
-        for i in 0..3 {
-            for j in 0..3 {
-                m[i][j] = (0..3).map(|k| rz[i][k] * r0[k][j]).sum();
-            }
-        }
-        m[0][3] = 1.0 * c;
-        m[1][3] = 1.0 * s;
-        m[2][3] = 1.5;
-        m
-    };
-    let scale = input[1] as f64 / 1600.0;
-    let k = [[1266.0 * scale, 0.0, 816.0 * scale], [0.0, 1266.0 * scale, 491.0 * scale], [0.0, 0.0, 1.0]];
-    let crop_top = 900.0 * scale - input[0] as f64;
-    let post_rot = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
-    CameraGeometry {
-        sensor2egos: vec![yaws.iter().map(|&y| cam(y)).collect(); b],
-        ego2globals: vec![vec![id4; 6]; b],
-        intrins: vec![vec![k; 6]; b],
-        post_rots: vec![vec![post_rot; 6]; b],
-        post_trans: vec![vec![[0.0, -crop_top, 0.0]; 6]; b],
-        bda: vec![[[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]; b],
-    }
-}
-
-fn peak_rss_mib() -> f64 {
-    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
-    status
-        .lines()
-        .find(|l| l.starts_with("VmHWM:"))
-        .and_then(|l| l.split_whitespace().nth(1))
-        .and_then(|v| v.parse::<f64>().ok())
-        .map(|kb| kb / 1024.0)
-        .unwrap_or(f64::NAN)
-}
+#[path = "common/rig.rs"]
+mod rig;
+use rig::{peak_rss_mib, rig};
 
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().collect();
@@ -74,6 +34,41 @@ fn main() -> anyhow::Result<()> {
             times.push(dt);
         }
     }
+    // Per part (each part's output forced before the next starts; flex runs eagerly).
+    let x = Tensor::<5>::random([1, 6, 3, h, w], Distribution::Normal(0.0, 1.0), &device);
+    let sync = |t: &Tensor<4>| {
+        let _ = t.clone().slice([0..1, 0..1, 0..1, 0..1]).into_data();
+    };
+    let t = Instant::now();
+    let lifted = net.lss.lift(&geometry)?;
+    let t_lift = t.elapsed().as_secs_f64();
+    let t = Instant::now();
+    let feats = net.img_backbone.forward(x.reshape([6, 3, h, w]));
+    sync(&feats[feats.len() - 1]);
+    let t_backbone = t.elapsed().as_secs_f64();
+    let t = Instant::now();
+    let neck = net.img_neck.forward(feats);
+    sync(&neck);
+    let t_neck = t.elapsed().as_secs_f64();
+    let t = Instant::now();
+    let lss = net.img_view_transformer.forward(neck, &lifted, 1);
+    sync(&lss.bev);
+    let t_lss = t.elapsed().as_secs_f64();
+    let t = Instant::now();
+    let bb = net.img_bev_encoder_backbone.forward(lss.bev);
+    sync(&bb[bb.len() - 1]);
+    let t_bb = t.elapsed().as_secs_f64();
+    let t = Instant::now();
+    let bn = net.img_bev_encoder_neck.forward(bb[0].clone(), bb[bb.len() - 1].clone());
+    sync(&bn);
+    let t_bn = t.elapsed().as_secs_f64();
+    let t = Instant::now();
+    let head = net.occ_head.forward(bn);
+    let _ = head.logits.into_data();
+    let t_head = t.elapsed().as_secs_f64();
+    println!(
+        "parts (s): lift {t_lift:.2} | image backbone {t_backbone:.2} | image neck {t_neck:.2} | view transformer {t_lss:.2} | BEV backbone {t_bb:.2} | BEV neck {t_bn:.2} | head {t_head:.2}"
+    );
     times.sort_by(f64::total_cmp);
     println!("{}: forward median {:.2} s over {} runs; peak RSS {:.0} MiB; threads {}", cfg.name, times[times.len() / 2], times.len(), peak_rss_mib(), std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
     Ok(())

@@ -19,7 +19,7 @@ pub enum ImgNeck {
 }
 
 impl ImgNeck {
-    fn forward(&self, feats: Vec<Tensor<4>>) -> Tensor<4> {
+    pub fn forward(&self, feats: Vec<Tensor<4>>) -> Tensor<4> {
         match self {
             ImgNeck::Float(n) => n.forward(feats),
             ImgNeck::Binary(n) => n.forward(feats),

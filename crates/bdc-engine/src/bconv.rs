@@ -1,0 +1,153 @@
+//! Binary convolution by XNOR/popcount (paper §3.1 eq. 1–2; spec §1.1): the dot product of a
+//! ±1 activation patch with a ±1 kernel is `n − 2·popcount(a XOR w)` over the `n` taps
+//! actually inside the image. The reference pads with zeros *after* the sign, so a padded tap
+//! contributes 0, not ±1: both the reference and the kernels count only in-image taps
+//! (LCE's "zero-padding correction", done by skipping instead of correcting).
+//!
+//! The result is an exact integer; α_o (mean |W_o|, spec §1.1) and everything after it are
+//! the output step's job (`output`).
+use crate::isa::Isa;
+use crate::kernels::{self, BconvGeom};
+use crate::tensor::{words_for, PackedTensor};
+use rayon::prelude::*;
+
+/// Binary weights of one conv: sign bits laid out `[tap][word][co_pad]` (output channels
+/// contiguous, so a vector register holds 8 (AVX-512) or 4 (AVX2) output channels' words),
+/// and α per output channel.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BinaryConvWeights {
+    pub co: usize,
+    pub ci: usize,
+    pub k: usize,
+    pub words: usize,
+    pub co_pad: usize,
+    pub bits: Vec<u64>,
+    pub alpha: Vec<f32>,
+}
+
+impl BinaryConvWeights {
+    /// From latent float weights `(co, ci, k, k)` (PyTorch OIHW): `α_o = mean|W_o|`,
+    /// bit set where `W < 0` (`sign(0)` packs as +1).
+    pub fn from_latent(weight: &[f32], co: usize, ci: usize, k: usize) -> Self {
+        assert_eq!(weight.len(), co * ci * k * k, "binary conv weight does not match its shape");
+        let per = ci * k * k;
+        let alpha = weight.chunks_exact(per).map(|w| w.iter().map(|v| v.abs()).sum::<f32>() / per as f32).collect();
+        let signs: Vec<bool> = weight.iter().map(|&v| v < 0.0).collect();
+        Self::from_signs(&signs, alpha, co, ci, k)
+    }
+
+    /// From OIHW sign flags (true = −1) and α.
+    pub fn from_signs(negative: &[bool], alpha: Vec<f32>, co: usize, ci: usize, k: usize) -> Self {
+        let words = words_for(ci);
+        let co_pad = co.div_ceil(32) * 32;
+        let mut bits = vec![0u64; k * k * words * co_pad];
+        for o in 0..co {
+            for i in 0..ci {
+                for t in 0..k * k {
+                    if negative[(o * ci + i) * k * k + t] {
+                        bits[(t * words + i / 64) * co_pad + o] |= 1 << (i % 64);
+                    }
+                }
+            }
+        }
+        Self { co, ci, k, words, co_pad, bits, alpha }
+    }
+
+    /// The sign (+1/−1) of weight `(o, i, tap)`.
+    pub fn sign(&self, o: usize, i: usize, tap: usize) -> i32 {
+        if self.bits[(tap * self.words + i / 64) * self.co_pad + o] >> (i % 64) & 1 == 1 {
+            -1
+        } else {
+            1
+        }
+    }
+
+    pub fn geometry(&self, h: usize, w: usize, stride: usize) -> BconvGeom {
+        let pad = self.k / 2;
+        BconvGeom {
+            h,
+            w,
+            ci: self.ci,
+            words: self.words,
+            k: self.k,
+            stride,
+            pad,
+            ho: (h + 2 * pad - self.k) / stride + 1,
+            wo: (w + 2 * pad - self.k) / stride + 1,
+            co_pad: self.co_pad,
+        }
+    }
+}
+
+/// Plain reference: one tap, one channel at a time, in ±1 integers. Output NHWC `(n, ho, wo, co)`.
+pub fn reference(input: &PackedTensor, weights: &BinaryConvWeights, stride: usize) -> Vec<i32> {
+    assert_eq!(input.c, weights.ci);
+    let g = weights.geometry(input.h, input.w, stride);
+    let mut out = vec![0i32; input.n * g.ho * g.wo * weights.co];
+    for b in 0..input.n {
+        for oy in 0..g.ho {
+            for ox in 0..g.wo {
+                for o in 0..weights.co {
+                    let mut dot = 0i32;
+                    for ky in 0..g.k {
+                        for kx in 0..g.k {
+                            let iy = (oy * stride + ky) as isize - g.pad as isize;
+                            let ix = (ox * stride + kx) as isize - g.pad as isize;
+                            if iy < 0 || ix < 0 || iy >= input.h as isize || ix >= input.w as isize {
+                                continue; // zero padding after the sign: the tap adds 0
+                            }
+                            let p = (b * input.h + iy as usize) * input.w + ix as usize;
+                            for i in 0..weights.ci {
+                                dot += input.sign(p, i) * weights.sign(o, i, ky * g.k + kx);
+                            }
+                        }
+                    }
+                    out[((b * g.ho + oy) * g.wo + ox) * weights.co + o] = dot;
+                }
+            }
+        }
+    }
+    out
+}
+
+/// Runs the conv with `isa`, one output row at a time in parallel; `emit(row, dots)` gets
+/// each row's dot products (`wo × co_pad`, channels past `co` are padding) while they are in
+/// cache — the place to fuse the output step. `row` counts `n·ho` rows.
+pub fn run<F>(isa: Isa, input: &PackedTensor, weights: &BinaryConvWeights, stride: usize, emit: F)
+where
+    F: Fn(usize, &[i32]) + Sync,
+{
+    assert_eq!(input.c, weights.ci, "binary conv: input has {} channels, weights expect {}", input.c, weights.ci);
+    let g = weights.geometry(input.h, input.w, stride);
+    let isa = Isa::clamp(isa);
+    let image_words = input.h * input.w * input.words;
+    (0..input.n * g.ho).into_par_iter().for_each_init(
+        || vec![0i32; g.wo * g.co_pad],
+        |buf, row| {
+            let (b, oy) = (row / g.ho, row % g.ho);
+            let image = &input.data[b * image_words..(b + 1) * image_words];
+            match isa {
+                #[cfg(target_arch = "x86_64")]
+                Isa::Avx512 => unsafe { kernels::avx512::bconv_row(image, &weights.bits, &g, oy, buf) },
+                #[cfg(target_arch = "x86_64")]
+                Isa::Avx2 => unsafe { kernels::avx2::bconv_row(image, &weights.bits, &g, oy, buf) },
+                _ => kernels::scalar::bconv_row(image, &weights.bits, &g, oy, buf),
+            }
+            emit(row, buf);
+        },
+    );
+}
+
+/// The dot products as a dense NHWC `(n, ho, wo, co)` array (tests; the network fuses).
+pub fn dots(isa: Isa, input: &PackedTensor, weights: &BinaryConvWeights, stride: usize) -> Vec<i32> {
+    let g = weights.geometry(input.h, input.w, stride);
+    let co = weights.co;
+    let out = std::sync::Mutex::new(vec![0i32; input.n * g.ho * g.wo * co]);
+    run(isa, input, weights, stride, |row, buf| {
+        let mut o = out.lock().expect("lock");
+        for ox in 0..g.wo {
+            o[(row * g.wo + ox) * co..][..co].copy_from_slice(&buf[ox * g.co_pad..][..co]);
+        }
+    });
+    out.into_inner().expect("lock")
+}

@@ -1,0 +1,112 @@
+//! AVX-512 (F, BW, VPOPCNTDQ) kernels. The binary conv vectorises over output channels: one
+//! zmm holds one 64-channel input word's XOR against 8 output channels' weight words, and
+//! `vpopcntq` counts all 8 at once; a 4-pixel × 32-channel tile keeps 16 accumulators in
+//! registers and reuses each weight load 4 times (the LCE bgemm idea, without im2col: the
+//! taps are read straight from the NHWC packed input).
+use super::BconvGeom;
+use std::arch::x86_64::*;
+
+/// # Safety
+/// The CPU must have AVX-512 F.
+#[target_feature(enable = "avx512f")]
+pub unsafe fn pack(x: &[f32], c: usize, scale: &[f32], shift: &[f32], out: &mut [u64]) {
+    let words = c.div_ceil(64);
+    let zero = _mm512_setzero_ps();
+    for (px, dst) in x.chunks_exact(c).zip(out.chunks_exact_mut(words)) {
+        for (j, word) in dst.iter_mut().enumerate() {
+            let mut bits = 0u64;
+            for q in 0..4 {
+                let ch0 = j * 64 + q * 16;
+                if ch0 >= c {
+                    break;
+                }
+                let n = (c - ch0).min(16);
+                let lanes: __mmask16 = if n == 16 { 0xffff } else { (1u16 << n) - 1 };
+                let v = _mm512_maskz_loadu_ps(lanes, px.as_ptr().add(ch0));
+                let k = _mm512_maskz_loadu_ps(lanes, scale.as_ptr().add(ch0));
+                let b = _mm512_maskz_loadu_ps(lanes, shift.as_ptr().add(ch0));
+                // Multiply, then add (two roundings, as the training graph's `x·k + b`): every ISA
+                // then makes the same sign decision.
+                let y = _mm512_add_ps(_mm512_mul_ps(k, v), b);
+                let m = _mm512_mask_cmp_ps_mask::<_CMP_LT_OQ>(lanes, y, zero);
+                bits |= (m as u64) << (q * 16);
+            }
+            *word = bits;
+        }
+    }
+}
+
+/// One tile: `P` pixels (consecutive output columns from `ox`) × 32 output channels from
+/// `ob`, taps `ky0..ky1 × kx0..kx1`.
+#[inline(always)]
+unsafe fn tile<const P: usize>(
+    input: &[u64],
+    weights: &[u64],
+    g: &BconvGeom,
+    oy: usize,
+    ox: usize,
+    ob: usize,
+    (ky0, ky1, kx0, kx1): (usize, usize, usize, usize),
+    out: &mut [i32],
+) {
+    let mut acc = [[_mm512_setzero_si512(); 4]; P];
+    let step = g.stride * g.words;
+    for ky in ky0..ky1 {
+        let iy = oy * g.stride + ky - g.pad;
+        for kx in kx0..kx1 {
+            let ix = ox * g.stride + kx - g.pad;
+            let a = input.as_ptr().add(g.pixel(iy, ix));
+            let tap = ky * g.k + kx;
+            let wbase = weights.as_ptr().add(tap * g.words * g.co_pad + ob);
+            for j in 0..g.words {
+                let wp = wbase.add(j * g.co_pad);
+                let w0 = _mm512_loadu_si512(wp as *const _);
+                let w1 = _mm512_loadu_si512(wp.add(8) as *const _);
+                let w2 = _mm512_loadu_si512(wp.add(16) as *const _);
+                let w3 = _mm512_loadu_si512(wp.add(24) as *const _);
+                for (p, accp) in acc.iter_mut().enumerate() {
+                    let av = _mm512_set1_epi64(*a.add(p * step + j) as i64);
+                    accp[0] = _mm512_add_epi64(accp[0], _mm512_popcnt_epi64(_mm512_xor_si512(av, w0)));
+                    accp[1] = _mm512_add_epi64(accp[1], _mm512_popcnt_epi64(_mm512_xor_si512(av, w1)));
+                    accp[2] = _mm512_add_epi64(accp[2], _mm512_popcnt_epi64(_mm512_xor_si512(av, w2)));
+                    accp[3] = _mm512_add_epi64(accp[3], _mm512_popcnt_epi64(_mm512_xor_si512(av, w3)));
+                }
+            }
+        }
+    }
+    let valid = _mm512_set1_epi64(((ky1 - ky0) * (kx1 - kx0) * g.ci) as i64);
+    for (p, accp) in acc.iter().enumerate() {
+        let dst = out.as_mut_ptr().add((ox + p) * g.co_pad + ob);
+        for (v, &a) in accp.iter().enumerate() {
+            let dot = _mm512_sub_epi64(valid, _mm512_slli_epi64::<1>(a));
+            _mm256_storeu_si256(dst.add(v * 8) as *mut __m256i, _mm512_cvtepi64_epi32(dot));
+        }
+    }
+}
+
+/// Dot products of output row `oy` (see `scalar::bconv_row`).
+///
+/// # Safety
+/// The CPU must have AVX-512 F and VPOPCNTDQ; `g.co_pad` must be a multiple of 32.
+#[target_feature(enable = "avx512f,avx512vpopcntdq")]
+pub unsafe fn bconv_row(input: &[u64], weights: &[u64], g: &BconvGeom, oy: usize, out: &mut [i32]) {
+    debug_assert_eq!(g.co_pad % 32, 0);
+    let (ky0, ky1) = g.ky_range(oy);
+    let (ix0, ix1) = g.interior_columns();
+    let mut ox = 0;
+    while ox < g.wo {
+        let inside = ox >= ix0 && ox + 4 <= ix1;
+        if inside {
+            for ob in (0..g.co_pad).step_by(32) {
+                tile::<4>(input, weights, g, oy, ox, ob, (ky0, ky1, 0, g.k), out);
+            }
+            ox += 4;
+        } else {
+            let (kx0, kx1) = g.kx_range(ox);
+            for ob in (0..g.co_pad).step_by(32) {
+                tile::<1>(input, weights, g, oy, ox, ob, (ky0, ky1, kx0, kx1), out);
+            }
+            ox += 1;
+        }
+    }
+}

@@ -1,0 +1,58 @@
+//! Per-ISA kernels (DESIGN.md "Engine layout": `kernels/{scalar,avx2,avx512}`). Each binary
+//! kernel computes exactly the same integers as `bconv::reference`; the tests compare them on
+//! random shapes with odd sizes, both strides, borders and channel counts off multiples of 64.
+pub mod scalar;
+#[cfg(target_arch = "x86_64")]
+pub mod avx2;
+#[cfg(target_arch = "x86_64")]
+pub mod avx512;
+
+/// Geometry of one binary convolution over one image (NHWC, packed input).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct BconvGeom {
+    pub h: usize,
+    pub w: usize,
+    /// Input channels (the real count, not the padded one).
+    pub ci: usize,
+    /// u64 words per input pixel.
+    pub words: usize,
+    pub k: usize,
+    pub stride: usize,
+    pub pad: usize,
+    pub ho: usize,
+    pub wo: usize,
+    /// Output channels rounded up to the 32-channel blocks the kernels work in.
+    pub co_pad: usize,
+}
+
+impl BconvGeom {
+    /// The taps of output row `oy` that fall inside the image: `ky0..ky1`.
+    pub fn ky_range(&self, oy: usize) -> (usize, usize) {
+        let top = (oy * self.stride) as isize - self.pad as isize;
+        let ky0 = (-top).max(0) as usize;
+        let ky1 = ((self.h as isize - top).min(self.k as isize)).max(0) as usize;
+        (ky0.min(ky1), ky1)
+    }
+
+    /// The taps of output column `ox` inside the image: `kx0..kx1`.
+    pub fn kx_range(&self, ox: usize) -> (usize, usize) {
+        let left = (ox * self.stride) as isize - self.pad as isize;
+        let kx0 = (-left).max(0) as usize;
+        let kx1 = ((self.w as isize - left).min(self.k as isize)).max(0) as usize;
+        (kx0.min(kx1), kx1)
+    }
+
+    /// Columns whose taps are all inside the image: `ox0..ox1`.
+    pub fn interior_columns(&self) -> (usize, usize) {
+        let ox0 = self.pad.div_ceil(self.stride);
+        let ox1 = if self.w + self.pad >= self.k { (self.w + self.pad - self.k) / self.stride + 1 } else { 0 };
+        let ox1 = ox1.min(self.wo);
+        (ox0.min(ox1), ox1)
+    }
+
+    /// Offset of input pixel `(iy, ix)`'s first word.
+    #[inline(always)]
+    pub fn pixel(&self, iy: usize, ix: usize) -> usize {
+        (iy * self.w + ix) * self.words
+    }
+}
