@@ -5,8 +5,11 @@
 //! test that compares the two. No burn: a deployment can take this crate alone.
 pub mod bconv;
 pub mod bitpack;
+pub mod fconv;
 pub mod isa;
 pub mod kernels;
+pub mod layer;
+pub mod output;
 pub mod tensor;
 
 pub use isa::Isa;

@@ -83,3 +83,60 @@ fn the_reference_counts_padded_taps_as_zero() {
         assert_eq!(at(3, 4), 4 * ci as i32, "{isa}");
     }
 }
+
+#[test]
+fn float_conv_matches_the_direct_reference() {
+    use bdc_engine::fconv::{Affine, Epilogue, FloatConv};
+    let mut rng = Rng::new(3);
+    for &(n, h, w, ci, co, k, stride, pad) in &[
+        (1usize, 7usize, 9usize, 3usize, 8usize, 3usize, 1usize, 1usize),
+        (2, 8, 5, 16, 20, 3, 2, 1),
+        (1, 9, 9, 5, 7, 7, 2, 3),
+        (1, 6, 6, 33, 17, 1, 1, 0),
+        (1, 7, 7, 12, 6, 1, 2, 0),
+        (1, 20, 30, 64, 64, 3, 1, 1),
+    ] {
+        let x = Tensor::from_vec(n, h, w, ci, rng.vec(n * h * w * ci));
+        let bn = Affine { scale: rng.vec(co), shift: rng.vec(co) };
+        let bias = rng.vec(co);
+        let conv = FloatConv::from_oihw(&rng.vec(co * ci * k * k), Some(&bias), Some(&bn), co, ci, k, stride, pad);
+        let (ho, wo) = conv.out_size(h, w);
+        let residual = rng.vec(n * ho * wo * co);
+        for epi in [Epilogue::default(), Epilogue { residual: Some(&residual), relu: true }, Epilogue { residual: None, relu: true }] {
+            let want = conv.reference(&x, epi);
+            let got = conv.forward(&x, epi);
+            assert_eq!(got.shape(), want.shape());
+            let worst = got.data.iter().zip(&want.data).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+            assert!(worst < 1e-4, "conv {n}×{h}×{w}×{ci} → {co} k{k} s{stride}: max diff {worst}");
+        }
+    }
+}
+
+#[test]
+fn the_fused_layer_matches_its_reference_on_every_isa() {
+    use bdc_engine::layer::BinaryLayer;
+    use bdc_engine::output::{OutputStep, RPRelu, SignStep};
+    let mut rng = Rng::new(11);
+    for &(h, w, c, stride) in &[(9usize, 7usize, 70usize, 1usize), (10, 9, 128, 2), (5, 5, 33, 1)] {
+        let x = Tensor::from_vec(1, h, w, c, rng.vec(h * w * c));
+        let packed = bitpack::pack(Isa::Scalar, &x, &rng.vec(c), &rng.vec(c));
+        let weights = BinaryConvWeights::from_latent(&rng.vec(c * c * 9), c, c, 3);
+        let scale: Vec<f32> = weights.alpha.iter().zip(rng.vec(c)).map(|(a, s)| a * (1.0 + s)).collect();
+        let output = OutputStep {
+            scale,
+            shift: rng.vec(c),
+            rprelu: Some(RPRelu { bias0: rng.vec(c), slope: rng.vec(c), bias1: rng.vec(c) }),
+        };
+        let layer = BinaryLayer { weights, stride, output };
+        let g = layer.weights.geometry(h, w, stride);
+        let residual = Tensor::from_vec(1, g.ho, g.wo, c, rng.vec(g.ho * g.wo * c));
+        let sign = SignStep { scale: rng.vec(c), shift: rng.vec(c) };
+        let want = layer.reference(&packed, Some(&residual), Some(&sign));
+        for isa in Isa::available() {
+            let got = layer.forward(isa, &packed, Some(&residual), true, Some(&sign));
+            // Same integers, same float ops in the same order: bit-identical.
+            assert_eq!(got.real, want.real, "{isa}");
+            assert_eq!(got.packed, want.packed, "{isa}");
+        }
+    }
+}

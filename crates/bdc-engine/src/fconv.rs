@@ -1,0 +1,207 @@
+//! Float convolution for the parts that stay float (ResNet, FPN, depth net, the float 3×3 of
+//! the BEV neck, the head's MLP) in NHWC: tiled im2col + GEMM (the `gemm` crate's AVX-512/FMA
+//! kernels), BN folded into the weights at load, bias / residual / ReLU fused after each tile.
+//! Beside it a direct-loop reference that the tests compare against.
+use crate::tensor::Tensor;
+use rayon::prelude::*;
+
+/// A float conv with BN already folded in: weights `[tap][ci][co]` (the GEMM's K × N).
+#[derive(Debug, Clone, PartialEq)]
+pub struct FloatConv {
+    pub co: usize,
+    pub ci: usize,
+    pub k: usize,
+    pub stride: usize,
+    pub pad: usize,
+    pub weight: Vec<f32>,
+    pub bias: Vec<f32>,
+}
+
+/// Inference BN as a per-channel affine: `y = scale·x + shift`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Affine {
+    pub scale: Vec<f32>,
+    pub shift: Vec<f32>,
+}
+
+impl Affine {
+    /// From BN's weight, bias, running mean and running var (PyTorch eps 1e-5).
+    pub fn from_bn(gamma: &[f32], beta: &[f32], mean: &[f32], var: &[f32], eps: f64) -> Self {
+        let scale: Vec<f32> = gamma.iter().zip(var).map(|(&g, &v)| (g as f64 / (v as f64 + eps).sqrt()) as f32).collect();
+        let shift = beta.iter().zip(mean).zip(&scale).map(|((&b, &m), &s)| (b as f64 - m as f64 * s as f64) as f32).collect();
+        Self { scale, shift }
+    }
+
+    pub fn identity(c: usize) -> Self {
+        Self { scale: vec![1.0; c], shift: vec![0.0; c] }
+    }
+}
+
+/// What happens to a conv's output before it is stored.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Epilogue<'a> {
+    /// Added before the ReLU (a ResNet bottleneck's identity), NHWC like the output.
+    pub residual: Option<&'a [f32]>,
+    pub relu: bool,
+}
+
+impl FloatConv {
+    /// From PyTorch OIHW weights, an optional bias and an optional BN to fold in.
+    pub fn from_oihw(
+        weight: &[f32],
+        bias: Option<&[f32]>,
+        bn: Option<&Affine>,
+        co: usize,
+        ci: usize,
+        k: usize,
+        stride: usize,
+        pad: usize,
+    ) -> Self {
+        assert_eq!(weight.len(), co * ci * k * k, "conv weight does not match its shape");
+        let mut w = vec![0.0f32; k * k * ci * co];
+        let mut b = bias.map(|b| b.to_vec()).unwrap_or_else(|| vec![0.0; co]);
+        for o in 0..co {
+            let s = bn.map_or(1.0, |a| a.scale[o]);
+            for i in 0..ci {
+                for t in 0..k * k {
+                    w[(t * ci + i) * co + o] = weight[(o * ci + i) * k * k + t] * s;
+                }
+            }
+            if let Some(a) = bn {
+                b[o] = b[o] * a.scale[o] + a.shift[o];
+            }
+        }
+        Self { co, ci, k, stride, pad, weight: w, bias: b }
+    }
+
+    pub fn out_size(&self, h: usize, w: usize) -> (usize, usize) {
+        ((h + 2 * self.pad - self.k) / self.stride + 1, (w + 2 * self.pad - self.k) / self.stride + 1)
+    }
+
+    /// Output pixels per GEMM tile: the im2col tile stays in L2.
+    fn tile_rows(&self) -> usize {
+        let kdim = self.k * self.k * self.ci;
+        (65536 / kdim.max(1)).clamp(16, 256)
+    }
+
+    pub fn forward(&self, x: &Tensor, epi: Epilogue) -> Tensor {
+        assert_eq!(x.c, self.ci, "conv: input has {} channels, weights expect {}", x.c, self.ci);
+        let (ho, wo) = self.out_size(x.h, x.w);
+        let mut out = Tensor::zeros(x.n, ho, wo, self.co);
+        let m_total = x.n * ho * wo;
+        let kdim = self.k * self.k * self.ci;
+        let tile = self.tile_rows();
+        let direct = self.k == 1 && self.stride == 1 && self.pad == 0;
+        out.data.par_chunks_mut(tile * self.co).enumerate().for_each_init(
+            || vec![0.0f32; if direct { 0 } else { tile * kdim }],
+            |cols, (t, dst)| {
+                let m0 = t * tile;
+                let rows = dst.len() / self.co;
+                let lhs: &[f32] = if direct {
+                    &x.data[m0 * self.ci..(m0 + rows) * self.ci]
+                } else {
+                    im2col(x, self, ho, wo, m0, rows, &mut cols[..rows * kdim]);
+                    &cols[..rows * kdim]
+                };
+                for r in 0..rows {
+                    dst[r * self.co..(r + 1) * self.co].copy_from_slice(&self.bias);
+                }
+                unsafe {
+                    gemm::gemm(
+                        rows,
+                        self.co,
+                        kdim,
+                        dst.as_mut_ptr(),
+                        1,
+                        self.co as isize,
+                        true,
+                        lhs.as_ptr(),
+                        1,
+                        kdim as isize,
+                        self.weight.as_ptr(),
+                        1,
+                        self.co as isize,
+                        1.0,
+                        1.0,
+                        false,
+                        false,
+                        false,
+                        gemm::Parallelism::None,
+                    );
+                }
+                finish(dst, epi.residual.map(|r| &r[m0 * self.co..(m0 + rows) * self.co]), epi.relu);
+            },
+        );
+        debug_assert_eq!(m_total * self.co, out.data.len());
+        out
+    }
+
+    /// Plain reference: direct loops, zero padding.
+    pub fn reference(&self, x: &Tensor, epi: Epilogue) -> Tensor {
+        let (ho, wo) = self.out_size(x.h, x.w);
+        let mut out = Tensor::zeros(x.n, ho, wo, self.co);
+        for b in 0..x.n {
+            for oy in 0..ho {
+                for ox in 0..wo {
+                    let p = (b * ho + oy) * wo + ox;
+                    for o in 0..self.co {
+                        let mut acc = self.bias[o] as f64;
+                        for ky in 0..self.k {
+                            for kx in 0..self.k {
+                                let iy = (oy * self.stride + ky) as isize - self.pad as isize;
+                                let ix = (ox * self.stride + kx) as isize - self.pad as isize;
+                                if iy < 0 || ix < 0 || iy >= x.h as isize || ix >= x.w as isize {
+                                    continue;
+                                }
+                                let q = (b * x.h + iy as usize) * x.w + ix as usize;
+                                for i in 0..self.ci {
+                                    acc += x.data[q * self.ci + i] as f64
+                                        * self.weight[((ky * self.k + kx) * self.ci + i) * self.co + o] as f64;
+                                }
+                            }
+                        }
+                        if let Some(r) = epi.residual {
+                            acc += r[p * self.co + o] as f64;
+                        }
+                        out.data[p * self.co + o] = if epi.relu { acc.max(0.0) as f32 } else { acc as f32 };
+                    }
+                }
+            }
+        }
+        out
+    }
+}
+
+fn finish(dst: &mut [f32], residual: Option<&[f32]>, relu: bool) {
+    match (residual, relu) {
+        (Some(r), true) => dst.iter_mut().zip(r).for_each(|(d, &r)| *d = (*d + r).max(0.0)),
+        (Some(r), false) => dst.iter_mut().zip(r).for_each(|(d, &r)| *d += r),
+        (None, true) => dst.iter_mut().for_each(|d| *d = d.max(0.0)),
+        (None, false) => {}
+    }
+}
+
+/// Rows `m0..m0+rows` of the im2col matrix (`[tap][ci]` per output pixel, zeros outside).
+fn im2col(x: &Tensor, conv: &FloatConv, ho: usize, wo: usize, m0: usize, rows: usize, cols: &mut [f32]) {
+    let (k, ci) = (conv.k, conv.ci);
+    let kdim = k * k * ci;
+    for r in 0..rows {
+        let m = m0 + r;
+        let (b, rem) = (m / (ho * wo), m % (ho * wo));
+        let (oy, ox) = (rem / wo, rem % wo);
+        let dst = &mut cols[r * kdim..(r + 1) * kdim];
+        for ky in 0..k {
+            let iy = (oy * conv.stride + ky) as isize - conv.pad as isize;
+            for kx in 0..k {
+                let ix = (ox * conv.stride + kx) as isize - conv.pad as isize;
+                let seg = &mut dst[(ky * k + kx) * ci..][..ci];
+                if iy < 0 || ix < 0 || iy >= x.h as isize || ix >= x.w as isize {
+                    seg.fill(0.0);
+                } else {
+                    let q = (b * x.h + iy as usize) * x.w + ix as usize;
+                    seg.copy_from_slice(&x.data[q * ci..(q + 1) * ci]);
+                }
+            }
+        }
+    }
+}

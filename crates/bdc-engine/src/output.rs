@@ -1,0 +1,86 @@
+//! The fused output step of a binary conv (LCE's `output_transform`): from the exact integer
+//! dot products to what the next layer reads, in one pass over a row while it is in cache:
+//! `α_o·dot`, the folded BN (`scale·y + shift`), RPReLU (`PReLU(y + b0) + b1`, paper §3.2),
+//! the residual add, and the next unit's redistribution + sign + pack (`sign(k·x + b)`).
+use crate::bitpack;
+use crate::isa::Isa;
+
+/// RPReLU: `PReLU(x + b0; a) + b1` per channel (BiSRNet; spec §1.2).
+#[derive(Debug, Clone, PartialEq)]
+pub struct RPRelu {
+    pub bias0: Vec<f32>,
+    pub slope: Vec<f32>,
+    pub bias1: Vec<f32>,
+}
+
+impl RPRelu {
+    #[inline]
+    pub fn apply(&self, v: &mut [f32]) {
+        for (((x, &b0), &a), &b1) in v.iter_mut().zip(&self.bias0).zip(&self.slope).zip(&self.bias1) {
+            let y = *x + b0;
+            *x = if y > 0.0 { y } else { a * y } + b1;
+        }
+    }
+}
+
+/// Per-channel affine after the popcount: `scale = α_o·bn_scale`, `shift = bn_shift`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct OutputStep {
+    pub scale: Vec<f32>,
+    pub shift: Vec<f32>,
+    pub rprelu: Option<RPRelu>,
+}
+
+/// The next unit's `sign(k·x + b)`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SignStep {
+    pub scale: Vec<f32>,
+    pub shift: Vec<f32>,
+}
+
+impl OutputStep {
+    /// Applies the step to one row of dots (`pixels × co_pad`), writing `pixels × co` floats;
+    /// `residual` (same layout as `out`) is added last.
+    pub fn apply_row(&self, dots: &[i32], co_pad: usize, residual: Option<&[f32]>, out: &mut [f32]) {
+        let co = self.scale.len();
+        for (p, dst) in out.chunks_exact_mut(co).enumerate() {
+            let d = &dots[p * co_pad..p * co_pad + co];
+            // α·dot first, then BN, as the reference's conv → BN order rounds.
+            for (((y, &dot), &s), &b) in dst.iter_mut().zip(d).zip(&self.scale).zip(&self.shift) {
+                *y = dot as f32 * s + b;
+            }
+            if let Some(r) = &self.rprelu {
+                r.apply(dst);
+            }
+            if let Some(res) = residual {
+                for (y, &r) in dst.iter_mut().zip(&res[p * co..(p + 1) * co]) {
+                    *y += r;
+                }
+            }
+        }
+    }
+}
+
+impl SignStep {
+    pub fn identity(c: usize) -> Self {
+        Self { scale: vec![1.0; c], shift: vec![0.0; c] }
+    }
+
+    pub fn pack_row(&self, isa: Isa, x: &[f32], out: &mut [u64]) {
+        bitpack::pack_rows(isa, x, self.scale.len(), &self.scale, &self.shift, out);
+    }
+}
+
+/// A raw pointer that parallel row workers write disjoint rows through.
+#[derive(Clone, Copy)]
+pub(crate) struct RowPtr<T>(pub *mut T);
+unsafe impl<T> Send for RowPtr<T> {}
+unsafe impl<T> Sync for RowPtr<T> {}
+
+impl<T> RowPtr<T> {
+    /// # Safety
+    /// Rows must not overlap between concurrent callers, and stay inside the allocation.
+    pub(crate) unsafe fn row(&self, offset: usize, len: usize) -> &mut [T] {
+        std::slice::from_raw_parts_mut(self.0.add(offset), len)
+    }
+}
