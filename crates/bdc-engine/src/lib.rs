@@ -9,8 +9,10 @@ pub mod fconv;
 pub mod isa;
 pub mod kernels;
 pub mod layer;
+pub mod ops;
 pub mod output;
 pub mod tensor;
+pub mod unit;
 
 pub use isa::Isa;
 pub use tensor::{PackedTensor, Tensor};

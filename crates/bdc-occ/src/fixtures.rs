@@ -106,12 +106,29 @@ fn tolerance(json: &Value) -> Tolerance {
     Tolerance { abs: get("abs", 1e-5), rel: get("rel", 1e-4) }
 }
 
+/// Which implementation runs the fixtures.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Runner {
+    /// The training graph (burn), forward and, for gradient fixtures, backward.
+    TrainingGraph,
+    /// The bit-packed engine, on every ISA path this CPU has (eval fixtures only).
+    Engine,
+}
+
 /// Runs one fixture given its JSON path.
 pub fn check_one(json_path: &Path) -> FixtureResult {
+    check_one_with(json_path, Runner::TrainingGraph)
+}
+
+/// Runs one fixture through `runner`.
+pub fn check_one_with(json_path: &Path, runner: Runner) -> FixtureResult {
     let name = json_path.file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_default();
     // A module that cannot run the fixture's input (e.g. a channel count the description does
     // not match) must be a failed fixture, not an aborted run.
-    let run = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| run_fixture(json_path)));
+    let run = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| match runner {
+        Runner::TrainingGraph => run_fixture(json_path),
+        Runner::Engine => run_engine_fixture(json_path),
+    }));
     let outcome = match run {
         Ok(Ok(o)) => o,
         Ok(Err(e)) => Outcome::Failed(format!("{e:#}"), Deviation::default()),
@@ -297,10 +314,15 @@ impl Checker {
 
 /// Runs all fixtures, printing one line each and the totals; returns (passed, failed, skipped).
 pub fn check_all(paths: &[PathBuf], out: &mut dyn std::io::Write) -> Result<(usize, usize, usize)> {
+    check_all_with(paths, Runner::TrainingGraph, out)
+}
+
+/// As `check_all`, through `runner`.
+pub fn check_all_with(paths: &[PathBuf], runner: Runner, out: &mut dyn std::io::Write) -> Result<(usize, usize, usize)> {
     let fixtures = discover(paths)?;
     let (mut passed, mut failed, mut skipped) = (0, 0, 0);
     for f in &fixtures {
-        let r = check_one(f);
+        let r = check_one_with(f, runner);
         match &r.outcome {
             Outcome::Passed(d) => {
                 passed += 1;
@@ -321,4 +343,46 @@ pub fn check_all(paths: &[PathBuf], out: &mut dyn std::io::Write) -> Result<(usi
     }
     writeln!(out, "{passed} passed, {failed} failed")?;
     Ok((passed, failed, skipped))
+}
+
+/// An eval fixture through the engine: lowered from the fixture's state dict, run on every
+/// ISA path; the outputs must be within the fixture's tolerance of the reference and
+/// identical across ISA paths (the popcounts are exact and the float steps shared).
+fn run_engine_fixture(json_path: &Path) -> Result<Outcome> {
+    use bdc_engine::{Isa, Tensor as EngineTensor};
+    let text = std::fs::read_to_string(json_path).with_context(|| format!("cannot read {}", json_path.display()))?;
+    let json: Value = serde_json::from_str(&text).with_context(|| format!("{} is not valid JSON", json_path.display()))?;
+    let kind = json.get("kind").and_then(Value::as_str).unwrap_or("");
+    if json.get("mode").and_then(Value::as_str) == Some("train") {
+        return Ok(Outcome::Skipped("a gradient fixture (the engine has no backward)".into()));
+    }
+    if kind != "BinaryConv2dBDC" {
+        return Ok(Outcome::Skipped(format!("the engine does not lower `{kind}` yet")));
+    }
+    let pth = json_path.with_extension("pth");
+    let weights = StateDict::from_pth_key(&pth, Some("state_dict"))?;
+    let inputs = StateDict::from_pth_key(&pth, Some("inputs"))?;
+    let outputs = StateDict::from_pth_key(&pth, Some("outputs"))?;
+    let stride = json.pointer("/args/stride").and_then(Value::as_u64).unwrap_or(1) as usize;
+    let unit = crate::lower::bdc_unit(&weights, "", stride)?;
+    let x = inputs.get("x").ok_or_else(|| anyhow!("{}: inputs lack `x`", pth.display()))?;
+    let y_ref = outputs.get("y").ok_or_else(|| anyhow!("{}: outputs lack `y`", pth.display()))?;
+    let [n, c, h, w] = x.shape[..] else { bail!("input `x` has shape {:?}, expected NCHW", x.shape) };
+    let x = EngineTensor::from_nchw(n, c, h, w, &x.values);
+    let mut c = Checker { tol: tolerance(&json), failures: Vec::new(), total: Deviation::default() };
+    let mut first: Option<Vec<f32>> = None;
+    for isa in Isa::available() {
+        let y = unit.forward(isa, &x);
+        if [y.n, y.c, y.h, y.w].to_vec() != y_ref.shape {
+            bail!("{isa}: output shape {:?} (NCHW), reference {:?}", [y.n, y.c, y.h, y.w], y_ref.shape);
+        }
+        let y = y.to_nchw();
+        c.check(&format!("y ({isa})"), &y, y_ref);
+        match &first {
+            None => first = Some(y),
+            Some(f) if *f != y => c.failures.push(format!("{isa}: output differs from the {} path", Isa::Scalar)),
+            _ => {}
+        }
+    }
+    Ok(if c.failures.is_empty() { Outcome::Passed(c.total) } else { Outcome::Failed(c.failures.join("; "), c.total) })
 }

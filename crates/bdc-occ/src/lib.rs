@@ -4,5 +4,6 @@ pub mod demo;
 pub mod devices;
 pub mod eval;
 pub mod fixtures;
+pub mod lower;
 pub mod render;
 pub mod train;

@@ -20,6 +20,10 @@ enum Command {
         /// Fixture folders (or single fixture files).
         #[arg(required = true)]
         dirs: Vec<PathBuf>,
+        /// Run them through the bit-packed engine (every ISA path this CPU has) instead of
+        /// the training graph.
+        #[arg(long)]
+        engine: bool,
     },
     /// Print the state-dict keys (and shapes) that a module description expects, in the order
     /// the authors' code declares them. Takes a fixture-style JSON (`family`, `kind`, `args`).
@@ -189,8 +193,9 @@ fn main() {
 fn run() -> Result<()> {
     let cli = Cli::parse();
     match cli.command {
-        Command::CheckFixtures { dirs } => {
-            let (_, failed, _) = bdc_occ::fixtures::check_all(&dirs, &mut std::io::stdout())?;
+        Command::CheckFixtures { dirs, engine } => {
+            let runner = if engine { bdc_occ::fixtures::Runner::Engine } else { bdc_occ::fixtures::Runner::TrainingGraph };
+            let (_, failed, _) = bdc_occ::fixtures::check_all_with(&dirs, runner, &mut std::io::stdout())?;
             if failed > 0 {
                 std::process::exit(1);
             }

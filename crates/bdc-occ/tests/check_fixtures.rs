@@ -70,3 +70,20 @@ fn a_perturbed_reference_fails_and_a_corrupt_file_is_reported() {
     std::fs::write(&json, serde_json::to_string(&v).unwrap()).unwrap();
     assert!(matches!(check_one(&json).outcome, Outcome::Failed(..)));
 }
+
+#[test]
+fn the_engine_passes_every_bdc_unit_fixture_on_every_isa() {
+    use bdc_occ::fixtures::{check_all_with, Runner};
+    let dir = fixtures_dir();
+    let mut out = Vec::new();
+    let (passed, failed, _) = check_all_with(&[dir.clone()], Runner::Engine, &mut out).unwrap();
+    let text = String::from_utf8(out).unwrap();
+    assert_eq!(failed, 0, "failures:\n{text}");
+    let bdc_units = std::fs::read_dir(&dir)
+        .unwrap()
+        .filter_map(|e| e.ok()?.file_name().into_string().ok())
+        .filter(|n| n.starts_with("bdc_unit_") && n.ends_with(".json"))
+        .count();
+    assert!(bdc_units >= 8 && passed >= bdc_units, "{passed} passed of {bdc_units} BDC unit fixtures:\n{text}");
+    assert!(text.lines().any(|l| l.starts_with("ok") && l.contains("bdc_unit_c8to16_s2_bn")), "{text}");
+}

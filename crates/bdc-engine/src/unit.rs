@@ -1,0 +1,95 @@
+//! The BDC unit in the engine (paper §3.2 Fig. 4, V0–V3; spec §1.2): one sign per unit, on
+//! `k·x + b`; the first conv of the main path runs on the packed signs by XNOR/popcount with
+//! its output step fused; later main-path convs and the per-channel weight branch see *real*
+//! activations with binary weights (spec pitfall 1), so they run as float GEMMs on `±α`
+//! weight panels unpacked once at load from the stored bits.
+use crate::bitpack;
+use crate::fconv::{Affine, Epilogue, FloatConv};
+use crate::isa::Isa;
+use crate::layer::BinaryLayer;
+use crate::ops::{global_avg_pool, residual, sigmoid};
+use crate::output::{RPRelu, SignStep};
+use crate::tensor::Tensor;
+
+/// A binary-weight conv on real activations (`α_o·sign(W)`), its BN folded in, then RPReLU.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RealBinaryStage {
+    pub conv: FloatConv,
+    pub rprelu: RPRelu,
+}
+
+/// `σ(MulBiconv_N(AvgPool(X)))·X`: N binary-weight 1×1s on the pooled vector with RPReLU
+/// between (spec §1.2, `SEBlock(C, reduction=1)`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ChannelWeightBranch {
+    /// `(co × ci)` row-major `±α` matrices.
+    pub convs: Vec<Vec<f32>>,
+    pub acts: Vec<RPRelu>,
+    pub channels: usize,
+}
+
+impl ChannelWeightBranch {
+    pub fn weights(&self, pooled: &[f32]) -> Vec<f32> {
+        let c = self.channels;
+        let mut z = pooled.to_vec();
+        for (i, m) in self.convs.iter().enumerate() {
+            if i > 0 {
+                self.acts[i - 1].apply(&mut z);
+            }
+            z = (0..c).map(|o| m[o * c..(o + 1) * c].iter().zip(&z).map(|(&w, &v)| w * v).sum()).collect();
+        }
+        z.iter().map(|&v| sigmoid(v)).collect()
+    }
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct BdcUnit {
+    pub ci: usize,
+    pub co: usize,
+    pub stride: usize,
+    /// The redistribution `k·x + b` whose sign the first conv reads.
+    pub sign: SignStep,
+    pub first: BinaryLayer,
+    pub rest: Vec<RealBinaryStage>,
+    pub branch: Option<ChannelWeightBranch>,
+    /// `bn_fp` on the identity (BN configs only).
+    pub identity_bn: Option<Affine>,
+}
+
+impl BdcUnit {
+    pub fn forward(&self, isa: Isa, x: &Tensor) -> Tensor {
+        let packed = bitpack::pack(isa, x, &self.sign.scale, &self.sign.shift);
+        let mut h = self.first.forward(isa, &packed, None, true, None).real.expect("real output");
+        for stage in &self.rest {
+            h = stage.conv.forward(&h, Epilogue::default());
+            for px in h.data.chunks_exact_mut(h.c) {
+                stage.rprelu.apply(px);
+            }
+        }
+        let mut identity = residual(x, self.co, self.stride);
+        if let Some(bn) = &self.identity_bn {
+            for px in identity.data.chunks_exact_mut(self.co) {
+                for ((v, &s), &b) in px.iter_mut().zip(&bn.scale).zip(&bn.shift) {
+                    *v = *v * s + b;
+                }
+            }
+        }
+        let weights = self.branch.as_ref().map(|br| {
+            let pooled = global_avg_pool(&h);
+            (0..h.n).flat_map(|b| br.weights(&pooled[b * self.co..(b + 1) * self.co])).collect::<Vec<f32>>()
+        });
+        let hw = h.h * h.w;
+        for (p, (px, id)) in h.data.chunks_exact_mut(self.co).zip(identity.data.chunks_exact(self.co)).enumerate() {
+            match &weights {
+                Some(wv) => {
+                    let s = &wv[(p / hw) * self.co..][..self.co];
+                    for ((v, &i), &s) in px.iter_mut().zip(id).zip(s) {
+                        *v = *v * s + i;
+                    }
+                }
+                None => px.iter_mut().zip(id).for_each(|(v, &i)| *v += i),
+            }
+        }
+        h
+    }
+}
