@@ -117,13 +117,21 @@ pub fn run<F>(isa: Isa, input: &PackedTensor, weights: &BinaryConvWeights, strid
 where
     F: Fn(usize, &[i32]) + Sync,
 {
+    run_with_scratch(isa, input, weights, stride, 0, |row, dots, _| emit(row, dots))
+}
+
+/// As `run`, also handing each worker a reusable f32 scratch row of `scratch_len`.
+pub fn run_with_scratch<F>(isa: Isa, input: &PackedTensor, weights: &BinaryConvWeights, stride: usize, scratch_len: usize, emit: F)
+where
+    F: Fn(usize, &[i32], &mut [f32]) + Sync,
+{
     assert_eq!(input.c, weights.ci, "binary conv: input has {} channels, weights expect {}", input.c, weights.ci);
     let g = weights.geometry(input.h, input.w, stride);
     let isa = Isa::clamp(isa);
     let image_words = input.h * input.w * input.words;
     (0..input.n * g.ho).into_par_iter().for_each_init(
-        || vec![0i32; g.wo * g.co_pad],
-        |buf, row| {
+        || (vec![0i32; g.wo * g.co_pad], vec![0f32; scratch_len]),
+        |(buf, scratch), row| {
             let (b, oy) = (row / g.ho, row % g.ho);
             let image = &input.data[b * image_words..(b + 1) * image_words];
             match isa {
@@ -133,7 +141,7 @@ where
                 Isa::Avx2 => unsafe { kernels::avx2::bconv_row(image, &weights.bits, &g, oy, buf) },
                 _ => kernels::scalar::bconv_row(image, &weights.bits, &g, oy, buf),
             }
-            emit(row, buf);
+            emit(row, buf, scratch);
         },
     );
 }

@@ -30,34 +30,55 @@ impl BinaryLayer {
     ) -> LayerOutput {
         let g = self.weights.geometry(input.h, input.w, self.stride);
         let co = self.weights.co;
+        let mut real = keep_real.then(|| Tensor::zeros(input.n, g.ho, g.wo, co));
+        let mut packed = next_sign.map(|_| PackedTensor::zeros(input.n, g.ho, g.wo, co));
+        self.forward_into(isa, input, residual, real.as_mut(), next_sign.zip(packed.as_mut()));
+        LayerOutput { real, packed }
+    }
+
+    /// As `forward`, into buffers the caller owns (an engine reuses its activation buffers:
+    /// fresh allocations cost page faults comparable to the popcount work itself).
+    pub fn forward_into(
+        &self,
+        isa: Isa,
+        input: &PackedTensor,
+        residual: Option<&Tensor>,
+        mut real: Option<&mut Tensor>,
+        mut next: Option<(&SignStep, &mut PackedTensor)>,
+    ) {
+        let g = self.weights.geometry(input.h, input.w, self.stride);
+        let co = self.weights.co;
         let (n, ho, wo) = (input.n, g.ho, g.wo);
         if let Some(r) = residual {
             assert_eq!(r.shape(), [n, ho, wo, co], "binary layer: residual shape");
         }
-        let mut real = keep_real.then(|| Tensor::zeros(n, ho, wo, co));
-        let mut packed = next_sign.map(|_| PackedTensor::zeros(n, ho, wo, co));
-        let real_ptr = RowPtr(real.as_mut().map_or(std::ptr::null_mut(), |t| t.data.as_mut_ptr()));
-        let packed_ptr = RowPtr(packed.as_mut().map_or(std::ptr::null_mut(), |t| t.data.as_mut_ptr()));
+        if let Some(t) = real.as_deref_mut() {
+            assert_eq!(t.shape(), [n, ho, wo, co], "binary layer: output shape");
+        }
+        if let Some((_, p)) = next.as_mut() {
+            assert_eq!([p.n, p.h, p.w, p.c], [n, ho, wo, co], "binary layer: packed output shape");
+        }
+        let keep_real = real.is_some();
+        let real_ptr = RowPtr(real.map_or(std::ptr::null_mut(), |t| t.data.as_mut_ptr()));
+        let next_sign = next.as_ref().map(|(s, _)| *s);
+        let packed_ptr = RowPtr(next.map_or(std::ptr::null_mut(), |(_, p)| p.data.as_mut_ptr()));
         let words = crate::tensor::words_for(co);
         let isa = Isa::clamp(isa);
-        bconv::run(isa, input, &self.weights, self.stride, |row, dots| {
-            let len = wo * co;
-            let mut scratch;
+        let len = wo * co;
+        bconv::run_with_scratch(isa, input, &self.weights, self.stride, len, |row, dots, scratch| {
             let dst: &mut [f32] = if keep_real {
                 // SAFETY: each row index is visited once; rows are disjoint.
                 unsafe { real_ptr.row(row * len, len) }
             } else {
-                scratch = vec![0.0f32; len];
-                &mut scratch
+                scratch
             };
-            self.output.apply_row(dots, g.co_pad, residual.map(|r| &r.data[row * len..(row + 1) * len]), dst);
+            self.output.apply_row(isa, dots, g.co_pad, residual.map(|r| &r.data[row * len..(row + 1) * len]), dst);
             if let Some(sign) = next_sign {
                 // SAFETY: as above, one packed row per output row.
                 let bits = unsafe { packed_ptr.row(row * wo * words, wo * words) };
                 sign.pack_row(isa, dst, bits);
             }
         });
-        LayerOutput { real, packed }
     }
 
     /// Plain reference of the same computation (bconv reference + scalar output step).
@@ -66,7 +87,7 @@ impl BinaryLayer {
         let co = self.weights.co;
         let dots = bconv::reference(input, &self.weights, self.stride);
         let mut real = Tensor::zeros(input.n, g.ho, g.wo, co);
-        self.output.apply_row(&dots, co, residual.map(|r| r.data.as_slice()), &mut real.data);
+        self.output.apply_row(Isa::Scalar, &dots, co, residual.map(|r| r.data.as_slice()), &mut real.data);
         let packed = next_sign.map(|s| {
             let mut p = PackedTensor::zeros(input.n, g.ho, g.wo, co);
             crate::bitpack::pack_reference(&real.data, co, &s.scale, &s.shift, &mut p.data);

@@ -40,8 +40,34 @@ pub struct SignStep {
 
 impl OutputStep {
     /// Applies the step to one row of dots (`pixels × co_pad`), writing `pixels × co` floats;
-    /// `residual` (same layout as `out`) is added last.
-    pub fn apply_row(&self, dots: &[i32], co_pad: usize, residual: Option<&[f32]>, out: &mut [f32]) {
+    /// `residual` (same layout as `out`) is added last. Every ISA runs the same IEEE
+    /// operations in the same order (no fused multiply-add), so all paths agree bit for bit.
+    pub fn apply_row(&self, isa: Isa, dots: &[i32], co_pad: usize, residual: Option<&[f32]>, out: &mut [f32]) {
+        match Isa::clamp(isa) {
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => unsafe { self.apply_row_avx512(dots, co_pad, residual, out) },
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => unsafe { self.apply_row_avx2(dots, co_pad, residual, out) },
+            _ => self.apply_row_portable(dots, co_pad, residual, out),
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn apply_row_avx512(&self, dots: &[i32], co_pad: usize, residual: Option<&[f32]>, out: &mut [f32]) {
+        self.apply_row_portable(dots, co_pad, residual, out)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn apply_row_avx2(&self, dots: &[i32], co_pad: usize, residual: Option<&[f32]>, out: &mut [f32]) {
+        self.apply_row_portable(dots, co_pad, residual, out)
+    }
+
+    /// The loop LLVM vectorises for whichever target features the caller enables (iterators,
+    /// not indices, so that no bounds check blocks it).
+    #[inline(always)]
+    fn apply_row_portable(&self, dots: &[i32], co_pad: usize, residual: Option<&[f32]>, out: &mut [f32]) {
         let co = self.scale.len();
         for (p, dst) in out.chunks_exact_mut(co).enumerate() {
             let d = &dots[p * co_pad..p * co_pad + co];
@@ -50,7 +76,10 @@ impl OutputStep {
                 *y = dot as f32 * s + b;
             }
             if let Some(r) = &self.rprelu {
-                r.apply(dst);
+                for (((x, &b0), &a), &b1) in dst.iter_mut().zip(&r.bias0).zip(&r.slope).zip(&r.bias1) {
+                    let y = *x + b0;
+                    *x = (if y > 0.0 { y } else { a * y }) + b1;
+                }
             }
             if let Some(res) = residual {
                 for (y, &r) in dst.iter_mut().zip(&res[p * co..(p + 1) * co]) {

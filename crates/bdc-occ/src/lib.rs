@@ -1,4 +1,5 @@
 //! Library side of the `bdc-occ` command, so that tests can call what the subcommands do.
+pub mod bench;
 pub mod cost;
 pub mod demo;
 pub mod devices;

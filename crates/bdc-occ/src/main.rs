@@ -168,6 +168,23 @@ enum Command {
         #[arg(long, default_value_t = 8)]
         limit: usize,
     },
+    /// The engine against float baselines, side by side in this run (same shapes, same
+    /// threads): the standard binary layer per ISA against a float conv in our float path and
+    /// in ONNX Runtime (`--ort`, via scripts/bench_ort.py), and ResNet-50 layers.
+    Bench {
+        /// Print the records as JSON instead of a table.
+        #[arg(long)]
+        json: bool,
+        /// Also time ONNX Runtime (needs `pip install onnxruntime onnx`).
+        #[arg(long)]
+        ort: bool,
+        /// Thread counts to run.
+        #[arg(long, value_delimiter = ',', default_value = "1,2")]
+        threads: Vec<usize>,
+        /// Minimum seconds per timing.
+        #[arg(long, default_value_t = 0.5)]
+        min_seconds: f64,
+    },
     /// Synthesize a tiny world, train a small BDC-T on it, evaluate on held-out scenes, render;
     /// ends with `mIoU: NN.NN`. Lays out DIR/data, DIR/run, DIR/eval.json, DIR/predictions,
     /// DIR/renders.
@@ -330,6 +347,14 @@ fn run() -> Result<()> {
         Command::Viz { data, predictions, split, run, out, limit } => {
             let n = bdc_occ::render::viz(&data, &predictions, &split, run.as_deref(), &out, limit)?;
             println!("rendered {n} sample(s) into {}", out.display());
+        }
+        Command::Bench { json, ort, threads, min_seconds } => {
+            let records = bdc_occ::bench::run(&bdc_occ::bench::BenchOptions { threads, ort, min_seconds })?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&records)?);
+            } else {
+                print!("{}", bdc_occ::bench::table(&records));
+            }
         }
         Command::Demo { out, train_seconds, seed } => {
             bdc_occ::demo::demo(&bdc_occ::demo::DemoOptions { out, train_seconds, seed })?;
