@@ -23,6 +23,11 @@ pub struct BinaryConvWeights {
     pub co_pad: usize,
     pub bits: Vec<u64>,
     pub alpha: Vec<f32>,
+    /// Latent weights that are exactly 0, as `(o, tap, i)`: the reference's `sign(0) = 0`
+    /// makes such a tap contribute nothing, while one bit can only say ±1. They pack as +1
+    /// and the run subtracts the activation sign they wrongly added (rare: trained weights
+    /// are almost never exactly 0, but a checkpoint may hold some).
+    pub zeros: Vec<(usize, usize, usize)>,
 }
 
 impl BinaryConvWeights {
@@ -33,7 +38,14 @@ impl BinaryConvWeights {
         let per = ci * k * k;
         let alpha = weight.chunks_exact(per).map(|w| w.iter().map(|v| v.abs()).sum::<f32>() / per as f32).collect();
         let signs: Vec<bool> = weight.iter().map(|&v| v < 0.0).collect();
-        Self::from_signs(&signs, alpha, co, ci, k)
+        let mut w = Self::from_signs(&signs, alpha, co, ci, k);
+        for (idx, &v) in weight.iter().enumerate() {
+            if v == 0.0 {
+                let (o, rem) = (idx / (ci * k * k), idx % (ci * k * k));
+                w.zeros.push((o, rem % (k * k), rem / (k * k)));
+            }
+        }
+        w
     }
 
     /// From OIHW sign flags (true = −1) and α.
@@ -50,11 +62,14 @@ impl BinaryConvWeights {
                 }
             }
         }
-        Self { co, ci, k, words, co_pad, bits, alpha }
+        Self { co, ci, k, words, co_pad, bits, alpha, zeros: Vec::new() }
     }
 
-    /// The sign (+1/−1) of weight `(o, i, tap)`.
+    /// The sign (+1/−1, or 0 for an exactly-zero latent weight) of weight `(o, i, tap)`.
     pub fn sign(&self, o: usize, i: usize, tap: usize) -> i32 {
+        if self.zeros.contains(&(o, tap, i)) {
+            return 0;
+        }
         if self.bits[(tap * self.words + i / 64) * self.co_pad + o] >> (i % 64) & 1 == 1 {
             -1
         } else {
@@ -141,6 +156,9 @@ where
                 Isa::Avx2 => unsafe { kernels::avx2::bconv_row(image, &weights.bits, &g, oy, buf) },
                 _ => kernels::scalar::bconv_row(image, &weights.bits, &g, oy, buf),
             }
+            if !weights.zeros.is_empty() {
+                correct_zero_weights(image, &weights.zeros, &g, oy, buf);
+            }
             emit(row, buf, scratch);
         },
     );
@@ -158,4 +176,25 @@ pub fn dots(isa: Isa, input: &PackedTensor, weights: &BinaryConvWeights, stride:
         }
     });
     out.into_inner().expect("lock")
+}
+
+/// Removes the `+a` that each exactly-zero weight added to row `oy`'s dots (see `zeros`).
+fn correct_zero_weights(image: &[u64], zeros: &[(usize, usize, usize)], g: &BconvGeom, oy: usize, dots: &mut [i32]) {
+    let (ky0, ky1) = g.ky_range(oy);
+    for &(o, tap, i) in zeros {
+        let (ky, kx) = (tap / g.k, tap % g.k);
+        if ky < ky0 || ky >= ky1 {
+            continue;
+        }
+        let iy = oy * g.stride + ky - g.pad;
+        for ox in 0..g.wo {
+            let (kx0, kx1) = g.kx_range(ox);
+            if kx < kx0 || kx >= kx1 {
+                continue;
+            }
+            let ix = ox * g.stride + kx - g.pad;
+            let negative = image[g.pixel(iy, ix) + i / 64] >> (i % 64) & 1 == 1;
+            dots[ox * g.co_pad + o] -= if negative { -1 } else { 1 };
+        }
+    }
 }

@@ -9,6 +9,7 @@ pub mod fconv;
 pub mod isa;
 pub mod kernels;
 pub mod layer;
+pub mod net;
 pub mod ops;
 pub mod output;
 pub mod tensor;

@@ -102,3 +102,92 @@ pub fn resize_bilinear(x: &Tensor, ho: usize, wo: usize, align_corners: bool) ->
     });
     out
 }
+
+/// `max_pool2d(3, stride 2, padding 1)` (ResNet's stem), padding as −∞.
+pub fn max_pool3s2(x: &Tensor) -> Tensor {
+    let (ho, wo, c) = ((x.h + 2 - 3) / 2 + 1, (x.w + 2 - 3) / 2 + 1, x.c);
+    let mut out = Tensor::zeros(x.n, ho, wo, c);
+    out.data.par_chunks_mut(wo * c).enumerate().for_each(|(row, dst)| {
+        let (b, oy) = (row / ho, row % ho);
+        for ox in 0..wo {
+            let d = &mut dst[ox * c..(ox + 1) * c];
+            d.fill(f32::NEG_INFINITY);
+            for ky in 0..3 {
+                let iy = (2 * oy + ky) as isize - 1;
+                if iy < 0 || iy >= x.h as isize {
+                    continue;
+                }
+                for kx in 0..3 {
+                    let ix = (2 * ox + kx) as isize - 1;
+                    if ix < 0 || ix >= x.w as isize {
+                        continue;
+                    }
+                    let src = &x.data[((b * x.h + iy as usize) * x.w + ix as usize) * c..][..c];
+                    for (o, &v) in d.iter_mut().zip(src) {
+                        if v > *o {
+                            *o = v;
+                        }
+                    }
+                }
+            }
+        }
+    });
+    out
+}
+
+/// Nearest resize to `(ho, wo)` (PyTorch `mode='nearest'`: `floor(o·in/out)`).
+pub fn resize_nearest(x: &Tensor, ho: usize, wo: usize) -> Tensor {
+    let c = x.c;
+    let mut out = Tensor::zeros(x.n, ho, wo, c);
+    let sy = x.h as f32 / ho as f32;
+    let sx = x.w as f32 / wo as f32;
+    out.data.par_chunks_mut(wo * c).enumerate().for_each(|(row, dst)| {
+        let (b, oy) = (row / ho, row % ho);
+        let iy = ((oy as f32 * sy).floor() as usize).min(x.h - 1);
+        for ox in 0..wo {
+            let ix = ((ox as f32 * sx).floor() as usize).min(x.w - 1);
+            dst[ox * c..(ox + 1) * c].copy_from_slice(&x.data[((b * x.h + iy) * x.w + ix) * c..][..c]);
+        }
+    });
+    out
+}
+
+/// Concatenation along channels.
+pub fn concat(a: &Tensor, b: &Tensor) -> Tensor {
+    assert_eq!([a.n, a.h, a.w], [b.n, b.h, b.w], "concat: spatial shapes differ");
+    let mut out = Tensor::zeros(a.n, a.h, a.w, a.c + b.c);
+    for ((dst, pa), pb) in out.data.chunks_exact_mut(a.c + b.c).zip(a.data.chunks_exact(a.c)).zip(b.data.chunks_exact(b.c)) {
+        dst[..a.c].copy_from_slice(pa);
+        dst[a.c..].copy_from_slice(pb);
+    }
+    out
+}
+
+/// Channels `[from, to)`.
+pub fn channels(x: &Tensor, from: usize, to: usize) -> Tensor {
+    let mut out = Tensor::zeros(x.n, x.h, x.w, to - from);
+    for (dst, src) in out.data.chunks_exact_mut(to - from).zip(x.data.chunks_exact(x.c)) {
+        dst.copy_from_slice(&src[from..to]);
+    }
+    out
+}
+
+/// `x + y` elementwise, then `· scale`.
+pub fn add_scaled(x: &Tensor, y: &Tensor, scale: f32) -> Tensor {
+    assert_eq!(x.shape(), y.shape(), "add: shapes differ");
+    let data = x.data.iter().zip(&y.data).map(|(&a, &b)| if scale == 1.0 { a + b } else { (a + b) * scale }).collect();
+    Tensor { data, ..*x }
+}
+
+pub fn relu_inplace(x: &mut Tensor) {
+    x.data.par_iter_mut().for_each(|v| *v = v.max(0.0));
+}
+
+/// PyTorch `Softplus(β = 1, threshold = 20)`.
+pub fn softplus_inplace(x: &mut Tensor) {
+    x.data.par_iter_mut().for_each(|v| {
+        if *v <= 20.0 {
+            *v = v.exp().ln_1p();
+        }
+    });
+}

@@ -140,3 +140,44 @@ fn the_fused_layer_matches_its_reference_on_every_isa() {
         }
     }
 }
+
+#[test]
+fn exactly_zero_weights_contribute_nothing_as_in_the_reference() {
+    let mut rng = Rng::new(5);
+    let (h, w, ci, co) = (6, 7, 70, 20);
+    let x = Tensor::from_vec(1, h, w, ci, rng.vec(h * w * ci));
+    let packed = bitpack::pack(Isa::Scalar, &x, &vec![1.0; ci], &vec![0.0; ci]);
+    let mut latent = rng.vec(co * ci * 9);
+    for idx in [0, 5, 77, 1000, co * ci * 9 - 1] {
+        latent[idx] = 0.0;
+    }
+    let weights = BinaryConvWeights::from_latent(&latent, co, ci, 3);
+    assert_eq!(weights.zeros.len(), 5);
+    // The reference by hand: Σ sign(x)·sign(w) with sign(0) = 0, in-image taps only.
+    let sgn = |v: f32| if v > 0.0 { 1 } else if v < 0.0 { -1 } else { 0 };
+    let mut want = vec![0i32; h * w * co];
+    for oy in 0..h {
+        for ox in 0..w {
+            for o in 0..co {
+                let mut dot = 0;
+                for ky in 0..3 {
+                    for kx in 0..3 {
+                        let (iy, ix) = (oy as isize + ky as isize - 1, ox as isize + kx as isize - 1);
+                        if iy < 0 || ix < 0 || iy >= h as isize || ix >= w as isize {
+                            continue;
+                        }
+                        for i in 0..ci {
+                            let a = if x.data[((iy as usize) * w + ix as usize) * ci + i] < 0.0 { -1 } else { 1 };
+                            dot += a * sgn(latent[(o * ci + i) * 9 + ky * 3 + kx]);
+                        }
+                    }
+                }
+                want[(oy * w + ox) * co + o] = dot;
+            }
+        }
+    }
+    assert_eq!(bconv::reference(&packed, &weights, 1), want);
+    for isa in Isa::available() {
+        assert_eq!(bconv::dots(isa, &packed, &weights, 1), want, "{isa}");
+    }
+}

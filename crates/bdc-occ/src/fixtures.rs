@@ -356,15 +356,20 @@ fn run_engine_fixture(json_path: &Path) -> Result<Outcome> {
     if json.get("mode").and_then(Value::as_str) == Some("train") {
         return Ok(Outcome::Skipped("a gradient fixture (the engine has no backward)".into()));
     }
-    if kind != "BinaryConv2dBDC" {
+    let pth = json_path.with_extension("pth");
+    if kind == "BEVDetOCC" {
+        return run_engine_network_fixture(&json, &pth);
+    }
+    if json.get("family").and_then(Value::as_str) != Some("BDC") {
         return Ok(Outcome::Skipped(format!("the engine does not lower `{kind}` yet")));
     }
-    let pth = json_path.with_extension("pth");
     let weights = StateDict::from_pth_key(&pth, Some("state_dict"))?;
     let inputs = StateDict::from_pth_key(&pth, Some("inputs"))?;
     let outputs = StateDict::from_pth_key(&pth, Some("outputs"))?;
-    let stride = json.pointer("/args/stride").and_then(Value::as_u64).unwrap_or(1) as usize;
-    let unit = crate::lower::bdc_unit(&weights, "", stride)?;
+    // The module tree fixes the structure (strides, shapes); the walk reads the weights.
+    let spec = ModuleSpec::from_json(&json)?;
+    let (module, _) = DescribedModule::build(&spec, &Device::flex())?.load(&weights, LoadMode::Strict)?;
+    let unit = crate::lower::any_module(&module.state(), "", &module.module)?;
     let x = inputs.get("x").ok_or_else(|| anyhow!("{}: inputs lack `x`", pth.display()))?;
     let y_ref = outputs.get("y").ok_or_else(|| anyhow!("{}: outputs lack `y`", pth.display()))?;
     let [n, c, h, w] = x.shape[..] else { bail!("input `x` has shape {:?}, expected NCHW", x.shape) };
@@ -385,4 +390,70 @@ fn run_engine_fixture(json_path: &Path) -> Result<Outcome> {
         }
     }
     Ok(if c.failures.is_empty() { Outcome::Passed(c.total) } else { Outcome::Failed(c.failures.join("; "), c.total) })
+}
+
+/// NHWC engine tensor → NCHW values.
+fn nchw(t: &bdc_engine::Tensor) -> Vec<f32> {
+    t.to_nchw()
+}
+
+/// A whole network through the engine on every ISA path: the intermediates the fixture
+/// records (neck, BEV, BEV stages, BEV neck, logits) within tolerance, the argmax equal except
+/// at the reference's near-ties, and the logits identical across ISA paths.
+fn run_engine_network_fixture(json: &Value, pth: &Path) -> Result<Outcome> {
+    use bdc_engine::{Isa, Tensor as EngineTensor};
+    let cfg = NetConfig::from_fixture_args(json.get("args").unwrap_or(&Value::Null))?;
+    let device = Device::flex();
+    let weights = StateDict::from_pth_key(pth, Some("state_dict"))?;
+    let inputs = StateDict::from_pth_key(pth, Some("inputs"))?;
+    let outputs = StateDict::from_pth_key(pth, Some("outputs"))?;
+    let net = BevDetOcc::new(&cfg.model, &device)?;
+    let (net, _) = bdc_nn::state_dict::load(net, &weights, LoadMode::Strict, &device)?;
+    let engine = match crate::lower::network(&net) {
+        Ok(e) => e,
+        Err(e) => return Ok(Outcome::Skipped(format!("{e:#}"))),
+    };
+    let imgs = inputs.get("imgs").ok_or_else(|| anyhow!("inputs lack `imgs`"))?;
+    let [b, n, c, h, w] = imgs.shape[..] else { bail!("imgs must be (B, N, 3, H, W), got {:?}", imgs.shape) };
+    let x = EngineTensor::from_nchw(b * n, c, h, w, &imgs.values);
+    let geometry = geometry_from_inputs(&inputs)?;
+    let plan = crate::lower::pool_plan(&net, &geometry)?;
+    let mut ck = Checker { tol: tolerance(json), failures: Vec::new(), total: Deviation::default() };
+    let mut first: Option<Vec<f32>> = None;
+    for isa in Isa::available() {
+        let out = engine.forward(isa, &x, &plan, b);
+        let mut named = |name: &str, got: Vec<f32>| {
+            if let Some(reference) = outputs.get(name) {
+                ck.check(&format!("{name} ({isa})"), &got, reference);
+            }
+        };
+        named("neck", nchw(&out.neck));
+        named("bev", nchw(&out.bev));
+        for (i, f) in out.bev_backbone.iter().enumerate() {
+            named(&format!("bev_backbone.{i}"), nchw(f));
+        }
+        named("bev_neck", nchw(&out.bev_neck));
+        named("occ_logits", out.logits.clone());
+        if let (Some(ref_logits), Some(ref_argmax)) = (outputs.get("occ_logits"), outputs.get("occ_argmax")) {
+            let classes = *ref_logits.shape.last().unwrap_or(&1);
+            let mut bad = 0;
+            for (v, (ours, theirs)) in out.logits.chunks(classes).zip(ref_logits.values.chunks(classes)).enumerate() {
+                let mine = ours.iter().enumerate().max_by(|a, b| a.1.total_cmp(b.1)).map(|x| x.0).unwrap_or(0);
+                let reference = ref_argmax.values.get(v).copied().unwrap_or(-1.0) as usize;
+                let gap = (theirs[reference.min(classes - 1)] - theirs[mine]).abs() as f64;
+                if mine != reference && gap > ck.tol.abs + ck.tol.rel * theirs[mine].abs() as f64 {
+                    bad += 1;
+                }
+            }
+            if bad > 0 {
+                ck.failures.push(format!("occ_argmax ({isa}): {bad} voxel(s) differ beyond near-ties"));
+            }
+        }
+        match &first {
+            None => first = Some(out.logits),
+            Some(f) if *f != out.logits => ck.failures.push(format!("{isa}: logits differ from the {} path", Isa::Scalar)),
+            _ => {}
+        }
+    }
+    Ok(if ck.failures.is_empty() { Outcome::Passed(ck.total) } else { Outcome::Failed(ck.failures.join("; "), ck.total) })
 }

@@ -136,3 +136,217 @@ pub fn bdc_unit(sd: &StateDict, prefix: &str, stride: usize) -> Result<BdcUnit> 
     let identity_bn = if has(sd, prefix, "bn_fp.weight") { Some(bn(sd, &key(prefix, "bn_fp"), co)?) } else { None };
     Ok(BdcUnit { ci, co, stride, sign, first, rest, branch, identity_bn })
 }
+
+// ---------------------------------------------------------------------------------------------
+// Whole networks: a walk over the training graph's module tree (which fixes the structure:
+// strides, shapes, which parts exist), reading every tensor from the state dict by the key
+// path the walk is at.
+use bdc_engine::net::{
+    BevNeck, BinModule, BinaryBlock, FinalConv, FloatBlock, ImgNeck, Network, NeckLayer, OccHead, Pair, PairShape,
+    ResNet, StageBlock, ViewTransformer,
+};
+use bdc_nn::layers::Conv2d;
+use bdc_nn::net::bev_backbone::StageBlock as NnStageBlock;
+use bdc_nn::net::bev_neck::{NeckLayer as NnNeckLayer, StepKind};
+use bdc_nn::net::head::{FinalConv as NnFinalConv, MlpLayer};
+use bdc_nn::net::resnet::{ConvOrNorm, ImgBackbone};
+use bdc_nn::net::bevdet_occ::ImgNeck as NnImgNeck;
+use bdc_nn::net::BevDetOcc;
+use bdc_nn::spec::{AnyModule, AnyUnit};
+
+/// A float conv at `prefix` (`weight`, optional `bias`), with the BN at `bn_prefix` folded in.
+fn float_conv(sd: &StateDict, prefix: &str, conv: &Conv2d, bn_prefix: Option<&str>) -> Result<FloatConv> {
+    let w = get(sd, prefix, "weight", None)?;
+    let (co, ci, k) = conv_shape(w, &key(prefix, "weight"))?;
+    let bias = if conv.bias.is_some() { Some(get(sd, prefix, "bias", Some(&[co]))?.values.as_slice()) } else { None };
+    let affine = bn_prefix.map(|p| bn(sd, p, co)).transpose()?;
+    Ok(FloatConv::from_oihw(&w.values, bias, affine.as_ref(), co, ci, k, conv.stride, conv.padding))
+}
+
+fn pair_shape(s: bdc_nn::shapes::PairShape) -> PairShape {
+    use bdc_nn::shapes::PairShape as S;
+    match s {
+        S::Down => PairShape::Down,
+        S::Up => PairShape::Up,
+        S::FusionDecrease => PairShape::FusionDecrease,
+        S::FusionIncrease => PairShape::FusionIncrease,
+        S::DownConstant => PairShape::DownConstant,
+    }
+}
+
+fn any_unit(sd: &StateDict, prefix: &str, u: &AnyUnit) -> Result<BinModule> {
+    match u {
+        AnyUnit::Bdc(b) => Ok(BinModule::Unit(bdc_unit(sd, prefix, b.stride)?)),
+        AnyUnit::BdcPair(p) => Ok(BinModule::Pair(Pair {
+            shape: pair_shape(p.shape),
+            biconv_1: bdc_unit(sd, &key(prefix, "biconv_1"), p.biconv_1.stride)?,
+            biconv_2: bdc_unit(sd, &key(prefix, "biconv_2"), p.biconv_2.stride)?,
+        })),
+        _ => bail!("`{prefix}`: the engine runs the BDC family and float FlashOcc; this unit family is not lowered yet"),
+    }
+}
+
+/// Any unit, shape or residual block of the BDC family at `prefix`.
+pub fn any_module(sd: &StateDict, prefix: &str, m: &AnyModule) -> Result<StageBlock> {
+    match m {
+        AnyModule::Unit(u) => Ok(StageBlock::Module(any_unit(sd, prefix, u)?)),
+        AnyModule::Block(b) => Ok(StageBlock::Binary(BinaryBlock {
+            conv1: any_unit(sd, &key(prefix, "conv1"), &b.conv1)?,
+            conv2: any_unit(sd, &key(prefix, "conv2"), &b.conv2)?,
+            downsample: b.downsample.as_ref().map(|d| any_unit(sd, &key(prefix, "downsample"), d)).transpose()?,
+            relu: rprelu(sd, &key(prefix, "relu"), b.relu.pr_prelu.weight.dims()[0])?,
+        })),
+    }
+}
+
+/// Lowers a whole network (its weights as `net` holds them).
+pub fn network(net: &BevDetOcc) -> Result<Network> {
+    let sd = bdc_nn::state_dict::collect(net);
+    let sd = &sd;
+    // Image backbone: mmdet's ResNet (float).
+    let ImgBackbone::Float(r) = &net.img_backbone else {
+        bail!("the engine does not lower the binarized image backbone of BDC-S yet");
+    };
+    let mut stages = Vec::new();
+    for (s, blocks) in [&r.layer1, &r.layer2, &r.layer3, &r.layer4].iter().enumerate() {
+        let mut out = Vec::new();
+        for (j, b) in blocks.iter().enumerate() {
+            let p = format!("img_backbone.layer{}.{j}", s + 1);
+            let mut convs = vec![
+                float_conv(sd, &key(&p, "conv1"), &b.conv1, Some(&key(&p, "bn1")))?,
+                float_conv(sd, &key(&p, "conv2"), &b.conv2, Some(&key(&p, "bn2")))?,
+            ];
+            if let Some(c3) = &b.conv3 {
+                convs.push(float_conv(sd, &key(&p, "conv3"), c3, Some(&key(&p, "bn3")))?);
+            }
+            let downsample = match &b.downsample {
+                Some(layers) => match layers.first() {
+                    Some(ConvOrNorm::Conv(c)) => Some(float_conv(sd, &key(&p, "downsample.0"), c, Some(&key(&p, "downsample.1")))?),
+                    _ => bail!("`{p}.downsample`: expected conv then BN"),
+                },
+                None => None,
+            };
+            out.push(FloatBlock { convs, downsample });
+        }
+        stages.push(out);
+    }
+    let img_backbone = ResNet {
+        stem: float_conv(sd, "img_backbone.conv1", &r.conv1, Some("img_backbone.bn1"))?,
+        stages,
+        out_indices: r.out_indices.clone(),
+    };
+    let img_neck = match &net.img_neck {
+        NnImgNeck::Float(n) => ImgNeck::Float {
+            laterals: n
+                .lateral_convs
+                .iter()
+                .enumerate()
+                .map(|(i, l)| float_conv(sd, &format!("img_neck.lateral_convs.{i}.conv"), &l.conv, None))
+                .collect::<Result<_>>()?,
+            fpn: float_conv(sd, "img_neck.fpn_convs.0.conv", &n.fpn_convs[0].conv, None)?,
+        },
+        NnImgNeck::Binary(n) => {
+            let mut laterals = Vec::new();
+            for (level, lat) in n.lateral_convs.iter().enumerate() {
+                let steps: Vec<&AnyUnit> = match lat {
+                    bdc_nn::net::binary_fpn::Lateral::Level0(l) => [&l.l_conv_0_0, &l.l_conv_0_1, &l.l_conv_0_2, &l.l_conv_0_3, &l.l_conv_0_4].into_iter().flatten().collect(),
+                    bdc_nn::net::binary_fpn::Lateral::Level1(l) => [&l.l_conv_1_0, &l.l_conv_1_1, &l.l_conv_1_2, &l.l_conv_1_3, &l.l_conv_1_4].into_iter().flatten().collect(),
+                };
+                laterals.push(
+                    steps
+                        .iter()
+                        .enumerate()
+                        .map(|(j, u)| any_unit(sd, &format!("img_neck.lateral_convs.{level}.l_conv_{level}_{j}"), u))
+                        .collect::<Result<Vec<_>>>()?,
+                );
+            }
+            ImgNeck::Binary { laterals, fpn: any_unit(sd, "img_neck.fpn_convs.0", &n.fpn_convs[0])? }
+        }
+    };
+    let vt = &net.img_view_transformer;
+    let view_transformer = ViewTransformer {
+        depth_net: float_conv(sd, "img_view_transformer.depth_net", &vt.depth_net, None)?,
+        depth_bins: vt.depth_bins,
+        out_channels: vt.out_channels,
+        grid: vt.grid_size,
+    };
+    let mut bev_backbone = Vec::new();
+    for (i, stage) in net.img_bev_encoder_backbone.layers.iter().enumerate() {
+        let mut blocks = Vec::new();
+        for (j, b) in stage.iter().enumerate() {
+            let p = format!("img_bev_encoder_backbone.layers.{i}.{j}");
+            blocks.push(match b {
+                NnStageBlock::Float(f) => StageBlock::Float(FloatBlock {
+                    convs: vec![
+                        float_conv(sd, &key(&p, "conv1"), &f.conv1, Some(&key(&p, "bn1")))?,
+                        float_conv(sd, &key(&p, "conv2"), &f.conv2, Some(&key(&p, "bn2")))?,
+                    ],
+                    downsample: f.downsample.as_ref().map(|d| float_conv(sd, &key(&p, "downsample"), d, None)).transpose()?,
+                }),
+                NnStageBlock::Binary(m) => any_module(sd, &p, m)?,
+            });
+        }
+        bev_backbone.push(blocks);
+    }
+    let neck = &net.img_bev_encoder_neck;
+    let neck_layers = |name: &str, layers: &[NnNeckLayer]| -> Result<Vec<NeckLayer>> {
+        let mut out: Vec<NeckLayer> = Vec::new();
+        for (i, l) in layers.iter().enumerate() {
+            let p = format!("img_bev_encoder_neck.{name}.{i}");
+            match l {
+                NnNeckLayer::Conv(c) => {
+                    let bn_next = matches!(layers.get(i + 1), Some(NnNeckLayer::Norm(_)));
+                    let bn_p = format!("img_bev_encoder_neck.{name}.{}", i + 1);
+                    out.push(NeckLayer::Conv { conv: float_conv(sd, &p, c, bn_next.then_some(bn_p.as_str()))?, relu: false });
+                }
+                NnNeckLayer::Norm(_) => {} // folded into the conv before it
+                NnNeckLayer::Unit(u) => out.push(NeckLayer::Module(any_unit(sd, &p, u)?)),
+                NnNeckLayer::Step(s) => match s.kind {
+                    StepKind::Relu => match out.last_mut() {
+                        Some(NeckLayer::Conv { relu, .. }) => *relu = true,
+                        _ => bail!("`{p}`: a ReLU that does not follow a conv"),
+                    },
+                    StepKind::Upsample2 => out.push(NeckLayer::Upsample2),
+                    StepKind::Softplus => bail!("`{p}`: softplus in a BEV neck"),
+                },
+            }
+        }
+        Ok(out)
+    };
+    let bev_neck = BevNeck {
+        up: neck.up.iter().enumerate().map(|(i, u)| any_unit(sd, &format!("img_bev_encoder_neck.up.{i}"), u)).collect::<Result<_>>()?,
+        conv: neck_layers("conv", &neck.conv)?,
+        up2: neck_layers("up2", &neck.up2)?,
+    };
+    let head = &net.occ_head;
+    let final_conv = match &head.final_conv {
+        NnFinalConv::Float(c) => FinalConv::Float(float_conv(sd, "occ_head.final_conv.conv", &c.conv, None)?),
+        NnFinalConv::Binary(u) => FinalConv::Binary(any_unit(sd, "occ_head.final_conv", u)?),
+    };
+    let linear = |i: usize| -> Result<FloatConv> {
+        let MlpLayer::Linear(_) = &head.predicter[i] else { bail!("occ_head.predicter.{i} is not a Linear") };
+        let p = format!("occ_head.predicter.{i}");
+        let w = get(sd, &p, "weight", None)?;
+        let [out, inp] = w.shape[..] else { bail!("`{p}.weight` has shape {:?}, expected (out, in)", w.shape) };
+        let b = get(sd, &p, "bias", Some(&[out]))?;
+        Ok(FloatConv::from_oihw(&w.values, Some(&b.values), None, out, inp, 1, 1, 0))
+    };
+    Ok(Network {
+        img_backbone,
+        img_neck,
+        view_transformer,
+        bev_backbone,
+        bev_neck,
+        head: OccHead { final_conv, hidden: linear(0)?, out: linear(2)?, dz: head.dz, num_classes: head.num_classes },
+        input_size: net.lss.input_size,
+    })
+}
+
+/// The pooling plan of one batch's calibration (the training graph's f64 geometry).
+pub fn pool_plan(net: &BevDetOcc, geometry: &bdc_nn::net::CameraGeometry) -> Result<bdc_engine::net::PoolPlan> {
+    let lifted = net.lss.lift(geometry)?;
+    let [dx, dy, dz] = net.img_view_transformer.grid_size;
+    let [fh, fw] = net.lss.feature_size();
+    let cells = geometry.sensor2egos.len() * dz * dy * dx;
+    Ok(bdc_engine::net::PoolPlan::from_indices(cells, net.img_view_transformer.depth_bins, fh * fw, &lifted.point_index, &lifted.cell_index))
+}

@@ -72,18 +72,25 @@ fn a_perturbed_reference_fails_and_a_corrupt_file_is_reported() {
 }
 
 #[test]
-fn the_engine_passes_every_bdc_unit_fixture_on_every_isa() {
+fn the_engine_passes_every_bdc_and_whole_network_fixture_on_every_isa() {
     use bdc_occ::fixtures::{check_all_with, Runner};
     let dir = fixtures_dir();
     let mut out = Vec::new();
     let (passed, failed, _) = check_all_with(&[dir.clone()], Runner::Engine, &mut out).unwrap();
     let text = String::from_utf8(out).unwrap();
     assert_eq!(failed, 0, "failures:\n{text}");
-    let bdc_units = std::fs::read_dir(&dir)
+    let names: Vec<String> = std::fs::read_dir(&dir)
         .unwrap()
         .filter_map(|e| e.ok()?.file_name().into_string().ok())
-        .filter(|n| n.starts_with("bdc_unit_") && n.ends_with(".json"))
-        .count();
-    assert!(bdc_units >= 8 && passed >= bdc_units, "{passed} passed of {bdc_units} BDC unit fixtures:\n{text}");
-    assert!(text.lines().any(|l| l.starts_with("ok") && l.contains("bdc_unit_c8to16_s2_bn")), "{text}");
+        .filter_map(|n| n.strip_suffix(".json").map(str::to_string))
+        .collect();
+    let must: Vec<&String> = names
+        .iter()
+        .filter(|n| n.starts_with("bdc_") || ["net_bdc_b", "net_bdc_t", "net_bdc_t_flipbda_trainaug", "net_fp_flashocc"].contains(&n.as_str()))
+        .collect();
+    assert!(must.len() >= 22, "{must:?}");
+    for n in &must {
+        assert!(text.lines().any(|l| l.starts_with("ok") && l.split_whitespace().nth(1) == Some(n.as_str())), "{n} must pass:\n{text}");
+    }
+    assert!(passed >= must.len());
 }

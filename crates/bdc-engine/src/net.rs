@@ -1,0 +1,406 @@
+//! The whole network in the engine (DESIGN.md "The one picture"): image backbone, image neck,
+//! the LSS view transform, the BEV encoder and the occupancy head, each a plain struct holding
+//! lowered weights. Binary parts are BDC units and their module shapes; float parts are
+//! `FloatConv`s with BN folded.
+use crate::fconv::{Epilogue, FloatConv};
+use crate::isa::Isa;
+use crate::ops;
+use crate::output::RPRelu;
+use crate::tensor::Tensor;
+use crate::unit::BdcUnit;
+use rayon::prelude::*;
+
+/// The four module shapes (spec §1.3), generic over the BDC unit.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PairShape {
+    Down,
+    Up,
+    FusionDecrease,
+    FusionIncrease,
+    DownConstant,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Pair {
+    pub shape: PairShape,
+    pub biconv_1: BdcUnit,
+    pub biconv_2: BdcUnit,
+}
+
+impl Pair {
+    pub fn forward(&self, isa: Isa, x: &Tensor) -> Tensor {
+        match self.shape {
+            PairShape::Down => {
+                let y = ops::avg_pool2(x);
+                ops::concat(&self.biconv_1.forward(isa, &y), &self.biconv_2.forward(isa, &y))
+            }
+            PairShape::Up => {
+                let u = ops::resize_bilinear(x, 2 * x.h, 2 * x.w, false);
+                let half = u.c / 2;
+                let (a, b) = (ops::channels(&u, 0, half), ops::channels(&u, half, u.c));
+                ops::concat(&self.biconv_1.forward(isa, &a), &self.biconv_2.forward(isa, &b))
+            }
+            PairShape::FusionDecrease => {
+                let half = x.c / 2;
+                let (a, b) = (ops::channels(x, 0, half), ops::channels(x, half, x.c));
+                ops::add_scaled(&self.biconv_1.forward(isa, &a), &self.biconv_2.forward(isa, &b), 0.5)
+            }
+            PairShape::FusionIncrease => ops::concat(&self.biconv_1.forward(isa, x), &self.biconv_2.forward(isa, x)),
+            PairShape::DownConstant => {
+                let y = ops::avg_pool2(x);
+                ops::add_scaled(&self.biconv_1.forward(isa, &y), &self.biconv_2.forward(isa, &y), 1.0)
+            }
+        }
+    }
+}
+
+/// A unit or a shape.
+#[derive(Debug, Clone, PartialEq)]
+pub enum BinModule {
+    Unit(BdcUnit),
+    Pair(Pair),
+}
+
+impl BinModule {
+    pub fn forward(&self, isa: Isa, x: &Tensor) -> Tensor {
+        match self {
+            BinModule::Unit(u) => u.forward(isa, x),
+            BinModule::Pair(p) => p.forward(isa, x),
+        }
+    }
+}
+
+/// `RPReLU(conv2(conv1(x)) + downsample(x))` (spec §1.3).
+#[derive(Debug, Clone, PartialEq)]
+pub struct BinaryBlock {
+    pub conv1: BinModule,
+    pub conv2: BinModule,
+    pub downsample: Option<BinModule>,
+    pub relu: RPRelu,
+}
+
+impl BinaryBlock {
+    pub fn forward(&self, isa: Isa, x: &Tensor) -> Tensor {
+        let identity = self.downsample.as_ref().map(|d| d.forward(isa, x));
+        let mut h = self.conv2.forward(isa, &self.conv1.forward(isa, x));
+        let id = identity.as_ref().unwrap_or(x);
+        for (p, i) in h.data.chunks_exact_mut(h.c).zip(id.data.chunks_exact(id.c)) {
+            for (v, &r) in p.iter_mut().zip(i) {
+                *v += r;
+            }
+            self.relu.apply(p);
+        }
+        h
+    }
+}
+
+/// A float residual block: ResNet's bottleneck (three convs) or basic block (two), mmdet's
+/// `CustomResNet` basic block; BN folded, ReLU and the residual fused into the last conv.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FloatBlock {
+    pub convs: Vec<FloatConv>,
+    pub downsample: Option<FloatConv>,
+}
+
+impl FloatBlock {
+    pub fn forward(&self, x: &Tensor) -> Tensor {
+        let identity = self.downsample.as_ref().map(|d| d.forward(x, Epilogue::default()));
+        let id = identity.as_ref().unwrap_or(x);
+        let last = self.convs.len() - 1;
+        let mut h: Option<Tensor> = None;
+        for (i, c) in self.convs.iter().enumerate() {
+            let input = h.as_ref().unwrap_or(x);
+            let epi = if i == last { Epilogue { residual: Some(&id.data), relu: true } } else { Epilogue { residual: None, relu: true } };
+            h = Some(c.forward(input, epi));
+        }
+        h.expect("a block has convs")
+    }
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct ResNet {
+    /// 7×7 stride-2 stem with BN folded (ReLU and the 3×3 max pool follow).
+    pub stem: FloatConv,
+    pub stages: Vec<Vec<FloatBlock>>,
+    pub out_indices: Vec<usize>,
+}
+
+impl ResNet {
+    pub fn forward(&self, x: &Tensor) -> Vec<Tensor> {
+        let mut h = ops::max_pool3s2(&self.stem.forward(x, Epilogue { residual: None, relu: true }));
+        let mut outs = Vec::new();
+        for (k, stage) in self.stages.iter().enumerate() {
+            for b in stage {
+                h = b.forward(&h);
+            }
+            if self.out_indices.contains(&k) {
+                outs.push(h.clone());
+            }
+            if self.out_indices.iter().all(|&i| i <= k) {
+                break;
+            }
+        }
+        outs
+    }
+}
+
+/// `CustomFPN` (float) or `Binary_CustomFPN_BDC`: laterals, the coarse level nearest-resized
+/// onto the fine one and added, one output module.
+#[derive(Debug, Clone, PartialEq)]
+pub enum ImgNeck {
+    Float { laterals: Vec<FloatConv>, fpn: FloatConv },
+    Binary { laterals: Vec<Vec<BinModule>>, fpn: BinModule },
+}
+
+impl ImgNeck {
+    pub fn forward(&self, isa: Isa, feats: &[Tensor]) -> Tensor {
+        let lat: Vec<Tensor> = match self {
+            ImgNeck::Float { laterals, .. } => laterals.iter().zip(feats).map(|(l, f)| l.forward(f, Epilogue::default())).collect(),
+            ImgNeck::Binary { laterals, .. } => laterals
+                .iter()
+                .zip(feats)
+                .map(|(chain, f)| chain.iter().fold(f.clone(), |h, m| m.forward(isa, &h)))
+                .collect(),
+        };
+        let (fine, coarse) = (&lat[0], &lat[1]);
+        let merged = ops::add_scaled(fine, &ops::resize_nearest(coarse, fine.h, fine.w), 1.0);
+        match self {
+            ImgNeck::Float { fpn, .. } => fpn.forward(&merged, Epilogue::default()),
+            ImgNeck::Binary { fpn, .. } => fpn.forward(isa, &merged),
+        }
+    }
+}
+
+/// The frustum → BEV-cell assignment of one camera calibration, precomputed once: for every
+/// BEV cell the kept frustum points that fall in it, as `(camera pixel row, depth bin)` pairs
+/// (BEVPoolv2's intervals), so that pooling is a parallel gather per cell.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PoolPlan {
+    pub cells: usize,
+    /// `cell_start[c]..cell_start[c+1]` index `points`.
+    pub cell_start: Vec<usize>,
+    /// `(pixel, depth_bin)`: pixel = `(b·N + n)·fH·fW + y·fW + x`.
+    pub points: Vec<(u32, u16)>,
+}
+
+impl PoolPlan {
+    /// From per-point flattened indices as the training graph's `Lifted` holds them.
+    pub fn from_indices(cells: usize, depth_bins: usize, fhw: usize, point_index: &[i64], cell_index: &[i64]) -> Self {
+        let mut order: Vec<usize> = (0..cell_index.len()).collect();
+        order.sort_by_key(|&k| (cell_index[k], k));
+        let mut cell_start = vec![0usize; cells + 1];
+        for &c in cell_index {
+            cell_start[c as usize + 1] += 1;
+        }
+        for c in 0..cells {
+            cell_start[c + 1] += cell_start[c];
+        }
+        let points = order
+            .iter()
+            .map(|&k| {
+                // point_index = ((bn·D + d)·fH·fW + pixel-in-image)
+                let p = point_index[k] as usize;
+                let (bn_d, pix) = (p / fhw, p % fhw);
+                let (bn, d) = (bn_d / depth_bins, bn_d % depth_bins);
+                ((bn * fhw + pix) as u32, d as u16)
+            })
+            .collect();
+        Self { cells, cell_start, points }
+    }
+}
+
+/// LSS view transform (spec §3.2): depth net, softmax over depth bins, outer product with the
+/// context, sum-pooling into the BEV grid.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ViewTransformer {
+    pub depth_net: FloatConv,
+    pub depth_bins: usize,
+    pub out_channels: usize,
+    /// `[dx, dy, dz]`.
+    pub grid: [usize; 3],
+}
+
+impl ViewTransformer {
+    /// `feat`: `(B·N, fH, fW, C_in)`; returns the BEV map `(B, Dy, Dx, Dz·C)`.
+    pub fn forward(&self, feat: &Tensor, plan: &PoolPlan, batch: usize) -> Tensor {
+        let mut x = self.depth_net.forward(feat, Epilogue::default());
+        let (d, c) = (self.depth_bins, self.out_channels);
+        let stride = d + c;
+        x.data.par_chunks_mut(stride).for_each(|px| {
+            let depth = &mut px[..d];
+            let max = depth.iter().cloned().fold(f32::NEG_INFINITY, f32::max);
+            let mut sum = 0.0f32;
+            for v in depth.iter_mut() {
+                *v = (*v - max).exp();
+                sum += *v;
+            }
+            for v in depth.iter_mut() {
+                *v /= sum;
+            }
+        });
+        let [dx, dy, dz] = self.grid;
+        assert_eq!(plan.cells, batch * dz * dy * dx, "pool plan does not match the grid");
+        // Cell rows (B, Dz, Dy, Dx) × C, gathered per cell in parallel.
+        let mut rows = vec![0.0f32; plan.cells * c];
+        rows.par_chunks_mut(c).enumerate().for_each(|(cell, dst)| {
+            for &(pix, bin) in &plan.points[plan.cell_start[cell]..plan.cell_start[cell + 1]] {
+                let px = &x.data[pix as usize * stride..][..stride];
+                let w = px[bin as usize];
+                for (o, &v) in dst.iter_mut().zip(&px[d..]) {
+                    *o += w * v;
+                }
+            }
+        });
+        // (B, Dz, Dy, Dx, C) → NHWC (B, Dy, Dx, Dz·C) (`cat(unbind(z), 1)`).
+        let mut bev = Tensor::zeros(batch, dy, dx, dz * c);
+        for b in 0..batch {
+            for z in 0..dz {
+                for yx in 0..dy * dx {
+                    let src = &rows[((b * dz + z) * dy * dx + yx) * c..][..c];
+                    bev.data[(b * dy * dx + yx) * dz * c + z * c..][..c].copy_from_slice(src);
+                }
+            }
+        }
+        bev
+    }
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub enum StageBlock {
+    Float(FloatBlock),
+    Binary(BinaryBlock),
+    Module(BinModule),
+}
+
+impl StageBlock {
+    pub fn forward(&self, isa: Isa, x: &Tensor) -> Tensor {
+        match self {
+            StageBlock::Float(b) => b.forward(x),
+            StageBlock::Binary(b) => b.forward(isa, x),
+            StageBlock::Module(m) => m.forward(isa, x),
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub enum NeckLayer {
+    /// A float conv (BN folded), with ReLU when `relu`.
+    Conv { conv: FloatConv, relu: bool },
+    Module(BinModule),
+    /// Bilinear ×2, align_corners = True (the float neck's `nn.Upsample`).
+    Upsample2,
+}
+
+/// `FPN_LSS` / `Binary_FPN_LSS_BDC_Up`: the deepest stage upsampled ×4 (bilinear with
+/// align_corners, or two binary `_Up`s), concatenated with the first stage, then `conv`, then `up2`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BevNeck {
+    pub up: Vec<BinModule>,
+    pub conv: Vec<NeckLayer>,
+    pub up2: Vec<NeckLayer>,
+}
+
+fn run_neck(isa: Isa, layers: &[NeckLayer], x: Tensor) -> Tensor {
+    layers.iter().fold(x, |h, l| match l {
+        NeckLayer::Conv { conv, relu } => conv.forward(&h, Epilogue { residual: None, relu: *relu }),
+        NeckLayer::Module(m) => m.forward(isa, &h),
+        NeckLayer::Upsample2 => ops::resize_bilinear(&h, 2 * h.h, 2 * h.w, true),
+    })
+}
+
+impl BevNeck {
+    pub fn forward(&self, isa: Isa, first: &Tensor, deepest: &Tensor) -> Tensor {
+        let up = if self.up.is_empty() {
+            ops::resize_bilinear(deepest, 4 * deepest.h, 4 * deepest.w, true)
+        } else {
+            self.up.iter().fold(deepest.clone(), |h, u| u.forward(isa, &h))
+        };
+        let x = ops::concat(first, &up);
+        run_neck(isa, &self.up2, run_neck(isa, &self.conv, x))
+    }
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub enum FinalConv {
+    /// 3×3 conv with bias, then ReLU.
+    Float(FloatConv),
+    Binary(BinModule),
+}
+
+/// `BEVOCCHead2D`: final conv, then per BEV cell `Linear → Softplus → Linear` to Dz × classes.
+#[derive(Debug, Clone, PartialEq)]
+pub struct OccHead {
+    pub final_conv: FinalConv,
+    pub hidden: FloatConv,
+    pub out: FloatConv,
+    pub dz: usize,
+    pub num_classes: usize,
+}
+
+impl OccHead {
+    /// Logits `(B, Dx, Dy, Dz, classes)`, flattened (the training graph's layout).
+    pub fn forward(&self, isa: Isa, x: &Tensor) -> Vec<f32> {
+        let f = match &self.final_conv {
+            FinalConv::Float(c) => c.forward(x, Epilogue { residual: None, relu: true }),
+            FinalConv::Binary(m) => m.forward(isa, x),
+        };
+        let mut h = self.hidden.forward(&f, Epilogue::default());
+        ops::softplus_inplace(&mut h);
+        let o = self.out.forward(&h, Epilogue::default());
+        // NHWC (B, Dy, Dx, Dz·K) → (B, Dx, Dy, Dz·K).
+        let (b, dy, dx, k) = (o.n, o.h, o.w, o.c);
+        let mut logits = vec![0.0f32; o.data.len()];
+        for bi in 0..b {
+            for y in 0..dy {
+                for xx in 0..dx {
+                    let src = &o.data[((bi * dy + y) * dx + xx) * k..][..k];
+                    logits[((bi * dx + xx) * dy + y) * k..][..k].copy_from_slice(src);
+                }
+            }
+        }
+        logits
+    }
+}
+
+/// BEVDetOCC (paper eq. 1): `O = H(E_BEV(T(E_2D(I))))`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Network {
+    pub img_backbone: ResNet,
+    pub img_neck: ImgNeck,
+    pub view_transformer: ViewTransformer,
+    pub bev_backbone: Vec<Vec<StageBlock>>,
+    pub bev_neck: BevNeck,
+    pub head: OccHead,
+    /// `[H, W]` of the network's input images.
+    pub input_size: [usize; 2],
+}
+
+/// Every intermediate, for agreement checks.
+pub struct NetworkOutput {
+    pub neck: Tensor,
+    pub bev: Tensor,
+    pub bev_backbone: Vec<Tensor>,
+    pub bev_neck: Tensor,
+    pub logits: Vec<f32>,
+}
+
+impl Network {
+    /// `imgs`: `(B·N, H, W, 3)` normalised BGR, NHWC.
+    pub fn forward(&self, isa: Isa, imgs: &Tensor, plan: &PoolPlan, batch: usize) -> NetworkOutput {
+        let feats = self.img_backbone.forward(imgs);
+        let neck = self.img_neck.forward(isa, &feats);
+        drop(feats);
+        let bev = self.view_transformer.forward(&neck, plan, batch);
+        let mut h = bev.clone();
+        let mut stages = Vec::new();
+        for stage in &self.bev_backbone {
+            for b in stage {
+                h = b.forward(isa, &h);
+            }
+            stages.push(h.clone());
+        }
+        let bev_neck = self.bev_neck.forward(isa, &stages[0], &stages[stages.len() - 1]);
+        let logits = self.head.forward(isa, &bev_neck);
+        NetworkOutput { neck, bev, bev_backbone: stages, bev_neck, logits }
+    }
+}
