@@ -84,12 +84,13 @@ impl BinaryBlock {
         let identity = self.downsample.as_ref().map(|d| d.forward(isa, x));
         let mut h = self.conv2.forward(isa, &self.conv1.forward(isa, x));
         let id = identity.as_ref().unwrap_or(x);
-        for (p, i) in h.data.chunks_exact_mut(h.c).zip(id.data.chunks_exact(id.c)) {
+        let c = h.c;
+        h.data.par_chunks_mut(c).zip(id.data.par_chunks(c)).for_each(|(p, i)| {
             for (v, &r) in p.iter_mut().zip(i) {
                 *v += r;
             }
             self.relu.apply(p);
-        }
+        });
         h
     }
 }

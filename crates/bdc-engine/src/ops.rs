@@ -21,18 +21,34 @@ pub fn avg_pool2(x: &Tensor) -> Tensor {
     out
 }
 
-/// Per-image channel means (`AdaptiveAvgPool2d(1)`), `n × c`, accumulated in f64.
+/// Per-image channel means (`AdaptiveAvgPool2d(1)`), `n × c`, accumulated in f64 per block
+/// of rows and the blocks summed in order (deterministic for any thread count).
 pub fn global_avg_pool(x: &Tensor) -> Vec<f32> {
     let hw = x.h * x.w;
-    let mut out = vec![0.0f32; x.n * x.c];
+    let c = x.c;
+    let mut out = vec![0.0f32; x.n * c];
+    const BLOCK: usize = 256;
     for b in 0..x.n {
-        let mut acc = vec![0.0f64; x.c];
-        for px in x.data[b * hw * x.c..(b + 1) * hw * x.c].chunks_exact(x.c) {
-            for (a, &v) in acc.iter_mut().zip(px) {
-                *a += v as f64;
+        let img = &x.data[b * hw * c..(b + 1) * hw * c];
+        let partial: Vec<Vec<f64>> = img
+            .par_chunks(BLOCK * c)
+            .map(|rows| {
+                let mut acc = vec![0.0f64; c];
+                for px in rows.chunks_exact(c) {
+                    for (a, &v) in acc.iter_mut().zip(px) {
+                        *a += v as f64;
+                    }
+                }
+                acc
+            })
+            .collect();
+        let mut acc = vec![0.0f64; c];
+        for p in partial {
+            for (a, v) in acc.iter_mut().zip(p) {
+                *a += v;
             }
         }
-        for (o, a) in out[b * x.c..(b + 1) * x.c].iter_mut().zip(acc) {
+        for (o, a) in out[b * c..(b + 1) * c].iter_mut().zip(acc) {
             *o = (a / hw as f64) as f32;
         }
     }
@@ -40,8 +56,12 @@ pub fn global_avg_pool(x: &Tensor) -> Vec<f32> {
 }
 
 /// The identity path of a unit (spec §1.2): 2×2 average pooling for stride 2, then channel
-/// duplication for `co = 2·ci`, or the mean of the two halves for `co = ci/2`.
-pub fn residual(x: &Tensor, co: usize, stride: usize) -> Tensor {
+/// duplication for `co = 2·ci`, or the mean of the two halves for `co = ci/2`. `None` when
+/// it is `x` itself (no copy).
+pub fn residual(x: &Tensor, co: usize, stride: usize) -> Option<Tensor> {
+    if stride != 2 && co == x.c {
+        return None;
+    }
     let pooled;
     let x = if stride == 2 {
         pooled = avg_pool2(x);
@@ -51,10 +71,10 @@ pub fn residual(x: &Tensor, co: usize, stride: usize) -> Tensor {
     };
     let ci = x.c;
     if co == ci {
-        return x.clone();
+        return Some(x.clone());
     }
     let mut out = Tensor::zeros(x.n, x.h, x.w, co);
-    for (src, dst) in x.data.chunks_exact(ci).zip(out.data.chunks_exact_mut(co)) {
+    out.data.par_chunks_mut(co).zip(x.data.par_chunks(ci)).for_each(|(dst, src)| {
         if co == 2 * ci {
             dst[..ci].copy_from_slice(src);
             dst[ci..].copy_from_slice(src);
@@ -63,8 +83,8 @@ pub fn residual(x: &Tensor, co: usize, stride: usize) -> Tensor {
                 *d = (src[o] + src[o + co]) / 2.0;
             }
         }
-    }
-    out
+    });
+    Some(out)
 }
 
 pub fn sigmoid(v: f32) -> f32 {
@@ -156,27 +176,30 @@ pub fn resize_nearest(x: &Tensor, ho: usize, wo: usize) -> Tensor {
 pub fn concat(a: &Tensor, b: &Tensor) -> Tensor {
     assert_eq!([a.n, a.h, a.w], [b.n, b.h, b.w], "concat: spatial shapes differ");
     let mut out = Tensor::zeros(a.n, a.h, a.w, a.c + b.c);
-    for ((dst, pa), pb) in out.data.chunks_exact_mut(a.c + b.c).zip(a.data.chunks_exact(a.c)).zip(b.data.chunks_exact(b.c)) {
+    out.data.par_chunks_mut(a.c + b.c).zip(a.data.par_chunks(a.c)).zip(b.data.par_chunks(b.c)).for_each(|((dst, pa), pb)| {
         dst[..a.c].copy_from_slice(pa);
         dst[a.c..].copy_from_slice(pb);
-    }
+    });
     out
 }
 
 /// Channels `[from, to)`.
 pub fn channels(x: &Tensor, from: usize, to: usize) -> Tensor {
     let mut out = Tensor::zeros(x.n, x.h, x.w, to - from);
-    for (dst, src) in out.data.chunks_exact_mut(to - from).zip(x.data.chunks_exact(x.c)) {
-        dst.copy_from_slice(&src[from..to]);
-    }
+    out.data.par_chunks_mut(to - from).zip(x.data.par_chunks(x.c)).for_each(|(dst, src)| dst.copy_from_slice(&src[from..to]));
     out
 }
 
-/// `x + y` elementwise, then `· scale`.
+/// `x + y` elementwise, then `· scale` (skipped when 1).
 pub fn add_scaled(x: &Tensor, y: &Tensor, scale: f32) -> Tensor {
     assert_eq!(x.shape(), y.shape(), "add: shapes differ");
-    let data = x.data.iter().zip(&y.data).map(|(&a, &b)| if scale == 1.0 { a + b } else { (a + b) * scale }).collect();
-    Tensor { data, ..*x }
+    let mut out = x.clone();
+    out.data.par_chunks_mut(4096).zip(y.data.par_chunks(4096)).for_each(|(a, b)| {
+        for (v, &w) in a.iter_mut().zip(b) {
+            *v = if scale == 1.0 { *v + w } else { (*v + w) * scale };
+        }
+    });
+    out
 }
 
 pub fn relu_inplace(x: &mut Tensor) {

@@ -10,6 +10,7 @@ use crate::layer::BinaryLayer;
 use crate::ops::{global_avg_pool, residual, sigmoid};
 use crate::output::{RPRelu, SignStep};
 use crate::tensor::Tensor;
+use rayon::prelude::*;
 
 /// A binary-weight conv on real activations (`α_o·sign(W)`), its BN folded in, then RPReLU.
 #[derive(Debug, Clone, PartialEq)]
@@ -60,36 +61,49 @@ impl BdcUnit {
     pub fn forward(&self, isa: Isa, x: &Tensor) -> Tensor {
         let packed = bitpack::pack(isa, x, &self.sign.scale, &self.sign.shift);
         let mut h = self.first.forward(isa, &packed, None, true, None).real.expect("real output");
+        drop(packed);
         for stage in &self.rest {
             h = stage.conv.forward(&h, Epilogue::default());
-            for px in h.data.chunks_exact_mut(h.c) {
-                stage.rprelu.apply(px);
-            }
+            let c = h.c;
+            h.data.par_chunks_mut(c * 64).for_each(|rows| rows.chunks_exact_mut(c).for_each(|px| stage.rprelu.apply(px)));
         }
         let mut identity = residual(x, self.co, self.stride);
-        if let Some(bn) = &self.identity_bn {
-            for px in identity.data.chunks_exact_mut(self.co) {
+        if let (Some(bn), Some(id)) = (&self.identity_bn, identity.as_mut()) {
+            id.data.par_chunks_mut(self.co).for_each(|px| {
                 for ((v, &s), &b) in px.iter_mut().zip(&bn.scale).zip(&bn.shift) {
                     *v = *v * s + b;
                 }
-            }
+            });
         }
+        let identity_bn_on_x;
+        let id: &Tensor = match (&identity, &self.identity_bn) {
+            (Some(t), _) => t,
+            (None, Some(bn)) => {
+                let mut t = x.clone();
+                t.data.par_chunks_mut(self.co).for_each(|px| {
+                    for ((v, &s), &b) in px.iter_mut().zip(&bn.scale).zip(&bn.shift) {
+                        *v = *v * s + b;
+                    }
+                });
+                identity_bn_on_x = t;
+                &identity_bn_on_x
+            }
+            (None, None) => x,
+        };
         let weights = self.branch.as_ref().map(|br| {
             let pooled = global_avg_pool(&h);
             (0..h.n).flat_map(|b| br.weights(&pooled[b * self.co..(b + 1) * self.co])).collect::<Vec<f32>>()
         });
-        let hw = h.h * h.w;
-        for (p, (px, id)) in h.data.chunks_exact_mut(self.co).zip(identity.data.chunks_exact(self.co)).enumerate() {
-            match &weights {
-                Some(wv) => {
-                    let s = &wv[(p / hw) * self.co..][..self.co];
-                    for ((v, &i), &s) in px.iter_mut().zip(id).zip(s) {
-                        *v = *v * s + i;
-                    }
+        let (hw, co) = (h.h * h.w, self.co);
+        h.data.par_chunks_mut(co).zip(id.data.par_chunks(co)).enumerate().for_each(|(p, (px, idp))| match &weights {
+            Some(wv) => {
+                let s = &wv[(p / hw) * co..][..co];
+                for ((v, &i), &s) in px.iter_mut().zip(idp).zip(s) {
+                    *v = *v * s + i;
                 }
-                None => px.iter_mut().zip(id).for_each(|(v, &i)| *v += i),
             }
-        }
+            None => px.iter_mut().zip(idp).for_each(|(v, &i)| *v += i),
+        });
         h
     }
 }
