@@ -6,6 +6,7 @@
 pub mod bconv;
 pub mod bitpack;
 pub mod fconv;
+pub mod format;
 pub mod isa;
 pub mod kernels;
 pub mod layer;

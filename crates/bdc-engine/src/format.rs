@@ -1,0 +1,785 @@
+//! The deploy file (`model.bdc`): a versioned header, a metadata string (the network's config,
+//! for the tools), then the lowered network as a stream of little-endian fields in which every
+//! tensor starts on a 64-byte boundary of the file, and a CRC-32 of everything after the header.
+//!
+//! ```text
+//! 0   8  magic  "BDCOCC\r\n" (the CR LF catches text-mode transfers, as PNG's does)
+//! 8   4  format version (u32)
+//! 12  4  CRC-32 of bytes 32..end
+//! 16  8  payload length: bytes 32..end (u64)
+//! 24  8  reserved (0)
+//! 32  …  metadata (u64 length + UTF-8), then the network
+//! ```
+//! Binary weights are stored as bits: a float conv whose every output channel has one weight
+//! magnitude (a binary-weight conv on real activations, its α and BN folded in) is written as
+//! sign and zero bit planes plus one scale per channel, and expanded on load; the XNOR convs
+//! keep their packed words. Reading checks every length against what is left of the file and
+//! every shape against its neighbours, so a truncated, corrupted or foreign file is an error,
+//! never a panic.
+use crate::bconv::BinaryConvWeights;
+use crate::fconv::{Affine, FloatConv};
+use crate::layer::BinaryLayer;
+use crate::net::*;
+use crate::output::{OutputStep, RPRelu, SignStep};
+use crate::tensor::words_for;
+use crate::unit::{BdcUnit, ChannelWeightBranch, RealBinaryStage};
+use std::path::Path;
+
+pub const MAGIC: &[u8; 8] = b"BDCOCC\r\n";
+pub const VERSION: u32 = 1;
+const HEADER: usize = 32;
+const ALIGN: usize = 64;
+/// No tensor in a BDC-Occ network comes near this; a larger length is corruption.
+const MAX_ELEMS: u64 = 1 << 31;
+
+#[derive(Debug, thiserror::Error)]
+pub enum FormatError {
+    #[error("{path}: {source}")]
+    Io { path: String, source: std::io::Error },
+    #[error("not a bdc-occ model file (bad magic)")]
+    Magic,
+    #[error("model file format version {found}, this build reads version {VERSION}; re-export the model")]
+    Version { found: u32 },
+    #[error("model file is truncated: {0}")]
+    Truncated(String),
+    #[error("model file is corrupt: checksum {found:08x}, expected {expected:08x}")]
+    Checksum { found: u32, expected: u32 },
+    #[error("model file is corrupt: {0}")]
+    Corrupt(String),
+}
+
+type Result<T> = std::result::Result<T, FormatError>;
+
+fn corrupt<T>(what: impl Into<String>) -> Result<T> {
+    Err(FormatError::Corrupt(what.into()))
+}
+
+/// Appends fields; tensors are padded to start on a 64-byte file offset.
+#[derive(Default)]
+pub struct Writer {
+    buf: Vec<u8>,
+}
+
+impl Writer {
+    fn u8(&mut self, v: u8) {
+        self.buf.push(v);
+    }
+    fn u64(&mut self, v: u64) {
+        self.buf.extend_from_slice(&v.to_le_bytes());
+    }
+    fn usize(&mut self, v: usize) {
+        self.u64(v as u64);
+    }
+    fn align(&mut self) {
+        while (HEADER + self.buf.len()) % ALIGN != 0 {
+            self.buf.push(0);
+        }
+    }
+    fn f32s(&mut self, v: &[f32]) {
+        self.usize(v.len());
+        self.align();
+        for x in v {
+            self.buf.extend_from_slice(&x.to_le_bytes());
+        }
+    }
+    fn u64s(&mut self, v: &[u64]) {
+        self.usize(v.len());
+        self.align();
+        for x in v {
+            self.buf.extend_from_slice(&x.to_le_bytes());
+        }
+    }
+    fn bytes(&mut self, v: &[u8]) {
+        self.usize(v.len());
+        self.buf.extend_from_slice(v);
+    }
+}
+
+/// Reads fields with bounds checks.
+pub struct Reader<'a> {
+    buf: &'a [u8],
+    pos: usize,
+}
+
+impl<'a> Reader<'a> {
+    fn take(&mut self, n: usize, what: &str) -> Result<&'a [u8]> {
+        if self.buf.len() - self.pos < n {
+            return Err(FormatError::Truncated(format!("{what} needs {n} bytes, {} left", self.buf.len() - self.pos)));
+        }
+        let s = &self.buf[self.pos..self.pos + n];
+        self.pos += n;
+        Ok(s)
+    }
+    fn u8(&mut self, what: &str) -> Result<u8> {
+        Ok(self.take(1, what)?[0])
+    }
+    fn u64(&mut self, what: &str) -> Result<u64> {
+        Ok(u64::from_le_bytes(self.take(8, what)?.try_into().expect("8 bytes")))
+    }
+    /// A size field, bounded so that no corrupt length can ask for absurd memory.
+    fn usize(&mut self, what: &str) -> Result<usize> {
+        let v = self.u64(what)?;
+        if v > MAX_ELEMS {
+            return corrupt(format!("{what} = {v} is out of range"));
+        }
+        Ok(v as usize)
+    }
+    fn align(&mut self, what: &str) -> Result<()> {
+        let pad = (ALIGN - (HEADER + self.pos) % ALIGN) % ALIGN;
+        self.take(pad, what).map(|_| ())
+    }
+    fn f32s(&mut self, what: &str) -> Result<Vec<f32>> {
+        let n = self.usize(what)?;
+        self.align(what)?;
+        let raw = self.take(n.checked_mul(4).ok_or_else(|| FormatError::Corrupt(what.into()))?, what)?;
+        Ok(raw.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes"))).collect())
+    }
+    fn u64s(&mut self, what: &str) -> Result<Vec<u64>> {
+        let n = self.usize(what)?;
+        self.align(what)?;
+        let raw = self.take(n.checked_mul(8).ok_or_else(|| FormatError::Corrupt(what.into()))?, what)?;
+        Ok(raw.chunks_exact(8).map(|c| u64::from_le_bytes(c.try_into().expect("8 bytes"))).collect())
+    }
+    fn bytes(&mut self, what: &str) -> Result<&'a [u8]> {
+        let n = self.usize(what)?;
+        self.take(n, what)
+    }
+    /// `f32s` of exactly `n` values.
+    fn f32s_n(&mut self, n: usize, what: &str) -> Result<Vec<f32>> {
+        let v = self.f32s(what)?;
+        if v.len() != n {
+            return corrupt(format!("{what}: {} values, expected {n}", v.len()));
+        }
+        Ok(v)
+    }
+}
+
+/// A value that the deploy file can hold.
+pub trait Persist: Sized {
+    fn write(&self, w: &mut Writer);
+    fn read(r: &mut Reader) -> Result<Self>;
+}
+
+impl<T: Persist> Persist for Vec<T> {
+    fn write(&self, w: &mut Writer) {
+        w.usize(self.len());
+        for v in self {
+            v.write(w);
+        }
+    }
+    fn read(r: &mut Reader) -> Result<Self> {
+        let n = r.usize("list length")?;
+        if n > r.buf.len() - r.pos {
+            return corrupt(format!("a list of {n} items in {} bytes", r.buf.len() - r.pos));
+        }
+        (0..n).map(|_| T::read(r)).collect()
+    }
+}
+
+impl<T: Persist> Persist for Option<T> {
+    fn write(&self, w: &mut Writer) {
+        match self {
+            None => w.u8(0),
+            Some(v) => {
+                w.u8(1);
+                v.write(w);
+            }
+        }
+    }
+    fn read(r: &mut Reader) -> Result<Self> {
+        match r.u8("option tag")? {
+            0 => Ok(None),
+            1 => Ok(Some(T::read(r)?)),
+            t => corrupt(format!("option tag {t}")),
+        }
+    }
+}
+
+impl Persist for RPRelu {
+    fn write(&self, w: &mut Writer) {
+        w.f32s(&self.bias0);
+        w.f32s(&self.slope);
+        w.f32s(&self.bias1);
+    }
+    fn read(r: &mut Reader) -> Result<Self> {
+        let bias0 = r.f32s("rprelu bias0")?;
+        let c = bias0.len();
+        Ok(Self { bias0, slope: r.f32s_n(c, "rprelu slope")?, bias1: r.f32s_n(c, "rprelu bias1")? })
+    }
+}
+
+impl Persist for Affine {
+    fn write(&self, w: &mut Writer) {
+        w.f32s(&self.scale);
+        w.f32s(&self.shift);
+    }
+    fn read(r: &mut Reader) -> Result<Self> {
+        let scale = r.f32s("affine scale")?;
+        let shift = r.f32s_n(scale.len(), "affine shift")?;
+        Ok(Self { scale, shift })
+    }
+}
+
+/// Per output channel, the one magnitude all its non-zero weights share, if they do.
+fn binary_magnitudes(weight: &[f32], co: usize) -> Option<Vec<f32>> {
+    let mut mags = vec![0.0f32; co];
+    for (idx, &v) in weight.iter().enumerate() {
+        let o = idx % co;
+        let a = v.abs();
+        if a == 0.0 {
+            continue;
+        }
+        if mags[o] == 0.0 {
+            mags[o] = a;
+        } else if mags[o] != a {
+            return None;
+        }
+    }
+    Some(mags)
+}
+
+fn pack_bits(flags: impl Iterator<Item = bool>, n: usize) -> Vec<u64> {
+    let mut bits = vec![0u64; n.div_ceil(64)];
+    for (i, f) in flags.enumerate() {
+        if f {
+            bits[i / 64] |= 1 << (i % 64);
+        }
+    }
+    bits
+}
+
+fn bit(bits: &[u64], i: usize) -> bool {
+    bits[i / 64] >> (i % 64) & 1 == 1
+}
+
+impl Persist for FloatConv {
+    fn write(&self, w: &mut Writer) {
+        for v in [self.co, self.ci, self.k, self.stride, self.pad] {
+            w.usize(v);
+        }
+        w.f32s(&self.bias);
+        match binary_magnitudes(&self.weight, self.co) {
+            Some(mags) => {
+                w.u8(1);
+                w.f32s(&mags);
+                let n = self.weight.len();
+                w.u64s(&pack_bits(self.weight.iter().map(|&v| v < 0.0), n));
+                w.u64s(&pack_bits(self.weight.iter().map(|&v| v == 0.0), n));
+            }
+            None => {
+                w.u8(0);
+                w.f32s(&self.weight);
+            }
+        }
+    }
+    fn read(r: &mut Reader) -> Result<Self> {
+        let (co, ci, k, stride, pad) = (r.usize("co")?, r.usize("ci")?, r.usize("k")?, r.usize("stride")?, r.usize("pad")?);
+        if co == 0 || ci == 0 || k == 0 || stride == 0 || pad >= k.max(1) * 2 {
+            return corrupt(format!("conv shape co {co} ci {ci} k {k} stride {stride} pad {pad}"));
+        }
+        let n = k.checked_mul(k).and_then(|v| v.checked_mul(ci)).and_then(|v| v.checked_mul(co)).filter(|&v| v as u64 <= MAX_ELEMS);
+        let Some(n) = n else { return corrupt("conv weight size overflows") };
+        let bias = r.f32s_n(co, "conv bias")?;
+        let weight = match r.u8("conv weight kind")? {
+            0 => r.f32s_n(n, "conv weight")?,
+            1 => {
+                let mags = r.f32s_n(co, "conv weight scales")?;
+                let neg = r.u64s("conv sign bits")?;
+                let zero = r.u64s("conv zero bits")?;
+                if neg.len() != n.div_ceil(64) || zero.len() != n.div_ceil(64) {
+                    return corrupt("conv bit planes do not match the shape");
+                }
+                (0..n)
+                    .map(|i| if bit(&zero, i) { 0.0 } else if bit(&neg, i) { -mags[i % co] } else { mags[i % co] })
+                    .collect()
+            }
+            t => return corrupt(format!("conv weight kind {t}")),
+        };
+        Ok(Self { co, ci, k, stride, pad, weight, bias })
+    }
+}
+
+impl Persist for BinaryConvWeights {
+    fn write(&self, w: &mut Writer) {
+        for v in [self.co, self.ci, self.k] {
+            w.usize(v);
+        }
+        w.u64s(&self.bits);
+        w.f32s(&self.alpha);
+        w.usize(self.zeros.len());
+        for &(o, t, i) in &self.zeros {
+            w.usize(o);
+            w.usize(t);
+            w.usize(i);
+        }
+    }
+    fn read(r: &mut Reader) -> Result<Self> {
+        let (co, ci, k) = (r.usize("co")?, r.usize("ci")?, r.usize("k")?);
+        if co == 0 || ci == 0 || !(k == 1 || k == 3) {
+            return corrupt(format!("binary conv shape co {co} ci {ci} k {k}"));
+        }
+        let words = words_for(ci);
+        let co_pad = co.div_ceil(32) * 32;
+        let bits = r.u64s("binary conv bits")?;
+        if bits.len() != k * k * words * co_pad {
+            return corrupt(format!("binary conv: {} words, expected {}", bits.len(), k * k * words * co_pad));
+        }
+        // Padding bits must be clear, or the popcount would count them.
+        if ci % 64 != 0 {
+            let high = !0u64 << (ci % 64);
+            for t in 0..k * k {
+                for o in 0..co_pad {
+                    if bits[(t * words + words - 1) * co_pad + o] & high != 0 {
+                        return corrupt("binary conv: padding bits set");
+                    }
+                }
+            }
+        }
+        let alpha = r.f32s_n(co, "binary conv alpha")?;
+        let nz = r.usize("zero weights")?;
+        if nz > co * ci * k * k {
+            return corrupt("binary conv: more zero weights than weights");
+        }
+        let mut zeros = Vec::with_capacity(nz);
+        for _ in 0..nz {
+            let (o, t, i) = (r.usize("zero o")?, r.usize("zero tap")?, r.usize("zero i")?);
+            if o >= co || t >= k * k || i >= ci {
+                return corrupt("binary conv: zero weight out of range");
+            }
+            zeros.push((o, t, i));
+        }
+        Ok(Self { co, ci, k, words, co_pad, bits, alpha, zeros })
+    }
+}
+
+impl Persist for BinaryLayer {
+    fn write(&self, w: &mut Writer) {
+        self.weights.write(w);
+        w.usize(self.stride);
+        w.f32s(&self.output.scale);
+        w.f32s(&self.output.shift);
+        self.output.rprelu.write(w);
+    }
+    fn read(r: &mut Reader) -> Result<Self> {
+        let weights = BinaryConvWeights::read(r)?;
+        let stride = r.usize("stride")?;
+        if !(stride == 1 || stride == 2) {
+            return corrupt(format!("binary layer stride {stride}"));
+        }
+        let co = weights.co;
+        let scale = r.f32s_n(co, "output scale")?;
+        let shift = r.f32s_n(co, "output shift")?;
+        let rprelu = Option::<RPRelu>::read(r)?;
+        if rprelu.as_ref().is_some_and(|p| p.bias0.len() != co) {
+            return corrupt("binary layer: RPReLU width");
+        }
+        Ok(Self { weights, stride, output: OutputStep { scale, shift, rprelu } })
+    }
+}
+
+impl Persist for RealBinaryStage {
+    fn write(&self, w: &mut Writer) {
+        self.conv.write(w);
+        self.rprelu.write(w);
+    }
+    fn read(r: &mut Reader) -> Result<Self> {
+        let conv = FloatConv::read(r)?;
+        let rprelu = RPRelu::read(r)?;
+        if rprelu.bias0.len() != conv.co {
+            return corrupt("real stage: RPReLU width");
+        }
+        Ok(Self { conv, rprelu })
+    }
+}
+
+impl Persist for BdcUnit {
+    fn write(&self, w: &mut Writer) {
+        for v in [self.ci, self.co, self.stride] {
+            w.usize(v);
+        }
+        w.f32s(&self.sign.scale);
+        w.f32s(&self.sign.shift);
+        self.first.write(w);
+        self.rest.write(w);
+        match &self.branch {
+            None => w.u8(0),
+            Some(b) => {
+                w.u8(1);
+                w.usize(b.channels);
+                w.usize(b.convs.len());
+                for m in &b.convs {
+                    FloatConv { co: b.channels, ci: b.channels, k: 1, stride: 1, pad: 0, weight: transpose(m, b.channels), bias: vec![0.0; b.channels] }.write(w);
+                }
+                b.acts.write(w);
+            }
+        }
+        self.identity_bn.write(w);
+    }
+    fn read(r: &mut Reader) -> Result<Self> {
+        let (ci, co, stride) = (r.usize("ci")?, r.usize("co")?, r.usize("stride")?);
+        let sign = SignStep { scale: r.f32s_n(ci, "sign scale")?, shift: r.f32s_n(ci, "sign shift")? };
+        let first = BinaryLayer::read(r)?;
+        if first.weights.ci != ci || first.stride != stride {
+            return corrupt("BDC unit: first conv does not match the unit");
+        }
+        let rest = Vec::<RealBinaryStage>::read(r)?;
+        let mut c = first.weights.co;
+        for s in &rest {
+            if s.conv.ci != c || s.conv.stride != 1 || s.conv.k != 2 * s.conv.pad + 1 {
+                return corrupt("BDC unit: main path channels do not chain");
+            }
+            c = s.conv.co;
+        }
+        if c != co {
+            return corrupt(format!("BDC unit: main path ends at {c} channels, the unit has {co}"));
+        }
+        let branch = match r.u8("branch tag")? {
+            0 => None,
+            1 => {
+                let channels = r.usize("branch channels")?;
+                let n = r.usize("branch convs")?;
+                if channels != co || n > 64 {
+                    return corrupt("BDC unit: branch shape");
+                }
+                let mut convs = Vec::new();
+                for _ in 0..n {
+                    let f = FloatConv::read(r)?;
+                    if f.co != co || f.ci != co || f.k != 1 {
+                        return corrupt("BDC unit: branch conv shape");
+                    }
+                    convs.push(transpose(&f.weight, co));
+                }
+                let acts = Vec::<RPRelu>::read(r)?;
+                if acts.len() + 1 != convs.len().max(1) || acts.iter().any(|a| a.bias0.len() != co) {
+                    return corrupt("BDC unit: branch activations");
+                }
+                Some(ChannelWeightBranch { convs, acts, channels })
+            }
+            t => return corrupt(format!("branch tag {t}")),
+        };
+        let identity_bn = Option::<Affine>::read(r)?;
+        if identity_bn.as_ref().is_some_and(|a| a.scale.len() != co) {
+            return corrupt("BDC unit: identity BN width");
+        }
+        if !(co == ci || co == 2 * ci || 2 * co == ci) || !(stride == 1 || stride == 2) {
+            return corrupt(format!("BDC unit {ci} → {co}, stride {stride}"));
+        }
+        Ok(Self { ci, co, stride, sign, first, rest, branch, identity_bn })
+    }
+}
+
+/// `(co × ci)` row-major ↔ `[ci][co]` (the GEMM layout `FloatConv` keeps); square here.
+fn transpose(m: &[f32], c: usize) -> Vec<f32> {
+    let mut t = vec![0.0; m.len()];
+    for o in 0..c {
+        for i in 0..c {
+            t[i * c + o] = m[o * c + i];
+        }
+    }
+    t
+}
+
+impl Persist for Pair {
+    fn write(&self, w: &mut Writer) {
+        w.u8(match self.shape {
+            PairShape::Down => 0,
+            PairShape::Up => 1,
+            PairShape::FusionDecrease => 2,
+            PairShape::FusionIncrease => 3,
+            PairShape::DownConstant => 4,
+        });
+        self.biconv_1.write(w);
+        self.biconv_2.write(w);
+    }
+    fn read(r: &mut Reader) -> Result<Self> {
+        let shape = match r.u8("pair shape")? {
+            0 => PairShape::Down,
+            1 => PairShape::Up,
+            2 => PairShape::FusionDecrease,
+            3 => PairShape::FusionIncrease,
+            4 => PairShape::DownConstant,
+            t => return corrupt(format!("pair shape {t}")),
+        };
+        let (a, b) = (BdcUnit::read(r)?, BdcUnit::read(r)?);
+        if (a.ci, a.co, a.stride) != (b.ci, b.co, b.stride) {
+            return corrupt("pair: the two units differ in shape");
+        }
+        Ok(Self { shape, biconv_1: a, biconv_2: b })
+    }
+}
+
+macro_rules! persist_enum {
+    ($ty:ident { $($tag:literal => $variant:ident($inner:ty)),+ $(,)? }) => {
+        impl Persist for $ty {
+            fn write(&self, w: &mut Writer) {
+                match self {
+                    $($ty::$variant(v) => { w.u8($tag); v.write(w); })+
+                }
+            }
+            fn read(r: &mut Reader) -> Result<Self> {
+                match r.u8(stringify!($ty))? {
+                    $($tag => Ok($ty::$variant(<$inner>::read(r)?)),)+
+                    t => corrupt(format!("{} tag {t}", stringify!($ty))),
+                }
+            }
+        }
+    };
+}
+
+persist_enum!(BinModule { 0 => Unit(BdcUnit), 1 => Pair(Pair) });
+persist_enum!(StageBlock { 0 => Float(FloatBlock), 1 => Binary(BinaryBlock), 2 => Module(BinModule) });
+persist_enum!(FinalConv { 0 => Float(FloatConv), 1 => Binary(BinModule) });
+
+impl Persist for BinaryBlock {
+    fn write(&self, w: &mut Writer) {
+        self.conv1.write(w);
+        self.conv2.write(w);
+        self.downsample.write(w);
+        self.relu.write(w);
+    }
+    fn read(r: &mut Reader) -> Result<Self> {
+        Ok(Self { conv1: BinModule::read(r)?, conv2: BinModule::read(r)?, downsample: Option::read(r)?, relu: RPRelu::read(r)? })
+    }
+}
+
+impl Persist for FloatBlock {
+    fn write(&self, w: &mut Writer) {
+        self.convs.write(w);
+        self.downsample.write(w);
+    }
+    fn read(r: &mut Reader) -> Result<Self> {
+        let convs = Vec::<FloatConv>::read(r)?;
+        if convs.is_empty() || convs.windows(2).any(|p| p[0].co != p[1].ci) {
+            return corrupt("float block: convs do not chain");
+        }
+        Ok(Self { convs, downsample: Option::read(r)? })
+    }
+}
+
+impl Persist for ResNet {
+    fn write(&self, w: &mut Writer) {
+        self.stem.write(w);
+        self.stages.write(w);
+        w.usize(self.out_indices.len());
+        for &i in &self.out_indices {
+            w.usize(i);
+        }
+    }
+    fn read(r: &mut Reader) -> Result<Self> {
+        let stem = FloatConv::read(r)?;
+        let stages = Vec::<Vec<FloatBlock>>::read(r)?;
+        let n = r.usize("out indices")?;
+        if n == 0 || n > stages.len() {
+            return corrupt("ResNet out indices");
+        }
+        let out_indices = (0..n).map(|_| r.usize("out index")).collect::<Result<Vec<_>>>()?;
+        if out_indices.iter().any(|&i| i >= stages.len()) {
+            return corrupt("ResNet out index past the last stage");
+        }
+        Ok(Self { stem, stages, out_indices })
+    }
+}
+
+impl Persist for ImgNeck {
+    fn write(&self, w: &mut Writer) {
+        match self {
+            ImgNeck::Float { laterals, fpn } => {
+                w.u8(0);
+                laterals.write(w);
+                fpn.write(w);
+            }
+            ImgNeck::Binary { laterals, fpn } => {
+                w.u8(1);
+                laterals.write(w);
+                fpn.write(w);
+            }
+        }
+    }
+    fn read(r: &mut Reader) -> Result<Self> {
+        let neck = match r.u8("image neck")? {
+            0 => ImgNeck::Float { laterals: Vec::read(r)?, fpn: FloatConv::read(r)? },
+            1 => ImgNeck::Binary { laterals: Vec::read(r)?, fpn: BinModule::read(r)? },
+            t => return corrupt(format!("image neck tag {t}")),
+        };
+        let n = match &neck {
+            ImgNeck::Float { laterals, .. } => laterals.len(),
+            ImgNeck::Binary { laterals, .. } => laterals.len(),
+        };
+        if n != 2 {
+            return corrupt(format!("image neck with {n} levels"));
+        }
+        Ok(neck)
+    }
+}
+
+impl Persist for ViewTransformer {
+    fn write(&self, w: &mut Writer) {
+        self.depth_net.write(w);
+        w.usize(self.depth_bins);
+        w.usize(self.out_channels);
+        for g in self.grid {
+            w.usize(g);
+        }
+    }
+    fn read(r: &mut Reader) -> Result<Self> {
+        let depth_net = FloatConv::read(r)?;
+        let (depth_bins, out_channels) = (r.usize("depth bins")?, r.usize("context channels")?);
+        let grid = [r.usize("dx")?, r.usize("dy")?, r.usize("dz")?];
+        if depth_net.co != depth_bins + out_channels || depth_bins == 0 || grid.iter().any(|&g| g == 0 || g > 4096) {
+            return corrupt("view transformer shape");
+        }
+        Ok(Self { depth_net, depth_bins, out_channels, grid })
+    }
+}
+
+impl Persist for NeckLayer {
+    fn write(&self, w: &mut Writer) {
+        match self {
+            NeckLayer::Conv { conv, relu } => {
+                w.u8(0);
+                conv.write(w);
+                w.u8(*relu as u8);
+            }
+            NeckLayer::Module(m) => {
+                w.u8(1);
+                m.write(w);
+            }
+            NeckLayer::Upsample2 => w.u8(2),
+        }
+    }
+    fn read(r: &mut Reader) -> Result<Self> {
+        match r.u8("neck layer")? {
+            0 => Ok(NeckLayer::Conv { conv: FloatConv::read(r)?, relu: r.u8("relu flag")? != 0 }),
+            1 => Ok(NeckLayer::Module(BinModule::read(r)?)),
+            2 => Ok(NeckLayer::Upsample2),
+            t => corrupt(format!("neck layer tag {t}")),
+        }
+    }
+}
+
+impl Persist for BevNeck {
+    fn write(&self, w: &mut Writer) {
+        self.up.write(w);
+        self.conv.write(w);
+        self.up2.write(w);
+    }
+    fn read(r: &mut Reader) -> Result<Self> {
+        Ok(Self { up: Vec::read(r)?, conv: Vec::read(r)?, up2: Vec::read(r)? })
+    }
+}
+
+impl Persist for OccHead {
+    fn write(&self, w: &mut Writer) {
+        self.final_conv.write(w);
+        self.hidden.write(w);
+        self.out.write(w);
+        w.usize(self.dz);
+        w.usize(self.num_classes);
+    }
+    fn read(r: &mut Reader) -> Result<Self> {
+        let final_conv = FinalConv::read(r)?;
+        let (hidden, out) = (FloatConv::read(r)?, FloatConv::read(r)?);
+        let (dz, num_classes) = (r.usize("dz")?, r.usize("classes")?);
+        if hidden.k != 1 || out.k != 1 || out.ci != hidden.co || out.co != dz * num_classes || num_classes == 0 {
+            return corrupt("occupancy head shape");
+        }
+        Ok(Self { final_conv, hidden, out, dz, num_classes })
+    }
+}
+
+impl Persist for Network {
+    fn write(&self, w: &mut Writer) {
+        self.img_backbone.write(w);
+        self.img_neck.write(w);
+        self.view_transformer.write(w);
+        self.bev_backbone.write(w);
+        self.bev_neck.write(w);
+        self.head.write(w);
+        w.usize(self.input_size[0]);
+        w.usize(self.input_size[1]);
+    }
+    fn read(r: &mut Reader) -> Result<Self> {
+        let net = Self {
+            img_backbone: ResNet::read(r)?,
+            img_neck: ImgNeck::read(r)?,
+            view_transformer: ViewTransformer::read(r)?,
+            bev_backbone: Vec::read(r)?,
+            bev_neck: BevNeck::read(r)?,
+            head: OccHead::read(r)?,
+            input_size: [r.usize("input height")?, r.usize("input width")?],
+        };
+        if net.bev_backbone.is_empty() || net.img_backbone.stem.ci != 3 || net.input_size.iter().any(|&s| s == 0 || s > 8192) {
+            return corrupt("network shape");
+        }
+        Ok(net)
+    }
+}
+
+/// The file's bytes for `net` with `meta`.
+pub fn to_bytes(net: &Network, meta: &str) -> Vec<u8> {
+    let mut w = Writer::default();
+    w.bytes(meta.as_bytes());
+    net.write(&mut w);
+    let payload = w.buf;
+    let mut out = Vec::with_capacity(HEADER + payload.len());
+    out.extend_from_slice(MAGIC);
+    out.extend_from_slice(&VERSION.to_le_bytes());
+    out.extend_from_slice(&crc32fast::hash(&payload).to_le_bytes());
+    out.extend_from_slice(&(payload.len() as u64).to_le_bytes());
+    out.extend_from_slice(&0u64.to_le_bytes());
+    out.extend_from_slice(&payload);
+    out
+}
+
+/// Parses a file's bytes; `(network, meta)`.
+pub fn from_bytes(bytes: &[u8]) -> Result<(Network, String)> {
+    if bytes.len() < 8 || &bytes[..8] != MAGIC {
+        return Err(FormatError::Magic);
+    }
+    if bytes.len() < HEADER {
+        return Err(FormatError::Truncated(format!("{} bytes, the header alone is {HEADER}", bytes.len())));
+    }
+    let version = u32::from_le_bytes(bytes[8..12].try_into().expect("4 bytes"));
+    if version != VERSION {
+        return Err(FormatError::Version { found: version });
+    }
+    let expected = u32::from_le_bytes(bytes[12..16].try_into().expect("4 bytes"));
+    let len = u64::from_le_bytes(bytes[16..24].try_into().expect("8 bytes"));
+    let payload = &bytes[HEADER..];
+    if (payload.len() as u64) < len {
+        return Err(FormatError::Truncated(format!("the header promises {len} bytes of payload, the file has {}", payload.len())));
+    }
+    if (payload.len() as u64) > len {
+        return corrupt(format!("{} bytes after the payload", payload.len() as u64 - len));
+    }
+    let found = crc32fast::hash(payload);
+    if found != expected {
+        return Err(FormatError::Checksum { found, expected });
+    }
+    parse_payload(payload)
+}
+
+/// Parses the payload without the checksum (what a corruption that keeps the checksum would
+/// reach; the fuzz test drives it directly).
+pub fn parse_payload(payload: &[u8]) -> Result<(Network, String)> {
+    let mut r = Reader { buf: payload, pos: 0 };
+    let meta = std::str::from_utf8(r.bytes("metadata")?).map_err(|_| FormatError::Corrupt("metadata is not UTF-8".into()))?.to_string();
+    let net = Network::read(&mut r)?;
+    if r.pos != payload.len() {
+        return corrupt(format!("{} bytes left after the network", payload.len() - r.pos));
+    }
+    Ok((net, meta))
+}
+
+/// Writes atomically: a temporary file beside `path`, then a rename.
+pub fn save(net: &Network, meta: &str, path: &Path) -> Result<()> {
+    let io = |e| FormatError::Io { path: path.display().to_string(), source: e };
+    let tmp = path.with_extension("bdc.tmp");
+    std::fs::write(&tmp, to_bytes(net, meta)).map_err(io)?;
+    std::fs::rename(&tmp, path).map_err(io)
+}
+
+pub fn load(path: &Path) -> Result<(Network, String)> {
+    let bytes = std::fs::read(path).map_err(|e| FormatError::Io { path: path.display().to_string(), source: e })?;
+    from_bytes(&bytes)
+}
