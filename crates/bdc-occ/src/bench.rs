@@ -194,3 +194,207 @@ pub fn table(records: &[Record]) -> String {
     }
     s
 }
+
+// ---------------------------------------------------------------------------------------------
+// Full-size comparisons (`bench --full`): a BDC unit at each BEV-encoder size against the
+// training graph's eval forward of the same unit; BDC-T's BEV encoder + head against float
+// FlashOcc's, both in the engine; the whole BDC-T network against the training graph's eval
+// forward (latency here, peak memory in child processes that hold only one of them); and the
+// deploy file against the float checkpoint.
+use bdc_nn::burn::tensor::{Device, Distribution, Tensor as BurnTensor};
+use bdc_nn::net::{BevDetOcc, NetConfig};
+
+fn peak_rss_mib() -> f64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| s.lines().find(|l| l.starts_with("VmHWM:")).and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok()))
+        .map_or(f64::NAN, |kb| kb / 1024.0)
+}
+
+/// A nuScenes-like rig at `input` (front-left key camera, six cameras 60° apart).
+pub fn rig(input: [usize; 2]) -> bdc_nn::net::CameraGeometry {
+    let yaws: [f64; 6] = [55.0, 0.0, -55.0, 110.0, 180.0, -110.0];
+    let id4 = [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]];
+    let cam = |yaw: f64| {
+        let (s, c) = yaw.to_radians().sin_cos();
+        let r0 = [[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]];
+        let rz = [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]];
+        let mut m = id4;
+        for i in 0..3 {
+            for j in 0..3 {
+                m[i][j] = (0..3).map(|k| rz[i][k] * r0[k][j]).sum();
+            }
+        }
+        m[0][3] = c;
+        m[1][3] = s;
+        m[2][3] = 1.5;
+        m
+    };
+    let scale = input[1] as f64 / 1600.0;
+    let k = [[1266.0 * scale, 0.0, 816.0 * scale], [0.0, 1266.0 * scale, 491.0 * scale], [0.0, 0.0, 1.0]];
+    let crop_top = 900.0 * scale - input[0] as f64;
+    let eye3 = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+    bdc_nn::net::CameraGeometry {
+        sensor2egos: vec![yaws.iter().map(|&y| cam(y)).collect()],
+        ego2globals: vec![vec![id4; 6]],
+        intrins: vec![vec![k; 6]],
+        post_rots: vec![vec![eye3; 6]],
+        post_trans: vec![vec![[0.0, -crop_top, 0.0]; 6]],
+        bda: vec![eye3],
+    }
+}
+
+fn random_net(config: &Path) -> Result<(NetConfig, BevDetOcc)> {
+    let cfg = NetConfig::from_file(config)?;
+    let device = Device::flex();
+    device.seed(7);
+    let net = BevDetOcc::new(&cfg.model, &device)?;
+    Ok((cfg, net))
+}
+
+/// The BEV encoder + head of `net` on a random BEV map, as a timed closure.
+fn bev_part(net: &bdc_engine::net::Network, i: Isa) -> impl FnMut() + '_ {
+    let [dx, dy, dz] = net.view_transformer.grid;
+    let c = dz * net.view_transformer.out_channels;
+    let mut rng = Lcg(9);
+    let bev = Tensor::from_vec(1, dy, dx, c, rng.vec(dy * dx * c));
+    move || {
+        let mut h = bev.clone();
+        let mut stages = Vec::new();
+        for st in &net.bev_backbone {
+            for b in st {
+                h = b.forward(i, &h);
+            }
+            stages.push(h.clone());
+        }
+        let n = net.bev_neck.forward(i, &stages[0], &stages[stages.len() - 1]);
+        let _ = net.head.forward(i, &n);
+    }
+}
+
+fn record(name: &str, isa: &str, threads: usize, ms: f64, baseline: &str, baseline_ms: f64) -> Record {
+    Record { name: name.into(), isa: isa.into(), threads, ms, baseline: baseline.into(), baseline_ms, ratio: baseline_ms / ms, macs_per_cycle_per_core: None }
+}
+
+/// `bench --full`: see the section comment. `configs` is the folder holding `bdc-t.toml` and
+/// `flashocc-r50.toml`.
+pub fn run_full(configs: &Path, threads: usize, min_seconds: f64, work: &Path) -> Result<Vec<Record>> {
+    let mut out = Vec::new();
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build()?;
+    let isa = Isa::current();
+    pool.install(|| -> Result<()> {
+        // One BDC unit per BEV-encoder size (BDC-T: with_bn = false).
+        let device = Device::flex();
+        device.seed(3);
+        for (c, s) in [(128usize, 100usize), (256, 50), (512, 25)] {
+            let unit = bdc_nn::units::BdcUnit::new(&bdc_nn::units::BdcConfig::v3(false), c, c, 1, &device)?;
+            let sd = bdc_nn::state_dict::collect(&unit);
+            let engine_unit = crate::lower::bdc_unit(&sd, "", 1)?;
+            let x = BurnTensor::<4>::random([1, c, s, s], Distribution::Normal(0.0, 1.0), &device);
+            let xv = x.clone().into_data().convert::<f32>().try_into_vec::<f32>().unwrap_or_default();
+            let xe = Tensor::from_nchw(1, c, s, s, &xv);
+            use bdc_nn::units::Forward;
+            let graph_ms = time_ms(min_seconds, || {
+                let _ = unit.forward(x.clone()).into_data();
+            });
+            for i in Isa::available() {
+                let ms = time_ms(min_seconds, || {
+                    let _ = engine_unit.forward(i, &xe);
+                });
+                out.push(record(&format!("bdc_unit_{c}x{s}x{s}"), i.name(), threads, ms, "training_graph_eval", graph_ms));
+            }
+        }
+        // BEV encoder + head: BDC-T against float FlashOcc, both in the engine.
+        let (_, bdct) = random_net(&configs.join("bdc-t.toml"))?;
+        let (_, flash) = random_net(&configs.join("flashocc-r50.toml"))?;
+        let (eb, ef) = (crate::lower::network(&bdct)?, crate::lower::network(&flash)?);
+        let flash_ms = time_ms(min_seconds, bev_part(&ef, isa));
+        for i in Isa::available() {
+            let ms = time_ms(min_seconds, bev_part(&eb, i));
+            out.push(record("bdc_t_bev_encoder_and_head", i.name(), threads, ms, "flashocc_bev_encoder_and_head_engine_float", flash_ms));
+        }
+        // The whole BDC-T network, 6 × 256 × 704: engine against the training graph (eval).
+        let [h, w] = bdct.lss.input_size;
+        let geometry = rig([h, w]);
+        let x = BurnTensor::<5>::random([1, 6, 3, h, w], Distribution::Normal(0.0, 1.0), &Device::flex());
+        let xv = x.clone().into_data().convert::<f32>().try_into_vec::<f32>().unwrap_or_default();
+        let graph_ms = time_ms(0.0, || {
+            let _ = bdct.forward(x.clone(), &geometry).map(|o| o.logits.into_data());
+        });
+        let plan = crate::lower::pool_plan(&bdct, &geometry)?;
+        let xe = Tensor::from_nchw(6, 3, h, w, &xv);
+        for i in Isa::available() {
+            let ms = time_ms(0.0, || {
+                let _ = eb.forward(i, &xe, &plan, 1);
+            });
+            out.push(record("bdc_t_network_6x256x704", i.name(), threads, ms, "training_graph_eval", graph_ms));
+        }
+        Ok(())
+    })?;
+    // Peak memory, each side in its own process holding only its model.
+    std::fs::create_dir_all(work)?;
+    let model = work.join("bdc-t-random.bdc");
+    let (cfg, bdct) = random_net(&configs.join("bdc-t.toml"))?;
+    let meta = std::fs::read_to_string(configs.join("bdc-t.toml"))?;
+    bdc_engine::format::save(&crate::lower::network(&bdct)?, &meta, &model)?;
+    let ckpt = work.join("bdc-t-random.safetensors");
+    bdc_nn::state_dict::collect(&bdct).save_safetensors(&ckpt)?;
+    drop((cfg, bdct));
+    let exe = std::env::current_exe()?;
+    let child = |what: &str, arg: &Path| -> Result<f64> {
+        let o = std::process::Command::new(&exe)
+            .args(["bench-peak", what])
+            .arg(arg)
+            .env("RAYON_NUM_THREADS", threads.to_string())
+            .output()?;
+        if !o.status.success() {
+            anyhow::bail!("bench-peak {what}: {}", String::from_utf8_lossy(&o.stderr));
+        }
+        String::from_utf8_lossy(&o.stdout).trim().parse::<f64>().context("bench-peak printed no number")
+    };
+    let engine_mib = child("engine", &model)?;
+    let graph_mib = child("graph", &configs.join("bdc-t.toml"))?;
+    out.push(Record {
+        name: "bdc_t_network_peak_rss_mib".into(),
+        isa: isa.name().into(),
+        threads,
+        ms: engine_mib,
+        baseline: "training_graph_eval_peak_rss_mib".into(),
+        baseline_ms: graph_mib,
+        ratio: graph_mib / engine_mib,
+        macs_per_cycle_per_core: None,
+    });
+    let (mb, cb) = (std::fs::metadata(&model)?.len() as f64 / 1048576.0, std::fs::metadata(&ckpt)?.len() as f64 / 1048576.0);
+    out.push(Record {
+        name: "bdc_t_deploy_file_mib".into(),
+        isa: "-".into(),
+        threads,
+        ms: mb,
+        baseline: "float_checkpoint_mib".into(),
+        baseline_ms: cb,
+        ratio: cb / mb,
+        macs_per_cycle_per_core: None,
+    });
+    Ok(out)
+}
+
+/// The child side of the peak-memory measurement: one full-size forward, prints VmHWM (MiB).
+pub fn peak(what: &str, arg: &Path) -> Result<f64> {
+    match what {
+        "engine" => {
+            let d = crate::deploy::Deployed::load(arg)?;
+            let [h, w] = d.network.input_size;
+            let plan = d.plan(&rig([h, w]))?;
+            let mut rng = Lcg(1);
+            let _ = d.run(Isa::current(), &rng.vec(6 * 3 * h * w), &plan)?;
+        }
+        "graph" => {
+            let (cfg, net) = random_net(arg)?;
+            let [h, w] = cfg.model.img_view_transformer.input_size;
+            let x = BurnTensor::<5>::random([1, 6, 3, h, w], Distribution::Normal(0.0, 1.0), &Device::flex());
+            let _ = net.forward(x, &rig([h, w]))?.logits.into_data();
+        }
+        other => anyhow::bail!("bench-peak: `{other}` is neither engine nor graph"),
+    }
+    Ok(peak_rss_mib())
+}

@@ -2,6 +2,7 @@
 pub mod bench;
 pub mod cost;
 pub mod demo;
+pub mod deploy;
 pub mod devices;
 pub mod eval;
 pub mod fixtures;

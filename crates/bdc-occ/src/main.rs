@@ -168,6 +168,58 @@ enum Command {
         #[arg(long, default_value_t = 8)]
         limit: usize,
     },
+    /// Lower a trained model into the engine's deploy file (versioned, aligned, checksummed;
+    /// binary weights as bits, BN folded): from a run (EMA weights) or a checkpoint (our
+    /// safetensors or the authors' `.pth`) with its config.
+    Export {
+        #[arg(long, conflicts_with_all = ["checkpoint"])]
+        run: Option<PathBuf>,
+        #[arg(long, requires = "config")]
+        checkpoint: Option<PathBuf>,
+        #[arg(long)]
+        config: Option<PathBuf>,
+        #[arg(long, default_value = "model.bdc")]
+        out: PathBuf,
+    },
+    /// Run a deploy file over a dataset in the bit-packed engine: predictions as `eval` writes
+    /// them, mIoU when labels exist, per-sample latency.
+    Infer {
+        #[arg(long)]
+        model: PathBuf,
+        #[arg(long)]
+        data: PathBuf,
+        #[arg(long, default_value = "val")]
+        split: String,
+        /// Write `<token>/pred.npz` here.
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Threads (default: all cores).
+        #[arg(long)]
+        threads: Option<usize>,
+        /// Force an instruction set: scalar, avx2 or avx512 (default: the best this CPU has,
+        /// or BDC_ENGINE_ISA).
+        #[arg(long)]
+        isa: Option<String>,
+        /// Also write the per-class IoU and mIoU as JSON.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
+    /// The engine against the training graph's eval forward on a trained model, over a split,
+    /// on every ISA path: argmax agreement, mIoU of both, largest logit difference.
+    CheckEngine {
+        #[arg(long, conflicts_with_all = ["checkpoint"])]
+        run: Option<PathBuf>,
+        #[arg(long, requires = "config")]
+        checkpoint: Option<PathBuf>,
+        #[arg(long)]
+        config: Option<PathBuf>,
+        #[arg(long)]
+        data: PathBuf,
+        #[arg(long, default_value = "val")]
+        split: String,
+        #[arg(long)]
+        json: bool,
+    },
     /// The engine against float baselines, side by side in this run (same shapes, same
     /// threads): the standard binary layer per ISA against a float conv in our float path and
     /// in ONNX Runtime (`--ort`, via scripts/bench_ort.py), and ResNet-50 layers.
@@ -184,7 +236,17 @@ enum Command {
         /// Minimum seconds per timing.
         #[arg(long, default_value_t = 0.5)]
         min_seconds: f64,
+        /// Also the full-size comparisons (a BDC unit per BEV size, BEV encoder + head, the
+        /// whole BDC-T network with peak memory, the deploy file size), at the last --threads.
+        #[arg(long)]
+        full: bool,
+        /// Folder of the configs for --full.
+        #[arg(long, default_value = "configs")]
+        configs: PathBuf,
     },
+    /// (internal) One full-size forward for `bench --full`'s peak-memory reading.
+    #[command(hide = true)]
+    BenchPeak { what: String, arg: PathBuf },
     /// Synthesize a tiny world, train a small BDC-T on it, evaluate on held-out scenes, render;
     /// ends with `mIoU: NN.NN`. Lays out DIR/data, DIR/run, DIR/eval.json, DIR/predictions,
     /// DIR/renders.
@@ -348,8 +410,85 @@ fn run() -> Result<()> {
             let n = bdc_occ::render::viz(&data, &predictions, &split, run.as_deref(), &out, limit)?;
             println!("rendered {n} sample(s) into {}", out.display());
         }
-        Command::Bench { json, ort, threads, min_seconds } => {
-            let records = bdc_occ::bench::run(&bdc_occ::bench::BenchOptions { threads, ort, min_seconds })?;
+        Command::Export { run, checkpoint, config, out } => {
+            let src = match (run, checkpoint, config) {
+                (Some(r), _, _) => bdc_occ::eval::ModelSource::run(&r, true),
+                (None, Some(checkpoint), Some(config)) => bdc_occ::eval::ModelSource { config, checkpoint },
+                _ => anyhow::bail!("give --run RUN, or --checkpoint F with --config C"),
+            };
+            let r = bdc_occ::deploy::export(&src, &out)?;
+            println!(
+                "wrote {} ({:.1} MiB; the checkpoint {} is {:.1} MiB, {:.2}×)",
+                out.display(),
+                r.bytes as f64 / 1048576.0,
+                src.checkpoint.display(),
+                r.checkpoint_bytes as f64 / 1048576.0,
+                r.checkpoint_bytes as f64 / r.bytes as f64
+            );
+        }
+        Command::Infer { model, data, split, out, threads, isa, json } => {
+            let isa = match isa {
+                Some(s) => bdc_engine::Isa::parse(&s).ok_or_else(|| anyhow::anyhow!("--isa {s}: expected scalar, avx2 or avx512"))?,
+                None => bdc_engine::Isa::current(),
+            };
+            let isa = bdc_engine::Isa::clamp(isa);
+            let mut pool = rayon::ThreadPoolBuilder::new();
+            if let Some(t) = threads {
+                pool = pool.num_threads(t.max(1));
+            }
+            let r = pool.build()?.install(|| bdc_occ::deploy::infer(&model, &data, &split, out.as_deref(), isa, false))?;
+            let mut l = r.latencies.clone();
+            l.sort_by(f64::total_cmp);
+            println!(
+                "{} sample(s) on {} with {} thread(s): latency median {:.1} ms, mean {:.1} ms",
+                l.len(),
+                r.isa,
+                threads.unwrap_or_else(rayon::current_num_threads),
+                1e3 * l[l.len() / 2],
+                1e3 * l.iter().sum::<f64>() / l.len() as f64
+            );
+            if let Some(e) = &r.eval {
+                print!("{}", e.table());
+                if let Some(p) = json {
+                    std::fs::write(&p, serde_json::to_string_pretty(&e.to_json())?).with_context(|| format!("cannot write {}", p.display()))?;
+                }
+            } else {
+                println!("no labels: mIoU not computed");
+            }
+        }
+        Command::CheckEngine { run, checkpoint, config, data, split, json } => {
+            let src = match (run, checkpoint, config) {
+                (Some(r), _, _) => bdc_occ::eval::ModelSource::run(&r, true),
+                (None, Some(checkpoint), Some(config)) => bdc_occ::eval::ModelSource { config, checkpoint },
+                _ => anyhow::bail!("give --run RUN, or --checkpoint F with --config C"),
+            };
+            let a = bdc_occ::deploy::agreement(&src, &data, &split)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&a)?);
+            } else {
+                println!("{} sample(s); training graph mIoU {:.2}", a.samples, a.miou_graph);
+                for p in &a.paths {
+                    println!(
+                        "{:<7} argmax equal {:.4}%  mIoU {:.2} (Δ {:+.3})  max |Δlogit| {:.2e}  identical to scalar: {}",
+                        p.isa,
+                        100.0 * p.argmax_equal,
+                        p.miou_engine,
+                        p.miou_engine - a.miou_graph,
+                        p.max_abs_logit_diff,
+                        p.identical_to_scalar
+                    );
+                }
+            }
+        }
+        Command::BenchPeak { what, arg } => println!("{:.1}", bdc_occ::bench::peak(&what, &arg)?),
+        Command::Bench { json, ort, threads, min_seconds, full, configs } => {
+            let mut records = bdc_occ::bench::run(&bdc_occ::bench::BenchOptions { threads: threads.clone(), ort, min_seconds })?;
+            if full {
+                let t = *threads.last().unwrap_or(&2);
+                let work = std::env::temp_dir().join(format!("bdc-bench-{}", std::process::id()));
+                records.extend(bdc_occ::bench::run_full(&configs, t, min_seconds, &work)?);
+                let _ = std::fs::remove_dir_all(&work);
+            }
             if json {
                 println!("{}", serde_json::to_string_pretty(&records)?);
             } else {

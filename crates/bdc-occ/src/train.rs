@@ -138,15 +138,19 @@ pub fn batch_inputs(samples: &[PreparedSample], device: &Device) -> (Tensor<5>, 
         imgs.extend_from_slice(&s.imgs);
     }
     let x = Tensor::<5>::from_data(TensorData::new(imgs, [samples.len(), 6, 3, h as usize, w as usize]), device);
-    let geo = CameraGeometry {
+    (x, batch_geometry(samples))
+}
+
+/// The calibration of a batch.
+pub fn batch_geometry(samples: &[PreparedSample]) -> CameraGeometry {
+    CameraGeometry {
         sensor2egos: samples.iter().map(|s| s.sensor2egos.clone()).collect(),
         ego2globals: samples.iter().map(|s| s.ego2globals.clone()).collect(),
         intrins: samples.iter().map(|s| s.intrins.clone()).collect(),
         post_rots: samples.iter().map(|s| s.post_rots.clone()).collect(),
         post_trans: samples.iter().map(|s| s.post_trans.clone()).collect(),
         bda: samples.iter().map(|s| s.bda).collect(),
-    };
-    (x, geo)
+    }
 }
 
 /// Labels and camera masks of a batch as `(B, X, Y, Z)` tensors.

@@ -1,0 +1,221 @@
+//! `bdc-occ export` and `bdc-occ infer`: a trained model lowered into the engine's deploy file
+//! (`model.bdc`, see `bdc_engine::format`), and that file run over a dataset like `eval` does,
+//! with per-sample latency.
+//!
+//! The frustum → BEV-cell plan is computed from each sample's calibration with the training
+//! graph's f64 geometry (`LssConfig::lift`), as the reference does; the network itself runs
+//! in `bdc-engine` only.
+use crate::eval::{EvalResult, ModelSource};
+use crate::train::{batch_geometry, label_dims};
+use anyhow::{anyhow, bail, Context, Result};
+use bdc_data::loader::{PrepareOptions, Prefetcher};
+use bdc_data::metric::Confusion;
+use bdc_data::nuscenes::NuScenes;
+use bdc_data::occ3d::Occ3dLabels;
+use bdc_data::pipeline::AugConfig;
+use bdc_engine::net::{Network, PoolPlan};
+use bdc_engine::{Isa, Tensor};
+use bdc_nn::burn::tensor::Device;
+use bdc_nn::net::{BevDetOcc, NetConfig};
+use bdc_nn::state_dict::{self, LoadMode, StateDict};
+use std::path::Path;
+use std::sync::Arc;
+use std::time::Instant;
+
+pub struct ExportReport {
+    pub bytes: u64,
+    pub checkpoint_bytes: u64,
+}
+
+/// Lowers `src` (our safetensors run or the authors' `.pth`, loaded strictly) into `out`.
+pub fn export(src: &ModelSource, out: &Path) -> Result<ExportReport> {
+    let config_text = std::fs::read_to_string(&src.config).with_context(|| format!("cannot read {}", src.config.display()))?;
+    let cfg = NetConfig::from_toml_str(&config_text).with_context(|| format!("{} is not a valid config", src.config.display()))?;
+    let device = Device::flex();
+    let sd = StateDict::from_file(&src.checkpoint)?;
+    let (net, _) = state_dict::load(BevDetOcc::new(&cfg.model, &device)?, &sd, LoadMode::Strict, &device)
+        .with_context(|| format!("loading {}", src.checkpoint.display()))?;
+    let engine = crate::lower::network(&net)?;
+    if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    }
+    bdc_engine::format::save(&engine, &config_text, out)?;
+    Ok(ExportReport {
+        bytes: std::fs::metadata(out)?.len(),
+        checkpoint_bytes: std::fs::metadata(&src.checkpoint)?.len(),
+    })
+}
+
+/// A loaded deploy file and the geometry its config implies.
+pub struct Deployed {
+    pub network: Network,
+    pub config: NetConfig,
+}
+
+impl Deployed {
+    pub fn load(path: &Path) -> Result<Self> {
+        let (network, meta) = bdc_engine::format::load(path).with_context(|| format!("cannot load {}", path.display()))?;
+        let config = NetConfig::from_toml_str(&meta).with_context(|| format!("{}: its embedded config is invalid", path.display()))?;
+        if network.input_size != config.model.img_view_transformer.input_size {
+            bail!("{}: the network and its embedded config disagree on the input size", path.display());
+        }
+        Ok(Self { network, config })
+    }
+
+    /// The pooling plan of one sample's calibration.
+    pub fn plan(&self, geometry: &bdc_nn::net::CameraGeometry) -> Result<PoolPlan> {
+        let lss = self.config.model.lss();
+        let lifted = lss.lift(geometry)?;
+        let vt = &self.network.view_transformer;
+        let [dx, dy, dz] = vt.grid;
+        let [fh, fw] = lss.feature_size();
+        Ok(PoolPlan::from_indices(geometry.sensor2egos.len() * dz * dy * dx, vt.depth_bins, fh * fw, &lifted.point_index, &lifted.cell_index))
+    }
+
+    /// Runs one sample (`6 × 3 × H × W` NCHW floats); the logits `(X, Y, Z, classes)`. A
+    /// model file whose parts do not fit together is reported, not a crash.
+    pub fn run(&self, isa: Isa, imgs: &[f32], plan: &PoolPlan) -> Result<Vec<f32>> {
+        let [h, w] = self.network.input_size;
+        if imgs.len() != 6 * 3 * h * w {
+            bail!("{} input values, the model expects 6 × 3 × {h} × {w}", imgs.len());
+        }
+        let x = Tensor::from_nchw(6, 3, h, w, imgs);
+        std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| self.network.forward(isa, &x, plan, 1).logits))
+            .map_err(|_| anyhow!("the model file's layers do not fit together (a corrupt or hand-edited file)"))
+    }
+}
+
+pub struct InferResult {
+    pub eval: Option<EvalResult>,
+    /// Engine forward time per sample, seconds.
+    pub latencies: Vec<f64>,
+    pub isa: Isa,
+}
+
+/// Argmax over the last axis.
+pub fn argmax(logits: &[f32], classes: usize) -> Vec<u8> {
+    logits.chunks_exact(classes).map(|c| c.iter().enumerate().max_by(|a, b| a.1.total_cmp(b.1)).map_or(0, |m| m.0) as u8).collect()
+}
+
+pub fn infer(model: &Path, data: &Path, split: &str, out: Option<&Path>, isa: Isa, quiet: bool) -> Result<InferResult> {
+    let deployed = Deployed::load(model)?;
+    let cfg = &deployed.config;
+    let ns = NuScenes::open(data, &NuScenes::detect_version(data)?)?;
+    let tokens = ns.split_samples(split, None)?;
+    if tokens.is_empty() {
+        bail!("{}: the {split} split is empty", data.display());
+    }
+    let infos = Arc::new(tokens.iter().map(|t| ns.sample_info(t)).collect::<Result<Vec<_>, _>>()?);
+    let [h, w] = cfg.model.img_view_transformer.input_size;
+    let dims = label_dims(cfg);
+    // Labels are optional here: a deployment may have none.
+    let with_labels = infos.iter().all(|i| i.labels.is_file());
+    let popts = PrepareOptions { aug: AugConfig::nuscenes((h as u32, w as u32)), train: false, label_dims: Some(dims), with_labels, seed: 0 };
+    let classes = deployed.network.head.num_classes;
+    let mut confusion = Confusion::default();
+    let mut latencies = Vec::new();
+    let bar = if quiet { indicatif::ProgressBar::hidden() } else { indicatif::ProgressBar::new(infos.len() as u64) };
+    for sample in Prefetcher::new(infos.clone(), (0..infos.len()).collect(), popts, 2, 4) {
+        let sample = sample?;
+        let plan = deployed.plan(&batch_geometry(std::slice::from_ref(&sample)))?;
+        let t = Instant::now();
+        let logits = deployed.run(isa, &sample.imgs, &plan)?;
+        latencies.push(t.elapsed().as_secs_f64());
+        let pred = argmax(&logits, classes);
+        if let Some(labels) = &sample.labels {
+            confusion.add(&labels.semantics, &pred, &labels.mask_camera);
+        }
+        if let Some(dir) = out {
+            let n = pred.len();
+            Occ3dLabels { dims, semantics: pred, mask_lidar: vec![1; n], mask_camera: vec![1; n] }
+                .save(&dir.join(&sample.token).join("pred.npz"))?;
+        }
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    let samples = latencies.len();
+    Ok(InferResult { eval: with_labels.then_some(EvalResult { confusion, samples }), latencies, isa })
+}
+
+/// How the engine agrees with the training graph's eval forward on one ISA path.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct IsaAgreement {
+    pub isa: String,
+    /// Voxels whose argmax equals the training graph's, over all voxels.
+    pub argmax_equal: f64,
+    pub miou_engine: f64,
+    pub max_abs_logit_diff: f64,
+    /// Logits bit-identical to the first (portable) path's.
+    pub identical_to_scalar: bool,
+}
+
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct Agreement {
+    pub samples: usize,
+    pub miou_graph: f64,
+    pub paths: Vec<IsaAgreement>,
+}
+
+/// Runs `src` through the training graph (eval) and the engine on every ISA path over a split.
+pub fn agreement(src: &ModelSource, data: &Path, split: &str) -> Result<Agreement> {
+    let cfg = NetConfig::from_file(&src.config)?;
+    let device = Device::flex();
+    let sd = StateDict::from_file(&src.checkpoint)?;
+    let (net, _) = state_dict::load(BevDetOcc::new(&cfg.model, &device)?, &sd, LoadMode::Strict, &device)?;
+    let deployed = Deployed { network: crate::lower::network(&net)?, config: cfg.clone() };
+    let ns = NuScenes::open(data, &NuScenes::detect_version(data)?)?;
+    let tokens = ns.split_samples(split, None)?;
+    if tokens.is_empty() {
+        bail!("{}: the {split} split is empty", data.display());
+    }
+    let infos = Arc::new(tokens.iter().map(|t| ns.sample_info(t)).collect::<Result<Vec<_>, _>>()?);
+    let [h, w] = cfg.model.img_view_transformer.input_size;
+    let dims = label_dims(&cfg);
+    let popts = PrepareOptions { aug: AugConfig::nuscenes((h as u32, w as u32)), train: false, label_dims: Some(dims), with_labels: true, seed: 0 };
+    let classes = deployed.network.head.num_classes;
+    let isas = Isa::available();
+    let mut graph_conf = Confusion::default();
+    let mut confs = vec![Confusion::default(); isas.len()];
+    let mut equal = vec![0usize; isas.len()];
+    let mut max_diff = vec![0.0f64; isas.len()];
+    let mut identical = vec![true; isas.len()];
+    let (mut voxels, mut samples) = (0usize, 0usize);
+    for sample in Prefetcher::new(infos.clone(), (0..infos.len()).collect(), popts, 2, 4) {
+        let sample = sample?;
+        let labels = sample.labels.as_ref().ok_or_else(|| anyhow!("sample {} has no labels", sample.token))?;
+        let (x, geo) = crate::train::batch_inputs(std::slice::from_ref(&sample), &device);
+        let graph: Vec<f32> = net.forward(x, &geo)?.logits.into_data().convert::<f32>().try_into_vec::<f32>().unwrap_or_default();
+        let graph_pred = argmax(&graph, classes);
+        graph_conf.add(&labels.semantics, &graph_pred, &labels.mask_camera);
+        let plan = deployed.plan(&geo)?;
+        let mut first: Option<Vec<f32>> = None;
+        for (k, &isa) in isas.iter().enumerate() {
+            let logits = deployed.run(isa, &sample.imgs, &plan)?;
+            let pred = argmax(&logits, classes);
+            equal[k] += pred.iter().zip(&graph_pred).filter(|(a, b)| a == b).count();
+            confs[k].add(&labels.semantics, &pred, &labels.mask_camera);
+            max_diff[k] = logits.iter().zip(&graph).map(|(a, b)| (a - b).abs() as f64).fold(max_diff[k], f64::max);
+            match &first {
+                None => first = Some(logits),
+                Some(f) => identical[k] &= *f == logits,
+            }
+        }
+        voxels += graph_pred.len();
+        samples += 1;
+    }
+    Ok(Agreement {
+        samples,
+        miou_graph: graph_conf.miou(),
+        paths: isas
+            .iter()
+            .enumerate()
+            .map(|(k, isa)| IsaAgreement {
+                isa: isa.name().into(),
+                argmax_equal: equal[k] as f64 / voxels.max(1) as f64,
+                miou_engine: confs[k].miou(),
+                max_abs_logit_diff: max_diff[k],
+                identical_to_scalar: identical[k],
+            })
+            .collect(),
+    })
+}
