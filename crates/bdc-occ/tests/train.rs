@@ -132,3 +132,37 @@ fn devices_parse_and_cuda_needs_the_feature() {
         assert!(err.contains("--features cuda"), "{err}");
     }
 }
+
+#[test]
+fn export_then_infer_agrees_with_the_training_graph() {
+    let _turn = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let out = tmp("deploy");
+    let mut o = options(&out);
+    o.epochs = 4;
+    train(&o).unwrap();
+    let src = ModelSource::run(&out, true);
+    let model = out.join("model.bdc");
+    let report = bdc_occ::deploy::export(&src, &model).unwrap();
+    assert!(report.bytes > 0 && report.bytes < report.checkpoint_bytes, "{} vs {}", report.bytes, report.checkpoint_bytes);
+    // Infer writes predictions `eval` can be compared with, and the agreement check runs
+    // the same samples through both graphs on every ISA path.
+    let preds = out.join("engine-preds");
+    let r = bdc_occ::deploy::infer(&model, world(), "val", Some(&preds), bdc_engine::Isa::best(), true).unwrap();
+    assert_eq!(r.latencies.len(), 2);
+    let e = r.eval.expect("the world has labels");
+    assert!(e.miou().is_finite());
+    let a = bdc_occ::deploy::agreement(&src, world(), "val").unwrap();
+    assert_eq!(a.samples, 2);
+    for p in &a.paths {
+        assert!(p.identical_to_scalar, "{} differs from the scalar path", p.isa);
+        assert!(p.argmax_equal > 0.99, "{}: only {:.4} of voxels agree", p.isa, p.argmax_equal);
+    }
+    let best = a.paths.last().unwrap();
+    assert!((best.miou_engine - e.miou()).abs() < 1e-9, "infer and check-engine disagree");
+    // A truncated deploy file is refused with a clear error.
+    let bytes = std::fs::read(&model).unwrap();
+    let cut = out.join("cut.bdc");
+    std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
+    let err = bdc_occ::deploy::infer(&cut, world(), "val", None, bdc_engine::Isa::Scalar, true).err().expect("must fail");
+    assert!(format!("{err:#}").contains("truncated"), "{err:#}");
+}
