@@ -22,7 +22,7 @@ use crate::layer::BinaryLayer;
 use crate::net::*;
 use crate::output::{OutputStep, RPRelu, SignStep};
 use crate::tensor::words_for;
-use crate::unit::{BdcUnit, ChannelWeightBranch, RealBinaryStage};
+use crate::unit::{BasicUnit, BbcuShape, BdcUnit, ChannelWeightBranch, RealBinaryStage, Resample};
 use std::path::Path;
 
 pub const MAGIC: &[u8; 8] = b"BDCOCC\r\n";
@@ -359,6 +359,7 @@ impl Persist for BinaryLayer {
         w.f32s(&self.output.scale);
         w.f32s(&self.output.shift);
         self.output.rprelu.write(w);
+        w.u8(self.output.residual_first as u8);
     }
     fn read(r: &mut Reader) -> Result<Self> {
         let weights = BinaryConvWeights::read(r)?;
@@ -373,7 +374,8 @@ impl Persist for BinaryLayer {
         if rprelu.as_ref().is_some_and(|p| p.bias0.len() != co) {
             return corrupt("binary layer: RPReLU width");
         }
-        Ok(Self { weights, stride, output: OutputStep { scale, shift, rprelu } })
+        let residual_first = r.u8("residual order")? != 0;
+        Ok(Self { weights, stride, output: OutputStep { scale, shift, rprelu, residual_first } })
     }
 }
 
@@ -500,11 +502,12 @@ impl Persist for Pair {
             4 => PairShape::DownConstant,
             t => return corrupt(format!("pair shape {t}")),
         };
-        let (a, b) = (BdcUnit::read(r)?, BdcUnit::read(r)?);
-        if (a.ci, a.co, a.stride) != (b.ci, b.co, b.stride) {
-            return corrupt("pair: the two units differ in shape");
+        let (a, b) = (BinModule::read(r)?, BinModule::read(r)?);
+        match (a.unit_shape(), b.unit_shape()) {
+            (Some(sa), Some(sb)) if sa == sb => {}
+            _ => return corrupt("pair: the two halves must be units of one shape"),
         }
-        Ok(Self { shape, biconv_1: a, biconv_2: b })
+        Ok(Self { shape, biconv_1: Box::new(a), biconv_2: Box::new(b) })
     }
 }
 
@@ -526,7 +529,55 @@ macro_rules! persist_enum {
     };
 }
 
-persist_enum!(BinModule { 0 => Unit(BdcUnit), 1 => Pair(Pair) });
+persist_enum!(BinModule { 0 => Unit(BdcUnit), 1 => Pair(Pair), 2 => Basic(BasicUnit), 3 => BbcuShape(BbcuShape) });
+
+impl Persist for BasicUnit {
+    fn write(&self, w: &mut Writer) {
+        for v in [self.ci, self.co, self.stride] {
+            w.usize(v);
+        }
+        w.f32s(&self.sign.scale);
+        w.f32s(&self.sign.shift);
+        self.layer.write(w);
+    }
+    fn read(r: &mut Reader) -> Result<Self> {
+        let (ci, co, stride) = (r.usize("ci")?, r.usize("co")?, r.usize("stride")?);
+        let sign = SignStep { scale: r.f32s_n(ci, "sign scale")?, shift: r.f32s_n(ci, "sign shift")? };
+        let layer = BinaryLayer::read(r)?;
+        if layer.weights.ci != ci || layer.weights.co != co || layer.stride != stride || !(co == ci || co == 2 * ci || 2 * co == ci) {
+            return corrupt("basic unit: conv does not match the unit");
+        }
+        Ok(Self { ci, co, stride, sign, layer })
+    }
+}
+
+impl Persist for BbcuShape {
+    fn write(&self, w: &mut Writer) {
+        w.u8(match self.resample {
+            Resample::None => 0,
+            Resample::AvgPool2 => 1,
+            Resample::Upsample2 => 2,
+        });
+        w.f32s(&self.sign.scale);
+        w.f32s(&self.sign.shift);
+        self.layer.write(w);
+    }
+    fn read(r: &mut Reader) -> Result<Self> {
+        let resample = match r.u8("resample")? {
+            0 => Resample::None,
+            1 => Resample::AvgPool2,
+            2 => Resample::Upsample2,
+            t => return corrupt(format!("resample tag {t}")),
+        };
+        let scale = r.f32s("sign scale")?;
+        let sign = SignStep { shift: r.f32s_n(scale.len(), "sign shift")?, scale };
+        let layer = BinaryLayer::read(r)?;
+        if layer.weights.ci != sign.scale.len() {
+            return corrupt("BBCU shape: conv does not match the sign");
+        }
+        Ok(Self { resample, sign, layer })
+    }
+}
 persist_enum!(StageBlock { 0 => Float(FloatBlock), 1 => Binary(BinaryBlock), 2 => Module(BinModule) });
 persist_enum!(FinalConv { 0 => Float(FloatConv), 1 => Binary(BinModule) });
 

@@ -7,7 +7,7 @@ use crate::isa::Isa;
 use crate::ops;
 use crate::output::RPRelu;
 use crate::tensor::Tensor;
-use crate::unit::BdcUnit;
+use crate::unit::{BasicUnit, BbcuShape, BdcUnit};
 use rayon::prelude::*;
 
 /// The four module shapes (spec §1.3), generic over the BDC unit.
@@ -23,8 +23,8 @@ pub enum PairShape {
 #[derive(Debug, Clone, PartialEq)]
 pub struct Pair {
     pub shape: PairShape,
-    pub biconv_1: BdcUnit,
-    pub biconv_2: BdcUnit,
+    pub biconv_1: Box<BinModule>,
+    pub biconv_2: Box<BinModule>,
 }
 
 impl Pair {
@@ -54,11 +54,13 @@ impl Pair {
     }
 }
 
-/// A unit or a shape.
+/// A unit or a shape, of any family the engine runs.
 #[derive(Debug, Clone, PartialEq)]
 pub enum BinModule {
     Unit(BdcUnit),
     Pair(Pair),
+    Basic(BasicUnit),
+    BbcuShape(BbcuShape),
 }
 
 impl BinModule {
@@ -66,6 +68,17 @@ impl BinModule {
         match self {
             BinModule::Unit(u) => u.forward(isa, x),
             BinModule::Pair(p) => p.forward(isa, x),
+            BinModule::Basic(u) => u.forward(isa, x),
+            BinModule::BbcuShape(m) => m.forward(isa, x),
+        }
+    }
+
+    /// `(in channels, out channels, stride)` of a unit (pairs and shapes: `None`).
+    pub fn unit_shape(&self) -> Option<(usize, usize, usize)> {
+        match self {
+            BinModule::Unit(u) => Some((u.ci, u.co, u.stride)),
+            BinModule::Basic(u) => Some((u.ci, u.co, u.stride)),
+            _ => None,
         }
     }
 }

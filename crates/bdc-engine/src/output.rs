@@ -29,6 +29,9 @@ pub struct OutputStep {
     pub scale: Vec<f32>,
     pub shift: Vec<f32>,
     pub rprelu: Option<RPRelu>,
+    /// Add the residual before the activation (ReActNet: `RPReLU(h + x)`), not after it
+    /// (BiSRNet, BBCU: `RPReLU(h) + x`).
+    pub residual_first: bool,
 }
 
 /// The next unit's `sign(k·x + b)`.
@@ -75,13 +78,20 @@ impl OutputStep {
             for (((y, &dot), &s), &b) in dst.iter_mut().zip(d).zip(&self.scale).zip(&self.shift) {
                 *y = dot as f32 * s + b;
             }
+            if self.residual_first {
+                if let Some(res) = residual {
+                    for (y, &r) in dst.iter_mut().zip(&res[p * co..(p + 1) * co]) {
+                        *y += r;
+                    }
+                }
+            }
             if let Some(r) = &self.rprelu {
                 for (((x, &b0), &a), &b1) in dst.iter_mut().zip(&r.bias0).zip(&r.slope).zip(&r.bias1) {
                     let y = *x + b0;
                     *x = (if y > 0.0 { y } else { a * y }) + b1;
                 }
             }
-            if let Some(res) = residual {
+            if let (false, Some(res)) = (self.residual_first, residual) {
                 for (y, &r) in dst.iter_mut().zip(&res[p * co..(p + 1) * co]) {
                     *y += r;
                 }

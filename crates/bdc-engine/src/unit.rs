@@ -107,3 +107,61 @@ impl BdcUnit {
         h
     }
 }
+
+/// The one-conv unit of BiSRNet, BBCU and ReActNet (spec §2): `sign(shift(x))` → binary conv
+/// (`ci → co`, any kernel) → [BN] → RPReLU, with the residual added after the activation, or
+/// before it for ReActNet. The whole unit is one fused binary layer.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BasicUnit {
+    pub ci: usize,
+    pub co: usize,
+    pub stride: usize,
+    pub sign: SignStep,
+    pub layer: BinaryLayer,
+}
+
+impl BasicUnit {
+    pub fn forward(&self, isa: Isa, x: &Tensor) -> Tensor {
+        let packed = bitpack::pack(isa, x, &self.sign.scale, &self.sign.shift);
+        let identity = residual(x, self.co, self.stride);
+        let id = identity.as_ref().unwrap_or(x);
+        self.layer.forward(isa, &packed, Some(id), true, None).real.expect("real output")
+    }
+}
+
+/// What a BBCU shape does to its input before the sign.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Resample {
+    None,
+    AvgPool2,
+    /// Bilinear ×2, align_corners = False.
+    Upsample2,
+}
+
+/// BBCU's own module shapes (spec §2): resample, `sign(x + b)`, one binary conv `ci → co`
+/// (3×3 for Down/Up, 1×1 for the fusions), RPReLU; no residual.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BbcuShape {
+    pub resample: Resample,
+    pub sign: SignStep,
+    pub layer: BinaryLayer,
+}
+
+impl BbcuShape {
+    pub fn forward(&self, isa: Isa, x: &Tensor) -> Tensor {
+        let resampled;
+        let x = match self.resample {
+            Resample::None => x,
+            Resample::AvgPool2 => {
+                resampled = crate::ops::avg_pool2(x);
+                &resampled
+            }
+            Resample::Upsample2 => {
+                resampled = crate::ops::resize_bilinear(x, 2 * x.h, 2 * x.w, false);
+                &resampled
+            }
+        };
+        let packed = bitpack::pack(isa, x, &self.sign.scale, &self.sign.shift);
+        self.layer.forward(isa, &packed, None, true, None).real.expect("real output")
+    }
+}

@@ -126,6 +126,7 @@ fn the_fused_layer_matches_its_reference_on_every_isa() {
             scale,
             shift: rng.vec(c),
             rprelu: Some(RPRelu { bias0: rng.vec(c), slope: rng.vec(c), bias1: rng.vec(c) }),
+            residual_first: false,
         };
         let layer = BinaryLayer { weights, stride, output };
         let g = layer.weights.geometry(h, w, stride);

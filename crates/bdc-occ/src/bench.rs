@@ -94,6 +94,7 @@ fn standard_layer(rng: &mut Lcg) -> (BinaryLayer, bdc_engine::PackedTensor, Tens
         scale: weights.alpha.clone(),
         shift: rng.vec(c),
         rprelu: Some(RPRelu { bias0: rng.vec(c), slope: vec![0.25; c], bias1: rng.vec(c) }),
+        residual_first: false,
     };
     let sign = SignStep { scale: vec![1.0; c], shift: rng.vec(c) };
     (BinaryLayer { weights, stride: 1, output }, packed, x, sign)

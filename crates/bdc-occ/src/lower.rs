@@ -97,6 +97,7 @@ pub fn bdc_unit(sd: &StateDict, prefix: &str, stride: usize) -> Result<BdcUnit> 
         scale: (0..c_first).map(|o| weights.alpha[o] * bn0.as_ref().map_or(1.0, |b| b.scale[o])).collect(),
         shift: (0..c_first).map(|o| bn0.as_ref().map_or(0.0, |b| b.shift[o])).collect(),
         rprelu: Some(rprelu(sd, &key(prefix, "binary_conv_relu.2"), c_first)?),
+        residual_first: false,
     };
     let first = BinaryLayer { weights, stride, output };
     let mut rest = Vec::new();
@@ -174,16 +175,111 @@ fn pair_shape(s: bdc_nn::shapes::PairShape) -> PairShape {
     }
 }
 
+/// The sign in front of a unit: `k·x + b` (redistribution) or `x + b` (learnable bias).
+fn pre_sign(sd: &StateDict, prefix: &str, shift: &bdc_nn::layers::PreSignShift, c: usize) -> Result<SignStep> {
+    Ok(match shift {
+        bdc_nn::layers::PreSignShift::ReDistribution(_) => SignStep {
+            scale: get(sd, prefix, "k", Some(&[1, c, 1, 1]))?.values.clone(),
+            shift: get(sd, prefix, "b", Some(&[1, c, 1, 1]))?.values.clone(),
+        },
+        bdc_nn::layers::PreSignShift::LearnableBias(_) => {
+            SignStep { scale: vec![1.0; c], shift: get(sd, prefix, "bias", Some(&[1, c, 1, 1]))?.values.clone() }
+        }
+    })
+}
+
+/// One binary conv on packed signs with its output step: α (and an optional BN) folded into
+/// the per-channel affine, then RPReLU, the residual after it (or before, `residual_first`).
+fn packed_layer(
+    sd: &StateDict,
+    conv_prefix: &str,
+    conv: &bdc_nn::layers::BinaryConv2d,
+    bn_prefix: Option<&str>,
+    rprelu_prefix: &str,
+    residual_first: bool,
+) -> Result<BinaryLayer> {
+    if conv.groups != 1 {
+        bail!("`{conv_prefix}`: grouped binary convs are not lowered yet");
+    }
+    if conv.binarizer != bdc_nn::layers::WeightBinarizer::ScaledSign {
+        bail!("`{conv_prefix}`: centred weights (BiMatting) are not lowered yet");
+    }
+    let e = get(sd, conv_prefix, "weight", None)?;
+    let (co, ci, k) = conv_shape(e, &key(conv_prefix, "weight"))?;
+    if k != 1 && k != 3 || conv.padding != k / 2 {
+        bail!("`{conv_prefix}`: a {k}×{k} binary conv with padding {} is not lowered", conv.padding);
+    }
+    let weights = BinaryConvWeights::from_latent(&e.values, co, ci, k);
+    let bn_a = bn_prefix.map(|p| bn(sd, p, co)).transpose()?;
+    let output = OutputStep {
+        scale: (0..co).map(|o| weights.alpha[o] * bn_a.as_ref().map_or(1.0, |b| b.scale[o])).collect(),
+        shift: (0..co).map(|o| bn_a.as_ref().map_or(0.0, |b| b.shift[o])).collect(),
+        rprelu: Some(rprelu(sd, rprelu_prefix, co)?),
+        residual_first,
+    };
+    Ok(BinaryLayer { weights, stride: conv.stride, output })
+}
+
 fn any_unit(sd: &StateDict, prefix: &str, u: &AnyUnit) -> Result<BinModule> {
+    use bdc_engine::unit::{BasicUnit, BbcuShape, Resample};
+
+    let pair = |shape, a: BinModule, b: BinModule| BinModule::Pair(Pair { shape, biconv_1: Box::new(a), biconv_2: Box::new(b) });
     match u {
         AnyUnit::Bdc(b) => Ok(BinModule::Unit(bdc_unit(sd, prefix, b.stride)?)),
-        AnyUnit::BdcPair(p) => Ok(BinModule::Pair(Pair {
-            shape: pair_shape(p.shape),
-            biconv_1: bdc_unit(sd, &key(prefix, "biconv_1"), p.biconv_1.stride)?,
-            biconv_2: bdc_unit(sd, &key(prefix, "biconv_2"), p.biconv_2.stride)?,
-        })),
-        _ => bail!("`{prefix}`: the engine runs the BDC family and float FlashOcc; this unit family is not lowered yet"),
+        AnyUnit::BdcPair(p) => Ok(pair(
+            pair_shape(p.shape),
+            BinModule::Unit(bdc_unit(sd, &key(prefix, "biconv_1"), p.biconv_1.stride)?),
+            BinModule::Unit(bdc_unit(sd, &key(prefix, "biconv_2"), p.biconv_2.stride)?),
+        )),
+        AnyUnit::Basic(b) => basic_unit(sd, prefix, b),
+        AnyUnit::Bbcu(b) => {
+            let p = |n: &str| key(prefix, n);
+            Ok(BinModule::Basic(BasicUnit {
+                ci: b.in_channels,
+                co: b.out_channels,
+                stride: b.stride,
+                sign: pre_sign(sd, &p("move0"), &b.move0, b.in_channels)?,
+                layer: packed_layer(sd, &p("binary_conv"), &b.binary_conv, None, &p("relu"), false)?,
+            }))
+        }
+        AnyUnit::BasicPair(pm) => Ok(pair(
+            pair_shape(pm.shape),
+            basic_unit(sd, &key(prefix, "biconv_1"), &pm.biconv_1)?,
+            basic_unit(sd, &key(prefix, "biconv_2"), &pm.biconv_2)?,
+        )),
+        AnyUnit::BbcuShape(m) => {
+            use bdc_nn::units::bbcu_shapes::BbcuShape as S;
+            let (conv, name) = match (&m.binary_3x3, &m.binary_1x1) {
+                (Some(c), _) => (c, "binary_3x3"),
+                (None, Some(c)) => (c, "binary_1x1"),
+                _ => bail!("`{prefix}`: a BBCU shape without a conv"),
+            };
+            let ci = m.move0.bias.dims()[1];
+            Ok(BinModule::BbcuShape(BbcuShape {
+                resample: match m.shape {
+                    S::Down => Resample::AvgPool2,
+                    S::Up => Resample::Upsample2,
+                    _ => Resample::None,
+                },
+                sign: SignStep { scale: vec![1.0; ci], shift: get(sd, prefix, "move0.bias", Some(&[1, ci, 1, 1]))?.values.clone() },
+                layer: packed_layer(sd, &key(prefix, name), conv, None, &key(prefix, "relu"), false)?,
+            }))
+        }
+        _ => bail!("`{prefix}`: BiMatting units are not lowered into the engine yet"),
     }
+}
+
+/// A BiSRNet / BBCU / ReActNet unit (`BasicUnit`) at `prefix`.
+fn basic_unit(sd: &StateDict, prefix: &str, b: &bdc_nn::units::BasicUnit) -> Result<BinModule> {
+    let p = |n: &str| key(prefix, n);
+    let bn_p = b.batch_norm.as_ref().map(|_| p("batch_norm"));
+    Ok(BinModule::Basic(bdc_engine::unit::BasicUnit {
+        ci: b.in_channels,
+        co: b.out_channels,
+        stride: b.stride,
+        sign: pre_sign(sd, &p("move0"), &b.move0, b.in_channels)?,
+        layer: packed_layer(sd, &p("binary_conv"), &b.binary_conv, bn_p.as_deref(), &p("relu"), b.residual_before_activation)?,
+    }))
 }
 
 /// Any unit, shape or residual block of the BDC family at `prefix`.
