@@ -22,7 +22,7 @@ use crate::layer::BinaryLayer;
 use crate::net::*;
 use crate::output::{OutputStep, RPRelu, SignStep};
 use crate::tensor::words_for;
-use crate::unit::{BasicUnit, BbcuShape, BdcUnit, ChannelWeightBranch, RealBinaryStage, Resample};
+use crate::unit::{BasicUnit, BbcuShape, BdcUnit, BiMattingUnit, ChannelWeightBranch, RealBinaryStage, Resample};
 use std::path::Path;
 
 pub const MAGIC: &[u8; 8] = b"BDCOCC\r\n";
@@ -529,7 +529,36 @@ macro_rules! persist_enum {
     };
 }
 
-persist_enum!(BinModule { 0 => Unit(BdcUnit), 1 => Pair(Pair), 2 => Basic(BasicUnit), 3 => BbcuShape(BbcuShape) });
+persist_enum!(BinModule { 0 => Unit(BdcUnit), 1 => Pair(Pair), 2 => Basic(BasicUnit), 3 => BbcuShape(BbcuShape), 4 => BiMatting(BiMattingUnit) });
+
+impl Persist for BiMattingUnit {
+    fn write(&self, w: &mut Writer) {
+        for v in [self.ci, self.co, self.stride] {
+            w.usize(v);
+        }
+        for s in [&self.sign1, &self.sign2] {
+            w.f32s(&s.scale);
+            w.f32s(&s.shift);
+        }
+        self.first.write(w);
+        self.pointwise.write(w);
+    }
+    fn read(r: &mut Reader) -> Result<Self> {
+        let (ci, co, stride) = (r.usize("ci")?, r.usize("co")?, r.usize("stride")?);
+        let sign1 = SignStep { scale: r.f32s_n(ci, "sign scale")?, shift: r.f32s_n(ci, "sign shift")? };
+        let sign2 = SignStep { scale: r.f32s_n(ci, "sign scale")?, shift: r.f32s_n(ci, "sign shift")? };
+        let first = BinaryLayer::read(r)?;
+        let pointwise = Vec::<BinaryLayer>::read(r)?;
+        let parts = if co == ci || 2 * co == ci { 1 } else if co == 2 * ci { 2 } else if co == 4 * ci { 4 } else { 0 };
+        let part_co = if 2 * co == ci { co } else if parts == 1 { co } else { ci };
+        if parts == 0 || pointwise.len() != parts || first.weights.ci != ci || first.weights.co != ci || first.stride != stride
+            || pointwise.iter().any(|l| l.weights.ci != ci || l.weights.co != part_co || l.stride != 1)
+        {
+            return corrupt("BiMatting unit: convs do not match the unit");
+        }
+        Ok(Self { ci, co, stride, sign1, first, sign2, pointwise })
+    }
+}
 
 impl Persist for BasicUnit {
     fn write(&self, w: &mut Writer) {

@@ -7,7 +7,7 @@ use crate::isa::Isa;
 use crate::ops;
 use crate::output::RPRelu;
 use crate::tensor::Tensor;
-use crate::unit::{BasicUnit, BbcuShape, BdcUnit};
+use crate::unit::{BasicUnit, BbcuShape, BdcUnit, BiMattingUnit};
 use rayon::prelude::*;
 
 /// The four module shapes (spec §1.3), generic over the BDC unit.
@@ -61,6 +61,7 @@ pub enum BinModule {
     Pair(Pair),
     Basic(BasicUnit),
     BbcuShape(BbcuShape),
+    BiMatting(BiMattingUnit),
 }
 
 impl BinModule {
@@ -70,6 +71,7 @@ impl BinModule {
             BinModule::Pair(p) => p.forward(isa, x),
             BinModule::Basic(u) => u.forward(isa, x),
             BinModule::BbcuShape(m) => m.forward(isa, x),
+            BinModule::BiMatting(u) => u.forward(isa, x),
         }
     }
 
@@ -78,6 +80,7 @@ impl BinModule {
         match self {
             BinModule::Unit(u) => Some((u.ci, u.co, u.stride)),
             BinModule::Basic(u) => Some((u.ci, u.co, u.stride)),
+            BinModule::BiMatting(u) => Some((u.ci, u.co, u.stride)),
             _ => None,
         }
     }

@@ -214,3 +214,35 @@ pub fn softplus_inplace(x: &mut Tensor) {
         }
     });
 }
+
+/// `nn.AvgPool2d(2, 2, ceil_mode=True)` (BiMatting's identity): windows hanging over the last
+/// row/column average only their valid elements.
+pub fn avg_pool2_ceil(x: &Tensor) -> Tensor {
+    if x.h % 2 == 0 && x.w % 2 == 0 {
+        return avg_pool2(x);
+    }
+    let (ho, wo, c) = (x.h.div_ceil(2), x.w.div_ceil(2), x.c);
+    let mut out = Tensor::zeros(x.n, ho, wo, c);
+    out.data.par_chunks_mut(wo * c).enumerate().for_each(|(row, dst)| {
+        let (b, oy) = (row / ho, row % ho);
+        for ox in 0..wo {
+            let ys = 2 * oy..(2 * oy + 2).min(x.h);
+            let xs = 2 * ox..(2 * ox + 2).min(x.w);
+            let count = (ys.len() * xs.len()) as f32;
+            let d = &mut dst[ox * c..(ox + 1) * c];
+            d.fill(0.0);
+            for iy in ys {
+                for ix in xs.clone() {
+                    let src = &x.data[((b * x.h + iy) * x.w + ix) * c..][..c];
+                    for (o, &v) in d.iter_mut().zip(src) {
+                        *o += v;
+                    }
+                }
+            }
+            for o in d.iter_mut() {
+                *o /= count;
+            }
+        }
+    });
+    out
+}

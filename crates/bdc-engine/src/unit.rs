@@ -165,3 +165,44 @@ impl BbcuShape {
         self.layer.forward(isa, &packed, None, true, None).real.expect("real output")
     }
 }
+
+/// BiMatting's unit (spec §2): two signs. `out1 = PReLU(BN(bconv3×3(sign(x + b11))) + pool(x) + b12) + b13`,
+/// then `PReLU(BN(bconv1×1(sign(out1 + b21))) + identity(out1) + b22) + b23`, where the 1×1 is
+/// one conv (`co = ci`), a halving conv with the mean of `out1`'s halves as the identity
+/// (`co = ci/2`), or 2 / 4 convs each with `out1` as the identity, concatenated (`co = 2ci, 4ci`).
+/// Weights are centred per output channel before the sign (`CenteredScaledSign`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct BiMattingUnit {
+    pub ci: usize,
+    pub co: usize,
+    pub stride: usize,
+    pub sign1: SignStep,
+    /// 3×3, residual (pooled x) before its PReLU.
+    pub first: BinaryLayer,
+    pub sign2: SignStep,
+    /// One layer (`co = ci` or `ci/2`) or one per concatenated part.
+    pub pointwise: Vec<BinaryLayer>,
+}
+
+impl BiMattingUnit {
+    pub fn forward(&self, isa: Isa, x: &Tensor) -> Tensor {
+        let packed = bitpack::pack(isa, x, &self.sign1.scale, &self.sign1.shift);
+        let pooled;
+        let id1 = if self.stride == 2 {
+            pooled = crate::ops::avg_pool2_ceil(x);
+            &pooled
+        } else {
+            x
+        };
+        let out1 = self.first.forward(isa, &packed, Some(id1), true, None).real.expect("real output");
+        let signed = bitpack::pack(isa, &out1, &self.sign2.scale, &self.sign2.shift);
+        if 2 * self.co == self.ci {
+            let half = self.ci / 2;
+            let id = crate::ops::add_scaled(&crate::ops::channels(&out1, 0, half), &crate::ops::channels(&out1, half, self.ci), 0.5);
+            return self.pointwise[0].forward(isa, &signed, Some(&id), true, None).real.expect("real output");
+        }
+        let parts: Vec<Tensor> =
+            self.pointwise.iter().map(|l| l.forward(isa, &signed, Some(&out1), true, None).real.expect("real output")).collect();
+        parts.into_iter().reduce(|a, b| crate::ops::concat(&a, &b)).expect("at least one pointwise conv")
+    }
+}

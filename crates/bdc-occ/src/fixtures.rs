@@ -360,9 +360,6 @@ fn run_engine_fixture(json_path: &Path) -> Result<Outcome> {
     if kind == "BEVDetOCC" {
         return run_engine_network_fixture(&json, &pth);
     }
-    if json.get("family").and_then(Value::as_str) == Some("BiMatting") {
-        return Ok(Outcome::Skipped(format!("the engine does not lower `{kind}` (BiMatting) yet")));
-    }
     let weights = StateDict::from_pth_key(&pth, Some("state_dict"))?;
     let inputs = StateDict::from_pth_key(&pth, Some("inputs"))?;
     let outputs = StateDict::from_pth_key(&pth, Some("outputs"))?;

@@ -198,26 +198,78 @@ fn packed_layer(
     rprelu_prefix: &str,
     residual_first: bool,
 ) -> Result<BinaryLayer> {
+    let co = get(sd, conv_prefix, "weight", None)?.shape.first().copied().unwrap_or(0);
+    packed_layer_with(sd, conv_prefix, conv, bn_prefix, rprelu(sd, rprelu_prefix, co)?, residual_first)
+}
+
+fn packed_layer_with(
+    sd: &StateDict,
+    conv_prefix: &str,
+    conv: &bdc_nn::layers::BinaryConv2d,
+    bn_prefix: Option<&str>,
+    act: RPRelu,
+    residual_first: bool,
+) -> Result<BinaryLayer> {
     if conv.groups != 1 {
         bail!("`{conv_prefix}`: grouped binary convs are not lowered yet");
-    }
-    if conv.binarizer != bdc_nn::layers::WeightBinarizer::ScaledSign {
-        bail!("`{conv_prefix}`: centred weights (BiMatting) are not lowered yet");
     }
     let e = get(sd, conv_prefix, "weight", None)?;
     let (co, ci, k) = conv_shape(e, &key(conv_prefix, "weight"))?;
     if k != 1 && k != 3 || conv.padding != k / 2 {
         bail!("`{conv_prefix}`: a {k}×{k} binary conv with padding {} is not lowered", conv.padding);
     }
-    let weights = BinaryConvWeights::from_latent(&e.values, co, ci, k);
+    let latent = match conv.binarizer {
+        bdc_nn::layers::WeightBinarizer::ScaledSign => e.values.clone(),
+        // BiMatting: W − mean(W_o) first (the mean in f32 sums, as the training graph's).
+        bdc_nn::layers::WeightBinarizer::CenteredScaledSign => {
+            let per = ci * k * k;
+            e.values
+                .chunks_exact(per)
+                .flat_map(|row| {
+                    let mean = row.iter().sum::<f32>() / per as f32;
+                    row.iter().map(move |v| v - mean)
+                })
+                .collect()
+        }
+    };
+    let weights = BinaryConvWeights::from_latent(&latent, co, ci, k);
     let bn_a = bn_prefix.map(|p| bn(sd, p, co)).transpose()?;
     let output = OutputStep {
         scale: (0..co).map(|o| weights.alpha[o] * bn_a.as_ref().map_or(1.0, |b| b.scale[o])).collect(),
         shift: (0..co).map(|o| bn_a.as_ref().map_or(0.0, |b| b.shift[o])).collect(),
-        rprelu: Some(rprelu(sd, rprelu_prefix, co)?),
+        rprelu: Some(act),
         residual_first,
     };
     Ok(BinaryLayer { weights, stride: conv.stride, output })
+}
+
+/// `PReLU(x + b0) + b1` from BiMatting's separate modules, channels `from..from + c`.
+fn split_rprelu(sd: &StateDict, prefix: &str, names: [&str; 3], from: usize, c: usize, total: usize) -> Result<RPRelu> {
+    let b0 = get(sd, prefix, &format!("{}.bias", names[0]), Some(&[1, total, 1, 1]))?;
+    let a = get(sd, prefix, &format!("{}.weight", names[1]), Some(&[total]))?;
+    let b1 = get(sd, prefix, &format!("{}.bias", names[2]), Some(&[1, total, 1, 1]))?;
+    Ok(RPRelu { bias0: b0.values[from..from + c].to_vec(), slope: a.values[from..from + c].to_vec(), bias1: b1.values[from..from + c].to_vec() })
+}
+
+/// A BiMatting unit at `prefix`.
+fn bimatting_unit(sd: &StateDict, prefix: &str, u: &bdc_nn::units::BiMattingUnit) -> Result<BinModule> {
+    let (ci, co) = (u.in_channels, u.out_channels);
+    let p = |n: &str| key(prefix, n);
+    let bias = |n: &str| -> Result<SignStep> {
+        Ok(SignStep { scale: vec![1.0; ci], shift: get(sd, prefix, &format!("{n}.bias"), Some(&[1, ci, 1, 1]))?.values.clone() })
+    };
+    let first = packed_layer_with(sd, &p("binary_3x3"), &u.binary_3x3, Some(&p("bn1")), split_rprelu(sd, prefix, ["move12", "prelu1", "move13"], 0, ci, ci)?, true)?;
+    let convs = [(&u.binary_pw, &u.bn2, "binary_pw", "bn2"), (&u.binary_pw_down1, &u.bn2_1, "binary_pw_down1", "bn2_1"), (&u.binary_pw_down2, &u.bn2_2, "binary_pw_down2", "bn2_2"), (&u.binary_pw_down3, &u.bn2_3, "binary_pw_down3", "bn2_3"), (&u.binary_pw_down4, &u.bn2_4, "binary_pw_down4", "bn2_4")];
+    let mut pointwise = Vec::new();
+    let mut from = 0;
+    for (conv, norm, cname, bname) in convs {
+        if let (Some(c), Some(_)) = (conv, norm) {
+            let part = c.weight.dims()[0];
+            pointwise.push(packed_layer_with(sd, &p(cname), c, Some(&p(bname)), split_rprelu(sd, prefix, ["move22", "prelu2", "move23"], from, part, co)?, true)?);
+            from += if 2 * co == ci { 0 } else { part };
+        }
+    }
+    Ok(BinModule::BiMatting(bdc_engine::unit::BiMattingUnit { ci, co, stride: u.stride, sign1: bias("move11")?, first, sign2: bias("move21")?, pointwise }))
 }
 
 fn any_unit(sd: &StateDict, prefix: &str, u: &AnyUnit) -> Result<BinModule> {
@@ -265,7 +317,12 @@ fn any_unit(sd: &StateDict, prefix: &str, u: &AnyUnit) -> Result<BinModule> {
                 layer: packed_layer(sd, &key(prefix, name), conv, None, &key(prefix, "relu"), false)?,
             }))
         }
-        _ => bail!("`{prefix}`: BiMatting units are not lowered into the engine yet"),
+        AnyUnit::BiMatting(b) => bimatting_unit(sd, prefix, b),
+        AnyUnit::BiMattingPair(pm) => Ok(pair(
+            pair_shape(pm.shape),
+            bimatting_unit(sd, &key(prefix, "biconv_1"), &pm.biconv_1)?,
+            bimatting_unit(sd, &key(prefix, "biconv_2"), &pm.biconv_2)?,
+        )),
     }
 }
 

@@ -72,7 +72,7 @@ fn a_perturbed_reference_fails_and_a_corrupt_file_is_reported() {
 }
 
 #[test]
-fn the_engine_passes_every_eval_fixture_but_bimatting_on_every_isa() {
+fn the_engine_passes_every_eval_fixture_on_every_isa() {
     use bdc_occ::fixtures::{check_all_with, Runner};
     let dir = fixtures_dir();
     let mut out = Vec::new();
@@ -86,9 +86,9 @@ fn the_engine_passes_every_eval_fixture_but_bimatting_on_every_isa() {
         .collect();
     let must: Vec<&String> = names
         .iter()
-        .filter(|n| !n.starts_with("grad_") && !n.starts_with("bimatting_"))
+        .filter(|n| !n.starts_with("grad_"))
         .collect();
-    assert!(must.len() >= 50, "{must:?}");
+    assert!(must.len() >= 60, "{must:?}");
     for n in &must {
         assert!(text.lines().any(|l| l.starts_with("ok") && l.split_whitespace().nth(1) == Some(n.as_str())), "{n} must pass:\n{text}");
     }
