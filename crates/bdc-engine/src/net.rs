@@ -38,6 +38,7 @@ impl Pair {
                 let u = ops::resize_bilinear(x, 2 * x.h, 2 * x.w, false);
                 let half = u.c / 2;
                 let (a, b) = (ops::channels(&u, 0, half), ops::channels(&u, half, u.c));
+                drop(u);
                 ops::concat(&self.biconv_1.forward(isa, &a), &self.biconv_2.forward(isa, &b))
             }
             PairShape::FusionDecrease => {
@@ -240,9 +241,14 @@ pub struct ViewTransformer {
 impl ViewTransformer {
     /// `feat`: `(B·N, fH, fW, C_in)`; returns the BEV map `(B, Dy, Dx, Dz·C)`.
     pub fn forward(&self, feat: &Tensor, plan: &PoolPlan, batch: usize) -> Tensor {
+        self.pool(&self.depth_and_context(feat), plan, batch)
+    }
+
+    /// The depth net with the softmax over its first `D` channels (the rest is the context).
+    pub fn depth_and_context(&self, feat: &Tensor) -> Tensor {
         let mut x = self.depth_net.forward(feat, Epilogue::default());
-        let (d, c) = (self.depth_bins, self.out_channels);
-        let stride = d + c;
+        let d = self.depth_bins;
+        let stride = d + self.out_channels;
         x.data.par_chunks_mut(stride).for_each(|px| {
             let depth = &mut px[..d];
             let max = depth.iter().cloned().fold(f32::NEG_INFINITY, f32::max);
@@ -255,6 +261,13 @@ impl ViewTransformer {
                 *v /= sum;
             }
         });
+        x
+    }
+
+    /// Sum-pools `depth ⊗ context` (from `depth_and_context`, all cameras) into the BEV grid.
+    pub fn pool(&self, x: &Tensor, plan: &PoolPlan, batch: usize) -> Tensor {
+        let (d, c) = (self.depth_bins, self.out_channels);
+        let stride = d + c;
         let [dx, dy, dz] = self.grid;
         assert_eq!(plan.cells, batch * dz * dy * dx, "pool plan does not match the grid");
         // Cell rows (B, Dz, Dy, Dx) × C, gathered per cell in parallel.
@@ -403,11 +416,25 @@ pub struct NetworkOutput {
 
 impl Network {
     /// `imgs`: `(B·N, H, W, 3)` normalised BGR, NHWC.
+    ///
+    /// The image branch runs one camera at a time (the cameras are independent until the BEV
+    /// pooling), keeping only each camera's small depth-net output: the ResNet's full-resolution
+    /// activations then exist for one image, not six, which bounds the engine's peak memory.
     pub fn forward(&self, isa: Isa, imgs: &Tensor, plan: &PoolPlan, batch: usize) -> NetworkOutput {
-        let feats = self.img_backbone.forward(imgs);
-        let neck = self.img_neck.forward(isa, &feats);
-        drop(feats);
-        let bev = self.view_transformer.forward(&neck, plan, batch);
+        let per_image = imgs.h * imgs.w * imgs.c;
+        let (mut neck, mut lifted): (Option<Tensor>, Option<Tensor>) = (None, None);
+        for i in 0..imgs.n {
+            let img = Tensor::from_vec(1, imgs.h, imgs.w, imgs.c, imgs.data[i * per_image..(i + 1) * per_image].to_vec());
+            let feats = self.img_backbone.forward(&img);
+            drop(img);
+            let n = self.img_neck.forward(isa, &feats);
+            drop(feats);
+            let l = self.view_transformer.depth_and_context(&n);
+            append(&mut neck, n);
+            append(&mut lifted, l);
+        }
+        let neck = neck.expect("at least one image");
+        let bev = self.view_transformer.pool(&lifted.expect("at least one image"), plan, batch);
         let mut h = bev.clone();
         let mut stages = Vec::new();
         for stage in &self.bev_backbone {
@@ -419,5 +446,17 @@ impl Network {
         let bev_neck = self.bev_neck.forward(isa, &stages[0], &stages[stages.len() - 1]);
         let logits = self.head.forward(isa, &bev_neck);
         NetworkOutput { neck, bev, bev_backbone: stages, bev_neck, logits }
+    }
+}
+
+/// Appends `t` to `acc` along the batch axis.
+fn append(acc: &mut Option<Tensor>, t: Tensor) {
+    match acc {
+        None => *acc = Some(t),
+        Some(a) => {
+            assert_eq!([a.h, a.w, a.c], [t.h, t.w, t.c], "per-image outputs differ in shape");
+            a.data.extend_from_slice(&t.data);
+            a.n += t.n;
+        }
     }
 }
