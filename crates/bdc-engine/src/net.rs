@@ -368,23 +368,31 @@ pub struct OccHead {
 }
 
 impl OccHead {
-    /// Logits `(B, Dx, Dy, Dz, classes)`, flattened (the training graph's layout).
+    /// Logits `(B, Dx, Dy, Dz, classes)`, flattened (the training graph's layout). The MLP runs
+    /// on blocks of BEV rows, so its wide hidden layer never exists for the whole grid.
     pub fn forward(&self, isa: Isa, x: &Tensor) -> Vec<f32> {
         let f = match &self.final_conv {
             FinalConv::Float(c) => c.forward(x, Epilogue { residual: None, relu: true }),
             FinalConv::Binary(m) => m.forward(isa, x),
         };
-        let mut h = self.hidden.forward(&f, Epilogue::default());
-        ops::softplus_inplace(&mut h);
-        let o = self.out.forward(&h, Epilogue::default());
-        // NHWC (B, Dy, Dx, Dz·K) → (B, Dx, Dy, Dz·K).
-        let (b, dy, dx, k) = (o.n, o.h, o.w, o.c);
-        let mut logits = vec![0.0f32; o.data.len()];
+        let (b, dy, dx, c) = (f.n, f.h, f.w, f.c);
+        let k = self.out.co;
+        let mut logits = vec![0.0f32; b * dy * dx * k];
+        const ROWS: usize = 16;
         for bi in 0..b {
-            for y in 0..dy {
-                for xx in 0..dx {
-                    let src = &o.data[((bi * dy + y) * dx + xx) * k..][..k];
-                    logits[((bi * dx + xx) * dy + y) * k..][..k].copy_from_slice(src);
+            for y0 in (0..dy).step_by(ROWS) {
+                let rows = ROWS.min(dy - y0);
+                let start = (bi * dy + y0) * dx * c;
+                let block = Tensor::from_vec(1, rows, dx, c, f.data[start..start + rows * dx * c].to_vec());
+                let mut h = self.hidden.forward(&block, Epilogue::default());
+                ops::softplus_inplace(&mut h);
+                let o = self.out.forward(&h, Epilogue::default());
+                // NHWC (rows, Dx, K) → (B, Dx, Dy, K).
+                for y in 0..rows {
+                    for xx in 0..dx {
+                        let src = &o.data[(y * dx + xx) * k..][..k];
+                        logits[((bi * dx + xx) * dy + y0 + y) * k..][..k].copy_from_slice(src);
+                    }
                 }
             }
         }
