@@ -112,6 +112,15 @@ impl Prefetcher {
             .collect();
         Self { rx, pending: Default::default(), next: 0, total, _workers: handles }
     }
+
+    /// How many samples the stream yields in all.
+    pub fn len(&self) -> usize {
+        self.total
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.total == 0
+    }
 }
 
 impl Iterator for Prefetcher {

@@ -443,6 +443,12 @@ impl Network {
         }
         let neck = neck.expect("at least one image");
         let bev = self.view_transformer.pool(&lifted.expect("at least one image"), plan, batch);
+        let (bev_backbone, bev_neck, logits) = self.bev_encoder_and_head(isa, &bev);
+        NetworkOutput { neck, bev, bev_backbone, bev_neck, logits }
+    }
+
+    /// From the BEV map: the BEV backbone's stages, the BEV neck's output and the logits.
+    pub fn bev_encoder_and_head(&self, isa: Isa, bev: &Tensor) -> (Vec<Tensor>, Tensor, Vec<f32>) {
         let mut h = bev.clone();
         let mut stages = Vec::new();
         for stage in &self.bev_backbone {
@@ -453,7 +459,7 @@ impl Network {
         }
         let bev_neck = self.bev_neck.forward(isa, &stages[0], &stages[stages.len() - 1]);
         let logits = self.head.forward(isa, &bev_neck);
-        NetworkOutput { neck, bev, bev_backbone: stages, bev_neck, logits }
+        (stages, bev_neck, logits)
     }
 }
 

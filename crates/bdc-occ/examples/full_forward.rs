@@ -7,9 +7,7 @@ use bdc_nn::burn::tensor::{Device, Distribution, Tensor};
 use bdc_nn::net::{BevDetOcc, NetConfig};
 use std::time::Instant;
 
-#[path = "common/rig.rs"]
-mod rig;
-use rig::{peak_rss_mib, rig};
+use bdc_occ::bench::{peak_rss_mib, rig};
 
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().collect();

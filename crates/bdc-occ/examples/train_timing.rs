@@ -12,8 +12,6 @@ use bdc_nn::net::{BevDetOcc, CameraGeometry, NetConfig};
 use bdc_nn::units::{BdcConfig, BdcUnit, Forward};
 use std::time::Instant;
 
-#[path = "common/rig.rs"]
-mod rig;
 
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
@@ -55,7 +53,7 @@ fn step_timings(config: &str, batch: usize, runs: usize) -> anyhow::Result<()> {
     let mut optim = AdamWConfig::new().with_weight_decay(1e-2).with_epsilon(1e-8).init();
     let [h, w] = cfg.model.img_view_transformer.input_size;
     let [x, y, z] = bdc_occ::train::label_dims(&cfg);
-    let geometry: CameraGeometry = rig::rig(batch, [h, w]);
+    let geometry: CameraGeometry = bdc_occ::bench::rig(batch, [h, w]);
     let (mut tf, mut tb, mut to, mut tt) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for i in 0..=runs {
         let imgs = Tensor::<5>::random([batch, 6, 3, h, w], Distribution::Normal(0.0, 1.0), &device);
@@ -91,7 +89,7 @@ fn step_timings(config: &str, batch: usize, runs: usize) -> anyhow::Result<()> {
         median(to),
         total,
         batch as f64 / total,
-        rig::peak_rss_mib()
+        bdc_occ::bench::peak_rss_mib()
     );
     let _ = net.num_params();
     Ok(())

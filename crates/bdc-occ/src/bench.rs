@@ -205,15 +205,17 @@ pub fn table(records: &[Record]) -> String {
 use bdc_nn::burn::tensor::{Device, Distribution, Tensor as BurnTensor};
 use bdc_nn::net::{BevDetOcc, NetConfig};
 
-fn peak_rss_mib() -> f64 {
+/// The process's peak resident memory (`VmHWM`), MiB.
+pub fn peak_rss_mib() -> f64 {
     std::fs::read_to_string("/proc/self/status")
         .ok()
         .and_then(|s| s.lines().find(|l| l.starts_with("VmHWM:")).and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok()))
         .map_or(f64::NAN, |kb| kb / 1024.0)
 }
 
-/// A nuScenes-like rig at `input` (front-left key camera, six cameras 60° apart).
-pub fn rig(input: [usize; 2]) -> bdc_nn::net::CameraGeometry {
+/// A nuScenes-like six-camera rig for `b` samples at `input` (front-left key camera, nuScenes
+/// intrinsics scaled to the input width, bottom crop), for timing and memory work.
+pub fn rig(b: usize, input: [usize; 2]) -> bdc_nn::net::CameraGeometry {
     let yaws: [f64; 6] = [55.0, 0.0, -55.0, 110.0, 180.0, -110.0];
     let id4 = [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]];
     let cam = |yaw: f64| {
@@ -236,12 +238,12 @@ pub fn rig(input: [usize; 2]) -> bdc_nn::net::CameraGeometry {
     let crop_top = 900.0 * scale - input[0] as f64;
     let eye3 = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
     bdc_nn::net::CameraGeometry {
-        sensor2egos: vec![yaws.iter().map(|&y| cam(y)).collect()],
-        ego2globals: vec![vec![id4; 6]],
-        intrins: vec![vec![k; 6]],
-        post_rots: vec![vec![eye3; 6]],
-        post_trans: vec![vec![[0.0, -crop_top, 0.0]; 6]],
-        bda: vec![eye3],
+        sensor2egos: vec![yaws.iter().map(|&y| cam(y)).collect(); b],
+        ego2globals: vec![vec![id4; 6]; b],
+        intrins: vec![vec![k; 6]; b],
+        post_rots: vec![vec![eye3; 6]; b],
+        post_trans: vec![vec![[0.0, -crop_top, 0.0]; 6]; b],
+        bda: vec![eye3; b],
     }
 }
 
@@ -260,16 +262,7 @@ fn bev_part(net: &bdc_engine::net::Network, i: Isa) -> impl FnMut() + '_ {
     let mut rng = Lcg(9);
     let bev = Tensor::from_vec(1, dy, dx, c, rng.vec(dy * dx * c));
     move || {
-        let mut h = bev.clone();
-        let mut stages = Vec::new();
-        for st in &net.bev_backbone {
-            for b in st {
-                h = b.forward(i, &h);
-            }
-            stages.push(h.clone());
-        }
-        let n = net.bev_neck.forward(i, &stages[0], &stages[stages.len() - 1]);
-        let _ = net.head.forward(i, &n);
+        let _ = net.bev_encoder_and_head(i, &bev);
     }
 }
 
@@ -316,7 +309,7 @@ pub fn run_full(configs: &Path, threads: usize, min_seconds: f64, work: &Path) -
         }
         // The whole BDC-T network, 6 × 256 × 704: engine against the training graph (eval).
         let [h, w] = bdct.lss.input_size;
-        let geometry = rig([h, w]);
+        let geometry = rig(1, [h, w]);
         let x = BurnTensor::<5>::random([1, 6, 3, h, w], Distribution::Normal(0.0, 1.0), &Device::flex());
         let xv = x.clone().into_data().convert::<f32>().try_into_vec::<f32>().unwrap_or_default();
         let graph_ms = time_ms(0.0, || {
@@ -388,7 +381,7 @@ pub fn peak(what: &str, arg: &Path) -> Result<f64> {
                 eprintln!("after load: peak {:.0} MiB", peak_rss_mib());
             }
             let [h, w] = d.network.input_size;
-            let plan = d.plan(&rig([h, w]))?;
+            let plan = d.plan(&rig(1, [h, w]))?;
             let mut rng = Lcg(1);
             let _ = d.run(Isa::current(), &rng.vec(6 * 3 * h * w), &plan)?;
         }
@@ -396,7 +389,7 @@ pub fn peak(what: &str, arg: &Path) -> Result<f64> {
             let (cfg, net) = random_net(arg)?;
             let [h, w] = cfg.model.img_view_transformer.input_size;
             let x = BurnTensor::<5>::random([1, 6, 3, h, w], Distribution::Normal(0.0, 1.0), &Device::flex());
-            let _ = net.forward(x, &rig([h, w]))?.logits.into_data();
+            let _ = net.forward(x, &rig(1, [h, w]))?.logits.into_data();
         }
         other => anyhow::bail!("bench-peak: `{other}` is neither engine nor graph"),
     }

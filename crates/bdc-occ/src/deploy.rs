@@ -5,21 +5,16 @@
 //! The frustum → BEV-cell plan is computed from each sample's calibration with the training
 //! graph's f64 geometry (`LssConfig::lift`), as the reference does; the network itself runs
 //! in `bdc-engine` only.
-use crate::eval::{EvalResult, ModelSource};
+use crate::eval::{load_net, test_stream, EvalResult, ModelSource};
 use crate::train::{batch_geometry, label_dims};
 use anyhow::{anyhow, bail, Context, Result};
-use bdc_data::loader::{PrepareOptions, Prefetcher};
 use bdc_data::metric::Confusion;
-use bdc_data::nuscenes::NuScenes;
 use bdc_data::occ3d::Occ3dLabels;
-use bdc_data::pipeline::AugConfig;
 use bdc_engine::net::{Network, PoolPlan};
 use bdc_engine::{Isa, Tensor};
 use bdc_nn::burn::tensor::Device;
-use bdc_nn::net::{BevDetOcc, NetConfig};
-use bdc_nn::state_dict::{self, LoadMode, StateDict};
+use bdc_nn::net::NetConfig;
 use std::path::Path;
-use std::sync::Arc;
 use std::time::Instant;
 
 pub struct ExportReport {
@@ -30,11 +25,7 @@ pub struct ExportReport {
 /// Lowers `src` (our safetensors run or the authors' `.pth`, loaded strictly) into `out`.
 pub fn export(src: &ModelSource, out: &Path) -> Result<ExportReport> {
     let config_text = std::fs::read_to_string(&src.config).with_context(|| format!("cannot read {}", src.config.display()))?;
-    let cfg = NetConfig::from_toml_str(&config_text).with_context(|| format!("{} is not a valid config", src.config.display()))?;
-    let device = Device::flex();
-    let sd = StateDict::from_file(&src.checkpoint)?;
-    let (net, _) = state_dict::load(BevDetOcc::new(&cfg.model, &device)?, &sd, LoadMode::Strict, &device)
-        .with_context(|| format!("loading {}", src.checkpoint.display()))?;
+    let (_, net) = load_net(src)?;
     let engine = crate::lower::network(&net)?;
     if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
@@ -100,23 +91,16 @@ pub fn argmax(logits: &[f32], classes: usize) -> Vec<u8> {
 pub fn infer(model: &Path, data: &Path, split: &str, out: Option<&Path>, isa: Isa, quiet: bool) -> Result<InferResult> {
     let deployed = Deployed::load(model)?;
     let cfg = &deployed.config;
-    let ns = NuScenes::open(data, &NuScenes::detect_version(data)?)?;
-    let tokens = ns.split_samples(split, None)?;
-    if tokens.is_empty() {
-        bail!("{}: the {split} split is empty", data.display());
-    }
-    let infos = Arc::new(tokens.iter().map(|t| ns.sample_info(t)).collect::<Result<Vec<_>, _>>()?);
-    let [h, w] = cfg.model.img_view_transformer.input_size;
     let dims = label_dims(cfg);
     // Labels are optional here: a deployment may have none.
-    let with_labels = infos.iter().all(|i| i.labels.is_file());
-    let popts = PrepareOptions { aug: AugConfig::nuscenes((h as u32, w as u32)), train: false, label_dims: Some(dims), with_labels, seed: 0 };
+    let stream = test_stream(cfg, data, split, None)?;
     let classes = deployed.network.head.num_classes;
     let mut confusion = Confusion::default();
-    let mut latencies = Vec::new();
-    let bar = if quiet { indicatif::ProgressBar::hidden() } else { indicatif::ProgressBar::new(infos.len() as u64) };
-    for sample in Prefetcher::new(infos.clone(), (0..infos.len()).collect(), popts, 2, 4) {
+    let (mut latencies, mut labelled) = (Vec::new(), true);
+    let bar = if quiet { indicatif::ProgressBar::hidden() } else { indicatif::ProgressBar::new(stream.len() as u64) };
+    for sample in stream {
         let sample = sample?;
+        labelled &= sample.labels.is_some();
         let plan = deployed.plan(&batch_geometry(std::slice::from_ref(&sample)))?;
         let t = Instant::now();
         let logits = deployed.run(isa, &sample.imgs, &plan)?;
@@ -134,7 +118,7 @@ pub fn infer(model: &Path, data: &Path, split: &str, out: Option<&Path>, isa: Is
     }
     bar.finish_and_clear();
     let samples = latencies.len();
-    Ok(InferResult { eval: with_labels.then_some(EvalResult { confusion, samples }), latencies, isa })
+    Ok(InferResult { eval: labelled.then_some(EvalResult { confusion, samples }), latencies, isa })
 }
 
 /// How the engine agrees with the training graph's eval forward on one ISA path.
@@ -158,20 +142,10 @@ pub struct Agreement {
 
 /// Runs `src` through the training graph (eval) and the engine on every ISA path over a split.
 pub fn agreement(src: &ModelSource, data: &Path, split: &str) -> Result<Agreement> {
-    let cfg = NetConfig::from_file(&src.config)?;
+    let (cfg, net) = load_net(src)?;
     let device = Device::flex();
-    let sd = StateDict::from_file(&src.checkpoint)?;
-    let (net, _) = state_dict::load(BevDetOcc::new(&cfg.model, &device)?, &sd, LoadMode::Strict, &device)?;
     let deployed = Deployed { network: crate::lower::network(&net)?, config: cfg.clone() };
-    let ns = NuScenes::open(data, &NuScenes::detect_version(data)?)?;
-    let tokens = ns.split_samples(split, None)?;
-    if tokens.is_empty() {
-        bail!("{}: the {split} split is empty", data.display());
-    }
-    let infos = Arc::new(tokens.iter().map(|t| ns.sample_info(t)).collect::<Result<Vec<_>, _>>()?);
-    let [h, w] = cfg.model.img_view_transformer.input_size;
-    let dims = label_dims(&cfg);
-    let popts = PrepareOptions { aug: AugConfig::nuscenes((h as u32, w as u32)), train: false, label_dims: Some(dims), with_labels: true, seed: 0 };
+    let stream = test_stream(&cfg, data, split, Some(true))?;
     let classes = deployed.network.head.num_classes;
     let isas = Isa::available();
     let mut graph_conf = Confusion::default();
@@ -180,7 +154,7 @@ pub fn agreement(src: &ModelSource, data: &Path, split: &str) -> Result<Agreemen
     let mut max_diff = vec![0.0f64; isas.len()];
     let mut identical = vec![true; isas.len()];
     let (mut voxels, mut samples) = (0usize, 0usize);
-    for sample in Prefetcher::new(infos.clone(), (0..infos.len()).collect(), popts, 2, 4) {
+    for sample in stream {
         let sample = sample?;
         let labels = sample.labels.as_ref().ok_or_else(|| anyhow!("sample {} has no labels", sample.token))?;
         let (x, geo) = crate::train::batch_inputs(std::slice::from_ref(&sample), &device);

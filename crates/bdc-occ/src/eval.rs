@@ -69,12 +69,18 @@ fn save_prediction(path: &Path, dims: [usize; 3], semantics: Vec<u8>) -> Result<
     l.save(path).map_err(Into::into)
 }
 
-pub fn evaluate(src: &ModelSource, data: &Path, split: &str, save: Option<&Path>) -> Result<EvalResult> {
+/// A model source loaded strictly into the training graph (flex).
+pub fn load_net(src: &ModelSource) -> Result<(NetConfig, BevDetOcc)> {
     let cfg = NetConfig::from_file(&src.config)?;
     let device = Device::flex();
     let sd = StateDict::from_file(&src.checkpoint)?;
     let (net, _) = state_dict::load(BevDetOcc::new(&cfg.model, &device)?, &sd, LoadMode::Strict, &device)
         .with_context(|| format!("loading {}", src.checkpoint.display()))?;
+    Ok((cfg, net))
+}
+
+/// The samples of `split`, prepared in test mode for `cfg`, two loader threads ahead.
+pub fn test_stream(cfg: &NetConfig, data: &Path, split: &str, with_labels: Option<bool>) -> Result<Prefetcher> {
     let ns = NuScenes::open(data, &NuScenes::detect_version(data)?)?;
     let tokens = ns.split_samples(split, None)?;
     if tokens.is_empty() {
@@ -82,11 +88,19 @@ pub fn evaluate(src: &ModelSource, data: &Path, split: &str, save: Option<&Path>
     }
     let infos = Arc::new(tokens.iter().map(|t| ns.sample_info(t)).collect::<Result<Vec<_>, _>>()?);
     let [h, w] = cfg.model.img_view_transformer.input_size;
+    // Labels are loaded when asked, or (None) when every sample has them.
+    let with_labels = with_labels.unwrap_or_else(|| infos.iter().all(|i| i.labels.is_file()));
+    let popts = PrepareOptions { aug: AugConfig::nuscenes((h as u32, w as u32)), train: false, label_dims: Some(label_dims(cfg)), with_labels, seed: 0 };
+    Ok(Prefetcher::new(infos.clone(), (0..infos.len()).collect(), popts, 2, 4))
+}
+
+pub fn evaluate(src: &ModelSource, data: &Path, split: &str, save: Option<&Path>) -> Result<EvalResult> {
+    let (cfg, net) = load_net(src)?;
+    let device = Device::flex();
     let dims = label_dims(&cfg);
-    let popts = PrepareOptions { aug: AugConfig::nuscenes((h as u32, w as u32)), train: false, label_dims: Some(dims), with_labels: true, seed: 0 };
     let mut confusion = Confusion::default();
     let mut n = 0;
-    for sample in Prefetcher::new(infos.clone(), (0..infos.len()).collect(), popts, 2, 4) {
+    for sample in test_stream(&cfg, data, split, Some(true))? {
         let sample = sample?;
         let (x, geo) = batch_inputs(std::slice::from_ref(&sample), &device);
         let logits = net.forward(x, &geo)?.logits;

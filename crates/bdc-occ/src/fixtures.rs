@@ -233,14 +233,21 @@ pub fn geometry_from_inputs(inputs: &StateDict) -> Result<CameraGeometry> {
 
 /// A whole network (`BEVDetOCC`): built from the reduced config in the JSON, every recorded
 /// intermediate compared, and the argmax compared except at near-ties.
-fn run_network_fixture(json: &Value, pth: &Path) -> Result<Outcome> {
+/// A whole-network fixture's network (built from the JSON's reduced config, loaded strictly),
+/// inputs and outputs.
+fn load_network_fixture(json: &Value, pth: &Path) -> Result<(BevDetOcc, StateDict, StateDict)> {
     let cfg = NetConfig::from_fixture_args(json.get("args").unwrap_or(&Value::Null))?;
     let device = Device::flex();
     let weights = StateDict::from_pth_key(pth, Some("state_dict"))?;
     let inputs = StateDict::from_pth_key(pth, Some("inputs"))?;
     let outputs = StateDict::from_pth_key(pth, Some("outputs"))?;
-    let net = BevDetOcc::new(&cfg.model, &device)?;
-    let (net, _) = bdc_nn::state_dict::load(net, &weights, LoadMode::Strict, &device)?;
+    let (net, _) = bdc_nn::state_dict::load(BevDetOcc::new(&cfg.model, &device)?, &weights, LoadMode::Strict, &device)?;
+    Ok((net, inputs, outputs))
+}
+
+fn run_network_fixture(json: &Value, pth: &Path) -> Result<Outcome> {
+    let device = Device::flex();
+    let (net, inputs, outputs) = load_network_fixture(json, pth)?;
     let imgs = inputs.get("imgs").ok_or_else(|| anyhow!("inputs lack `imgs`"))?;
     let s = &imgs.shape;
     if s.len() != 5 {
@@ -273,22 +280,28 @@ fn run_network_fixture(json: &Value, pth: &Path) -> Result<Outcome> {
     let logits = host(out.logits.clone());
     compare_named(&mut c, "occ_logits", logits.clone());
     if let (Some(ref_logits), Some(ref_argmax)) = (outputs.get("occ_logits"), outputs.get("occ_argmax")) {
-        let classes = *ref_logits.shape.last().unwrap_or(&1);
-        let mut bad = 0;
-        for (v, (ours, theirs)) in logits.chunks(classes).zip(ref_logits.values.chunks(classes)).enumerate() {
-            let mine = ours.iter().enumerate().max_by(|a, b| a.1.total_cmp(b.1)).map(|x| x.0).unwrap_or(0);
-            let reference = ref_argmax.values.get(v).copied().unwrap_or(-1.0) as usize;
-            // A near-tie in the reference (gap within tolerance) may flip either way.
-            let gap = (theirs[reference.min(classes - 1)] - theirs[mine]).abs() as f64;
-            if mine != reference && gap > c.tol.abs + c.tol.rel * theirs[mine].abs() as f64 {
-                bad += 1;
-            }
-        }
+        let bad = argmax_mismatches(&logits, ref_logits, ref_argmax, c.tol);
         if bad > 0 {
             c.failures.push(format!("occ_argmax: {bad} voxel(s) differ beyond near-ties"));
         }
     }
     Ok(if c.failures.is_empty() { Outcome::Passed(c.total) } else { Outcome::Failed(c.failures.join("; "), c.total) })
+}
+
+/// Voxels whose argmax differs from the reference's beyond a near-tie (a reference gap within
+/// tolerance may flip either way).
+fn argmax_mismatches(logits: &[f32], ref_logits: &Entry, ref_argmax: &Entry, tol: Tolerance) -> usize {
+    let classes = *ref_logits.shape.last().unwrap_or(&1);
+    let mut bad = 0;
+    for (v, (ours, theirs)) in logits.chunks(classes).zip(ref_logits.values.chunks(classes)).enumerate() {
+        let mine = ours.iter().enumerate().max_by(|a, b| a.1.total_cmp(b.1)).map(|x| x.0).unwrap_or(0);
+        let reference = ref_argmax.values.get(v).copied().unwrap_or(-1.0) as usize;
+        let gap = (theirs[reference.min(classes - 1)] - theirs[mine]).abs() as f64;
+        if mine != reference && gap > tol.abs + tol.rel * theirs[mine].abs() as f64 {
+            bad += 1;
+        }
+    }
+    bad
 }
 
 /// Accumulates the comparisons of one fixture.
@@ -399,13 +412,7 @@ fn nchw(t: &bdc_engine::Tensor) -> Vec<f32> {
 /// at the reference's near-ties, and the logits identical across ISA paths.
 fn run_engine_network_fixture(json: &Value, pth: &Path) -> Result<Outcome> {
     use bdc_engine::{Isa, Tensor as EngineTensor};
-    let cfg = NetConfig::from_fixture_args(json.get("args").unwrap_or(&Value::Null))?;
-    let device = Device::flex();
-    let weights = StateDict::from_pth_key(pth, Some("state_dict"))?;
-    let inputs = StateDict::from_pth_key(pth, Some("inputs"))?;
-    let outputs = StateDict::from_pth_key(pth, Some("outputs"))?;
-    let net = BevDetOcc::new(&cfg.model, &device)?;
-    let (net, _) = bdc_nn::state_dict::load(net, &weights, LoadMode::Strict, &device)?;
+    let (net, inputs, outputs) = load_network_fixture(json, pth)?;
     let engine = match crate::lower::network(&net) {
         Ok(e) => e,
         Err(e) => return Ok(Outcome::Skipped(format!("{e:#}"))),
@@ -432,16 +439,7 @@ fn run_engine_network_fixture(json: &Value, pth: &Path) -> Result<Outcome> {
         named("bev_neck", nchw(&out.bev_neck));
         named("occ_logits", out.logits.clone());
         if let (Some(ref_logits), Some(ref_argmax)) = (outputs.get("occ_logits"), outputs.get("occ_argmax")) {
-            let classes = *ref_logits.shape.last().unwrap_or(&1);
-            let mut bad = 0;
-            for (v, (ours, theirs)) in out.logits.chunks(classes).zip(ref_logits.values.chunks(classes)).enumerate() {
-                let mine = ours.iter().enumerate().max_by(|a, b| a.1.total_cmp(b.1)).map(|x| x.0).unwrap_or(0);
-                let reference = ref_argmax.values.get(v).copied().unwrap_or(-1.0) as usize;
-                let gap = (theirs[reference.min(classes - 1)] - theirs[mine]).abs() as f64;
-                if mine != reference && gap > ck.tol.abs + ck.tol.rel * theirs[mine].abs() as f64 {
-                    bad += 1;
-                }
-            }
+            let bad = argmax_mismatches(&out.logits, ref_logits, ref_argmax, ck.tol);
             if bad > 0 {
                 ck.failures.push(format!("occ_argmax ({isa}): {bad} voxel(s) differ beyond near-ties"));
             }

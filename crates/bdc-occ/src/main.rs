@@ -10,6 +10,19 @@ struct Cli {
     command: Command,
 }
 
+/// Where a model comes from: a training run, or a checkpoint with its config.
+#[derive(clap::Args)]
+struct ModelArgs {
+    /// A training run (its config and EMA weights).
+    #[arg(long, conflicts_with_all = ["checkpoint"])]
+    run: Option<PathBuf>,
+    /// A checkpoint: our safetensors or the authors' `.pth`.
+    #[arg(long, requires = "config")]
+    checkpoint: Option<PathBuf>,
+    #[arg(long)]
+    config: Option<PathBuf>,
+}
+
 #[derive(Subcommand)]
 enum Command {
     /// Check our modules against golden fixtures made by the authors' PyTorch code: for every
@@ -128,13 +141,8 @@ enum Command {
     },
     /// The Occ3D mIoU of a model over a split (spec §4), per class, as the paper's table.
     Eval {
-        /// A training run (its config and EMA weights).
-        #[arg(long, conflicts_with_all = ["checkpoint", "config"])]
-        run: Option<PathBuf>,
-        #[arg(long, requires = "config")]
-        checkpoint: Option<PathBuf>,
-        #[arg(long)]
-        config: Option<PathBuf>,
+        #[command(flatten)]
+        model: ModelArgs,
         #[arg(long)]
         data: PathBuf,
         #[arg(long, default_value = "val")]
@@ -172,12 +180,8 @@ enum Command {
     /// binary weights as bits, BN folded): from a run (EMA weights) or a checkpoint (our
     /// safetensors or the authors' `.pth`) with its config.
     Export {
-        #[arg(long, conflicts_with_all = ["checkpoint"])]
-        run: Option<PathBuf>,
-        #[arg(long, requires = "config")]
-        checkpoint: Option<PathBuf>,
-        #[arg(long)]
-        config: Option<PathBuf>,
+        #[command(flatten)]
+        model: ModelArgs,
         #[arg(long, default_value = "model.bdc")]
         out: PathBuf,
     },
@@ -207,12 +211,8 @@ enum Command {
     /// The engine against the training graph's eval forward on a trained model, over a split,
     /// on every ISA path: argmax agreement, mIoU of both, largest logit difference.
     CheckEngine {
-        #[arg(long, conflicts_with_all = ["checkpoint"])]
-        run: Option<PathBuf>,
-        #[arg(long, requires = "config")]
-        checkpoint: Option<PathBuf>,
-        #[arg(long)]
-        config: Option<PathBuf>,
+        #[command(flatten)]
+        model: ModelArgs,
         #[arg(long)]
         data: PathBuf,
         #[arg(long, default_value = "val")]
@@ -266,6 +266,15 @@ fn main() {
     if let Err(e) = run() {
         eprintln!("error: {e:#}");
         std::process::exit(1);
+    }
+}
+
+/// `--run RUN` (its config and, with `ema`, its EMA weights) or `--checkpoint F --config C`.
+fn model_source(m: ModelArgs, ema: bool) -> Result<bdc_occ::eval::ModelSource> {
+    match (m.run, m.checkpoint, m.config) {
+        (Some(r), _, _) => Ok(bdc_occ::eval::ModelSource::run(&r, ema)),
+        (None, Some(checkpoint), Some(config)) => Ok(bdc_occ::eval::ModelSource { config, checkpoint }),
+        _ => anyhow::bail!("give --run RUN, or --checkpoint F with --config C"),
     }
 }
 
@@ -394,12 +403,8 @@ fn run() -> Result<()> {
                 println!("trained {} iterations: loss {first:.4} -> {last:.4}; run in {}", losses.len(), o.out.display());
             }
         }
-        Command::Eval { run, checkpoint, config, data, split, json, save_predictions, no_ema } => {
-            let src = match (run, checkpoint, config) {
-                (Some(r), _, _) => bdc_occ::eval::ModelSource::run(&r, !no_ema),
-                (None, Some(checkpoint), Some(config)) => bdc_occ::eval::ModelSource { config, checkpoint },
-                _ => anyhow::bail!("give --run RUN, or --checkpoint F with --config C"),
-            };
+        Command::Eval { model, data, split, json, save_predictions, no_ema } => {
+            let src = model_source(model, !no_ema)?;
             let r = bdc_occ::eval::evaluate(&src, &data, &split, save_predictions.as_deref())?;
             print!("{}", r.table());
             if let Some(p) = json {
@@ -410,12 +415,8 @@ fn run() -> Result<()> {
             let n = bdc_occ::render::viz(&data, &predictions, &split, run.as_deref(), &out, limit)?;
             println!("rendered {n} sample(s) into {}", out.display());
         }
-        Command::Export { run, checkpoint, config, out } => {
-            let src = match (run, checkpoint, config) {
-                (Some(r), _, _) => bdc_occ::eval::ModelSource::run(&r, true),
-                (None, Some(checkpoint), Some(config)) => bdc_occ::eval::ModelSource { config, checkpoint },
-                _ => anyhow::bail!("give --run RUN, or --checkpoint F with --config C"),
-            };
+        Command::Export { model, out } => {
+            let src = model_source(model, true)?;
             let r = bdc_occ::deploy::export(&src, &out)?;
             println!(
                 "wrote {} ({:.1} MiB; the checkpoint {} is {:.1} MiB, {:.2}×)",
@@ -456,12 +457,8 @@ fn run() -> Result<()> {
                 println!("no labels: mIoU not computed");
             }
         }
-        Command::CheckEngine { run, checkpoint, config, data, split, json } => {
-            let src = match (run, checkpoint, config) {
-                (Some(r), _, _) => bdc_occ::eval::ModelSource::run(&r, true),
-                (None, Some(checkpoint), Some(config)) => bdc_occ::eval::ModelSource { config, checkpoint },
-                _ => anyhow::bail!("give --run RUN, or --checkpoint F with --config C"),
-            };
+        Command::CheckEngine { model, data, split, json } => {
+            let src = model_source(model, true)?;
             let a = bdc_occ::deploy::agreement(&src, &data, &split)?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&a)?);
