@@ -18,6 +18,7 @@
 //! never a panic.
 use crate::bconv::BinaryConvWeights;
 use crate::fconv::{Affine, FloatConv};
+use crate::geometry::{GridConfig, LssConfig};
 use crate::layer::BinaryLayer;
 use crate::net::*;
 use crate::output::{OutputStep, RPRelu, SignStep};
@@ -69,6 +70,9 @@ impl Writer {
     }
     fn usize(&mut self, v: usize) {
         self.u64(v as u64);
+    }
+    fn f64(&mut self, v: f64) {
+        self.u64(v.to_bits());
     }
     fn align(&mut self) {
         while (HEADER + self.buf.len()) % ALIGN != 0 {
@@ -123,6 +127,13 @@ impl<'a> Reader<'a> {
             return corrupt(format!("{what} = {v} is out of range"));
         }
         Ok(v as usize)
+    }
+    fn f64(&mut self, what: &str) -> Result<f64> {
+        let v = f64::from_bits(self.u64(what)?);
+        if !v.is_finite() {
+            return corrupt(format!("{what} is not finite"));
+        }
+        Ok(v)
     }
     fn align(&mut self, what: &str) -> Result<()> {
         let pad = (ALIGN - (HEADER + self.pos) % ALIGN) % ALIGN;
@@ -700,15 +711,37 @@ impl Persist for ViewTransformer {
         for g in self.grid {
             w.usize(g);
         }
+        let l = &self.lss;
+        for axis in [l.grid.x, l.grid.y, l.grid.z, l.grid.depth] {
+            for v in axis {
+                w.f64(v);
+            }
+        }
+        for v in [l.input_size[0], l.input_size[1], l.in_channels, l.out_channels, l.downsample] {
+            w.usize(v);
+        }
     }
     fn read(r: &mut Reader) -> Result<Self> {
         let depth_net = FloatConv::read(r)?;
         let (depth_bins, out_channels) = (r.usize("depth bins")?, r.usize("context channels")?);
         let grid = [r.usize("dx")?, r.usize("dy")?, r.usize("dz")?];
+        let mut axis = |name: &str| -> Result<[f64; 3]> { Ok([r.f64(name)?, r.f64(name)?, r.f64(name)?]) };
+        let g = GridConfig { x: axis("grid x")?, y: axis("grid y")?, z: axis("grid z")?, depth: axis("depth bins")? };
+        let lss = LssConfig {
+            grid: g,
+            input_size: [r.usize("input height")?, r.usize("input width")?],
+            in_channels: r.usize("view transformer input")?,
+            out_channels: r.usize("view transformer output")?,
+            downsample: r.usize("downsample")?,
+        };
         if depth_net.co != depth_bins + out_channels || depth_bins == 0 || grid.iter().any(|&g| g == 0 || g > 4096) {
             return corrupt("view transformer shape");
         }
-        Ok(Self { depth_net, depth_bins, out_channels, grid })
+        let steps_ok = [lss.grid.x, lss.grid.y, lss.grid.z, lss.grid.depth].iter().all(|a| a[2] > 0.0 && a[1] > a[0]);
+        if !steps_ok || lss.downsample == 0 || lss.grid.size() != grid || lss.depth_channels() != depth_bins || lss.out_channels != out_channels {
+            return corrupt("view transformer geometry does not match its shapes");
+        }
+        Ok(Self { depth_net, depth_bins, out_channels, grid, lss })
     }
 }
 

@@ -7,6 +7,7 @@ pub mod bconv;
 pub mod bitpack;
 pub mod fconv;
 pub mod format;
+pub mod geometry;
 pub mod isa;
 pub mod kernels;
 pub mod layer;

@@ -3,6 +3,7 @@
 //! lowered weights. Binary parts are BDC units and their module shapes; float parts are
 //! `FloatConv`s with BN folded.
 use crate::fconv::{Epilogue, FloatConv};
+use crate::geometry::{CameraGeometry, GeometryError, LssConfig};
 use crate::isa::Isa;
 use crate::ops;
 use crate::output::RPRelu;
@@ -202,6 +203,15 @@ pub struct PoolPlan {
 }
 
 impl PoolPlan {
+    /// The plan of one batch's calibration (the f64 geometry of `geometry.rs`).
+    pub fn from_calibration(lss: &LssConfig, geometry: &CameraGeometry) -> Result<Self, GeometryError> {
+        let lifted = lss.lift(geometry)?;
+        let [dx, dy, dz] = lss.grid.size();
+        let [fh, fw] = lss.feature_size();
+        let cells = geometry.sensor2egos.len() * dz * dy * dx;
+        Ok(Self::from_indices(cells, lss.depth_channels(), fh * fw, &lifted.point_index, &lifted.cell_index))
+    }
+
     /// From per-point flattened indices as the training graph's `Lifted` holds them.
     pub fn from_indices(cells: usize, depth_bins: usize, fhw: usize, point_index: &[i64], cell_index: &[i64]) -> Self {
         let mut order: Vec<usize> = (0..cell_index.len()).collect();
@@ -236,6 +246,8 @@ pub struct ViewTransformer {
     pub out_channels: usize,
     /// `[dx, dy, dz]`.
     pub grid: [usize; 3],
+    /// The geometry the pooling plan is computed from.
+    pub lss: LssConfig,
 }
 
 impl ViewTransformer {

@@ -25,3 +25,9 @@ pub enum NnError {
 }
 
 pub type Result<T> = std::result::Result<T, NnError>;
+
+impl From<bdc_engine::geometry::GeometryError> for NnError {
+    fn from(e: bdc_engine::geometry::GeometryError) -> Self {
+        NnError::Config(e.to_string())
+    }
+}

@@ -2,9 +2,9 @@
 //! (`model.bdc`, see `bdc_engine::format`), and that file run over a dataset like `eval` does,
 //! with per-sample latency.
 //!
-//! The frustum → BEV-cell plan is computed from each sample's calibration with the training
-//! graph's f64 geometry (`LssConfig::lift`), as the reference does; the network itself runs
-//! in `bdc-engine` only.
+//! The frustum → BEV-cell plan is computed from each sample's calibration with the engine's
+//! f64 geometry (`bdc_engine::geometry`, which the training graph shares), and the network
+//! runs in `bdc-engine` only.
 use crate::eval::{load_net, test_stream, EvalResult, ModelSource};
 use crate::train::{batch_geometry, label_dims};
 use anyhow::{anyhow, bail, Context, Result};
@@ -53,14 +53,9 @@ impl Deployed {
         Ok(Self { network, config })
     }
 
-    /// The pooling plan of one sample's calibration.
+    /// The pooling plan of one sample's calibration (the engine's own geometry).
     pub fn plan(&self, geometry: &bdc_nn::net::CameraGeometry) -> Result<PoolPlan> {
-        let lss = self.config.model.lss();
-        let lifted = lss.lift(geometry)?;
-        let vt = &self.network.view_transformer;
-        let [dx, dy, dz] = vt.grid;
-        let [fh, fw] = lss.feature_size();
-        Ok(PoolPlan::from_indices(geometry.sensor2egos.len() * dz * dy * dx, vt.depth_bins, fh * fw, &lifted.point_index, &lifted.cell_index))
+        Ok(PoolPlan::from_calibration(&self.network.view_transformer.lss, geometry)?)
     }
 
     /// Runs one sample (`6 × 3 × H × W` NCHW floats); the logits `(X, Y, Z, classes)`. A

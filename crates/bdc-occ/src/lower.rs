@@ -422,6 +422,7 @@ pub fn network(net: &BevDetOcc) -> Result<Network> {
         depth_bins: vt.depth_bins,
         out_channels: vt.out_channels,
         grid: vt.grid_size,
+        lss: net.lss.clone(),
     };
     let mut bev_backbone = Vec::new();
     for (i, stage) in net.img_bev_encoder_backbone.layers.iter().enumerate() {
@@ -495,11 +496,7 @@ pub fn network(net: &BevDetOcc) -> Result<Network> {
     })
 }
 
-/// The pooling plan of one batch's calibration (the training graph's f64 geometry).
+/// The pooling plan of one batch's calibration.
 pub fn pool_plan(net: &BevDetOcc, geometry: &bdc_nn::net::CameraGeometry) -> Result<bdc_engine::net::PoolPlan> {
-    let lifted = net.lss.lift(geometry)?;
-    let [dx, dy, dz] = net.img_view_transformer.grid_size;
-    let [fh, fw] = net.lss.feature_size();
-    let cells = geometry.sensor2egos.len() * dz * dy * dx;
-    Ok(bdc_engine::net::PoolPlan::from_indices(cells, net.img_view_transformer.depth_bins, fh * fw, &lifted.point_index, &lifted.cell_index))
+    Ok(bdc_engine::net::PoolPlan::from_calibration(&net.lss, geometry)?)
 }
