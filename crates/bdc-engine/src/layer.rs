@@ -72,7 +72,24 @@ impl BinaryLayer {
             } else {
                 scratch
             };
-            self.output.apply_row(isa, dots, g.co_pad, residual.map(|r| &r.data[row * len..(row + 1) * len]), dst);
+            let res = residual.map(|r| &r.data[row * len..(row + 1) * len]);
+            #[cfg(target_arch = "x86_64")]
+            if isa == Isa::Avx512 {
+                let out = &self.output;
+                let fused = crate::kernels::avx512::OutputRow {
+                    scale: &out.scale,
+                    shift: &out.shift,
+                    act: out.rprelu.as_ref().map(|a| (a.bias0.as_slice(), a.slope.as_slice(), a.bias1.as_slice())),
+                    residual_first: out.residual_first,
+                    residual: res,
+                    // SAFETY: as above, one packed row per output row.
+                    sign: next_sign.map(|s| (s.scale.as_slice(), s.shift.as_slice(), unsafe { packed_ptr.row(row * wo * words, wo * words) })),
+                };
+                // SAFETY: the ISA was checked by `Isa::clamp`; the slices have the documented sizes.
+                unsafe { crate::kernels::avx512::output_row(dots, g.co_pad, dst, fused) };
+                return;
+            }
+            self.output.apply_row(isa, dots, g.co_pad, res, dst);
             if let Some(sign) = next_sign {
                 // SAFETY: as above, one packed row per output row.
                 let bits = unsafe { packed_ptr.row(row * wo * words, wo * words) };

@@ -117,27 +117,32 @@ fn the_fused_layer_matches_its_reference_on_every_isa() {
     use bdc_engine::layer::BinaryLayer;
     use bdc_engine::output::{OutputStep, RPRelu, SignStep};
     let mut rng = Rng::new(11);
-    for &(h, w, c, stride) in &[(9usize, 7usize, 70usize, 1usize), (10, 9, 128, 2), (5, 5, 33, 1)] {
-        let x = Tensor::from_vec(1, h, w, c, rng.vec(h * w * c));
-        let packed = bitpack::pack(Isa::Scalar, &x, &rng.vec(c), &rng.vec(c));
-        let weights = BinaryConvWeights::from_latent(&rng.vec(c * c * 9), c, c, 3);
-        let scale: Vec<f32> = weights.alpha.iter().zip(rng.vec(c)).map(|(a, s)| a * (1.0 + s)).collect();
-        let output = OutputStep {
-            scale,
-            shift: rng.vec(c),
-            rprelu: Some(RPRelu { bias0: rng.vec(c), slope: rng.vec(c), bias1: rng.vec(c) }),
-            residual_first: false,
-        };
-        let layer = BinaryLayer { weights, stride, output };
-        let g = layer.weights.geometry(h, w, stride);
-        let residual = Tensor::from_vec(1, g.ho, g.wo, c, rng.vec(g.ho * g.wo * c));
-        let sign = SignStep { scale: rng.vec(c), shift: rng.vec(c) };
-        let want = layer.reference(&packed, Some(&residual), Some(&sign));
-        for isa in Isa::available() {
-            let got = layer.forward(isa, &packed, Some(&residual), true, Some(&sign));
-            // Same integers, same float ops in the same order: bit-identical.
-            assert_eq!(got.real, want.real, "{isa}");
-            assert_eq!(got.packed, want.packed, "{isa}");
+    for &(h, w, c, stride) in &[(9usize, 7usize, 70usize, 1usize), (10, 9, 128, 2), (5, 5, 33, 1), (4, 6, 200, 1)] {
+        for (residual_first, with_act) in [(false, true), (true, true), (false, false)] {
+            let x = Tensor::from_vec(1, h, w, c, rng.vec(h * w * c));
+            let packed = bitpack::pack(Isa::Scalar, &x, &rng.vec(c), &rng.vec(c));
+            let weights = BinaryConvWeights::from_latent(&rng.vec(c * c * 9), c, c, 3);
+            let scale: Vec<f32> = weights.alpha.iter().zip(rng.vec(c)).map(|(a, s)| a * (1.0 + s)).collect();
+            let output = OutputStep {
+                scale,
+                shift: rng.vec(c),
+                rprelu: with_act.then(|| RPRelu { bias0: rng.vec(c), slope: rng.vec(c), bias1: rng.vec(c) }),
+                residual_first,
+            };
+            let layer = BinaryLayer { weights, stride, output };
+            let g = layer.weights.geometry(h, w, stride);
+            let residual = Tensor::from_vec(1, g.ho, g.wo, c, rng.vec(g.ho * g.wo * c));
+            let sign = SignStep { scale: rng.vec(c), shift: rng.vec(c) };
+            let want = layer.reference(&packed, Some(&residual), Some(&sign));
+            for isa in Isa::available() {
+                let got = layer.forward(isa, &packed, Some(&residual), true, Some(&sign));
+                // Same integers, same float ops in the same order: bit-identical.
+                assert_eq!(got.real, want.real, "{isa}, {c} channels, residual first {residual_first}");
+                assert_eq!(got.packed, want.packed, "{isa}, {c} channels, residual first {residual_first}");
+                // Without the real output (only the next unit's signs), the same signs.
+                let signs_only = layer.forward(isa, &packed, Some(&residual), false, Some(&sign));
+                assert_eq!(signs_only.packed, want.packed, "{isa}");
+            }
         }
     }
 }

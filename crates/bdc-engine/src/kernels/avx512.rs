@@ -110,3 +110,70 @@ pub unsafe fn bconv_row(input: &[u64], weights: &[u64], g: &BconvGeom, oy: usize
         }
     }
 }
+
+/// The parts of the fused output step (see `output::OutputStep`).
+pub struct OutputRow<'a> {
+    pub scale: &'a [f32],
+    pub shift: &'a [f32],
+    /// RPReLU `(bias0, slope, bias1)`.
+    pub act: Option<(&'a [f32], &'a [f32], &'a [f32])>,
+    pub residual_first: bool,
+    pub residual: Option<&'a [f32]>,
+    /// The next unit's `sign(k·x + b)`: `(k, b, packed row)`.
+    pub sign: Option<(&'a [f32], &'a [f32], &'a mut [u64])>,
+}
+
+/// The whole output step of one row in one pass, 16 channels per register: `α·dot` + BN,
+/// residual, RPReLU, the store, and the next sign packed from the same registers. The same
+/// IEEE operations in the same order as `OutputStep::apply_row` + `pack` (multiply, then add;
+/// no FMA), so the result is bit-identical to the portable path.
+///
+/// # Safety
+/// The CPU must have AVX-512 F; `dots` holds `pixels × co_pad`, `out` and `residual`
+/// `pixels × co`, the packed row `pixels × ⌈co/64⌉` words.
+#[target_feature(enable = "avx512f")]
+pub unsafe fn output_row(dots: &[i32], co_pad: usize, out: &mut [f32], mut row: OutputRow) {
+    let co = row.scale.len();
+    let pixels = out.len() / co;
+    let words = co.div_ceil(64);
+    let zero = _mm512_setzero_ps();
+    let load = |s: &[f32], c0: usize, m: __mmask16| _mm512_maskz_loadu_ps(m, s.as_ptr().add(c0));
+    for p in 0..pixels {
+        let d = dots.as_ptr().add(p * co_pad);
+        let o = out.as_mut_ptr().add(p * co);
+        let r = row.residual.map(|r| &r[p * co..(p + 1) * co]);
+        let mut word = 0u64;
+        let mut c0 = 0;
+        while c0 < co {
+            let n = (co - c0).min(16);
+            let m: __mmask16 = if n == 16 { 0xffff } else { (1u16 << n) - 1 };
+            let dv = _mm512_cvtepi32_ps(_mm512_maskz_loadu_epi32(m, d.add(c0)));
+            let mut y = _mm512_add_ps(_mm512_mul_ps(dv, load(row.scale, c0, m)), load(row.shift, c0, m));
+            if row.residual_first {
+                if let Some(r) = r {
+                    y = _mm512_add_ps(y, load(r, c0, m));
+                }
+            }
+            if let Some((b0, a, b1)) = row.act {
+                let t = _mm512_add_ps(y, load(b0, c0, m));
+                let positive = _mm512_cmp_ps_mask::<_CMP_GT_OQ>(t, zero);
+                y = _mm512_add_ps(_mm512_mask_blend_ps(positive, _mm512_mul_ps(load(a, c0, m), t), t), load(b1, c0, m));
+            }
+            if !row.residual_first {
+                if let Some(r) = r {
+                    y = _mm512_add_ps(y, load(r, c0, m));
+                }
+            }
+            _mm512_mask_storeu_ps(o.add(c0), m, y);
+            if let Some((k, b, packed)) = row.sign.as_mut() {
+                let s = _mm512_add_ps(_mm512_mul_ps(load(k, c0, m), y), load(b, c0, m));
+                word |= (_mm512_mask_cmp_ps_mask::<_CMP_LT_OQ>(m, s, zero) as u64) << (c0 % 64);
+                if c0 % 64 == 48 || c0 + 16 >= co {
+                    packed[p * words + c0 / 64] = word;
+                    word = 0;
+                }
+            }
+            c0 += 16;
+        }
+    }
+}
