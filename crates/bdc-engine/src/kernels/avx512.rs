@@ -164,7 +164,14 @@ pub unsafe fn output_row(dots: &[i32], co_pad: usize, out: &mut [f32], mut row: 
                     y = _mm512_add_ps(y, load(r, c0, m));
                 }
             }
-            _mm512_mask_storeu_ps(o.add(c0), m, y);
+            // A full, aligned vector goes out with a streaming store: the output of a
+            // full-size layer (5 MB at 128 × 100 × 100) does not fit the cache, and a streaming
+            // store skips reading the line before overwriting it.
+            if n == 16 && (o.add(c0) as usize) % 64 == 0 {
+                _mm512_stream_ps(o.add(c0), y);
+            } else {
+                _mm512_mask_storeu_ps(o.add(c0), m, y);
+            }
             if let Some((k, b, packed)) = row.sign.as_mut() {
                 let s = _mm512_add_ps(_mm512_mul_ps(load(k, c0, m), y), load(b, c0, m));
                 word |= (_mm512_mask_cmp_ps_mask::<_CMP_LT_OQ>(m, s, zero) as u64) << (c0 % 64);
@@ -176,4 +183,5 @@ pub unsafe fn output_row(dots: &[i32], co_pad: usize, out: &mut [f32], mut row: 
             c0 += 16;
         }
     }
+    _mm_sfence();
 }
