@@ -144,11 +144,9 @@ where
     let g = weights.geometry(input.h, input.w, stride);
     let isa = Isa::clamp(isa);
     let image_words = input.h * input.w * input.words;
-    // Rows in chunks of at least a few per task: rayon calls the init (two row buffers) once
-    // per task, and per-row tasks made the buffer setup cost as much as the popcounts.
-    let rows = input.n * g.ho;
-    let min_len = (rows / (4 * rayon::current_num_threads().max(1))).max(1);
-    (0..rows).into_par_iter().with_min_len(min_len).for_each_init(
+    // One task per output row: fine-grained enough that work stealing evens out a thread
+    // the machine slows down (the row buffers are made once per task, a small cost).
+    (0..input.n * g.ho).into_par_iter().for_each_init(
         || (vec![0i32; g.wo * g.co_pad], vec![0f32; scratch_len]),
         |(buf, scratch), row| {
             let (b, oy) = (row / g.ho, row % g.ho);
