@@ -377,9 +377,6 @@ pub fn peak(what: &str, arg: &Path) -> Result<f64> {
     match what {
         "engine" => {
             let d = crate::deploy::Deployed::load(arg)?;
-            if std::env::var_os("BDC_BENCH_VERBOSE").is_some() {
-                eprintln!("after load: peak {:.0} MiB", peak_rss_mib());
-            }
             let [h, w] = d.network.input_size;
             let plan = d.plan(&rig(1, [h, w]))?;
             let mut rng = Lcg(1);
