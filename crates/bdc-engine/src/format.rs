@@ -419,10 +419,7 @@ impl Persist for BdcUnit {
             Some(b) => {
                 w.u8(1);
                 w.usize(b.channels);
-                w.usize(b.convs.len());
-                for m in &b.convs {
-                    FloatConv { co: b.channels, ci: b.channels, k: 1, stride: 1, pad: 0, weight: transpose(m, b.channels), bias: vec![0.0; b.channels] }.write(w);
-                }
+                b.convs.write(w);
                 b.acts.write(w);
             }
         }
@@ -450,17 +447,12 @@ impl Persist for BdcUnit {
             0 => None,
             1 => {
                 let channels = r.usize("branch channels")?;
-                let n = r.usize("branch convs")?;
-                if channels != co || n > 64 {
+                if channels != co {
                     return corrupt("BDC unit: branch shape");
                 }
-                let mut convs = Vec::new();
-                for _ in 0..n {
-                    let f = FloatConv::read(r)?;
-                    if f.co != co || f.ci != co || f.k != 1 {
-                        return corrupt("BDC unit: branch conv shape");
-                    }
-                    convs.push(transpose(&f.weight, co));
+                let convs = Vec::<FloatConv>::read(r)?;
+                if convs.len() > 64 || convs.iter().any(|f| f.co != co || f.ci != co || f.k != 1) {
+                    return corrupt("BDC unit: branch conv shape");
                 }
                 let acts = Vec::<RPRelu>::read(r)?;
                 if acts.len() + 1 != convs.len().max(1) || acts.iter().any(|a| a.bias0.len() != co) {
@@ -479,17 +471,6 @@ impl Persist for BdcUnit {
         }
         Ok(Self { ci, co, stride, sign, first, rest, branch, identity_bn })
     }
-}
-
-/// `(co × ci)` row-major ↔ `[ci][co]` (the GEMM layout `FloatConv` keeps); square here.
-fn transpose(m: &[f32], c: usize) -> Vec<f32> {
-    let mut t = vec![0.0; m.len()];
-    for o in 0..c {
-        for i in 0..c {
-            t[i * c + o] = m[o * c + i];
-        }
-    }
-    t
 }
 
 impl Persist for Pair {

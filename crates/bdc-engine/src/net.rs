@@ -11,15 +11,21 @@ use crate::tensor::Tensor;
 use crate::unit::{BasicUnit, BbcuShape, BdcUnit, BiMattingUnit};
 use rayon::prelude::*;
 
-/// The four module shapes (spec §1.3), generic over the BDC unit.
+/// How a pair of units is wired (spec §1.3; the training graph uses this type too).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum PairShape {
+    /// `_Down`: C → 2C, H → H/2: avg-pool, both units on the pooled input, concatenated.
     Down,
+    /// `_Up`: H → 2H, C → C: bilinear ×2 (align_corners = False), one unit per channel half.
     Up,
+    /// `_Fusion_Decrease`: C → C/2: one unit per channel half, averaged.
     FusionDecrease,
+    /// `_Fusion_Increase`: C → 2C: both units on the input, concatenated (unused by the configs).
     FusionIncrease,
+    /// `_Down_Constant`: C → C, H → H/2: avg-pool, both units, summed (unused by the configs).
     DownConstant,
 }
+
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct Pair {

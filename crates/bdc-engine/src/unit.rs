@@ -23,8 +23,8 @@ pub struct RealBinaryStage {
 /// between (spec §1.2, `SEBlock(C, reduction=1)`).
 #[derive(Debug, Clone, PartialEq)]
 pub struct ChannelWeightBranch {
-    /// `(co × ci)` row-major `±α` matrices.
-    pub convs: Vec<Vec<f32>>,
+    /// The 1×1s (`channels → channels`, `±α` weights in `FloatConv`'s `[ci][co]` layout, no bias).
+    pub convs: Vec<FloatConv>,
     pub acts: Vec<RPRelu>,
     pub channels: usize,
 }
@@ -33,11 +33,13 @@ impl ChannelWeightBranch {
     pub fn weights(&self, pooled: &[f32]) -> Vec<f32> {
         let c = self.channels;
         let mut z = pooled.to_vec();
-        for (i, m) in self.convs.iter().enumerate() {
+        for (i, conv) in self.convs.iter().enumerate() {
             if i > 0 {
                 self.acts[i - 1].apply(&mut z);
             }
-            z = (0..c).map(|o| m[o * c..(o + 1) * c].iter().zip(&z).map(|(&w, &v)| w * v).sum()).collect();
+            // A 1×1 on a single pixel: a mat-vec, summed over inputs in order.
+            let w = &conv.weight;
+            z = (0..c).map(|o| (0..c).map(|i| w[i * c + o] * z[i]).sum()).collect();
         }
         z.iter().map(|&v| sigmoid(v)).collect()
     }
@@ -67,29 +69,21 @@ impl BdcUnit {
             let c = h.c;
             h.data.par_chunks_mut(c * 64).for_each(|rows| rows.chunks_exact_mut(c).for_each(|px| stage.rprelu.apply(px)));
         }
-        let mut identity = residual(x, self.co, self.stride);
-        if let (Some(bn), Some(id)) = (&self.identity_bn, identity.as_mut()) {
-            id.data.par_chunks_mut(self.co).for_each(|px| {
-                for ((v, &s), &b) in px.iter_mut().zip(&bn.scale).zip(&bn.shift) {
-                    *v = *v * s + b;
-                }
-            });
-        }
-        let identity_bn_on_x;
-        let id: &Tensor = match (&identity, &self.identity_bn) {
-            (Some(t), _) => t,
-            (None, Some(bn)) => {
-                let mut t = x.clone();
+        // The identity path, copied only when it differs from `x` (pooled, widened, or BN'd).
+        let identity = match (residual(x, self.co, self.stride), &self.identity_bn) {
+            (None, None) => None,
+            (id, Some(bn)) => {
+                let mut t = id.unwrap_or_else(|| x.clone());
                 t.data.par_chunks_mut(self.co).for_each(|px| {
                     for ((v, &s), &b) in px.iter_mut().zip(&bn.scale).zip(&bn.shift) {
                         *v = *v * s + b;
                     }
                 });
-                identity_bn_on_x = t;
-                &identity_bn_on_x
+                Some(t)
             }
-            (None, None) => x,
+            (id, None) => id,
         };
+        let id = identity.as_ref().unwrap_or(x);
         let weights = self.branch.as_ref().map(|br| {
             let pooled = global_avg_pool(&h);
             (0..h.n).flat_map(|b| br.weights(&pooled[b * self.co..(b + 1) * self.co])).collect::<Vec<f32>>()

@@ -8,20 +8,8 @@ use crate::units::{Forward, UnitConfig};
 use burn::module::Module;
 use burn::tensor::{Device, Tensor};
 
-/// How a pair of units is wired.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum PairShape {
-    /// `_Down`: C → 2C, H → H/2: avg-pool, both units on the pooled input, concatenated.
-    Down,
-    /// `_Up`: H → 2H, C → C: bilinear ×2 (align_corners = False), one unit per channel half.
-    Up,
-    /// `_Fusion_Decrease`: C → C/2: one unit per channel half, averaged.
-    FusionDecrease,
-    /// `_Fusion_Increase`: C → 2C: both units on the input, concatenated (unused by the configs).
-    FusionIncrease,
-    /// `_Down_Constant`: C → C, H → H/2: avg-pool, both units, summed (unused by the configs).
-    DownConstant,
-}
+/// How a pair of units is wired: the engine's type, so that a lowered pair keeps it as is.
+pub use bdc_engine::net::PairShape;
 
 #[derive(Module, Debug)]
 pub struct PairModule<U: Module> {

@@ -276,6 +276,9 @@ pub fn run_full(configs: &Path, threads: usize, min_seconds: f64, work: &Path) -
     let mut out = Vec::new();
     let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build()?;
     let isa = Isa::current();
+    // Built and lowered once: timed here, then saved for the peak-memory children.
+    let (_, bdct) = random_net(&configs.join("bdc-t.toml"))?;
+    let eb = crate::lower::network(&bdct)?;
     pool.install(|| -> Result<()> {
         // One BDC unit per BEV-encoder size (BDC-T: with_bn = false).
         let device = Device::flex();
@@ -299,9 +302,8 @@ pub fn run_full(configs: &Path, threads: usize, min_seconds: f64, work: &Path) -
             }
         }
         // BEV encoder + head: BDC-T against float FlashOcc, both in the engine.
-        let (_, bdct) = random_net(&configs.join("bdc-t.toml"))?;
         let (_, flash) = random_net(&configs.join("flashocc-r50.toml"))?;
-        let (eb, ef) = (crate::lower::network(&bdct)?, crate::lower::network(&flash)?);
+        let ef = crate::lower::network(&flash)?;
         let flash_ms = time_ms(min_seconds, bev_part(&ef, isa));
         for i in Isa::available() {
             let ms = time_ms(min_seconds, bev_part(&eb, i));
@@ -328,12 +330,11 @@ pub fn run_full(configs: &Path, threads: usize, min_seconds: f64, work: &Path) -
     // Peak memory, each side in its own process holding only its model.
     std::fs::create_dir_all(work)?;
     let model = work.join("bdc-t-random.bdc");
-    let (cfg, bdct) = random_net(&configs.join("bdc-t.toml"))?;
     let meta = std::fs::read_to_string(configs.join("bdc-t.toml"))?;
-    bdc_engine::format::save(&crate::lower::network(&bdct)?, &meta, &model)?;
+    bdc_engine::format::save(&eb, &meta, &model)?;
     let ckpt = work.join("bdc-t-random.safetensors");
     bdc_nn::state_dict::collect(&bdct).save_safetensors(&ckpt)?;
-    drop((cfg, bdct));
+    drop((eb, bdct));
     let exe = std::env::current_exe()?;
     let child = |what: &str, arg: &Path| -> Result<f64> {
         let o = std::process::Command::new(&exe)

@@ -115,6 +115,11 @@ pub enum Runner {
     Engine,
 }
 
+fn read_json(path: &Path) -> Result<Value> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    serde_json::from_str(&text).with_context(|| format!("{} is not valid JSON", path.display()))
+}
+
 /// Runs one fixture given its JSON path.
 pub fn check_one(json_path: &Path) -> FixtureResult {
     check_one_with(json_path, Runner::TrainingGraph)
@@ -145,8 +150,7 @@ pub fn check_one_with(json_path: &Path, runner: Runner) -> FixtureResult {
 }
 
 fn run_fixture(json_path: &Path) -> Result<Outcome> {
-    let text = std::fs::read_to_string(json_path).with_context(|| format!("cannot read {}", json_path.display()))?;
-    let json: Value = serde_json::from_str(&text).with_context(|| format!("{} is not valid JSON", json_path.display()))?;
+    let json = read_json(json_path)?;
     let kind = json.get("kind").and_then(Value::as_str).unwrap_or("");
     let pth = json_path.with_extension("pth");
     if kind == "BEVDetOCC" {
@@ -363,8 +367,7 @@ pub fn check_all_with(paths: &[PathBuf], runner: Runner, out: &mut dyn std::io::
 /// identical across ISA paths (the popcounts are exact and the float steps shared).
 fn run_engine_fixture(json_path: &Path) -> Result<Outcome> {
     use bdc_engine::{Isa, Tensor as EngineTensor};
-    let text = std::fs::read_to_string(json_path).with_context(|| format!("cannot read {}", json_path.display()))?;
-    let json: Value = serde_json::from_str(&text).with_context(|| format!("{} is not valid JSON", json_path.display()))?;
+    let json = read_json(json_path)?;
     let kind = json.get("kind").and_then(Value::as_str).unwrap_or("");
     if json.get("mode").and_then(Value::as_str) == Some("train") {
         return Ok(Outcome::Skipped("a gradient fixture (the engine has no backward)".into()));
@@ -402,11 +405,6 @@ fn run_engine_fixture(json_path: &Path) -> Result<Outcome> {
     Ok(if c.failures.is_empty() { Outcome::Passed(c.total) } else { Outcome::Failed(c.failures.join("; "), c.total) })
 }
 
-/// NHWC engine tensor → NCHW values.
-fn nchw(t: &bdc_engine::Tensor) -> Vec<f32> {
-    t.to_nchw()
-}
-
 /// A whole network through the engine on every ISA path: the intermediates the fixture
 /// records (neck, BEV, BEV stages, BEV neck, logits) within tolerance, the argmax equal except
 /// at the reference's near-ties, and the logits identical across ISA paths.
@@ -431,12 +429,12 @@ fn run_engine_network_fixture(json: &Value, pth: &Path) -> Result<Outcome> {
                 ck.check(&format!("{name} ({isa})"), &got, reference);
             }
         };
-        named("neck", nchw(&out.neck));
-        named("bev", nchw(&out.bev));
+        named("neck", out.neck.to_nchw());
+        named("bev", out.bev.to_nchw());
         for (i, f) in out.bev_backbone.iter().enumerate() {
-            named(&format!("bev_backbone.{i}"), nchw(f));
+            named(&format!("bev_backbone.{i}"), f.to_nchw());
         }
-        named("bev_neck", nchw(&out.bev_neck));
+        named("bev_neck", out.bev_neck.to_nchw());
         named("occ_logits", out.logits.clone());
         if let (Some(ref_logits), Some(ref_argmax)) = (outputs.get("occ_logits"), outputs.get("occ_argmax")) {
             let bad = argmax_mismatches(&out.logits, ref_logits, ref_argmax, ck.tol);

@@ -92,13 +92,7 @@ pub fn bdc_unit(sd: &StateDict, prefix: &str, stride: usize) -> Result<BdcUnit> 
         }
     };
     let weights = BinaryConvWeights::from_latent(&first_w.values, c_first, ci, k_first);
-    let bn0 = stage_bn(0, c_first)?;
-    let output = OutputStep {
-        scale: (0..c_first).map(|o| weights.alpha[o] * bn0.as_ref().map_or(1.0, |b| b.scale[o])).collect(),
-        shift: (0..c_first).map(|o| bn0.as_ref().map_or(0.0, |b| b.shift[o])).collect(),
-        rprelu: Some(rprelu(sd, &key(prefix, "binary_conv_relu.2"), c_first)?),
-        residual_first: false,
-    };
+    let output = folded_output(&weights, stage_bn(0, c_first)?.as_ref(), rprelu(sd, &key(prefix, "binary_conv_relu.2"), c_first)?, false);
     let first = BinaryLayer { weights, stride, output };
     let mut rest = Vec::new();
     let mut c = c_first;
@@ -124,7 +118,7 @@ pub fn bdc_unit(sd: &StateDict, prefix: &str, stride: usize) -> Result<BdcUnit> 
         while has(sd, prefix, &format!("se_block.fc.{i}.weight")) || has(sd, prefix, &format!("se_block.fc.{i}.pr_prelu.weight")) {
             if has(sd, prefix, &format!("se_block.fc.{i}.weight")) {
                 let e = get(sd, prefix, &format!("se_block.fc.{i}.weight"), Some(&[co, co, 1, 1]))?;
-                convs.push(binarized(&e.values, co));
+                convs.push(FloatConv::from_oihw(&binarized(&e.values, co), None, None, co, co, 1, 1, 0));
             } else {
                 acts.push(rprelu(sd, &key(prefix, &format!("se_block.fc.{i}")), co)?);
             }
@@ -143,7 +137,7 @@ pub fn bdc_unit(sd: &StateDict, prefix: &str, stride: usize) -> Result<BdcUnit> 
 // strides, shapes, which parts exist), reading every tensor from the state dict by the key
 // path the walk is at.
 use bdc_engine::net::{
-    BevNeck, BinModule, BinaryBlock, FinalConv, FloatBlock, ImgNeck, Network, NeckLayer, OccHead, Pair, PairShape,
+    BevNeck, BinModule, BinaryBlock, FinalConv, FloatBlock, ImgNeck, Network, NeckLayer, OccHead, Pair,
     ResNet, StageBlock, ViewTransformer,
 };
 use bdc_nn::layers::Conv2d;
@@ -164,16 +158,6 @@ fn float_conv(sd: &StateDict, prefix: &str, conv: &Conv2d, bn_prefix: Option<&st
     Ok(FloatConv::from_oihw(&w.values, bias, affine.as_ref(), co, ci, k, conv.stride, conv.padding))
 }
 
-fn pair_shape(s: bdc_nn::shapes::PairShape) -> PairShape {
-    use bdc_nn::shapes::PairShape as S;
-    match s {
-        S::Down => PairShape::Down,
-        S::Up => PairShape::Up,
-        S::FusionDecrease => PairShape::FusionDecrease,
-        S::FusionIncrease => PairShape::FusionIncrease,
-        S::DownConstant => PairShape::DownConstant,
-    }
-}
 
 /// The sign in front of a unit: `k·x + b` (redistribution) or `x + b` (learnable bias).
 fn pre_sign(sd: &StateDict, prefix: &str, shift: &bdc_nn::layers::PreSignShift, c: usize) -> Result<SignStep> {
@@ -234,13 +218,20 @@ fn packed_layer_with(
     };
     let weights = BinaryConvWeights::from_latent(&latent, co, ci, k);
     let bn_a = bn_prefix.map(|p| bn(sd, p, co)).transpose()?;
-    let output = OutputStep {
-        scale: (0..co).map(|o| weights.alpha[o] * bn_a.as_ref().map_or(1.0, |b| b.scale[o])).collect(),
-        shift: (0..co).map(|o| bn_a.as_ref().map_or(0.0, |b| b.shift[o])).collect(),
+    let output = folded_output(&weights, bn_a.as_ref(), act, residual_first);
+    Ok(BinaryLayer { weights, stride: conv.stride, output })
+}
+
+/// The output step of a packed binary conv: α (and the BN after the conv, if any) folded into
+/// one per-channel affine, then the activation and the residual.
+fn folded_output(weights: &BinaryConvWeights, bn: Option<&Affine>, act: RPRelu, residual_first: bool) -> OutputStep {
+    let co = weights.co;
+    OutputStep {
+        scale: (0..co).map(|o| weights.alpha[o] * bn.map_or(1.0, |b| b.scale[o])).collect(),
+        shift: (0..co).map(|o| bn.map_or(0.0, |b| b.shift[o])).collect(),
         rprelu: Some(act),
         residual_first,
-    };
-    Ok(BinaryLayer { weights, stride: conv.stride, output })
+    }
 }
 
 /// `PReLU(x + b0) + b1` from BiMatting's separate modules, channels `from..from + c`.
@@ -279,7 +270,7 @@ fn any_unit(sd: &StateDict, prefix: &str, u: &AnyUnit) -> Result<BinModule> {
     match u {
         AnyUnit::Bdc(b) => Ok(BinModule::Unit(bdc_unit(sd, prefix, b.stride)?)),
         AnyUnit::BdcPair(p) => Ok(pair(
-            pair_shape(p.shape),
+            p.shape,
             BinModule::Unit(bdc_unit(sd, &key(prefix, "biconv_1"), p.biconv_1.stride)?),
             BinModule::Unit(bdc_unit(sd, &key(prefix, "biconv_2"), p.biconv_2.stride)?),
         )),
@@ -295,7 +286,7 @@ fn any_unit(sd: &StateDict, prefix: &str, u: &AnyUnit) -> Result<BinModule> {
             }))
         }
         AnyUnit::BasicPair(pm) => Ok(pair(
-            pair_shape(pm.shape),
+            pm.shape,
             basic_unit(sd, &key(prefix, "biconv_1"), &pm.biconv_1)?,
             basic_unit(sd, &key(prefix, "biconv_2"), &pm.biconv_2)?,
         )),
@@ -319,7 +310,7 @@ fn any_unit(sd: &StateDict, prefix: &str, u: &AnyUnit) -> Result<BinModule> {
         }
         AnyUnit::BiMatting(b) => bimatting_unit(sd, prefix, b),
         AnyUnit::BiMattingPair(pm) => Ok(pair(
-            pair_shape(pm.shape),
+            pm.shape,
             bimatting_unit(sd, &key(prefix, "biconv_1"), &pm.biconv_1)?,
             bimatting_unit(sd, &key(prefix, "biconv_2"), &pm.biconv_2)?,
         )),

@@ -117,21 +117,11 @@ unsafe fn tile<const P: usize>(
 #[target_feature(enable = "avx2")]
 pub unsafe fn bconv_row(input: &[u64], weights: &[u64], g: &BconvGeom, oy: usize, out: &mut [i32]) {
     debug_assert_eq!(g.co_pad % 16, 0);
-    let (ky0, ky1) = g.ky_range(oy);
-    let (ix0, ix1) = g.interior_columns();
-    let mut ox = 0;
-    while ox < g.wo {
-        if ox >= ix0 && ox + 2 <= ix1 {
-            for ob in (0..g.co_pad).step_by(16) {
-                tile::<2>(input, weights, g, oy, ox, ob, (ky0, ky1, 0, g.k), out);
-            }
-            ox += 2;
+    g.for_each_tile::<2>(oy, 16, |ox, ob, wide, taps| {
+        if wide {
+            tile::<2>(input, weights, g, oy, ox, ob, taps, out);
         } else {
-            let (kx0, kx1) = g.kx_range(ox);
-            for ob in (0..g.co_pad).step_by(16) {
-                tile::<1>(input, weights, g, oy, ox, ob, (ky0, ky1, kx0, kx1), out);
-            }
-            ox += 1;
+            tile::<1>(input, weights, g, oy, ox, ob, taps, out);
         }
-    }
+    });
 }

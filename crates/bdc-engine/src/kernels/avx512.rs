@@ -91,24 +91,13 @@ unsafe fn tile<const P: usize>(
 #[target_feature(enable = "avx512f,avx512vpopcntdq")]
 pub unsafe fn bconv_row(input: &[u64], weights: &[u64], g: &BconvGeom, oy: usize, out: &mut [i32]) {
     debug_assert_eq!(g.co_pad % 32, 0);
-    let (ky0, ky1) = g.ky_range(oy);
-    let (ix0, ix1) = g.interior_columns();
-    let mut ox = 0;
-    while ox < g.wo {
-        let inside = ox >= ix0 && ox + 4 <= ix1;
-        if inside {
-            for ob in (0..g.co_pad).step_by(32) {
-                tile::<4>(input, weights, g, oy, ox, ob, (ky0, ky1, 0, g.k), out);
-            }
-            ox += 4;
+    g.for_each_tile::<4>(oy, 32, |ox, ob, wide, taps| {
+        if wide {
+            tile::<4>(input, weights, g, oy, ox, ob, taps, out);
         } else {
-            let (kx0, kx1) = g.kx_range(ox);
-            for ob in (0..g.co_pad).step_by(32) {
-                tile::<1>(input, weights, g, oy, ox, ob, (ky0, ky1, kx0, kx1), out);
-            }
-            ox += 1;
+            tile::<1>(input, weights, g, oy, ox, ob, taps, out);
         }
-    }
+    });
 }
 
 /// The parts of the fused output step (see `output::OutputStep`).

@@ -50,6 +50,25 @@ impl BconvGeom {
         (ox0.min(ox1), ox1)
     }
 
+    /// Walks output row `oy` in tiles, as the SIMD kernels compute it: `WIDE` consecutive
+    /// columns whose taps are all inside the image at a time, single columns (with their
+    /// in-image taps) at the borders and the remainder; each tile for every block of `co_step`
+    /// output channels. `tile(ox, ob, wide, (ky0, ky1, kx0, kx1))`.
+    #[inline(always)]
+    pub fn for_each_tile<const WIDE: usize>(&self, oy: usize, co_step: usize, mut tile: impl FnMut(usize, usize, bool, (usize, usize, usize, usize))) {
+        let (ky0, ky1) = self.ky_range(oy);
+        let (ix0, ix1) = self.interior_columns();
+        let mut ox = 0;
+        while ox < self.wo {
+            let wide = ox >= ix0 && ox + WIDE <= ix1;
+            let (kx0, kx1) = if wide { (0, self.k) } else { self.kx_range(ox) };
+            for ob in (0..self.co_pad).step_by(co_step) {
+                tile(ox, ob, wide, (ky0, ky1, kx0, kx1));
+            }
+            ox += if wide { WIDE } else { 1 };
+        }
+    }
+
     /// Offset of input pixel `(iy, ix)`'s first word.
     #[inline(always)]
     pub fn pixel(&self, iy: usize, ix: usize) -> usize {
