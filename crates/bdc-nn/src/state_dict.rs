@@ -157,10 +157,9 @@ impl StateDict {
         }
     }
 
-    /// Writes safetensors through a temporary file and a rename, so a crash never leaves a
-    /// half-written file under the final name. Integer entries are written as int64.
-    pub fn save_safetensors(&self, path: &Path) -> Result<()> {
-        let werr = |e: &dyn std::fmt::Display| NnError::Write { path: path.display().to_string(), reason: e.to_string() };
+    /// The safetensors bytes of this dict. Integer entries are written as int64.
+    pub fn to_safetensors_bytes(&self) -> Result<Vec<u8>> {
+        let werr = |e: &dyn std::fmt::Display| NnError::Write { path: "(safetensors in memory)".into(), reason: e.to_string() };
         let mut buffers: Vec<(String, safetensors::Dtype, Vec<usize>, Vec<u8>)> = Vec::new();
         for (name, e) in &self.entries {
             let (dtype, bytes) = if e.integer {
@@ -174,7 +173,14 @@ impl StateDict {
             .iter()
             .map(|(n, d, s, b)| Ok((n.clone(), safetensors::tensor::TensorView::new(*d, s.clone(), b).map_err(|e| werr(&e))?)))
             .collect::<Result<_>>()?;
-        let data = safetensors::serialize(views, None).map_err(|e| werr(&e))?;
+        safetensors::serialize(views, None).map_err(|e| werr(&e))
+    }
+
+    /// Writes safetensors through a temporary file and a rename, so a crash never leaves a
+    /// half-written file under the final name.
+    pub fn save_safetensors(&self, path: &Path) -> Result<()> {
+        let werr = |e: &dyn std::fmt::Display| NnError::Write { path: path.display().to_string(), reason: e.to_string() };
+        let data = self.to_safetensors_bytes()?;
         let tmp = path.with_extension("safetensors.tmp");
         std::fs::write(&tmp, &data).map_err(|e| werr(&e))?;
         std::fs::rename(&tmp, path).map_err(|e| werr(&e))?;

@@ -56,8 +56,11 @@ pub fn demo(o: &DemoOptions) -> Result<f64> {
     } else {
         println!("[1/4] reusing the world in {}", data.display());
     }
+    // The demo's own files: the config is written once (an edited one is kept and used).
     let config = o.out.join("demo-bdc-t.toml");
-    std::fs::write(&config, DEMO_CONFIG)?;
+    if !config.exists() {
+        std::fs::write(&config, DEMO_CONFIG).with_context(|| format!("cannot write {}", config.display()))?;
+    }
     println!("[2/4] training BDC-T (demo size) for about {:.0} s", o.train_seconds);
     let run = o.out.join("run");
     let mut t = TrainOptions::new(config, data.clone(), run.clone());
@@ -67,14 +70,18 @@ pub fn demo(o: &DemoOptions) -> Result<f64> {
     t.warmup_iters = 20;
     t.seed = o.seed;
     t.max_seconds = Some(o.train_seconds);
-    t.resume = true;
+    // A second demo in the same folder continues the first one's run.
+    t.resume = run.join(crate::run_dir::CONFIG).is_file();
+    if t.resume {
+        t.config = None;
+    }
     let losses = train(&t)?;
     if let (Some(a), Some(b)) = (losses.first(), losses.last()) {
         println!("      {} iterations, loss {a:.3} -> {b:.3}", losses.len());
     }
     println!("[3/4] evaluating on the held-out scenes");
     let predictions = o.out.join("predictions");
-    let r = evaluate(&ModelSource::run(&run, true), &data, "val", Some(&predictions))?;
+    let r = evaluate(&ModelSource::run(&run, true)?, &data, "val", Some(&predictions))?;
     print!("{}", r.table());
     std::fs::write(o.out.join("eval.json"), serde_json::to_string_pretty(&r.to_json())?)?;
     let baseline = height_majority_baseline(&data)?;

@@ -66,8 +66,8 @@ impl Deployed {
             bail!("{} input values, the model expects 6 × 3 × {h} × {w}", imgs.len());
         }
         let x = Tensor::from_nchw(6, 3, h, w, imgs);
-        std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| self.network.forward(isa, &x, plan, 1).logits))
-            .map_err(|_| anyhow!("the model file's layers do not fit together (a corrupt or hand-edited file)"))
+        crate::panics::guard(|| self.network.forward(isa, &x, plan, 1).logits)
+            .map_err(|m| anyhow!("the model file's layers do not fit together (a corrupt or hand-edited file): {m}"))
     }
 }
 

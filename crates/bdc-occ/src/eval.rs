@@ -54,10 +54,12 @@ pub struct ModelSource {
 }
 
 impl ModelSource {
-    /// A training run: its config and (by default) its EMA weights.
-    pub fn run(run: &Path, ema: bool) -> Self {
-        let ckpt = if ema && run.join("ema.safetensors").is_file() { "ema.safetensors" } else { "checkpoint.safetensors" };
-        Self { config: run.join("config.toml"), checkpoint: run.join(ckpt) }
+    /// A training run: its config and (by default) the EMA weights of its newest committed
+    /// epoch, verified against the epoch's manifest.
+    pub fn run(run: &Path, ema: bool) -> Result<Self> {
+        let (config, dir) = crate::run_dir::latest_epoch(run)?;
+        let ckpt = if ema { crate::run_dir::EMA } else { crate::run_dir::CHECKPOINT };
+        Ok(Self { config, checkpoint: dir.join(ckpt) })
     }
 }
 

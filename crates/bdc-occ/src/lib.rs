@@ -1,5 +1,6 @@
 //! Library side of the `bdc-occ` command, so that tests can call what the subcommands do.
 pub mod bench;
+pub mod cli;
 pub mod cost;
 pub mod demo;
 pub mod deploy;
@@ -7,5 +8,8 @@ pub mod devices;
 pub mod eval;
 pub mod fixtures;
 pub mod lower;
+pub mod outputs;
+pub mod panics;
 pub mod render;
+pub mod run_dir;
 pub mod train;

@@ -1,7 +1,8 @@
 //! `bdc-occ train` (spec §3.5): masked cross-entropy, AdamW (lr 1e-4, weight decay 1e-2),
 //! 200-iteration linear warm-up from ratio 1e-3, gradient clipping at global L2 norm 5, an EMA
-//! of all float state with decay 0.999·(1 − exp(−updates/2000)), a checkpoint (safetensors +
-//! config + optimizer state) written atomically each epoch, and `--resume` from it.
+//! of all float state with decay 0.999·(1 − exp(−updates/2000)), each epoch committed as a unit
+//! (model, EMA, optimizer state and counters in one folder, see [`crate::run_dir`]), and
+//! `--resume` from the last committed epoch with bit-identical results.
 use anyhow::{anyhow, bail, Context, Result};
 use bdc_data::loader::{PrepareOptions, PreparedSample, Prefetcher};
 use bdc_data::nuscenes::NuScenes;
@@ -19,13 +20,15 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use crate::devices::DeviceChoice;
+use crate::run_dir::{self, Existing, Faults, RunDir};
 use bdc_nn::burn::module::ModuleMapper;
 use bdc_nn::burn::optim::ModuleOptimizer;
 use bdc_nn::burn::tensor::distributed::{DistributedConfig, DistributedContext, ReduceOperation};
 
 #[derive(Debug, Clone)]
 pub struct TrainOptions {
-    pub config: PathBuf,
+    /// The network config; `None` when resuming (the run's own `config.toml` is used).
+    pub config: Option<PathBuf>,
     pub data: PathBuf,
     pub out: PathBuf,
     pub epochs: usize,
@@ -33,6 +36,8 @@ pub struct TrainOptions {
     pub seed: u64,
     pub init: Option<PathBuf>,
     pub resume: bool,
+    /// Replace an existing run in `out` (only a run's own files; anything else is refused).
+    pub overwrite: bool,
     pub lr: f64,
     pub weight_decay: f64,
     pub warmup_iters: usize,
@@ -46,12 +51,15 @@ pub struct TrainOptions {
     pub quiet: bool,
     /// `cpu` (default) or CUDA GPUs; several GPUs train data-parallel, `batch` samples each.
     pub devices: DeviceChoice,
+    /// Fault injection for tests: fail this filesystem step of the epoch commits.
+    #[doc(hidden)]
+    pub fail_commit_step: Option<usize>,
 }
 
 impl TrainOptions {
     pub fn new(config: PathBuf, data: PathBuf, out: PathBuf) -> Self {
         Self {
-            config,
+            config: Some(config),
             data,
             out,
             epochs: 24,
@@ -59,6 +67,7 @@ impl TrainOptions {
             seed: 0,
             init: None,
             resume: false,
+            overwrite: false,
             lr: 1e-4,
             weight_decay: 1e-2,
             warmup_iters: 200,
@@ -69,6 +78,7 @@ impl TrainOptions {
             max_seconds: None,
             quiet: false,
             devices: DeviceChoice::Cpu,
+            fail_commit_step: None,
         }
     }
 }
@@ -80,6 +90,50 @@ pub struct RunState {
     pub iteration: usize,
     pub ema_updates: usize,
     pub seed: u64,
+}
+
+/// The settings a resumed run must repeat to give the weights of an uninterrupted one
+/// (`run.json`, written when the run is created).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct RunSettings {
+    pub batch: usize,
+    pub seed: u64,
+    pub lr: f64,
+    pub weight_decay: f64,
+    pub warmup_iters: usize,
+    pub warmup_ratio: f64,
+    pub clip_norm: f64,
+    pub devices: usize,
+}
+
+impl RunSettings {
+    fn of(o: &TrainOptions, devices: usize) -> Self {
+        Self {
+            batch: o.batch,
+            seed: o.seed,
+            lr: o.lr,
+            weight_decay: o.weight_decay,
+            warmup_iters: o.warmup_iters,
+            warmup_ratio: o.warmup_ratio,
+            clip_norm: o.clip_norm,
+            devices,
+        }
+    }
+
+    /// The first setting that differs, as `--flag given vs run`.
+    fn first_difference(&self, run: &RunSettings) -> Option<String> {
+        let pairs = [
+            ("--batch", self.batch.to_string(), run.batch.to_string()),
+            ("--seed", self.seed.to_string(), run.seed.to_string()),
+            ("--lr", self.lr.to_string(), run.lr.to_string()),
+            ("--weight-decay", self.weight_decay.to_string(), run.weight_decay.to_string()),
+            ("--warmup-iters", self.warmup_iters.to_string(), run.warmup_iters.to_string()),
+            ("warm-up ratio", self.warmup_ratio.to_string(), run.warmup_ratio.to_string()),
+            ("clip norm", self.clip_norm.to_string(), run.clip_norm.to_string()),
+            ("--devices (count)", self.devices.to_string(), run.devices.to_string()),
+        ];
+        pairs.into_iter().find(|(_, a, b)| a != b).map(|(f, a, b)| format!("{f} {a}, the run was started with {b}"))
+    }
 }
 
 /// mmcv's linear warm-up: `lr · (1 − (1 − it/warmup)(1 − ratio))` for `it < warmup`.
@@ -175,12 +229,6 @@ pub fn label_dims(cfg: &NetConfig) -> [usize; 3] {
     let g = &cfg.model.img_view_transformer.grid_config;
     let n = |a: [f64; 3]| ((a[1] - a[0]) / a[2]).round() as usize;
     [n(g.x), n(g.y), cfg.model.occ_head.dz]
-}
-
-fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let tmp = path.with_extension("tmp");
-    std::fs::write(&tmp, bytes).with_context(|| format!("cannot write {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("cannot move {} into place", path.display()))
 }
 
 fn ema_update(ema: &mut StateDict, current: &StateDict, decay: f64) {
@@ -287,6 +335,24 @@ fn run_epoch(
     Ok(net)
 }
 
+fn load_optimizer(optim: ModuleOptimizer, path: &Path) -> Result<ModuleOptimizer> {
+    let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
+    optim
+        .from_bytes(bdc_nn::burn::tensor::Bytes::from_bytes_vec(bytes))
+        .map_err(|e| anyhow!("{}: not a valid optimizer state ({e:?})", path.display()))
+}
+
+/// Whether `path` is `dir` or lies inside it (both resolved when they exist).
+pub fn inside(path: &Path, dir: &Path) -> bool {
+    let (Ok(p), Ok(d)) = (std::fs::canonicalize(path), std::fs::canonicalize(dir)) else { return false };
+    p.starts_with(d)
+}
+
+/// Whether two paths name the same existing file.
+pub fn same_file(a: &Path, b: &Path) -> bool {
+    matches!((std::fs::canonicalize(a), std::fs::canonicalize(b)), (Ok(x), Ok(y)) if x == y)
+}
+
 /// Trains; returns the per-iteration losses of this invocation.
 ///
 /// With several `--devices` each GPU holds a replica and takes `batch` samples per step
@@ -294,38 +360,57 @@ fn run_epoch(
 /// the backward pass, every replica then clips and steps on the same gradients, and device 0
 /// keeps the EMA, the log and the checkpoints.
 pub fn train(opts: &TrainOptions) -> Result<Vec<f64>> {
-    let cfg = NetConfig::from_file(&opts.config)?;
+    let run = RunDir::new(&opts.out);
+    let existing = run.inspect()?;
+    let own_config = opts.out.join(run_dir::CONFIG);
+    // Which config, and whether the run folder may be written: an existing run is continued
+    // only with --resume and replaced only with --overwrite; nothing else is ever touched.
+    let latest = match (&existing, opts.resume) {
+        (Existing::Foreign(names), _) => bail!(
+            "{} already holds files that are not a bdc-occ run ({}); choose another --out",
+            opts.out.display(),
+            names.iter().take(5).cloned().collect::<Vec<_>>().join(", ")
+        ),
+        (Existing::Fresh, true) => bail!("--resume: {} holds no run to continue (no {})", opts.out.display(), run_dir::CONFIG),
+        (Existing::Run { latest }, false) if !opts.overwrite => bail!(
+            "{} already holds a run ({}); pass --resume to continue it or --overwrite to replace it",
+            opts.out.display(),
+            latest.map_or("no finished epoch".to_string(), |e| format!("trained to epoch {e}"))
+        ),
+        (Existing::Run { .. }, false) => {
+            for input in [opts.config.as_deref(), opts.init.as_deref(), Some(opts.data.as_path())].into_iter().flatten() {
+                if inside(input, &opts.out) {
+                    bail!("--overwrite would delete {}, an input of this run; copy it elsewhere first", input.display());
+                }
+            }
+            run.clear()?;
+            None
+        }
+        (Existing::Run { .. }, true) => {
+            run.clean_partials()?;
+            run.latest()?
+        }
+        (Existing::Fresh, false) => None,
+    };
+    let config_path = match (&opts.config, opts.resume) {
+        (Some(c), false) => c.clone(),
+        (None, false) => bail!("--config is needed to start a run"),
+        (_, true) => own_config.clone(),
+    };
+    let cfg = NetConfig::from_file(&config_path)?;
+    if let (Some(given), true) = (&opts.config, opts.resume) {
+        if !same_file(given, &own_config) && NetConfig::from_file(given)?.model != cfg.model {
+            bail!(
+                "--config {} differs from the run's own {}; resume without --config (the run's config is used)",
+                given.display(),
+                own_config.display()
+            );
+        }
+    }
     let devices: Vec<Device> = opts.devices.devices()?.into_iter().map(|d| d.autodiff()).collect();
     let world = devices.len();
     let device = devices[0].clone();
-    std::fs::create_dir_all(&opts.out).with_context(|| format!("cannot create {}", opts.out.display()))?;
-    // Seed the device's generator so that a run (and its resumption) is reproducible.
-    device.seed(opts.seed);
-    // Ids from key paths: the optimizer state saved with a checkpoint must find its
-    // parameters again when a later process resumes the run.
-    let mut net = state_dict::with_path_ids(BevDetOcc::new(&cfg.model, &device)?);
-    let mut optim = new_optimizer(opts);
-    let state_path = opts.out.join("state.json");
-    let mut state = RunState { epoch: 0, iteration: 0, ema_updates: 0, seed: opts.seed };
-    let mut ema = StateDict::default();
-    let resuming = opts.resume && state_path.is_file();
-    if resuming {
-        state = serde_json::from_str(&std::fs::read_to_string(&state_path)?).with_context(|| format!("{} is corrupt", state_path.display()))?;
-        let sd = StateDict::from_safetensors(&opts.out.join("checkpoint.safetensors"))?;
-        net = state_dict::load(net, &sd, LoadMode::Strict, &device)?.0;
-        optim = optim.load(opts.out.join("optimizer.bin")).map_err(|e| anyhow!("optimizer state of {}: {e:?}", opts.out.display()))?;
-        ema = StateDict::from_safetensors(&opts.out.join("ema.safetensors"))?;
-        if !opts.quiet {
-            println!("resuming {} after epoch {} (iteration {})", opts.out.display(), state.epoch, state.iteration);
-        }
-    } else if let Some(init) = &opts.init {
-        let sd = StateDict::from_file(init)?;
-        let (n, report) = state_dict::load(net, &sd, LoadMode::MatchingOnly, &device)?;
-        net = n;
-        println!("--init {}: {}", init.display(), report.summary());
-    }
-    std::fs::copy(&opts.config, opts.out.join("config.toml")).with_context(|| "cannot copy the config into the run")?;
-
+    let settings = RunSettings::of(opts, world);
     let version = NuScenes::detect_version(&opts.data)?;
     let ns = NuScenes::open(&opts.data, &version)?;
     let tokens = ns.split_samples("train", None)?;
@@ -341,12 +426,64 @@ pub fn train(opts: &TrainOptions) -> Result<Vec<f64>> {
         with_labels: true,
         seed: opts.seed,
     };
+    // The data is checked before the run folder is written.
     // One replica keeps its last partial batch; several drop it, so that every replica
     // takes the same number of steps (each step is a collective).
     let per_epoch = if world == 1 { infos.len().div_ceil(opts.batch) } else { infos.len() / (opts.batch * world) };
     if per_epoch == 0 {
         bail!("the train split has {} samples, fewer than batch {} × {world} devices", infos.len(), opts.batch);
     }
+
+    let settings_path = opts.out.join(run_dir::SETTINGS);
+    if opts.resume {
+        let text = std::fs::read_to_string(&settings_path).with_context(|| format!("cannot read {}", settings_path.display()))?;
+        let recorded: RunSettings = serde_json::from_str(&text).with_context(|| format!("{} is corrupt", settings_path.display()))?;
+        if let Some(d) = settings.first_difference(&recorded) {
+            bail!("cannot resume {} with other settings: {d}", opts.out.display());
+        }
+    } else {
+        std::fs::create_dir_all(&opts.out).with_context(|| format!("cannot create {}", opts.out.display()))?;
+        // The config is stored as TOML (a JSON config is converted), written once.
+        let text = match config_path.extension().and_then(|e| e.to_str()) {
+            Some("json") => toml::to_string(&cfg).context("cannot write the config as TOML")?,
+            _ => std::fs::read_to_string(&config_path).with_context(|| format!("cannot read {}", config_path.display()))?,
+        };
+        run_dir::replace_file(&settings_path, serde_json::to_string_pretty(&settings)?.as_bytes())?;
+        run_dir::replace_file(&own_config, text.as_bytes())?;
+    }
+    // Seed the device's generator so that a run (and its resumption) is reproducible.
+    device.seed(opts.seed);
+    // Ids from key paths: the optimizer state saved with a checkpoint must find its
+    // parameters again when a later process resumes the run.
+    let mut net = state_dict::with_path_ids(BevDetOcc::new(&cfg.model, &device)?);
+    let mut optim = new_optimizer(opts);
+    let mut state = RunState { epoch: 0, iteration: 0, ema_updates: 0, seed: opts.seed };
+    let mut ema = StateDict::default();
+    let metrics_path = opts.out.join(run_dir::METRICS);
+    let resume_dir = latest.as_ref().map(|(_, dir)| dir.clone());
+    if let Some(dir) = &resume_dir {
+        let state_path = dir.join(run_dir::STATE);
+        state = serde_json::from_str(&std::fs::read_to_string(&state_path)?).with_context(|| format!("{} is corrupt", state_path.display()))?;
+        let sd = StateDict::from_safetensors(&dir.join(run_dir::CHECKPOINT))?;
+        net = state_dict::load(net, &sd, LoadMode::Strict, &device)?.0;
+        optim = load_optimizer(optim, &dir.join(run_dir::OPTIMIZER))?;
+        ema = StateDict::from_safetensors(&dir.join(run_dir::EMA))?;
+        if !opts.quiet {
+            println!("resuming {} after epoch {} (iteration {})", opts.out.display(), state.epoch, state.iteration);
+        }
+    } else {
+        if opts.resume && !opts.quiet {
+            println!("{} has no finished epoch: starting from the beginning", opts.out.display());
+        }
+        if let Some(init) = &opts.init {
+            let sd = StateDict::from_file(init)?;
+            let (n, report) = state_dict::load(net, &sd, LoadMode::MatchingOnly, &device)?;
+            net = n;
+            println!("--init {}: {}", init.display(), report.summary());
+        }
+    }
+    // Lines past the last commit belong to an epoch that will be trained again.
+    run_dir::truncate_metrics(&metrics_path, state.iteration)?;
 
     // Replicas 1.. run in their own threads, one epoch plan at a time.
     let _distributed = (world > 1).then(|| {
@@ -356,12 +493,12 @@ pub fn train(opts: &TrainOptions) -> Result<Vec<f64>> {
     for (rank, dev) in devices.iter().enumerate().skip(1) {
         let (tx, rx) = std::sync::mpsc::channel::<EpochPlan>();
         let replica = net.clone().fork(dev).map(&mut MarkDistributed);
-        let (dev, infos, popts, wopts) = (dev.clone(), infos.clone(), popts.clone(), opts.clone());
+        let (dev, infos, popts, wopts, resume) = (dev.clone(), infos.clone(), popts.clone(), opts.clone(), resume_dir.clone());
         let handle = std::thread::spawn(move || -> Result<()> {
             let mut net = replica;
             let mut optim = new_optimizer(&wopts);
-            if resuming {
-                optim = optim.load(wopts.out.join("optimizer.bin")).map_err(|e| anyhow!("optimizer state: {e:?}"))?;
+            if let Some(dir) = &resume {
+                optim = load_optimizer(optim, &dir.join(run_dir::OPTIMIZER))?;
             }
             while let Ok(plan) = rx.recv() {
                 net = run_epoch(net, &mut optim, &dev, &infos, &popts, &wopts, &plan, (rank, world), &mut |_, _| Ok(()))?;
@@ -374,7 +511,12 @@ pub fn train(opts: &TrainOptions) -> Result<Vec<f64>> {
         net = net.map(&mut MarkDistributed);
     }
 
-    let mut metrics = std::fs::OpenOptions::new().create(true).append(true).open(opts.out.join("metrics.jsonl"))?;
+    let mut metrics = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&metrics_path)
+        .with_context(|| format!("cannot open {}", metrics_path.display()))?;
+    let mut faults = Faults { fail_at: opts.fail_commit_step, steps: 0 };
     let mut losses = Vec::new();
     let started = std::time::Instant::now();
     for epoch in state.epoch..opts.epochs {
@@ -407,12 +549,23 @@ pub fn train(opts: &TrainOptions) -> Result<Vec<f64>> {
         })?;
         bar.finish();
         state.epoch = epoch + 1;
-        // Model, EMA and optimizer first, the state file last: a run killed in between
-        // resumes from the previous complete epoch.
-        state_dict::collect(&net).save_safetensors(&opts.out.join("checkpoint.safetensors"))?;
-        ema.save_safetensors(&opts.out.join("ema.safetensors"))?;
-        optim.save(opts.out.join("optimizer.bin")).map_err(|e| anyhow!("cannot save the optimizer state: {e:?}"))?;
-        write_atomic(&state_path, serde_json::to_string_pretty(&state)?.as_bytes())?;
+        // The epoch is committed as a unit: all four files or none (see run_dir).
+        metrics.flush().with_context(|| format!("cannot write {}", metrics_path.display()))?;
+        let checkpoint = state_dict::collect(&net).to_safetensors_bytes()?;
+        let ema_bytes = ema.to_safetensors_bytes()?;
+        let optimizer = optim.into_bytes().map_err(|e| anyhow!("cannot serialise the optimizer state: {e:?}"))?;
+        let state_bytes = serde_json::to_string_pretty(&state)?;
+        run.commit(
+            state.epoch,
+            &[
+                (run_dir::CHECKPOINT, &checkpoint),
+                (run_dir::EMA, &ema_bytes),
+                (run_dir::OPTIMIZER, &optimizer[..]),
+                (run_dir::STATE, state_bytes.as_bytes()),
+            ],
+            &mut faults,
+        )
+        .with_context(|| format!("epoch {} was not saved; {} keeps the previous epoch", state.epoch, opts.out.display()))?;
         if opts.max_iters.is_some_and(|m| state.iteration >= m) || opts.max_seconds.is_some_and(|s| started.elapsed().as_secs_f64() >= s) {
             break;
         }

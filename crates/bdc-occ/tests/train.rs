@@ -1,5 +1,7 @@
-//! Training: the loss goes down, a resumed run equals an uninterrupted one, the metric of
-//! `eval` is the Occ3D metric on the saved predictions, and a corrupt checkpoint is refused.
+//! Training: the loss goes down, a resumed run equals an uninterrupted one (also after a
+//! failure at every step of an epoch's commit), the run folder is never overwritten unasked,
+//! the metric of `eval` is the Occ3D metric on the saved predictions, and a corrupt checkpoint
+//! is refused.
 use bdc_data::synth::{synthesize, Preset, SynthOptions};
 use bdc_occ::eval::{evaluate, ModelSource};
 use bdc_occ::train::{train, TrainOptions};
@@ -45,9 +47,11 @@ fn a_few_steps_lower_the_loss() {
     let losses = train(&o).unwrap();
     assert_eq!(losses.len(), 3);
     assert!(losses[2] < losses[0], "loss did not go down: {losses:?}");
-    for f in ["checkpoint.safetensors", "ema.safetensors", "optimizer.bin", "state.json", "config.toml", "metrics.jsonl"] {
+    for f in ["epoch_0003/checkpoint.safetensors", "epoch_0003/ema.safetensors", "epoch_0003/optimizer.bin", "epoch_0003/state.json", "config.toml", "run.json", "metrics.jsonl"] {
         assert!(out.join(f).is_file(), "{f} missing");
     }
+    // Only the last epoch is kept.
+    assert!(!out.join("epoch_0002").exists() && !out.join("epoch_0001").exists());
     assert_eq!(std::fs::read_to_string(out.join("metrics.jsonl")).unwrap().lines().count(), 3);
 }
 
@@ -68,13 +72,146 @@ fn resume_equals_an_uninterrupted_run() {
     for (x, y) in straight.iter().zip(first.iter().chain(&second)) {
         assert!((x - y).abs() < 1e-5, "losses differ: {straight:?} vs {first:?} + {second:?}");
     }
-    let wa = bdc_nn::state_dict::StateDict::from_safetensors(&a.join("checkpoint.safetensors")).unwrap();
-    let wb = bdc_nn::state_dict::StateDict::from_safetensors(&b.join("checkpoint.safetensors")).unwrap();
-    for (k, ea) in &wa.entries {
-        let eb = wb.get(k).unwrap();
-        let worst = ea.values.iter().zip(&eb.values).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
-        assert!(worst < 1e-5, "{k} differs by {worst}");
+    assert_same_weights(&a, &b);
+}
+
+/// The raw and EMA weights of two runs' last epochs are bit-identical.
+fn assert_same_weights(a: &Path, b: &Path) {
+    for ema in [false, true] {
+        let wa = bdc_nn::state_dict::StateDict::from_safetensors(&ModelSource::run(a, ema).unwrap().checkpoint).unwrap();
+        let wb = bdc_nn::state_dict::StateDict::from_safetensors(&ModelSource::run(b, ema).unwrap().checkpoint).unwrap();
+        assert_eq!(wa.entries.len(), wb.entries.len());
+        for (k, ea) in &wa.entries {
+            let eb = wb.get(k).unwrap();
+            assert!(ea.values == eb.values, "{k} (ema: {ema}) differs between {} and {}", a.display(), b.display());
+        }
     }
+}
+
+fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap() {
+        let e = e.unwrap();
+        if e.path().is_dir() {
+            copy_dir(&e.path(), &to.join(e.file_name()));
+        } else {
+            std::fs::copy(e.path(), to.join(e.file_name())).unwrap();
+        }
+    }
+}
+
+fn metric_iterations(run: &Path) -> Vec<u64> {
+    std::fs::read_to_string(run.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["iter"].as_u64().unwrap())
+        .collect()
+}
+
+/// A failure at each filesystem step of an epoch's commit in turn (what a kill or a full disk
+/// at that point leaves) followed by `--resume` ends with the weights of an uninterrupted run,
+/// and the metric log holds every iteration once.
+#[test]
+fn a_failure_at_every_commit_step_then_resume_equals_an_uninterrupted_run() {
+    let _turn = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let straight = tmp("faults-straight");
+    let mut o = options(&straight);
+    o.epochs = 2;
+    train(&o).unwrap();
+    let base = tmp("faults-base");
+    let mut o = options(&base);
+    o.epochs = 1;
+    train(&o).unwrap();
+    let mut step = 0;
+    loop {
+        let run = tmp(&format!("faults-{step}"));
+        copy_dir(&base, &run);
+        let mut o = options(&run);
+        o.epochs = 2;
+        o.resume = true;
+        o.config = None;
+        o.fail_commit_step = Some(step);
+        let Err(e) = train(&o) else {
+            // Past the last step: the commit went through untouched.
+            let _ = std::fs::remove_dir_all(&run);
+            break;
+        };
+        let msg = format!("{e:#}");
+        assert!(msg.contains("injected fault") && msg.contains("epoch 2 was not saved"), "step {step}: {msg}");
+        // The folder holds the previous epoch or the new one, complete either way.
+        let committed = bdc_occ::run_dir::RunDir::new(&run).latest().unwrap().unwrap().0;
+        assert!(committed == 1 || committed == 2, "step {step}: epoch {committed}");
+        o.fail_commit_step = None;
+        train(&o).unwrap();
+        assert_same_weights(&straight, &run);
+        assert_eq!(metric_iterations(&run), vec![1, 2], "step {step}: the metric log repeats or misses iterations");
+        let _ = std::fs::remove_dir_all(&run);
+        step += 1;
+    }
+    assert!(step >= 15, "only {step} commit steps were exercised");
+}
+
+/// The run folder is written only as asked: an existing run needs --resume or --overwrite, a
+/// resumption keeps the run's config (also when given that very file), other settings or
+/// another config are refused, and a folder holding anything else is never touched.
+#[test]
+fn run_folders_are_never_overwritten_unasked() {
+    let _turn = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let out = tmp("guard");
+    let mut o = options(&out);
+    o.epochs = 1;
+    train(&o).unwrap();
+    let config_bytes = std::fs::read(out.join("config.toml")).unwrap();
+    let checkpoint = ModelSource::run(&out, false).unwrap().checkpoint;
+    let weights = std::fs::read(&checkpoint).unwrap();
+    // Again without --resume: refused, nothing changed.
+    let err = format!("{:#}", train(&o).unwrap_err());
+    assert!(err.contains("--resume") && err.contains("--overwrite"), "{err}");
+    assert_eq!(std::fs::read(&checkpoint).unwrap(), weights);
+    // --resume with the run's own config file: the config is not rewritten (it was once
+    // truncated by copying it onto itself).
+    let mut r = options(&out);
+    r.config = Some(out.join("config.toml"));
+    r.resume = true;
+    r.epochs = 2;
+    train(&r).unwrap();
+    assert_eq!(std::fs::read(out.join("config.toml")).unwrap(), config_bytes);
+    assert_eq!(metric_iterations(&out), vec![1, 2]);
+    // Other settings or another config: refused.
+    r.epochs = 3;
+    r.batch = 1;
+    let err = format!("{:#}", train(&r).unwrap_err());
+    assert!(err.contains("--batch 1"), "{err}");
+    r.batch = 2;
+    let other = out.with_extension("other.toml");
+    std::fs::write(&other, String::from_utf8(config_bytes.clone()).unwrap().replace("out_channels = 32", "out_channels = 24")).unwrap();
+    r.config = Some(other);
+    let err = format!("{:#}", train(&r).unwrap_err());
+    assert!(err.contains("differs from the run's own"), "{err}");
+    // --resume where there is no run.
+    let empty = tmp("guard-empty");
+    let mut e = options(&empty);
+    e.resume = true;
+    assert!(format!("{:#}", train(&e).unwrap_err()).contains("holds no run"));
+    // --overwrite replaces the run, but never deletes its own inputs.
+    let mut w = options(&out);
+    w.overwrite = true;
+    w.config = Some(out.join("config.toml"));
+    let err = format!("{:#}", train(&w).unwrap_err());
+    assert!(err.contains("would delete"), "{err}");
+    w.config = options(&out).config;
+    w.epochs = 1;
+    train(&w).unwrap();
+    assert_eq!(metric_iterations(&out), vec![1]);
+    // A folder with other files is refused, even with --overwrite.
+    let foreign = tmp("guard-foreign");
+    std::fs::create_dir_all(&foreign).unwrap();
+    std::fs::write(foreign.join("notes.txt"), "mine").unwrap();
+    let mut f = options(&foreign);
+    f.overwrite = true;
+    let err = format!("{:#}", train(&f).unwrap_err());
+    assert!(err.contains("not a bdc-occ run") && err.contains("notes.txt"), "{err}");
+    assert_eq!(std::fs::read_to_string(foreign.join("notes.txt")).unwrap(), "mine");
 }
 
 #[test]
@@ -85,7 +222,7 @@ fn eval_metric_matches_the_saved_predictions_and_corrupt_checkpoints_are_refused
     o.epochs = 1;
     train(&o).unwrap();
     let preds = out.join("pred");
-    let r = evaluate(&ModelSource::run(&out, true), world(), "val", Some(&preds)).unwrap();
+    let r = evaluate(&ModelSource::run(&out, true).unwrap(), world(), "val", Some(&preds)).unwrap();
     assert_eq!(r.samples, 2);
     // Recompute the metric independently from the files written.
     let ns = bdc_data::nuscenes::NuScenes::open(world(), "v1.0-synth").unwrap();
@@ -107,11 +244,14 @@ fn eval_metric_matches_the_saved_predictions_and_corrupt_checkpoints_are_refused
     let pngs = std::fs::read_dir(&renders).unwrap().filter(|e| e.as_ref().unwrap().path().extension().is_some_and(|x| x == "png")).count();
     assert_eq!(pngs, 2 * 2 + 1, "BEV + 3-D per sample, and the training curve");
     // A corrupt checkpoint is refused with a clear error.
-    let ckpt = out.join("checkpoint.safetensors");
+    let ckpt = ModelSource::run(&out, false).unwrap().checkpoint;
     let mut bytes = std::fs::read(&ckpt).unwrap();
     bytes.truncate(bytes.len() / 3);
     std::fs::write(&ckpt, bytes).unwrap();
-    let err = evaluate(&ModelSource::run(&out, false), world(), "val", None).err().unwrap();
+    let err = ModelSource::run(&out, false).err().unwrap();
+    assert!(format!("{err:#}").contains("checkpoint.safetensors"), "{err:#}");
+    // Read directly, past the manifest, the file is refused by its own reader too.
+    let err = evaluate(&ModelSource { config: out.join("config.toml"), checkpoint: ckpt.clone() }, world(), "val", None).err().unwrap();
     assert!(format!("{err:#}").contains("checkpoint.safetensors"), "{err:#}");
 }
 
@@ -140,7 +280,7 @@ fn export_then_infer_agrees_with_the_training_graph() {
     let mut o = options(&out);
     o.epochs = 4;
     train(&o).unwrap();
-    let src = ModelSource::run(&out, true);
+    let src = ModelSource::run(&out, true).unwrap();
     let model = out.join("model.bdc");
     let report = bdc_occ::deploy::export(&src, &model).unwrap();
     assert!(report.bytes > 0 && report.bytes < report.checkpoint_bytes, "{} vs {}", report.bytes, report.checkpoint_bytes);

@@ -55,7 +55,10 @@ pub struct NetOutput {
 }
 
 impl BevDetOcc {
+    /// Builds the network of a config, validated first (nothing is allocated for a config that
+    /// would not build).
     pub fn new(cfg: &ModelConfig, device: &Device) -> Result<Self> {
+        cfg.validate()?;
         let b = &cfg.img_backbone;
         let resnet_cfg = ResNetConfig { depth: b.depth, base_channels: b.base_channels, out_indices: b.out_indices.clone(), in_channels: 3 };
         let img_backbone = match cfg.img_backbone_recipe()? {

@@ -1,6 +1,11 @@
 //! Network configuration: the mmdet-style `model` dict of the authors' configs (the same field
 //! names and `type` class names), read from our `configs/*.toml` or from a fixture's JSON.
-//! Unknown fields (mmdet bookkeeping such as `style` or `num_stages`) are ignored.
+//!
+//! Reading is strict: an unknown field is an error that suggests the closest valid name, a
+//! `type` must be one of the authors' class names exactly (never a substring), the mmdet
+//! bookkeeping fields the authors' configs carry (`num_stages`, `style`, `sid`, …) are accepted
+//! only with the values this implementation follows, and every number is validated
+//! ([`ModelConfig::validate`]) before anything is allocated.
 use super::family::{BinaryRecipe, Family};
 use super::lss::{GridConfig, LssConfig};
 use crate::error::{NnError, Result};
@@ -30,6 +35,7 @@ fn default_dz() -> usize {
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct ImgBackboneCfg {
     #[serde(rename = "type", default = "resnet")]
     pub kind: String,
@@ -41,6 +47,16 @@ pub struct ImgBackboneCfg {
     pub out_indices: Vec<usize>,
     #[serde(default)]
     pub with_bn: bool,
+    /// mmdet's `ResNet` bookkeeping: only the values of the authors' configs are accepted.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub num_stages: Option<usize>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub strides: Option<Vec<usize>>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub style: Option<String>,
+    /// Gradient checkpointing: memory only, any value.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub with_cp: Option<bool>,
 }
 
 fn resnet() -> String {
@@ -48,6 +64,7 @@ fn resnet() -> String {
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct ImgNeckCfg {
     #[serde(rename = "type")]
     pub kind: String,
@@ -55,9 +72,19 @@ pub struct ImgNeckCfg {
     pub out_channels: usize,
     #[serde(default)]
     pub with_bn: bool,
+    /// mmdet's `CustomFPN` bookkeeping (one output, from the first level).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub num_outs: Option<usize>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub start_level: Option<usize>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub out_ids: Option<Vec<usize>>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub with_cp: Option<bool>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct GridCfg {
     pub x: [f64; 3],
     pub y: [f64; 3],
@@ -66,8 +93,9 @@ pub struct GridCfg {
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct ViewTransformerCfg {
-    #[serde(rename = "type", default)]
+    #[serde(rename = "type", default = "lss_view_transformer")]
     pub kind: String,
     pub grid_config: GridCfg,
     pub input_size: [usize; 2],
@@ -75,9 +103,20 @@ pub struct ViewTransformerCfg {
     pub out_channels: usize,
     #[serde(default = "default_downsample")]
     pub downsample: usize,
+    /// Spacing-increasing depth bins (4D configs only): must be false here.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sid: Option<bool>,
+    /// The single-frame LSS collapses z into one BEV plane: must be true.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub collapse_z: Option<bool>,
+}
+
+fn lss_view_transformer() -> String {
+    "LSSViewTransformer".into()
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct BevBackboneCfg {
     #[serde(rename = "type")]
     pub kind: String,
@@ -93,6 +132,7 @@ pub struct BevBackboneCfg {
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct BevNeckCfg {
     #[serde(rename = "type")]
     pub kind: String,
@@ -103,6 +143,7 @@ pub struct BevNeckCfg {
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct HeadCfg {
     #[serde(rename = "type")]
     pub kind: String,
@@ -114,10 +155,20 @@ pub struct HeadCfg {
     pub num_classes: usize,
     #[serde(default)]
     pub with_bn: bool,
+    /// The camera-masked loss (spec §3.5): must be true.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub use_mask: Option<bool>,
+    /// The MLP predicter after the final conv: must be true.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub use_predicter: Option<bool>,
+    /// Class-wise loss weights: must be false.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub class_wise: Option<bool>,
 }
 
 /// BDC unit options for the ablations (paper Tables 3–5); absent means the final BDConv.
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct BdcOptions {
     /// "V0".."V3".
     #[serde(default)]
@@ -130,7 +181,11 @@ pub struct BdcOptions {
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct ModelConfig {
+    /// The detector class: `BEVDetOCC` (the single-frame model) when given.
+    #[serde(rename = "type", default, skip_serializing_if = "Option::is_none")]
+    pub kind: Option<String>,
     pub img_backbone: ImgBackboneCfg,
     pub img_neck: ImgNeckCfg,
     pub img_view_transformer: ViewTransformerCfg,
@@ -143,6 +198,7 @@ pub struct ModelConfig {
 
 /// A config file: a name, the model, and (for later parts) data and training settings.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct NetConfig {
     #[serde(default)]
     pub name: String,
@@ -151,17 +207,23 @@ pub struct NetConfig {
 
 impl NetConfig {
     pub fn from_toml_str(text: &str) -> Result<Self> {
-        toml::from_str(text).map_err(|e| NnError::Config(format!("config: {e}")))
+        let cfg: NetConfig = toml::from_str(text).map_err(|e| NnError::Config(format!("config: {}", with_suggestion(&e.to_string()))))?;
+        cfg.model.validate()?;
+        Ok(cfg)
     }
 
     pub fn from_file(path: &std::path::Path) -> Result<Self> {
         let text = std::fs::read_to_string(path)
             .map_err(|e| NnError::Read { path: path.display().to_string(), reason: e.to_string() })?;
         let parsed = match path.extension().and_then(|e| e.to_str()) {
-            Some("json") => serde_json::from_str(&text).map_err(|e| NnError::Config(format!("{}: {e}", path.display()))),
-            _ => toml::from_str(&text).map_err(|e| NnError::Config(format!("{}: {e}", path.display()))),
+            Some("json") => serde_json::from_str(&text).map_err(|e| e.to_string()),
+            _ => toml::from_str(&text).map_err(|e| e.to_string()),
         };
-        let mut cfg: NetConfig = parsed?;
+        let mut cfg: NetConfig = parsed.map_err(|e| NnError::Config(format!("{}: {}", path.display(), with_suggestion(&e))))?;
+        cfg.model.validate().map_err(|e| match e {
+            NnError::Config(m) => NnError::Config(format!("{}: {m}", path.display())),
+            other => other,
+        })?;
         if cfg.name.is_empty() {
             cfg.name = path.file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_default();
         }
@@ -171,15 +233,56 @@ impl NetConfig {
     /// From a whole-network fixture's `args` (`{"variant", "model": {...}}`).
     pub fn from_fixture_args(args: &serde_json::Value) -> Result<Self> {
         let model: ModelConfig = serde_json::from_value(args.get("model").cloned().unwrap_or_default())
-            .map_err(|e| NnError::Config(format!("fixture model config: {e}")))?;
+            .map_err(|e| NnError::Config(format!("fixture model config: {}", with_suggestion(&e.to_string()))))?;
+        model.validate()?;
         let name = args.get("variant").and_then(|v| v.as_str()).unwrap_or("").to_string();
         Ok(Self { name, model })
     }
 }
 
+/// Levenshtein distance (for "did you mean").
+fn edit_distance(a: &str, b: &str) -> usize {
+    let b: Vec<char> = b.chars().collect();
+    let mut row: Vec<usize> = (0..=b.len()).collect();
+    for (i, ca) in a.chars().enumerate() {
+        let mut prev = row[0];
+        row[0] = i + 1;
+        for (j, &cb) in b.iter().enumerate() {
+            let cur = row[j + 1];
+            row[j + 1] = (prev + usize::from(ca != cb)).min(row[j] + 1).min(cur + 1);
+            prev = cur;
+        }
+    }
+    row[b.len()]
+}
+
+/// The candidate closest to `name`, when it is close enough to be a typo.
+pub fn closest<'a>(name: &str, candidates: impl IntoIterator<Item = &'a str>) -> Option<&'a str> {
+    let lower = name.to_ascii_lowercase();
+    candidates
+        .into_iter()
+        .map(|c| (edit_distance(&lower, &c.to_ascii_lowercase()), c))
+        .filter(|&(d, c)| d <= (c.len() / 3).max(2))
+        .min_by_key(|&(d, _)| d)
+        .map(|(_, c)| c)
+}
+
+/// Adds "did you mean" to serde's `unknown field `x`, expected one of `a`, `b`` messages.
+fn with_suggestion(msg: &str) -> String {
+    let Some(start) = msg.find("unknown field `") else { return msg.to_string() };
+    let rest = &msg[start + "unknown field `".len()..];
+    let Some(end) = rest.find('`') else { return msg.to_string() };
+    let (name, tail) = (&rest[..end], &rest[end + 1..]);
+    let expected: Vec<&str> = tail.split('`').skip(1).step_by(2).collect();
+    match closest(name, expected) {
+        Some(c) => format!("{}\n(did you mean `{c}` instead of `{name}`?)", msg.trim_end()),
+        None => msg.to_string(),
+    }
+}
+
 impl ModelConfig {
-    fn recipe(&self, type_name: &str, with_bn: bool) -> Result<Option<BinaryRecipe>> {
-        let Some(family) = Family::from_type_name(type_name) else { return Ok(None) };
+    fn recipe(&self, slot: Slot, type_name: &str, with_bn: bool) -> Result<Option<BinaryRecipe>> {
+        let Some(family) = slot.family(type_name)? else { return Ok(None) };
         let mut r = BinaryRecipe::new(family, with_bn);
         if let Some(opts) = &self.bdc {
             if let Some(v) = &opts.variant {
@@ -203,19 +306,19 @@ impl ModelConfig {
     }
 
     pub fn img_backbone_recipe(&self) -> Result<Option<BinaryRecipe>> {
-        self.recipe(&self.img_backbone.kind, self.img_backbone.with_bn)
+        self.recipe(Slot::ImgBackbone, &self.img_backbone.kind, self.img_backbone.with_bn)
     }
     pub fn img_neck_recipe(&self) -> Result<Option<BinaryRecipe>> {
-        self.recipe(&self.img_neck.kind, self.img_neck.with_bn)
+        self.recipe(Slot::ImgNeck, &self.img_neck.kind, self.img_neck.with_bn)
     }
     pub fn bev_backbone_recipe(&self) -> Result<Option<BinaryRecipe>> {
-        self.recipe(&self.img_bev_encoder_backbone.kind, self.img_bev_encoder_backbone.with_bn)
+        self.recipe(Slot::BevBackbone, &self.img_bev_encoder_backbone.kind, self.img_bev_encoder_backbone.with_bn)
     }
     pub fn bev_neck_recipe(&self) -> Result<Option<BinaryRecipe>> {
-        self.recipe(&self.img_bev_encoder_neck.kind, self.img_bev_encoder_neck.with_bn)
+        self.recipe(Slot::BevNeck, &self.img_bev_encoder_neck.kind, self.img_bev_encoder_neck.with_bn)
     }
     pub fn head_recipe(&self) -> Result<Option<BinaryRecipe>> {
-        self.recipe(&self.occ_head.kind, self.occ_head.with_bn)
+        self.recipe(Slot::Head, &self.occ_head.kind, self.occ_head.with_bn)
     }
 
     pub fn lss(&self) -> LssConfig {
@@ -228,5 +331,74 @@ impl ModelConfig {
             out_channels: v.out_channels,
             downsample: v.downsample,
         }
+    }
+}
+
+/// The five places of the network whose `type` names a class (float or one binarized family).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Slot {
+    ImgBackbone,
+    ImgNeck,
+    BevBackbone,
+    BevNeck,
+    Head,
+}
+
+const FAMILIES: [Family; 5] = [Family::Bdc, Family::Bbcu, Family::BiSRNet, Family::ReActNet, Family::BiMatting];
+
+impl Slot {
+    fn field(self) -> &'static str {
+        match self {
+            Slot::ImgBackbone => "img_backbone",
+            Slot::ImgNeck => "img_neck",
+            Slot::BevBackbone => "img_bev_encoder_backbone",
+            Slot::BevNeck => "img_bev_encoder_neck",
+            Slot::Head => "occ_head",
+        }
+    }
+
+    /// The float class of this place.
+    fn float_class(self) -> &'static str {
+        match self {
+            Slot::ImgBackbone => "ResNet",
+            Slot::ImgNeck => "CustomFPN",
+            Slot::BevBackbone => "CustomResNet",
+            Slot::BevNeck => "FPN_LSS",
+            Slot::Head => "BEVOCCHead2D",
+        }
+    }
+
+    /// The authors' class name of `family` at this place (the binarized image backbone,
+    /// `BinaryResNet<Family>`, is ours: BDC-S).
+    fn binary_class(self, family: Family) -> String {
+        let tag = family.name();
+        match self {
+            Slot::ImgBackbone => format!("BinaryResNet{tag}"),
+            Slot::ImgNeck => format!("Binary_CustomFPN_{tag}"),
+            Slot::BevBackbone => match family {
+                Family::ReActNet | Family::BiMatting => format!("BinaryResNet{tag}"),
+                _ => format!("BinaryResNet{tag}Down"),
+            },
+            Slot::BevNeck => format!("Binary_FPN_LSS_{tag}_Up"),
+            Slot::Head => format!("BEVOCCHead2D{tag}"),
+        }
+    }
+
+    /// Every class name accepted here.
+    pub fn classes(self) -> Vec<String> {
+        std::iter::once(self.float_class().to_string()).chain(FAMILIES.iter().map(|&f| self.binary_class(f))).collect()
+    }
+
+    /// The family of an exact class name (`None`: the float class); any other name is an error.
+    pub fn family(self, name: &str) -> Result<Option<Family>> {
+        if name == self.float_class() {
+            return Ok(None);
+        }
+        if let Some(&f) = FAMILIES.iter().find(|&&f| self.binary_class(f) == name) {
+            return Ok(Some(f));
+        }
+        let classes = self.classes();
+        let hint = closest(name, classes.iter().map(|s| s.as_str())).map(|c| format!(" (did you mean `{c}`?)")).unwrap_or_default();
+        Err(NnError::Config(format!("{}.type = `{name}` is not a class this implementation knows{hint}; expected one of {}", self.field(), classes.join(", "))))
     }
 }

@@ -9,6 +9,7 @@ pub mod fpn;
 pub mod head;
 pub mod lss;
 pub mod resnet;
+pub mod validate;
 
 pub use bevdet_occ::{BevDetOcc, NetOutput};
 pub use config::{ModelConfig, NetConfig};

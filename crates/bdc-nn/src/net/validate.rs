@@ -1,0 +1,222 @@
+//! Every number of a network config checked before anything is built or allocated, each
+//! refusal naming the field and its value. The limits are far above any network of the paper
+//! (full size: 6 × 256 × 704 images, a 200 × 200 × 16 grid, 88 depth bins, 640 channels) and
+//! far below what would exhaust a machine, so that a typo gives an error instead of a panic,
+//! a hang or a multi-terabyte allocation.
+use super::config::{ModelConfig, Slot};
+use crate::error::{NnError, Result};
+
+/// Largest channel count of any layer.
+pub const MAX_CHANNELS: usize = 8192;
+/// Largest image side.
+pub const MAX_IMAGE_SIDE: usize = 8192;
+/// Largest number of BEV cells along x or y.
+pub const MAX_CELLS: usize = 2048;
+/// Largest number of depth bins.
+pub const MAX_DEPTH_BINS: usize = 1024;
+/// Largest number of z cells of the output (`Dz`).
+pub const MAX_DZ: usize = 256;
+/// Largest element count of one activation (BEV features, frustum): 2^31.
+pub const MAX_ELEMENTS: u128 = 1 << 31;
+/// Occ3D's classes: 17 semantic + free (spec §4); the loss and the metric need exactly these.
+pub const OCC3D_CLASSES: usize = 18;
+
+fn bad<T>(field: &str, msg: impl std::fmt::Display) -> Result<T> {
+    Err(NnError::Config(format!("{field}: {msg}")))
+}
+
+fn channels(field: &str, v: usize) -> Result<usize> {
+    if v == 0 || v > MAX_CHANNELS {
+        return bad(field, format!("{v} channels; expected 1 to {MAX_CHANNELS}"));
+    }
+    Ok(v)
+}
+
+/// Cells of one axis `[min, max, step]`: finite, `min < max`, `step > 0`, and a sane count.
+fn axis(field: &str, a: [f64; 3], max_cells: usize) -> Result<usize> {
+    let [lo, hi, step] = a;
+    if !(lo.is_finite() && hi.is_finite() && step.is_finite()) {
+        return bad(field, format!("{a:?} is not finite"));
+    }
+    if lo >= hi {
+        return bad(field, format!("{a:?}: the lower bound must be below the upper one"));
+    }
+    if step <= 0.0 {
+        return bad(field, format!("{a:?}: the step must be positive"));
+    }
+    let n = ((hi - lo) / step).round();
+    if n < 1.0 || n > max_cells as f64 {
+        return bad(field, format!("{a:?} gives {n} cells; expected 1 to {max_cells}"));
+    }
+    Ok(n as usize)
+}
+
+fn flag(field: &str, v: Option<bool>, expected: bool, why: &str) -> Result<()> {
+    match v {
+        Some(x) if x != expected => bad(field, format!("{x} is not supported ({why}); use {expected} or leave it out")),
+        _ => Ok(()),
+    }
+}
+
+impl ModelConfig {
+    /// Checks every field; the first problem is returned, naming the field and the value.
+    pub fn validate(&self) -> Result<()> {
+        if let Some(k) = &self.kind {
+            if k != "BEVDetOCC" {
+                let hint = if k == "BEVStereo4DOCC" { " (the 4D-stereo model is not implemented yet)" } else { "" };
+                return bad("model.type", format!("`{k}`: only `BEVDetOCC` (the single-frame model) is supported{hint}"));
+            }
+        }
+        // Exact class names in every place.
+        let b = &self.img_backbone;
+        Slot::ImgBackbone.family(&b.kind)?;
+        Slot::ImgNeck.family(&self.img_neck.kind)?;
+        Slot::BevBackbone.family(&self.img_bev_encoder_backbone.kind)?;
+        Slot::BevNeck.family(&self.img_bev_encoder_neck.kind)?;
+        Slot::Head.family(&self.occ_head.kind)?;
+        if self.img_view_transformer.kind != "LSSViewTransformer" {
+            return bad("img_view_transformer.type", format!("`{}`: expected LSSViewTransformer", self.img_view_transformer.kind));
+        }
+
+        // Image backbone: ResNet-18/34/50 in the pytorch style with four stages.
+        if ![18, 34, 50].contains(&b.depth) {
+            return bad("img_backbone.depth", format!("{}; expected 18, 34 or 50", b.depth));
+        }
+        if b.base_channels == 0 || b.base_channels > 1024 {
+            return bad("img_backbone.base_channels", format!("{}; expected 1 to 1024", b.base_channels));
+        }
+        if b.num_stages.is_some_and(|n| n != 4) {
+            return bad("img_backbone.num_stages", format!("{}; only 4 stages are supported", b.num_stages.unwrap_or(0)));
+        }
+        if b.strides.as_ref().is_some_and(|s| s != &[1, 2, 2, 2]) {
+            return bad("img_backbone.strides", format!("{:?}; only [1, 2, 2, 2] is supported", b.strides.as_deref().unwrap_or(&[])));
+        }
+        if b.style.as_deref().is_some_and(|s| s != "pytorch") {
+            return bad("img_backbone.style", format!("`{}`; only `pytorch` is supported", b.style.as_deref().unwrap_or("")));
+        }
+        let oi = &b.out_indices;
+        if oi.is_empty() || oi.iter().any(|&i| i > 3) || oi.windows(2).any(|w| w[0] >= w[1]) {
+            return bad("img_backbone.out_indices", format!("{oi:?}; expected increasing stage indices 0 to 3"));
+        }
+        let expansion = if b.depth >= 50 { 4 } else { 1 };
+        let stage_channels: Vec<usize> = oi.iter().map(|&i| b.base_channels * expansion << i).collect();
+
+        // Image neck: one output at the first level, fed by the backbone's chosen stages.
+        let n = &self.img_neck;
+        if n.in_channels != stage_channels {
+            return bad(
+                "img_neck.in_channels",
+                format!("{:?}, but the backbone's stages {oi:?} give {stage_channels:?}", n.in_channels),
+            );
+        }
+        channels("img_neck.out_channels", n.out_channels)?;
+        if n.num_outs.is_some_and(|v| v != 1) || n.start_level.is_some_and(|v| v != 0) || n.out_ids.as_ref().is_some_and(|v| v != &[0]) {
+            return bad("img_neck", "only num_outs = 1, start_level = 0, out_ids = [0] are supported");
+        }
+
+        // View transformer: the image grid, the depth bins, the BEV grid.
+        let v = &self.img_view_transformer;
+        flag("img_view_transformer.sid", v.sid, false, "spacing-increasing depth is a 4D-stereo option")?;
+        flag("img_view_transformer.collapse_z", v.collapse_z, true, "the single-frame model collapses z")?;
+        let [h, w] = v.input_size;
+        if h == 0 || w == 0 || h > MAX_IMAGE_SIDE || w > MAX_IMAGE_SIDE {
+            return bad("img_view_transformer.input_size", format!("{:?}; each side must be 1 to {MAX_IMAGE_SIDE}", v.input_size));
+        }
+        let stride = 1usize << (2 + oi[0]);
+        if v.downsample != stride {
+            return bad(
+                "img_view_transformer.downsample",
+                format!("{}, but the image neck's output (backbone stage {}) is at stride {stride}", v.downsample, oi[0]),
+            );
+        }
+        if h % v.downsample != 0 || w % v.downsample != 0 {
+            return bad("img_view_transformer.input_size", format!("{:?} is not divisible by downsample = {}", v.input_size, v.downsample));
+        }
+        if v.in_channels != n.out_channels {
+            return bad("img_view_transformer.in_channels", format!("{}, but the image neck gives {}", v.in_channels, n.out_channels));
+        }
+        channels("img_view_transformer.out_channels", v.out_channels)?;
+        let g = &v.grid_config;
+        let nx = axis("grid_config.x", g.x, MAX_CELLS)?;
+        let ny = axis("grid_config.y", g.y, MAX_CELLS)?;
+        let nz = axis("grid_config.z", g.z, MAX_CELLS)?;
+        if nz != 1 {
+            return bad("grid_config.z", format!("{:?} gives {nz} z cells; the single-frame LSS pools into one BEV plane", g.z));
+        }
+        let [d0, d1, ds] = g.depth;
+        if !(d0.is_finite() && d1.is_finite() && ds.is_finite()) || d0 < 0.0 || d0 >= d1 || ds <= 0.0 {
+            return bad("grid_config.depth", format!("{:?}: expected [min ≥ 0, max > min, step > 0]", g.depth));
+        }
+        let bins = ((d1 - d0) / ds).ceil();
+        if !(1.0..=MAX_DEPTH_BINS as f64).contains(&bins) {
+            return bad("grid_config.depth", format!("{:?} gives {bins} depth bins; expected 1 to {MAX_DEPTH_BINS}", g.depth));
+        }
+        let frustum = 6 * bins as u128 * (h / v.downsample) as u128 * (w / v.downsample) as u128;
+        if frustum * (v.out_channels as u128).max(1) > MAX_ELEMENTS * 8 {
+            return bad("img_view_transformer", format!("{frustum} frustum points × {} channels is too large", v.out_channels));
+        }
+
+        // BEV encoder: three stride-2 stages, so that the neck's ×4 upsample meets the first.
+        let bb = &self.img_bev_encoder_backbone;
+        if bb.num_c_input != v.out_channels {
+            return bad("img_bev_encoder_backbone.numC_input", format!("{}, but the view transformer gives {}", bb.num_c_input, v.out_channels));
+        }
+        if bb.num_channels.len() != 3 {
+            return bad("img_bev_encoder_backbone.num_channels", format!("{:?}; three stages are supported", bb.num_channels));
+        }
+        for &c in &bb.num_channels {
+            channels("img_bev_encoder_backbone.num_channels", c)?;
+        }
+        if bb.num_layer.len() != 3 || bb.num_layer.iter().any(|&l| l == 0 || l > 64) {
+            return bad("img_bev_encoder_backbone.num_layer", format!("{:?}; three stages of 1 to 64 blocks", bb.num_layer));
+        }
+        if bb.stride != [2, 2, 2] {
+            return bad("img_bev_encoder_backbone.stride", format!("{:?}; only [2, 2, 2] is supported (the neck upsamples ×4)", bb.stride));
+        }
+        if nx % 8 != 0 || ny % 8 != 0 {
+            return bad("grid_config", format!("{nx} × {ny} BEV cells; both must be divisible by 8 (three stride-2 stages)"));
+        }
+        let widest = *bb.num_channels.iter().max().unwrap_or(&1).max(&bb.num_c_input);
+        if nx as u128 * ny as u128 * widest as u128 > MAX_ELEMENTS {
+            return bad("grid_config", format!("{nx} × {ny} cells × {widest} channels is too large"));
+        }
+        let nk = &self.img_bev_encoder_neck;
+        channels("img_bev_encoder_neck.in_channels", nk.in_channels)?;
+        channels("img_bev_encoder_neck.out_channels", nk.out_channels)?;
+        if nx as u128 * ny as u128 * (nk.in_channels.max(nk.out_channels) as u128) > MAX_ELEMENTS {
+            return bad("img_bev_encoder_neck", format!("{nx} × {ny} cells × {} channels is too large", nk.in_channels));
+        }
+
+        // Head: Dz·classes outputs per cell.
+        let hd = &self.occ_head;
+        if hd.in_dim != nk.out_channels {
+            return bad("occ_head.in_dim", format!("{}, but the BEV neck gives {}", hd.in_dim, nk.out_channels));
+        }
+        channels("occ_head.out_dim", hd.out_dim)?;
+        if hd.dz == 0 || hd.dz > MAX_DZ {
+            return bad("occ_head.Dz", format!("{}; expected 1 to {MAX_DZ}", hd.dz));
+        }
+        if hd.num_classes != OCC3D_CLASSES {
+            return bad("occ_head.num_classes", format!("{}; Occ3D has {OCC3D_CLASSES} classes (17 semantic + free), which the loss and the metric need", hd.num_classes));
+        }
+        if nx as u128 * ny as u128 * (hd.dz * hd.num_classes).max(hd.out_dim * 2) as u128 > MAX_ELEMENTS {
+            return bad("occ_head", format!("{nx} × {ny} cells × {} × {} outputs is too large", hd.dz, hd.num_classes));
+        }
+        flag("occ_head.use_mask", hd.use_mask, true, "the loss is masked by the camera mask")?;
+        flag("occ_head.use_predicter", hd.use_predicter, true, "the head always has its MLP predicter")?;
+        flag("occ_head.class_wise", hd.class_wise, false, "class-wise loss weights are not implemented")?;
+
+        if let Some(o) = &self.bdc {
+            if o.mul_biconv_n.is_some_and(|n| n > 16) {
+                return bad("bdc.mul_biconv_n", format!("{}; expected 0 to 16", o.mul_biconv_n.unwrap_or(0)));
+            }
+        }
+        // The recipes (BDC variant and kernel plan) parse.
+        self.img_backbone_recipe()?;
+        self.img_neck_recipe()?;
+        self.bev_backbone_recipe()?;
+        self.bev_neck_recipe()?;
+        self.head_recipe()?;
+        Ok(())
+    }
+}

@@ -1,0 +1,648 @@
+//! The subcommands of `bdc-occ`: one argument struct each (what `--help` shows) and the
+//! function that carries it out. `main.rs` only parses and dispatches.
+use crate::outputs::{check_dir, check_file, check_threads};
+use anyhow::{anyhow, bail, Context, Result};
+use std::path::PathBuf;
+
+/// Where a model comes from: a training run, or a checkpoint with its config.
+#[derive(clap::Args)]
+pub struct ModelArgs {
+    /// A training run (its config and the EMA weights of its last finished epoch).
+    #[arg(long, conflicts_with_all = ["checkpoint"])]
+    pub run: Option<PathBuf>,
+    /// A checkpoint: our safetensors or the authors' `.pth`.
+    #[arg(long, requires = "config")]
+    pub checkpoint: Option<PathBuf>,
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+}
+
+impl ModelArgs {
+    /// `--run RUN` (its config and, with `ema`, its EMA weights) or `--checkpoint F --config C`.
+    fn source(self, ema: bool) -> Result<crate::eval::ModelSource> {
+        match (self.run, self.checkpoint, self.config) {
+            (Some(r), _, _) => crate::eval::ModelSource::run(&r, ema),
+            (None, Some(checkpoint), Some(config)) => Ok(crate::eval::ModelSource { config, checkpoint }),
+            _ => bail!("give --run RUN, or --checkpoint F with --config C"),
+        }
+    }
+}
+
+fn write_json(path: &std::path::Path, value: &serde_json::Value) -> Result<()> {
+    std::fs::write(path, serde_json::to_string_pretty(value)?).with_context(|| format!("cannot write {}", path.display()))
+}
+
+/// Check our modules against golden fixtures made by the authors' PyTorch code: for every
+/// NAME.json + NAME.pth, build the module from the JSON, load the weights, run it and compare
+/// outputs (and, for gradient fixtures, every gradient and the BN running stats).
+/// Exit status 1 if any fixture fails.
+#[derive(clap::Args)]
+pub struct CheckFixturesArgs {
+    /// Fixture folders (or single fixture files).
+    #[arg(required = true)]
+    pub dirs: Vec<PathBuf>,
+    /// Run them through the bit-packed engine (every ISA path this CPU has) instead of
+    /// the training graph.
+    #[arg(long)]
+    pub engine: bool,
+}
+
+impl CheckFixturesArgs {
+    pub fn run(self) -> Result<()> {
+        let runner = if self.engine { crate::fixtures::Runner::Engine } else { crate::fixtures::Runner::TrainingGraph };
+        let (_, failed, _) = crate::fixtures::check_all_with(&self.dirs, runner, &mut std::io::stdout())?;
+        if failed > 0 {
+            std::process::exit(1);
+        }
+        Ok(())
+    }
+}
+
+/// Print the state-dict keys (and shapes) that a module description expects, in the order
+/// the authors' code declares them. Takes a fixture-style JSON (`family`, `kind`, `args`).
+#[derive(clap::Args)]
+pub struct KeysArgs {
+    /// A JSON file describing one module.
+    pub description: PathBuf,
+}
+
+impl KeysArgs {
+    pub fn run(self) -> Result<()> {
+        let text = std::fs::read_to_string(&self.description).with_context(|| format!("cannot read {}", self.description.display()))?;
+        let json: serde_json::Value =
+            serde_json::from_str(&text).with_context(|| format!("{} is not valid JSON", self.description.display()))?;
+        let spec = bdc_nn::spec::ModuleSpec::from_json(&json)?;
+        let module = bdc_nn::spec::DescribedModule::build(&spec, &bdc_nn::burn::tensor::Device::flex())?;
+        for (key, shape) in module.keys() {
+            println!("{key} {shape:?}");
+        }
+        Ok(())
+    }
+}
+
+/// Params and OPs of a network config per part, in the paper's convention (mmcv: float
+/// modules only, binary convs and loose parameters not counted — this reproduces Table 1)
+/// and the true one (float + binary MACs/64, float + binary params/32).
+#[derive(clap::Args)]
+pub struct CostArgs {
+    /// A network config, e.g. configs/bdc-t.toml.
+    #[arg(long)]
+    pub config: PathBuf,
+    /// Print JSON instead of a table.
+    #[arg(long)]
+    pub json: bool,
+}
+
+impl CostArgs {
+    pub fn run(self) -> Result<()> {
+        let cfg = bdc_nn::net::NetConfig::from_file(&self.config)?;
+        let report = crate::cost::report(&cfg)?;
+        if self.json {
+            println!("{}", serde_json::to_string_pretty(&report.to_json())?);
+        } else {
+            print!("{}", report.table());
+        }
+        Ok(())
+    }
+}
+
+/// Load a checkpoint (mmcv `.pth` with meta/optimizer, EMA `.pth`, plain state dict, or our
+/// safetensors) into a config's network and report what was loaded. Strict by default: a
+/// missing, unexpected or mis-shaped key is an error naming the key (and both shapes).
+#[derive(clap::Args)]
+pub struct LoadArgs {
+    #[arg(long)]
+    pub config: PathBuf,
+    #[arg(long)]
+    pub checkpoint: PathBuf,
+    /// Load only the keys whose names and shapes match, and list what was skipped.
+    #[arg(long)]
+    pub matching_only: bool,
+}
+
+impl LoadArgs {
+    pub fn run(self) -> Result<()> {
+        use bdc_nn::state_dict::{load, LoadMode, StateDict};
+        let cfg = bdc_nn::net::NetConfig::from_file(&self.config)?;
+        let device = bdc_nn::burn::tensor::Device::flex();
+        let net = bdc_nn::net::BevDetOcc::new(&cfg.model, &device)?;
+        let sd = StateDict::from_file(&self.checkpoint)?;
+        let mode = if self.matching_only { LoadMode::MatchingOnly } else { LoadMode::Strict };
+        let (_, report) = load(net, &sd, mode, &device)
+            .with_context(|| format!("loading {} into {}", self.checkpoint.display(), self.config.display()))?;
+        println!("{}: {}", self.checkpoint.display(), report.summary());
+        for (k, s) in &report.missing {
+            println!("  missing    {k} {s:?}");
+        }
+        for (k, found, expected) in &report.mismatched {
+            println!("  mismatched {k}: checkpoint {found:?}, model {expected:?}");
+        }
+        for k in &report.unexpected {
+            println!("  unexpected {k}");
+        }
+        Ok(())
+    }
+}
+
+/// Write a procedural driving world in the nuScenes + Occ3D layout (tables, six camera
+/// JPEGs and a lidar sweep per sample, gts/<scene>/<token>/labels.npz, splits.json).
+#[derive(clap::Args)]
+pub struct SynthArgs {
+    /// Output folder (the dataset root).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// `tiny`: small, coarse (400×225 images, 40×40×16 voxels); `occ3d`: full geometry.
+    #[arg(long, default_value = "tiny")]
+    pub preset: String,
+    #[arg(long, default_value_t = 4)]
+    pub scenes: usize,
+    #[arg(long, default_value_t = 8)]
+    pub samples_per_scene: usize,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Write into an existing, non-empty folder.
+    #[arg(long)]
+    pub overwrite: bool,
+}
+
+impl SynthArgs {
+    pub fn run(self) -> Result<()> {
+        let preset =
+            bdc_data::synth::Preset::parse(&self.preset).ok_or_else(|| anyhow!("unknown preset `{}` (tiny or occ3d)", self.preset))?;
+        let (scenes, samples_per_scene) = (self.scenes, self.samples_per_scene);
+        if scenes == 0 || samples_per_scene == 0 {
+            bail!("--scenes and --samples-per-scene must be at least 1");
+        }
+        if scenes > 10_000 || samples_per_scene > 1_000 {
+            bail!("--scenes {scenes} --samples-per-scene {samples_per_scene}: at most 10000 scenes of 1000 samples");
+        }
+        check_dir("--out", &self.out, self.overwrite, &[])?;
+        let opts = bdc_data::synth::SynthOptions { preset, scenes, samples_per_scene, seed: self.seed, val_fraction: 0.25 };
+        let bar = indicatif::ProgressBar::new((scenes * samples_per_scene) as u64);
+        bar.set_style(
+            indicatif::ProgressStyle::with_template("synth {bar:40} {pos}/{len} samples [{elapsed_precise}<{eta_precise}]")
+                .expect("valid template"),
+        );
+        let t0 = std::time::Instant::now();
+        bdc_data::synth::synthesize(&self.out, &opts, &|done, _| bar.set_position(done as u64))?;
+        bar.finish();
+        let n = scenes * samples_per_scene;
+        let s = t0.elapsed().as_secs_f64();
+        println!("wrote {n} samples ({scenes} scenes) to {} in {s:.1} s ({:.2} s/sample)", self.out.display(), s / n as f64);
+        Ok(())
+    }
+}
+
+/// Print what the dataset reader sees (per sample: the six cameras with image path,
+/// intrinsics, sensor→ego and ego→global, and the labels path) as JSON.
+#[derive(clap::Args)]
+pub struct DataInfoArgs {
+    /// Dataset root (nuScenes layout).
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Table version folder; detected when there is only one.
+    #[arg(long)]
+    pub version: Option<String>,
+    /// train, val, mini_train or mini_val; all scenes when absent.
+    #[arg(long)]
+    pub split: Option<String>,
+    /// A JSON file `{"train": [scene names], "val": [...]}`; default `<data>/splits.json`,
+    /// else the official nuScenes split.
+    #[arg(long)]
+    pub split_file: Option<PathBuf>,
+}
+
+impl DataInfoArgs {
+    pub fn run(self) -> Result<()> {
+        use bdc_data::nuscenes::NuScenes;
+        let version = match self.version {
+            Some(v) => v,
+            None => NuScenes::detect_version(&self.data)?,
+        };
+        let ns = NuScenes::open(&self.data, &version)?;
+        let tokens = match &self.split {
+            Some(s) => ns.split_samples(s, self.split_file.as_deref())?,
+            None => {
+                let mut all = Vec::new();
+                for scene in &ns.scenes {
+                    all.extend(ns.scene_samples(scene)?);
+                }
+                all
+            }
+        };
+        let mut out = Vec::new();
+        for t in tokens {
+            let info = ns.sample_info(&t)?;
+            let cams: Vec<serde_json::Value> = info
+                .cameras
+                .iter()
+                .map(|c| {
+                    serde_json::json!({
+                        "channel": c.channel, "image": c.image, "timestamp": c.timestamp,
+                        "intrinsic": c.intrinsic, "sensor2ego": c.sensor2ego, "ego2global": c.ego2global,
+                    })
+                })
+                .collect();
+            out.push(serde_json::json!({
+                "token": info.token, "scene": info.scene_name, "timestamp": info.timestamp,
+                "labels": info.labels, "lidar": info.lidar, "cameras": cams,
+            }));
+        }
+        println!("{}", serde_json::to_string_pretty(&out)?);
+        Ok(())
+    }
+}
+
+/// Train a config on a dataset (spec §3.5): masked cross-entropy, AdamW, warm-up, gradient
+/// clipping, EMA; each epoch committed as a unit, `--resume` continues a killed run.
+#[derive(clap::Args)]
+pub struct TrainArgs {
+    /// The network config (with --resume: optional, the run's own config is used).
+    #[arg(long, required_unless_present = "resume")]
+    pub config: Option<PathBuf>,
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Run folder: config.toml, run.json, metrics.jsonl and the last finished epoch
+    /// (epoch_NNNN/ with checkpoint.safetensors, ema.safetensors, optimizer.bin, state.json).
+    #[arg(long)]
+    pub out: PathBuf,
+    #[arg(long, default_value_t = 24)]
+    pub epochs: usize,
+    #[arg(long, default_value_t = 4)]
+    pub batch: usize,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Load the matching keys of a checkpoint first (e.g. a FlashOcc or BEVDet `.pth`).
+    #[arg(long)]
+    pub init: Option<PathBuf>,
+    /// Continue the run in --out from its last finished epoch.
+    #[arg(long, conflicts_with = "overwrite")]
+    pub resume: bool,
+    /// Replace the run in --out (only a run's own files are removed).
+    #[arg(long)]
+    pub overwrite: bool,
+    #[arg(long, default_value_t = 1e-4)]
+    pub lr: f64,
+    #[arg(long, default_value_t = 1e-2)]
+    pub weight_decay: f64,
+    /// Linear warm-up iterations (from 1e-3 of --lr).
+    #[arg(long, default_value_t = 200)]
+    pub warmup_iters: usize,
+    /// `cpu` (burn's flex backend), or CUDA GPUs: `cuda`, `cuda:0,1` or `0,1`. Several
+    /// GPUs train data-parallel (burn's all-reduce over NCCL), --batch samples each.
+    /// CUDA needs a binary built with `--features cuda`.
+    #[arg(long, default_value = "cpu")]
+    pub devices: crate::devices::DeviceChoice,
+    /// Image-loading threads.
+    #[arg(long, default_value_t = 2)]
+    pub workers: usize,
+}
+
+impl TrainArgs {
+    pub fn run(self) -> Result<()> {
+        if self.batch == 0 || self.batch > 1024 {
+            bail!("--batch {}: give 1 to 1024 samples per device", self.batch);
+        }
+        if self.epochs == 0 || self.epochs > 100_000 {
+            bail!("--epochs {}: give 1 to 100000", self.epochs);
+        }
+        if !(self.lr.is_finite() && self.lr > 0.0 && self.lr < 10.0) {
+            bail!("--lr {}: expected a positive learning rate below 10", self.lr);
+        }
+        if !(self.weight_decay.is_finite() && (0.0..10.0).contains(&self.weight_decay)) {
+            bail!("--weight-decay {}: expected 0 to 10", self.weight_decay);
+        }
+        if self.warmup_iters > 10_000_000 {
+            bail!("--warmup-iters {}: at most 10000000", self.warmup_iters);
+        }
+        let mut o = crate::train::TrainOptions::new(PathBuf::new(), self.data, self.out);
+        o.config = self.config;
+        o.epochs = self.epochs;
+        o.batch = self.batch;
+        o.seed = self.seed;
+        o.init = self.init;
+        o.resume = self.resume;
+        o.overwrite = self.overwrite;
+        o.lr = self.lr;
+        o.weight_decay = self.weight_decay;
+        o.warmup_iters = self.warmup_iters;
+        o.devices = self.devices;
+        o.workers = check_threads("--workers", self.workers)?;
+        let losses = crate::train::train(&o)?;
+        match (losses.first(), losses.last()) {
+            (Some(first), Some(last)) => {
+                println!("trained {} iterations: loss {first:.4} -> {last:.4}; run in {}", losses.len(), o.out.display())
+            }
+            _ => println!("{} is already trained to epoch {}; nothing to do", o.out.display(), o.epochs),
+        }
+        Ok(())
+    }
+}
+
+/// The Occ3D mIoU of a model over a split (spec §4), per class, as the paper's table.
+#[derive(clap::Args)]
+pub struct EvalArgs {
+    #[command(flatten)]
+    pub model: ModelArgs,
+    #[arg(long)]
+    pub data: PathBuf,
+    #[arg(long, default_value = "val")]
+    pub split: String,
+    /// Write the per-class IoU and mIoU as JSON.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+    /// Save `<token>/pred.npz` (semantics uint8 (X, Y, Z)) under this folder.
+    #[arg(long)]
+    pub save_predictions: Option<PathBuf>,
+    /// With --run: use the raw weights instead of the EMA.
+    #[arg(long)]
+    pub no_ema: bool,
+    /// Replace an existing --json file / write into a non-empty --save-predictions folder.
+    #[arg(long)]
+    pub overwrite: bool,
+}
+
+impl EvalArgs {
+    pub fn run(self) -> Result<()> {
+        let src = self.model.source(!self.no_ema)?;
+        let inputs = [src.config.as_path(), src.checkpoint.as_path(), self.data.as_path()];
+        if let Some(p) = &self.json {
+            check_file("--json", p, self.overwrite, &inputs)?;
+        }
+        if let Some(p) = &self.save_predictions {
+            check_dir("--save-predictions", p, self.overwrite, &inputs)?;
+        }
+        let r = crate::eval::evaluate(&src, &self.data, &self.split, self.save_predictions.as_deref())?;
+        print!("{}", r.table());
+        if let Some(p) = &self.json {
+            write_json(p, &r.to_json())?;
+        }
+        Ok(())
+    }
+}
+
+/// PNG renders in the paper's class colours: per sample a BEV map (ground truth beside
+/// prediction, over the six cameras) and an oblique 3-D voxel view; and the training curve.
+#[derive(clap::Args)]
+pub struct VizArgs {
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Folder of `<token>/pred.npz` (from `eval --save-predictions`).
+    #[arg(long)]
+    pub predictions: PathBuf,
+    #[arg(long, default_value = "val")]
+    pub split: String,
+    /// A training run whose loss curve to plot.
+    #[arg(long)]
+    pub run: Option<PathBuf>,
+    #[arg(long, default_value = "renders")]
+    pub out: PathBuf,
+    /// At most this many samples.
+    #[arg(long, default_value_t = 8)]
+    pub limit: usize,
+    /// Write into a non-empty --out folder.
+    #[arg(long)]
+    pub overwrite: bool,
+}
+
+impl VizArgs {
+    pub fn run(self) -> Result<()> {
+        let mut inputs = vec![self.data.as_path(), self.predictions.as_path()];
+        inputs.extend(self.run.as_deref());
+        check_dir("--out", &self.out, self.overwrite, &inputs)?;
+        let n = crate::render::viz(&self.data, &self.predictions, &self.split, self.run.as_deref(), &self.out, self.limit)?;
+        println!("rendered {n} sample(s) into {}", self.out.display());
+        Ok(())
+    }
+}
+
+/// Lower a trained model into the engine's deploy file (versioned, aligned, checksummed;
+/// binary weights as bits, BN folded): from a run (EMA weights) or a checkpoint (our
+/// safetensors or the authors' `.pth`) with its config.
+#[derive(clap::Args)]
+pub struct ExportArgs {
+    #[command(flatten)]
+    pub model: ModelArgs,
+    #[arg(long, default_value = "model.bdc")]
+    pub out: PathBuf,
+    /// Replace an existing --out file (never one of the inputs).
+    #[arg(long)]
+    pub overwrite: bool,
+}
+
+impl ExportArgs {
+    pub fn run(self) -> Result<()> {
+        let src = self.model.source(true)?;
+        check_file("--out", &self.out, self.overwrite, &[&src.config, &src.checkpoint])?;
+        let r = crate::deploy::export(&src, &self.out)?;
+        println!(
+            "wrote {} ({:.1} MiB; the checkpoint {} is {:.1} MiB, {:.2}×)",
+            self.out.display(),
+            r.bytes as f64 / 1048576.0,
+            src.checkpoint.display(),
+            r.checkpoint_bytes as f64 / 1048576.0,
+            r.checkpoint_bytes as f64 / r.bytes as f64
+        );
+        Ok(())
+    }
+}
+
+/// Run a deploy file over a dataset in the bit-packed engine: predictions as `eval` writes
+/// them, mIoU when labels exist, per-sample latency.
+#[derive(clap::Args)]
+pub struct InferArgs {
+    #[arg(long)]
+    pub model: PathBuf,
+    #[arg(long)]
+    pub data: PathBuf,
+    #[arg(long, default_value = "val")]
+    pub split: String,
+    /// Write `<token>/pred.npz` here.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Threads (default: all cores).
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Force an instruction set: scalar, avx2 or avx512 (default: the best this CPU has,
+    /// or BDC_ENGINE_ISA).
+    #[arg(long)]
+    pub isa: Option<String>,
+    /// Also write the per-class IoU and mIoU as JSON.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+    /// Replace an existing --json file / write into a non-empty --out folder.
+    #[arg(long)]
+    pub overwrite: bool,
+}
+
+impl InferArgs {
+    pub fn run(self) -> Result<()> {
+        let isa = match &self.isa {
+            Some(s) => bdc_engine::Isa::parse(s).ok_or_else(|| anyhow!("--isa {s}: expected scalar, avx2 or avx512"))?,
+            None => bdc_engine::Isa::current(),
+        };
+        let isa = bdc_engine::Isa::clamp(isa);
+        let inputs = [self.model.as_path(), self.data.as_path()];
+        if let Some(p) = &self.out {
+            check_dir("--out", p, self.overwrite, &inputs)?;
+        }
+        if let Some(p) = &self.json {
+            check_file("--json", p, self.overwrite, &inputs)?;
+        }
+        let mut pool = rayon::ThreadPoolBuilder::new();
+        if let Some(t) = self.threads {
+            pool = pool.num_threads(check_threads("--threads", t)?);
+        }
+        let r = pool.build()?.install(|| crate::deploy::infer(&self.model, &self.data, &self.split, self.out.as_deref(), isa, false))?;
+        let mut l = r.latencies.clone();
+        l.sort_by(f64::total_cmp);
+        if l.is_empty() {
+            bail!("the {} split has no samples", self.split);
+        }
+        println!(
+            "{} sample(s) on {} with {} thread(s): latency median {:.1} ms, mean {:.1} ms",
+            l.len(),
+            r.isa,
+            self.threads.unwrap_or_else(rayon::current_num_threads),
+            1e3 * l[l.len() / 2],
+            1e3 * l.iter().sum::<f64>() / l.len() as f64
+        );
+        match &r.eval {
+            Some(e) => {
+                print!("{}", e.table());
+                if let Some(p) = &self.json {
+                    write_json(p, &e.to_json())?;
+                }
+            }
+            None => println!("no labels: mIoU not computed"),
+        }
+        Ok(())
+    }
+}
+
+/// The engine against the training graph's eval forward on a trained model, over a split,
+/// on every ISA path: argmax agreement, mIoU of both, largest logit difference.
+#[derive(clap::Args)]
+pub struct CheckEngineArgs {
+    #[command(flatten)]
+    pub model: ModelArgs,
+    #[arg(long)]
+    pub data: PathBuf,
+    #[arg(long, default_value = "val")]
+    pub split: String,
+    #[arg(long)]
+    pub json: bool,
+}
+
+impl CheckEngineArgs {
+    pub fn run(self) -> Result<()> {
+        let src = self.model.source(true)?;
+        let a = crate::deploy::agreement(&src, &self.data, &self.split)?;
+        if self.json {
+            println!("{}", serde_json::to_string_pretty(&a)?);
+            return Ok(());
+        }
+        println!("{} sample(s); training graph mIoU {:.2}", a.samples, a.miou_graph);
+        for p in &a.paths {
+            println!(
+                "{:<7} argmax equal {:.4}%  mIoU {:.2} (Δ {:+.3})  max |Δlogit| {:.2e}  identical to scalar: {}",
+                p.isa,
+                100.0 * p.argmax_equal,
+                p.miou_engine,
+                p.miou_engine - a.miou_graph,
+                p.max_abs_logit_diff,
+                p.identical_to_scalar
+            );
+        }
+        Ok(())
+    }
+}
+
+/// The engine against float baselines, side by side in this run (same shapes, same
+/// threads): the standard binary layer per ISA against a float conv in our float path and
+/// in ONNX Runtime (`--ort`, via scripts/bench_ort.py), and ResNet-50 layers.
+#[derive(clap::Args)]
+pub struct BenchArgs {
+    /// Print the records as JSON instead of a table.
+    #[arg(long)]
+    pub json: bool,
+    /// Also time ONNX Runtime (needs `pip install onnxruntime onnx`).
+    #[arg(long)]
+    pub ort: bool,
+    /// Thread counts to run.
+    #[arg(long, value_delimiter = ',', default_value = "1,2")]
+    pub threads: Vec<usize>,
+    /// Minimum seconds per timing.
+    #[arg(long, default_value_t = 0.5)]
+    pub min_seconds: f64,
+    /// Also the full-size comparisons (a BDC unit per BEV size, BEV encoder + head, the
+    /// whole BDC-T network with peak memory, the deploy file size), at the last --threads.
+    #[arg(long)]
+    pub full: bool,
+    /// Folder of the configs for --full.
+    #[arg(long, default_value = "configs")]
+    pub configs: PathBuf,
+}
+
+impl BenchArgs {
+    pub fn run(self) -> Result<()> {
+        for &t in &self.threads {
+            check_threads("--threads", t)?;
+        }
+        if !(self.min_seconds.is_finite() && self.min_seconds > 0.0 && self.min_seconds <= 600.0) {
+            bail!("--min-seconds {}: expected more than 0 and at most 600", self.min_seconds);
+        }
+        let opts = crate::bench::BenchOptions { threads: self.threads.clone(), ort: self.ort, min_seconds: self.min_seconds };
+        let mut records = crate::bench::run(&opts)?;
+        if self.full {
+            let t = *self.threads.last().unwrap_or(&2);
+            let work = std::env::temp_dir().join(format!("bdc-bench-{}", std::process::id()));
+            records.extend(crate::bench::run_full(&self.configs, t, self.min_seconds, &work)?);
+            let _ = std::fs::remove_dir_all(&work);
+        }
+        if self.json {
+            println!("{}", serde_json::to_string_pretty(&records)?);
+        } else {
+            print!("{}", crate::bench::table(&records));
+        }
+        Ok(())
+    }
+}
+
+/// (internal) One full-size forward for `bench --full`'s peak-memory reading.
+#[derive(clap::Args)]
+pub struct BenchPeakArgs {
+    pub what: String,
+    pub arg: PathBuf,
+}
+
+impl BenchPeakArgs {
+    pub fn run(self) -> Result<()> {
+        println!("{:.1}", crate::bench::peak(&self.what, &self.arg)?);
+        Ok(())
+    }
+}
+
+/// Synthesize a tiny world, train a small BDC-T on it, evaluate on held-out scenes, render;
+/// ends with `mIoU: NN.NN`. Lays out DIR/data, DIR/run, DIR/eval.json, DIR/predictions,
+/// DIR/renders. Run again on the same DIR, it reuses the world and continues the run.
+#[derive(clap::Args)]
+pub struct DemoArgs {
+    #[arg(long, default_value = "demo")]
+    pub out: PathBuf,
+    /// Training time budget in seconds (whole epochs; checked at each epoch's end).
+    #[arg(long, default_value_t = 420.0)]
+    pub train_seconds: f64,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+impl DemoArgs {
+    pub fn run(self) -> Result<()> {
+        if !(self.train_seconds.is_finite() && self.train_seconds >= 0.0 && self.train_seconds <= 7.0 * 86400.0) {
+            bail!("--train-seconds {}: expected 0 to one week", self.train_seconds);
+        }
+        crate::demo::demo(&crate::demo::DemoOptions { out: self.out, train_seconds: self.train_seconds, seed: self.seed })?;
+        Ok(())
+    }
+}

@@ -1,0 +1,58 @@
+//! What every command checks before it writes: nothing is overwritten unasked, and no output
+//! lands on one of the command's own inputs (house rule: inputs are never overwritten).
+use anyhow::{bail, Result};
+use std::path::Path;
+
+/// Whether `a` and `b` resolve to the same existing path.
+fn same(a: &Path, b: &Path) -> bool {
+    matches!((std::fs::canonicalize(a), std::fs::canonicalize(b)), (Ok(x), Ok(y)) if x == y)
+}
+
+/// Whether existing `path` lies inside existing `dir` (or is it).
+fn within(path: &Path, dir: &Path) -> bool {
+    matches!((std::fs::canonicalize(path), std::fs::canonicalize(dir)), (Ok(p), Ok(d)) if p.starts_with(&d))
+}
+
+/// An output file: refused when it is one of `inputs`, or when it exists and `overwrite` is off.
+pub fn check_file(flag: &str, out: &Path, overwrite: bool, inputs: &[&Path]) -> Result<()> {
+    if let Some(i) = inputs.iter().find(|i| same(out, i)) {
+        bail!("{flag} {} is an input of this command ({}); choose another output", out.display(), i.display());
+    }
+    if out.is_dir() {
+        bail!("{flag} {} is a folder; give a file name", out.display());
+    }
+    if out.exists() && !overwrite {
+        bail!("{flag} {} already exists; pass --overwrite to replace it", out.display());
+    }
+    Ok(())
+}
+
+/// An output folder: refused when it is a file, when it is or holds one of `inputs`, or when it
+/// exists with content and `overwrite` is off.
+pub fn check_dir(flag: &str, out: &Path, overwrite: bool, inputs: &[&Path]) -> Result<()> {
+    if out.is_file() {
+        bail!("{flag} {} is a file, not a folder", out.display());
+    }
+    if let Some(i) = inputs.iter().find(|i| within(i, out)) {
+        bail!("{flag} {} holds {}, an input of this command; choose another folder", out.display(), i.display());
+    }
+    let non_empty = std::fs::read_dir(out).map(|mut d| d.next().is_some()).unwrap_or(false);
+    if non_empty && !overwrite {
+        bail!("{flag} {} already exists and is not empty; pass --overwrite to write into it", out.display());
+    }
+    Ok(())
+}
+
+/// The most threads a command starts: four per core, and never above 1024 (a typo such as
+/// `--threads 100000` would otherwise start that many OS threads).
+pub fn check_threads(flag: &str, n: usize) -> Result<usize> {
+    let cores = std::thread::available_parallelism().map_or(1, |c| c.get());
+    let cap = (4 * cores).min(1024);
+    if n == 0 {
+        bail!("{flag} 0: at least one thread is needed");
+    }
+    if n > cap {
+        bail!("{flag} {n}: this machine has {cores} core(s); at most {cap} threads are allowed");
+    }
+    Ok(n)
+}
