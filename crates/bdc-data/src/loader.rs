@@ -4,7 +4,7 @@ use crate::error::Result;
 use crate::geometry::{Mat3, Mat4};
 use crate::nuscenes::SampleInfo;
 use crate::occ3d::Occ3dLabels;
-use crate::pipeline::{load_image, normalize_bgr, AugConfig, BevAug};
+use crate::pipeline::{load_image_sized, normalize_bgr, AugConfig, BevAug};
 use crate::synth::world::Rng;
 use std::sync::mpsc;
 use std::sync::Arc;
@@ -47,7 +47,7 @@ pub fn prepare(info: &SampleInfo, opts: &PrepareOptions, draw: u64) -> Result<Pr
     let mut imgs = Vec::with_capacity(6 * 3 * (h * w) as usize);
     let (mut post_rots, mut post_trans) = (Vec::new(), Vec::new());
     for cam in &info.cameras {
-        let src = load_image(&cam.image)?;
+        let src = load_image_sized(&cam.image, Some((cam.width, cam.height)))?;
         let aug = if opts.train {
             opts.aug.train_aug(src.width(), src.height(), [rng.f(), rng.f(), rng.f(), rng.f(), rng.f()])
         } else {

@@ -3,6 +3,7 @@
 //! camera-visible voxels of the whole split, IoU per class (0/0 → NaN), and the NaN-skipping mean
 //! over classes 0–16 (free is excluded from the mean but its voxels predicted as a class count as
 //! that class's false positives).
+use crate::error::{DataError, Result};
 use crate::occ3d::NUM_CLASSES;
 
 #[derive(Debug, Clone, PartialEq)]
@@ -19,13 +20,23 @@ impl Default for Confusion {
 
 impl Confusion {
     /// Adds one sample: only voxels with `mask_camera != 0`; labels outside 0..18 are ignored
-    /// (the reference's `k = (g >= 0) & (g < 18)`).
-    pub fn add(&mut self, gt: &[u8], pred: &[u8], mask_camera: &[u8]) {
+    /// (the reference's `k = (g >= 0) & (g < 18)`). Arrays of different lengths are an error
+    /// (zipping them would silently score a part of the sample).
+    pub fn add(&mut self, gt: &[u8], pred: &[u8], mask_camera: &[u8]) -> Result<()> {
+        if gt.len() != pred.len() || gt.len() != mask_camera.len() {
+            return Err(DataError::Invalid(format!(
+                "metric inputs differ in length: ground truth {}, prediction {}, camera mask {} voxels",
+                gt.len(),
+                pred.len(),
+                mask_camera.len()
+            )));
+        }
         for ((&g, &p), &m) in gt.iter().zip(pred).zip(mask_camera) {
             if m != 0 && (g as usize) < NUM_CLASSES && (p as usize) < NUM_CLASSES {
                 self.hist[g as usize][p as usize] += 1;
             }
         }
+        Ok(())
     }
 
     pub fn merge(&mut self, other: &Confusion) {

@@ -120,6 +120,20 @@ fn read_table<T: for<'de> Deserialize<'de>>(dir: &Path, name: &str) -> Result<Ve
     serde_json::from_str(&text).map_err(|e| DataError::Json { path, table: name.into(), reason: e.to_string() })
 }
 
+/// A pose record is usable: a finite translation and a rotation that is a unit quaternion up to
+/// rounding (nuScenes stores unit quaternions; a zero, huge or non-finite one is corruption,
+/// which normalising would silently turn into some rotation).
+fn check_pose(table: &str, token: &str, q: [f64; 4], t: [f64; 3]) -> Result<()> {
+    let norm = q.iter().map(|v| v * v).sum::<f64>().sqrt();
+    if !norm.is_finite() || !(0.9..=1.1).contains(&norm) {
+        return Err(DataError::Invalid(format!("{table} {token}: rotation {q:?} is not a unit quaternion (norm {norm})")));
+    }
+    if t.iter().any(|v| !v.is_finite()) {
+        return Err(DataError::Invalid(format!("{table} {token}: translation {t:?} is not finite")));
+    }
+    Ok(())
+}
+
 fn by_token<T>(v: Vec<T>, token: impl Fn(&T) -> String) -> HashMap<String, T> {
     v.into_iter().map(|r| (token(&r), r)).collect()
 }
@@ -141,6 +155,12 @@ impl NuScenes {
         let ego_poses = by_token(read_table::<EgoPose>(&dir, "ego_pose")?, |r| r.token.clone());
         let calibrated = by_token(read_table::<CalibratedSensor>(&dir, "calibrated_sensor")?, |r| r.token.clone());
         let sensors = by_token(read_table::<Sensor>(&dir, "sensor")?, |r| r.token.clone());
+        for e in ego_poses.values() {
+            check_pose("ego_pose", &e.token, e.rotation, e.translation)?;
+        }
+        for c in calibrated.values() {
+            check_pose("calibrated_sensor", &c.token, c.rotation, c.translation)?;
+        }
         let mut key_data: HashMap<String, HashMap<String, String>> = HashMap::new();
         for sd in sample_data.values().filter(|sd| sd.is_key_frame) {
             let from = format!("sample_data {}", sd.token);
@@ -175,6 +195,14 @@ impl NuScenes {
         let mut token = scene.first_sample_token.clone();
         while !token.is_empty() {
             let s = get(&self.samples, "sample", &token, &format!("scene {}", scene.name))?;
+            // A `next` link into another scene would pull that scene's samples into this
+            // scene's split (training samples into validation, say).
+            if s.scene_token != scene.token {
+                return Err(DataError::Invalid(format!(
+                    "scene {}: its sample chain reaches sample {token}, which belongs to scene {}",
+                    scene.name, s.scene_token
+                )));
+            }
             out.push(token.clone());
             if out.len() > self.samples.len() {
                 return Err(DataError::Invalid(format!("scene {}: sample chain loops", scene.name)));
@@ -205,6 +233,12 @@ impl NuScenes {
             let k = &cs.camera_intrinsic;
             if k.len() != 3 || k.iter().any(|r| r.len() != 3) {
                 return Err(DataError::Invalid(format!("calibrated_sensor {}: camera_intrinsic is not 3×3", cs.token)));
+            }
+            if k.iter().flatten().any(|v| !v.is_finite()) || k[0][0] <= 0.0 || k[1][1] <= 0.0 {
+                return Err(DataError::Invalid(format!("calibrated_sensor {}: camera_intrinsic {k:?} is not a camera matrix", cs.token)));
+            }
+            if sd.width == 0 || sd.height == 0 || sd.width > 16384 || sd.height > 16384 {
+                return Err(DataError::Invalid(format!("sample_data {}: image size {}×{} is out of range", sd.token, sd.width, sd.height)));
             }
             cameras.push(CameraInfo {
                 channel: channel.to_string(),

@@ -1,12 +1,37 @@
 //! Occ3D-nuScenes ground truth, `gts/<scene>/<token>/labels.npz` (spec §4): `semantics`,
 //! `mask_lidar`, `mask_camera`, uint8 arrays of shape (X, Y, Z) = (200, 200, 16), axes [x][y][z],
-//! class 17 = free. Reading checks names, dtypes and shapes and names the file on any problem.
+//! class 17 = free. Reading checks names, dtypes and shapes and names the file on any problem;
+//! Fortran-ordered arrays are rearranged into C order.
 use crate::error::{DataError, Result};
 use npyz::WriterBuilder;
 use std::path::Path;
 
 pub const NUM_CLASSES: usize = 18;
 pub const FREE: u8 = 17;
+/// The most voxels a labels file may hold when no shape is expected (Occ3D has 640 000; this
+/// bound stops a corrupt header from asking for gigabytes).
+pub const MAX_VOXELS: usize = 1 << 26;
+
+/// A Fortran-ordered (column-major) array of `shape` rearranged into C order.
+fn fortran_to_c(values: &[u8], shape: &[usize]) -> Vec<u8> {
+    let mut out = vec![0u8; values.len()];
+    let nd = shape.len();
+    let mut idx = vec![0usize; nd];
+    for (c, slot) in out.iter_mut().enumerate() {
+        // C-order multi-index of `c`, then its Fortran offset.
+        let mut rem = c;
+        for d in (0..nd).rev() {
+            idx[d] = rem % shape[d];
+            rem /= shape[d];
+        }
+        let mut f = 0;
+        for d in (0..nd).rev() {
+            f = f * shape[d] + idx[d];
+        }
+        *slot = values[f];
+    }
+    out
+}
 
 /// Class names in index order (spec §4).
 pub const CLASS_NAMES: [&str; NUM_CLASSES] = [
@@ -42,7 +67,13 @@ impl Occ3dLabels {
                 .ok_or_else(|| bad(format!("array `{name}` is missing")))?;
             let shape: Vec<usize> = arr.shape().iter().map(|&v| v as usize).collect();
             let dtype = arr.dtype().descr().trim_matches(|c| c == '\'' || c == '"').to_string();
-            let n: usize = shape.iter().product();
+            let limit = expected.map_or(MAX_VOXELS, |e| e.iter().product());
+            let n = shape
+                .iter()
+                .try_fold(1usize, |a, &d| a.checked_mul(d))
+                .filter(|&n| n <= limit)
+                .ok_or_else(|| bad(format!("array `{name}` has shape {shape:?}, more than the {limit} voxels expected")))?;
+            let fortran = arr.order() == npyz::Order::Fortran;
             let values: Vec<u8> = if dtype.ends_with("u1") {
                 arr.into_vec::<u8>().map_err(|e| bad(format!("array `{name}` is truncated ({e})")))?
             } else if dtype.ends_with("b1") {
@@ -53,6 +84,8 @@ impl Occ3dLabels {
             if values.len() != n {
                 return Err(bad(format!("array `{name}` holds {} values for shape {shape:?}", values.len())));
             }
+            // `np.asfortranarray` data (fortran_order: True) is rearranged, not misread.
+            let values = if fortran && shape.len() > 1 { fortran_to_c(&values, &shape) } else { values };
             Ok((shape, values))
         };
         let (shape, semantics) = read("semantics")?;

@@ -138,12 +138,26 @@ pub fn normalize_bgr(img: &RgbImage) -> Vec<f32> {
     out
 }
 
+/// Decodes a camera image, naming the file on failure. With `expected` (width, height, from
+/// `sample_data`), the header is checked first, so that an image of another size (whose
+/// intrinsics would not apply) or a header claiming a huge size is refused before decoding.
+pub fn load_image_sized(path: &Path, expected: Option<(u32, u32)>) -> Result<RgbImage> {
+    let bad = |reason: String| DataError::Image { path: path.to_path_buf(), reason };
+    if !path.is_file() {
+        return Err(bad("file not found".into()));
+    }
+    if let Some((w, h)) = expected {
+        let found = image::image_dimensions(path).map_err(|e| bad(e.to_string()))?;
+        if found != (w, h) {
+            return Err(bad(format!("the image is {}×{}, sample_data records {w}×{h}", found.0, found.1)));
+        }
+    }
+    image::open(path).map(|i| i.to_rgb8()).map_err(|e| bad(e.to_string()))
+}
+
 /// Decodes a camera image, naming the file on failure.
 pub fn load_image(path: &Path) -> Result<RgbImage> {
-    if !path.is_file() {
-        return Err(DataError::Image { path: path.to_path_buf(), reason: "file not found".into() });
-    }
-    image::open(path).map(|i| i.to_rgb8()).map_err(|e| DataError::Image { path: path.to_path_buf(), reason: e.to_string() })
+    load_image_sized(path, None)
 }
 
 /// BEV augmentation: flips of the key-ego x / y axes (spec §3.2), applied to points through

@@ -175,7 +175,7 @@ fn miou_against_a_hand_computed_confusion() {
     let pred = [4u8, 11, 11, 4, 17, 3];
     let mask = [1u8, 1, 1, 1, 1, 0];
     let mut c = Confusion::default();
-    c.add(&gt, &pred, &mask);
+    c.add(&gt, &pred, &mask).unwrap();
     // car: tp 1, gt row 2, pred col 2 (one from free) → 1 / 3. road: tp 1, row 1, col 2 → 1/2.
     // free: tp 1, row 2, col 1 → 1/2 (excluded from the mean). bus: masked → NaN, skipped.
     let iou = c.iou();
@@ -184,9 +184,115 @@ fn miou_against_a_hand_computed_confusion() {
     assert!((c.miou() - 100.0 * (1.0 / 3.0 + 0.5) / 2.0).abs() < 1e-9);
     // Accumulating over samples is one confusion, not a mean of per-sample mIoUs.
     let mut d = Confusion::default();
-    d.add(&[7u8, 7], &[7u8, 16], &[1, 1]);
+    d.add(&[7u8, 7], &[7u8, 16], &[1, 1]).unwrap();
     c.merge(&d);
     assert!((c.iou()[7] - 0.5).abs() < 1e-12 && (c.iou()[16] - 0.0).abs() < 1e-12);
     assert!((c.miou() - 100.0 * (1.0 / 3.0 + 0.5 + 0.5 + 0.0) / 4.0).abs() < 1e-9);
     assert!(Confusion::default().miou().is_nan());
+    // Arrays of different lengths are an error, not a silently shorter sample.
+    let before = c.clone();
+    let err = c.add(&gt, &pred[..4], &mask).unwrap_err().to_string();
+    assert!(err.contains("differ in length") && err.contains('4'), "{err}");
+    assert!(c.add(&gt, &pred, &mask[..5]).is_err());
+    assert_eq!(c, before, "a refused sample must not be counted");
+}
+
+/// A copy of the world's tables under a new root (images stay where they are), and a helper
+/// that rewrites one table through JSON.
+fn copy_tables(name: &str) -> PathBuf {
+    let copy = tmp(name);
+    let tables = copy.join("v1.0-synth");
+    std::fs::create_dir_all(&tables).unwrap();
+    for e in std::fs::read_dir(world().join("v1.0-synth")).unwrap() {
+        let e = e.unwrap();
+        std::fs::copy(e.path(), tables.join(e.file_name())).unwrap();
+    }
+    std::fs::copy(world().join("splits.json"), copy.join("splits.json")).unwrap();
+    copy
+}
+
+fn edit_table(root: &Path, table: &str, edit: impl FnOnce(&mut Vec<serde_json::Value>)) {
+    let path = root.join("v1.0-synth").join(format!("{table}.json"));
+    let mut rows: Vec<serde_json::Value> = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    edit(&mut rows);
+    std::fs::write(&path, serde_json::to_string(&rows).unwrap()).unwrap();
+}
+
+/// What a hostile user tried: Fortran-ordered labels, degenerate quaternions, an image of the
+/// wrong size, a sample chain that leaves its scene. Each is read correctly or refused with
+/// the record named.
+#[test]
+fn hostile_tables_labels_and_images_are_read_right_or_refused() {
+    let root = world();
+    let ns = NuScenes::open(root, "v1.0-synth").unwrap();
+    let info = ns.sample_info(&ns.split_samples("train", None).unwrap()[0]).unwrap();
+    let dir = tmp("hostile");
+    // `np.savez_compressed(f, semantics=np.asfortranarray(a), ...)`: the same voxels.
+    let l = Occ3dLabels::load(&info.labels, None).unwrap();
+    let [x, y, z] = l.dims;
+    let fortran = dir.join("fortran.npz");
+    {
+        use npyz::WriterBuilder;
+        let mut npz = npyz::npz::NpzWriter::create(&fortran).unwrap();
+        for (name, data) in [("semantics", &l.semantics), ("mask_lidar", &l.mask_lidar), ("mask_camera", &l.mask_camera)] {
+            let mut w = npz
+                .array::<u8>(name, Default::default())
+                .unwrap()
+                .default_dtype()
+                .shape(&[x as u64, y as u64, z as u64])
+                .order(npyz::Order::Fortran)
+                .begin_nd()
+                .unwrap();
+            // Column-major: x fastest.
+            for k in 0..z {
+                for j in 0..y {
+                    for i in 0..x {
+                        w.push(&data[l.index(i, j, k)]).unwrap();
+                    }
+                }
+            }
+            w.finish().unwrap();
+        }
+    }
+    assert_eq!(Occ3dLabels::load(&fortran, Some(l.dims)).unwrap(), l, "a Fortran-ordered file must read as the same voxels");
+
+    // An image whose size is not the one sample_data records.
+    let mut resized = info.clone();
+    resized.cameras[3].height += 2;
+    let popts = PrepareOptions { aug: AugConfig::nuscenes((64, 176)), train: false, label_dims: None, with_labels: false, seed: 0 };
+    let e = prepare(&resized, &popts, 0).unwrap_err().to_string();
+    assert!(e.contains("sample_data records") && e.contains(".jpg"), "{e}");
+
+    // Zero, overflowing and far-from-unit quaternions (JSON cannot hold NaN or infinity).
+    for (table, bad) in [
+        ("ego_pose", serde_json::json!({"rotation": [0.0, 0.0, 0.0, 0.0]})),
+        ("ego_pose", serde_json::json!({"rotation": [1e308, 0.0, 0.0, 1e308]})),
+        ("calibrated_sensor", serde_json::json!({"rotation": [3.0, 0.0, 0.0, 0.0]})),
+    ] {
+        let copy = copy_tables("quat");
+        let mut token = String::new();
+        edit_table(&copy, table, |rows| {
+            token = rows[0]["token"].as_str().unwrap().to_string();
+            for (k, v) in bad.as_object().unwrap() {
+                rows[0][k] = v.clone();
+            }
+        });
+        let e = NuScenes::open(&copy, "v1.0-synth").err().expect("must be refused").to_string();
+        assert!(e.contains(&token) && e.contains(table) && e.contains("unit quaternion"), "{table} {bad}: {e}");
+    }
+
+    // A `next` link into another scene: the validation scene's samples would train.
+    let copy = copy_tables("chain");
+    let (mut scene_a, mut scene_b_first) = (String::new(), String::new());
+    edit_table(&copy, "scene", |rows| {
+        scene_a = rows[0]["token"].as_str().unwrap().to_string();
+        scene_b_first = rows[1]["first_sample_token"].as_str().unwrap().to_string();
+    });
+    edit_table(&copy, "sample", |rows| {
+        let last = rows.iter_mut().find(|r| r["scene_token"] == scene_a.as_str() && r["next"] == "").unwrap();
+        last["next"] = serde_json::json!(scene_b_first);
+    });
+    let ns = NuScenes::open(&copy, "v1.0-synth").unwrap();
+    let e = (ns.split_samples("train", None).and(ns.split_samples("val", None))).unwrap_err().to_string();
+    assert!(e.contains("belongs to scene") && e.contains(&scene_b_first), "{e}");
 }

@@ -492,3 +492,186 @@ fn append(acc: &mut Option<Tensor>, t: Tensor) {
         }
     }
 }
+
+/// Channel bookkeeping of [`Network::check_shapes`]: each part's output channels from its
+/// input channels, or what does not fit. The deploy-file reader checks each layer against its
+/// own fields; this checks the layers against each other, so that a file whose parts do not
+/// chain (a corrupt or hand-edited one that still has a valid checksum) is refused before it
+/// runs instead of failing inside a kernel.
+type Fit = Result<usize, String>;
+
+fn expect(what: &str, found: usize, wanted: usize) -> Result<(), String> {
+    if found == wanted {
+        Ok(())
+    } else {
+        Err(format!("{what}: {found} channels where {wanted} are expected"))
+    }
+}
+
+impl FloatConv {
+    fn chain(&self, what: &str, ci: usize) -> Fit {
+        expect(what, ci, self.ci)?;
+        Ok(self.co)
+    }
+}
+
+impl RPRelu {
+    fn check(&self, what: &str, c: usize) -> Result<(), String> {
+        for v in [&self.bias0, &self.slope, &self.bias1] {
+            if v.len() != c {
+                return Err(format!("{what}: an activation of {} channels on {c}", v.len()));
+            }
+        }
+        Ok(())
+    }
+}
+
+impl BinModule {
+    fn chain(&self, what: &str, ci: usize) -> Fit {
+        match self {
+            BinModule::Unit(u) => expect(what, ci, u.ci).map(|_| u.co),
+            BinModule::Basic(u) => expect(what, ci, u.ci).map(|_| u.co),
+            BinModule::BiMatting(u) => expect(what, ci, u.ci).map(|_| u.co),
+            BinModule::BbcuShape(m) => expect(what, ci, m.layer.weights.ci).map(|_| m.layer.weights.co),
+            BinModule::Pair(p) => {
+                let (a, b) = (&p.biconv_1, &p.biconv_2);
+                match p.shape {
+                    PairShape::Down | PairShape::FusionIncrease => Ok(a.chain(what, ci)? + b.chain(what, ci)?),
+                    PairShape::DownConstant => {
+                        let (x, y) = (a.chain(what, ci)?, b.chain(what, ci)?);
+                        expect(what, y, x).map(|_| x)
+                    }
+                    PairShape::Up | PairShape::FusionDecrease => {
+                        if ci % 2 != 0 {
+                            return Err(format!("{what}: {ci} channels cannot be halved"));
+                        }
+                        let (x, y) = (a.chain(what, ci / 2)?, b.chain(what, ci - ci / 2)?);
+                        if p.shape == PairShape::Up {
+                            Ok(x + y)
+                        } else {
+                            expect(what, y, x).map(|_| x)
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+impl StageBlock {
+    fn chain(&self, what: &str, ci: usize) -> Fit {
+        match self {
+            StageBlock::Module(m) => m.chain(what, ci),
+            StageBlock::Binary(b) => {
+                let h = b.conv2.chain(what, b.conv1.chain(what, ci)?)?;
+                let id = match &b.downsample {
+                    Some(d) => d.chain(what, ci)?,
+                    None => ci,
+                };
+                expect(&format!("{what} (residual)"), id, h)?;
+                b.relu.check(what, h)?;
+                Ok(h)
+            }
+            StageBlock::Float(b) => b.chain(what, ci),
+        }
+    }
+}
+
+impl FloatBlock {
+    fn chain(&self, what: &str, ci: usize) -> Fit {
+        if self.convs.is_empty() {
+            return Err(format!("{what}: a block without convs"));
+        }
+        let h = self.convs.iter().try_fold(ci, |c, conv| conv.chain(what, c))?;
+        let id = match &self.downsample {
+            Some(d) => d.chain(what, ci)?,
+            None => ci,
+        };
+        expect(&format!("{what} (residual)"), id, h)?;
+        Ok(h)
+    }
+}
+
+fn chain_neck(what: &str, layers: &[NeckLayer], ci: usize) -> Fit {
+    layers.iter().try_fold(ci, |c, l| match l {
+        NeckLayer::Conv { conv, .. } => conv.chain(what, c),
+        NeckLayer::Module(m) => m.chain(what, c),
+        NeckLayer::Upsample2 => Ok(c),
+    })
+}
+
+impl Network {
+    /// Checks that the parts chain: every layer's input channels are its predecessor's output
+    /// channels, residuals meet equal widths, the image neck gets the two feature levels it
+    /// merges, and the head gives `Dz × classes` per cell.
+    pub fn check_shapes(&self) -> Result<(), String> {
+        let r = &self.img_backbone;
+        let mut c = r.stem.chain("image backbone stem", 3)?;
+        if r.out_indices.len() != 2 || r.out_indices[0] >= r.out_indices[1] || r.out_indices[1] >= r.stages.len() {
+            return Err(format!("image backbone: out_indices {:?} for {} stages (two levels are merged)", r.out_indices, r.stages.len()));
+        }
+        let mut levels = Vec::new();
+        for (k, stage) in r.stages.iter().enumerate() {
+            for b in stage {
+                c = b.chain(&format!("image backbone stage {k}"), c)?;
+            }
+            if r.out_indices.contains(&k) {
+                levels.push(c);
+            }
+        }
+        let neck = match &self.img_neck {
+            ImgNeck::Float { laterals, fpn } => {
+                if laterals.len() != 2 {
+                    return Err(format!("image neck: {} laterals for 2 levels", laterals.len()));
+                }
+                let (a, b) = (laterals[0].chain("image neck lateral 0", levels[0])?, laterals[1].chain("image neck lateral 1", levels[1])?);
+                expect("image neck merge", b, a)?;
+                fpn.chain("image neck output", a)?
+            }
+            ImgNeck::Binary { laterals, fpn } => {
+                if laterals.len() != 2 {
+                    return Err(format!("image neck: {} laterals for 2 levels", laterals.len()));
+                }
+                let mut outs = Vec::new();
+                for (i, chain) in laterals.iter().enumerate() {
+                    let what = format!("image neck lateral {i}");
+                    outs.push(chain.iter().try_fold(levels[i], |c, m| m.chain(&what, c))?);
+                }
+                expect("image neck merge", outs[1], outs[0])?;
+                fpn.chain("image neck output", outs[0])?
+            }
+        };
+        let vt = &self.view_transformer;
+        let d = vt.depth_net.chain("depth net", neck)?;
+        expect("depth net output (depth bins + context)", d, vt.depth_bins + vt.out_channels)?;
+        if vt.depth_bins == 0 || vt.depth_bins > u16::MAX as usize || vt.grid.contains(&0) {
+            return Err(format!("view transformer: {} depth bins, grid {:?}", vt.depth_bins, vt.grid));
+        }
+        let mut c = vt.grid[2] * vt.out_channels;
+        if self.bev_backbone.is_empty() {
+            return Err("the BEV backbone has no stages".into());
+        }
+        let mut stage_out = Vec::new();
+        for (k, stage) in self.bev_backbone.iter().enumerate() {
+            for b in stage {
+                c = b.chain(&format!("BEV backbone stage {k}"), c)?;
+            }
+            stage_out.push(c);
+        }
+        let n = &self.bev_neck;
+        let up = n.up.iter().try_fold(stage_out[stage_out.len() - 1], |c, m| m.chain("BEV neck upsampling", c))?;
+        let x = chain_neck("BEV neck", &n.conv, stage_out[0] + up)?;
+        let x = chain_neck("BEV neck output", &n.up2, x)?;
+        let h = &self.head;
+        let f = match &h.final_conv {
+            FinalConv::Float(conv) => conv.chain("head final conv", x)?,
+            FinalConv::Binary(m) => m.chain("head final conv", x)?,
+        };
+        let hidden = h.hidden.chain("head MLP", f)?;
+        let out = h.out.chain("head MLP output", hidden)?;
+        if h.hidden.k != 1 || h.out.k != 1 {
+            return Err("head MLP: its layers must be 1×1".into());
+        }
+        expect("head output (Dz × classes)", out, h.dz * h.num_classes)
+    }
+}

@@ -16,6 +16,9 @@ pub enum NnError {
     /// A key exists with another shape than the module's parameter.
     #[error("shape mismatch for key `{key}`: checkpoint has {found:?}, module expects {expected:?}")]
     ShapeMismatch { key: String, found: Vec<usize>, expected: Vec<usize> },
+    /// A tensor holds values no weight can have (NaN, infinity, a negative variance).
+    #[error("tensor `{key}` cannot be loaded: {reason}")]
+    InvalidTensor { key: String, reason: String },
     /// The state dict has keys the module does not know.
     #[error("unexpected key(s) not used by the module: {}", .0.join(", "))]
     UnexpectedKeys(Vec<String>),

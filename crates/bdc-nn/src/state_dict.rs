@@ -311,16 +311,34 @@ pub struct LoadReport {
     pub mismatched: Vec<(String, Vec<usize>, Vec<usize>)>,
     /// File keys the module does not have.
     pub unexpected: Vec<String>,
+    /// Keys whose values cannot be weights: (key, what is wrong). Refused in every mode.
+    pub invalid: Vec<(String, String)>,
+}
+
+/// Why a tensor's values cannot be loaded: a NaN or infinity anywhere, or a negative running
+/// variance (BN would take its square root).
+fn invalid_values(key: &str, values: &[f32]) -> Option<String> {
+    if let Some(i) = values.iter().position(|v| !v.is_finite()) {
+        let n = values.iter().filter(|v| !v.is_finite()).count();
+        return Some(format!("{n} non-finite value(s), the first ({}) at flat index {i}", values[i]));
+    }
+    if key.ends_with("running_var") {
+        if let Some(i) = values.iter().position(|&v| v < 0.0) {
+            return Some(format!("a negative variance ({}) at index {i}", values[i]));
+        }
+    }
+    None
 }
 
 impl LoadReport {
     pub fn summary(&self) -> String {
         format!(
-            "{} loaded, {} missing, {} shape-mismatched, {} unexpected",
+            "{} loaded, {} missing, {} shape-mismatched, {} unexpected, {} invalid",
             self.loaded.len(),
             self.missing.len(),
             self.mismatched.len(),
-            self.unexpected.len()
+            self.unexpected.len(),
+            self.invalid.len()
         )
     }
 }
@@ -356,6 +374,10 @@ pub fn load<M: Module>(module: M, sd: &StateDict, mode: LoadMode, device: &Devic
                 self.report.mismatched.push((key, entry.shape.clone(), stored_shape(&self.path.key(), module_shape)));
                 return param;
             }
+            if let Some(reason) = invalid_values(&key, &entry.values) {
+                self.report.invalid.push((key, reason));
+                return param;
+            }
             let (id, old, mapper) = param.consume();
             let require_grad = old.is_require_grad();
             let mut t = Tensor::<D>::from_data(TensorData::new(entry.values.clone(), module_shape), &self.device);
@@ -376,6 +398,9 @@ pub fn load<M: Module>(module: M, sd: &StateDict, mode: LoadMode, device: &Devic
         .chain(report.mismatched.iter().map(|m| m.0.as_str()))
         .collect();
     report.unexpected = sd.entries.keys().filter(|k| !known.contains(k.as_str())).cloned().collect();
+    if let Some((key, reason)) = report.invalid.first() {
+        return Err(NnError::InvalidTensor { key: key.clone(), reason: reason.clone() });
+    }
     if mode == LoadMode::Strict {
         if let Some((key, found, expected)) = report.mismatched.first() {
             return Err(NnError::ShapeMismatch { key: key.clone(), found: found.clone(), expected: expected.clone() });

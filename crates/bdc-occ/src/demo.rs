@@ -32,7 +32,7 @@ pub fn height_majority_baseline(data: &Path) -> Result<f64> {
     let mut conf = Confusion::default();
     for l in load("val")? {
         let pred: Vec<u8> = (0..l.semantics.len()).map(|i| majority[i % dz]).collect();
-        conf.add(&l.semantics, &pred, &l.mask_camera);
+        conf.add(&l.semantics, &pred, &l.mask_camera)?;
     }
     Ok(conf.miou())
 }

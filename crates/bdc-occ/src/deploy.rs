@@ -45,11 +45,40 @@ pub struct Deployed {
 
 impl Deployed {
     pub fn load(path: &Path) -> Result<Self> {
-        let (network, meta) = bdc_engine::format::load(path).with_context(|| format!("cannot load {}", path.display()))?;
-        let config = NetConfig::from_toml_str(&meta).with_context(|| format!("{}: its embedded config is invalid", path.display()))?;
-        if network.input_size != config.model.img_view_transformer.input_size {
-            bail!("{}: the network and its embedded config disagree on the input size", path.display());
+        let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
+        Self::from_bytes(&bytes).with_context(|| format!("cannot load {}", path.display()))
+    }
+
+    /// A deploy file's bytes: parsed, its embedded config validated, and the two checked
+    /// against each other (a file whose network and config disagree is refused, not run).
+    pub fn from_bytes(bytes: &[u8]) -> Result<Self> {
+        let (network, meta) = bdc_engine::format::from_bytes(bytes)?;
+        let config = NetConfig::from_toml_str(&meta).context("its embedded config is invalid")?;
+        let m = &config.model;
+        let lss = m.lss();
+        let disagree = |what: &str, net: String, cfg: String| anyhow!("the network and its embedded config disagree on {what}: {net} vs {cfg}");
+        if network.input_size != lss.input_size {
+            return Err(disagree("the input size", format!("{:?}", network.input_size), format!("{:?}", lss.input_size)));
         }
+        if network.view_transformer.lss != lss {
+            return Err(disagree("the view transformer (grid, depth bins, channels)", format!("{:?}", network.view_transformer.lss), format!("{lss:?}")));
+        }
+        let grid = lss.grid.size();
+        if network.view_transformer.grid != grid {
+            return Err(disagree("the BEV grid", format!("{:?}", network.view_transformer.grid), format!("{grid:?}")));
+        }
+        if network.view_transformer.depth_bins != lss.depth_channels() || network.view_transformer.out_channels != lss.out_channels {
+            return Err(disagree(
+                "the depth bins and context channels",
+                format!("{} + {}", network.view_transformer.depth_bins, network.view_transformer.out_channels),
+                format!("{} + {}", lss.depth_channels(), lss.out_channels),
+            ));
+        }
+        let head = &network.head;
+        if head.dz != m.occ_head.dz || head.num_classes != m.occ_head.num_classes {
+            return Err(disagree("the head", format!("Dz {} × {} classes", head.dz, head.num_classes), format!("Dz {} × {} classes", m.occ_head.dz, m.occ_head.num_classes)));
+        }
+        network.check_shapes().map_err(|e| anyhow!("the model file's layers do not fit together (a corrupt or hand-edited file): {e}"))?;
         Ok(Self { network, config })
     }
 
@@ -102,7 +131,7 @@ pub fn infer(model: &Path, data: &Path, split: &str, out: Option<&Path>, isa: Is
         latencies.push(t.elapsed().as_secs_f64());
         let pred = argmax(&logits, classes);
         if let Some(labels) = &sample.labels {
-            confusion.add(&labels.semantics, &pred, &labels.mask_camera);
+            confusion.add(&labels.semantics, &pred, &labels.mask_camera)?;
         }
         if let Some(dir) = out {
             let n = pred.len();
@@ -155,14 +184,14 @@ pub fn agreement(src: &ModelSource, data: &Path, split: &str) -> Result<Agreemen
         let (x, geo) = crate::train::batch_inputs(std::slice::from_ref(&sample), &device);
         let graph: Vec<f32> = net.forward(x, &geo)?.logits.into_data().convert::<f32>().try_into_vec::<f32>().unwrap_or_default();
         let graph_pred = argmax(&graph, classes);
-        graph_conf.add(&labels.semantics, &graph_pred, &labels.mask_camera);
+        graph_conf.add(&labels.semantics, &graph_pred, &labels.mask_camera)?;
         let plan = deployed.plan(&geo)?;
         let mut first: Option<Vec<f32>> = None;
         for (k, &isa) in isas.iter().enumerate() {
             let logits = deployed.run(isa, &sample.imgs, &plan)?;
             let pred = argmax(&logits, classes);
             equal[k] += pred.iter().zip(&graph_pred).filter(|(a, b)| a == b).count();
-            confs[k].add(&labels.semantics, &pred, &labels.mask_camera);
+            confs[k].add(&labels.semantics, &pred, &labels.mask_camera)?;
             max_diff[k] = logits.iter().zip(&graph).map(|(a, b)| (a - b).abs() as f64).fold(max_diff[k], f64::max);
             match &first {
                 None => first = Some(logits),

@@ -108,7 +108,7 @@ pub fn evaluate(src: &ModelSource, data: &Path, split: &str, save: Option<&Path>
         let logits = net.forward(x, &geo)?.logits;
         let pred: Vec<u8> = logits.argmax(4).into_data().convert::<i64>().try_into_vec::<i64>().unwrap_or_default().into_iter().map(|v| v as u8).collect();
         let labels = sample.labels.as_ref().expect("eval loads labels");
-        confusion.add(&labels.semantics, &pred, &labels.mask_camera);
+        confusion.add(&labels.semantics, &pred, &labels.mask_camera)?;
         if let Some(dir) = save {
             save_prediction(&dir.join(&sample.token).join("pred.npz"), dims, pred)?;
         }

@@ -184,7 +184,7 @@ fn run_folders_are_never_overwritten_unasked() {
     assert!(err.contains("--batch 1"), "{err}");
     r.batch = 2;
     let other = out.with_extension("other.toml");
-    std::fs::write(&other, String::from_utf8(config_bytes.clone()).unwrap().replace("out_channels = 32", "out_channels = 24")).unwrap();
+    std::fs::write(&other, String::from_utf8(config_bytes.clone()).unwrap().replace("out_dim = 32", "out_dim = 24")).unwrap();
     r.config = Some(other);
     let err = format!("{:#}", train(&r).unwrap_err());
     assert!(err.contains("differs from the run's own"), "{err}");
