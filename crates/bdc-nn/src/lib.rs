@@ -15,3 +15,12 @@ pub mod state_dict;
 pub mod units;
 
 pub use error::{NnError, Result};
+
+/// The golden fixtures of the authors' modules: `$BDC_FIXTURES` when set, else
+/// `../shared/fixtures` beside the repository (where the project keeps them). Every test and
+/// tool that reads fixtures by default goes through this one function.
+pub fn fixtures_root() -> std::path::PathBuf {
+    std::env::var_os("BDC_FIXTURES")
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(|| std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/fixtures"))
+}

@@ -52,10 +52,10 @@ fn bbcu_and_bisrnet_keys() {
 
 fn reduced_bdc_t() -> (BevDetOcc, StateDict) {
     let json: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(repo("../shared/fixtures/net_bdc_t.json")).unwrap()).unwrap();
+        serde_json::from_str(&std::fs::read_to_string(bdc_nn::fixtures_root().join("net_bdc_t.json")).unwrap()).unwrap();
     let cfg = NetConfig::from_fixture_args(&json["args"]).unwrap();
     let net = BevDetOcc::new(&cfg.model, &Device::flex()).unwrap();
-    let sd = StateDict::from_pth(&repo("../shared/fixtures/net_bdc_t_ckpt.pth")).unwrap();
+    let sd = StateDict::from_pth(&bdc_nn::fixtures_root().join("net_bdc_t_ckpt.pth")).unwrap();
     (net, sd)
 }
 
@@ -77,7 +77,7 @@ fn mmcv_checkpoint_loads_strictly_and_bad_ones_are_refused_clearly() {
     assert_eq!(report.loaded.len(), 1003);
     assert_eq!(report.unexpected, vec!["occ_head.predictor.2.weight".to_string()]);
     // Truncated checkpoint.
-    let bytes = std::fs::read(repo("../shared/fixtures/net_bdc_t_ckpt.pth")).unwrap();
+    let bytes = std::fs::read(bdc_nn::fixtures_root().join("net_bdc_t_ckpt.pth")).unwrap();
     let p = std::env::temp_dir().join(format!("bdc-truncated-{}.pth", std::process::id()));
     std::fs::write(&p, &bytes[..bytes.len() * 2 / 3]).unwrap();
     let err = StateDict::from_pth(&p).unwrap_err();

@@ -25,7 +25,7 @@ fn resnet50_keys_are_the_checkpoint_keys_in_order() {
 fn backbone_matches_the_authors_network_on_fixtures() {
     let device = Device::flex();
     for name in ["net_fp_flashocc", "net_bdc_t"] {
-        let pth = shared(&format!("fixtures/{name}.pth"));
+        let pth = bdc_nn::fixtures_root().join(format!("{name}.pth"));
         let weights = StateDict::from_pth_key(&pth, Some("state_dict")).unwrap().sub("img_backbone");
         let inputs = StateDict::from_pth_key(&pth, Some("inputs")).unwrap();
         let outputs = StateDict::from_pth_key(&pth, Some("outputs")).unwrap();
@@ -54,7 +54,7 @@ fn backbone_matches_the_authors_network_on_fixtures() {
 #[test]
 fn float_image_neck_matches_the_authors_network() {
     let device = Device::flex();
-    let pth = shared("fixtures/net_fp_flashocc.pth");
+    let pth = bdc_nn::fixtures_root().join("net_fp_flashocc.pth");
     let sd = StateDict::from_pth_key(&pth, Some("state_dict")).unwrap();
     let outputs = StateDict::from_pth_key(&pth, Some("outputs")).unwrap();
     let (neck, _) = load(CustomFpn::new(&[64, 128], 16, &device).unwrap(), &sd.sub("img_neck"), LoadMode::Strict, &device).unwrap();

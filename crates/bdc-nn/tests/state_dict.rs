@@ -6,9 +6,7 @@ use bdc_nn::NnError;
 use std::path::PathBuf;
 
 fn fixture(name: &str) -> PathBuf {
-    let dir = std::env::var("BDC_FIXTURES")
-        .map(PathBuf::from)
-        .unwrap_or_else(|_| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/fixtures"));
+    let dir = bdc_nn::fixtures_root();
     let p = dir.join(name);
     assert!(p.is_file(), "fixture {} not found (set BDC_FIXTURES)", p.display());
     p
@@ -118,4 +116,27 @@ fn mmcv_checkpoint_with_meta_and_optimizer_loads_its_state_dict() {
     assert_eq!(ckpt.len(), 1004, "BDC-T has 1004 state-dict keys");
     assert_eq!(ckpt, plain, "the checkpoint's state_dict is bit-identical to the fixture's");
     assert!(ckpt.get("img_bev_encoder_backbone.layers.0.0.conv1.se_block.fc.0.weight").is_some());
+}
+
+/// Values no weight can have are refused in every load mode, naming the tensor: a NaN or an
+/// infinity anywhere, a negative running variance.
+#[test]
+fn non_finite_weights_and_negative_variances_are_refused() {
+    let device = Device::flex();
+    let good = collect(&unit(true));
+    assert!(load(unit(true), &good, LoadMode::Strict, &device).is_ok());
+    let weight = good.entries.keys().find(|k| k.ends_with("weight")).unwrap().clone();
+    let var = good.entries.keys().find(|k| k.ends_with("running_var")).unwrap().clone();
+    for (key, value) in [(&weight, f32::NAN), (&weight, f32::INFINITY), (&weight, f32::NEG_INFINITY), (&var, -0.5)] {
+        let mut bad = good.clone();
+        let e = bad.entries.get_mut(key).unwrap();
+        let last = e.values.len() - 1;
+        e.values[last] = value;
+        for mode in [LoadMode::Strict, LoadMode::MatchingOnly] {
+            let err = load(unit(true), &bad, mode, &device).err().expect("must be refused");
+            assert!(matches!(err, NnError::InvalidTensor { .. }), "{err}");
+            let msg = err.to_string();
+            assert!(msg.contains(key.as_str()) && msg.contains(&last.to_string()), "{msg}");
+        }
+    }
 }

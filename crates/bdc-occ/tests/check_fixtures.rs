@@ -4,9 +4,7 @@ use bdc_occ::fixtures::{check_all, check_one, Outcome};
 use std::path::{Path, PathBuf};
 
 fn fixtures_dir() -> PathBuf {
-    let dir = std::env::var("BDC_FIXTURES")
-        .map(PathBuf::from)
-        .unwrap_or_else(|_| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/fixtures"));
+    let dir = bdc_nn::fixtures_root();
     assert!(dir.is_dir(), "fixtures folder {} not found (set BDC_FIXTURES)", dir.display());
     dir
 }

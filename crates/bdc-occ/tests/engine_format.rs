@@ -8,9 +8,7 @@ use bdc_nn::state_dict::{LoadMode, StateDict};
 use std::path::PathBuf;
 
 fn fixtures_dir() -> PathBuf {
-    std::env::var("BDC_FIXTURES")
-        .map(PathBuf::from)
-        .unwrap_or_else(|_| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/fixtures"))
+    bdc_nn::fixtures_root()
 }
 
 fn lowered(name: &str) -> bdc_engine::net::Network {
@@ -110,4 +108,126 @@ fn random_mutations_of_the_payload_never_panic() {
     }
     // Most mutations land in tensor data (still parses); the structural ones are refused.
     assert!(refused > 20 && ok > 20, "ok {ok}, refused {refused}");
+}
+
+/// The fixture network as a deploy file whose metadata is its config (as `export` writes it).
+fn deploy_bytes(name: &str) -> Vec<u8> {
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(bdc_nn::fixtures_root().join(format!("{name}.json"))).unwrap()).unwrap();
+    let cfg = NetConfig::from_fixture_args(json.get("args").unwrap()).unwrap();
+    format::to_bytes(&lowered(name), &toml::to_string(&cfg).unwrap())
+}
+
+/// Rewrites the header's checksum so that a mutated payload passes the CRC.
+fn reseal(bytes: &mut [u8]) {
+    let crc = crc32fast::hash(&bytes[32..]);
+    bytes[12..16].copy_from_slice(&crc.to_le_bytes());
+}
+
+/// Runs a deploy file on zero images with an empty pooling plan: every layer executes.
+fn run(bytes: &[u8]) -> Result<(), String> {
+    let d = bdc_occ::deploy::Deployed::from_bytes(bytes).map_err(|e| format!("{e:#}"))?;
+    let [h, w] = d.network.input_size;
+    let vt = &d.network.view_transformer;
+    let plan = bdc_engine::net::PoolPlan::from_indices(vt.grid.iter().product(), vt.depth_bins, 1, &[], &[]);
+    d.run(bdc_engine::Isa::best(), &vec![0.0; 6 * 3 * h * w], &plan).map(|_| ()).map_err(|e| format!("{e:#}"))
+}
+
+/// Corruptions that keep a valid checksum (a hand-edited or maliciously crafted file): the
+/// size and shape fields of the tensor headers and the embedded config, changed in turn. Each
+/// file is refused with a clear error or runs; none reaches a kernel with parts that do not
+/// fit (the layers are checked against each other before anything runs).
+#[test]
+fn checksum_valid_mutations_of_headers_and_metadata_are_refused_or_run() {
+    let bytes = deploy_bytes("net_bdc_t");
+    run(&bytes).expect("the unmodified file runs");
+    let meta_len = u64::from_le_bytes(bytes[32..40].try_into().unwrap()) as usize;
+    let body = 40 + meta_len;
+    // Header fields: 8-byte little-endian values that look like sizes, shapes or counts.
+    let fields: Vec<usize> = (body..bytes.len() - 8)
+        .filter(|&p| (1..=1 << 16).contains(&u64::from_le_bytes(bytes[p..p + 8].try_into().unwrap())))
+        .collect();
+    assert!(fields.len() > 100, "only {} header-like fields", fields.len());
+    let mut state = 0x9E37_79B9_7F4A_7C15u64;
+    let mut next = move || {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        state
+    };
+    let (mut ran, mut refused, mut at_run_time) = (0, 0, Vec::new());
+    for round in 0..300 {
+        let mut b = bytes.clone();
+        let p = fields[(next() % fields.len() as u64) as usize];
+        let v = u64::from_le_bytes(b[p..p + 8].try_into().unwrap());
+        let new = [v + 1, v - 1, 0, 2 * v, v / 2, 1 << 20, 3][(next() % 7) as usize];
+        b[p..p + 8].copy_from_slice(&new.to_le_bytes());
+        reseal(&mut b);
+        match std::panic::catch_unwind(|| run(&b)) {
+            Err(_) => panic!("round {round}: changing the field at {p} from {v} to {new} panicked"),
+            Ok(Ok(())) => ran += 1,
+            Ok(Err(e)) => {
+                if e.contains("do not fit together") && !bdc_occ::deploy::Deployed::from_bytes(&b).is_err() {
+                    at_run_time.push(format!("field at {p}: {v} -> {new}: {e}"));
+                }
+                refused += 1;
+            }
+        }
+    }
+    assert!(at_run_time.is_empty(), "files that passed the load checks failed inside the network:\n{}", at_run_time.join("\n"));
+    assert!(refused > 50, "ran {ran}, refused {refused}");
+    // The embedded config, edited: digits changed in place, the grid changed. The network and
+    // its config must agree, so a changed grid is refused rather than run on the wrong cells.
+    let meta = String::from_utf8(bytes[40..body].to_vec()).unwrap();
+    let digits: Vec<usize> = meta.char_indices().filter(|(_, c)| c.is_ascii_digit()).map(|(i, _)| i).collect();
+    for round in 0..200 {
+        let mut b = bytes.clone();
+        let i = digits[(next() % digits.len() as u64) as usize];
+        let d = b'0' + ((b[40 + i] - b'0' + 1 + (next() % 9) as u8) % 10);
+        b[40 + i] = d;
+        reseal(&mut b);
+        let r = std::panic::catch_unwind(|| run(&b)).unwrap_or_else(|_| panic!("metadata round {round} panicked"));
+        if let Err(e) = r {
+            assert!(!e.is_empty());
+        }
+    }
+    let grid = meta.find("x = [-40.0, 40.0, 2.0]").expect("the fixture grid");
+    let mut b = bytes.clone();
+    b[40 + grid..40 + grid + 22].copy_from_slice(b"x = [-20.0, 20.0, 1.0]");
+    reseal(&mut b);
+    let e = run(&b).unwrap_err();
+    assert!(e.contains("disagree"), "{e}");
+}
+
+/// The load-time shape check accepts every network we ship: each config at the fixtures'
+/// reduced geometry (as `networks.rs` builds them), lowered with fresh weights.
+#[test]
+fn every_shipped_network_passes_the_shape_check() {
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(bdc_nn::fixtures_root().join("net_bdc_t.json")).unwrap()).unwrap();
+    let reduced = NetConfig::from_fixture_args(&json["args"]).unwrap();
+    let device = Device::flex();
+    let mut checked = 0;
+    for entry in std::fs::read_dir(PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../configs")).unwrap() {
+        let path = entry.unwrap().path();
+        let full = NetConfig::from_file(&path).unwrap();
+        let mut m = reduced.model.clone();
+        m.img_backbone.kind = full.model.img_backbone.kind.clone();
+        m.img_neck.kind = full.model.img_neck.kind.clone();
+        m.img_neck.with_bn = full.model.img_neck.with_bn;
+        m.img_bev_encoder_backbone.kind = full.model.img_bev_encoder_backbone.kind.clone();
+        m.img_bev_encoder_backbone.with_bn = full.model.img_bev_encoder_backbone.with_bn;
+        m.img_bev_encoder_neck.kind = full.model.img_bev_encoder_neck.kind.clone();
+        m.img_bev_encoder_neck.with_bn = full.model.img_bev_encoder_neck.with_bn;
+        m.occ_head.kind = full.model.occ_head.kind.clone();
+        m.occ_head.with_bn = full.model.occ_head.with_bn;
+        let net = BevDetOcc::new(&m, &device).unwrap();
+        let Ok(lowered) = bdc_occ::lower::network(&net) else {
+            assert!(m.img_backbone.kind != "ResNet", "{}: only BDC-S's binary backbone is not lowered", path.display());
+            continue;
+        };
+        lowered.check_shapes().unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        checked += 1;
+    }
+    assert!(checked >= 12, "{checked} networks checked");
 }

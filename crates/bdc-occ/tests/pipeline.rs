@@ -2,11 +2,10 @@
 //! fixture whose JSON records each camera's resize / crop / flip / rotation.
 use bdc_data::pipeline::ImageAug;
 use bdc_nn::state_dict::StateDict;
-use std::path::PathBuf;
 
 #[test]
 fn augmentation_matrices_match_the_reference() {
-    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/fixtures");
+    let dir = bdc_nn::fixtures_root();
     let json: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("net_bdc_t_flipbda_trainaug.json")).unwrap()).unwrap();
     let inputs = StateDict::from_pth_key(&dir.join("net_bdc_t_flipbda_trainaug.pth"), Some("inputs")).unwrap();

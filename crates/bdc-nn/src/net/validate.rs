@@ -182,6 +182,20 @@ impl ModelConfig {
         }
         let nk = &self.img_bev_encoder_neck;
         channels("img_bev_encoder_neck.in_channels", nk.in_channels)?;
+        // The neck concatenates the first and the deepest stage; the binary `_Up` necks compute
+        // their upsampling width as int(0.8·in), which must be the deepest stage (spec §3.3).
+        let (first, deepest) = (bb.num_channels[0], bb.num_channels[2]);
+        let shapes_neck = self.bev_neck_recipe()?.is_some_and(|r| !r.interpolating_neck());
+        if nk.in_channels != first + deepest || (shapes_neck && (nk.in_channels as f64 * 0.8) as usize != deepest) {
+            return bad(
+                "img_bev_encoder_neck.in_channels",
+                format!(
+                    "{}: the BEV neck in_channels must be first stage {first} + deepest stage {deepest}{}",
+                    nk.in_channels,
+                    if shapes_neck { " with int(0.8·in) = deepest" } else { "" }
+                ),
+            );
+        }
         channels("img_bev_encoder_neck.out_channels", nk.out_channels)?;
         if nx as u128 * ny as u128 * (nk.in_channels.max(nk.out_channels) as u128) > MAX_ELEMENTS {
             return bad("img_bev_encoder_neck", format!("{nx} × {ny} cells × {} channels is too large", nk.in_channels));
