@@ -1,0 +1,95 @@
+//! The command as a hostile user drives it: outputs never land on inputs or on existing files
+//! unasked, absurd thread counts and corrupt model files give one-line errors (never a panic
+//! message or a backtrace), and a config typo is named with its correction.
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("bdc-cli-test-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+fn bdc(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_bdc-occ")).args(args).env("RUST_BACKTRACE", "1").output().expect("the binary runs")
+}
+
+fn as_refs(v: &[String]) -> Vec<&str> {
+    v.iter().map(|s| s.as_str()).collect()
+}
+
+fn p(path: &Path) -> &str {
+    path.to_str().unwrap()
+}
+
+/// Succeeds, or the test fails with what the command printed.
+fn ok(args: &[&str]) -> String {
+    let o = bdc(args);
+    let out = format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+    assert!(o.status.success(), "{args:?} failed:\n{out}");
+    out
+}
+
+/// Fails with exit status 1 and a clean one-message error that contains every needle.
+fn refused(args: &[&str], needles: &[&str]) {
+    let o = bdc(args);
+    let err = String::from_utf8_lossy(&o.stderr).to_string();
+    assert_eq!(o.status.code(), Some(1), "{args:?} should fail:\n{err}");
+    assert!(err.starts_with("error: "), "{args:?}: {err}");
+    assert!(!err.contains("panicked") && !err.contains("backtrace") && !err.contains("RUST_BACKTRACE"), "{args:?} printed a panic:\n{err}");
+    for n in needles {
+        assert!(err.contains(n), "{args:?}: `{n}` missing from:\n{err}");
+    }
+}
+
+#[test]
+fn the_command_refuses_what_would_lose_data_or_crash() {
+    let world = tmp("world");
+    ok(&["synth", "--out", p(&world), "--scenes", "2", "--samples-per-scene", "2"]);
+    refused(&["synth", "--out", p(&world)], &["already exists", "--overwrite"]);
+    let config = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../configs/demo-bdc-t.toml");
+    let run = tmp("run");
+    let train = |extra: &[&str]| {
+        let mut a = vec!["train", "--config", p(&config), "--data", p(&world), "--out", p(&run), "--epochs", "1"];
+        a.extend_from_slice(if extra.is_empty() { &["--batch", "2"] } else { extra });
+        a.iter().map(|s| s.to_string()).collect::<Vec<_>>()
+    };
+    ok(&as_refs(&train(&[])));
+    refused(&as_refs(&train(&[])), &["--resume", "--overwrite"]);
+    refused(&as_refs(&train(&["--batch", "0"])), &["--batch 0"]);
+    refused(&as_refs(&train(&["--workers", "100000"])), &["--workers 100000"]);
+
+    // export: never onto its inputs, never over a file unasked.
+    let model = run.join("model.bdc");
+    ok(&["export", "--run", p(&run), "--out", p(&model)]);
+    refused(&["export", "--run", p(&run), "--out", p(&model)], &["already exists", "--overwrite"]);
+    ok(&["export", "--run", p(&run), "--out", p(&model), "--overwrite"]);
+    let epoch = std::fs::read_dir(&run).unwrap().map(|e| e.unwrap().path()).find(|d| d.join("ema.safetensors").is_file()).unwrap();
+    for input in [epoch.join("ema.safetensors"), run.join("config.toml")] {
+        let before = std::fs::read(&input).unwrap();
+        refused(&["export", "--run", p(&run), "--out", p(&input), "--overwrite"], &["is an input"]);
+        assert_eq!(std::fs::read(&input).unwrap(), before, "{} was touched", input.display());
+    }
+    refused(&["eval", "--run", p(&run), "--data", p(&world), "--json", p(&run.join("config.toml"))], &["is an input"]);
+
+    // infer: thread counts capped, outputs guarded, corrupt files refused without a panic.
+    refused(&["infer", "--model", p(&model), "--data", p(&world), "--threads", "100000"], &["--threads 100000", "at most"]);
+    refused(&["infer", "--model", p(&model), "--data", p(&world), "--out", p(&world)], &["holds", "input"]);
+    let out = ok(&["infer", "--model", p(&model), "--data", p(&world), "--threads", "2"]);
+    assert!(out.contains("mIoU"), "{out}");
+    let bytes = std::fs::read(&model).unwrap();
+    let cut = run.join("cut.bdc");
+    std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
+    refused(&["infer", "--model", p(&cut), "--data", p(&world)], &["cut.bdc", "truncated"]);
+    let flipped = run.join("flipped.bdc");
+    let mut b = bytes.clone();
+    let i = b.len() - 1000;
+    b[i] ^= 0x40;
+    std::fs::write(&flipped, &b).unwrap();
+    refused(&["infer", "--model", p(&flipped), "--data", p(&world)], &["flipped.bdc", "checksum"]);
+
+    // A config typo: named, with the correction.
+    let typo = run.with_extension("typo.toml");
+    std::fs::write(&typo, std::fs::read_to_string(&config).unwrap().replace("base_channels", "base_channel")).unwrap();
+    refused(&["cost", "--config", p(&typo)], &["base_channel", "did you mean `base_channels`"]);
+}
