@@ -286,7 +286,7 @@ pub fn run_full(configs: &Path, threads: usize, min_seconds: f64, work: &Path) -
         for (c, s) in [(128usize, 100usize), (256, 50), (512, 25)] {
             let unit = bdc_nn::units::BdcUnit::new(&bdc_nn::units::BdcConfig::v3(false), c, c, 1, &device)?;
             let sd = bdc_nn::state_dict::collect(&unit);
-            let engine_unit = crate::lower::bdc_unit(&sd, "", 1)?;
+            let engine_unit = crate::lower::bdc_unit(&sd, "", &unit)?;
             let x = BurnTensor::<4>::random([1, c, s, s], Distribution::Normal(0.0, 1.0), &device);
             let xv = x.clone().into_data().convert::<f32>().try_into_vec::<f32>().unwrap_or_default();
             let xe = Tensor::from_nchw(1, c, s, s, &xv);

@@ -34,9 +34,6 @@ fn get<'a>(sd: &'a StateDict, prefix: &str, name: &str, shape: Option<&[usize]>)
     Ok(e)
 }
 
-fn has(sd: &StateDict, prefix: &str, name: &str) -> bool {
-    sd.get(&key(prefix, name)).is_some()
-}
 
 /// Inference BN (`weight`, `bias`, `running_mean`, `running_var`) as an affine.
 pub fn bn(sd: &StateDict, prefix: &str, c: usize) -> Result<Affine> {
@@ -74,61 +71,66 @@ fn binarized(w: &[f32], co: usize) -> Vec<f32> {
     out
 }
 
-/// A BDC unit (`BinaryConv2dBDC`, V0–V3 by what its keys hold) at `prefix`.
-pub fn bdc_unit(sd: &StateDict, prefix: &str, stride: usize) -> Result<BdcUnit> {
-    let k0 = key(prefix, "binary_conv_relu.0.weight");
-    let first_w = get(sd, prefix, "binary_conv_relu.0.weight", None)?;
-    let (c_first, ci, k_first) = conv_shape(first_w, &k0)?;
+/// A BDC unit (`BinaryConv2dBDC`, V0–V3) at `prefix`, lowered by walking the training graph's
+/// unit: its main path (conv, norm, activation per stage), the optional per-channel weight
+/// branch and the optional identity BN fix the structure, and each tensor is read by the key
+/// path the walk is at. The first conv is packed (binary activations); the later stages see
+/// real activations and run as float GEMMs on ±α weights (spec §1.2: one sign per unit).
+pub fn bdc_unit(sd: &StateDict, prefix: &str, u: &bdc_nn::units::BdcUnit) -> Result<BdcUnit> {
+    use bdc_nn::units::bdc::{BranchLayer, MainPathLayer};
+    let (ci, stride) = (u.in_channels, u.stride);
     let sign = SignStep {
         scale: get(sd, prefix, "move0.k", Some(&[1, ci, 1, 1]))?.values.clone(),
         shift: get(sd, prefix, "move0.b", Some(&[1, ci, 1, 1]))?.values.clone(),
     };
-    let with_bn = has(sd, prefix, "binary_conv_relu.1.weight");
-    let stage_bn = |s: usize, c: usize| -> Result<Option<Affine>> {
-        if with_bn {
-            Ok(Some(bn(sd, &key(prefix, &format!("binary_conv_relu.{}", 3 * s + 1)), c)?))
-        } else {
-            Ok(None)
-        }
-    };
-    let weights = BinaryConvWeights::from_latent(&first_w.values, c_first, ci, k_first);
-    let output = folded_output(&weights, stage_bn(0, c_first)?.as_ref(), rprelu(sd, &key(prefix, "binary_conv_relu.2"), c_first)?, false);
-    let first = BinaryLayer { weights, stride, output };
+    let layers = &u.binary_conv_relu;
+    if layers.is_empty() || layers.len() % 3 != 0 {
+        bail!("`{prefix}`: a BDC main path of {} layers (conv, norm, activation per stage)", layers.len());
+    }
+    let mut first = None;
     let mut rest = Vec::new();
-    let mut c = c_first;
-    let mut s = 1;
-    while has(sd, prefix, &format!("binary_conv_relu.{}.weight", 3 * s)) {
+    let mut c = ci;
+    for (s, stage) in layers.chunks_exact(3).enumerate() {
+        let (MainPathLayer::Conv(conv), MainPathLayer::Norm(norm), MainPathLayer::Act(_)) = (&stage[0], &stage[1], &stage[2]) else {
+            bail!("`{prefix}`: BDC stage {s} is not conv, norm, activation");
+        };
         let kname = format!("binary_conv_relu.{}.weight", 3 * s);
-        let e = get(sd, prefix, &kname, None)?;
-        let (co, cin, k) = conv_shape(e, &key(prefix, &kname))?;
+        let [co, cin, k, _] = conv.weight.dims();
+        let e = get(sd, prefix, &kname, Some(&[co, cin, k, k]))?;
         if cin != c {
             bail!("`{}` takes {cin} channels, the previous conv gives {c}", key(prefix, &kname));
         }
-        let bn_s = stage_bn(s, co)?;
-        let conv = FloatConv::from_oihw(&binarized(&e.values, co), None, bn_s.as_ref(), co, cin, k, 1, k / 2);
-        rest.push(RealBinaryStage { conv, rprelu: rprelu(sd, &key(prefix, &format!("binary_conv_relu.{}", 3 * s + 2)), co)? });
+        let bn_s = norm.as_ref().map(|_| bn(sd, &key(prefix, &format!("binary_conv_relu.{}", 3 * s + 1)), co)).transpose()?;
+        let act = rprelu(sd, &key(prefix, &format!("binary_conv_relu.{}", 3 * s + 2)), co)?;
+        if s == 0 {
+            let weights = BinaryConvWeights::from_latent(&e.values, co, cin, k);
+            let output = folded_output(&weights, bn_s.as_ref(), act, false);
+            first = Some(BinaryLayer { weights, stride, output });
+        } else {
+            let conv = FloatConv::from_oihw(&binarized(&e.values, co), None, bn_s.as_ref(), co, cin, k, 1, k / 2);
+            rest.push(RealBinaryStage { conv, rprelu: act });
+        }
         c = co;
-        s += 1;
     }
     let co = c;
-    let branch = if has(sd, prefix, "se_block.fc.0.weight") {
-        let mut convs = Vec::new();
-        let mut acts = Vec::new();
-        let mut i = 0;
-        while has(sd, prefix, &format!("se_block.fc.{i}.weight")) || has(sd, prefix, &format!("se_block.fc.{i}.pr_prelu.weight")) {
-            if has(sd, prefix, &format!("se_block.fc.{i}.weight")) {
-                let e = get(sd, prefix, &format!("se_block.fc.{i}.weight"), Some(&[co, co, 1, 1]))?;
-                convs.push(FloatConv::from_oihw(&binarized(&e.values, co), None, None, co, co, 1, 1, 0));
-            } else {
-                acts.push(rprelu(sd, &key(prefix, &format!("se_block.fc.{i}")), co)?);
+    let branch = match &u.se_block {
+        None => None,
+        Some(b) => {
+            let (mut convs, mut acts) = (Vec::new(), Vec::new());
+            for (i, layer) in b.fc.iter().enumerate() {
+                match layer {
+                    BranchLayer::Conv(_) => {
+                        let e = get(sd, prefix, &format!("se_block.fc.{i}.weight"), Some(&[co, co, 1, 1]))?;
+                        convs.push(FloatConv::from_oihw(&binarized(&e.values, co), None, None, co, co, 1, 1, 0));
+                    }
+                    BranchLayer::Act(_) => acts.push(rprelu(sd, &key(prefix, &format!("se_block.fc.{i}")), co)?),
+                }
             }
-            i += 1;
+            Some(ChannelWeightBranch { convs, acts, channels: co })
         }
-        Some(ChannelWeightBranch { convs, acts, channels: co })
-    } else {
-        None
     };
-    let identity_bn = if has(sd, prefix, "bn_fp.weight") { Some(bn(sd, &key(prefix, "bn_fp"), co)?) } else { None };
+    let identity_bn = u.bn_fp.as_ref().map(|_| bn(sd, &key(prefix, "bn_fp"), co)).transpose()?;
+    let first = first.ok_or_else(|| anyhow::anyhow!("`{prefix}`: a BDC unit without convs"))?;
     Ok(BdcUnit { ci, co, stride, sign, first, rest, branch, identity_bn })
 }
 
@@ -268,11 +270,11 @@ fn any_unit(sd: &StateDict, prefix: &str, u: &AnyUnit) -> Result<BinModule> {
 
     let pair = |shape, a: BinModule, b: BinModule| BinModule::Pair(Pair { shape, biconv_1: Box::new(a), biconv_2: Box::new(b) });
     match u {
-        AnyUnit::Bdc(b) => Ok(BinModule::Unit(bdc_unit(sd, prefix, b.stride)?)),
+        AnyUnit::Bdc(b) => Ok(BinModule::Unit(bdc_unit(sd, prefix, b)?)),
         AnyUnit::BdcPair(p) => Ok(pair(
             p.shape,
-            BinModule::Unit(bdc_unit(sd, &key(prefix, "biconv_1"), p.biconv_1.stride)?),
-            BinModule::Unit(bdc_unit(sd, &key(prefix, "biconv_2"), p.biconv_2.stride)?),
+            BinModule::Unit(bdc_unit(sd, &key(prefix, "biconv_1"), &p.biconv_1)?),
+            BinModule::Unit(bdc_unit(sd, &key(prefix, "biconv_2"), &p.biconv_2)?),
         )),
         AnyUnit::Basic(b) => basic_unit(sd, prefix, b),
         AnyUnit::Bbcu(b) => {
