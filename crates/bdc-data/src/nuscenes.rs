@@ -2,7 +2,7 @@
 //! the per-sample camera set the network consumes (spec §3.2–3.3, §4): six camera images in the
 //! fixed order, each with its intrinsics, sensor→ego and ego→global at that camera's own
 //! timestamp, plus the Occ3D labels path `gts/<scene_name>/<sample_token>/labels.npz`.
-use crate::error::{io_err, DataError, Result};
+use crate::error::{io_err, missing, DataError, Result};
 use crate::geometry::{pose, Mat3, Mat4};
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
@@ -117,7 +117,7 @@ pub struct SampleInfo {
 fn read_table<T: for<'de> Deserialize<'de>>(dir: &Path, name: &str) -> Result<Vec<T>> {
     let path = dir.join(format!("{name}.json"));
     let text = std::fs::read_to_string(&path).map_err(|e| io_err(&path, e))?;
-    serde_json::from_str(&text).map_err(|e| DataError::Json { path, table: name.into(), reason: e.to_string() })
+    serde_json::from_str(&text).map_err(|source| DataError::Json { path, table: name.into(), source })
 }
 
 /// A pose record is usable: a finite translation and a rotation that is a unit quaternion up to
@@ -147,7 +147,7 @@ impl NuScenes {
     pub fn open(root: &Path, version: &str) -> Result<Self> {
         let dir = root.join(version);
         if !dir.is_dir() {
-            return Err(io_err(&dir, "no such nuScenes table folder (is --data the dataset root, and the version right?)"));
+            return Err(missing(&dir, "no such nuScenes table folder (is --data the dataset root, and the version right?)"));
         }
         let scenes: Vec<Scene> = read_table(&dir, "scene")?;
         let samples = by_token(read_table::<Sample>(&dir, "sample")?, |r| r.token.clone());
@@ -184,8 +184,8 @@ impl NuScenes {
         found.sort();
         match found.len() {
             1 => Ok(found.remove(0)),
-            0 => Err(io_err(root, "no nuScenes version folder (with sample.json) found")),
-            _ => Err(io_err(root, format!("several versions found ({}); pass one", found.join(", ")))),
+            0 => Err(missing(root, "no nuScenes version folder (with sample.json) found")),
+            _ => Err(missing(root, format!("several versions found ({}); pass one", found.join(", ")))),
         }
     }
 
@@ -287,7 +287,7 @@ pub fn official_split() -> SplitFile {
 impl SplitFile {
     pub fn load(path: &Path) -> Result<Self> {
         let text = std::fs::read_to_string(path).map_err(|e| io_err(path, e))?;
-        serde_json::from_str(&text).map_err(|e| DataError::Json { path: path.into(), table: "splits".into(), reason: e.to_string() })
+        serde_json::from_str(&text).map_err(|source| DataError::Json { path: path.into(), table: "splits".into(), source })
     }
 
     pub fn scenes(&self, split: &str) -> Result<&[String]> {

@@ -59,11 +59,12 @@ impl Occ3dLabels {
         if !path.is_file() {
             return Err(bad("file not found".into()));
         }
-        let mut npz = npyz::npz::NpzArchive::open(path).map_err(|e| bad(format!("not a readable npz archive ({e})")))?;
+        let unreadable = |what: String| move |source: std::io::Error| DataError::LabelsRead { path: path.to_path_buf(), what, source };
+        let mut npz = npyz::npz::NpzArchive::open(path).map_err(unreadable("not a readable npz archive".into()))?;
         let mut read = |name: &str| -> Result<(Vec<usize>, Vec<u8>)> {
             let arr = npz
                 .by_name(name)
-                .map_err(|e| bad(format!("array `{name}` is unreadable ({e})")))?
+                .map_err(unreadable(format!("array `{name}` is unreadable")))?
                 .ok_or_else(|| bad(format!("array `{name}` is missing")))?;
             let shape: Vec<usize> = arr.shape().iter().map(|&v| v as usize).collect();
             let dtype = arr.dtype().descr().trim_matches(|c| c == '\'' || c == '"').to_string();
@@ -75,9 +76,9 @@ impl Occ3dLabels {
                 .ok_or_else(|| bad(format!("array `{name}` has shape {shape:?}, more than the {limit} voxels expected")))?;
             let fortran = arr.order() == npyz::Order::Fortran;
             let values: Vec<u8> = if dtype.ends_with("u1") {
-                arr.into_vec::<u8>().map_err(|e| bad(format!("array `{name}` is truncated ({e})")))?
+                arr.into_vec::<u8>().map_err(unreadable(format!("array `{name}` is truncated")))?
             } else if dtype.ends_with("b1") {
-                arr.into_vec::<bool>().map_err(|e| bad(format!("array `{name}` is truncated ({e})")))?.into_iter().map(u8::from).collect()
+                arr.into_vec::<bool>().map_err(unreadable(format!("array `{name}` is truncated")))?.into_iter().map(u8::from).collect()
             } else {
                 return Err(bad(format!("array `{name}` has dtype {dtype}, expected uint8")));
             };
@@ -109,7 +110,7 @@ impl Occ3dLabels {
     /// Writes a `labels.npz` (deflate-compressed, like `np.savez_compressed`) through a temporary
     /// file and a rename.
     pub fn save(&self, path: &Path) -> Result<()> {
-        let err = |e: std::io::Error| DataError::Io { path: path.to_path_buf(), reason: e.to_string() };
+        let err = |source: std::io::Error| DataError::Io { path: path.to_path_buf(), source };
         if let Some(dir) = path.parent() {
             std::fs::create_dir_all(dir).map_err(err)?;
         }

@@ -147,12 +147,12 @@ pub fn load_image_sized(path: &Path, expected: Option<(u32, u32)>) -> Result<Rgb
         return Err(bad("file not found".into()));
     }
     if let Some((w, h)) = expected {
-        let found = image::image_dimensions(path).map_err(|e| bad(e.to_string()))?;
+        let found = image::image_dimensions(path).map_err(|source| DataError::ImageCodec { path: path.to_path_buf(), source })?;
         if found != (w, h) {
             return Err(bad(format!("the image is {}×{}, sample_data records {w}×{h}", found.0, found.1)));
         }
     }
-    image::open(path).map(|i| i.to_rgb8()).map_err(|e| bad(e.to_string()))
+    image::open(path).map(|i| i.to_rgb8()).map_err(|source| DataError::ImageCodec { path: path.to_path_buf(), source })
 }
 
 /// Decodes a camera image, naming the file on failure.

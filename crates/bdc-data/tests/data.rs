@@ -86,7 +86,7 @@ fn broken_files_give_errors_that_name_them() {
     let cut = dir.join("labels.npz");
     std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
     let e = Occ3dLabels::load(&cut, None).unwrap_err();
-    assert!(matches!(e, DataError::Labels { .. }) && e.to_string().contains("labels.npz"), "{e}");
+    assert!(matches!(e, DataError::Labels { .. } | DataError::LabelsRead { .. }) && e.to_string().contains("labels.npz"), "{e}");
     // Wrong shape for the config, and a missing array.
     let e = Occ3dLabels::load(&info.labels, Some([200, 200, 16])).unwrap_err();
     assert!(e.to_string().contains("[40, 40, 16]") && e.to_string().contains("[200, 200, 16]"), "{e}");

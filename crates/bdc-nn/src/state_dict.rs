@@ -24,8 +24,12 @@ pub struct StateDict {
     pub entries: BTreeMap<String, Entry>,
 }
 
-fn read_err(path: &Path, reason: impl std::fmt::Display) -> NnError {
-    NnError::Read { path: path.display().to_string(), reason: reason.to_string() }
+fn read_err(path: &Path, source: impl Into<crate::error::BoxError>) -> NnError {
+    NnError::Read { path: path.display().to_string(), source: source.into() }
+}
+
+fn malformed(path: &Path, reason: impl Into<String>) -> NnError {
+    NnError::Malformed { path: path.display().to_string(), reason: reason.into() }
 }
 
 /// Converts raw little-endian bytes of a PyTorch tensor to f32.
@@ -78,7 +82,7 @@ impl StateDict {
     /// keys joined with dots).
     pub fn from_pth_key(path: &Path, top_level_key: Option<&str>) -> Result<Self> {
         if !path.is_file() {
-            return Err(read_err(path, "no such file"));
+            return Err(malformed(path, "no such file"));
         }
         let reader = match top_level_key {
             Some(key) => PytorchReader::with_top_level_key(path, key),
@@ -87,13 +91,13 @@ impl StateDict {
         .map_err(|e| read_err(path, e))?;
         let mut entries = BTreeMap::new();
         for (name, tensor) in reader.tensors() {
-            let bytes = tensor.read().map_err(|e| read_err(path, format!("tensor `{name}`: {e}")))?;
+            let bytes = tensor.read().map_err(|e| malformed(path, format!("tensor `{name}` cannot be read: {e}")))?;
             let dtype = tensor.dtype();
             if bytes.len() != tensor.byte_len() {
-                return Err(read_err(path, format!("tensor `{name}` is truncated")));
+                return Err(malformed(path, format!("tensor `{name}` is truncated")));
             }
             let values = bytes_to_f32(&bytes, dtype)
-                .ok_or_else(|| read_err(path, format!("tensor `{name}` has unsupported dtype {dtype:?}")))?;
+                .ok_or_else(|| malformed(path, format!("tensor `{name}` has unsupported dtype {dtype:?}")))?;
             let integer = !matches!(dtype, PtDType::F32 | PtDType::F64 | PtDType::F16 | PtDType::BF16);
             entries.insert(name.clone(), Entry { shape: tensor.shape().to_vec(), values, integer });
         }
@@ -124,7 +128,7 @@ impl StateDict {
                     (_, Ok(sd)) if !sd.is_empty() => Ok(sd),
                     (Err(e), _) => Err(e),
                     (_, Err(e)) => Err(e),
-                    (Ok(_), Ok(_)) => Err(read_err(path, "the file holds no tensors")),
+                    (Ok(_), Ok(_)) => Err(malformed(path, "the file holds no tensors")),
                 }
             }
         }
@@ -140,10 +144,10 @@ impl StateDict {
                 safetensors::Dtype::F64 => (PtDType::F64, false),
                 safetensors::Dtype::I64 => (PtDType::I64, true),
                 safetensors::Dtype::I32 => (PtDType::I32, true),
-                other => return Err(read_err(path, format!("tensor `{name}` has unsupported dtype {other:?}"))),
+                other => return Err(malformed(path, format!("tensor `{name}` has unsupported dtype {other:?}"))),
             };
             let values = bytes_to_f32(view.data(), dtype)
-                .ok_or_else(|| read_err(path, format!("tensor `{name}` is malformed")))?;
+                .ok_or_else(|| malformed(path, format!("tensor `{name}` is malformed")))?;
             entries.insert(name.clone(), Entry { shape: view.shape().to_vec(), values, integer });
         }
         Ok(Self { entries })
@@ -159,7 +163,7 @@ impl StateDict {
 
     /// The safetensors bytes of this dict. Integer entries are written as int64.
     pub fn to_safetensors_bytes(&self) -> Result<Vec<u8>> {
-        let werr = |e: &dyn std::fmt::Display| NnError::Write { path: "(safetensors in memory)".into(), reason: e.to_string() };
+        let werr = |e: safetensors::SafeTensorError| NnError::Write { path: "(safetensors in memory)".into(), source: e.into() };
         let mut buffers: Vec<(String, safetensors::Dtype, Vec<usize>, Vec<u8>)> = Vec::new();
         for (name, e) in &self.entries {
             let (dtype, bytes) = if e.integer {
@@ -171,19 +175,19 @@ impl StateDict {
         }
         let views: Vec<(String, safetensors::tensor::TensorView)> = buffers
             .iter()
-            .map(|(n, d, s, b)| Ok((n.clone(), safetensors::tensor::TensorView::new(*d, s.clone(), b).map_err(|e| werr(&e))?)))
+            .map(|(n, d, s, b)| Ok((n.clone(), safetensors::tensor::TensorView::new(*d, s.clone(), b).map_err(werr)?)))
             .collect::<Result<_>>()?;
-        safetensors::serialize(views, None).map_err(|e| werr(&e))
+        safetensors::serialize(views, None).map_err(werr)
     }
 
     /// Writes safetensors through a temporary file and a rename, so a crash never leaves a
     /// half-written file under the final name.
     pub fn save_safetensors(&self, path: &Path) -> Result<()> {
-        let werr = |e: &dyn std::fmt::Display| NnError::Write { path: path.display().to_string(), reason: e.to_string() };
+        let werr = |e: std::io::Error| NnError::Write { path: path.display().to_string(), source: e.into() };
         let data = self.to_safetensors_bytes()?;
         let tmp = path.with_extension("safetensors.tmp");
-        std::fs::write(&tmp, &data).map_err(|e| werr(&e))?;
-        std::fs::rename(&tmp, path).map_err(|e| werr(&e))?;
+        std::fs::write(&tmp, &data).map_err(werr)?;
+        std::fs::rename(&tmp, path).map_err(werr)?;
         Ok(())
     }
 }

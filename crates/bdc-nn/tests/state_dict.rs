@@ -52,7 +52,7 @@ fn truncated_pth_is_an_error_not_a_panic() {
         let p = tmp(&format!("truncated_{cut}.pth"));
         std::fs::write(&p, &bytes[..cut]).unwrap();
         let err = StateDict::from_pth(&p).expect_err("truncated file must be refused");
-        assert!(matches!(err, NnError::Read { .. }), "{err}");
+        assert!(matches!(err, NnError::Read { .. } | NnError::Malformed { .. }), "{err}");
         assert!(err.to_string().contains(&p.display().to_string()), "error names the file: {err}");
     }
     let missing = StateDict::from_pth(&tmp("does_not_exist.pth")).unwrap_err();

@@ -4,7 +4,7 @@
 pub mod render;
 pub mod world;
 
-use crate::error::{io_err, Result};
+use crate::error::{io_err, DataError, Result};
 use crate::geometry::{mat_to_quat, Mat3, Mat4};
 use crate::nuscenes::{CalibratedSensor, EgoPose, Sample, SampleData, Scene, Sensor, SplitFile, CAMERAS};
 use crate::occ3d::Occ3dLabels;
@@ -87,7 +87,7 @@ fn token(rng: &mut Rng) -> String {
 
 fn write_json<T: Serialize>(dir: &Path, name: &str, value: &T) -> Result<()> {
     let path = dir.join(format!("{name}.json"));
-    let text = serde_json::to_string_pretty(value).map_err(|e| io_err(&path, e))?;
+    let text = serde_json::to_string_pretty(value).map_err(|source| DataError::Json { path: path.clone(), table: name.to_string(), source })?;
     std::fs::write(&path, text).map_err(|e| io_err(&path, e))
 }
 
@@ -172,7 +172,7 @@ pub fn synthesize(out: &Path, opts: &SynthOptions, progress: &(dyn Fn(usize, usi
                 let rel = format!("samples/{}/{}__{}__{}.jpg", cam.channel, name, cam.channel, cts);
                 let path = out.join(&rel);
                 std::fs::create_dir_all(path.parent().unwrap()).map_err(|e| io_err(&path, e))?;
-                img.save_with_format(&path, image::ImageFormat::Jpeg).map_err(|e| io_err(&path, e))?;
+                img.save_with_format(&path, image::ImageFormat::Jpeg).map_err(|source| DataError::ImageCodec { path: path.clone(), source })?;
                 channel_files.push((ci, cts, cego, rel, w, h, "jpg"));
             }
             let rel = format!("samples/LIDAR_TOP/{name}__LIDAR_TOP__{ts}.pcd.bin");

@@ -214,7 +214,7 @@ impl NetConfig {
 
     pub fn from_file(path: &std::path::Path) -> Result<Self> {
         let text = std::fs::read_to_string(path)
-            .map_err(|e| NnError::Read { path: path.display().to_string(), reason: e.to_string() })?;
+            .map_err(|source| NnError::ReadConfig { path: path.display().to_string(), source })?;
         let parsed = match path.extension().and_then(|e| e.to_str()) {
             Some("json") => serde_json::from_str(&text).map_err(|e| e.to_string()),
             _ => toml::from_str(&text).map_err(|e| e.to_string()),
