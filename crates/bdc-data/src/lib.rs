@@ -2,7 +2,9 @@
 //! `labels.npz`), the image pipeline of the reference, and a procedural driving world that
 //! writes the very same files.
 pub mod error;
-pub mod geometry;
+/// The project's one copy of the rigid-transform helpers lives with the engine (which a
+/// deployment takes alone); the reader and the synthetic world use it.
+pub use bdc_engine::geometry;
 pub mod loader;
 pub mod metric;
 pub mod nuscenes;

@@ -2,7 +2,9 @@
 //! frustum of every camera lifted into the key-ego frame and the BEV cell of every frustum
 //! point. It depends only on the calibration, so it lives here, with the engine: a deployment
 //! computes its pooling plan without the training graph, and the training graph (`bdc-nn`)
-//! uses this same code, so both always agree on which point goes where.
+//! uses this same code, so both always agree on which point goes where. The small rigid-
+//! transform helpers (quaternions as nuScenes stores them, 4×4 row-major matrices) are the
+//! project's one copy: the data crate and the synthetic world use them too.
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 #[error("view transformer: {0}")]
@@ -73,6 +75,56 @@ pub struct CameraGeometry {
     pub bda: Vec<Mat3>,
 }
 
+/// Rotation matrix of a unit quaternion `[w, x, y, z]` (normalised first).
+pub fn quat_to_mat(q: [f64; 4]) -> Mat3 {
+    let n = (q.iter().map(|v| v * v).sum::<f64>()).sqrt().max(1e-300);
+    let [w, x, y, z] = q.map(|v| v / n);
+    [
+        [1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - w * z), 2.0 * (x * z + w * y)],
+        [2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - w * x)],
+        [2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)],
+    ]
+}
+
+/// Quaternion `[w, x, y, z]` of a rotation matrix (Shepperd's method).
+pub fn mat_to_quat(m: &Mat3) -> [f64; 4] {
+    let tr = m[0][0] + m[1][1] + m[2][2];
+    if tr > 0.0 {
+        let s = (tr + 1.0).sqrt() * 2.0;
+        [0.25 * s, (m[2][1] - m[1][2]) / s, (m[0][2] - m[2][0]) / s, (m[1][0] - m[0][1]) / s]
+    } else if m[0][0] > m[1][1] && m[0][0] > m[2][2] {
+        let s = (1.0 + m[0][0] - m[1][1] - m[2][2]).sqrt() * 2.0;
+        [(m[2][1] - m[1][2]) / s, 0.25 * s, (m[0][1] + m[1][0]) / s, (m[0][2] + m[2][0]) / s]
+    } else if m[1][1] > m[2][2] {
+        let s = (1.0 + m[1][1] - m[0][0] - m[2][2]).sqrt() * 2.0;
+        [(m[0][2] - m[2][0]) / s, (m[0][1] + m[1][0]) / s, 0.25 * s, (m[1][2] + m[2][1]) / s]
+    } else {
+        let s = (1.0 + m[2][2] - m[0][0] - m[1][1]).sqrt() * 2.0;
+        [(m[1][0] - m[0][1]) / s, (m[0][2] + m[2][0]) / s, (m[1][2] + m[2][1]) / s, 0.25 * s]
+    }
+}
+
+/// `[[R, t], [0, 1]]` from a quaternion and a translation.
+pub fn pose(q: [f64; 4], t: [f64; 3]) -> Mat4 {
+    let r = quat_to_mat(q);
+    [
+        [r[0][0], r[0][1], r[0][2], t[0]],
+        [r[1][0], r[1][1], r[1][2], t[1]],
+        [r[2][0], r[2][1], r[2][2], t[2]],
+        [0.0, 0.0, 0.0, 1.0],
+    ]
+}
+
+pub fn rot_z(yaw: f64) -> Mat3 {
+    let (s, c) = yaw.sin_cos();
+    [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]
+}
+
+/// Applies a rigid 4×4 to a point.
+pub fn apply(m: &Mat4, p: [f64; 3]) -> [f64; 3] {
+    [0, 1, 2].map(|i| m[i][0] * p[0] + m[i][1] * p[1] + m[i][2] * p[2] + m[i][3])
+}
+
 pub fn mat_mul4(a: &Mat4, b: &Mat4) -> Mat4 {
     let mut r = [[0.0; 4]; 4];
     for i in 0..4 {
@@ -129,11 +181,11 @@ pub fn invert3(m: &Mat3) -> Option<Mat3> {
     Some([[inv[0][0], inv[0][1], inv[0][2]], [inv[1][0], inv[1][1], inv[1][2]], [inv[2][0], inv[2][1], inv[2][2]]])
 }
 
-fn mat3_vec(m: &Mat3, v: [f64; 3]) -> [f64; 3] {
+pub fn mat3_vec(m: &Mat3, v: [f64; 3]) -> [f64; 3] {
     [0, 1, 2].map(|i| m[i][0] * v[0] + m[i][1] * v[1] + m[i][2] * v[2])
 }
 
-fn mat3_mul(a: &Mat3, b: &Mat3) -> Mat3 {
+pub fn mat3_mul(a: &Mat3, b: &Mat3) -> Mat3 {
     let mut r = [[0.0; 3]; 3];
     for i in 0..3 {
         for j in 0..3 {

@@ -157,7 +157,7 @@ fn shade(world: &World, hit: Option<(f64, u8, [f64; 3], Option<usize>)>, o: [f64
 
 /// Renders one camera at scene time `t` (seconds) given the ego pose at that time.
 pub fn render_camera(world: &World, cam: &CameraRig, ego2global: &Mat4, t: f64) -> image::RgbImage {
-    let cam2global = crate::geometry::mat4_mul(ego2global, &cam.sensor2ego);
+    let cam2global = crate::geometry::mat_mul4(ego2global, &cam.sensor2ego);
     let origin = apply(&cam2global, [0.0, 0.0, 0.0]);
     let rot: Mat3 = [0, 1, 2].map(|i| [cam2global[i][0], cam2global[i][1], cam2global[i][2]]);
     let candidates = world.near(origin[0], origin[1], 120.0, t);
