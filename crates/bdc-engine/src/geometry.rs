@@ -1,4 +1,4 @@
-//! Camera geometry of the LSS view transform (spec §3.2, DESIGN "Geometry in f64"): the
+//! Camera geometry of the LSS view transform (spec §3.2, ARCHITECTURE.md "Conventions"): the
 //! frustum of every camera lifted into the key-ego frame and the BEV cell of every frustum
 //! point. It depends only on the calibration, so it lives here, with the engine: a deployment
 //! computes its pooling plan without the training graph, and the training graph (`bdc-nn`)

@@ -1,4 +1,4 @@
-//! Which instruction set the kernels use, chosen at run time (DESIGN.md "Engine layout").
+//! Which instruction set the kernels use, chosen at run time (ARCHITECTURE.md "Engine layout").
 //!
 //! `BDC_ENGINE_ISA=scalar|avx2|avx512` forces a path (tests and benchmarks run every path
 //! side by side); asking for one the CPU lacks falls back to the best it has, so a forced

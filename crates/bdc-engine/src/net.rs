@@ -1,4 +1,4 @@
-//! The whole network in the engine (DESIGN.md "The one picture"): image backbone, image neck,
+//! The whole network in the engine (ARCHITECTURE.md "The one picture"): image backbone, image neck,
 //! the LSS view transform, the BEV encoder and the occupancy head, each a plain struct holding
 //! lowered weights. Binary parts are BDC units and their module shapes; float parts are
 //! `FloatConv`s with BN folded.

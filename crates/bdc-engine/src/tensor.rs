@@ -1,4 +1,4 @@
-//! The engine's two activation layouts (DESIGN.md "Layouts"): NHWC f32, and NHWC sign bits
+//! The engine's two activation layouts (ARCHITECTURE.md "Layouts"): NHWC f32, and NHWC sign bits
 //! packed along channels into u64 words, bit `c % 64` of word `c / 64` set when the value is
 //! negative (LCE's convention: the bit is the sign bit, so XOR marks a product of −1).
 //! The unused high bits of a pixel's last word are always 0, in weights and activations

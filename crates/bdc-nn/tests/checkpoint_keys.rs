@@ -1,5 +1,5 @@
 //! Our module tree for the shipped configs yields exactly the state-dict keys (names, shapes,
-//! order) of the authors' real checkpoints, dumped in `shared/spec/keys/`.
+//! order) of the authors' real checkpoints, dumped beside the spec (`../shared/spec/keys/`, data the test reads; ARCHITECTURE.md "Spec digest" §5).
 use bdc_nn::burn::tensor::Device;
 use bdc_nn::net::{BevDetOcc, NetConfig};
 use bdc_nn::state_dict::{load, module_keys, LoadMode, StateDict};

@@ -1,5 +1,5 @@
 //! `bdc-occ check-fixtures`: runs the golden fixtures made by the authors' PyTorch modules
-//! (`shared/fixtures/README.md`) through our modules and compares outputs, gradients and the BN
+//! (format: ARCHITECTURE.md "Golden fixtures") through our modules and compares outputs, gradients and the BN
 //! running statistics after a train-mode step.
 use anyhow::{anyhow, bail, Context, Result};
 use bdc_nn::burn::tensor::{Device, Tensor, TensorData};

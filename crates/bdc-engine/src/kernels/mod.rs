@@ -1,4 +1,4 @@
-//! Per-ISA kernels (DESIGN.md "Engine layout": `kernels/{scalar,avx2,avx512}`). Each binary
+//! Per-ISA kernels (ARCHITECTURE.md "Engine layout": `kernels/{scalar,avx2,avx512}`). Each binary
 //! kernel computes exactly the same integers as `bconv::reference`; the tests compare them on
 //! random shapes with odd sizes, both strides, borders and channel counts off multiples of 64.
 pub mod scalar;

@@ -5,7 +5,7 @@
 //! backward through depth and context).
 //!
 //! The geometry depends only on the calibration inputs, so it is computed on the host in f64
-//! (DESIGN "Geometry in f64") and only the gather/scatter indices reach the device.
+//! (ARCHITECTURE.md "Conventions") and only the gather/scatter indices reach the device.
 use crate::layers::Conv2d;
 use burn::module::Module;
 use burn::tensor::activation::softmax;
