@@ -59,11 +59,7 @@ pub fn prepare(info: &SampleInfo, opts: &PrepareOptions, draw: u64) -> Result<Pr
         post_trans.push(t);
     }
     let bev = if opts.train { BevAug { flip_dx: rng.chance(0.5), flip_dy: rng.chance(0.5) } } else { BevAug::default() };
-    let labels = if opts.with_labels {
-        Some(bev.apply_labels(&Occ3dLabels::load(&info.labels, opts.label_dims)?))
-    } else {
-        None
-    };
+    let labels = if opts.with_labels { Some(bev.apply_labels(&Occ3dLabels::load(&info.labels, opts.label_dims)?)) } else { None };
     Ok(PreparedSample {
         token: info.token.clone(),
         imgs,

@@ -215,17 +215,17 @@ impl NuScenes {
     /// Everything the network needs of one sample.
     pub fn sample_info(&self, sample_token: &str) -> Result<SampleInfo> {
         let sample = get(&self.samples, "sample", sample_token, "the caller")?;
-        let scene = self
-            .scenes
-            .iter()
-            .find(|s| s.token == sample.scene_token)
-            .ok_or_else(|| DataError::MissingToken { table: "scene".into(), token: sample.scene_token.clone(), from: format!("sample {sample_token}") })?;
+        let scene = self.scenes.iter().find(|s| s.token == sample.scene_token).ok_or_else(|| DataError::MissingToken {
+            table: "scene".into(),
+            token: sample.scene_token.clone(),
+            from: format!("sample {sample_token}"),
+        })?;
         let data = self.key_data.get(sample_token);
         let mut cameras = Vec::new();
         for channel in CAMERAS {
-            let sd_token = data.and_then(|d| d.get(channel)).ok_or_else(|| {
-                DataError::Invalid(format!("sample {sample_token} has no key-frame {channel} image"))
-            })?;
+            let sd_token = data
+                .and_then(|d| d.get(channel))
+                .ok_or_else(|| DataError::Invalid(format!("sample {sample_token} has no key-frame {channel} image")))?;
             let sd = &self.sample_data[sd_token];
             let from = format!("sample_data {}", sd.token);
             let cs = get(&self.calibrated, "calibrated_sensor", &sd.calibrated_sensor_token, &from)?;

@@ -35,9 +35,24 @@ fn fortran_to_c(values: &[u8], shape: &[usize]) -> Vec<u8> {
 
 /// Class names in index order (spec §4).
 pub const CLASS_NAMES: [&str; NUM_CLASSES] = [
-    "others", "barrier", "bicycle", "bus", "car", "construction_vehicle", "motorcycle", "pedestrian",
-    "traffic_cone", "trailer", "truck", "driveable_surface", "other_flat", "sidewalk", "terrain", "manmade",
-    "vegetation", "free",
+    "others",
+    "barrier",
+    "bicycle",
+    "bus",
+    "car",
+    "construction_vehicle",
+    "motorcycle",
+    "pedestrian",
+    "traffic_cone",
+    "trailer",
+    "truck",
+    "driveable_surface",
+    "other_flat",
+    "sidewalk",
+    "terrain",
+    "manmade",
+    "vegetation",
+    "free",
 ];
 
 #[derive(Debug, Clone, PartialEq)]
@@ -93,7 +108,9 @@ impl Occ3dLabels {
         let (shape_l, mask_lidar) = read("mask_lidar")?;
         let (shape_c, mask_camera) = read("mask_camera")?;
         if shape.len() != 3 || shape_l != shape || shape_c != shape {
-            return Err(bad(format!("shapes disagree or are not 3-D: semantics {shape:?}, mask_lidar {shape_l:?}, mask_camera {shape_c:?}")));
+            return Err(bad(format!(
+                "shapes disagree or are not 3-D: semantics {shape:?}, mask_lidar {shape_l:?}, mask_camera {shape_c:?}"
+            )));
         }
         let dims = [shape[0], shape[1], shape[2]];
         if let Some(e) = expected {
@@ -119,7 +136,8 @@ impl Occ3dLabels {
             let mut npz = npyz::npz::NpzWriter::create(&tmp).map_err(err)?;
             let shape: Vec<u64> = self.dims.iter().map(|&d| d as u64).collect();
             for (name, data) in [("semantics", &self.semantics), ("mask_lidar", &self.mask_lidar), ("mask_camera", &self.mask_camera)] {
-                let mut w = npz.array::<u8>(name, Default::default()).map_err(err)?.default_dtype().shape(&shape).begin_nd().map_err(err)?;
+                let mut w =
+                    npz.array::<u8>(name, Default::default()).map_err(err)?.default_dtype().shape(&shape).begin_nd().map_err(err)?;
                 w.extend(data.iter().copied()).map_err(err)?;
                 w.finish().map_err(err)?;
             }

@@ -67,7 +67,13 @@ impl AugConfig {
             Some(u) => (u * (nw - fw as i64).max(0) as f64) as i64,
             None => (nw - fw as i64).max(0) / 2,
         };
-        ImageAug { resize, resize_dims: (nw as u32, nh as u32), crop: (crop_w, crop_h, crop_w + fw as i64, crop_h + fh as i64), flip, rotate }
+        ImageAug {
+            resize,
+            resize_dims: (nw as u32, nh as u32),
+            crop: (crop_w, crop_h, crop_w + fw as i64, crop_h + fh as i64),
+            flip,
+            rotate,
+        }
     }
 }
 

@@ -50,7 +50,8 @@ fn synthetic_world_reads_back_like_real_data() {
     assert!(labels.mask_camera.iter().any(|&v| v == 1) && labels.mask_lidar.iter().any(|&v| v == 1));
     assert!(info.lidar.as_ref().is_some_and(|p| p.is_file() && std::fs::metadata(p).unwrap().len() % 20 == 0));
     // Network inputs in test mode: 6 × 3 × 64 × 176, the fixtures' reduced geometry.
-    let popts = PrepareOptions { aug: AugConfig::nuscenes((64, 176)), train: false, label_dims: Some([40, 40, 16]), with_labels: true, seed: 0 };
+    let popts =
+        PrepareOptions { aug: AugConfig::nuscenes((64, 176)), train: false, label_dims: Some([40, 40, 16]), with_labels: true, seed: 0 };
     let p = prepare(&info, &popts, 0).unwrap();
     assert_eq!(p.imgs.len(), 6 * 3 * 64 * 176);
     assert!(p.imgs.iter().all(|v| v.is_finite()));
@@ -136,7 +137,8 @@ fn bev_flips_are_involutions_and_prefetch_keeps_order() {
     assert_eq!(f.apply_labels(&f.apply_labels(&l)), l);
     assert_ne!(f.apply_labels(&l), l);
     assert_eq!(l.semantics[l.index(0, 0, 3)], f.apply_labels(&l).semantics[l.index(39, 39, 3)]);
-    let popts = PrepareOptions { aug: AugConfig::nuscenes((64, 176)), train: true, label_dims: Some([40, 40, 16]), with_labels: true, seed: 3 };
+    let popts =
+        PrepareOptions { aug: AugConfig::nuscenes((64, 176)), train: true, label_dims: Some([40, 40, 16]), with_labels: true, seed: 3 };
     let order = vec![3, 0, 2, 1, 3];
     let got: Vec<String> = Prefetcher::new(Arc::new(infos.clone()), order.clone(), popts, 2, 2).map(|r| r.unwrap().token).collect();
     assert_eq!(got, order.iter().map(|&i| infos[i].token.clone()).collect::<Vec<_>>());

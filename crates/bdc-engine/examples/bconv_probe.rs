@@ -27,7 +27,12 @@ fn main() {
                 });
             }
             println!("{isa}: dots only {:.3} ms", t.elapsed().as_secs_f64() * 1e3 / n as f64);
-            let output = bdc_engine::output::OutputStep { scale: weights.alpha.clone(), shift: vec![0.1; c], rprelu: Some(bdc_engine::output::RPRelu { bias0: vec![0.1; c], slope: vec![0.25; c], bias1: vec![0.1; c] }), residual_first: false };
+            let output = bdc_engine::output::OutputStep {
+                scale: weights.alpha.clone(),
+                shift: vec![0.1; c],
+                rprelu: Some(bdc_engine::output::RPRelu { bias0: vec![0.1; c], slope: vec![0.25; c], bias1: vec![0.1; c] }),
+                residual_first: false,
+            };
             let layer = bdc_engine::layer::BinaryLayer { weights: weights.clone(), stride: 1, output };
             let sign = bdc_engine::output::SignStep::identity(c);
             let mut real = Tensor::zeros(1, h, w, c);

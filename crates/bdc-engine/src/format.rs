@@ -301,7 +301,15 @@ impl Persist for FloatConv {
                     return corrupt("conv bit planes do not match the shape");
                 }
                 (0..n)
-                    .map(|i| if bit(&zero, i) { 0.0 } else if bit(&neg, i) { -mags[i % co] } else { mags[i % co] })
+                    .map(|i| {
+                        if bit(&zero, i) {
+                            0.0
+                        } else if bit(&neg, i) {
+                            -mags[i % co]
+                        } else {
+                            mags[i % co]
+                        }
+                    })
                     .collect()
             }
             t => return corrupt(format!("conv weight kind {t}")),
@@ -541,9 +549,27 @@ impl Persist for BiMattingUnit {
         let sign2 = SignStep { scale: r.f32s_n(ci, "sign scale")?, shift: r.f32s_n(ci, "sign shift")? };
         let first = BinaryLayer::read(r)?;
         let pointwise = Vec::<BinaryLayer>::read(r)?;
-        let parts = if co == ci || 2 * co == ci { 1 } else if co == 2 * ci { 2 } else if co == 4 * ci { 4 } else { 0 };
-        let part_co = if 2 * co == ci { co } else if parts == 1 { co } else { ci };
-        if parts == 0 || pointwise.len() != parts || first.weights.ci != ci || first.weights.co != ci || first.stride != stride
+        let parts = if co == ci || 2 * co == ci {
+            1
+        } else if co == 2 * ci {
+            2
+        } else if co == 4 * ci {
+            4
+        } else {
+            0
+        };
+        let part_co = if 2 * co == ci {
+            co
+        } else if parts == 1 {
+            co
+        } else {
+            ci
+        };
+        if parts == 0
+            || pointwise.len() != parts
+            || first.weights.ci != ci
+            || first.weights.co != ci
+            || first.stride != stride
             || pointwise.iter().any(|l| l.weights.ci != ci || l.weights.co != part_co || l.stride != 1)
         {
             return corrupt("BiMatting unit: convs do not match the unit");
@@ -719,7 +745,12 @@ impl Persist for ViewTransformer {
             return corrupt("view transformer shape");
         }
         let steps_ok = [lss.grid.x, lss.grid.y, lss.grid.z, lss.grid.depth].iter().all(|a| a[2] > 0.0 && a[1] > a[0]);
-        if !steps_ok || lss.downsample == 0 || lss.grid.size() != grid || lss.depth_channels() != depth_bins || lss.out_channels != out_channels {
+        if !steps_ok
+            || lss.downsample == 0
+            || lss.grid.size() != grid
+            || lss.depth_channels() != depth_bins
+            || lss.out_channels != out_channels
+        {
             return corrupt("view transformer geometry does not match its shapes");
         }
         Ok(Self { depth_net, depth_bins, out_channels, grid, lss })

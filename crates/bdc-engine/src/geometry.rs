@@ -107,12 +107,7 @@ pub fn mat_to_quat(m: &Mat3) -> [f64; 4] {
 /// `[[R, t], [0, 1]]` from a quaternion and a translation.
 pub fn pose(q: [f64; 4], t: [f64; 3]) -> Mat4 {
     let r = quat_to_mat(q);
-    [
-        [r[0][0], r[0][1], r[0][2], t[0]],
-        [r[1][0], r[1][1], r[1][2], t[1]],
-        [r[2][0], r[2][1], r[2][2], t[2]],
-        [0.0, 0.0, 0.0, 1.0],
-    ]
+    [[r[0][0], r[0][1], r[0][2], t[0]], [r[1][0], r[1][1], r[1][2], t[1]], [r[2][0], r[2][1], r[2][2], t[2]], [0.0, 0.0, 0.0, 1.0]]
 }
 
 pub fn rot_z(yaw: f64) -> Mat3 {
@@ -219,7 +214,11 @@ impl LssConfig {
         let [fh, fw] = self.feature_size();
         let [ih, iw] = self.input_size;
         let lin = |n: usize, end: f64| -> Vec<f64> {
-            if n <= 1 { vec![0.0] } else { (0..n).map(|i| end * i as f64 / (n - 1) as f64).collect() }
+            if n <= 1 {
+                vec![0.0]
+            } else {
+                (0..n).map(|i| end * i as f64 / (n - 1) as f64).collect()
+            }
         };
         let us = lin(fw, (iw - 1) as f64);
         let vs = lin(fh, (ih - 1) as f64);
@@ -279,4 +278,3 @@ impl LssConfig {
         Ok(out)
     }
 }
-

@@ -83,7 +83,8 @@ impl BinaryLayer {
                     residual_first: out.residual_first,
                     residual: res,
                     // SAFETY: as above, one packed row per output row.
-                    sign: next_sign.map(|s| (s.scale.as_slice(), s.shift.as_slice(), unsafe { packed_ptr.row(row * wo * words, wo * words) })),
+                    sign: next_sign
+                        .map(|s| (s.scale.as_slice(), s.shift.as_slice(), unsafe { packed_ptr.row(row * wo * words, wo * words) })),
                 };
                 // SAFETY: the ISA was checked by `Isa::clamp`; the slices have the documented sizes.
                 unsafe { crate::kernels::avx512::output_row(dots, g.co_pad, dst, fused) };

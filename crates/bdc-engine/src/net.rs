@@ -26,7 +26,6 @@ pub enum PairShape {
     DownConstant,
 }
 
-
 #[derive(Debug, Clone, PartialEq)]
 pub struct Pair {
     pub shape: PairShape,
@@ -181,11 +180,9 @@ impl ImgNeck {
     pub fn forward(&self, isa: Isa, feats: &[Tensor]) -> Tensor {
         let lat: Vec<Tensor> = match self {
             ImgNeck::Float { laterals, .. } => laterals.iter().zip(feats).map(|(l, f)| l.forward(f, Epilogue::default())).collect(),
-            ImgNeck::Binary { laterals, .. } => laterals
-                .iter()
-                .zip(feats)
-                .map(|(chain, f)| chain.iter().fold(f.clone(), |h, m| m.forward(isa, &h)))
-                .collect(),
+            ImgNeck::Binary { laterals, .. } => {
+                laterals.iter().zip(feats).map(|(chain, f)| chain.iter().fold(f.clone(), |h, m| m.forward(isa, &h))).collect()
+            }
         };
         let (fine, coarse) = (&lat[0], &lat[1]);
         let merged = ops::add_scaled(fine, &ops::resize_nearest(coarse, fine.h, fine.w), 1.0);
@@ -333,7 +330,10 @@ impl StageBlock {
 #[derive(Debug, Clone, PartialEq)]
 pub enum NeckLayer {
     /// A float conv (BN folded), with ReLU when `relu`.
-    Conv { conv: FloatConv, relu: bool },
+    Conv {
+        conv: FloatConv,
+        relu: bool,
+    },
     Module(BinModule),
     /// Bilinear ×2, align_corners = True (the float neck's `nn.Upsample`).
     Upsample2,

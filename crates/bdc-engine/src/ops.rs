@@ -96,7 +96,11 @@ pub fn resize_bilinear(x: &Tensor, ho: usize, wo: usize, align_corners: bool) ->
     let c = x.c;
     let src_index = |o: usize, out: usize, inp: usize| -> (usize, usize, f32) {
         let s = if align_corners {
-            if out > 1 { o as f32 * (inp as f32 - 1.0) / (out as f32 - 1.0) } else { 0.0 }
+            if out > 1 {
+                o as f32 * (inp as f32 - 1.0) / (out as f32 - 1.0)
+            } else {
+                0.0
+            }
         } else {
             ((o as f32 + 0.5) * inp as f32 / out as f32 - 0.5).max(0.0)
         };

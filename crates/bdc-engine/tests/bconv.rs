@@ -160,7 +160,15 @@ fn exactly_zero_weights_contribute_nothing_as_in_the_reference() {
     let weights = BinaryConvWeights::from_latent(&latent, co, ci, 3);
     assert_eq!(weights.zeros.len(), 5);
     // The reference by hand: Σ sign(x)·sign(w) with sign(0) = 0, in-image taps only.
-    let sgn = |v: f32| if v > 0.0 { 1 } else if v < 0.0 { -1 } else { 0 };
+    let sgn = |v: f32| {
+        if v > 0.0 {
+            1
+        } else if v < 0.0 {
+            -1
+        } else {
+            0
+        }
+    };
     let mut want = vec![0i32; h * w * co];
     for oy in 0..h {
         for ox in 0..w {

@@ -13,8 +13,8 @@ use crate::blocks::BinaryBlock;
 use crate::layers::{ActBinarizer, BatchNorm2d, BinaryConv2d, Conv2d, LearnableBias, PRelu, PreSignShift, RPRelu, ReDistribution};
 use crate::net::bev_backbone::{BevBackbone, FloatBasicBlock, StageBlock};
 use crate::net::bev_neck::{BevNeck, NeckLayer, StepKind};
-use crate::net::binary_fpn::{BinaryCustomFpn, Lateral};
 use crate::net::bevdet_occ::{BevDetOcc, ImgNeck};
+use crate::net::binary_fpn::{BinaryCustomFpn, Lateral};
 use crate::net::head::{FinalConv, Linear, MlpLayer, OccHead};
 use crate::net::lss::LssViewTransformer;
 use crate::net::resnet::{ConvOrNorm, ResBlock};
@@ -276,7 +276,11 @@ impl<U: Module + Cost> Cost for PairModule<U> {
                 let y = pool(x, c, half(x));
                 let a = self.biconv_1.cost(y, c);
                 self.biconv_2.cost(y, c);
-                if self.shape == PairShape::Down { with_channels(a, 2 * a[1]) } else { a }
+                if self.shape == PairShape::Down {
+                    with_channels(a, 2 * a[1])
+                } else {
+                    a
+                }
             }
             PairShape::Up => {
                 // F.interpolate: not an mmcv module, not counted.

@@ -24,13 +24,7 @@ impl<U: Module + Forward> PairModule<U> {
     /// output channels for Up and FusionDecrease: the argument the authors' code actually uses
     /// (the other one is ignored, spec pitfall 2). `stride` is passed to both units as the
     /// authors do (always 1 in the configs).
-    pub fn new<C: UnitConfig<Unit = U>>(
-        config: &C,
-        shape: PairShape,
-        channels: usize,
-        stride: usize,
-        device: &Device,
-    ) -> Result<Self> {
+    pub fn new<C: UnitConfig<Unit = U>>(config: &C, shape: PairShape, channels: usize, stride: usize, device: &Device) -> Result<Self> {
         let unit_channels = match shape {
             PairShape::Up => {
                 if channels % 2 != 0 {
@@ -63,9 +57,7 @@ impl<U: Module + Forward> Forward for PairModule<U> {
                 let (a, b) = halves(x);
                 (self.biconv_1.forward(a) + self.biconv_2.forward(b)) / 2.0
             }
-            PairShape::FusionIncrease => {
-                Tensor::cat(vec![self.biconv_1.forward(x.clone()), self.biconv_2.forward(x)], 1)
-            }
+            PairShape::FusionIncrease => Tensor::cat(vec![self.biconv_1.forward(x.clone()), self.biconv_2.forward(x)], 1),
             PairShape::DownConstant => {
                 let y = avg_pool2(x);
                 self.biconv_1.forward(y.clone()) + self.biconv_2.forward(y)

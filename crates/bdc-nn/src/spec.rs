@@ -215,7 +215,13 @@ pub fn build(spec: &ModuleSpec, device: &Device) -> Result<AnyModule> {
                     return Ok(AnyModule::Unit(AnyUnit::Basic(BasicUnit::new(&cfg, ci, co, stride, device)?)));
                 }
                 let shape = pair_shape(rest).ok_or_else(unknown)?;
-                return Ok(AnyModule::Unit(AnyUnit::BasicPair(PairModule::new(&cfg, shape, pair_channels(shape, ci, co), stride, device)?)));
+                return Ok(AnyModule::Unit(AnyUnit::BasicPair(PairModule::new(
+                    &cfg,
+                    shape,
+                    pair_channels(shape, ci, co),
+                    stride,
+                    device,
+                )?)));
             }
             let ci = spec.usize_arg(&["channels_in"], None)?;
             let co = spec.usize_arg(&["channels_out"], None)?;
@@ -256,9 +262,7 @@ pub fn build(spec: &ModuleSpec, device: &Device) -> Result<AnyModule> {
             let c2 = AnyUnit::Bbcu(BbcuUnit::new(3, 1, co, co, 1, device)?);
             let c1 = match spec.kind.as_str() {
                 "BasicBinaryBlockBBCU" => AnyUnit::Bbcu(BbcuUnit::new(3, 1, ci, co, stride, device)?),
-                "DownsampleBinaryBlockBBCU" => {
-                    AnyUnit::BbcuShape(BbcuShapeModule::new(BbcuShape::Down, ci, co, stride, 1, device)?)
-                }
+                "DownsampleBinaryBlockBBCU" => AnyUnit::BbcuShape(BbcuShapeModule::new(BbcuShape::Down, ci, co, stride, 1, device)?),
                 _ => return Err(unknown()),
             };
             spec.block(c1, c2, co, device)
@@ -278,20 +282,22 @@ pub fn build(spec: &ModuleSpec, device: &Device) -> Result<AnyModule> {
                 // two-unit compositions as BDC's (spec §1.3).
                 let shape = pair_shape(rest).ok_or_else(unknown)?;
                 let cfg = crate::units::BiMattingConfig;
-                return Ok(AnyModule::Unit(AnyUnit::BiMattingPair(PairModule::new(&cfg, shape, pair_channels(shape, ci, co), stride, device)?)));
+                return Ok(AnyModule::Unit(AnyUnit::BiMattingPair(PairModule::new(
+                    &cfg,
+                    shape,
+                    pair_channels(shape, ci, co),
+                    stride,
+                    device,
+                )?)));
             }
             let ci = spec.usize_arg(&["channels_in"], None)?;
             let co = spec.usize_arg(&["channels_out"], None)?;
             let c2 = AnyUnit::BiMatting(BiMattingUnit::new(co, co, 1, device)?);
             let c1 = match spec.kind.as_str() {
                 "BasicBinaryBlockBiMatting" => AnyUnit::BiMatting(BiMattingUnit::new(ci, co, stride, device)?),
-                "DownsampleBinaryBlockBiMatting" => AnyUnit::BiMattingPair(PairModule::new(
-                    &crate::units::BiMattingConfig,
-                    PairShape::Down,
-                    ci,
-                    stride,
-                    device,
-                )?),
+                "DownsampleBinaryBlockBiMatting" => {
+                    AnyUnit::BiMattingPair(PairModule::new(&crate::units::BiMattingConfig, PairShape::Down, ci, stride, device)?)
+                }
                 _ => return Err(unknown()),
             };
             spec.block(c1, c2, co, device)

@@ -70,11 +70,7 @@ impl StateDict {
     /// The entries under `prefix.` with the prefix removed (one part of a whole network).
     pub fn sub(&self, prefix: &str) -> StateDict {
         let p = format!("{prefix}.");
-        let entries = self
-            .entries
-            .iter()
-            .filter_map(|(k, e)| Some((k.strip_prefix(p.as_str())?.to_string(), e.clone())))
-            .collect();
+        let entries = self.entries.iter().filter_map(|(k, e)| Some((k.strip_prefix(p.as_str())?.to_string(), e.clone()))).collect();
         StateDict { entries }
     }
 
@@ -96,8 +92,8 @@ impl StateDict {
             if bytes.len() != tensor.byte_len() {
                 return Err(malformed(path, format!("tensor `{name}` is truncated")));
             }
-            let values = bytes_to_f32(&bytes, dtype)
-                .ok_or_else(|| malformed(path, format!("tensor `{name}` has unsupported dtype {dtype:?}")))?;
+            let values =
+                bytes_to_f32(&bytes, dtype).ok_or_else(|| malformed(path, format!("tensor `{name}` has unsupported dtype {dtype:?}")))?;
             let integer = !matches!(dtype, PtDType::F32 | PtDType::F64 | PtDType::F16 | PtDType::BF16);
             entries.insert(name.clone(), Entry { shape: tensor.shape().to_vec(), values, integer });
         }
@@ -146,8 +142,7 @@ impl StateDict {
                 safetensors::Dtype::I32 => (PtDType::I32, true),
                 other => return Err(malformed(path, format!("tensor `{name}` has unsupported dtype {other:?}"))),
             };
-            let values = bytes_to_f32(view.data(), dtype)
-                .ok_or_else(|| malformed(path, format!("tensor `{name}` is malformed")))?;
+            let values = bytes_to_f32(view.data(), dtype).ok_or_else(|| malformed(path, format!("tensor `{name}` is malformed")))?;
             entries.insert(name.clone(), Entry { shape: view.shape().to_vec(), values, integer });
         }
         Ok(Self { entries })
@@ -214,7 +209,11 @@ impl PathTracker {
 
 /// Shapes as checkpoints store them: BN's `num_batches_tracked` is 0-dim.
 fn stored_shape(key: &str, shape: Vec<usize>) -> Vec<usize> {
-    if key.ends_with("num_batches_tracked") { Vec::new() } else { shape }
+    if key.ends_with("num_batches_tracked") {
+        Vec::new()
+    } else {
+        shape
+    }
 }
 
 /// What a walk over the module's leaves reads from each one.
@@ -395,12 +394,8 @@ pub fn load<M: Module>(module: M, sd: &StateDict, mode: LoadMode, device: &Devic
     let mut loader = Loader { path: PathTracker::default(), sd, device: device.clone(), report: LoadReport::default() };
     let module = module.map(&mut loader);
     let mut report = loader.report;
-    let known: std::collections::HashSet<&str> = report
-        .loaded
-        .iter()
-        .map(|s| s.as_str())
-        .chain(report.mismatched.iter().map(|m| m.0.as_str()))
-        .collect();
+    let known: std::collections::HashSet<&str> =
+        report.loaded.iter().map(|s| s.as_str()).chain(report.mismatched.iter().map(|m| m.0.as_str())).collect();
     report.unexpected = sd.entries.keys().filter(|k| !known.contains(k.as_str())).cloned().collect();
     if let Some((key, reason)) = report.invalid.first() {
         return Err(NnError::InvalidTensor { key: key.clone(), reason: reason.clone() });

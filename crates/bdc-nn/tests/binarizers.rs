@@ -34,7 +34,8 @@ fn forward_backward(kind: ActBinarizerKind) -> (Vec<f32>, Vec<f32>, Option<f32>)
     let loss = (y.clone() * input(&upstream, &device)).sum();
     let grads = loss.backward();
     let dx = vec4(x.grad(&grads).unwrap());
-    let dbeta = act.beta.as_ref().and_then(|b| b.val().grad(&grads)).map(|g| g.into_data().convert::<f32>().try_into_vec::<f32>().unwrap()[0]);
+    let dbeta =
+        act.beta.as_ref().and_then(|b| b.val().grad(&grads)).map(|g| g.into_data().convert::<f32>().try_into_vec::<f32>().unwrap()[0]);
     (vec4(y), dx, dbeta)
 }
 
@@ -74,7 +75,15 @@ fn clip_ste_gradient_is_one_inside_unit_interval() {
 fn approx_sign_gradient_is_bireal_polynomial() {
     let (_, dx, _) = forward_backward(ActBinarizerKind::ApproxSign);
     // 2+2x on [-1,0), 2-2x on [0,1), 0 outside; times the upstream weight.
-    let slope = |x: f32| if (-1.0..0.0).contains(&x) { 2.0 + 2.0 * x } else if (0.0..1.0).contains(&x) { 2.0 - 2.0 * x } else { 0.0 };
+    let slope = |x: f32| {
+        if (-1.0..0.0).contains(&x) {
+            2.0 + 2.0 * x
+        } else if (0.0..1.0).contains(&x) {
+            2.0 - 2.0 * x
+        } else {
+            0.0
+        }
+    };
     let want: Vec<f32> = XS.iter().enumerate().map(|(i, &x)| slope(x) * (i + 1) as f32).collect();
     assert_close(&dx, &want, 1e-5, "ApproxSign dx");
     assert_eq!(want[3], 1.5 * 4.0); // x = -0.25 → 1.5

@@ -41,11 +41,7 @@ fn backbone_matches_the_authors_network_on_fixtures() {
             assert_eq!(f.dims().to_vec(), reference.shape, "{name} stage {i}");
             let got = f.into_data().convert::<f32>().try_into_vec::<f32>().unwrap();
             // Whole-network tolerance of the fixtures README §5: abs 2e-3 + rel 2e-3.
-            let worst = got
-                .iter()
-                .zip(&reference.values)
-                .map(|(g, r)| (g - r).abs() - (2e-3 + 2e-3 * r.abs()))
-                .fold(f32::MIN, f32::max);
+            let worst = got.iter().zip(&reference.values).map(|(g, r)| (g - r).abs() - (2e-3 + 2e-3 * r.abs())).fold(f32::MIN, f32::max);
             assert!(worst <= 0.0, "{name} img_backbone.{i}: out of tolerance by {worst}");
         }
     }

@@ -21,7 +21,14 @@ fn main() -> anyhow::Result<()> {
             prepare(info, &opts, i as u64)?;
         }
         let per = t.elapsed().as_secs_f64() / infos.len() as f64;
-        println!("{} mode: {:.3} s per 6-camera sample ({} samples, {}x{} source → {h}x{w})", if train { "train" } else { "test" }, per, infos.len(), infos[0].cameras[0].width, infos[0].cameras[0].height);
+        println!(
+            "{} mode: {:.3} s per 6-camera sample ({} samples, {}x{} source → {h}x{w})",
+            if train { "train" } else { "test" },
+            per,
+            infos.len(),
+            infos[0].cameras[0].width,
+            infos[0].cameras[0].height
+        );
     }
     Ok(())
 }

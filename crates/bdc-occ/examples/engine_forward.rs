@@ -61,7 +61,12 @@ fn main() -> anyhow::Result<()> {
             let t3 = Instant::now();
             let mut hh = bev.clone();
             let mut stages = Vec::new();
-            for st in &engine.bev_backbone { for b in st { hh = b.forward(isa, &hh); } stages.push(hh.clone()); }
+            for st in &engine.bev_backbone {
+                for b in st {
+                    hh = b.forward(isa, &hh);
+                }
+                stages.push(hh.clone());
+            }
             let t4 = Instant::now();
             let bn = engine.bev_neck.forward(isa, &stages[0], &stages[stages.len() - 1]);
             let t5 = Instant::now();

@@ -68,6 +68,13 @@ fn main() -> anyhow::Result<()> {
         "parts (s): lift {t_lift:.2} | image backbone {t_backbone:.2} | image neck {t_neck:.2} | view transformer {t_lss:.2} | BEV backbone {t_bb:.2} | BEV neck {t_bn:.2} | head {t_head:.2}"
     );
     times.sort_by(f64::total_cmp);
-    println!("{}: forward median {:.2} s over {} runs; peak RSS {:.0} MiB; threads {}", cfg.name, times[times.len() / 2], times.len(), peak_rss_mib(), std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
+    println!(
+        "{}: forward median {:.2} s over {} runs; peak RSS {:.0} MiB; threads {}",
+        cfg.name,
+        times[times.len() / 2],
+        times.len(),
+        peak_rss_mib(),
+        std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)
+    );
     Ok(())
 }

@@ -12,7 +12,6 @@ use bdc_nn::net::{BevDetOcc, CameraGeometry, NetConfig};
 use bdc_nn::units::{BdcConfig, BdcUnit, Forward};
 use std::time::Instant;
 
-
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
     v[v.len() / 2]

@@ -267,7 +267,16 @@ fn bev_part(net: &bdc_engine::net::Network, i: Isa) -> impl FnMut() + '_ {
 }
 
 fn record(name: &str, isa: &str, threads: usize, ms: f64, baseline: &str, baseline_ms: f64) -> Record {
-    Record { name: name.into(), isa: isa.into(), threads, ms, baseline: baseline.into(), baseline_ms, ratio: baseline_ms / ms, macs_per_cycle_per_core: None }
+    Record {
+        name: name.into(),
+        isa: isa.into(),
+        threads,
+        ms,
+        baseline: baseline.into(),
+        baseline_ms,
+        ratio: baseline_ms / ms,
+        macs_per_cycle_per_core: None,
+    }
 }
 
 /// `bench --full`: see the section comment. `configs` is the folder holding `bdc-t.toml` and
@@ -337,11 +346,8 @@ pub fn run_full(configs: &Path, threads: usize, min_seconds: f64, work: &Path) -
     drop((eb, bdct));
     let exe = std::env::current_exe()?;
     let child = |what: &str, arg: &Path| -> Result<f64> {
-        let o = std::process::Command::new(&exe)
-            .args(["bench-peak", what])
-            .arg(arg)
-            .env("RAYON_NUM_THREADS", threads.to_string())
-            .output()?;
+        let o =
+            std::process::Command::new(&exe).args(["bench-peak", what]).arg(arg).env("RAYON_NUM_THREADS", threads.to_string()).output()?;
         if !o.status.success() {
             anyhow::bail!("bench-peak {what}: {}", String::from_utf8_lossy(&o.stderr));
         }

@@ -37,8 +37,7 @@ impl CostReport {
 
     pub fn to_json(&self) -> Value {
         let mut v = conventions(&self.total());
-        let parts: serde_json::Map<String, Value> =
-            self.cost.parts.iter().map(|(n, c)| (n.clone(), conventions(c))).collect();
+        let parts: serde_json::Map<String, Value> = self.cost.parts.iter().map(|(n, c)| (n.clone(), conventions(c))).collect();
         v["parts"] = Value::Object(parts);
         v["config"] = json!(self.name);
         v

@@ -88,7 +88,14 @@ pub fn demo(o: &DemoOptions) -> Result<f64> {
     println!("[4/4] rendering");
     let renders = o.out.join("renders");
     crate::render::viz(&data, &predictions, "val", Some(&run), &renders, 3)?;
-    println!("world {}\nrun {}\neval {}\npredictions {}\nrenders {}", data.display(), run.display(), o.out.join("eval.json").display(), predictions.display(), renders.display());
+    println!(
+        "world {}\nrun {}\neval {}\npredictions {}\nrenders {}",
+        data.display(),
+        run.display(),
+        o.out.join("eval.json").display(),
+        predictions.display(),
+        renders.display()
+    );
     println!("trivial baseline (majority class per voxel height): mIoU {baseline:.2}");
     println!("total time {:.0} s", t0.elapsed().as_secs_f64());
     println!("mIoU: {:.2}", r.miou());

@@ -31,10 +31,7 @@ pub fn export(src: &ModelSource, out: &Path) -> Result<ExportReport> {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     }
     bdc_engine::format::save(&engine, &config_text, out)?;
-    Ok(ExportReport {
-        bytes: std::fs::metadata(out)?.len(),
-        checkpoint_bytes: std::fs::metadata(&src.checkpoint)?.len(),
-    })
+    Ok(ExportReport { bytes: std::fs::metadata(out)?.len(), checkpoint_bytes: std::fs::metadata(&src.checkpoint)?.len() })
 }
 
 /// A loaded deploy file and the geometry its config implies.
@@ -56,12 +53,17 @@ impl Deployed {
         let config = NetConfig::from_toml_str(&meta).context("its embedded config is invalid")?;
         let m = &config.model;
         let lss = m.lss();
-        let disagree = |what: &str, net: String, cfg: String| anyhow!("the network and its embedded config disagree on {what}: {net} vs {cfg}");
+        let disagree =
+            |what: &str, net: String, cfg: String| anyhow!("the network and its embedded config disagree on {what}: {net} vs {cfg}");
         if network.input_size != lss.input_size {
             return Err(disagree("the input size", format!("{:?}", network.input_size), format!("{:?}", lss.input_size)));
         }
         if network.view_transformer.lss != lss {
-            return Err(disagree("the view transformer (grid, depth bins, channels)", format!("{:?}", network.view_transformer.lss), format!("{lss:?}")));
+            return Err(disagree(
+                "the view transformer (grid, depth bins, channels)",
+                format!("{:?}", network.view_transformer.lss),
+                format!("{lss:?}"),
+            ));
         }
         let grid = lss.grid.size();
         if network.view_transformer.grid != grid {
@@ -76,7 +78,11 @@ impl Deployed {
         }
         let head = &network.head;
         if head.dz != m.occ_head.dz || head.num_classes != m.occ_head.num_classes {
-            return Err(disagree("the head", format!("Dz {} × {} classes", head.dz, head.num_classes), format!("Dz {} × {} classes", m.occ_head.dz, m.occ_head.num_classes)));
+            return Err(disagree(
+                "the head",
+                format!("Dz {} × {} classes", head.dz, head.num_classes),
+                format!("Dz {} × {} classes", m.occ_head.dz, m.occ_head.num_classes),
+            ));
         }
         network.check_shapes().map_err(|e| anyhow!("the model file's layers do not fit together (a corrupt or hand-edited file): {e}"))?;
         Ok(Self { network, config })

@@ -36,9 +36,10 @@ impl FromStr for DeviceChoice {
         };
         let mut ids = Vec::new();
         for part in list.split(',') {
-            let id: usize = part.trim().parse().map_err(|_| {
-                anyhow::anyhow!("--devices {s:?}: expected `cpu`, `cuda`, `cuda:0,1` or GPU indices like `0,1`")
-            })?;
+            let id: usize = part
+                .trim()
+                .parse()
+                .map_err(|_| anyhow::anyhow!("--devices {s:?}: expected `cpu`, `cuda`, `cuda:0,1` or GPU indices like `0,1`"))?;
             if ids.contains(&id) {
                 bail!("--devices {s:?}: GPU {id} is listed twice");
             }
@@ -67,9 +68,9 @@ impl DeviceChoice {
             #[cfg(feature = "cuda")]
             DeviceChoice::Cuda(ids) => Ok(ids.iter().map(|&i| Device::cuda(i)).collect()),
             #[cfg(not(feature = "cuda"))]
-            DeviceChoice::Cuda(_) => bail!(
-                "--devices {self}: this bdc-occ was built without CUDA; rebuild with `cargo build --release --features cuda`"
-            ),
+            DeviceChoice::Cuda(_) => {
+                bail!("--devices {self}: this bdc-occ was built without CUDA; rebuild with `cargo build --release --features cuda`")
+            }
         }
     }
 }

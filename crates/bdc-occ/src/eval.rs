@@ -2,7 +2,7 @@
 //! predictions (`<token>/pred.npz`, `semantics` uint8 (X, Y, Z)).
 use crate::train::{batch_inputs, label_dims};
 use anyhow::{bail, Context, Result};
-use bdc_data::loader::{PrepareOptions, Prefetcher};
+use bdc_data::loader::{Prefetcher, PrepareOptions};
 use bdc_data::metric::Confusion;
 use bdc_data::nuscenes::NuScenes;
 use bdc_data::occ3d::{Occ3dLabels, CLASS_NAMES, NUM_CLASSES};
@@ -92,7 +92,13 @@ pub fn test_stream(cfg: &NetConfig, data: &Path, split: &str, with_labels: Optio
     let [h, w] = cfg.model.img_view_transformer.input_size;
     // Labels are loaded when asked, or (None) when every sample has them.
     let with_labels = with_labels.unwrap_or_else(|| infos.iter().all(|i| i.labels.is_file()));
-    let popts = PrepareOptions { aug: AugConfig::nuscenes((h as u32, w as u32)), train: false, label_dims: Some(label_dims(cfg)), with_labels, seed: 0 };
+    let popts = PrepareOptions {
+        aug: AugConfig::nuscenes((h as u32, w as u32)),
+        train: false,
+        label_dims: Some(label_dims(cfg)),
+        with_labels,
+        seed: 0,
+    };
     Ok(Prefetcher::new(infos.clone(), (0..infos.len()).collect(), popts, 2, 4))
 }
 
@@ -106,7 +112,8 @@ pub fn evaluate(src: &ModelSource, data: &Path, split: &str, save: Option<&Path>
         let sample = sample?;
         let (x, geo) = batch_inputs(std::slice::from_ref(&sample), &device);
         let logits = net.forward(x, &geo)?.logits;
-        let pred: Vec<u8> = logits.argmax(4).into_data().convert::<i64>().try_into_vec::<i64>().unwrap_or_default().into_iter().map(|v| v as u8).collect();
+        let pred: Vec<u8> =
+            logits.argmax(4).into_data().convert::<i64>().try_into_vec::<i64>().unwrap_or_default().into_iter().map(|v| v as u8).collect();
         let labels = sample.labels.as_ref().expect("eval loads labels");
         confusion.add(&labels.semantics, &pred, &labels.mask_camera)?;
         if let Some(dir) = save {

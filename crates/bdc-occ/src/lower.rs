@@ -34,7 +34,6 @@ fn get<'a>(sd: &'a StateDict, prefix: &str, name: &str, shape: Option<&[usize]>)
     Ok(e)
 }
 
-
 /// Inference BN (`weight`, `bias`, `running_mean`, `running_var`) as an affine.
 pub fn bn(sd: &StateDict, prefix: &str, c: usize) -> Result<Affine> {
     let g = get(sd, prefix, "weight", Some(&[c]))?;
@@ -66,7 +65,15 @@ fn binarized(w: &[f32], co: usize) -> Vec<f32> {
     let mut out = Vec::with_capacity(w.len());
     for row in w.chunks_exact(per) {
         let alpha = row.iter().map(|v| v.abs()).sum::<f32>() / per as f32;
-        out.extend(row.iter().map(|&v| if v > 0.0 { alpha } else if v < 0.0 { -alpha } else { 0.0 }));
+        out.extend(row.iter().map(|&v| {
+            if v > 0.0 {
+                alpha
+            } else if v < 0.0 {
+                -alpha
+            } else {
+                0.0
+            }
+        }));
     }
     out
 }
@@ -139,15 +146,14 @@ pub fn bdc_unit(sd: &StateDict, prefix: &str, u: &bdc_nn::units::BdcUnit) -> Res
 // strides, shapes, which parts exist), reading every tensor from the state dict by the key
 // path the walk is at.
 use bdc_engine::net::{
-    BevNeck, BinModule, BinaryBlock, FinalConv, FloatBlock, ImgNeck, Network, NeckLayer, OccHead, Pair,
-    ResNet, StageBlock, ViewTransformer,
+    BevNeck, BinModule, BinaryBlock, FinalConv, FloatBlock, ImgNeck, NeckLayer, Network, OccHead, Pair, ResNet, StageBlock, ViewTransformer,
 };
 use bdc_nn::layers::Conv2d;
 use bdc_nn::net::bev_backbone::StageBlock as NnStageBlock;
 use bdc_nn::net::bev_neck::{NeckLayer as NnNeckLayer, StepKind};
+use bdc_nn::net::bevdet_occ::ImgNeck as NnImgNeck;
 use bdc_nn::net::head::{FinalConv as NnFinalConv, MlpLayer};
 use bdc_nn::net::resnet::{ConvOrNorm, ImgBackbone};
-use bdc_nn::net::bevdet_occ::ImgNeck as NnImgNeck;
 use bdc_nn::net::BevDetOcc;
 use bdc_nn::spec::{AnyModule, AnyUnit};
 
@@ -159,7 +165,6 @@ fn float_conv(sd: &StateDict, prefix: &str, conv: &Conv2d, bn_prefix: Option<&st
     let affine = bn_prefix.map(|p| bn(sd, p, co)).transpose()?;
     Ok(FloatConv::from_oihw(&w.values, bias, affine.as_ref(), co, ci, k, conv.stride, conv.padding))
 }
-
 
 /// The sign in front of a unit: `k·x + b` (redistribution) or `x + b` (learnable bias).
 fn pre_sign(sd: &StateDict, prefix: &str, shift: &bdc_nn::layers::PreSignShift, c: usize) -> Result<SignStep> {
@@ -241,7 +246,11 @@ fn split_rprelu(sd: &StateDict, prefix: &str, names: [&str; 3], from: usize, c: 
     let b0 = get(sd, prefix, &format!("{}.bias", names[0]), Some(&[1, total, 1, 1]))?;
     let a = get(sd, prefix, &format!("{}.weight", names[1]), Some(&[total]))?;
     let b1 = get(sd, prefix, &format!("{}.bias", names[2]), Some(&[1, total, 1, 1]))?;
-    Ok(RPRelu { bias0: b0.values[from..from + c].to_vec(), slope: a.values[from..from + c].to_vec(), bias1: b1.values[from..from + c].to_vec() })
+    Ok(RPRelu {
+        bias0: b0.values[from..from + c].to_vec(),
+        slope: a.values[from..from + c].to_vec(),
+        bias1: b1.values[from..from + c].to_vec(),
+    })
 }
 
 /// A BiMatting unit at `prefix`.
@@ -251,18 +260,46 @@ fn bimatting_unit(sd: &StateDict, prefix: &str, u: &bdc_nn::units::BiMattingUnit
     let bias = |n: &str| -> Result<SignStep> {
         Ok(SignStep { scale: vec![1.0; ci], shift: get(sd, prefix, &format!("{n}.bias"), Some(&[1, ci, 1, 1]))?.values.clone() })
     };
-    let first = packed_layer_with(sd, &p("binary_3x3"), &u.binary_3x3, Some(&p("bn1")), split_rprelu(sd, prefix, ["move12", "prelu1", "move13"], 0, ci, ci)?, true)?;
-    let convs = [(&u.binary_pw, &u.bn2, "binary_pw", "bn2"), (&u.binary_pw_down1, &u.bn2_1, "binary_pw_down1", "bn2_1"), (&u.binary_pw_down2, &u.bn2_2, "binary_pw_down2", "bn2_2"), (&u.binary_pw_down3, &u.bn2_3, "binary_pw_down3", "bn2_3"), (&u.binary_pw_down4, &u.bn2_4, "binary_pw_down4", "bn2_4")];
+    let first = packed_layer_with(
+        sd,
+        &p("binary_3x3"),
+        &u.binary_3x3,
+        Some(&p("bn1")),
+        split_rprelu(sd, prefix, ["move12", "prelu1", "move13"], 0, ci, ci)?,
+        true,
+    )?;
+    let convs = [
+        (&u.binary_pw, &u.bn2, "binary_pw", "bn2"),
+        (&u.binary_pw_down1, &u.bn2_1, "binary_pw_down1", "bn2_1"),
+        (&u.binary_pw_down2, &u.bn2_2, "binary_pw_down2", "bn2_2"),
+        (&u.binary_pw_down3, &u.bn2_3, "binary_pw_down3", "bn2_3"),
+        (&u.binary_pw_down4, &u.bn2_4, "binary_pw_down4", "bn2_4"),
+    ];
     let mut pointwise = Vec::new();
     let mut from = 0;
     for (conv, norm, cname, bname) in convs {
         if let (Some(c), Some(_)) = (conv, norm) {
             let part = c.weight.dims()[0];
-            pointwise.push(packed_layer_with(sd, &p(cname), c, Some(&p(bname)), split_rprelu(sd, prefix, ["move22", "prelu2", "move23"], from, part, co)?, true)?);
+            pointwise.push(packed_layer_with(
+                sd,
+                &p(cname),
+                c,
+                Some(&p(bname)),
+                split_rprelu(sd, prefix, ["move22", "prelu2", "move23"], from, part, co)?,
+                true,
+            )?);
             from += if 2 * co == ci { 0 } else { part };
         }
     }
-    Ok(BinModule::BiMatting(bdc_engine::unit::BiMattingUnit { ci, co, stride: u.stride, sign1: bias("move11")?, first, sign2: bias("move21")?, pointwise }))
+    Ok(BinModule::BiMatting(bdc_engine::unit::BiMattingUnit {
+        ci,
+        co,
+        stride: u.stride,
+        sign1: bias("move11")?,
+        first,
+        sign2: bias("move21")?,
+        pointwise,
+    }))
 }
 
 fn any_unit(sd: &StateDict, prefix: &str, u: &AnyUnit) -> Result<BinModule> {
@@ -395,8 +432,12 @@ pub fn network(net: &BevDetOcc) -> Result<Network> {
             let mut laterals = Vec::new();
             for (level, lat) in n.lateral_convs.iter().enumerate() {
                 let steps: Vec<&AnyUnit> = match lat {
-                    bdc_nn::net::binary_fpn::Lateral::Level0(l) => [&l.l_conv_0_0, &l.l_conv_0_1, &l.l_conv_0_2, &l.l_conv_0_3, &l.l_conv_0_4].into_iter().flatten().collect(),
-                    bdc_nn::net::binary_fpn::Lateral::Level1(l) => [&l.l_conv_1_0, &l.l_conv_1_1, &l.l_conv_1_2, &l.l_conv_1_3, &l.l_conv_1_4].into_iter().flatten().collect(),
+                    bdc_nn::net::binary_fpn::Lateral::Level0(l) => {
+                        [&l.l_conv_0_0, &l.l_conv_0_1, &l.l_conv_0_2, &l.l_conv_0_3, &l.l_conv_0_4].into_iter().flatten().collect()
+                    }
+                    bdc_nn::net::binary_fpn::Lateral::Level1(l) => {
+                        [&l.l_conv_1_0, &l.l_conv_1_1, &l.l_conv_1_2, &l.l_conv_1_3, &l.l_conv_1_4].into_iter().flatten().collect()
+                    }
                 };
                 laterals.push(
                     steps

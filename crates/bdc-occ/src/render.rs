@@ -9,9 +9,23 @@ use std::path::Path;
 
 /// The paper's colours (appendix `\definecolor{n…}`), class order 0..16; free is drawn black.
 pub const PALETTE: [[u8; 3]; 17] = [
-    [0, 191, 255], [255, 120, 50], [255, 192, 203], [255, 255, 0], [0, 150, 245], [0, 255, 255], [200, 180, 0],
-    [255, 0, 0], [255, 240, 150], [135, 60, 0], [160, 32, 240], [255, 0, 255], [139, 137, 137], [75, 0, 75],
-    [150, 240, 80], [230, 230, 250], [0, 175, 0],
+    [0, 191, 255],
+    [255, 120, 50],
+    [255, 192, 203],
+    [255, 255, 0],
+    [0, 150, 245],
+    [0, 255, 255],
+    [200, 180, 0],
+    [255, 0, 0],
+    [255, 240, 150],
+    [135, 60, 0],
+    [160, 32, 240],
+    [255, 0, 255],
+    [139, 137, 137],
+    [75, 0, 75],
+    [150, 240, 80],
+    [230, 230, 250],
+    [0, 175, 0],
 ];
 
 /// BEV map: x forward drawn upward, y left drawn leftward; voxels outside the camera mask of
@@ -137,9 +151,21 @@ pub fn oblique_view(labels: &Occ3dLabels, voxel_px: f64) -> RgbImage {
             let (xf, yf, zf) = (x as f64, y as f64, z as f64);
             let p = |x: f64, y: f64, z: f64| to_px(project(x, y, z));
             // +x face, +y face, top face.
-            fill(&mut img, [p(xf + 1.0, yf, zf), p(xf + 1.0, yf + 1.0, zf), p(xf + 1.0, yf + 1.0, zf + 1.0), p(xf + 1.0, yf, zf + 1.0)], shade(col, 0.75));
-            fill(&mut img, [p(xf, yf + 1.0, zf), p(xf + 1.0, yf + 1.0, zf), p(xf + 1.0, yf + 1.0, zf + 1.0), p(xf, yf + 1.0, zf + 1.0)], shade(col, 0.6));
-            fill(&mut img, [p(xf, yf, zf + 1.0), p(xf + 1.0, yf, zf + 1.0), p(xf + 1.0, yf + 1.0, zf + 1.0), p(xf, yf + 1.0, zf + 1.0)], col);
+            fill(
+                &mut img,
+                [p(xf + 1.0, yf, zf), p(xf + 1.0, yf + 1.0, zf), p(xf + 1.0, yf + 1.0, zf + 1.0), p(xf + 1.0, yf, zf + 1.0)],
+                shade(col, 0.75),
+            );
+            fill(
+                &mut img,
+                [p(xf, yf + 1.0, zf), p(xf + 1.0, yf + 1.0, zf), p(xf + 1.0, yf + 1.0, zf + 1.0), p(xf, yf + 1.0, zf + 1.0)],
+                shade(col, 0.6),
+            );
+            fill(
+                &mut img,
+                [p(xf, yf, zf + 1.0), p(xf + 1.0, yf, zf + 1.0), p(xf + 1.0, yf + 1.0, zf + 1.0), p(xf, yf + 1.0, zf + 1.0)],
+                col,
+            );
         }
     }
     img

@@ -140,7 +140,9 @@ impl RunDir {
     }
 
     fn ours(name: &str) -> bool {
-        [CONFIG, SETTINGS, METRICS, "config.tmp", "run.tmp", "metrics.tmp"].contains(&name) || parse_epoch_dir(name).is_some() || is_partial(name)
+        [CONFIG, SETTINGS, METRICS, "config.tmp", "run.tmp", "metrics.tmp"].contains(&name)
+            || parse_epoch_dir(name).is_some()
+            || is_partial(name)
     }
 
     pub fn inspect(&self) -> Result<Existing> {

@@ -4,7 +4,7 @@
 //! (model, EMA, optimizer state and counters in one folder, see [`crate::run_dir`]), and
 //! `--resume` from the last committed epoch with bit-identical results.
 use anyhow::{anyhow, bail, Context, Result};
-use bdc_data::loader::{PrepareOptions, PreparedSample, Prefetcher};
+use bdc_data::loader::{Prefetcher, PrepareOptions, PreparedSample};
 use bdc_data::nuscenes::NuScenes;
 use bdc_data::pipeline::AugConfig;
 use bdc_data::synth::world::Rng;
@@ -463,7 +463,8 @@ pub fn train(opts: &TrainOptions) -> Result<Vec<f64>> {
     let resume_dir = latest.as_ref().map(|(_, dir)| dir.clone());
     if let Some(dir) = &resume_dir {
         let state_path = dir.join(run_dir::STATE);
-        state = serde_json::from_str(&std::fs::read_to_string(&state_path)?).with_context(|| format!("{} is corrupt", state_path.display()))?;
+        state =
+            serde_json::from_str(&std::fs::read_to_string(&state_path)?).with_context(|| format!("{} is corrupt", state_path.display()))?;
         let sd = StateDict::from_safetensors(&dir.join(run_dir::CHECKPOINT))?;
         net = state_dict::load(net, &sd, LoadMode::Strict, &device)?.0;
         optim = load_optimizer(optim, &dir.join(run_dir::OPTIMIZER))?;
@@ -486,9 +487,8 @@ pub fn train(opts: &TrainOptions) -> Result<Vec<f64>> {
     run_dir::truncate_metrics(&metrics_path, state.iteration)?;
 
     // Replicas 1.. run in their own threads, one epoch plan at a time.
-    let _distributed = (world > 1).then(|| {
-        DistributedContext::init(devices.clone(), DistributedConfig { all_reduce_op: ReduceOperation::Mean })
-    });
+    let _distributed =
+        (world > 1).then(|| DistributedContext::init(devices.clone(), DistributedConfig { all_reduce_op: ReduceOperation::Mean }));
     let mut workers = Vec::new();
     for (rank, dev) in devices.iter().enumerate().skip(1) {
         let (tx, rx) = std::sync::mpsc::channel::<EpochPlan>();
@@ -531,7 +531,10 @@ pub fn train(opts: &TrainOptions) -> Result<Vec<f64>> {
             tx.send(plan.clone()).map_err(|_| anyhow!("a training replica stopped"))?;
         }
         let bar = if opts.quiet { indicatif::ProgressBar::hidden() } else { indicatif::ProgressBar::new(iterations as u64) };
-        bar.set_style(indicatif::ProgressStyle::with_template("epoch {prefix} {bar:30} {pos}/{len} {msg} [{elapsed_precise}<{eta_precise}]").expect("template"));
+        bar.set_style(
+            indicatif::ProgressStyle::with_template("epoch {prefix} {bar:30} {pos}/{len} {msg} [{elapsed_precise}<{eta_precise}]")
+                .expect("template"),
+        );
         bar.set_prefix(format!("{}/{}", epoch + 1, opts.epochs));
         net = run_epoch(net, &mut optim, &device, &infos, &popts, opts, &plan, (0, world), &mut |net, r| {
             state.iteration += 1;

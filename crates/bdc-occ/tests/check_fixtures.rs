@@ -82,10 +82,7 @@ fn the_engine_passes_every_eval_fixture_on_every_isa() {
         .filter_map(|e| e.ok()?.file_name().into_string().ok())
         .filter_map(|n| n.strip_suffix(".json").map(str::to_string))
         .collect();
-    let must: Vec<&String> = names
-        .iter()
-        .filter(|n| !n.starts_with("grad_"))
-        .collect();
+    let must: Vec<&String> = names.iter().filter(|n| !n.starts_with("grad_")).collect();
     assert!(must.len() >= 60, "{must:?}");
     for n in &must {
         assert!(text.lines().any(|l| l.starts_with("ok") && l.split_whitespace().nth(1) == Some(n.as_str())), "{n} must pass:\n{text}");

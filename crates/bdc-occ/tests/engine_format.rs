@@ -144,9 +144,8 @@ fn checksum_valid_mutations_of_headers_and_metadata_are_refused_or_run() {
     let meta_len = u64::from_le_bytes(bytes[32..40].try_into().unwrap()) as usize;
     let body = 40 + meta_len;
     // Header fields: 8-byte little-endian values that look like sizes, shapes or counts.
-    let fields: Vec<usize> = (body..bytes.len() - 8)
-        .filter(|&p| (1..=1 << 16).contains(&u64::from_le_bytes(bytes[p..p + 8].try_into().unwrap())))
-        .collect();
+    let fields: Vec<usize> =
+        (body..bytes.len() - 8).filter(|&p| (1..=1 << 16).contains(&u64::from_le_bytes(bytes[p..p + 8].try_into().unwrap()))).collect();
     assert!(fields.len() > 100, "only {} header-like fields", fields.len());
     let mut state = 0x9E37_79B9_7F4A_7C15u64;
     let mut next = move || {

@@ -145,9 +145,18 @@ fn fuzzed_configs_never_panic_anywhere() {
             let path = rng.pick(&all);
             let slot = at(&mut v, &path);
             *slot = match slot.clone() {
-                toml::Value::Integer(i) => toml::Value::Integer(rng.pick(&[0, 1, 2, 3, 7, 17, i + 1, i - 1, 2 * i, -1, 1_000_003, 1 << 40])),
-                toml::Value::Float(f) => toml::Value::Float(rng.pick(&[0.0, -1.0, 1e-9, 1e308, -1e308, 0.5, 3.0, f + 1.0, -f, f64::NAN, f64::INFINITY])),
-                toml::Value::String(s) => toml::Value::String(rng.pick(&[String::new(), "BEVFormer".into(), format!("{s}X"), s[..s.len().saturating_sub(1)].to_string()])),
+                toml::Value::Integer(i) => {
+                    toml::Value::Integer(rng.pick(&[0, 1, 2, 3, 7, 17, i + 1, i - 1, 2 * i, -1, 1_000_003, 1 << 40]))
+                }
+                toml::Value::Float(f) => {
+                    toml::Value::Float(rng.pick(&[0.0, -1.0, 1e-9, 1e308, -1e308, 0.5, 3.0, f + 1.0, -f, f64::NAN, f64::INFINITY]))
+                }
+                toml::Value::String(s) => toml::Value::String(rng.pick(&[
+                    String::new(),
+                    "BEVFormer".into(),
+                    format!("{s}X"),
+                    s[..s.len().saturating_sub(1)].to_string(),
+                ])),
                 toml::Value::Boolean(b) => toml::Value::Boolean(!b),
                 toml::Value::Array(a) if !a.is_empty() => {
                     let mut a = a.clone();

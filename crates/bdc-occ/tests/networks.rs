@@ -9,7 +9,8 @@ use std::path::PathBuf;
 
 #[test]
 fn every_config_runs_at_reduced_size() {
-    let fixture: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(bdc_nn::fixtures_root().join("net_bdc_t.json")).unwrap()).unwrap();
+    let fixture: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(bdc_nn::fixtures_root().join("net_bdc_t.json")).unwrap()).unwrap();
     let reduced = NetConfig::from_fixture_args(&fixture["args"]).unwrap();
     let inputs = StateDict::from_pth_key(&bdc_nn::fixtures_root().join("net_bdc_t.pth"), Some("inputs")).unwrap();
     let geometry = geometry_from_inputs(&inputs).unwrap();
@@ -49,7 +50,8 @@ fn every_config_runs_at_reduced_size() {
 fn the_whole_network_trains_gradients_reach_every_part() {
     // Train mode on the autodiff device: BN uses batch statistics, the STEs carry gradients,
     // and the BEV pooling scatter-add passes them back to the depth net and the image encoder.
-    let fixture: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(bdc_nn::fixtures_root().join("net_bdc_t.json")).unwrap()).unwrap();
+    let fixture: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(bdc_nn::fixtures_root().join("net_bdc_t.json")).unwrap()).unwrap();
     let cfg = NetConfig::from_fixture_args(&fixture["args"]).unwrap();
     let inputs = StateDict::from_pth_key(&bdc_nn::fixtures_root().join("net_bdc_t.pth"), Some("inputs")).unwrap();
     let geometry = geometry_from_inputs(&inputs).unwrap();
@@ -81,14 +83,17 @@ fn a_batch_of_two_gives_each_sample_its_own_answer() {
     // The fixture's sample twice, the second with flipped BEV augmentation: sample 0 must
     // reproduce the fixture's logits, and sample 1 must differ (its own bda), so no state
     // leaks across the batch in the view transformer or the pooling.
-    let fixture: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(bdc_nn::fixtures_root().join("net_bdc_t.json")).unwrap()).unwrap();
+    let fixture: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(bdc_nn::fixtures_root().join("net_bdc_t.json")).unwrap()).unwrap();
     let cfg = NetConfig::from_fixture_args(&fixture["args"]).unwrap();
     let pth = bdc_nn::fixtures_root().join("net_bdc_t.pth");
     let inputs = StateDict::from_pth_key(&pth, Some("inputs")).unwrap();
     let outputs = StateDict::from_pth_key(&pth, Some("outputs")).unwrap();
     let weights = StateDict::from_pth_key(&pth, Some("state_dict")).unwrap();
     let device = Device::flex();
-    let (net, _) = bdc_nn::state_dict::load(BevDetOcc::new(&cfg.model, &device).unwrap(), &weights, bdc_nn::state_dict::LoadMode::Strict, &device).unwrap();
+    let (net, _) =
+        bdc_nn::state_dict::load(BevDetOcc::new(&cfg.model, &device).unwrap(), &weights, bdc_nn::state_dict::LoadMode::Strict, &device)
+            .unwrap();
     let mut geometry = geometry_from_inputs(&inputs).unwrap();
     let imgs = inputs.get("imgs").unwrap();
     let s = imgs.shape.clone();

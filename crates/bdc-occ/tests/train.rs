@@ -19,7 +19,8 @@ fn world() -> &'static Path {
     static DIR: OnceLock<PathBuf> = OnceLock::new();
     DIR.get_or_init(|| {
         let d = tmp("world");
-        synthesize(&d, &SynthOptions { preset: Preset::Tiny, scenes: 2, samples_per_scene: 2, seed: 5, val_fraction: 0.5 }, &|_, _| {}).unwrap();
+        synthesize(&d, &SynthOptions { preset: Preset::Tiny, scenes: 2, samples_per_scene: 2, seed: 5, val_fraction: 0.5 }, &|_, _| {})
+            .unwrap();
         d
     })
 }
@@ -47,7 +48,15 @@ fn a_few_steps_lower_the_loss() {
     let losses = train(&o).unwrap();
     assert_eq!(losses.len(), 3);
     assert!(losses[2] < losses[0], "loss did not go down: {losses:?}");
-    for f in ["epoch_0003/checkpoint.safetensors", "epoch_0003/ema.safetensors", "epoch_0003/optimizer.bin", "epoch_0003/state.json", "config.toml", "run.json", "metrics.jsonl"] {
+    for f in [
+        "epoch_0003/checkpoint.safetensors",
+        "epoch_0003/ema.safetensors",
+        "epoch_0003/optimizer.bin",
+        "epoch_0003/state.json",
+        "config.toml",
+        "run.json",
+        "metrics.jsonl",
+    ] {
         assert!(out.join(f).is_file(), "{f} missing");
     }
     // Only the last epoch is kept.

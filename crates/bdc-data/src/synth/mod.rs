@@ -87,7 +87,8 @@ fn token(rng: &mut Rng) -> String {
 
 fn write_json<T: Serialize>(dir: &Path, name: &str, value: &T) -> Result<()> {
     let path = dir.join(format!("{name}.json"));
-    let text = serde_json::to_string_pretty(value).map_err(|source| DataError::Json { path: path.clone(), table: name.to_string(), source })?;
+    let text =
+        serde_json::to_string_pretty(value).map_err(|source| DataError::Json { path: path.clone(), table: name.to_string(), source })?;
     std::fs::write(&path, text).map_err(|e| io_err(&path, e))
 }
 
@@ -122,7 +123,13 @@ pub fn synthesize(out: &Path, opts: &SynthOptions, progress: &(dyn Fn(usize, usi
     }
     let lidar_sensor = token(&mut rng);
     sensors.push(Sensor { token: lidar_sensor.clone(), channel: "LIDAR_TOP".into(), modality: "lidar".into() });
-    let lidar_calib = CalibratedSensor { token: token(&mut rng), sensor_token: lidar_sensor, translation: lidar.origin, rotation: [1.0, 0.0, 0.0, 0.0], camera_intrinsic: Vec::new() };
+    let lidar_calib = CalibratedSensor {
+        token: token(&mut rng),
+        sensor_token: lidar_sensor,
+        translation: lidar.origin,
+        rotation: [1.0, 0.0, 0.0, 0.0],
+        camera_intrinsic: Vec::new(),
+    };
     calibs.push(lidar_calib.clone());
 
     let log_token = token(&mut rng);
@@ -139,7 +146,11 @@ pub fn synthesize(out: &Path, opts: &SynthOptions, progress: &(dyn Fn(usize, usi
         let length = EGO_SPEED * opts.samples_per_scene as f64 * SAMPLE_PERIOD_US as f64 / 1e6 + 20.0;
         let world = World::generate(scene_seed, length);
         let name = format!("scene-synth-{s:04}");
-        if s >= opts.scenes - n_val { splits.val.push(name.clone()) } else { splits.train.push(name.clone()) }
+        if s >= opts.scenes - n_val {
+            splits.val.push(name.clone())
+        } else {
+            splits.train.push(name.clone())
+        }
         let scene_token = token(&mut rng);
         let start_us = 1_533_000_000_000_000i64 + s as i64 * 3_600_000_000;
         let sample_tokens: Vec<String> = (0..opts.samples_per_scene).map(|_| token(&mut rng)).collect();
@@ -172,7 +183,8 @@ pub fn synthesize(out: &Path, opts: &SynthOptions, progress: &(dyn Fn(usize, usi
                 let rel = format!("samples/{}/{}__{}__{}.jpg", cam.channel, name, cam.channel, cts);
                 let path = out.join(&rel);
                 std::fs::create_dir_all(path.parent().unwrap()).map_err(|e| io_err(&path, e))?;
-                img.save_with_format(&path, image::ImageFormat::Jpeg).map_err(|source| DataError::ImageCodec { path: path.clone(), source })?;
+                img.save_with_format(&path, image::ImageFormat::Jpeg)
+                    .map_err(|source| DataError::ImageCodec { path: path.clone(), source })?;
                 channel_files.push((ci, cts, cego, rel, w, h, "jpg"));
             }
             let rel = format!("samples/LIDAR_TOP/{name}__LIDAR_TOP__{ts}.pcd.bin");
@@ -183,7 +195,12 @@ pub fn synthesize(out: &Path, opts: &SynthOptions, progress: &(dyn Fn(usize, usi
             channel_files.push((cams.len(), ts, ego, rel, 0, 0, "pcd"));
             for (ci, cts, pose, rel, w, h, fmt) in channel_files {
                 let et = token(&mut rng);
-                ego_poses.push(EgoPose { token: et.clone(), timestamp: cts, rotation: quat_of(&pose), translation: [pose[0][3], pose[1][3], pose[2][3]] });
+                ego_poses.push(EgoPose {
+                    token: et.clone(),
+                    timestamp: cts,
+                    rotation: quat_of(&pose),
+                    translation: [pose[0][3], pose[1][3], pose[2][3]],
+                });
                 let sd_token = token(&mut rng);
                 let idx = sample_data.len();
                 if let Some(p) = prev_sd[ci] {
@@ -226,7 +243,11 @@ pub fn synthesize(out: &Path, opts: &SynthOptions, progress: &(dyn Fn(usize, usi
     write_json(&table_dir, "sensor", &sensors)?;
     // The remaining nuScenes tables, so that the devkit loads the folder.
     let map_token = token(&mut rng);
-    write_json(&table_dir, "log", &json!([{"token": log_token, "logfile": "synth", "vehicle": "synth-ego", "date_captured": "2026-12-12", "location": "synth-town"}]))?;
+    write_json(
+        &table_dir,
+        "log",
+        &json!([{"token": log_token, "logfile": "synth", "vehicle": "synth-ego", "date_captured": "2026-12-12", "location": "synth-town"}]),
+    )?;
     write_json(&table_dir, "map", &json!([{"token": map_token, "log_tokens": [log_token], "category": "semantic_prior", "filename": ""}]))?;
     let categories: Vec<_> = crate::occ3d::CLASS_NAMES[..17]
         .iter()
@@ -234,24 +255,32 @@ pub fn synthesize(out: &Path, opts: &SynthOptions, progress: &(dyn Fn(usize, usi
         .collect();
     write_json(&table_dir, "category", &categories)?;
     write_json(&table_dir, "attribute", &json!([]))?;
-    write_json(&table_dir, "visibility", &json!([
-        {"token": "1", "level": "v0-40", "description": "visibility of whole object is between 0 and 40%"},
-        {"token": "2", "level": "v40-60", "description": "visibility of whole object is between 40 and 60%"},
-        {"token": "3", "level": "v60-80", "description": "visibility of whole object is between 60 and 80%"},
-        {"token": "4", "level": "v80-100", "description": "visibility of whole object is between 80 and 100%"}
-    ]))?;
+    write_json(
+        &table_dir,
+        "visibility",
+        &json!([
+            {"token": "1", "level": "v0-40", "description": "visibility of whole object is between 0 and 40%"},
+            {"token": "2", "level": "v40-60", "description": "visibility of whole object is between 40 and 60%"},
+            {"token": "3", "level": "v60-80", "description": "visibility of whole object is between 60 and 80%"},
+            {"token": "4", "level": "v80-100", "description": "visibility of whole object is between 80 and 100%"}
+        ]),
+    )?;
     write_json(&table_dir, "instance", &json!([]))?;
     write_json(&table_dir, "sample_annotation", &json!([]))?;
     write_json(out, "splits", &splits)?;
-    write_json(out, "synth", &json!({
-        "version": VERSION,
-        "preset": opts.preset.name(),
-        "seed": opts.seed,
-        "scenes": opts.scenes,
-        "samples_per_scene": opts.samples_per_scene,
-        "image_size": [w, h],
-        "grid": {"x": grid.x, "y": grid.y, "z": grid.z},
-        "cameras": CAMERAS,
-    }))?;
+    write_json(
+        out,
+        "synth",
+        &json!({
+            "version": VERSION,
+            "preset": opts.preset.name(),
+            "seed": opts.seed,
+            "scenes": opts.scenes,
+            "samples_per_scene": opts.samples_per_scene,
+            "image_size": [w, h],
+            "grid": {"x": grid.x, "y": grid.y, "z": grid.z},
+            "cameras": CAMERAS,
+        }),
+    )?;
     Ok(())
 }

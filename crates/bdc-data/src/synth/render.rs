@@ -66,7 +66,10 @@ pub fn ego_pose(world: &World, t: f64, speed: f64) -> Mat4 {
 }
 
 fn hash3(x: i64, y: i64, z: i64, seed: u64) -> f64 {
-    let mut h = seed ^ (x as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ (y as u64).wrapping_mul(0xC2B2_AE3D_27D4_EB4F) ^ (z as u64).wrapping_mul(0x1656_67B1_9E37_79F9);
+    let mut h = seed
+        ^ (x as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15)
+        ^ (y as u64).wrapping_mul(0xC2B2_AE3D_27D4_EB4F)
+        ^ (z as u64).wrapping_mul(0x1656_67B1_9E37_79F9);
     h ^= h >> 33;
     h = h.wrapping_mul(0xFF51_AFD7_ED55_8CCD);
     h ^= h >> 33;
@@ -82,7 +85,8 @@ fn noise(p: [f64; 3], seed: u64) -> f64 {
     for dx in 0..2 {
         for dy in 0..2 {
             for dz in 0..2 {
-                let w = (if dx == 1 { fx } else { 1.0 - fx }) * (if dy == 1 { fy } else { 1.0 - fy }) * (if dz == 1 { fz } else { 1.0 - fz });
+                let w =
+                    (if dx == 1 { fx } else { 1.0 - fx }) * (if dy == 1 { fy } else { 1.0 - fy }) * (if dz == 1 { fz } else { 1.0 - fz });
                 acc += w * hash3(x + dx, y + dy, z + dz, seed);
             }
         }
@@ -100,23 +104,39 @@ fn surface_color(world: &World, class: u8, base: Option<[f64; 3]>, p: [f64; 3], 
         DRIVEABLE_SURFACE => {
             let mark = (p[1].abs() < 0.1 && world.layout.cross_x.iter().all(|c| (p[0] - c).abs() > world.layout.cross_half))
                 || ((p[1].abs() - 3.5).abs() < 0.08 && p[0].rem_euclid(6.0) < 3.0);
-            if mark { [0.85, 0.85, 0.8] } else { [0.22, 0.22, 0.24] }
+            if mark {
+                [0.85, 0.85, 0.8]
+            } else {
+                [0.22, 0.22, 0.24]
+            }
         }
         OTHER_FLAT => {
             let tile = (p[0].rem_euclid(1.2) < 0.05) || (p[1].rem_euclid(1.2) < 0.05);
-            if tile { [0.35, 0.3, 0.25] } else { [0.55, 0.48, 0.38] }
+            if tile {
+                [0.35, 0.3, 0.25]
+            } else {
+                [0.55, 0.48, 0.38]
+            }
         }
         TERRAIN => [0.30 + 0.15 * coarse, 0.45 + 0.1 * fine, 0.18],
         SIDEWALK => {
             let tile = (p[0].rem_euclid(0.6) < 0.03) || (p[1].rem_euclid(0.6) < 0.03);
-            if tile { [0.45, 0.45, 0.45] } else { base.unwrap_or([0.62, 0.62, 0.6]) }
+            if tile {
+                [0.45, 0.45, 0.45]
+            } else {
+                base.unwrap_or([0.62, 0.62, 0.6])
+            }
         }
         MANMADE => {
             let b = base.unwrap_or([0.6, 0.6, 0.6]);
             // Windows on vertical faces of buildings.
             let along = if n[0].abs() > 0.5 { p[1] } else { p[0] };
             let window = n[2].abs() < 0.5 && p[2] > 1.0 && along.rem_euclid(3.0) < 1.4 && p[2].rem_euclid(3.2) < 1.6;
-            if window { [0.15, 0.2, 0.3] } else { b }
+            if window {
+                [0.15, 0.2, 0.3]
+            } else {
+                b
+            }
         }
         VEGETATION => {
             let b = base.unwrap_or([0.2, 0.45, 0.15]);
@@ -267,7 +287,17 @@ pub fn march(grid: &Grid, semantics: &[u8], o: [f64; 3], d: [f64; 3], max_dist: 
         if semantics[idx] != FREE {
             return;
         }
-        let k = if t_max[0] < t_max[1] { if t_max[0] < t_max[2] { 0 } else { 2 } } else if t_max[1] < t_max[2] { 1 } else { 2 };
+        let k = if t_max[0] < t_max[1] {
+            if t_max[0] < t_max[2] {
+                0
+            } else {
+                2
+            }
+        } else if t_max[1] < t_max[2] {
+            1
+        } else {
+            2
+        };
         if t_max[k] > max_dist {
             return;
         }

@@ -244,7 +244,14 @@ impl World {
                         let ty = side * (sw_out + rng.range(1.5, 6.0));
                         let h = rng.range(4.0, 8.0);
                         let r = rng.range(1.5, 3.0);
-                        boxes.push(Box3 { center: [x + 1.0, ty, 0.0], size: [0.4, 0.4, h * 0.5], yaw: 0.0, class: VEGETATION, velocity: [0.0; 2], color: [0.35, 0.25, 0.15] });
+                        boxes.push(Box3 {
+                            center: [x + 1.0, ty, 0.0],
+                            size: [0.4, 0.4, h * 0.5],
+                            yaw: 0.0,
+                            class: VEGETATION,
+                            velocity: [0.0; 2],
+                            color: [0.35, 0.25, 0.15],
+                        });
                         boxes.push(Box3 {
                             center: [x + 1.0, ty, h * 0.45],
                             size: [2.0 * r, 2.0 * r, h * 0.55],
@@ -276,9 +283,21 @@ impl World {
                     } else if r < 0.7 {
                         (BICYCLE, [1.7, 0.5, 1.1], color_jitter(&mut rng, [0.2, 0.6, 0.8], 0.5), 0.0)
                     } else {
-                        (OTHERS, [rng.range(0.8, 1.6), rng.range(0.5, 0.9), rng.range(0.8, 1.3)], color_jitter(&mut rng, [0.3, 0.35, 0.3], 0.4), 0.0)
+                        (
+                            OTHERS,
+                            [rng.range(0.8, 1.6), rng.range(0.5, 0.9), rng.range(0.8, 1.3)],
+                            color_jitter(&mut rng, [0.3, 0.35, 0.3], 0.4),
+                            0.0,
+                        )
                     };
-                    boxes.push(Box3 { center: [x, y, 0.15], size, yaw: if speed < 0.0 { std::f64::consts::PI } else { 0.0 }, class, velocity: [speed, 0.0], color });
+                    boxes.push(Box3 {
+                        center: [x, y, 0.15],
+                        size,
+                        yaw: if speed < 0.0 { std::f64::consts::PI } else { 0.0 },
+                        class,
+                        velocity: [speed, 0.0],
+                        color,
+                    });
                     x += rng.range(4.0, 14.0);
                 }
             }
@@ -287,7 +306,11 @@ impl World {
         let vehicle = |rng: &mut Rng| -> (u8, [f64; 3], [f64; 3]) {
             let r = rng.f();
             if r < 0.55 {
-                (CAR, [rng.range(4.2, 4.9), rng.range(1.8, 2.0), rng.range(1.45, 1.75)], rng.pick(&[[0.7, 0.1, 0.1], [0.1, 0.2, 0.6], [0.85, 0.85, 0.85], [0.1, 0.1, 0.1], [0.5, 0.5, 0.55], [0.2, 0.5, 0.2]]))
+                (
+                    CAR,
+                    [rng.range(4.2, 4.9), rng.range(1.8, 2.0), rng.range(1.45, 1.75)],
+                    rng.pick(&[[0.7, 0.1, 0.1], [0.1, 0.2, 0.6], [0.85, 0.85, 0.85], [0.1, 0.1, 0.1], [0.5, 0.5, 0.55], [0.2, 0.5, 0.2]]),
+                )
             } else if r < 0.68 {
                 (TRUCK, [rng.range(6.5, 9.0), 2.5, rng.range(2.8, 3.5)], [0.9, 0.9, 0.85])
             } else if r < 0.76 {
@@ -331,19 +354,54 @@ impl World {
             let side = if rng.chance(0.5) { 1.0 } else { -1.0 };
             let cy = side * (sw_out + 9.0);
             let cx = c + side * 14.0;
-            boxes.push(Box3 { center: [cx, cy, 0.0], size: [6.5, 2.8, 3.2], yaw: rng.range(0.0, 3.1), class: CONSTRUCTION_VEHICLE, velocity: [0.0; 2], color: [0.95, 0.6, 0.05] });
+            boxes.push(Box3 {
+                center: [cx, cy, 0.0],
+                size: [6.5, 2.8, 3.2],
+                yaw: rng.range(0.0, 3.1),
+                class: CONSTRUCTION_VEHICLE,
+                velocity: [0.0; 2],
+                color: [0.95, 0.6, 0.05],
+            });
             for k in 0..8 {
                 let a = k as f64 / 8.0 * std::f64::consts::TAU;
                 let (bx, by) = (cx + 6.0 * a.cos(), cy + 5.0 * a.sin());
                 if k % 2 == 0 {
-                    boxes.push(Box3 { center: [bx, by, 0.0], size: [0.4, 0.4, 0.75], yaw: 0.0, class: TRAFFIC_CONE, velocity: [0.0; 2], color: [1.0, 0.35, 0.05] });
+                    boxes.push(Box3 {
+                        center: [bx, by, 0.0],
+                        size: [0.4, 0.4, 0.75],
+                        yaw: 0.0,
+                        class: TRAFFIC_CONE,
+                        velocity: [0.0; 2],
+                        color: [1.0, 0.35, 0.05],
+                    });
                 } else {
-                    boxes.push(Box3 { center: [bx, by, 0.0], size: [2.0, 0.5, 1.0], yaw: a + 1.57, class: BARRIER, velocity: [0.0; 2], color: [0.85, 0.85, 0.8] });
+                    boxes.push(Box3 {
+                        center: [bx, by, 0.0],
+                        size: [2.0, 0.5, 1.0],
+                        yaw: a + 1.57,
+                        class: BARRIER,
+                        velocity: [0.0; 2],
+                        color: [0.85, 0.85, 0.8],
+                    });
                 }
             }
             // Cones and a barrier at the kerb of the crossing.
-            boxes.push(Box3 { center: [c + layout.cross_half + 1.0, -side * (layout.road_half - 0.6), 0.0], size: [0.4, 0.4, 0.7], yaw: 0.0, class: TRAFFIC_CONE, velocity: [0.0; 2], color: [1.0, 0.4, 0.1] });
-            boxes.push(Box3 { center: [c - layout.cross_half - 2.0, side * (layout.road_half - 0.5), 0.0], size: [2.5, 0.5, 1.0], yaw: 0.0, class: BARRIER, velocity: [0.0; 2], color: [0.9, 0.2, 0.2] });
+            boxes.push(Box3 {
+                center: [c + layout.cross_half + 1.0, -side * (layout.road_half - 0.6), 0.0],
+                size: [0.4, 0.4, 0.7],
+                yaw: 0.0,
+                class: TRAFFIC_CONE,
+                velocity: [0.0; 2],
+                color: [1.0, 0.4, 0.1],
+            });
+            boxes.push(Box3 {
+                center: [c - layout.cross_half - 2.0, side * (layout.road_half - 0.5), 0.0],
+                size: [2.5, 0.5, 1.0],
+                yaw: 0.0,
+                class: BARRIER,
+                velocity: [0.0; 2],
+                color: [0.9, 0.2, 0.2],
+            });
         }
         World { layout, boxes, seed, x_range: (x0, x1) }
     }

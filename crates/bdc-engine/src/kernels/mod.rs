@@ -1,11 +1,11 @@
 //! Per-ISA kernels (ARCHITECTURE.md "Engine layout": `kernels/{scalar,avx2,avx512}`). Each binary
 //! kernel computes exactly the same integers as `bconv::reference`; the tests compare them on
 //! random shapes with odd sizes, both strides, borders and channel counts off multiples of 64.
-pub mod scalar;
 #[cfg(target_arch = "x86_64")]
 pub mod avx2;
 #[cfg(target_arch = "x86_64")]
 pub mod avx512;
+pub mod scalar;
 
 /// Geometry of one binary convolution over one image (NHWC, packed input).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -55,7 +55,12 @@ impl BconvGeom {
     /// in-image taps) at the borders and the remainder; each tile for every block of `co_step`
     /// output channels. `tile(ox, ob, wide, (ky0, ky1, kx0, kx1))`.
     #[inline(always)]
-    pub fn for_each_tile<const WIDE: usize>(&self, oy: usize, co_step: usize, mut tile: impl FnMut(usize, usize, bool, (usize, usize, usize, usize))) {
+    pub fn for_each_tile<const WIDE: usize>(
+        &self,
+        oy: usize,
+        co_step: usize,
+        mut tile: impl FnMut(usize, usize, bool, (usize, usize, usize, usize)),
+    ) {
         let (ky0, ky1) = self.ky_range(oy);
         let (ix0, ix1) = self.interior_columns();
         let mut ox = 0;

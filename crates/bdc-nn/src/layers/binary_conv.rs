@@ -43,11 +43,7 @@ impl BinaryConv2d {
     ) -> Self {
         let fan_in = (in_channels / groups * kernel * kernel) as f64;
         let bound = 1.0 / fan_in.sqrt();
-        let weight = Tensor::random(
-            [out_channels, in_channels / groups, kernel, kernel],
-            Distribution::Uniform(-bound, bound),
-            device,
-        );
+        let weight = Tensor::random([out_channels, in_channels / groups, kernel, kernel], Distribution::Uniform(-bound, bound), device);
         Self { weight: Param::from_tensor(weight), stride, padding, groups, binarizer }
     }
 
@@ -77,12 +73,7 @@ impl BinaryConv2d {
     }
 
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        let options = ConvOptions::new(
-            [self.stride, self.stride],
-            [self.padding, self.padding],
-            [1, 1],
-            self.groups,
-        );
+        let options = ConvOptions::new([self.stride, self.stride], [self.padding, self.padding], [1, 1], self.groups);
         conv2d(x, self.binarized_weight(), None, options)
     }
 }

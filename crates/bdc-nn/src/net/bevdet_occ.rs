@@ -60,7 +60,8 @@ impl BevDetOcc {
     pub fn new(cfg: &ModelConfig, device: &Device) -> Result<Self> {
         cfg.validate()?;
         let b = &cfg.img_backbone;
-        let resnet_cfg = ResNetConfig { depth: b.depth, base_channels: b.base_channels, out_indices: b.out_indices.clone(), in_channels: 3 };
+        let resnet_cfg =
+            ResNetConfig { depth: b.depth, base_channels: b.base_channels, out_indices: b.out_indices.clone(), in_channels: 3 };
         let img_backbone = match cfg.img_backbone_recipe()? {
             None if b.kind == "ResNet" => ImgBackbone::Float(ResNet::new(&resnet_cfg, device)?),
             None => return Err(NnError::Config(format!("image backbone `{}`: expected ResNet or a binary ResNet", b.kind))),

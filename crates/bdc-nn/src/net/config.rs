@@ -213,8 +213,7 @@ impl NetConfig {
     }
 
     pub fn from_file(path: &std::path::Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|source| NnError::ReadConfig { path: path.display().to_string(), source })?;
+        let text = std::fs::read_to_string(path).map_err(|source| NnError::ReadConfig { path: path.display().to_string(), source })?;
         let parsed = match path.extension().and_then(|e| e.to_str()) {
             Some("json") => serde_json::from_str(&text).map_err(|e| e.to_string()),
             _ => toml::from_str(&text).map_err(|e| e.to_string()),
@@ -399,6 +398,10 @@ impl Slot {
         }
         let classes = self.classes();
         let hint = closest(name, classes.iter().map(|s| s.as_str())).map(|c| format!(" (did you mean `{c}`?)")).unwrap_or_default();
-        Err(NnError::Config(format!("{}.type = `{name}` is not a class this implementation knows{hint}; expected one of {}", self.field(), classes.join(", "))))
+        Err(NnError::Config(format!(
+            "{}.type = `{name}` is not a class this implementation knows{hint}; expected one of {}",
+            self.field(),
+            classes.join(", ")
+        )))
     }
 }

@@ -85,13 +85,9 @@ impl BinaryRecipe {
     pub fn unit_norm(&self, ci: usize, co: usize, stride: usize, kernel: usize, norm: bool, device: &Device) -> Result<AnyUnit> {
         Ok(match self.family {
             Family::Bdc => AnyUnit::Bdc(BdcUnit::new(&self.bdc, ci, co, stride, device)?),
-            Family::ReActNet => AnyUnit::Basic(BasicUnit::new(
-                &self.basic(BasicFamily::ReActNet, kernel).with_norm(norm),
-                ci,
-                co,
-                stride,
-                device,
-            )?),
+            Family::ReActNet => {
+                AnyUnit::Basic(BasicUnit::new(&self.basic(BasicFamily::ReActNet, kernel).with_norm(norm), ci, co, stride, device)?)
+            }
             Family::BiSRNet => AnyUnit::Basic(BasicUnit::new(&self.basic(BasicFamily::BiSRNet, kernel), ci, co, stride, device)?),
             Family::Bbcu => AnyUnit::Bbcu(BbcuUnit::new(kernel, 1, ci, co, stride, device)?),
             Family::BiMatting => AnyUnit::BiMatting(BiMattingUnit::new(ci, co, stride, device)?),

@@ -26,18 +26,14 @@ impl CustomFpn {
             return Err(NnError::Config(format!("CustomFPN takes two levels (C4, C5), got {in_channels:?}")));
         }
         Ok(Self {
-            lateral_convs: in_channels
-                .iter()
-                .map(|&c| ConvModule { conv: Conv2d::new(c, out_channels, 1, 1, 0, true, device) })
-                .collect(),
+            lateral_convs: in_channels.iter().map(|&c| ConvModule { conv: Conv2d::new(c, out_channels, 1, 1, 0, true, device) }).collect(),
             fpn_convs: vec![ConvModule { conv: Conv2d::new(out_channels, out_channels, 3, 1, 1, true, device) }],
         })
     }
 
     /// `feats` = [C4, C5]; returns the single output level at C4's resolution.
     pub fn forward(&self, feats: Vec<Tensor<4>>) -> Tensor<4> {
-        let mut laterals: Vec<Tensor<4>> =
-            self.lateral_convs.iter().zip(feats).map(|(l, f)| l.conv.forward(f)).collect();
+        let mut laterals: Vec<Tensor<4>> = self.lateral_convs.iter().zip(feats).map(|(l, f)| l.conv.forward(f)).collect();
         let coarse = laterals.pop().expect("two levels");
         let fine = laterals.pop().expect("two levels");
         let [_, _, h, w] = fine.dims();

@@ -2,8 +2,8 @@
 //! one binary unit), the permute from BEV `[c][y][x]` to `[x][y][c]`, an MLP
 //! Linear → Softplus → Linear (float in every variant), and channel → height:
 //! `(B, Dx, Dy, Dz, classes)` with channel index `z·classes + cls`.
-use super::fpn::ConvModule;
 use super::family::BinaryRecipe;
+use super::fpn::ConvModule;
 use crate::error::Result;
 use crate::layers::Conv2d;
 use crate::spec::AnyUnit;
@@ -23,10 +23,7 @@ impl Linear {
     pub fn new(i: usize, o: usize, device: &Device) -> Self {
         let bound = 1.0 / (i as f64).sqrt();
         let d = Distribution::Uniform(-bound, bound);
-        Self {
-            weight: Param::from_tensor(Tensor::random([o, i], d, device)),
-            bias: Param::from_tensor(Tensor::random([o], d, device)),
-        }
+        Self { weight: Param::from_tensor(Tensor::random([o, i], d, device)), bias: Param::from_tensor(Tensor::random([o], d, device)) }
     }
 
     pub fn forward(&self, x: Tensor<2>) -> Tensor<2> {
@@ -66,7 +63,14 @@ pub struct HeadOutput {
 }
 
 impl OccHead {
-    pub fn new(in_dim: usize, out_dim: usize, dz: usize, num_classes: usize, recipe: Option<&BinaryRecipe>, device: &Device) -> Result<Self> {
+    pub fn new(
+        in_dim: usize,
+        out_dim: usize,
+        dz: usize,
+        num_classes: usize,
+        recipe: Option<&BinaryRecipe>,
+        device: &Device,
+    ) -> Result<Self> {
         let final_conv = match recipe {
             None => FinalConv::Float(ConvModule { conv: Conv2d::new(in_dim, out_dim, 3, 1, 1, true, device) }),
             Some(r) => FinalConv::Binary(r.unit(in_dim, out_dim, 1, 3, device)?),

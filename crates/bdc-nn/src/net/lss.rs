@@ -7,10 +7,10 @@
 //! The geometry depends only on the calibration inputs, so it is computed on the host in f64
 //! (ARCHITECTURE.md "Conventions") and only the gather/scatter indices reach the device.
 use crate::layers::Conv2d;
+pub use bdc_engine::geometry::{invert3, invert4, mat_mul4, AxisRange, CameraGeometry, GridConfig, Lifted, LssConfig, Mat3, Mat4};
 use burn::module::Module;
 use burn::tensor::activation::softmax;
 use burn::tensor::{Device, IndexingUpdateOp, Int, Tensor, TensorData};
-pub use bdc_engine::geometry::{invert3, invert4, mat_mul4, AxisRange, CameraGeometry, GridConfig, Lifted, LssConfig, Mat3, Mat4};
 /// Outputs of the view transformer that the fixtures check.
 pub struct LssOutput {
     /// Raw depth-net output `(B·N, D + C, fH, fW)`.

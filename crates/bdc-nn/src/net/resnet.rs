@@ -88,7 +88,6 @@ impl ResBlock {
             }
         }
     }
-
 }
 
 impl crate::units::Forward for ResBlock {
@@ -168,7 +167,6 @@ impl ResNet {
         }
         Ok(Self::from_stages(config, stages, device))
     }
-
 }
 
 /// The float stem shared by both backbones: 7×7/2 conv, BN, ReLU, 3×3/2 max-pool.
@@ -224,7 +222,12 @@ impl BinaryResNet {
             }
             while ci < co {
                 let next = (2 * ci).min(co);
-                stage.push(block(recipe.unit(ci, next, 1, 3, device)?, recipe.unit(next, next, 1, 3, device)?, Some(no_bn.unit(ci, next, 1, 3, device)?), next));
+                stage.push(block(
+                    recipe.unit(ci, next, 1, 3, device)?,
+                    recipe.unit(next, next, 1, 3, device)?,
+                    Some(no_bn.unit(ci, next, 1, 3, device)?),
+                    next,
+                ));
                 ci = next;
             }
             while stage.len() < n {
@@ -234,7 +237,6 @@ impl BinaryResNet {
         }
         Ok(Self::from_stages(config, stages, device))
     }
-
 }
 
 /// The image backbone: float ResNet, or the binarized one of BDC-S.

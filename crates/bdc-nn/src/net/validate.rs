@@ -104,10 +104,7 @@ impl ModelConfig {
         // Image neck: one output at the first level, fed by the backbone's chosen stages.
         let n = &self.img_neck;
         if n.in_channels != stage_channels {
-            return bad(
-                "img_neck.in_channels",
-                format!("{:?}, but the backbone's stages {oi:?} give {stage_channels:?}", n.in_channels),
-            );
+            return bad("img_neck.in_channels", format!("{:?}, but the backbone's stages {oi:?} give {stage_channels:?}", n.in_channels));
         }
         channels("img_neck.out_channels", n.out_channels)?;
         if n.num_outs.is_some_and(|v| v != 1) || n.start_level.is_some_and(|v| v != 0) || n.out_ids.as_ref().is_some_and(|v| v != &[0]) {
@@ -159,7 +156,10 @@ impl ModelConfig {
         // BEV encoder: three stride-2 stages, so that the neck's ×4 upsample meets the first.
         let bb = &self.img_bev_encoder_backbone;
         if bb.num_c_input != v.out_channels {
-            return bad("img_bev_encoder_backbone.numC_input", format!("{}, but the view transformer gives {}", bb.num_c_input, v.out_channels));
+            return bad(
+                "img_bev_encoder_backbone.numC_input",
+                format!("{}, but the view transformer gives {}", bb.num_c_input, v.out_channels),
+            );
         }
         if bb.num_channels.len() != 3 {
             return bad("img_bev_encoder_backbone.num_channels", format!("{:?}; three stages are supported", bb.num_channels));
@@ -211,7 +211,10 @@ impl ModelConfig {
             return bad("occ_head.Dz", format!("{}; expected 1 to {MAX_DZ}", hd.dz));
         }
         if hd.num_classes != OCC3D_CLASSES {
-            return bad("occ_head.num_classes", format!("{}; Occ3D has {OCC3D_CLASSES} classes (17 semantic + free), which the loss and the metric need", hd.num_classes));
+            return bad(
+                "occ_head.num_classes",
+                format!("{}; Occ3D has {OCC3D_CLASSES} classes (17 semantic + free), which the loss and the metric need", hd.num_classes),
+            );
         }
         if nx as u128 * ny as u128 * (hd.dz * hd.num_classes).max(hd.out_dim * 2) as u128 > MAX_ELEMENTS {
             return bad("occ_head", format!("{nx} × {ny} cells × {} × {} outputs is too large", hd.dz, hd.num_classes));

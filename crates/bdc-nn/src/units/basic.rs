@@ -7,8 +7,7 @@ use super::{check_groups, check_unit_shape, Forward, UnitConfig};
 use crate::error::{NnError, Result};
 use crate::layers::ops::residual;
 use crate::layers::{
-    ActBinarizer, ActBinarizerKind, BatchNorm2d, BinaryConv2d, LearnableBias, PreSignShift, RPRelu,
-    ReDistribution, WeightBinarizer,
+    ActBinarizer, ActBinarizerKind, BatchNorm2d, BinaryConv2d, LearnableBias, PreSignShift, RPRelu, ReDistribution, WeightBinarizer,
 };
 use burn::module::Module;
 use burn::tensor::{Device, Tensor};
@@ -88,20 +87,23 @@ impl BasicUnit {
             )));
         }
         let (move0, act) = match config.family {
-            BasicFamily::BiSRNet => {
-                (PreSignShift::ReDistribution(ReDistribution::new(ci, device)), ActBinarizerKind::TanhSte)
-            }
+            BasicFamily::BiSRNet => (PreSignShift::ReDistribution(ReDistribution::new(ci, device)), ActBinarizerKind::TanhSte),
             BasicFamily::Bbcu => (PreSignShift::LearnableBias(LearnableBias::new(ci, device)), ActBinarizerKind::ClipSte),
-            BasicFamily::ReActNet => {
-                (PreSignShift::LearnableBias(LearnableBias::new(ci, device)), ActBinarizerKind::ApproxSign)
-            }
+            BasicFamily::ReActNet => (PreSignShift::LearnableBias(LearnableBias::new(ci, device)), ActBinarizerKind::ApproxSign),
         };
         let with_norm = config.with_norm && config.family == BasicFamily::ReActNet;
         Ok(Self {
             move0,
             binary_activation: ActBinarizer::new(act, device),
             binary_conv: BinaryConv2d::new(
-                ci, co, config.kernel, stride, config.padding, config.groups, WeightBinarizer::ScaledSign, device,
+                ci,
+                co,
+                config.kernel,
+                stride,
+                config.padding,
+                config.groups,
+                WeightBinarizer::ScaledSign,
+                device,
             ),
             relu: RPRelu::new(co, device),
             batch_norm: with_norm.then(|| BatchNorm2d::new(co, device)),

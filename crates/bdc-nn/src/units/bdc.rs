@@ -12,9 +12,7 @@
 use super::{check_groups, check_unit_shape, Forward, UnitConfig};
 use crate::error::{NnError, Result};
 use crate::layers::ops::{global_avg_pool, residual};
-use crate::layers::{
-    ActBinarizer, ActBinarizerKind, BatchNorm2d, BinaryConv2d, RPRelu, ReDistribution, WeightBinarizer,
-};
+use crate::layers::{ActBinarizer, ActBinarizerKind, BatchNorm2d, BinaryConv2d, RPRelu, ReDistribution, WeightBinarizer};
 use burn::module::Module;
 use burn::tensor::activation::sigmoid;
 use burn::tensor::{Device, Tensor};
@@ -117,9 +115,7 @@ impl PerChannelWeightBranch {
             if i > 0 {
                 fc.push(BranchLayer::Act(RPRelu::new(channels, device)));
             }
-            fc.push(BranchLayer::Conv(BinaryConv2d::new(
-                channels, channels, 1, 1, 0, 1, WeightBinarizer::ScaledSign, device,
-            )));
+            fc.push(BranchLayer::Conv(BinaryConv2d::new(channels, channels, 1, 1, 0, 1, WeightBinarizer::ScaledSign, device)));
         }
         Self { fc }
     }
@@ -169,14 +165,11 @@ impl BdcUnit {
         for (i, &k) in kernels.iter().enumerate() {
             let (cin, cout) = (ci, if i == last { co } else { ci });
             let s = if i == 0 { stride } else { 1 };
-            layers.push(MainPathLayer::Conv(BinaryConv2d::new(
-                cin, cout, k, s, k / 2, config.groups, WeightBinarizer::ScaledSign, device,
-            )));
+            layers.push(MainPathLayer::Conv(BinaryConv2d::new(cin, cout, k, s, k / 2, config.groups, WeightBinarizer::ScaledSign, device)));
             layers.push(MainPathLayer::Norm(config.with_bn.then(|| BatchNorm2d::new(cout, device))));
             layers.push(MainPathLayer::Act(RPRelu::new(cout, device)));
         }
-        let se_block = (config.variant == BdcVariant::V3)
-            .then(|| PerChannelWeightBranch::new(co, config.mul_biconv_n, device));
+        let se_block = (config.variant == BdcVariant::V3).then(|| PerChannelWeightBranch::new(co, config.mul_biconv_n, device));
         Ok(Self {
             move0: ReDistribution::new(ci, device),
             binary_activation: ActBinarizer::new(ActBinarizerKind::TanhSte, device),

@@ -60,9 +60,7 @@ impl BiMattingUnit {
         } else if 2 * co == ci {
             1
         } else {
-            return Err(NnError::Config(format!(
-                "BiMatting unit {ci} -> {co}: out must be in, 2·in, 4·in or in/2"
-            )));
+            return Err(NnError::Config(format!("BiMatting unit {ci} -> {co}: out must be in, 2·in, 4·in or in/2")));
         };
         let pw = |o: usize| BinaryConv2d::new(ci, o, 1, 1, 0, 1, WeightBinarizer::CenteredScaledSign, device);
         let branch_out = if branches == 1 { co } else { ci };

@@ -1,8 +1,8 @@
 //! The binarized convolution units of every family the paper compares, and the trait that lets
 //! the module shapes and residual blocks be generic over them.
 pub mod basic;
-pub mod bdc;
 pub mod bbcu_shapes;
+pub mod bdc;
 pub mod bimatting;
 
 pub use basic::{BasicUnit, BasicUnitConfig, BbcuUnit};
@@ -36,9 +36,7 @@ pub(crate) fn check_unit_shape(family: &str, ci: usize, co: usize, stride: usize
     let ok = co == ci || co == 2 * ci || (halving && 2 * co == ci);
     if !ok {
         let allowed = if halving { "out = in, 2·in or in/2" } else { "out = in or 2·in" };
-        return Err(NnError::Config(format!(
-            "{family} unit {ci} -> {co}: the residual path needs {allowed}"
-        )));
+        return Err(NnError::Config(format!("{family} unit {ci} -> {co}: the residual path needs {allowed}")));
     }
     Ok(())
 }
