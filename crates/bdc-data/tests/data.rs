@@ -47,7 +47,7 @@ fn synthetic_world_reads_back_like_real_data() {
     // Each camera has its own ego pose (the ego moves between shutters).
     assert_ne!(info.cameras[0].ego2global[0][3], info.cameras[5].ego2global[0][3]);
     let labels = Occ3dLabels::load(&info.labels, Some([40, 40, 16])).unwrap();
-    assert!(labels.mask_camera.iter().any(|&v| v == 1) && labels.mask_lidar.iter().any(|&v| v == 1));
+    assert!(labels.mask_camera.contains(&1) && labels.mask_lidar.contains(&1));
     assert!(info.lidar.as_ref().is_some_and(|p| p.is_file() && std::fs::metadata(p).unwrap().len() % 20 == 0));
     // Network inputs in test mode: 6 × 3 × 64 × 176, the fixtures' reduced geometry.
     let popts =

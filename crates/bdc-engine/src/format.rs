@@ -75,7 +75,7 @@ impl Writer {
         self.u64(v.to_bits());
     }
     fn align(&mut self) {
-        while (HEADER + self.buf.len()) % ALIGN != 0 {
+        while !(HEADER + self.buf.len()).is_multiple_of(ALIGN) {
             self.buf.push(0);
         }
     }
@@ -558,13 +558,7 @@ impl Persist for BiMattingUnit {
         } else {
             0
         };
-        let part_co = if 2 * co == ci {
-            co
-        } else if parts == 1 {
-            co
-        } else {
-            ci
-        };
+        let part_co = if 2 * co == ci || parts == 1 { co } else { ci };
         if parts == 0
             || pointwise.len() != parts
             || first.weights.ci != ci

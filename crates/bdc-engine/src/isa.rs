@@ -62,7 +62,7 @@ impl Isa {
 
     /// `isa` if the CPU has it, else the best it has below.
     pub fn clamp(isa: Isa) -> Isa {
-        Isa::available().into_iter().filter(|&i| i <= isa).last().unwrap_or(Isa::Scalar)
+        Isa::available().into_iter().rfind(|&i| i <= isa).unwrap_or(Isa::Scalar)
     }
 
     /// The process-wide default: `BDC_ENGINE_ISA` if set, else the best path.

@@ -543,7 +543,7 @@ fn unit_shape(what: &str, x: Shape, (ci, co, stride): (usize, usize, usize), cei
     if !(stride == 1 || stride == 2) {
         return Err(format!("{what}: stride {stride}"));
     }
-    if stride == 2 && !ceil_pool && (x.h % 2 != 0 || x.w % 2 != 0) {
+    if stride == 2 && !ceil_pool && (!x.h.is_multiple_of(2) || !x.w.is_multiple_of(2)) {
         return Err(format!("{what}: a stride-2 unit on an odd {}×{} input", x.h, x.w));
     }
     if !(co == ci || co == 2 * ci || 2 * co == ci) {
@@ -555,7 +555,7 @@ fn unit_shape(what: &str, x: Shape, (ci, co, stride): (usize, usize, usize), cei
 impl FloatConv {
     fn chain(&self, what: &str, x: Shape) -> Fit {
         expect(what, x.c, self.ci)?;
-        if self.k % 2 == 0 || self.pad != self.k / 2 || !(self.stride == 1 || self.stride == 2) {
+        if self.k.is_multiple_of(2) || self.pad != self.k / 2 || !(self.stride == 1 || self.stride == 2) {
             return Err(format!("{what}: a {k}×{k} conv with padding {} and stride {}", self.pad, self.stride, k = self.k));
         }
         let out = |v: usize| (v + 2 * self.pad - self.k) / self.stride + 1;
@@ -603,7 +603,7 @@ impl BinModule {
             BinModule::Pair(p) => {
                 let (a, b) = (&p.biconv_1, &p.biconv_2);
                 let half = |x: Shape| -> Result<(Shape, Shape), String> {
-                    if x.c % 2 != 0 {
+                    if !x.c.is_multiple_of(2) {
                         return Err(format!("{what}: {} channels cannot be halved", x.c));
                     }
                     Ok((a.chain(what, x.with_c(x.c / 2))?, b.chain(what, x.with_c(x.c / 2))?))

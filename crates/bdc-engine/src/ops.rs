@@ -222,7 +222,7 @@ pub fn softplus_inplace(x: &mut Tensor) {
 /// `nn.AvgPool2d(2, 2, ceil_mode=True)` (BiMatting's identity): windows hanging over the last
 /// row/column average only their valid elements.
 pub fn avg_pool2_ceil(x: &Tensor) -> Tensor {
-    if x.h % 2 == 0 && x.w % 2 == 0 {
+    if x.h.is_multiple_of(2) && x.w.is_multiple_of(2) {
         return avg_pool2(x);
     }
     let (ho, wo, c) = (x.h.div_ceil(2), x.w.div_ceil(2), x.c);

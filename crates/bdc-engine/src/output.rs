@@ -118,8 +118,9 @@ unsafe impl<T> Sync for RowPtr<T> {}
 
 impl<T> RowPtr<T> {
     /// # Safety
-    /// Rows must not overlap between concurrent callers, and stay inside the allocation.
-    pub(crate) unsafe fn row(&self, offset: usize, len: usize) -> &mut [T] {
+    /// Rows must not overlap between concurrent callers, stay inside the allocation, and not
+    /// outlive it (the caller picks the lifetime `'a`).
+    pub(crate) unsafe fn row<'a>(self, offset: usize, len: usize) -> &'a mut [T] {
         std::slice::from_raw_parts_mut(self.0.add(offset), len)
     }
 }

@@ -27,7 +27,7 @@ impl<U: Module + Forward> PairModule<U> {
     pub fn new<C: UnitConfig<Unit = U>>(config: &C, shape: PairShape, channels: usize, stride: usize, device: &Device) -> Result<Self> {
         let unit_channels = match shape {
             PairShape::Up => {
-                if channels % 2 != 0 {
+                if !channels.is_multiple_of(2) {
                     return Err(NnError::Config(format!("_Up needs an even channel count, got {channels}")));
                 }
                 channels / 2

@@ -35,7 +35,7 @@ fn malformed(path: &Path, reason: impl Into<String>) -> NnError {
 /// Converts raw little-endian bytes of a PyTorch tensor to f32.
 fn bytes_to_f32(bytes: &[u8], dtype: PtDType) -> Option<Vec<f32>> {
     let n = dtype.size();
-    if bytes.len() % n != 0 {
+    if !bytes.len().is_multiple_of(n) {
         return None;
     }
     let chunks = bytes.chunks_exact(n);

@@ -133,7 +133,7 @@ fn non_finite_weights_and_negative_variances_are_refused() {
         let last = e.values.len() - 1;
         e.values[last] = value;
         for mode in [LoadMode::Strict, LoadMode::MatchingOnly] {
-            let err = load(unit(true), &bad, mode, &device).err().expect("must be refused");
+            let err = load(unit(true), &bad, mode, &device).expect_err("must be refused");
             assert!(matches!(err, NnError::InvalidTensor { .. }), "{err}");
             let msg = err.to_string();
             assert!(msg.contains(key.as_str()) && msg.contains(&last.to_string()), "{msg}");

@@ -8,16 +8,11 @@ use bdc_nn::burn::tensor::Device;
 use std::fmt;
 use std::str::FromStr;
 
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
 pub enum DeviceChoice {
+    #[default]
     Cpu,
     Cuda(Vec<usize>),
-}
-
-impl Default for DeviceChoice {
-    fn default() -> Self {
-        DeviceChoice::Cpu
-    }
 }
 
 impl FromStr for DeviceChoice {

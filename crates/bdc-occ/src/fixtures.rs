@@ -38,7 +38,8 @@ pub fn compare(got: &[f32], reference: &[f32], tol: Tolerance) -> Deviation {
     for (&g, &r) in got.iter().zip(reference) {
         let (g, r) = (g as f64, r as f64);
         let diff = (g - r).abs();
-        let bad = !(diff <= tol.abs + tol.rel * r.abs());
+        // A NaN difference is a failure too.
+        let bad = diff.is_nan() || diff > tol.abs + tol.rel * r.abs();
         if bad {
             d.violations += 1;
         }
@@ -261,9 +262,10 @@ fn run_network_fixture(json: &Value, pth: &Path) -> Result<Outcome> {
     let geometry = geometry_from_inputs(&inputs)?;
     let out = net.forward(imgs_t, &geometry)?;
     let mut c = Checker { tol: tolerance(json), failures: Vec::new(), total: Deviation::default() };
-    let compare_named = |c: &mut Checker, name: &str, got: Vec<f32>| match outputs.get(name) {
-        Some(reference) => c.check(name, &got, reference),
-        None => {}
+    let compare_named = |c: &mut Checker, name: &str, got: Vec<f32>| {
+        if let Some(reference) = outputs.get(name) {
+            c.check(name, &got, reference)
+        }
     };
     let s2k: Vec<f32> = out.lifted.sensor2keyego.iter().flatten().flat_map(|m| m.iter().flatten().map(|v| *v as f32)).collect();
     compare_named(&mut c, "sensor2keyego", s2k);

@@ -91,7 +91,7 @@ pub fn bdc_unit(sd: &StateDict, prefix: &str, u: &bdc_nn::units::BdcUnit) -> Res
         shift: get(sd, prefix, "move0.b", Some(&[1, ci, 1, 1]))?.values.clone(),
     };
     let layers = &u.binary_conv_relu;
-    if layers.is_empty() || layers.len() % 3 != 0 {
+    if layers.is_empty() || !layers.len().is_multiple_of(3) {
         bail!("`{prefix}`: a BDC main path of {} layers (conv, norm, activation per stage)", layers.len());
     }
     let mut first = None;

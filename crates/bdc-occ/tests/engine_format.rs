@@ -166,7 +166,7 @@ fn checksum_valid_mutations_of_headers_and_metadata_are_refused_or_run() {
             Err(_) => panic!("round {round}: changing the field at {p} from {v} to {new} panicked"),
             Ok(Ok(())) => ran += 1,
             Ok(Err(e)) => {
-                if e.contains("do not fit together") && !bdc_occ::deploy::Deployed::from_bytes(&b).is_err() {
+                if e.contains("do not fit together") && bdc_occ::deploy::Deployed::from_bytes(&b).is_ok() {
                     at_run_time.push(format!("field at {p}: {v} -> {new}: {e}"));
                 }
                 refused += 1;

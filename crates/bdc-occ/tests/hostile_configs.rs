@@ -160,7 +160,7 @@ fn fuzzed_configs_never_panic_anywhere() {
                 toml::Value::Boolean(b) => toml::Value::Boolean(!b),
                 toml::Value::Array(a) if !a.is_empty() => {
                     let mut a = a.clone();
-                    if rng.next() % 2 == 0 {
+                    if rng.next().is_multiple_of(2) {
                         a.pop();
                     } else {
                         a.push(a[0].clone());
@@ -171,7 +171,7 @@ fn fuzzed_configs_never_panic_anywhere() {
             };
         }
         // Sometimes a field renamed (a typo) or an unknown one added.
-        if rng.next() % 8 == 0 {
+        if rng.next().is_multiple_of(8) {
             if let toml::Value::Table(t) = at(&mut v, &["model".to_string(), "occ_head".to_string()]) {
                 let x = t.remove("out_dim").unwrap_or(toml::Value::Integer(1));
                 t.insert("out_dims".into(), x);

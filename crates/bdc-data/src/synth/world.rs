@@ -335,7 +335,7 @@ impl World {
                 }
                 let speed = if moving { rng.range(3.0, 10.0) * dir } else { 0.0 };
                 let in_crossing = layout.cross_x.iter().any(|c| (x - c).abs() < layout.cross_half + size[0]);
-                if !(in_crossing && !moving) {
+                if !in_crossing || moving {
                     boxes.push(Box3 {
                         center: [x, lane_y + rng.range(-0.3, 0.3), 0.0],
                         size,

@@ -156,7 +156,7 @@ pub unsafe fn output_row(dots: &[i32], co_pad: usize, out: &mut [f32], mut row: 
             // A full, aligned vector goes out with a streaming store: the output of a
             // full-size layer (5 MB at 128 × 100 × 100) does not fit the cache, and a streaming
             // store skips reading the line before overwriting it.
-            if n == 16 && (o.add(c0) as usize) % 64 == 0 {
+            if n == 16 && (o.add(c0) as usize).is_multiple_of(64) {
                 _mm512_stream_ps(o.add(c0), y);
             } else {
                 _mm512_mask_storeu_ps(o.add(c0), m, y);

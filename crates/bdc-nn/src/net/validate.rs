@@ -99,7 +99,7 @@ impl ModelConfig {
             return bad("img_backbone.out_indices", format!("{oi:?}; expected increasing stage indices 0 to 3"));
         }
         let expansion = if b.depth >= 50 { 4 } else { 1 };
-        let stage_channels: Vec<usize> = oi.iter().map(|&i| b.base_channels * expansion << i).collect();
+        let stage_channels: Vec<usize> = oi.iter().map(|&i| (b.base_channels * expansion) << i).collect();
 
         // Image neck: one output at the first level, fed by the backbone's chosen stages.
         let n = &self.img_neck;

@@ -45,11 +45,8 @@ impl KernelPlan {
 
     /// Parses `"3->1"`, `"3→3→1"`, `"1-1"`.
     pub fn parse(text: &str) -> Result<Self> {
-        let sizes: std::result::Result<Vec<usize>, _> = text
-            .split(|c| c == '-' || c == '>' || c == '→' || c == ',')
-            .filter(|s| !s.trim().is_empty())
-            .map(|s| s.trim().parse::<usize>())
-            .collect();
+        let sizes: std::result::Result<Vec<usize>, _> =
+            text.split(['-', '>', '→', ',']).filter(|s| !s.trim().is_empty()).map(|s| s.trim().parse::<usize>()).collect();
         match sizes {
             Ok(v) if !v.is_empty() && v.iter().all(|&k| k == 1 || k == 3) => Ok(KernelPlan(v)),
             _ => Err(NnError::Config(format!("kernel plan `{text}`: expected sizes 1 or 3 like `3->1`"))),

@@ -43,7 +43,7 @@ pub(crate) fn check_unit_shape(family: &str, ci: usize, co: usize, stride: usize
 
 /// Grouped convs need both channel counts divisible by the groups.
 pub(crate) fn check_groups(family: &str, ci: usize, co: usize, groups: usize) -> Result<()> {
-    if groups == 0 || ci % groups != 0 || co % groups != 0 {
+    if groups == 0 || !ci.is_multiple_of(groups) || !co.is_multiple_of(groups) {
         return Err(crate::error::NnError::Config(format!(
             "{family} unit {ci} -> {co}: groups = {groups} must divide both channel counts"
         )));
