@@ -212,6 +212,16 @@ fn run_folders_are_never_overwritten_unasked() {
     w.epochs = 1;
     train(&w).unwrap();
     assert_eq!(metric_iterations(&out), vec![1]);
+    // A committed epoch that lost a file (state.json, say) is refused by --resume and by eval,
+    // naming the file, instead of restarting or mixing epochs.
+    let state = ModelSource::run(&out, false).unwrap().checkpoint.with_file_name("state.json");
+    std::fs::remove_file(&state).unwrap();
+    let mut again = options(&out);
+    again.resume = true;
+    again.epochs = 2;
+    let err = format!("{:#}", train(&again).unwrap_err());
+    assert!(err.contains("state.json") && err.contains("damaged"), "{err}");
+    assert!(format!("{:#}", ModelSource::run(&out, true).err().unwrap()).contains("state.json"));
     // A folder with other files is refused, even with --overwrite.
     let foreign = tmp("guard-foreign");
     std::fs::create_dir_all(&foreign).unwrap();
