@@ -108,13 +108,8 @@ fn broken_files_give_errors_that_name_them() {
     missing.cameras[2].image = corrupt;
     assert!(prepare(&missing, &popts, 0).unwrap_err().to_string().contains("corrupt.jpg"));
     // A table that refers to a missing token, and a table that is not JSON.
-    let copy = tmp("tables");
+    let copy = copy_tables("tables");
     let tables = copy.join("v1.0-synth");
-    std::fs::create_dir_all(&tables).unwrap();
-    for e in std::fs::read_dir(root.join("v1.0-synth")).unwrap() {
-        let e = e.unwrap();
-        std::fs::copy(e.path(), tables.join(e.file_name())).unwrap();
-    }
     let sd = std::fs::read_to_string(tables.join("sample_data.json")).unwrap();
     let first_pose = sd.split("\"ego_pose_token\": \"").nth(1).unwrap().split('"').next().unwrap().to_string();
     std::fs::write(tables.join("sample_data.json"), sd.replacen(&first_pose, "deadbeef", 1)).unwrap();

@@ -452,3 +452,19 @@ fn run_engine_network_fixture(json: &Value, pth: &Path) -> Result<Outcome> {
     }
     Ok(if ck.failures.is_empty() { Outcome::Passed(ck.total) } else { Outcome::Failed(ck.failures.join("; "), ck.total) })
 }
+
+/// `full`'s part classes and `with_bn` choices on the reduced model of a whole-network fixture,
+/// so that every shipped network can be built and run at the fixtures' size.
+pub fn with_parts_of(reduced: &bdc_nn::net::ModelConfig, full: &bdc_nn::net::ModelConfig) -> bdc_nn::net::ModelConfig {
+    let mut m = reduced.clone();
+    m.img_backbone.kind = full.img_backbone.kind.clone();
+    m.img_neck.kind = full.img_neck.kind.clone();
+    m.img_neck.with_bn = full.img_neck.with_bn;
+    m.img_bev_encoder_backbone.kind = full.img_bev_encoder_backbone.kind.clone();
+    m.img_bev_encoder_backbone.with_bn = full.img_bev_encoder_backbone.with_bn;
+    m.img_bev_encoder_neck.kind = full.img_bev_encoder_neck.kind.clone();
+    m.img_bev_encoder_neck.with_bn = full.img_bev_encoder_neck.with_bn;
+    m.occ_head.kind = full.occ_head.kind.clone();
+    m.occ_head.with_bn = full.occ_head.with_bn;
+    m
+}

@@ -210,16 +210,7 @@ fn every_shipped_network_passes_the_shape_check() {
     for entry in std::fs::read_dir(PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../configs")).unwrap() {
         let path = entry.unwrap().path();
         let full = NetConfig::from_file(&path).unwrap();
-        let mut m = reduced.model.clone();
-        m.img_backbone.kind = full.model.img_backbone.kind.clone();
-        m.img_neck.kind = full.model.img_neck.kind.clone();
-        m.img_neck.with_bn = full.model.img_neck.with_bn;
-        m.img_bev_encoder_backbone.kind = full.model.img_bev_encoder_backbone.kind.clone();
-        m.img_bev_encoder_backbone.with_bn = full.model.img_bev_encoder_backbone.with_bn;
-        m.img_bev_encoder_neck.kind = full.model.img_bev_encoder_neck.kind.clone();
-        m.img_bev_encoder_neck.with_bn = full.model.img_bev_encoder_neck.with_bn;
-        m.occ_head.kind = full.model.occ_head.kind.clone();
-        m.occ_head.with_bn = full.model.occ_head.with_bn;
+        let m = bdc_occ::fixtures::with_parts_of(&reduced.model, &full.model);
         let net = BevDetOcc::new(&m, &device).unwrap();
         let Ok(lowered) = bdc_occ::lower::network(&net) else {
             assert!(m.img_backbone.kind != "ResNet", "{}: only BDC-S's binary backbone is not lowered", path.display());

@@ -25,16 +25,7 @@ fn every_config_runs_at_reduced_size() {
             continue;
         }
         let full = NetConfig::from_file(&path).unwrap();
-        let mut m = reduced.model.clone();
-        m.img_backbone.kind = full.model.img_backbone.kind.clone();
-        m.img_neck.kind = full.model.img_neck.kind.clone();
-        m.img_neck.with_bn = full.model.img_neck.with_bn;
-        m.img_bev_encoder_backbone.kind = full.model.img_bev_encoder_backbone.kind.clone();
-        m.img_bev_encoder_backbone.with_bn = full.model.img_bev_encoder_backbone.with_bn;
-        m.img_bev_encoder_neck.kind = full.model.img_bev_encoder_neck.kind.clone();
-        m.img_bev_encoder_neck.with_bn = full.model.img_bev_encoder_neck.with_bn;
-        m.occ_head.kind = full.model.occ_head.kind.clone();
-        m.occ_head.with_bn = full.model.occ_head.with_bn;
+        let m = bdc_occ::fixtures::with_parts_of(&reduced.model, &full.model);
         let net = BevDetOcc::new(&m, &device).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
         let x = Tensor::<5>::from_data(TensorData::new(imgs.values.clone(), [s[0], s[1], s[2], s[3], s[4]]), &device);
         let out = net.forward(x, &geometry).unwrap();
