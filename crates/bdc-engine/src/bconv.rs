@@ -14,7 +14,7 @@ use rayon::prelude::*;
 /// Binary weights of one conv: sign bits laid out `[tap][word][co_pad]` (output channels
 /// contiguous, so a vector register holds 8 (AVX-512) or 4 (AVX2) output channels' words),
 /// and α per output channel.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone)]
 pub struct BinaryConvWeights {
     pub co: usize,
     pub ci: usize,
@@ -28,9 +28,45 @@ pub struct BinaryConvWeights {
     /// and the run subtracts the activation sign they wrongly added (rare: trained weights
     /// are almost never exactly 0, but a checkpoint may hold some).
     pub zeros: Vec<(usize, usize, usize)>,
+    /// The same weights as int8 in the AMX tile layout (`kernels::amx::pack_weights`), made
+    /// on the first AMX run: 8 bits per weight, so only a process that runs AMX pays for it.
+    amx: std::sync::OnceLock<Vec<i8>>,
+}
+
+/// Equal weights are equal whether or not their AMX copy has been made.
+impl PartialEq for BinaryConvWeights {
+    fn eq(&self, o: &Self) -> bool {
+        (self.co, self.ci, self.k, self.words, self.co_pad) == (o.co, o.ci, o.k, o.words, o.co_pad)
+            && self.bits == o.bits
+            && self.alpha == o.alpha
+            && self.zeros == o.zeros
+    }
 }
 
 impl BinaryConvWeights {
+    /// From stored fields (the deploy file).
+    pub fn from_parts(co: usize, ci: usize, k: usize, bits: Vec<u64>, alpha: Vec<f32>, zeros: Vec<(usize, usize, usize)>) -> Self {
+        let (words, co_pad) = (words_for(ci), co.div_ceil(32) * 32);
+        Self { co, ci, k, words, co_pad, bits, alpha, zeros, amx: std::sync::OnceLock::new() }
+    }
+
+    /// The int8 tile-layout copy for the AMX kernel.
+    #[cfg(target_arch = "x86_64")]
+    fn amx_weights(&self) -> &[i8] {
+        self.amx.get_or_init(|| {
+            let zeros: std::collections::HashSet<(usize, usize, usize)> = self.zeros.iter().copied().collect();
+            kernels::amx::pack_weights(self.co_pad, self.co, self.ci, self.k, self.words, |o, i, t| {
+                if zeros.contains(&(o, t, i)) {
+                    0
+                } else if self.bits[(t * self.words + i / 64) * self.co_pad + o] >> (i % 64) & 1 == 1 {
+                    -1
+                } else {
+                    1
+                }
+            })
+        })
+    }
+
     /// From latent float weights `(co, ci, k, k)` (PyTorch OIHW): `α_o = mean|W_o|`,
     /// bit set where `W < 0` (`sign(0)` packs as +1).
     pub fn from_latent(weight: &[f32], co: usize, ci: usize, k: usize) -> Self {
@@ -62,7 +98,7 @@ impl BinaryConvWeights {
                 }
             }
         }
-        Self { co, ci, k, words, co_pad, bits, alpha, zeros: Vec::new() }
+        Self { co, ci, k, words, co_pad, bits, alpha, zeros: Vec::new(), amx: std::sync::OnceLock::new() }
     }
 
     /// The sign (+1/−1, or 0 for an exactly-zero latent weight) of weight `(o, i, tap)`.
@@ -143,6 +179,10 @@ where
     assert_eq!(input.c, weights.ci, "binary conv: input has {} channels, weights expect {}", input.c, weights.ci);
     let g = weights.geometry(input.h, input.w, stride);
     let isa = Isa::clamp(isa);
+    #[cfg(target_arch = "x86_64")]
+    if isa == Isa::Amx {
+        return run_amx(input, weights, &g, scratch_len, emit);
+    }
     let image_words = input.h * input.w * input.words;
     // One task per output row: fine-grained enough that work stealing evens out a thread
     // the machine slows down (the row buffers are made once per task, a small cost).
@@ -153,7 +193,7 @@ where
             let image = &input.data[b * image_words..(b + 1) * image_words];
             match isa {
                 #[cfg(target_arch = "x86_64")]
-                Isa::Avx512 => unsafe { kernels::avx512::bconv_row(image, &weights.bits, &g, oy, buf) },
+                Isa::Avx512 | Isa::Amx => unsafe { kernels::avx512::bconv_row(image, &weights.bits, &g, oy, buf) },
                 #[cfg(target_arch = "x86_64")]
                 Isa::Avx2 => unsafe { kernels::avx2::bconv_row(image, &weights.bits, &g, oy, buf) },
                 _ => kernels::scalar::bconv_row(image, &weights.bits, &g, oy, buf),
@@ -164,6 +204,39 @@ where
             emit(row, buf, scratch);
         },
     );
+}
+
+/// The AMX path of [`run_with_scratch`]: each image's signs expanded to int8 once (with the
+/// zero border), then one task per output row, each loading the tile configuration on its
+/// thread. Exactly-zero weights are 0 in the int8 weights, so no correction pass runs.
+#[cfg(target_arch = "x86_64")]
+fn run_amx<F>(input: &PackedTensor, weights: &BinaryConvWeights, g: &BconvGeom, scratch_len: usize, emit: F)
+where
+    F: Fn(usize, &[i32], &mut [f32]) + Sync,
+{
+    use kernels::amx;
+    let w = weights.amx_weights();
+    let image_words = input.h * input.w * input.words;
+    let rows_pad = g.wo.div_ceil(amx::PIXELS) * amx::PIXELS;
+    let mut x = amx::Expanded { data: Vec::new(), wp: 0, cb: 0 };
+    for b in 0..input.n {
+        let image = &input.data[b * image_words..(b + 1) * image_words];
+        // SAFETY: `Isa::Amx` is only chosen when AVX-512 BW and the tile state are available.
+        unsafe { amx::expand(image, g, &mut x) };
+        let x = &x;
+        (0..g.ho).into_par_iter().for_each_init(
+            || (vec![0i32; rows_pad * g.co_pad], vec![0f32; scratch_len]),
+            |(buf, scratch), oy| {
+                // SAFETY: as above; the tiles are configured on this thread before use, the
+                // buffers have the sizes `bconv_row` documents, and `co_pad` is a multiple of 32.
+                unsafe {
+                    amx::configure();
+                    amx::bconv_row(x, w, g, oy, buf);
+                }
+                emit(b * g.ho + oy, &buf[..g.wo * g.co_pad], scratch);
+            },
+        );
+    }
 }
 
 /// The dot products as a dense NHWC `(n, ho, wo, co)` array (tests; the network fuses).

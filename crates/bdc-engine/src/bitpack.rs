@@ -30,7 +30,7 @@ pub fn pack_rows(isa: Isa, x: &[f32], c: usize, scale: &[f32], shift: &[f32], ou
     debug_assert_eq!(x.len() / c * words_for(c), out.len());
     match Isa::clamp(isa) {
         #[cfg(target_arch = "x86_64")]
-        Isa::Avx512 => unsafe { kernels::avx512::pack(x, c, scale, shift, out) },
+        Isa::Avx512 | Isa::Amx => unsafe { kernels::avx512::pack(x, c, scale, shift, out) },
         #[cfg(target_arch = "x86_64")]
         Isa::Avx2 => unsafe { kernels::avx2::pack(x, c, scale, shift, out) },
         _ => kernels::scalar::pack(x, c, scale, shift, out),

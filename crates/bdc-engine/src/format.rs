@@ -367,7 +367,7 @@ impl Persist for BinaryConvWeights {
             }
             zeros.push((o, t, i));
         }
-        Ok(Self { co, ci, k, words, co_pad, bits, alpha, zeros })
+        Ok(Self::from_parts(co, ci, k, bits, alpha, zeros))
     }
 }
 

@@ -1,6 +1,6 @@
 //! Which instruction set the kernels use, chosen at run time (ARCHITECTURE.md "Engine layout").
 //!
-//! `BDC_ENGINE_ISA=scalar|avx2|avx512` forces a path (tests and benchmarks run every path
+//! `BDC_ENGINE_ISA=scalar|avx2|avx512|amx` forces a path (tests and benchmarks run every path
 //! side by side); asking for one the CPU lacks falls back to the best it has, so a forced
 //! path can never execute an illegal instruction.
 use std::sync::OnceLock;
@@ -13,6 +13,9 @@ pub enum Isa {
     Avx2,
     /// AVX-512 F/BW + VPOPCNTDQ: 8 × 64-bit popcounts per instruction, 16-wide FMA.
     Avx512,
+    /// AVX-512 as above, with the binary convs as AMX-INT8 tile products of ±1 int8 values
+    /// (exact, bit-identical to the other paths).
+    Amx,
 }
 
 impl Isa {
@@ -21,6 +24,7 @@ impl Isa {
             Isa::Scalar => "scalar",
             Isa::Avx2 => "avx2",
             Isa::Avx512 => "avx512",
+            Isa::Amx => "amx",
         }
     }
 
@@ -29,6 +33,7 @@ impl Isa {
             "scalar" | "generic" => Some(Isa::Scalar),
             "avx2" => Some(Isa::Avx2),
             "avx512" | "avx-512" | "avx512vpopcntdq" => Some(Isa::Avx512),
+            "amx" | "amx-int8" => Some(Isa::Amx),
             _ => None,
         }
     }
@@ -45,6 +50,11 @@ impl Isa {
                     && std::arch::is_x86_feature_detected!("avx512bw")
                     && std::arch::is_x86_feature_detected!("avx512vpopcntdq")
             }
+            #[cfg(target_arch = "x86_64")]
+            Isa::Amx => {
+                static AMX: OnceLock<bool> = OnceLock::new();
+                Isa::Avx512.supported() && *AMX.get_or_init(crate::kernels::amx::detect)
+            }
             #[cfg(not(target_arch = "x86_64"))]
             _ => false,
         }
@@ -52,12 +62,25 @@ impl Isa {
 
     /// Every path this CPU can run, slowest first.
     pub fn available() -> Vec<Isa> {
-        [Isa::Scalar, Isa::Avx2, Isa::Avx512].into_iter().filter(|i| i.supported()).collect()
+        [Isa::Scalar, Isa::Avx2, Isa::Avx512, Isa::Amx].into_iter().filter(|i| i.supported()).collect()
     }
 
-    /// The best supported path.
+    /// Whether the path's float and packing kernels are the AVX-512 ones (AMX changes only the
+    /// binary conv).
+    pub fn has_avx512(self) -> bool {
+        matches!(self, Isa::Avx512 | Isa::Amx)
+    }
+
+    /// The fastest supported path: AVX-512 where the CPU also has AMX, because the AMX binary
+    /// conv measured no faster than the VPOPCNTDQ one on this machine class (BENCHMARKS.md;
+    /// `kernels::amx`). `BDC_ENGINE_ISA=amx` or `--isa amx` still selects it.
     pub fn best() -> Isa {
-        *Isa::available().last().unwrap_or(&Isa::Scalar)
+        let available = Isa::available();
+        if available.contains(&Isa::Avx512) {
+            Isa::Avx512
+        } else {
+            *available.last().unwrap_or(&Isa::Scalar)
+        }
     }
 
     /// `isa` if the CPU has it, else the best it has below.

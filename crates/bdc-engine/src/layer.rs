@@ -74,7 +74,7 @@ impl BinaryLayer {
             };
             let res = residual.map(|r| &r.data[row * len..(row + 1) * len]);
             #[cfg(target_arch = "x86_64")]
-            if isa == Isa::Avx512 {
+            if isa.has_avx512() {
                 let out = &self.output;
                 let fused = crate::kernels::avx512::OutputRow {
                     scale: &out.scale,

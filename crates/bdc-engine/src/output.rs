@@ -48,7 +48,7 @@ impl OutputStep {
     pub fn apply_row(&self, isa: Isa, dots: &[i32], co_pad: usize, residual: Option<&[f32]>, out: &mut [f32]) {
         match Isa::clamp(isa) {
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx512 => unsafe { self.apply_row_avx512(dots, co_pad, residual, out) },
+            Isa::Avx512 | Isa::Amx => unsafe { self.apply_row_avx512(dots, co_pad, residual, out) },
             #[cfg(target_arch = "x86_64")]
             Isa::Avx2 => unsafe { self.apply_row_avx2(dots, co_pad, residual, out) },
             _ => self.apply_row_portable(dots, co_pad, residual, out),

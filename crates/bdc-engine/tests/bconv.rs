@@ -47,7 +47,12 @@ fn binary_conv_matches_the_reference_on_every_isa() {
         (1, 8, 9, 96, 50, 1, 1),
         (1, 9, 6, 200, 31, 1, 2),
         (1, 12, 12, 128, 128, 3, 1),
+        // Rows wider than one 32-pixel AMX block, with a partial last block.
+        (1, 3, 70, 64, 64, 3, 1),
+        (2, 5, 67, 130, 96, 3, 2),
+        (1, 2, 33, 64, 32, 1, 1),
     ];
+    eprintln!("binary conv paths on this CPU: {:?}", Isa::available());
     for &(n, h, w, ci, co, k, stride) in &cases {
         let x = Tensor::from_vec(n, h, w, ci, rng.vec(n * h * w * ci));
         let ones = vec![1.0; ci];

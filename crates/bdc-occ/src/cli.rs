@@ -463,7 +463,7 @@ pub struct InferArgs {
     /// Threads (default: all cores).
     #[arg(long)]
     pub threads: Option<usize>,
-    /// Force an instruction set: scalar, avx2 or avx512 (default: the best this CPU has,
+    /// Force an instruction set: scalar, avx2, avx512 or amx (default: the best this CPU has,
     /// or BDC_ENGINE_ISA).
     #[arg(long)]
     pub isa: Option<String>,
@@ -478,7 +478,7 @@ pub struct InferArgs {
 impl InferArgs {
     pub fn run(self) -> Result<()> {
         let isa = match &self.isa {
-            Some(s) => bdc_engine::Isa::parse(s).ok_or_else(|| anyhow!("--isa {s}: expected scalar, avx2 or avx512"))?,
+            Some(s) => bdc_engine::Isa::parse(s).ok_or_else(|| anyhow!("--isa {s}: expected scalar, avx2, avx512 or amx"))?,
             None => bdc_engine::Isa::current(),
         };
         let isa = bdc_engine::Isa::clamp(isa);

@@ -2,6 +2,8 @@
 //! kernel computes exactly the same integers as `bconv::reference`; the tests compare them on
 //! random shapes with odd sizes, both strides, borders and channel counts off multiples of 64.
 #[cfg(target_arch = "x86_64")]
+pub mod amx;
+#[cfg(target_arch = "x86_64")]
 pub mod avx2;
 #[cfg(target_arch = "x86_64")]
 pub mod avx512;

@@ -1,0 +1,247 @@
+//! AMX-INT8 binary convolution: the ±1 dot products as int8 tile products (`TDPBSSD`, 16 × 16
+//! int32 results from 16 × 64 by 64 × 16 int8 tiles, 16 384 multiply-adds per instruction).
+//! ±1 and 0 are exact in int8 and the sums exact in int32, so the results are the same
+//! integers as the popcount kernels and `bconv::reference`, bit for bit.
+//!
+//! Layouts:
+//! - activations: each image's packed signs are expanded once per conv into int8 NHWC with a
+//!   zero border of `pad` pixels and channels padded to 64 (`Expanded`). A padded tap reads a 0
+//!   there, so it contributes 0 exactly as the reference's padding after the sign does; a
+//!   16-row A tile is 16 output pixels (row stride `stride × channels` bytes) × 64 channels;
+//! - weights: int8 in the tile layout `TDPBSSD` reads (`[16-channel block][tap][64-channel
+//!   chunk][k/4][16 channels][4]`), ±1, and 0 for an exactly-zero latent weight (so no
+//!   correction pass is needed) and for padding channels;
+//! - results: the C tiles are stored straight into the row buffer `wo × co_pad` the fused
+//!   output step reads (rows past `wo` are scratch).
+//!
+//! A 2 × 2 register blocking (two pixel tiles × two channel tiles, four accumulators) loads
+//! four tiles per four products. AMX intrinsics are nightly-only in Rust, so the tile
+//! instructions are stable `asm!`. Linux needs the process to ask for the tile-data state
+//! (`arch_prctl(ARCH_REQ_XCOMP_PERM)`) before the first tile instruction: `Isa::supported`
+//! does that once.
+use super::BconvGeom;
+use std::arch::asm;
+use std::arch::x86_64::*;
+
+/// Output pixels per A tile and channels per C tile.
+pub const TILE: usize = 16;
+/// Pixels per block (two A tiles).
+pub const PIXELS: usize = 2 * TILE;
+
+/// The 64-byte tile configuration (`LDTILECFG` palette 1): tiles 0–3 accumulators
+/// (16 × 16 int32), 4–5 activations, 6–7 weights (16 rows × 64 bytes each).
+#[repr(C, align(64))]
+struct TileConfig {
+    palette: u8,
+    start_row: u8,
+    reserved: [u8; 14],
+    colsb: [u16; 16],
+    rows: [u8; 16],
+}
+
+/// Loads the tile configuration on this thread.
+///
+/// # Safety
+/// The CPU must have AMX-TILE and the process the tile-data permission.
+#[inline]
+pub unsafe fn configure() {
+    let mut cfg = TileConfig { palette: 1, start_row: 0, reserved: [0; 14], colsb: [0; 16], rows: [0; 16] };
+    for t in 0..8 {
+        cfg.colsb[t] = 64;
+        cfg.rows[t] = 16;
+    }
+    asm!("ldtilecfg [{0}]", in(reg) &cfg, options(nostack, readonly));
+}
+
+/// Releases the tile state of this thread.
+///
+/// # Safety
+/// As [`configure`].
+#[inline]
+pub unsafe fn release() {
+    asm!("tilerelease", options(nostack, nomem));
+}
+
+/// One image's signs as int8 ±1, NHWC, with a zero border and channels padded to 64.
+pub struct Expanded {
+    pub data: Vec<i8>,
+    /// Padded width (`w + 2·pad`).
+    pub wp: usize,
+    /// Bytes per pixel (`words × 64`).
+    pub cb: usize,
+}
+
+/// Expands `image` (packed signs of one image, `g.words` words per pixel) into int8. Slack
+/// after the last row lets the last pixel block's tile loads (output columns past `wo`, which
+/// are discarded) stay inside the buffer.
+///
+/// # Safety
+/// The CPU must have AVX-512 BW.
+#[target_feature(enable = "avx512f,avx512bw")]
+pub unsafe fn expand(image: &[u64], g: &BconvGeom, out: &mut Expanded) {
+    let (wp, hp, cb) = (g.w + 2 * g.pad, g.h + 2 * g.pad, g.words * 64);
+    let slack = (PIXELS * g.stride + g.k) * cb;
+    out.wp = wp;
+    out.cb = cb;
+    out.data.clear();
+    out.data.resize(hp * wp * cb + slack, 0);
+    let plus = _mm512_set1_epi8(1);
+    let minus = _mm512_set1_epi8(-1);
+    for y in 0..g.h {
+        for x in 0..g.w {
+            let src = &image[g.pixel(y, x)..][..g.words];
+            let dst = out.data.as_mut_ptr().add(((y + g.pad) * wp + x + g.pad) * cb);
+            for (j, &word) in src.iter().enumerate() {
+                // A set bit is a negative sign.
+                _mm512_storeu_si512(dst.add(j * 64) as *mut _, _mm512_mask_blend_epi8(word, plus, minus));
+            }
+        }
+    }
+}
+
+/// The int8 tile layout of binary weights (see the module doc). `sign(o, i, tap)` gives ±1 or 0.
+pub fn pack_weights(co_pad: usize, co: usize, ci: usize, k: usize, words: usize, sign: impl Fn(usize, usize, usize) -> i8) -> Vec<i8> {
+    let taps = k * k;
+    let mut out = vec![0i8; co_pad * taps * words * 64];
+    for blk in 0..co_pad / TILE {
+        for t in 0..taps {
+            for j in 0..words {
+                let base = ((blk * taps + t) * words + j) * 1024;
+                for r in 0..16 {
+                    for n in 0..TILE {
+                        let o = blk * TILE + n;
+                        for q in 0..4 {
+                            let i = j * 64 + r * 4 + q;
+                            if o < co && i < ci {
+                                out[base + r * 64 + n * 4 + q] = sign(o, i, t);
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+    out
+}
+
+/// Dot products of output row `oy` into `out` (`⌈wo/32⌉·32 × co_pad` int32; rows past `wo`
+/// are scratch). Channel-block pairs outermost, then pixel blocks, the whole reduction
+/// (taps × 64-channel chunks) innermost in the four accumulators.
+///
+/// Measured here (BENCHMARKS.md): every `TDPBSSD` needs one fresh tile load (2 × 2 blocking
+/// is the most that 8 tiles allow), and a tile load costs about as much as the product, so
+/// this kernel sustains ≈ 1.1 T int8 MAC/s per core even with all data in L1, about the
+/// VPOPCNTDQ kernel's rate (which moves 8× fewer bytes per MAC). It is kept as an exact,
+/// tested path (`--isa amx`) but is not the default.
+///
+/// # Safety
+/// The CPU must have AMX-INT8, the tiles must be configured on this thread ([`configure`]),
+/// `x` must be this image expanded for `g`, `w` the packed weights for `g`, and `g.co_pad` a
+/// multiple of 32.
+pub unsafe fn bconv_row(x: &Expanded, w: &[i8], g: &BconvGeom, oy: usize, out: &mut [i32]) {
+    debug_assert_eq!(g.co_pad % (2 * TILE), 0);
+    debug_assert!(out.len() >= g.wo.div_ceil(PIXELS) * PIXELS * g.co_pad);
+    let taps = g.k * g.k;
+    let a_stride = g.stride * x.cb;
+    let c_stride = g.co_pad * 4;
+    let tile_bytes = 1024;
+    for blk in (0..g.co_pad / TILE).step_by(2) {
+        let w0 = w.as_ptr().add(blk * taps * g.words * tile_bytes);
+        let w1 = w0.add(taps * g.words * tile_bytes);
+        for ox in (0..g.wo).step_by(PIXELS) {
+            asm!("tilezero tmm0", "tilezero tmm1", "tilezero tmm2", "tilezero tmm3", options(nostack, nomem));
+            for ky in 0..g.k {
+                let row = x.data.as_ptr().add((oy * g.stride + ky) * x.wp * x.cb);
+                for kx in 0..g.k {
+                    let t = ky * g.k + kx;
+                    let a0 = row.add((ox * g.stride + kx) * x.cb);
+                    let a1 = a0.add(TILE * a_stride);
+                    for j in 0..g.words {
+                        let b0 = w0.add((t * g.words + j) * tile_bytes);
+                        let b1 = w1.add((t * g.words + j) * tile_bytes);
+                        asm!(
+                            "tileloadd tmm4, [{a0} + {sa}*1]",
+                            "tileloadd tmm5, [{a1} + {sa}*1]",
+                            "tileloadd tmm6, [{b0} + {sb}*1]",
+                            "tileloadd tmm7, [{b1} + {sb}*1]",
+                            "tdpbssd tmm0, tmm4, tmm6",
+                            "tdpbssd tmm1, tmm4, tmm7",
+                            "tdpbssd tmm2, tmm5, tmm6",
+                            "tdpbssd tmm3, tmm5, tmm7",
+                            a0 = in(reg) a0.add(j * 64),
+                            a1 = in(reg) a1.add(j * 64),
+                            b0 = in(reg) b0,
+                            b1 = in(reg) b1,
+                            sa = in(reg) a_stride,
+                            sb = in(reg) 64usize,
+                            options(nostack, readonly),
+                        );
+                    }
+                }
+            }
+            let c = out.as_mut_ptr().add(ox * g.co_pad + blk * TILE);
+            asm!(
+                "tilestored [{c00} + {sc}*1], tmm0",
+                "tilestored [{c01} + {sc}*1], tmm1",
+                "tilestored [{c10} + {sc}*1], tmm2",
+                "tilestored [{c11} + {sc}*1], tmm3",
+                c00 = in(reg) c,
+                c01 = in(reg) c.add(TILE),
+                c10 = in(reg) c.add(TILE * g.co_pad),
+                c11 = in(reg) c.add(TILE * g.co_pad + TILE),
+                sc = in(reg) c_stride,
+                options(nostack),
+            );
+        }
+    }
+}
+
+/// Whether this CPU and OS can run tile instructions: CPUID's AMX-TILE and AMX-INT8, the
+/// OS's XCR0 tile state, and (Linux) the tile-data permission for this process, requested
+/// here. Called once (`Isa::supported` caches it).
+pub fn detect() -> bool {
+    let leaf7 = __cpuid_count(7, 0);
+    let (tile, int8) = (leaf7.edx >> 24 & 1 == 1, leaf7.edx >> 25 & 1 == 1);
+    let leaf1 = __cpuid(1);
+    let osxsave = leaf1.ecx >> 27 & 1 == 1;
+    if !(tile && int8 && osxsave) {
+        return false;
+    }
+    let (lo, hi): (u32, u32);
+    // SAFETY: XGETBV is available when OSXSAVE is set (checked above).
+    unsafe { asm!("xgetbv", in("ecx") 0u32, out("eax") lo, out("edx") hi, options(nomem, nostack)) };
+    let xcr0 = (hi as u64) << 32 | lo as u64;
+    if xcr0 >> 17 & 3 != 3 {
+        return false;
+    }
+    request_tile_permission()
+}
+
+#[cfg(target_os = "linux")]
+fn request_tile_permission() -> bool {
+    const SYS_ARCH_PRCTL: i64 = 158;
+    const ARCH_REQ_XCOMP_PERM: i64 = 0x1023;
+    const XFEATURE_XTILEDATA: i64 = 18;
+    let ret: i64;
+    // SAFETY: arch_prctl(ARCH_REQ_XCOMP_PERM) only changes this process's permitted XSAVE
+    // features; the syscall clobbers rcx and r11.
+    unsafe {
+        asm!(
+            "syscall",
+            inlateout("rax") SYS_ARCH_PRCTL => ret,
+            in("rdi") ARCH_REQ_XCOMP_PERM,
+            in("rsi") XFEATURE_XTILEDATA,
+            lateout("rcx") _,
+            lateout("r11") _,
+            options(nostack),
+        )
+    };
+    ret == 0
+}
+
+#[cfg(not(target_os = "linux"))]
+fn request_tile_permission() -> bool {
+    // Other systems grant the tile state with XCR0 (checked by the caller) or not at all;
+    // without a way to ask, AMX is used only where the OS enabled it.
+    true
+}
