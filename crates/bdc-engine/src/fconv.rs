@@ -136,6 +136,58 @@ impl FloatConv {
         out
     }
 
+    /// Whether [`forward_in_place`](Self::forward_in_place) applies: a 1×1, stride-1 conv that
+    /// keeps the channel count.
+    pub fn in_place(&self) -> bool {
+        self.k == 1 && self.stride == 1 && self.pad == 0 && self.ci == self.co
+    }
+
+    /// `forward(x)` (no residual, no ReLU) written over `x`: each tile of output pixels
+    /// depends only on the same input pixels, so it is computed into a per-task buffer and
+    /// copied back. The same GEMM calls as `forward`, so the same bits; one activation of this
+    /// size less at the peak (the BDC units' 1×1 stages at the BEV neck's 200 × 200).
+    pub fn forward_in_place(&self, x: &mut Tensor) {
+        assert!(self.in_place() && x.c == self.ci, "in-place conv needs a 1×1, stride-1, ci = co conv");
+        let tile = self.tile_rows();
+        let co = self.co;
+        x.data.par_chunks_mut(tile * co).for_each_init(
+            || vec![0.0f32; tile * co],
+            |buf, rows_data| {
+                let rows = rows_data.len() / co;
+                let dst = &mut buf[..rows * co];
+                for r in 0..rows {
+                    dst[r * co..(r + 1) * co].copy_from_slice(&self.bias);
+                }
+                // SAFETY: the slices have the documented sizes: `dst` rows × co, the input
+                // rows × ci (= co), the weights ci × co, all row-major.
+                unsafe {
+                    gemm::gemm(
+                        rows,
+                        co,
+                        self.ci,
+                        dst.as_mut_ptr(),
+                        1,
+                        co as isize,
+                        true,
+                        rows_data.as_ptr(),
+                        1,
+                        self.ci as isize,
+                        self.weight.as_ptr(),
+                        1,
+                        co as isize,
+                        1.0,
+                        1.0,
+                        false,
+                        false,
+                        false,
+                        gemm::Parallelism::None,
+                    );
+                }
+                rows_data.copy_from_slice(dst);
+            },
+        );
+    }
+
     /// Plain reference: direct loops, zero padding.
     pub fn reference(&self, x: &Tensor, epi: Epilogue) -> Tensor {
         let (ho, wo) = self.out_size(x.h, x.w);

@@ -34,28 +34,70 @@ pub struct Pair {
 }
 
 impl Pair {
+    /// As [`forward`](Self::forward), taking the input: the channel-splitting shapes drop it
+    /// as soon as their second half is made, so the peak never holds the whole input beside
+    /// both halves' results (the `_Fusion_Decrease` at the BEV neck's 200 × 200 stage).
+    pub fn forward_owned(&self, isa: Isa, x: Tensor) -> Tensor {
+        match self.shape {
+            PairShape::Up | PairShape::FusionDecrease => {
+                let half = x.c / 2;
+                let (h2, w2) = if self.shape == PairShape::Up { (2 * x.h, 2 * x.w) } else { (x.h, x.w) };
+                let split = |x: &Tensor, c0: usize, c1: usize| {
+                    if self.shape == PairShape::Up {
+                        ops::resize_bilinear_channels(x, c0, c1, h2, w2, false)
+                    } else {
+                        ops::channels(x, c0, c1)
+                    }
+                };
+                let a = split(&x, 0, half);
+                let ya = self.biconv_1.forward(isa, &a);
+                drop(a);
+                let b = split(&x, half, x.c);
+                drop(x);
+                let yb = self.biconv_2.forward(isa, &b);
+                drop(b);
+                if self.shape == PairShape::Up {
+                    ops::concat(&ya, &yb)
+                } else {
+                    ops::add_scaled_into(ya, &yb, 0.5)
+                }
+            }
+            _ => self.forward(isa, &x),
+        }
+    }
+
     pub fn forward(&self, isa: Isa, x: &Tensor) -> Tensor {
         match self.shape {
             PairShape::Down => {
                 let y = ops::avg_pool2(x);
                 ops::concat(&self.biconv_1.forward(isa, &y), &self.biconv_2.forward(isa, &y))
             }
+            // The halves are made one at a time and dropped once their unit has run, so the
+            // peak holds one half input, not the whole split input beside both halves.
             PairShape::Up => {
-                let u = ops::resize_bilinear(x, 2 * x.h, 2 * x.w, false);
-                let half = u.c / 2;
-                let (a, b) = (ops::channels(&u, 0, half), ops::channels(&u, half, u.c));
-                drop(u);
-                ops::concat(&self.biconv_1.forward(isa, &a), &self.biconv_2.forward(isa, &b))
+                let half = x.c / 2;
+                let a = ops::resize_bilinear_channels(x, 0, half, 2 * x.h, 2 * x.w, false);
+                let ya = self.biconv_1.forward(isa, &a);
+                drop(a);
+                let b = ops::resize_bilinear_channels(x, half, x.c, 2 * x.h, 2 * x.w, false);
+                let yb = self.biconv_2.forward(isa, &b);
+                drop(b);
+                ops::concat(&ya, &yb)
             }
             PairShape::FusionDecrease => {
                 let half = x.c / 2;
-                let (a, b) = (ops::channels(x, 0, half), ops::channels(x, half, x.c));
-                ops::add_scaled(&self.biconv_1.forward(isa, &a), &self.biconv_2.forward(isa, &b), 0.5)
+                let a = ops::channels(x, 0, half);
+                let ya = self.biconv_1.forward(isa, &a);
+                drop(a);
+                let b = ops::channels(x, half, x.c);
+                let yb = self.biconv_2.forward(isa, &b);
+                drop(b);
+                ops::add_scaled_into(ya, &yb, 0.5)
             }
             PairShape::FusionIncrease => ops::concat(&self.biconv_1.forward(isa, x), &self.biconv_2.forward(isa, x)),
             PairShape::DownConstant => {
                 let y = ops::avg_pool2(x);
-                ops::add_scaled(&self.biconv_1.forward(isa, &y), &self.biconv_2.forward(isa, &y), 1.0)
+                ops::add_scaled_into(self.biconv_1.forward(isa, &y), &self.biconv_2.forward(isa, &y), 1.0)
             }
         }
     }
@@ -72,6 +114,14 @@ pub enum BinModule {
 }
 
 impl BinModule {
+    /// As [`forward`](Self::forward), taking the input so that a pair can free it early.
+    pub fn forward_owned(&self, isa: Isa, x: Tensor) -> Tensor {
+        match self {
+            BinModule::Pair(p) => p.forward_owned(isa, x),
+            other => other.forward(isa, &x),
+        }
+    }
+
     pub fn forward(&self, isa: Isa, x: &Tensor) -> Tensor {
         match self {
             BinModule::Unit(u) => u.forward(isa, x),
@@ -351,7 +401,7 @@ pub struct BevNeck {
 fn run_neck(isa: Isa, layers: &[NeckLayer], x: Tensor) -> Tensor {
     layers.iter().fold(x, |h, l| match l {
         NeckLayer::Conv { conv, relu } => conv.forward(&h, Epilogue { residual: None, relu: *relu }),
-        NeckLayer::Module(m) => m.forward(isa, &h),
+        NeckLayer::Module(m) => m.forward_owned(isa, h),
         NeckLayer::Upsample2 => ops::resize_bilinear(&h, 2 * h.h, 2 * h.w, true),
     })
 }
@@ -361,7 +411,7 @@ impl BevNeck {
         let up = if self.up.is_empty() {
             ops::resize_bilinear(deepest, 4 * deepest.h, 4 * deepest.w, true)
         } else {
-            self.up.iter().fold(deepest.clone(), |h, u| u.forward(isa, &h))
+            self.up.iter().fold(deepest.clone(), |h, u| u.forward_owned(isa, h))
         };
         let x = ops::concat(first, &up);
         run_neck(isa, &self.up2, run_neck(isa, &self.conv, x))

@@ -93,7 +93,14 @@ pub fn sigmoid(v: f32) -> f32 {
 
 /// Bilinear resize (NHWC) to `(ho, wo)`; `align_corners` as PyTorch.
 pub fn resize_bilinear(x: &Tensor, ho: usize, wo: usize, align_corners: bool) -> Tensor {
-    let c = x.c;
+    resize_bilinear_channels(x, 0, x.c, ho, wo, align_corners)
+}
+
+/// [`resize_bilinear`] of channels `c0..c1` only: a pair that splits its upsampled input in
+/// channel halves resizes each half when it needs it, so the full upsampled tensor never
+/// exists beside its halves (the largest transient of the BEV neck's 200 × 200 stage).
+pub fn resize_bilinear_channels(x: &Tensor, c0: usize, c1: usize, ho: usize, wo: usize, align_corners: bool) -> Tensor {
+    let (cin, c) = (x.c, c1 - c0);
     let src_index = |o: usize, out: usize, inp: usize| -> (usize, usize, f32) {
         let s = if align_corners {
             if out > 1 {
@@ -115,7 +122,7 @@ pub fn resize_bilinear(x: &Tensor, ho: usize, wo: usize, align_corners: bool) ->
         let (b, oy) = (row / ho, row % ho);
         let (y0, y1, fy) = ys[oy];
         for (ox, &(x0, x1, fx)) in xs.iter().enumerate() {
-            let at = |y: usize, xx: usize| ((b * x.h + y) * x.w + xx) * c;
+            let at = |y: usize, xx: usize| ((b * x.h + y) * x.w + xx) * cin + c0;
             let (a, bb, cc, d) = (at(y0, x0), at(y0, x1), at(y1, x0), at(y1, x1));
             for ch in 0..c {
                 let top = x.data[a + ch] * (1.0 - fx) + x.data[bb + ch] * fx;
@@ -196,14 +203,18 @@ pub fn channels(x: &Tensor, from: usize, to: usize) -> Tensor {
 
 /// `x + y` elementwise, then `· scale` (skipped when 1).
 pub fn add_scaled(x: &Tensor, y: &Tensor, scale: f32) -> Tensor {
+    add_scaled_into(x.clone(), y, scale)
+}
+
+/// [`add_scaled`] into `x`'s own buffer (no copy when the caller owns `x`).
+pub fn add_scaled_into(mut x: Tensor, y: &Tensor, scale: f32) -> Tensor {
     assert_eq!(x.shape(), y.shape(), "add: shapes differ");
-    let mut out = x.clone();
-    out.data.par_chunks_mut(4096).zip(y.data.par_chunks(4096)).for_each(|(a, b)| {
+    x.data.par_chunks_mut(4096).zip(y.data.par_chunks(4096)).for_each(|(a, b)| {
         for (v, &w) in a.iter_mut().zip(b) {
             *v = if scale == 1.0 { *v + w } else { (*v + w) * scale };
         }
     });
-    out
+    x
 }
 
 pub fn relu_inplace(x: &mut Tensor) {

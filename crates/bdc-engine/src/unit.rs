@@ -65,7 +65,11 @@ impl BdcUnit {
         let mut h = self.first.forward(isa, &packed, None, true, None).real.expect("real output");
         drop(packed);
         for stage in &self.rest {
-            h = stage.conv.forward(&h, Epilogue::default());
+            if stage.conv.in_place() {
+                stage.conv.forward_in_place(&mut h);
+            } else {
+                h = stage.conv.forward(&h, Epilogue::default());
+            }
             let c = h.c;
             h.data.par_chunks_mut(c * 64).for_each(|rows| rows.chunks_exact_mut(c).for_each(|px| stage.rprelu.apply(px)));
         }

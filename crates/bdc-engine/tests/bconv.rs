@@ -100,6 +100,7 @@ fn float_conv_matches_the_direct_reference() {
         (1, 6, 6, 33, 17, 1, 1, 0),
         (1, 7, 7, 12, 6, 1, 2, 0),
         (1, 20, 30, 64, 64, 3, 1, 1),
+        (2, 33, 41, 40, 40, 1, 1, 0),
     ] {
         let x = Tensor::from_vec(n, h, w, ci, rng.vec(n * h * w * ci));
         let bn = Affine { scale: rng.vec(co), shift: rng.vec(co) };
@@ -113,6 +114,12 @@ fn float_conv_matches_the_direct_reference() {
             assert_eq!(got.shape(), want.shape());
             let worst = got.data.iter().zip(&want.data).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
             assert!(worst < 1e-4, "conv {n}×{h}×{w}×{ci} → {co} k{k} s{stride}: max diff {worst}");
+        }
+        // The in-place form of a channel-keeping 1×1 gives the same bits as `forward`.
+        if conv.in_place() {
+            let mut y = x.clone();
+            conv.forward_in_place(&mut y);
+            assert!(y == conv.forward(&x, Epilogue::default()), "in-place 1×1 {ci} → {co} differs");
         }
     }
 }
