@@ -24,6 +24,8 @@ pub struct Record {
     /// Binary MACs per cycle per core (binary kernels only; from /proc/cpuinfo's clock).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub macs_per_cycle_per_core: Option<f64>,
+    /// The float precision of our side (`f32`; binary layers are exact either way).
+    pub precision: String,
 }
 
 pub struct BenchOptions {
@@ -144,6 +146,7 @@ pub fn run(opts: &BenchOptions) -> Result<Vec<Record>> {
                         baseline_ms,
                         ratio: baseline_ms / ms,
                         macs_per_cycle_per_core: per_core,
+                        precision: "f32".into(),
                     })
                 };
                 if let Some(o) = ort_ms {
@@ -168,6 +171,7 @@ pub fn run(opts: &BenchOptions) -> Result<Vec<Record>> {
                         baseline_ms: o,
                         ratio: o / ms,
                         macs_per_cycle_per_core: None,
+                        precision: "f32".into(),
                     });
                 }
             }
@@ -276,7 +280,114 @@ fn record(name: &str, isa: &str, threads: usize, ms: f64, baseline: &str, baseli
         baseline_ms,
         ratio: baseline_ms / ms,
         macs_per_cycle_per_core: None,
+        precision: "f32".into(),
     }
+}
+
+/// One record of `scripts/bench_peers.py`.
+#[derive(Debug, Clone, serde::Deserialize)]
+struct PeerRecord {
+    name: String,
+    engine: String,
+    precision: String,
+    ms: f64,
+}
+
+/// `bench --peers`: FlashOcc's float parts in ONNX Runtime fp32, OpenVINO fp32 and OpenVINO's
+/// default precision (`scripts/bench_peers.py`, same thread count), beside the engine's own
+/// time for the same part in this run: the image backbone and neck of six cameras, the float
+/// FlashOcc BEV encoder + neck + head, BDC-T's binary one, and whole frames (the peers' parts
+/// summed; the LSS view transform, not an ONNX op, counts on our side only).
+pub fn run_peers(configs: &Path, threads: usize, min_seconds: f64) -> Result<Vec<Record>> {
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../scripts/bench_peers.py");
+    let o = std::process::Command::new("python3")
+        .arg(&script)
+        .args(["--threads", &threads.to_string(), "--min-seconds", &min_seconds.max(1.0).to_string()])
+        .output()
+        .context("cannot run python3 scripts/bench_peers.py (pip install onnx onnxruntime openvino)")?;
+    if !o.status.success() {
+        anyhow::bail!("scripts/bench_peers.py failed: {}", String::from_utf8_lossy(&o.stderr));
+    }
+    let peers: Vec<PeerRecord> = serde_json::from_slice(&o.stdout).context("scripts/bench_peers.py printed no JSON list")?;
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build()?;
+    let isa = Isa::current();
+    let (_, flash) = random_net(&configs.join("flashocc-r50.toml"))?;
+    let ef = crate::lower::network(&flash)?;
+    let (_, bdct) = random_net(&configs.join("bdc-t.toml"))?;
+    let eb = crate::lower::network(&bdct)?;
+    let [h, w] = flash.lss.input_size;
+    let mut rng = Lcg(5);
+    let cams: Vec<Tensor> = (0..6).map(|_| Tensor::from_vec(1, h, w, 3, rng.vec(h * w * 3))).collect();
+    let geometry = rig(1, [h, w]);
+    let xe = Tensor::from_vec(6, h, w, 3, cams.iter().flat_map(|c| c.data.iter().copied()).collect());
+    let ours = pool.install(|| -> Result<Vec<(&'static str, f64)>> {
+        let resnet = time_ms(min_seconds, || {
+            for c in &cams {
+                let _ = ef.img_backbone.forward(c);
+            }
+        });
+        let feats: Vec<Vec<Tensor>> = cams.iter().map(|c| ef.img_backbone.forward(c)).collect();
+        let fpn = time_ms(min_seconds, || {
+            for f in &feats {
+                let _ = ef.img_neck.forward(isa, f);
+            }
+        });
+        let flash_bev = time_ms(min_seconds, bev_part(&ef, isa));
+        let bdct_bev = time_ms(min_seconds, bev_part(&eb, isa));
+        let (plan_f, plan_b) = (crate::lower::pool_plan(&flash, &geometry)?, crate::lower::pool_plan(&bdct, &geometry)?);
+        let flash_net = time_ms(0.0, || {
+            let _ = ef.forward(isa, &xe, &plan_f, 1);
+        });
+        let bdct_net = time_ms(0.0, || {
+            let _ = eb.forward(isa, &xe, &plan_b, 1);
+        });
+        Ok(vec![
+            ("resnet50_6x256x704", resnet),
+            ("custom_fpn_6x16x44", fpn),
+            ("flashocc_bev_encoder_neck_head_64x200x200", flash_bev),
+            ("bdc_t_bev_encoder_neck_head_64x200x200", bdct_bev),
+            ("flashocc_network_6x256x704", flash_net),
+            ("bdc_t_network_6x256x704", bdct_net),
+        ])
+    })?;
+    // Each (engine, precision) once, in the script's order.
+    let mut engines: Vec<(String, String)> = Vec::new();
+    for p in &peers {
+        let e = (p.engine.clone(), p.precision.clone());
+        if !engines.contains(&e) {
+            engines.push(e);
+        }
+    }
+    let peer_ms =
+        |part: &str, e: &(String, String)| peers.iter().find(|p| p.name == part && p.engine == e.0 && p.precision == e.1).map(|p| p.ms);
+    let mut out = Vec::new();
+    for (name, ms) in ours {
+        for e in &engines {
+            // Our part against the same part; BDC-T's against FlashOcc's; whole frames against
+            // the peers' backbone + neck + BEV parts summed.
+            let base = match name {
+                "bdc_t_bev_encoder_neck_head_64x200x200" => peer_ms("flashocc_bev_encoder_neck_head_64x200x200", e),
+                "flashocc_network_6x256x704" | "bdc_t_network_6x256x704" => {
+                    ["resnet50_6x256x704", "custom_fpn_6x16x44", "flashocc_bev_encoder_neck_head_64x200x200"]
+                        .iter()
+                        .map(|p| peer_ms(p, e))
+                        .sum::<Option<f64>>()
+                }
+                part => peer_ms(part, e),
+            };
+            if let Some(b) = base {
+                out.push(record(
+                    name,
+                    isa.name(),
+                    threads,
+                    ms,
+                    &format!("flashocc_{} {} {}", if name.contains("network") { "float_parts" } else { "same_part" }, e.0, e.1),
+                    b,
+                ));
+            }
+        }
+    }
+    Ok(out)
 }
 
 /// `bench --full`: see the section comment. `configs` is the folder holding `bdc-t.toml` and
@@ -364,6 +475,7 @@ pub fn run_full(configs: &Path, threads: usize, min_seconds: f64, work: &Path) -
         baseline_ms: graph_mib,
         ratio: graph_mib / engine_mib,
         macs_per_cycle_per_core: None,
+        precision: "f32".into(),
     });
     let (mb, cb) = (std::fs::metadata(&model)?.len() as f64 / 1048576.0, std::fs::metadata(&ckpt)?.len() as f64 / 1048576.0);
     out.push(Record {
@@ -375,6 +487,7 @@ pub fn run_full(configs: &Path, threads: usize, min_seconds: f64, work: &Path) -
         baseline_ms: cb,
         ratio: cb / mb,
         macs_per_cycle_per_core: None,
+        precision: "f32".into(),
     });
     Ok(out)
 }

@@ -579,9 +579,14 @@ pub struct BenchArgs {
     /// whole BDC-T network with peak memory, the deploy file size), at the last --threads.
     #[arg(long)]
     pub full: bool,
-    /// Folder of the configs for --full.
+    /// Folder of the configs for --full and --peers.
     #[arg(long, default_value = "configs")]
     pub configs: PathBuf,
+    /// Also FlashOcc's float parts in ONNX Runtime fp32, OpenVINO fp32 and OpenVINO's default
+    /// precision (`scripts/bench_peers.py`; needs `pip install onnx onnxruntime openvino`)
+    /// beside ours, at the last --threads.
+    #[arg(long)]
+    pub peers: bool,
 }
 
 impl BenchArgs {
@@ -599,6 +604,10 @@ impl BenchArgs {
             let work = std::env::temp_dir().join(format!("bdc-bench-{}", std::process::id()));
             records.extend(crate::bench::run_full(&self.configs, t, self.min_seconds, &work)?);
             let _ = std::fs::remove_dir_all(&work);
+        }
+        if self.peers {
+            let t = *self.threads.last().unwrap_or(&2);
+            records.extend(crate::bench::run_peers(&self.configs, t, self.min_seconds)?);
         }
         if self.json {
             println!("{}", serde_json::to_string_pretty(&records)?);
