@@ -39,7 +39,9 @@ fn main() {
 }
 
 fn run() -> anyhow::Result<()> {
-    match Cli::parse().command {
+    let command = Cli::parse().command;
+    bdc_occ::outputs::check_env_threads()?;
+    match command {
         Command::CheckFixtures(a) => a.run(),
         Command::Keys(a) => a.run(),
         Command::Cost(a) => a.run(),

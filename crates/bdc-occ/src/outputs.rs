@@ -56,3 +56,16 @@ pub fn check_threads(flag: &str, n: usize) -> Result<usize> {
     }
     Ok(n)
 }
+
+/// `RAYON_NUM_THREADS`, which sizes every thread pool that is not given `--threads`, capped like
+/// the flags (unset, empty or 0 leaves rayon's default of one thread per core).
+pub fn check_env_threads() -> Result<()> {
+    match std::env::var("RAYON_NUM_THREADS") {
+        Ok(v) if !v.trim().is_empty() => match v.trim().parse::<usize>() {
+            Ok(0) => Ok(()),
+            Ok(n) => check_threads("RAYON_NUM_THREADS", n).map(|_| ()),
+            Err(_) => bail!("RAYON_NUM_THREADS={v}: expected a thread count"),
+        },
+        _ => Ok(()),
+    }
+}

@@ -88,6 +88,15 @@ fn the_command_refuses_what_would_lose_data_or_crash() {
     std::fs::write(&flipped, &b).unwrap();
     refused(&["infer", "--model", p(&flipped), "--data", p(&world)], &["flipped.bdc", "checksum"]);
 
+    // The thread-pool size from the environment is capped like the flags.
+    let o = Command::new(env!("CARGO_BIN_EXE_bdc-occ"))
+        .args(["cost", "--config", p(&config)])
+        .env("RAYON_NUM_THREADS", "100000")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.code() == Some(1) && err.contains("RAYON_NUM_THREADS"), "{err}");
+
     // A config typo: named, with the correction.
     let typo = run.with_extension("typo.toml");
     std::fs::write(&typo, std::fs::read_to_string(&config).unwrap().replace("base_channels", "base_channel")).unwrap();
