@@ -6,7 +6,7 @@ use crate::tensor::Tensor;
 use rayon::prelude::*;
 
 /// A float conv with BN already folded in: weights `[tap][ci][co]` (the GEMM's K × N).
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone)]
 pub struct FloatConv {
     pub co: usize,
     pub ci: usize,
@@ -15,6 +15,76 @@ pub struct FloatConv {
     pub pad: usize,
     pub weight: Vec<f32>,
     pub bias: Vec<f32>,
+    /// The weights as bf16 AMX tiles `(tiles, kpad, copad)`, made on the first bf16 run.
+    bf16: std::sync::OnceLock<(Vec<u16>, usize, usize)>,
+}
+
+/// Equal convs are equal whether or not their bf16 copy has been made.
+impl PartialEq for FloatConv {
+    fn eq(&self, o: &Self) -> bool {
+        (self.co, self.ci, self.k, self.stride, self.pad) == (o.co, o.ci, o.k, o.stride, o.pad)
+            && self.weight == o.weight
+            && self.bias == o.bias
+    }
+}
+
+/// The precision of the float convs, GEMMs and the head's MLP (binary layers are exact either
+/// way): f32 (the default), or bf16 products with f32 accumulation on AMX-BF16.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Precision {
+    F32,
+    Bf16,
+}
+
+static BF16: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+impl Precision {
+    pub fn parse(s: &str) -> Option<Precision> {
+        match s.trim().to_ascii_lowercase().as_str() {
+            "f32" | "fp32" | "float32" => Some(Precision::F32),
+            "bf16" | "bfloat16" => Some(Precision::Bf16),
+            _ => None,
+        }
+    }
+
+    /// Whether this CPU can run the precision.
+    pub fn supported(self) -> bool {
+        match self {
+            Precision::F32 => true,
+            #[cfg(target_arch = "x86_64")]
+            Precision::Bf16 => {
+                static AMX_BF16: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+                crate::Isa::Avx512.supported() && *AMX_BF16.get_or_init(crate::kernels::amx::detect_bf16)
+            }
+            #[cfg(not(target_arch = "x86_64"))]
+            Precision::Bf16 => false,
+        }
+    }
+
+    /// Sets the process-wide precision of the float paths; bf16 is refused where the CPU has
+    /// no AMX-BF16 (an AVX512-BF16 path is not written yet).
+    pub fn set(self) -> Result<(), String> {
+        if !self.supported() {
+            return Err("bf16 needs a CPU with AMX-BF16 (Sapphire Rapids or later); this one has none, use f32".into());
+        }
+        BF16.store(self == Precision::Bf16, std::sync::atomic::Ordering::Relaxed);
+        Ok(())
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Precision::F32 => "f32",
+            Precision::Bf16 => "bf16",
+        }
+    }
+
+    pub fn current() -> Precision {
+        if BF16.load(std::sync::atomic::Ordering::Relaxed) {
+            Precision::Bf16
+        } else {
+            Precision::F32
+        }
+    }
 }
 
 /// Inference BN as a per-channel affine: `y = scale·x + shift`.
@@ -71,7 +141,12 @@ impl FloatConv {
                 b[o] = b[o] * a.scale[o] + a.shift[o];
             }
         }
-        Self { co, ci, k, stride, pad, weight: w, bias: b }
+        Self::new(co, ci, k, stride, pad, w, b)
+    }
+
+    /// From folded weights `[tap][ci][co]` and the bias (the deploy file).
+    pub fn new(co: usize, ci: usize, k: usize, stride: usize, pad: usize, weight: Vec<f32>, bias: Vec<f32>) -> Self {
+        Self { co, ci, k, stride, pad, weight, bias, bf16: std::sync::OnceLock::new() }
     }
 
     pub fn out_size(&self, h: usize, w: usize) -> (usize, usize) {
@@ -86,6 +161,10 @@ impl FloatConv {
 
     pub fn forward(&self, x: &Tensor, epi: Epilogue) -> Tensor {
         assert_eq!(x.c, self.ci, "conv: input has {} channels, weights expect {}", x.c, self.ci);
+        #[cfg(target_arch = "x86_64")]
+        if Precision::current() == Precision::Bf16 {
+            return self.forward_bf16(x, epi);
+        }
         let (ho, wo) = self.out_size(x.h, x.w);
         let mut out = Tensor::zeros(x.n, ho, wo, self.co);
         let m_total = x.n * ho * wo;
@@ -136,6 +215,51 @@ impl FloatConv {
         out
     }
 
+    /// `forward` with bf16 products and f32 accumulation on AMX-BF16: each tile of output
+    /// pixels is im2col'd (or, for a 1×1, read directly), rounded to bf16 and multiplied by the
+    /// bf16 weight tiles (made once per conv); bias, residual and ReLU in f32 as in `forward`.
+    #[cfg(target_arch = "x86_64")]
+    fn forward_bf16(&self, x: &Tensor, epi: Epilogue) -> Tensor {
+        use crate::kernels::amx;
+        let (ho, wo) = self.out_size(x.h, x.w);
+        let mut out = Tensor::zeros(x.n, ho, wo, self.co);
+        let kdim = self.k * self.k * self.ci;
+        let (wb, kpad, copad) = self.bf16.get_or_init(|| amx::pack_bf16_weights(&self.weight, kdim, self.co));
+        let (kpad, copad) = (*kpad, *copad);
+        let tile = ((131072 / kpad.max(1)) / amx::PIXELS * amx::PIXELS).clamp(amx::PIXELS, 256);
+        let direct = self.k == 1 && self.stride == 1 && self.pad == 0;
+        let co = self.co;
+        out.data.par_chunks_mut(tile * co).enumerate().for_each_init(
+            || (vec![0.0f32; if direct { 0 } else { tile * kdim }], vec![0u16; tile * kpad], vec![0.0f32; tile * copad]),
+            |(cols, a, c), (t, dst)| {
+                let m0 = t * tile;
+                let rows = dst.len() / co;
+                let rows_pad = rows.div_ceil(amx::PIXELS) * amx::PIXELS;
+                let lhs: &[f32] = if direct {
+                    &x.data[m0 * self.ci..(m0 + rows) * self.ci]
+                } else {
+                    im2col(x, self, ho, wo, m0, rows, &mut cols[..rows * kdim]);
+                    &cols[..rows * kdim]
+                };
+                // SAFETY: bf16 is only set where AMX-BF16 and AVX-512 are available
+                // (`Precision::set`); the buffers have the sizes the kernels document.
+                unsafe {
+                    amx::rows_to_bf16(lhs, rows, kdim, kpad, a);
+                    amx::configure();
+                    amx::gemm_bf16(a, wb, rows_pad, kpad, copad, c);
+                }
+                for r in 0..rows {
+                    let (d, src) = (&mut dst[r * co..(r + 1) * co], &c[r * copad..r * copad + co]);
+                    for ((d, &v), &b) in d.iter_mut().zip(src).zip(&self.bias) {
+                        *d = v + b;
+                    }
+                }
+                finish(dst, epi.residual.map(|r| &r[m0 * co..(m0 + rows) * co]), epi.relu);
+            },
+        );
+        out
+    }
+
     /// Whether [`forward_in_place`](Self::forward_in_place) applies: a 1×1, stride-1 conv that
     /// keeps the channel count.
     pub fn in_place(&self) -> bool {
@@ -148,6 +272,11 @@ impl FloatConv {
     /// size less at the peak (the BDC units' 1×1 stages at the BEV neck's 200 × 200).
     pub fn forward_in_place(&self, x: &mut Tensor) {
         assert!(self.in_place() && x.c == self.ci, "in-place conv needs a 1×1, stride-1, ci = co conv");
+        #[cfg(target_arch = "x86_64")]
+        if Precision::current() == Precision::Bf16 {
+            *x = self.forward_bf16(x, Epilogue::default());
+            return;
+        }
         let tile = self.tile_rows();
         let co = self.co;
         x.data.par_chunks_mut(tile * co).for_each_init(

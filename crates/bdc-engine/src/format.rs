@@ -314,7 +314,7 @@ impl Persist for FloatConv {
             }
             t => return corrupt(format!("conv weight kind {t}")),
         };
-        Ok(Self { co, ci, k, stride, pad, weight, bias })
+        Ok(Self::new(co, ci, k, stride, pad, weight, bias))
     }
 }
 

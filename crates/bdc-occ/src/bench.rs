@@ -146,13 +146,13 @@ pub fn run(opts: &BenchOptions) -> Result<Vec<Record>> {
                         baseline_ms,
                         ratio: baseline_ms / ms,
                         macs_per_cycle_per_core: per_core,
-                        precision: "f32".into(),
+                        precision: bdc_engine::fconv::Precision::current().name().into(),
                     })
                 };
                 if let Some(o) = ort_ms {
                     push("onnxruntime_conv3x3_f32", o);
                 }
-                push("engine_float_conv3x3_f32", float_ms);
+                push(&format!("engine_float_conv3x3_{}", bdc_engine::fconv::Precision::current().name()), float_ms);
             }
             if opts.ort {
                 for &(c, h, w, co, k, s) in &RESNET50_LAYERS {
@@ -171,7 +171,7 @@ pub fn run(opts: &BenchOptions) -> Result<Vec<Record>> {
                         baseline_ms: o,
                         ratio: o / ms,
                         macs_per_cycle_per_core: None,
-                        precision: "f32".into(),
+                        precision: bdc_engine::fconv::Precision::current().name().into(),
                     });
                 }
             }
@@ -280,7 +280,7 @@ fn record(name: &str, isa: &str, threads: usize, ms: f64, baseline: &str, baseli
         baseline_ms,
         ratio: baseline_ms / ms,
         macs_per_cycle_per_core: None,
-        precision: "f32".into(),
+        precision: bdc_engine::fconv::Precision::current().name().into(),
     }
 }
 
@@ -475,7 +475,7 @@ pub fn run_full(configs: &Path, threads: usize, min_seconds: f64, work: &Path) -
         baseline_ms: graph_mib,
         ratio: graph_mib / engine_mib,
         macs_per_cycle_per_core: None,
-        precision: "f32".into(),
+        precision: bdc_engine::fconv::Precision::current().name().into(),
     });
     let (mb, cb) = (std::fs::metadata(&model)?.len() as f64 / 1048576.0, std::fs::metadata(&ckpt)?.len() as f64 / 1048576.0);
     out.push(Record {
@@ -487,7 +487,7 @@ pub fn run_full(configs: &Path, threads: usize, min_seconds: f64, work: &Path) -
         baseline_ms: cb,
         ratio: cb / mb,
         macs_per_cycle_per_core: None,
-        precision: "f32".into(),
+        precision: bdc_engine::fconv::Precision::current().name().into(),
     });
     Ok(out)
 }

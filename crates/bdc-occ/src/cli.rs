@@ -28,6 +28,12 @@ impl ModelArgs {
     }
 }
 
+/// `--precision f32|bf16` for the engine's float paths (process-wide).
+fn set_precision(text: &str) -> Result<()> {
+    let p = bdc_engine::fconv::Precision::parse(text).ok_or_else(|| anyhow!("--precision {text}: expected f32 or bf16"))?;
+    p.set().map_err(|e| anyhow!("--precision {text}: {e}"))
+}
+
 fn write_json(path: &std::path::Path, value: &serde_json::Value) -> Result<()> {
     std::fs::write(path, serde_json::to_string_pretty(value)?).with_context(|| format!("cannot write {}", path.display()))
 }
@@ -45,10 +51,15 @@ pub struct CheckFixturesArgs {
     /// the training graph.
     #[arg(long)]
     pub engine: bool,
+    /// With --engine: the float paths' precision, f32 (default) or bf16. bf16 is expected to
+    /// miss the fixtures' f32 tolerances; the report shows by how much.
+    #[arg(long, default_value = "f32")]
+    pub precision: String,
 }
 
 impl CheckFixturesArgs {
     pub fn run(self) -> Result<()> {
+        set_precision(&self.precision)?;
         let runner = if self.engine { crate::fixtures::Runner::Engine } else { crate::fixtures::Runner::TrainingGraph };
         let (_, failed, _) = crate::fixtures::check_all_with(&self.dirs, runner, &mut std::io::stdout())?;
         if failed > 0 {
@@ -473,10 +484,15 @@ pub struct InferArgs {
     /// Replace an existing --json file / write into a non-empty --out folder.
     #[arg(long)]
     pub overwrite: bool,
+    /// Float precision of the float convs, GEMMs and the MLP: f32 (default) or bf16 (bf16
+    /// products, f32 accumulation, on AMX-BF16; binary layers stay exact).
+    #[arg(long, default_value = "f32")]
+    pub precision: String,
 }
 
 impl InferArgs {
     pub fn run(self) -> Result<()> {
+        set_precision(&self.precision)?;
         let isa = match &self.isa {
             Some(s) => bdc_engine::Isa::parse(s).ok_or_else(|| anyhow!("--isa {s}: expected scalar, avx2, avx512 or amx"))?,
             None => bdc_engine::Isa::current(),
@@ -532,10 +548,15 @@ pub struct CheckEngineArgs {
     pub split: String,
     #[arg(long)]
     pub json: bool,
+    /// Float precision of the float convs, GEMMs and the MLP: f32 (default) or bf16 (bf16
+    /// products, f32 accumulation, on AMX-BF16; binary layers stay exact).
+    #[arg(long, default_value = "f32")]
+    pub precision: String,
 }
 
 impl CheckEngineArgs {
     pub fn run(self) -> Result<()> {
+        set_precision(&self.precision)?;
         let src = self.model.source(true)?;
         let a = crate::deploy::agreement(&src, &self.data, &self.split)?;
         if self.json {
@@ -587,10 +608,15 @@ pub struct BenchArgs {
     /// beside ours, at the last --threads.
     #[arg(long)]
     pub peers: bool,
+    /// Float precision of the float convs, GEMMs and the MLP: f32 (default) or bf16 (bf16
+    /// products, f32 accumulation, on AMX-BF16; binary layers stay exact).
+    #[arg(long, default_value = "f32")]
+    pub precision: String,
 }
 
 impl BenchArgs {
     pub fn run(self) -> Result<()> {
+        set_precision(&self.precision)?;
         for &t in &self.threads {
             check_threads("--threads", t)?;
         }

@@ -245,3 +245,120 @@ fn request_tile_permission() -> bool {
     // without a way to ask, AMX is used only where the OS enabled it.
     true
 }
+
+/// f32 → bf16 with round-to-nearest-even (NaN is not expected in activations or weights: the
+/// loaders refuse non-finite weights).
+#[inline]
+pub fn bf16(x: f32) -> u16 {
+    let b = x.to_bits();
+    ((b + 0x7FFF + ((b >> 16) & 1)) >> 16) as u16
+}
+
+/// Rows of f32 (`rows × k`, row stride `k`) into bf16 rows of `kpad` (zero-padded), 16 at a
+/// time with AVX-512: the same rounding as [`bf16`].
+///
+/// # Safety
+/// The CPU must have AVX-512 F and BW; `out` holds `rows × kpad` values.
+#[target_feature(enable = "avx512f,avx512bw")]
+pub unsafe fn rows_to_bf16(x: &[f32], rows: usize, k: usize, kpad: usize, out: &mut [u16]) {
+    let round = _mm512_set1_epi32(0x7FFF);
+    let one = _mm512_set1_epi32(1);
+    for r in 0..rows {
+        let src = x.as_ptr().add(r * k);
+        let dst = out.as_mut_ptr().add(r * kpad);
+        let mut c = 0;
+        while c < kpad {
+            let n = k.saturating_sub(c).min(16);
+            let m: __mmask16 = if n == 16 { 0xffff } else { (1u32 << n) as u16 - 1 };
+            let v = _mm512_maskz_loadu_epi32(m, src.add(c.min(k)) as *const i32);
+            let lsb = _mm512_and_si512(_mm512_srli_epi32::<16>(v), one);
+            let b = _mm512_srli_epi32::<16>(_mm512_add_epi32(_mm512_add_epi32(v, round), lsb));
+            _mm256_storeu_si256(dst.add(c) as *mut __m256i, _mm512_cvtepi32_epi16(b));
+            c += 16;
+        }
+    }
+}
+
+/// Float conv weights `[k][co]` (K × N, row-major) as bf16 tiles for `TDPBF16PS`:
+/// `[16-channel block][32-deep K chunk][16 rows (K pairs)][16 channels][2]`, zero-padded to
+/// `kpad` (a multiple of 32) and `copad` (a multiple of 32).
+pub fn pack_bf16_weights(w: &[f32], kdim: usize, co: usize) -> (Vec<u16>, usize, usize) {
+    let (kpad, copad) = (kdim.div_ceil(32) * 32, co.div_ceil(32) * 32);
+    let mut out = vec![0u16; kpad * copad];
+    for blk in 0..copad / TILE {
+        for kc in 0..kpad / 32 {
+            let base = (blk * (kpad / 32) + kc) * 512;
+            for r in 0..16 {
+                for n in 0..TILE {
+                    let o = blk * TILE + n;
+                    for q in 0..2 {
+                        let k = kc * 32 + 2 * r + q;
+                        if o < co && k < kdim {
+                            out[base + r * 32 + n * 2 + q] = bf16(w[k * co + o]);
+                        }
+                    }
+                }
+            }
+        }
+    }
+    (out, kpad, copad)
+}
+
+/// `C = A·B` in bf16 with f32 accumulation (`TDPBF16PS`): `a` is `rows_pad × kpad` bf16
+/// (row-major, `rows_pad` a multiple of 32), `b` from [`pack_bf16_weights`], `c` receives
+/// `rows_pad × copad` f32 (row stride `copad`).
+///
+/// # Safety
+/// The CPU must have AMX-BF16 and the tiles must be configured on this thread ([`configure`]);
+/// the slices must have the sizes above.
+pub unsafe fn gemm_bf16(a: &[u16], b: &[u16], rows_pad: usize, kpad: usize, copad: usize, c: &mut [f32]) {
+    debug_assert!(a.len() >= rows_pad * kpad && b.len() >= kpad * copad && c.len() >= rows_pad * copad);
+    let (sa, sc) = (kpad * 2, copad * 4);
+    let chunks = kpad / 32;
+    for blk in (0..copad / TILE).step_by(2) {
+        let b0 = b.as_ptr().add(blk * chunks * 512);
+        let b1 = b0.add(chunks * 512);
+        for r0 in (0..rows_pad).step_by(PIXELS) {
+            let a0 = a.as_ptr().add(r0 * kpad);
+            let a1 = a0.add(TILE * kpad);
+            asm!("tilezero tmm0", "tilezero tmm1", "tilezero tmm2", "tilezero tmm3", options(nostack, nomem));
+            for kc in 0..chunks {
+                asm!(
+                    "tileloadd tmm4, [{a0} + {sa}*1]",
+                    "tileloadd tmm5, [{a1} + {sa}*1]",
+                    "tileloadd tmm6, [{b0} + {sb}*1]",
+                    "tileloadd tmm7, [{b1} + {sb}*1]",
+                    "tdpbf16ps tmm0, tmm4, tmm6",
+                    "tdpbf16ps tmm1, tmm4, tmm7",
+                    "tdpbf16ps tmm2, tmm5, tmm6",
+                    "tdpbf16ps tmm3, tmm5, tmm7",
+                    a0 = in(reg) a0.add(kc * 32),
+                    a1 = in(reg) a1.add(kc * 32),
+                    b0 = in(reg) b0.add(kc * 512),
+                    b1 = in(reg) b1.add(kc * 512),
+                    sa = in(reg) sa,
+                    sb = in(reg) 64usize,
+                    options(nostack, readonly),
+                );
+            }
+            let cp = c.as_mut_ptr().add(r0 * copad + blk * TILE);
+            asm!(
+                "tilestored [{c00} + {sc}*1], tmm0",
+                "tilestored [{c01} + {sc}*1], tmm1",
+                "tilestored [{c10} + {sc}*1], tmm2",
+                "tilestored [{c11} + {sc}*1], tmm3",
+                c00 = in(reg) cp,
+                c01 = in(reg) cp.add(TILE),
+                c10 = in(reg) cp.add(TILE * copad),
+                c11 = in(reg) cp.add(TILE * copad + TILE),
+                sc = in(reg) sc,
+                options(nostack),
+            );
+        }
+    }
+}
+
+/// Whether the CPU has AMX-BF16 (besides what [`detect`] checks).
+pub fn detect_bf16() -> bool {
+    __cpuid_count(7, 0).edx >> 22 & 1 == 1 && detect()
+}
