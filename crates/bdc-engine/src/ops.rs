@@ -223,11 +223,22 @@ pub fn relu_inplace(x: &mut Tensor) {
 
 /// PyTorch `Softplus(β = 1, threshold = 20)`.
 pub fn softplus_inplace(x: &mut Tensor) {
-    x.data.par_iter_mut().for_each(|v| {
-        if *v <= 20.0 {
-            *v = v.exp().ln_1p();
-        }
-    });
+    #[cfg(target_arch = "x86_64")]
+    if crate::Isa::Avx512.supported() {
+        // SAFETY: AVX-512 F is present (checked above).
+        x.data.par_chunks_mut(4096).for_each(|c| unsafe { crate::kernels::avx512::softplus(c) });
+        return;
+    }
+    x.data.par_iter_mut().for_each(|v| *v = softplus_scalar(*v));
+}
+
+/// `ln(1 + eˣ)`, passing `x > 20` through (PyTorch's `threshold`).
+pub fn softplus_scalar(x: f32) -> f32 {
+    if x <= 20.0 {
+        x.exp().ln_1p()
+    } else {
+        x
+    }
 }
 
 /// `nn.AvgPool2d(2, 2, ceil_mode=True)` (BiMatting's identity): windows hanging over the last

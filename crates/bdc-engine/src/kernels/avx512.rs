@@ -174,3 +174,74 @@ pub unsafe fn output_row(dots: &[i32], co_pad: usize, out: &mut [f32], mut row: 
     }
     _mm_sfence();
 }
+
+/// `softplus(x) = ln(1 + eˣ)` (PyTorch's threshold: x > 20 passes through) on 16 lanes:
+/// `eˣ` by range reduction to `2ⁿ·eʳ` (|r| ≤ ln2/2, a degree-6 polynomial, Cephes' expf
+/// coefficients) and `ln u` (u = 1 + eˣ) by exponent and mantissa (`vgetexp`/`vgetmant`, the
+/// mantissa in [√½, √2), Cephes' logf polynomial, plus the rounding of `1 + eˣ` added back);
+/// a few ulp from f64 (the test bounds it). The scalar `libm` pair it replaces took 8 % of a bf16 frame.
+///
+/// # Safety
+/// The CPU must have AVX-512 F.
+#[target_feature(enable = "avx512f")]
+pub unsafe fn softplus(v: &mut [f32]) {
+    let log2e = _mm512_set1_ps(std::f32::consts::LOG2_E);
+    let (ln2_hi, ln2_lo) = (_mm512_set1_ps(0.693_359_4), _mm512_set1_ps(-2.121_944_4e-4));
+    let one = _mm512_set1_ps(1.0);
+    let half = _mm512_set1_ps(0.5);
+    let limit = _mm512_set1_ps(20.0);
+    let lo = _mm512_set1_ps(-88.0);
+    let ep = [1.987_569_1e-4f32, 1.398_199_9e-3, 8.333_452e-3, 4.166_579_6e-2, 1.666_666_5e-1, 0.5];
+    let lp = [
+        7.037_683_6e-2f32,
+        -1.151_461e-1,
+        1.167_699_9e-1,
+        -1.242_014_1e-1,
+        1.424_932_3e-1,
+        -1.666_805_8e-1,
+        2.000_071_5e-1,
+        -2.499_999_4e-1,
+        3.333_333e-1,
+    ];
+    let mut chunks = v.chunks_exact_mut(16);
+    for c in &mut chunks {
+        let x = _mm512_loadu_ps(c.as_ptr());
+        let keep = _mm512_cmp_ps_mask::<_CMP_GT_OQ>(x, limit);
+        // eˣ, x clamped below so that 2ⁿ stays normal (eˣ is then below f32's resolution of 1 + eˣ).
+        let xc = _mm512_max_ps(x, lo);
+        let n = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(_mm512_mul_ps(xc, log2e));
+        let r = _mm512_sub_ps(_mm512_sub_ps(xc, _mm512_mul_ps(n, ln2_hi)), _mm512_mul_ps(n, ln2_lo));
+        let mut p = _mm512_set1_ps(ep[0]);
+        for &k in &ep[1..] {
+            p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(k));
+        }
+        let r2 = _mm512_mul_ps(r, r);
+        let e = _mm512_scalef_ps(_mm512_add_ps(_mm512_fmadd_ps(p, r2, r), one), n);
+        // ln(1 + eˣ): u = m·2ᵏ with m in [√½, √2).
+        let u = _mm512_add_ps(one, e);
+        let mut k = _mm512_getexp_ps(u);
+        let mut m = _mm512_getmant_ps::<_MM_MANT_NORM_1_2, _MM_MANT_SIGN_SRC>(u);
+        let big = _mm512_cmp_ps_mask::<_CMP_GT_OQ>(m, _mm512_set1_ps(std::f32::consts::SQRT_2));
+        m = _mm512_mask_mul_ps(m, big, m, half);
+        k = _mm512_mask_add_ps(k, big, k, one);
+        let z = _mm512_sub_ps(m, one);
+        let mut q = _mm512_set1_ps(lp[0]);
+        for &c in &lp[1..] {
+            q = _mm512_fmadd_ps(q, z, _mm512_set1_ps(c));
+        }
+        let z2 = _mm512_mul_ps(z, z);
+        let mut y = _mm512_mul_ps(_mm512_mul_ps(q, z2), z);
+        y = _mm512_fmadd_ps(k, ln2_lo, y);
+        y = _mm512_fnmadd_ps(half, z2, y);
+        let mut l = _mm512_fmadd_ps(k, ln2_hi, _mm512_add_ps(z, y));
+        // ln(1 + e) from ln(u): add back what rounding 1 + e lost, (e − (u − 1)) / u, so that
+        // small eˣ keep their relative accuracy (as `ln_1p` does).
+        l = _mm512_add_ps(l, _mm512_div_ps(_mm512_sub_ps(e, _mm512_sub_ps(u, one)), u));
+        _mm512_storeu_ps(c.as_mut_ptr(), _mm512_mask_blend_ps(keep, l, x));
+    }
+    for x in chunks.into_remainder() {
+        if *x <= 20.0 {
+            *x = x.exp().ln_1p();
+        }
+    }
+}

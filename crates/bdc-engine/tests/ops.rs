@@ -1,0 +1,20 @@
+//! Elementwise ops against f64: the vectorised softplus of the head's MLP.
+mod common;
+use bdc_engine::{ops, Tensor};
+use common::Rng;
+
+#[test]
+fn softplus_matches_f64_to_a_few_ulp() {
+    let mut rng = Rng::new(5);
+    let mut xs: Vec<f32> = (-2000..=600).map(|i| i as f32 * 0.05).collect();
+    xs.extend((0..5000).map(|_| rng.f32() * 40.0 - 20.0));
+    xs.extend([0.0, -0.0, 20.0, 20.000002, 19.999998, -88.0, -90.0, -150.0, 1e-8, -1e-8, 88.0, 1e30]);
+    let n = xs.len();
+    let mut t = Tensor::from_vec(1, 1, 1, n, xs.clone());
+    ops::softplus_inplace(&mut t);
+    for (&x, &y) in xs.iter().zip(&t.data) {
+        let want = if x > 20.0 { x as f64 } else { (x as f64).exp().ln_1p() };
+        let err = (y as f64 - want).abs();
+        assert!(err <= 4.0 * f32::EPSILON as f64 * want.abs() + 1e-30, "softplus({x}) = {y}, f64 gives {want} (error {err:e})");
+    }
+}
