@@ -37,9 +37,18 @@ impl ChannelWeightBranch {
             if i > 0 {
                 self.acts[i - 1].apply(&mut z);
             }
-            // A 1×1 on a single pixel: a mat-vec, summed over inputs in order.
+            // A 1×1 on a single pixel: a mat-vec, each output summed over the inputs in order
+            // (from −0.0, as `Iterator::sum` starts), walking the weights row by row (`[i][o]`
+            // is their layout), so the inner loop is a contiguous axpy instead of a strided
+            // gather: the same sums, bit for bit.
             let w = &conv.weight;
-            z = (0..c).map(|o| (0..c).map(|i| w[i * c + o] * z[i]).sum()).collect();
+            let mut acc = vec![-0.0f32; c];
+            for (i, &zi) in z.iter().enumerate() {
+                for (a, &wv) in acc.iter_mut().zip(&w[i * c..(i + 1) * c]) {
+                    *a += wv * zi;
+                }
+            }
+            z = acc;
         }
         z.iter().map(|&v| sigmoid(v)).collect()
     }
