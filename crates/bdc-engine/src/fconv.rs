@@ -230,21 +230,19 @@ impl FloatConv {
         let direct = self.k == 1 && self.stride == 1 && self.pad == 0;
         let co = self.co;
         out.data.par_chunks_mut(tile * co).enumerate().for_each_init(
-            || (vec![0.0f32; if direct { 0 } else { tile * kdim }], vec![0u16; tile * kpad], vec![0.0f32; tile * copad]),
-            |(cols, a, c), (t, dst)| {
+            || (vec![0u16; tile * kpad], vec![0.0f32; tile * copad]),
+            |(a, c), (t, dst)| {
                 let m0 = t * tile;
                 let rows = dst.len() / co;
                 let rows_pad = rows.div_ceil(amx::PIXELS) * amx::PIXELS;
-                let lhs: &[f32] = if direct {
-                    &x.data[m0 * self.ci..(m0 + rows) * self.ci]
-                } else {
-                    im2col(x, self, ho, wo, m0, rows, &mut cols[..rows * kdim]);
-                    &cols[..rows * kdim]
-                };
                 // SAFETY: bf16 is only set where AMX-BF16 and AVX-512 are available
                 // (`Precision::set`); the buffers have the sizes the kernels document.
                 unsafe {
-                    amx::rows_to_bf16(lhs, rows, kdim, kpad, a);
+                    if direct {
+                        amx::rows_to_bf16(&x.data[m0 * self.ci..(m0 + rows) * self.ci], rows, kdim, kpad, a);
+                    } else {
+                        im2col_bf16(x, self, ho, wo, m0, rows, kpad, a);
+                    }
                     amx::configure();
                     amx::gemm_bf16(a, wb, rows_pad, kpad, copad, c);
                 }
@@ -359,6 +357,37 @@ fn finish(dst: &mut [f32], residual: Option<&[f32]>, relu: bool) {
         (Some(r), false) => dst.iter_mut().zip(r).for_each(|(d, &r)| *d += r),
         (None, true) => dst.iter_mut().for_each(|d| *d = d.max(0.0)),
         (None, false) => {}
+    }
+}
+
+/// [`im2col`] straight into bf16 rows of `kpad` (the K padding zeroed), so the f32 matrix is
+/// never written.
+///
+/// # Safety
+/// The CPU must have AVX-512 F and BW; `cols` holds `rows × kpad`.
+#[cfg(target_arch = "x86_64")]
+unsafe fn im2col_bf16(x: &Tensor, conv: &FloatConv, ho: usize, wo: usize, m0: usize, rows: usize, kpad: usize, cols: &mut [u16]) {
+    let (k, ci) = (conv.k, conv.ci);
+    let kdim = k * k * ci;
+    for r in 0..rows {
+        let m = m0 + r;
+        let (b, rem) = (m / (ho * wo), m % (ho * wo));
+        let (oy, ox) = (rem / wo, rem % wo);
+        let dst = &mut cols[r * kpad..(r + 1) * kpad];
+        dst[kdim..].fill(0);
+        for ky in 0..k {
+            let iy = (oy * conv.stride + ky) as isize - conv.pad as isize;
+            for kx in 0..k {
+                let ix = (ox * conv.stride + kx) as isize - conv.pad as isize;
+                let seg = &mut dst[(ky * k + kx) * ci..][..ci];
+                if iy < 0 || ix < 0 || iy >= x.h as isize || ix >= x.w as isize {
+                    seg.fill(0);
+                } else {
+                    let q = (b * x.h + iy as usize) * x.w + ix as usize;
+                    crate::kernels::amx::to_bf16(&x.data[q * ci..(q + 1) * ci], seg);
+                }
+            }
+        }
     }
 }
 

@@ -279,6 +279,27 @@ pub unsafe fn rows_to_bf16(x: &[f32], rows: usize, k: usize, kpad: usize, out: &
     }
 }
 
+/// `src` rounded to bf16 into `dst` (the same length), 16 at a time (see [`bf16`]).
+///
+/// # Safety
+/// The CPU must have AVX-512 F and BW.
+#[target_feature(enable = "avx512f,avx512bw")]
+pub unsafe fn to_bf16(src: &[f32], dst: &mut [u16]) {
+    debug_assert_eq!(src.len(), dst.len());
+    let round = _mm512_set1_epi32(0x7FFF);
+    let one = _mm512_set1_epi32(1);
+    let mut c = 0;
+    while c < src.len() {
+        let n = (src.len() - c).min(16);
+        let m: __mmask16 = if n == 16 { 0xffff } else { (1u32 << n) as u16 - 1 };
+        let v = _mm512_maskz_loadu_epi32(m, src.as_ptr().add(c) as *const i32);
+        let lsb = _mm512_and_si512(_mm512_srli_epi32::<16>(v), one);
+        let b = _mm512_srli_epi32::<16>(_mm512_add_epi32(_mm512_add_epi32(v, round), lsb));
+        _mm256_mask_storeu_epi16(dst.as_mut_ptr().add(c) as *mut i16, m, _mm512_cvtepi32_epi16(b));
+        c += 16;
+    }
+}
+
 /// Float conv weights `[k][co]` (K × N, row-major) as bf16 tiles for `TDPBF16PS`:
 /// `[16-channel block][32-deep K chunk][16 rows (K pairs)][16 channels][2]`, zero-padded to
 /// `kpad` (a multiple of 32) and `copad` (a multiple of 32).
