@@ -367,25 +367,36 @@ fn finish(dst: &mut [f32], residual: Option<&[f32]>, relu: bool) {
 /// The CPU must have AVX-512 F and BW; `cols` holds `rows × kpad`.
 #[cfg(target_arch = "x86_64")]
 unsafe fn im2col_bf16(x: &Tensor, conv: &FloatConv, ho: usize, wo: usize, m0: usize, rows: usize, kpad: usize, cols: &mut [u16]) {
-    let (k, ci) = (conv.k, conv.ci);
-    let kdim = k * k * ci;
+    let (ci, kdim) = (conv.ci, conv.k * conv.k * conv.ci);
     for r in 0..rows {
-        let m = m0 + r;
-        let (b, rem) = (m / (ho * wo), m % (ho * wo));
-        let (oy, ox) = (rem / wo, rem % wo);
         let dst = &mut cols[r * kpad..(r + 1) * kpad];
         dst[kdim..].fill(0);
-        for ky in 0..k {
-            let iy = (oy * conv.stride + ky) as isize - conv.pad as isize;
-            for kx in 0..k {
-                let ix = (ox * conv.stride + kx) as isize - conv.pad as isize;
-                let seg = &mut dst[(ky * k + kx) * ci..][..ci];
-                if iy < 0 || ix < 0 || iy >= x.h as isize || ix >= x.w as isize {
-                    seg.fill(0);
-                } else {
-                    let q = (b * x.h + iy as usize) * x.w + ix as usize;
-                    crate::kernels::amx::to_bf16(&x.data[q * ci..(q + 1) * ci], seg);
-                }
+        for_each_tap(x, conv, ho, wo, m0 + r, |t, src| {
+            let seg = &mut dst[t * ci..(t + 1) * ci];
+            match src {
+                Some(s) => crate::kernels::amx::to_bf16(s, seg),
+                None => seg.fill(0),
+            }
+        });
+    }
+}
+
+/// Row `m` of the im2col matrix, tap by tap: `f(tap, Some(input pixel's channels))`, or
+/// `None` where the tap falls in the zero padding.
+#[inline(always)]
+fn for_each_tap(x: &Tensor, conv: &FloatConv, ho: usize, wo: usize, m: usize, mut f: impl FnMut(usize, Option<&[f32]>)) {
+    let (k, ci) = (conv.k, conv.ci);
+    let (b, rem) = (m / (ho * wo), m % (ho * wo));
+    let (oy, ox) = (rem / wo, rem % wo);
+    for ky in 0..k {
+        let iy = (oy * conv.stride + ky) as isize - conv.pad as isize;
+        for kx in 0..k {
+            let ix = (ox * conv.stride + kx) as isize - conv.pad as isize;
+            if iy < 0 || ix < 0 || iy >= x.h as isize || ix >= x.w as isize {
+                f(ky * k + kx, None);
+            } else {
+                let q = (b * x.h + iy as usize) * x.w + ix as usize;
+                f(ky * k + kx, Some(&x.data[q * ci..(q + 1) * ci]));
             }
         }
     }
@@ -393,25 +404,15 @@ unsafe fn im2col_bf16(x: &Tensor, conv: &FloatConv, ho: usize, wo: usize, m0: us
 
 /// Rows `m0..m0+rows` of the im2col matrix (`[tap][ci]` per output pixel, zeros outside).
 fn im2col(x: &Tensor, conv: &FloatConv, ho: usize, wo: usize, m0: usize, rows: usize, cols: &mut [f32]) {
-    let (k, ci) = (conv.k, conv.ci);
-    let kdim = k * k * ci;
+    let (ci, kdim) = (conv.ci, conv.k * conv.k * conv.ci);
     for r in 0..rows {
-        let m = m0 + r;
-        let (b, rem) = (m / (ho * wo), m % (ho * wo));
-        let (oy, ox) = (rem / wo, rem % wo);
         let dst = &mut cols[r * kdim..(r + 1) * kdim];
-        for ky in 0..k {
-            let iy = (oy * conv.stride + ky) as isize - conv.pad as isize;
-            for kx in 0..k {
-                let ix = (ox * conv.stride + kx) as isize - conv.pad as isize;
-                let seg = &mut dst[(ky * k + kx) * ci..][..ci];
-                if iy < 0 || ix < 0 || iy >= x.h as isize || ix >= x.w as isize {
-                    seg.fill(0.0);
-                } else {
-                    let q = (b * x.h + iy as usize) * x.w + ix as usize;
-                    seg.copy_from_slice(&x.data[q * ci..(q + 1) * ci]);
-                }
+        for_each_tap(x, conv, ho, wo, m0 + r, |t, src| {
+            let seg = &mut dst[t * ci..(t + 1) * ci];
+            match src {
+                Some(s) => seg.copy_from_slice(s),
+                None => seg.fill(0.0),
             }
-        }
+        });
     }
 }

@@ -124,6 +124,28 @@ pub fn pack_weights(co_pad: usize, co: usize, ci: usize, k: usize, words: usize,
     out
 }
 
+/// Stores the four accumulator tiles (2 × 2 blocks of 16 × 16 32-bit values) at `c`, whose
+/// rows are `row` elements apart: `tmm0` at the top left, `tmm1` right of it, `tmm2` and
+/// `tmm3` 16 rows below.
+///
+/// # Safety
+/// The tiles must hold results and `c` must have room for 32 rows of `row` elements.
+#[inline(always)]
+unsafe fn store_accumulators<T>(c: *mut T, row: usize) {
+    asm!(
+        "tilestored [{c00} + {sc}*1], tmm0",
+        "tilestored [{c01} + {sc}*1], tmm1",
+        "tilestored [{c10} + {sc}*1], tmm2",
+        "tilestored [{c11} + {sc}*1], tmm3",
+        c00 = in(reg) c,
+        c01 = in(reg) c.add(TILE),
+        c10 = in(reg) c.add(TILE * row),
+        c11 = in(reg) c.add(TILE * row + TILE),
+        sc = in(reg) row * 4,
+        options(nostack),
+    );
+}
+
 /// Dot products of output row `oy` into `out` (`⌈wo/32⌉·32 × co_pad` int32; rows past `wo`
 /// are scratch). Channel-block pairs outermost, then pixel blocks, the whole reduction
 /// (taps × 64-channel chunks) innermost in the four accumulators.
@@ -143,7 +165,6 @@ pub unsafe fn bconv_row(x: &Expanded, w: &[i8], g: &BconvGeom, oy: usize, out: &
     debug_assert!(out.len() >= g.wo.div_ceil(PIXELS) * PIXELS * g.co_pad);
     let taps = g.k * g.k;
     let a_stride = g.stride * x.cb;
-    let c_stride = g.co_pad * 4;
     let tile_bytes = 1024;
     for blk in (0..g.co_pad / TILE).step_by(2) {
         let w0 = w.as_ptr().add(blk * taps * g.words * tile_bytes);
@@ -179,19 +200,7 @@ pub unsafe fn bconv_row(x: &Expanded, w: &[i8], g: &BconvGeom, oy: usize, out: &
                     }
                 }
             }
-            let c = out.as_mut_ptr().add(ox * g.co_pad + blk * TILE);
-            asm!(
-                "tilestored [{c00} + {sc}*1], tmm0",
-                "tilestored [{c01} + {sc}*1], tmm1",
-                "tilestored [{c10} + {sc}*1], tmm2",
-                "tilestored [{c11} + {sc}*1], tmm3",
-                c00 = in(reg) c,
-                c01 = in(reg) c.add(TILE),
-                c10 = in(reg) c.add(TILE * g.co_pad),
-                c11 = in(reg) c.add(TILE * g.co_pad + TILE),
-                sc = in(reg) c_stride,
-                options(nostack),
-            );
+            store_accumulators(out.as_mut_ptr().add(ox * g.co_pad + blk * TILE), g.co_pad);
         }
     }
 }
@@ -254,28 +263,16 @@ pub fn bf16(x: f32) -> u16 {
     ((b + 0x7FFF + ((b >> 16) & 1)) >> 16) as u16
 }
 
-/// Rows of f32 (`rows × k`, row stride `k`) into bf16 rows of `kpad` (zero-padded), 16 at a
-/// time with AVX-512: the same rounding as [`bf16`].
+/// Rows of f32 (`rows × k`, row stride `k`) into bf16 rows of `kpad` (zero-padded).
 ///
 /// # Safety
 /// The CPU must have AVX-512 F and BW; `out` holds `rows × kpad` values.
 #[target_feature(enable = "avx512f,avx512bw")]
 pub unsafe fn rows_to_bf16(x: &[f32], rows: usize, k: usize, kpad: usize, out: &mut [u16]) {
-    let round = _mm512_set1_epi32(0x7FFF);
-    let one = _mm512_set1_epi32(1);
     for r in 0..rows {
-        let src = x.as_ptr().add(r * k);
-        let dst = out.as_mut_ptr().add(r * kpad);
-        let mut c = 0;
-        while c < kpad {
-            let n = k.saturating_sub(c).min(16);
-            let m: __mmask16 = if n == 16 { 0xffff } else { (1u32 << n) as u16 - 1 };
-            let v = _mm512_maskz_loadu_epi32(m, src.add(c.min(k)) as *const i32);
-            let lsb = _mm512_and_si512(_mm512_srli_epi32::<16>(v), one);
-            let b = _mm512_srli_epi32::<16>(_mm512_add_epi32(_mm512_add_epi32(v, round), lsb));
-            _mm256_storeu_si256(dst.add(c) as *mut __m256i, _mm512_cvtepi32_epi16(b));
-            c += 16;
-        }
+        let dst = &mut out[r * kpad..(r + 1) * kpad];
+        to_bf16(&x[r * k..(r + 1) * k], &mut dst[..k]);
+        dst[k..].fill(0);
     }
 }
 
@@ -334,7 +331,7 @@ pub fn pack_bf16_weights(w: &[f32], kdim: usize, co: usize) -> (Vec<u16>, usize,
 /// the slices must have the sizes above.
 pub unsafe fn gemm_bf16(a: &[u16], b: &[u16], rows_pad: usize, kpad: usize, copad: usize, c: &mut [f32]) {
     debug_assert!(a.len() >= rows_pad * kpad && b.len() >= kpad * copad && c.len() >= rows_pad * copad);
-    let (sa, sc) = (kpad * 2, copad * 4);
+    let sa = kpad * 2;
     let chunks = kpad / 32;
     for blk in (0..copad / TILE).step_by(2) {
         let b0 = b.as_ptr().add(blk * chunks * 512);
@@ -362,19 +359,7 @@ pub unsafe fn gemm_bf16(a: &[u16], b: &[u16], rows_pad: usize, kpad: usize, copa
                     options(nostack, readonly),
                 );
             }
-            let cp = c.as_mut_ptr().add(r0 * copad + blk * TILE);
-            asm!(
-                "tilestored [{c00} + {sc}*1], tmm0",
-                "tilestored [{c01} + {sc}*1], tmm1",
-                "tilestored [{c10} + {sc}*1], tmm2",
-                "tilestored [{c11} + {sc}*1], tmm3",
-                c00 = in(reg) cp,
-                c01 = in(reg) cp.add(TILE),
-                c10 = in(reg) cp.add(TILE * copad),
-                c11 = in(reg) cp.add(TILE * copad + TILE),
-                sc = in(reg) sc,
-                options(nostack),
-            );
+            store_accumulators(c.as_mut_ptr().add(r0 * copad + blk * TILE), copad);
         }
     }
 }
