@@ -6,6 +6,8 @@ for inference), the parts of the single-frame FlashOcc network (spec §3.3):
 
 - `resnet50_6x256x704`: the image backbone on six 256×704 cameras, outputs of stages 3 and 4;
 - `custom_fpn_6x16x44`: the image neck (laterals, nearest upsample, add, 3×3);
+- `standard_layer_conv3x3_128x100x100`: one float 3×3 128→128 conv at 100×100 (+ bias, ReLU),
+  the float counterpart of the engine's standard binary layer;
 - `flashocc_bev_encoder_neck_head_64x200x200`: CustomResNet (three stages of two BasicBlocks,
   128/256/512 channels), FPN_LSS (×4 bilinear, concat, 3×3 640→512, 3×3 512→512, ×2, 3×3
   512→256, 1×1) and the head (3×3 256→256, then the MLP 256→512→288 per cell as 1×1 convs);
@@ -133,7 +135,15 @@ def bev_encoder_neck_head(c=64, size=200):
     return g.model([("bev", [1, c, size, size])], [y]), {"bev": (1, c, size, size)}
 
 
+def standard_conv():
+    """The standard layer's float counterpart: 3×3 128→128 at 100×100 with bias and ReLU."""
+    g = Graph(4)
+    y = g.conv("x", 128, 128, 3)
+    return g.model([("x", [1, 128, 100, 100])], [y]), {"x": (1, 128, 100, 100)}
+
+
 PARTS = {
+    "standard_layer_conv3x3_128x100x100": standard_conv,
     "resnet50_6x256x704": resnet50,
     "custom_fpn_6x16x44": custom_fpn,
     "flashocc_bev_encoder_neck_head_64x200x200": bev_encoder_neck_head,

@@ -341,7 +341,14 @@ pub fn run_peers(configs: &Path, threads: usize, min_seconds: f64) -> Result<Vec
         let bdct_net = time_ms(0.0, || {
             let _ = eb.forward(isa, &xe, &plan_b, 1);
         });
+        // The standard binary layer (fused output step) against one float conv of its shape.
+        let mut lrng = Lcg(42);
+        let (layer, packed, residual, sign) = standard_layer(&mut lrng);
+        let standard = time_ms(min_seconds, || {
+            let _ = layer.forward(isa, &packed, Some(&residual), true, Some(&sign));
+        });
         Ok(vec![
+            ("standard_layer_conv3x3_128x100x100", standard),
             ("resnet50_6x256x704", resnet),
             ("custom_fpn_6x16x44", fpn),
             ("flashocc_bev_encoder_neck_head_64x200x200", flash_bev),
