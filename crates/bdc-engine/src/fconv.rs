@@ -52,10 +52,7 @@ impl Precision {
         match self {
             Precision::F32 => true,
             #[cfg(target_arch = "x86_64")]
-            Precision::Bf16 => {
-                static AMX_BF16: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-                crate::Isa::Avx512.supported() && *AMX_BF16.get_or_init(crate::kernels::amx::detect_bf16)
-            }
+            Precision::Bf16 => crate::Isa::Avx512.supported() && crate::kernels::amx::detect_bf16(),
             #[cfg(not(target_arch = "x86_64"))]
             Precision::Bf16 => false,
         }
@@ -182,32 +179,7 @@ impl FloatConv {
                     im2col(x, self, ho, wo, m0, rows, &mut cols[..rows * kdim]);
                     &cols[..rows * kdim]
                 };
-                for r in 0..rows {
-                    dst[r * self.co..(r + 1) * self.co].copy_from_slice(&self.bias);
-                }
-                unsafe {
-                    gemm::gemm(
-                        rows,
-                        self.co,
-                        kdim,
-                        dst.as_mut_ptr(),
-                        1,
-                        self.co as isize,
-                        true,
-                        lhs.as_ptr(),
-                        1,
-                        kdim as isize,
-                        self.weight.as_ptr(),
-                        1,
-                        self.co as isize,
-                        1.0,
-                        1.0,
-                        false,
-                        false,
-                        false,
-                        gemm::Parallelism::None,
-                    );
-                }
+                self.gemm_rows(lhs, rows, dst);
                 finish(dst, epi.residual.map(|r| &r[m0 * self.co..(m0 + rows) * self.co]), epi.relu);
             },
         );
@@ -258,6 +230,42 @@ impl FloatConv {
         out
     }
 
+    /// `dst = bias + lhs · W` for `rows` output pixels: `lhs` is `rows × (k·k·ci)` (im2col rows,
+    /// or the input pixels of a 1×1), `dst` `rows × co`, all row-major. The one f32 GEMM call of
+    /// `forward` and `forward_in_place`, so both give the same bits.
+    fn gemm_rows(&self, lhs: &[f32], rows: usize, dst: &mut [f32]) {
+        let kdim = self.k * self.k * self.ci;
+        assert!(lhs.len() >= rows * kdim && dst.len() >= rows * self.co, "conv GEMM: buffers too small");
+        for r in 0..rows {
+            dst[r * self.co..(r + 1) * self.co].copy_from_slice(&self.bias);
+        }
+        // SAFETY: checked above: `dst` holds rows × co, `lhs` rows × kdim, the weights
+        // kdim × co, all row-major with the strides given.
+        unsafe {
+            gemm::gemm(
+                rows,
+                self.co,
+                kdim,
+                dst.as_mut_ptr(),
+                1,
+                self.co as isize,
+                true,
+                lhs.as_ptr(),
+                1,
+                kdim as isize,
+                self.weight.as_ptr(),
+                1,
+                self.co as isize,
+                1.0,
+                1.0,
+                false,
+                false,
+                false,
+                gemm::Parallelism::None,
+            );
+        }
+    }
+
     /// Whether [`forward_in_place`](Self::forward_in_place) applies: a 1×1, stride-1 conv that
     /// keeps the channel count.
     pub fn in_place(&self) -> bool {
@@ -282,34 +290,7 @@ impl FloatConv {
             |buf, rows_data| {
                 let rows = rows_data.len() / co;
                 let dst = &mut buf[..rows * co];
-                for r in 0..rows {
-                    dst[r * co..(r + 1) * co].copy_from_slice(&self.bias);
-                }
-                // SAFETY: the slices have the documented sizes: `dst` rows × co, the input
-                // rows × ci (= co), the weights ci × co, all row-major.
-                unsafe {
-                    gemm::gemm(
-                        rows,
-                        co,
-                        self.ci,
-                        dst.as_mut_ptr(),
-                        1,
-                        co as isize,
-                        true,
-                        rows_data.as_ptr(),
-                        1,
-                        self.ci as isize,
-                        self.weight.as_ptr(),
-                        1,
-                        co as isize,
-                        1.0,
-                        1.0,
-                        false,
-                        false,
-                        false,
-                        gemm::Parallelism::None,
-                    );
-                }
+                self.gemm_rows(rows_data, rows, dst);
                 rows_data.copy_from_slice(dst);
             },
         );

@@ -51,10 +51,7 @@ impl Isa {
                     && std::arch::is_x86_feature_detected!("avx512vpopcntdq")
             }
             #[cfg(target_arch = "x86_64")]
-            Isa::Amx => {
-                static AMX: OnceLock<bool> = OnceLock::new();
-                Isa::Avx512.supported() && *AMX.get_or_init(crate::kernels::amx::detect)
-            }
+            Isa::Amx => Isa::Avx512.supported() && crate::kernels::amx::detect(),
             #[cfg(not(target_arch = "x86_64"))]
             _ => false,
         }

@@ -10,6 +10,7 @@ use crate::output::RPRelu;
 use crate::tensor::Tensor;
 use crate::unit::{BasicUnit, BbcuShape, BdcUnit, BiMattingUnit};
 use rayon::prelude::*;
+use std::borrow::Cow;
 
 /// How a pair of units is wired (spec §1.3; the training graph uses this type too).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -39,29 +40,7 @@ impl Pair {
     /// both halves' results (the `_Fusion_Decrease` at the BEV neck's 200 × 200 stage).
     pub fn forward_owned(&self, isa: Isa, x: Tensor) -> Tensor {
         match self.shape {
-            PairShape::Up | PairShape::FusionDecrease => {
-                let half = x.c / 2;
-                let (h2, w2) = if self.shape == PairShape::Up { (2 * x.h, 2 * x.w) } else { (x.h, x.w) };
-                let split = |x: &Tensor, c0: usize, c1: usize| {
-                    if self.shape == PairShape::Up {
-                        ops::resize_bilinear_channels(x, c0, c1, h2, w2, false)
-                    } else {
-                        ops::channels(x, c0, c1)
-                    }
-                };
-                let a = split(&x, 0, half);
-                let ya = self.biconv_1.forward(isa, &a);
-                drop(a);
-                let b = split(&x, half, x.c);
-                drop(x);
-                let yb = self.biconv_2.forward(isa, &b);
-                drop(b);
-                if self.shape == PairShape::Up {
-                    ops::concat(&ya, &yb)
-                } else {
-                    ops::add_scaled_into(ya, &yb, 0.5)
-                }
-            }
+            PairShape::Up | PairShape::FusionDecrease => self.halves(isa, Cow::Owned(x)),
             _ => self.forward(isa, &x),
         }
     }
@@ -72,33 +51,40 @@ impl Pair {
                 let y = ops::avg_pool2(x);
                 ops::concat(&self.biconv_1.forward(isa, &y), &self.biconv_2.forward(isa, &y))
             }
-            // The halves are made one at a time and dropped once their unit has run, so the
-            // peak holds one half input, not the whole split input beside both halves.
-            PairShape::Up => {
-                let half = x.c / 2;
-                let a = ops::resize_bilinear_channels(x, 0, half, 2 * x.h, 2 * x.w, false);
-                let ya = self.biconv_1.forward(isa, &a);
-                drop(a);
-                let b = ops::resize_bilinear_channels(x, half, x.c, 2 * x.h, 2 * x.w, false);
-                let yb = self.biconv_2.forward(isa, &b);
-                drop(b);
-                ops::concat(&ya, &yb)
-            }
-            PairShape::FusionDecrease => {
-                let half = x.c / 2;
-                let a = ops::channels(x, 0, half);
-                let ya = self.biconv_1.forward(isa, &a);
-                drop(a);
-                let b = ops::channels(x, half, x.c);
-                let yb = self.biconv_2.forward(isa, &b);
-                drop(b);
-                ops::add_scaled_into(ya, &yb, 0.5)
-            }
+            PairShape::Up | PairShape::FusionDecrease => self.halves(isa, Cow::Borrowed(x)),
             PairShape::FusionIncrease => ops::concat(&self.biconv_1.forward(isa, x), &self.biconv_2.forward(isa, x)),
             PairShape::DownConstant => {
                 let y = ops::avg_pool2(x);
                 ops::add_scaled_into(self.biconv_1.forward(isa, &y), &self.biconv_2.forward(isa, &y), 1.0)
             }
+        }
+    }
+
+    /// `_Up` (each channel half upsampled ×2, concatenated) and `_Fusion_Decrease` (each half,
+    /// averaged). The halves are made one at a time and dropped once their unit has run, and an
+    /// owned input is dropped once the second half exists, so the peak holds one half input,
+    /// not the whole split input beside both halves.
+    fn halves(&self, isa: Isa, x: Cow<'_, Tensor>) -> Tensor {
+        let up = self.shape == PairShape::Up;
+        let (half, c, h2, w2) = if up { (x.c / 2, x.c, 2 * x.h, 2 * x.w) } else { (x.c / 2, x.c, x.h, x.w) };
+        let split = |x: &Tensor, c0: usize, c1: usize| {
+            if up {
+                ops::resize_bilinear_channels(x, c0, c1, h2, w2, false)
+            } else {
+                ops::channels(x, c0, c1)
+            }
+        };
+        let a = split(&x, 0, half);
+        let ya = self.biconv_1.forward(isa, &a);
+        drop(a);
+        let b = split(&x, half, c);
+        drop(x);
+        let yb = self.biconv_2.forward(isa, &b);
+        drop(b);
+        if up {
+            ops::concat(&ya, &yb)
+        } else {
+            ops::add_scaled_into(ya, &yb, 0.5)
         }
     }
 }

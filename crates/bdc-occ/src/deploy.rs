@@ -65,10 +65,6 @@ impl Deployed {
                 format!("{lss:?}"),
             ));
         }
-        let grid = lss.grid.size();
-        if network.view_transformer.grid != grid {
-            return Err(disagree("the BEV grid", format!("{:?}", network.view_transformer.grid), format!("{grid:?}")));
-        }
         if network.view_transformer.depth_bins != lss.depth_channels() || network.view_transformer.out_channels != lss.out_channels {
             return Err(disagree(
                 "the depth bins and context channels",

@@ -4,12 +4,12 @@ use anyhow::{bail, Result};
 use std::path::Path;
 
 /// Whether `a` and `b` resolve to the same existing path.
-fn same(a: &Path, b: &Path) -> bool {
+pub fn same(a: &Path, b: &Path) -> bool {
     matches!((std::fs::canonicalize(a), std::fs::canonicalize(b)), (Ok(x), Ok(y)) if x == y)
 }
 
 /// Whether existing `path` lies inside existing `dir` (or is it).
-fn within(path: &Path, dir: &Path) -> bool {
+pub fn within(path: &Path, dir: &Path) -> bool {
     matches!((std::fs::canonicalize(path), std::fs::canonicalize(dir)), (Ok(p), Ok(d)) if p.starts_with(&d))
 }
 

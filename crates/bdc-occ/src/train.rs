@@ -20,6 +20,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use crate::devices::DeviceChoice;
+use crate::outputs::{same, within};
 use crate::run_dir::{self, Existing, Faults, RunDir};
 use bdc_nn::burn::module::ModuleMapper;
 use bdc_nn::burn::optim::ModuleOptimizer;
@@ -342,17 +343,6 @@ fn load_optimizer(optim: ModuleOptimizer, path: &Path) -> Result<ModuleOptimizer
         .map_err(|e| anyhow!("{}: not a valid optimizer state ({e:?})", path.display()))
 }
 
-/// Whether `path` is `dir` or lies inside it (both resolved when they exist).
-pub fn inside(path: &Path, dir: &Path) -> bool {
-    let (Ok(p), Ok(d)) = (std::fs::canonicalize(path), std::fs::canonicalize(dir)) else { return false };
-    p.starts_with(d)
-}
-
-/// Whether two paths name the same existing file.
-pub fn same_file(a: &Path, b: &Path) -> bool {
-    matches!((std::fs::canonicalize(a), std::fs::canonicalize(b)), (Ok(x), Ok(y)) if x == y)
-}
-
 /// Trains; returns the per-iteration losses of this invocation.
 ///
 /// With several `--devices` each GPU holds a replica and takes `batch` samples per step
@@ -379,7 +369,7 @@ pub fn train(opts: &TrainOptions) -> Result<Vec<f64>> {
         ),
         (Existing::Run { .. }, false) => {
             for input in [opts.config.as_deref(), opts.init.as_deref(), Some(opts.data.as_path())].into_iter().flatten() {
-                if inside(input, &opts.out) {
+                if within(input, &opts.out) {
                     bail!("--overwrite would delete {}, an input of this run; copy it elsewhere first", input.display());
                 }
             }
@@ -399,7 +389,7 @@ pub fn train(opts: &TrainOptions) -> Result<Vec<f64>> {
     };
     let cfg = NetConfig::from_file(&config_path)?;
     if let (Some(given), true) = (&opts.config, opts.resume) {
-        if !same_file(given, &own_config) && NetConfig::from_file(given)?.model != cfg.model {
+        if !same(given, &own_config) && NetConfig::from_file(given)?.model != cfg.model {
             bail!(
                 "--config {} differs from the run's own {}; resume without --config (the run's config is used)",
                 given.display(),

@@ -124,6 +124,31 @@ pub fn pack_weights(co_pad: usize, co: usize, ci: usize, k: usize, words: usize,
     out
 }
 
+/// One step of the 2 × 2 blocking: loads two activation tiles (rows `sa` bytes apart) into
+/// tmm4–5 and two weight tiles (64-byte rows) into tmm6–7, then the four products `$op`
+/// (`tdpbssd` for int8, `tdpbf16ps` for bf16) into the accumulators tmm0–3.
+macro_rules! step_2x2 {
+    ($op:literal, $a0:expr, $a1:expr, $b0:expr, $b1:expr, $sa:expr) => {
+        asm!(
+            "tileloadd tmm4, [{a0} + {sa}*1]",
+            "tileloadd tmm5, [{a1} + {sa}*1]",
+            "tileloadd tmm6, [{b0} + {sb}*1]",
+            "tileloadd tmm7, [{b1} + {sb}*1]",
+            concat!($op, " tmm0, tmm4, tmm6"),
+            concat!($op, " tmm1, tmm4, tmm7"),
+            concat!($op, " tmm2, tmm5, tmm6"),
+            concat!($op, " tmm3, tmm5, tmm7"),
+            a0 = in(reg) $a0,
+            a1 = in(reg) $a1,
+            b0 = in(reg) $b0,
+            b1 = in(reg) $b1,
+            sa = in(reg) $sa,
+            sb = in(reg) 64usize,
+            options(nostack, readonly),
+        )
+    };
+}
+
 /// Stores the four accumulator tiles (2 × 2 blocks of 16 × 16 32-bit values) at `c`, whose
 /// rows are `row` elements apart: `tmm0` at the top left, `tmm1` right of it, `tmm2` and
 /// `tmm3` 16 rows below.
@@ -180,23 +205,7 @@ pub unsafe fn bconv_row(x: &Expanded, w: &[i8], g: &BconvGeom, oy: usize, out: &
                     for j in 0..g.words {
                         let b0 = w0.add((t * g.words + j) * tile_bytes);
                         let b1 = w1.add((t * g.words + j) * tile_bytes);
-                        asm!(
-                            "tileloadd tmm4, [{a0} + {sa}*1]",
-                            "tileloadd tmm5, [{a1} + {sa}*1]",
-                            "tileloadd tmm6, [{b0} + {sb}*1]",
-                            "tileloadd tmm7, [{b1} + {sb}*1]",
-                            "tdpbssd tmm0, tmm4, tmm6",
-                            "tdpbssd tmm1, tmm4, tmm7",
-                            "tdpbssd tmm2, tmm5, tmm6",
-                            "tdpbssd tmm3, tmm5, tmm7",
-                            a0 = in(reg) a0.add(j * 64),
-                            a1 = in(reg) a1.add(j * 64),
-                            b0 = in(reg) b0,
-                            b1 = in(reg) b1,
-                            sa = in(reg) a_stride,
-                            sb = in(reg) 64usize,
-                            options(nostack, readonly),
-                        );
+                        step_2x2!("tdpbssd", a0.add(j * 64), a1.add(j * 64), b0, b1, a_stride);
                     }
                 }
             }
@@ -207,8 +216,13 @@ pub unsafe fn bconv_row(x: &Expanded, w: &[i8], g: &BconvGeom, oy: usize, out: &
 
 /// Whether this CPU and OS can run tile instructions: CPUID's AMX-TILE and AMX-INT8, the
 /// OS's XCR0 tile state, and (Linux) the tile-data permission for this process, requested
-/// here. Called once (`Isa::supported` caches it).
+/// on the first call; the answer is kept for the process.
 pub fn detect() -> bool {
+    static DETECTED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *DETECTED.get_or_init(detect_once)
+}
+
+fn detect_once() -> bool {
     let leaf7 = __cpuid_count(7, 0);
     let (tile, int8) = (leaf7.edx >> 24 & 1 == 1, leaf7.edx >> 25 & 1 == 1);
     let leaf1 = __cpuid(1);
@@ -341,23 +355,7 @@ pub unsafe fn gemm_bf16(a: &[u16], b: &[u16], rows_pad: usize, kpad: usize, copa
             let a1 = a0.add(TILE * kpad);
             asm!("tilezero tmm0", "tilezero tmm1", "tilezero tmm2", "tilezero tmm3", options(nostack, nomem));
             for kc in 0..chunks {
-                asm!(
-                    "tileloadd tmm4, [{a0} + {sa}*1]",
-                    "tileloadd tmm5, [{a1} + {sa}*1]",
-                    "tileloadd tmm6, [{b0} + {sb}*1]",
-                    "tileloadd tmm7, [{b1} + {sb}*1]",
-                    "tdpbf16ps tmm0, tmm4, tmm6",
-                    "tdpbf16ps tmm1, tmm4, tmm7",
-                    "tdpbf16ps tmm2, tmm5, tmm6",
-                    "tdpbf16ps tmm3, tmm5, tmm7",
-                    a0 = in(reg) a0.add(kc * 32),
-                    a1 = in(reg) a1.add(kc * 32),
-                    b0 = in(reg) b0.add(kc * 512),
-                    b1 = in(reg) b1.add(kc * 512),
-                    sa = in(reg) sa,
-                    sb = in(reg) 64usize,
-                    options(nostack, readonly),
-                );
+                step_2x2!("tdpbf16ps", a0.add(kc * 32), a1.add(kc * 32), b0.add(kc * 512), b1.add(kc * 512), sa);
             }
             store_accumulators(c.as_mut_ptr().add(r0 * copad + blk * TILE), copad);
         }

@@ -81,18 +81,10 @@ impl BevDetOcc {
             stride: bb.stride.clone(),
         };
         let nk = &cfg.img_bev_encoder_neck;
-        let deepest = *bb.num_channels.last().ok_or_else(|| NnError::Config("BEV backbone has no stages".into()))?;
         let neck_recipe = cfg.bev_neck_recipe()?;
-        // The binary neck computes its upsampling width as int(in·0.8) (spec §3.3); it must be
-        // the deepest stage's width.
-        let shapes_neck = neck_recipe.as_ref().is_some_and(|r| !r.interpolating_neck());
-        let in_channels_up = if shapes_neck { (nk.in_channels as f64 * 0.8) as usize } else { deepest };
-        if in_channels_up != deepest || nk.in_channels != bb.num_channels[0] + deepest {
-            return Err(NnError::Config(format!(
-                "BEV neck in_channels {} must be first stage {} + deepest stage {} (binary neck: int(0.8·in) = deepest)",
-                nk.in_channels, bb.num_channels[0], deepest
-            )));
-        }
+        // The binary neck computes its upsampling width as int(in·0.8) (spec §3.3), which
+        // `validate` has checked to be the deepest stage's width.
+        let in_channels_up = *bb.num_channels.last().ok_or_else(|| NnError::Config("BEV backbone has no stages".into()))?;
         let h = &cfg.occ_head;
         Ok(Self {
             img_backbone,
