@@ -581,7 +581,8 @@ impl CheckEngineArgs {
 
 /// The engine against float baselines, side by side in this run (same shapes, same
 /// threads): the standard binary layer per ISA against a float conv in our float path and
-/// in ONNX Runtime (`--ort`, via scripts/bench_ort.py), and ResNet-50 layers.
+/// in ONNX Runtime (`--ort`, via scripts/bench_ort.py), and ResNet-50 layers; with `--peers`,
+/// FlashOcc's float parts in ONNX Runtime and OpenVINO beside ours (scripts/bench_peers.py).
 #[derive(clap::Args)]
 pub struct BenchArgs {
     /// Print the records as JSON instead of a table.
