@@ -1,11 +1,15 @@
 //! Float convolution for the parts that stay float (ResNet, FPN, depth net, the float 3×3 of
-//! the BEV neck, the head's MLP) in NHWC: tiled im2col + GEMM (the `gemm` crate's AVX-512/FMA
-//! kernels), BN folded into the weights at load, bias / residual / ReLU fused after each tile.
-//! Beside it a direct-loop reference that the tests compare against.
+//! the BEV neck, the head's MLP) in NHWC: tiled im2col (none for a 1×1) + our own GEMM
+//! (`kernels::sgemm`: weights prepacked into panels at load, bias / residual / ReLU applied in
+//! registers before the one store), BN folded into the weights at load. Beside it a
+//! direct-loop reference that the tests compare against.
+use crate::kernels::sgemm;
 use crate::tensor::Tensor;
 use rayon::prelude::*;
 
-/// A float conv with BN already folded in: weights `[tap][ci][co]` (the GEMM's K × N).
+/// A float conv with BN already folded in. The weights (`[tap][ci][co]`, the GEMM's K × N) are
+/// kept only as [`sgemm::pack`] panels, so the packed copy costs no memory
+/// ([`weight`](Self::weight) unpacks them).
 #[derive(Debug, Clone)]
 pub struct FloatConv {
     pub co: usize,
@@ -13,30 +17,82 @@ pub struct FloatConv {
     pub k: usize,
     pub stride: usize,
     pub pad: usize,
-    pub weight: Vec<f32>,
+    panels: Vec<f32>,
     pub bias: Vec<f32>,
-    /// The weights as bf16 AMX tiles `(tiles, kpad, copad)`, made on the first bf16 run.
+    /// The weights as bf16 AMX tiles `(tiles, kpad, copad)`, made on the first AMX bf16 run.
     bf16: std::sync::OnceLock<(Vec<u16>, usize, usize)>,
+    /// The weights as AVX512-BF16 panels `(panels, k2)`, made on the first such run.
+    bf16_pairs: std::sync::OnceLock<(Vec<u16>, usize)>,
 }
 
 /// Equal convs are equal whether or not their bf16 copy has been made.
 impl PartialEq for FloatConv {
     fn eq(&self, o: &Self) -> bool {
         (self.co, self.ci, self.k, self.stride, self.pad) == (o.co, o.ci, o.k, o.stride, o.pad)
-            && self.weight == o.weight
+            && self.panels == o.panels
             && self.bias == o.bias
     }
 }
 
 /// The precision of the float convs, GEMMs and the head's MLP (binary layers are exact either
-/// way): f32 (the default), or bf16 products with f32 accumulation on AMX-BF16.
+/// way): f32 (the default), or bf16 products with f32 accumulation on AMX-BF16, else on
+/// AVX512-BF16.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Precision {
     F32,
     Bf16,
 }
 
+/// Which instructions run the bf16 products.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Bf16Kernel {
+    /// `TDPBF16PS` tiles (Sapphire Rapids and later).
+    Amx,
+    /// `VDPBF16PS` vectors (Cooper Lake, Zen 4/5, and any AMX CPU).
+    Avx512Bf16,
+}
+
+impl Bf16Kernel {
+    pub fn supported(self) -> bool {
+        #[cfg(target_arch = "x86_64")]
+        {
+            match self {
+                Bf16Kernel::Amx => crate::Isa::Avx512.supported() && crate::kernels::amx::detect_bf16(),
+                Bf16Kernel::Avx512Bf16 => crate::kernels::avx512bf16::detect(),
+            }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        false
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Bf16Kernel::Amx => "amx-bf16",
+            Bf16Kernel::Avx512Bf16 => "avx512-bf16",
+        }
+    }
+
+    /// Selects the kernel of the bf16 precision for this process (the default is the best the
+    /// CPU has: AMX-BF16, else AVX512-BF16); refused where the CPU lacks it.
+    pub fn set(self) -> Result<(), String> {
+        if !self.supported() {
+            return Err(format!("this CPU has no {}", self.name()));
+        }
+        BF16_KERNEL.store(self as u8, std::sync::atomic::Ordering::Relaxed);
+        Ok(())
+    }
+
+    pub fn current() -> Bf16Kernel {
+        if BF16_KERNEL.load(std::sync::atomic::Ordering::Relaxed) == Bf16Kernel::Avx512Bf16 as u8 {
+            Bf16Kernel::Avx512Bf16
+        } else {
+            Bf16Kernel::Amx
+        }
+    }
+}
+
 static BF16: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+static BF16_KERNEL: std::sync::atomic::AtomicU8 = std::sync::atomic::AtomicU8::new(Bf16Kernel::Amx as u8);
 
 impl Precision {
     pub fn parse(s: &str) -> Option<Precision> {
@@ -51,18 +107,23 @@ impl Precision {
     pub fn supported(self) -> bool {
         match self {
             Precision::F32 => true,
-            #[cfg(target_arch = "x86_64")]
-            Precision::Bf16 => crate::Isa::Avx512.supported() && crate::kernels::amx::detect_bf16(),
-            #[cfg(not(target_arch = "x86_64"))]
-            Precision::Bf16 => false,
+            Precision::Bf16 => Bf16Kernel::Amx.supported() || Bf16Kernel::Avx512Bf16.supported(),
         }
     }
 
-    /// Sets the process-wide precision of the float paths; bf16 is refused where the CPU has
-    /// no AMX-BF16 (an AVX512-BF16 path is not written yet).
+    /// Sets the process-wide precision of the float paths; bf16 picks AMX-BF16 where the CPU
+    /// has it, else AVX512-BF16, and is refused where it has neither.
     pub fn set(self) -> Result<(), String> {
         if !self.supported() {
-            return Err("bf16 needs a CPU with AMX-BF16 (Sapphire Rapids or later); this one has none, use f32".into());
+            return Err("bf16 needs a CPU with AMX-BF16 or AVX512-BF16 (Sapphire Rapids, Cooper Lake, Zen 4 or later); this one has neither, use f32".into());
+        }
+        if self == Precision::Bf16 {
+            // `BDC_ENGINE_BF16=avx512-bf16` runs the AVX512-BF16 kernel on an AMX CPU too (to
+            // measure what a CPU without AMX gets).
+            let forced =
+                std::env::var("BDC_ENGINE_BF16").ok().is_some_and(|v| v.replace(['-', '_'], "").eq_ignore_ascii_case("avx512bf16"));
+            let kernel = if Bf16Kernel::Amx.supported() && !forced { Bf16Kernel::Amx } else { Bf16Kernel::Avx512Bf16 };
+            kernel.set()?;
         }
         BF16.store(self == Precision::Bf16, std::sync::atomic::Ordering::Relaxed);
         Ok(())
@@ -143,17 +204,36 @@ impl FloatConv {
 
     /// From folded weights `[tap][ci][co]` and the bias (the deploy file).
     pub fn new(co: usize, ci: usize, k: usize, stride: usize, pad: usize, weight: Vec<f32>, bias: Vec<f32>) -> Self {
-        Self { co, ci, k, stride, pad, weight, bias, bf16: std::sync::OnceLock::new() }
+        let panels = sgemm::pack(&weight, k * k * ci, co);
+        Self { co, ci, k, stride, pad, panels, bias, bf16: std::sync::OnceLock::new(), bf16_pairs: std::sync::OnceLock::new() }
+    }
+
+    /// The folded weights, `[tap][ci][co]` row-major (unpacked from the panels).
+    pub fn weight(&self) -> Vec<f32> {
+        sgemm::unpack(&self.panels, self.kdim(), self.co)
+    }
+
+    /// Row `i` of the weights (`co` values for input index `i`), panel by panel.
+    pub fn weight_row(&self, i: usize) -> impl Iterator<Item = &[f32]> {
+        sgemm::row(&self.panels, self.kdim(), self.co, i)
+    }
+
+    fn kdim(&self) -> usize {
+        self.k * self.k * self.ci
     }
 
     pub fn out_size(&self, h: usize, w: usize) -> (usize, usize) {
         ((h + 2 * self.pad - self.k) / self.stride + 1, (w + 2 * self.pad - self.k) / self.stride + 1)
     }
 
-    /// Output pixels per GEMM tile: the im2col tile stays in L2.
-    fn tile_rows(&self) -> usize {
-        let kdim = self.k * self.k * self.ci;
-        (65536 / kdim.max(1)).clamp(16, 256)
+    /// Output pixels per GEMM tile for `m` pixels in all: at most 252 (18 register tiles, so a
+    /// K-block of them stays in L2 while every weight panel passes), and a number of tiles
+    /// that is a multiple of the thread count, so no thread waits on a last odd tile (one
+    /// camera's stage 4 is only 176 pixels).
+    fn tile_rows(m: usize) -> usize {
+        let threads = rayon::current_num_threads().max(1);
+        let tiles = m.div_ceil(252).max(1).div_ceil(threads) * threads;
+        m.div_ceil(tiles).div_ceil(14).max(1) * 14
     }
 
     pub fn forward(&self, x: &Tensor, epi: Epilogue) -> Tensor {
@@ -163,12 +243,12 @@ impl FloatConv {
             return self.forward_bf16(x, epi);
         }
         let (ho, wo) = self.out_size(x.h, x.w);
-        let mut out = Tensor::zeros(x.n, ho, wo, self.co);
         let m_total = x.n * ho * wo;
-        let kdim = self.k * self.k * self.ci;
-        let tile = self.tile_rows();
+        let kdim = self.kdim();
+        let tile = Self::tile_rows(m_total);
         let direct = self.k == 1 && self.stride == 1 && self.pad == 0;
-        out.data.par_chunks_mut(tile * self.co).enumerate().for_each_init(
+        let mut data: Vec<f32> = Vec::with_capacity(m_total * self.co);
+        data.spare_capacity_mut()[..m_total * self.co].par_chunks_mut(tile * self.co).enumerate().for_each_init(
             || vec![0.0f32; if direct { 0 } else { tile * kdim }],
             |cols, (t, dst)| {
                 let m0 = t * tile;
@@ -179,10 +259,12 @@ impl FloatConv {
                     im2col(x, self, ho, wo, m0, rows, &mut cols[..rows * kdim]);
                     &cols[..rows * kdim]
                 };
-                self.gemm_rows(lhs, rows, dst);
-                finish(dst, epi.residual.map(|r| &r[m0 * self.co..(m0 + rows) * self.co]), epi.relu);
+                self.gemm_rows(lhs, rows, epi.residual.map(|r| &r[m0 * self.co..(m0 + rows) * self.co]), epi.relu, dst);
             },
         );
+        // SAFETY: the chunks cover all m_total × co values and the GEMM writes every one.
+        unsafe { data.set_len(m_total * self.co) };
+        let out = Tensor::from_vec(x.n, ho, wo, self.co, data);
         debug_assert_eq!(m_total * self.co, out.data.len());
         out
     }
@@ -193,10 +275,13 @@ impl FloatConv {
     #[cfg(target_arch = "x86_64")]
     fn forward_bf16(&self, x: &Tensor, epi: Epilogue) -> Tensor {
         use crate::kernels::amx;
+        if Bf16Kernel::current() == Bf16Kernel::Avx512Bf16 {
+            return self.forward_bf16_pairs(x, epi);
+        }
         let (ho, wo) = self.out_size(x.h, x.w);
         let mut out = Tensor::zeros(x.n, ho, wo, self.co);
         let kdim = self.k * self.k * self.ci;
-        let (wb, kpad, copad) = self.bf16.get_or_init(|| amx::pack_bf16_weights(&self.weight, kdim, self.co));
+        let (wb, kpad, copad) = self.bf16.get_or_init(|| amx::pack_bf16_weights(&self.weight(), kdim, self.co));
         let (kpad, copad) = (*kpad, *copad);
         let tile = ((131072 / kpad.max(1)) / amx::PIXELS * amx::PIXELS).clamp(amx::PIXELS, 256);
         let direct = self.k == 1 && self.stride == 1 && self.pad == 0;
@@ -230,40 +315,48 @@ impl FloatConv {
         out
     }
 
-    /// `dst = bias + lhs · W` for `rows` output pixels: `lhs` is `rows × (k·k·ci)` (im2col rows,
-    /// or the input pixels of a 1×1), `dst` `rows × co`, all row-major. The one f32 GEMM call of
-    /// `forward` and `forward_in_place`, so both give the same bits.
-    fn gemm_rows(&self, lhs: &[f32], rows: usize, dst: &mut [f32]) {
-        let kdim = self.k * self.k * self.ci;
-        assert!(lhs.len() >= rows * kdim && dst.len() >= rows * self.co, "conv GEMM: buffers too small");
-        for r in 0..rows {
-            dst[r * self.co..(r + 1) * self.co].copy_from_slice(&self.bias);
-        }
-        // SAFETY: checked above: `dst` holds rows × co, `lhs` rows × kdim, the weights
-        // kdim × co, all row-major with the strides given.
-        unsafe {
-            gemm::gemm(
-                rows,
-                self.co,
-                kdim,
-                dst.as_mut_ptr(),
-                1,
-                self.co as isize,
-                true,
-                lhs.as_ptr(),
-                1,
-                kdim as isize,
-                self.weight.as_ptr(),
-                1,
-                self.co as isize,
-                1.0,
-                1.0,
-                false,
-                false,
-                false,
-                gemm::Parallelism::None,
-            );
-        }
+    /// `forward_bf16` on AVX512-BF16 (`kernels::avx512bf16`): the same bf16 rows (im2col'd,
+    /// or a 1×1's pixels, rounded once), K padded to pairs.
+    #[cfg(target_arch = "x86_64")]
+    fn forward_bf16_pairs(&self, x: &Tensor, epi: Epilogue) -> Tensor {
+        use crate::kernels::{amx, avx512bf16};
+        let (ho, wo) = self.out_size(x.h, x.w);
+        let mut out = Tensor::zeros(x.n, ho, wo, self.co);
+        let kdim = self.kdim();
+        let (wb, k2) = self.bf16_pairs.get_or_init(|| avx512bf16::pack_weights(&self.weight(), kdim, self.co));
+        let (k2, kpad) = (*k2, 2 * *k2);
+        let tile = Self::tile_rows(x.n * ho * wo);
+        let direct = self.k == 1 && self.stride == 1 && self.pad == 0;
+        let co = self.co;
+        out.data.par_chunks_mut(tile * co).enumerate().for_each_init(
+            || vec![0u16; tile * kpad],
+            |a, (t, dst)| {
+                let m0 = t * tile;
+                let rows = dst.len() / co;
+                // SAFETY: this kernel is only selected where AVX512-BF16, F and BW exist
+                // (`Bf16Kernel::set`); the buffers have the sizes the kernels document.
+                unsafe {
+                    if direct {
+                        amx::rows_to_bf16(&x.data[m0 * self.ci..(m0 + rows) * self.ci], rows, kdim, kpad, a);
+                    } else {
+                        im2col_bf16(x, self, ho, wo, m0, rows, kpad, a);
+                    }
+                    avx512bf16::gemm(a, kpad, rows, k2, wb, co, &self.bias, dst);
+                }
+                finish(dst, epi.residual.map(|r| &r[m0 * co..(m0 + rows) * co]), epi.relu);
+            },
+        );
+        out
+    }
+
+    /// `dst = relu?(bias + lhs · W + residual)` for `rows` output pixels: `lhs` is
+    /// `rows × (k·k·ci)` (im2col rows, or the input pixels of a 1×1), `dst` `rows × co`, all
+    /// row-major. The one f32 GEMM call of `forward` and `forward_in_place`, so both give the
+    /// same bits.
+    fn gemm_rows(&self, lhs: &[f32], rows: usize, residual: Option<&[f32]>, relu: bool, dst: &mut [std::mem::MaybeUninit<f32>]) {
+        let kdim = self.kdim();
+        sgemm::Gemm { a: lhs, lda: kdim, rows, k: kdim, co: self.co, panels: &self.panels, bias: &self.bias, residual, relu }
+            .run_uninit(dst);
     }
 
     /// Whether [`forward_in_place`](Self::forward_in_place) applies: a 1×1, stride-1 conv that
@@ -283,14 +376,14 @@ impl FloatConv {
             *x = self.forward_bf16(x, Epilogue::default());
             return;
         }
-        let tile = self.tile_rows();
         let co = self.co;
+        let tile = Self::tile_rows(x.data.len() / co);
         x.data.par_chunks_mut(tile * co).for_each_init(
             || vec![0.0f32; tile * co],
             |buf, rows_data| {
                 let rows = rows_data.len() / co;
                 let dst = &mut buf[..rows * co];
-                self.gemm_rows(rows_data, rows, dst);
+                self.gemm_rows(rows_data, rows, None, false, sgemm::as_uninit(dst));
                 rows_data.copy_from_slice(dst);
             },
         );
@@ -299,6 +392,7 @@ impl FloatConv {
     /// Plain reference: direct loops, zero padding.
     pub fn reference(&self, x: &Tensor, epi: Epilogue) -> Tensor {
         let (ho, wo) = self.out_size(x.h, x.w);
+        let weight = self.weight();
         let mut out = Tensor::zeros(x.n, ho, wo, self.co);
         for b in 0..x.n {
             for oy in 0..ho {
@@ -315,8 +409,7 @@ impl FloatConv {
                                 }
                                 let q = (b * x.h + iy as usize) * x.w + ix as usize;
                                 for i in 0..self.ci {
-                                    acc += x.data[q * self.ci + i] as f64
-                                        * self.weight[((ky * self.k + kx) * self.ci + i) * self.co + o] as f64;
+                                    acc += x.data[q * self.ci + i] as f64 * weight[((ky * self.k + kx) * self.ci + i) * self.co + o] as f64;
                                 }
                             }
                         }
@@ -348,12 +441,12 @@ fn finish(dst: &mut [f32], residual: Option<&[f32]>, relu: bool) {
 /// The CPU must have AVX-512 F and BW; `cols` holds `rows × kpad`.
 #[cfg(target_arch = "x86_64")]
 unsafe fn im2col_bf16(x: &Tensor, conv: &FloatConv, ho: usize, wo: usize, m0: usize, rows: usize, kpad: usize, cols: &mut [u16]) {
-    let (ci, kdim) = (conv.ci, conv.k * conv.k * conv.ci);
+    let kdim = conv.k * conv.k * conv.ci;
     for r in 0..rows {
         let dst = &mut cols[r * kpad..(r + 1) * kpad];
         dst[kdim..].fill(0);
-        for_each_tap(x, conv, ho, wo, m0 + r, |t, src| {
-            let seg = &mut dst[t * ci..(t + 1) * ci];
+        for_each_run(x, conv, ho, wo, m0 + r, |start, len, src| {
+            let seg = &mut dst[start..start + len];
             match src {
                 Some(s) => crate::kernels::amx::to_bf16(s, seg),
                 None => seg.fill(0),
@@ -362,34 +455,43 @@ unsafe fn im2col_bf16(x: &Tensor, conv: &FloatConv, ho: usize, wo: usize, m0: us
     }
 }
 
-/// Row `m` of the im2col matrix, tap by tap: `f(tap, Some(input pixel's channels))`, or
-/// `None` where the tap falls in the zero padding.
+/// Row `m` of the im2col matrix as runs: `f(start, len, Some(input))` for taps whose input
+/// pixels are in the image (the `kx` taps of one `ky` are adjacent NHWC pixels, so they are
+/// one contiguous run of up to `k·ci` values: one copy for a stem row's 21 floats instead of
+/// seven), `f(start, len, None)` for the zero padding. `start`/`len` index the `[tap][ci]` row.
 #[inline(always)]
-fn for_each_tap(x: &Tensor, conv: &FloatConv, ho: usize, wo: usize, m: usize, mut f: impl FnMut(usize, Option<&[f32]>)) {
+fn for_each_run(x: &Tensor, conv: &FloatConv, ho: usize, wo: usize, m: usize, mut f: impl FnMut(usize, usize, Option<&[f32]>)) {
     let (k, ci) = (conv.k, conv.ci);
     let (b, rem) = (m / (ho * wo), m % (ho * wo));
     let (oy, ox) = (rem / wo, rem % wo);
+    let ix0 = (ox * conv.stride) as isize - conv.pad as isize;
+    let kx_lo = (-ix0).clamp(0, k as isize) as usize;
+    let kx_hi = (x.w as isize - ix0).clamp(kx_lo as isize, k as isize) as usize;
     for ky in 0..k {
         let iy = (oy * conv.stride + ky) as isize - conv.pad as isize;
-        for kx in 0..k {
-            let ix = (ox * conv.stride + kx) as isize - conv.pad as isize;
-            if iy < 0 || ix < 0 || iy >= x.h as isize || ix >= x.w as isize {
-                f(ky * k + kx, None);
-            } else {
-                let q = (b * x.h + iy as usize) * x.w + ix as usize;
-                f(ky * k + kx, Some(&x.data[q * ci..(q + 1) * ci]));
-            }
+        let row0 = ky * k * ci;
+        if iy < 0 || iy >= x.h as isize || kx_lo == kx_hi {
+            f(row0, k * ci, None);
+            continue;
+        }
+        if kx_lo > 0 {
+            f(row0, kx_lo * ci, None);
+        }
+        let q = (b * x.h + iy as usize) * x.w + (ix0 + kx_lo as isize) as usize;
+        f(row0 + kx_lo * ci, (kx_hi - kx_lo) * ci, Some(&x.data[q * ci..(q + kx_hi - kx_lo) * ci]));
+        if kx_hi < k {
+            f(row0 + kx_hi * ci, (k - kx_hi) * ci, None);
         }
     }
 }
 
 /// Rows `m0..m0+rows` of the im2col matrix (`[tap][ci]` per output pixel, zeros outside).
 fn im2col(x: &Tensor, conv: &FloatConv, ho: usize, wo: usize, m0: usize, rows: usize, cols: &mut [f32]) {
-    let (ci, kdim) = (conv.ci, conv.k * conv.k * conv.ci);
+    let kdim = conv.k * conv.k * conv.ci;
     for r in 0..rows {
         let dst = &mut cols[r * kdim..(r + 1) * kdim];
-        for_each_tap(x, conv, ho, wo, m0 + r, |t, src| {
-            let seg = &mut dst[t * ci..(t + 1) * ci];
+        for_each_run(x, conv, ho, wo, m0 + r, |start, len, src| {
+            let seg = &mut dst[start..start + len];
             match src {
                 Some(s) => seg.copy_from_slice(s),
                 None => seg.fill(0.0),

@@ -269,17 +269,18 @@ impl Persist for FloatConv {
             w.usize(v);
         }
         w.f32s(&self.bias);
-        match binary_magnitudes(&self.weight, self.co) {
+        let weight = self.weight();
+        match binary_magnitudes(&weight, self.co) {
             Some(mags) => {
                 w.u8(1);
                 w.f32s(&mags);
-                let n = self.weight.len();
-                w.u64s(&pack_bits(self.weight.iter().map(|&v| v < 0.0), n));
-                w.u64s(&pack_bits(self.weight.iter().map(|&v| v == 0.0), n));
+                let n = weight.len();
+                w.u64s(&pack_bits(weight.iter().map(|&v| v < 0.0), n));
+                w.u64s(&pack_bits(weight.iter().map(|&v| v == 0.0), n));
             }
             None => {
                 w.u8(0);
-                w.f32s(&self.weight);
+                w.f32s(&weight);
             }
         }
     }

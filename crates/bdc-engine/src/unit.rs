@@ -38,13 +38,12 @@ impl ChannelWeightBranch {
                 self.acts[i - 1].apply(&mut z);
             }
             // A 1×1 on a single pixel: a mat-vec, each output summed over the inputs in order
-            // (from −0.0, as `Iterator::sum` starts), walking the weights row by row (`[i][o]`
-            // is their layout), so the inner loop is a contiguous axpy instead of a strided
+            // (from −0.0, as `Iterator::sum` starts), walking the weights row by row (row `i` is
+            // `weight_row(i)`), so the inner loop is a contiguous axpy instead of a strided
             // gather: the same sums, bit for bit.
-            let w = &conv.weight;
             let mut acc = vec![-0.0f32; c];
             for (i, &zi) in z.iter().enumerate() {
-                for (a, &wv) in acc.iter_mut().zip(&w[i * c..(i + 1) * c]) {
+                for (a, &wv) in acc.iter_mut().zip(conv.weight_row(i).flatten()) {
                     *a += wv * zi;
                 }
             }

@@ -164,7 +164,7 @@ pub fn run(opts: &BenchOptions) -> Result<Vec<Record>> {
                     let o = ort_conv_ms([1, c, h, w, co, k, s], threads, opts.min_seconds)?;
                     records.push(Record {
                         name: format!("resnet50_conv_{c}x{h}x{w}_to_{co}_k{k}s{s}"),
-                        isa: "gemm-crate".into(),
+                        isa: "sgemm".into(),
                         threads,
                         ms,
                         baseline: "onnxruntime".into(),

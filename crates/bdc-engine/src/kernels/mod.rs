@@ -7,7 +7,10 @@ pub mod amx;
 pub mod avx2;
 #[cfg(target_arch = "x86_64")]
 pub mod avx512;
+#[cfg(target_arch = "x86_64")]
+pub mod avx512bf16;
 pub mod scalar;
+pub mod sgemm;
 
 /// Geometry of one binary convolution over one image (NHWC, packed input).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -1,0 +1,57 @@
+//! The f32 GEMM alone (one thread): GMAC/s of `kernels::sgemm` on ResNet-like shapes.
+//! `cargo run --release -p bdc-engine --example sgemm_probe`
+use bdc_engine::kernels::sgemm::{pack, Gemm};
+use std::time::Instant;
+
+fn main() {
+    let convs_only = std::env::args().any(|a| a == "convs");
+    for &(rows, k, co) in &[
+        (356usize, 64usize, 64usize),
+        (252usize, 147usize, 64usize),
+        (252, 576, 64),
+        (252, 64, 256),
+        (252, 1152, 128),
+        (252, 2304, 256),
+        (176, 4608, 512),
+    ] {
+        let a: Vec<f32> = (0..rows * k).map(|i| ((i * 7919) % 1000) as f32 * 1e-3 - 0.5).collect();
+        let w: Vec<f32> = (0..k * co).map(|i| ((i * 104729) % 1000) as f32 * 1e-3 - 0.5).collect();
+        let panels = pack(&w, k, co);
+        let bias = vec![0.1f32; co];
+        let mut c = vec![0.0f32; rows * co];
+        if convs_only {
+            break;
+        }
+        let g = Gemm { a: &a, lda: k, rows, k, co, panels: &panels, bias: &bias, residual: None, relu: true };
+        g.run(&mut c);
+        let t = Instant::now();
+        let mut n = 0;
+        while t.elapsed().as_secs_f64() < 0.5 {
+            g.run(&mut c);
+            n += 1;
+        }
+        let s = t.elapsed().as_secs_f64() / n as f64;
+        println!("rows {rows} k {k} co {co}: {:.1} GMAC/s", (rows * k * co) as f64 / s / 1e9);
+    }
+    let shapes = [
+        (3usize, 256usize, 704usize, 64usize, 7usize, 2usize),
+        (64, 64, 176, 64, 3, 1),
+        (64, 64, 176, 256, 1, 1),
+        (256, 16, 44, 256, 3, 1),
+    ];
+    let only: Option<usize> = std::env::args().nth(2).and_then(|s| s.parse().ok());
+    for &(c, h, w, co, k, s) in shapes.iter().enumerate().filter(|(i, _)| only.is_none_or(|o| o == *i)).map(|(_, s)| s) {
+        let conv = bdc_engine::fconv::FloatConv::from_oihw(&vec![0.01; co * c * k * k], None, None, co, c, k, s, k / 2);
+        let x = bdc_engine::Tensor::from_vec(1, h, w, c, (0..h * w * c).map(|i| (i % 97) as f32 * 0.01).collect());
+        let (ho, wo) = conv.out_size(h, w);
+        let macs = (ho * wo * co * c * k * k) as f64;
+        let t = Instant::now();
+        let mut n = 0;
+        while t.elapsed().as_secs_f64() < 1.0 {
+            let _ = conv.forward(&x, bdc_engine::fconv::Epilogue { residual: None, relu: true });
+            n += 1;
+        }
+        let secs = t.elapsed().as_secs_f64() / n as f64;
+        println!("conv {c}x{h}x{w} -> {co} k{k}s{s}: {:.2} ms, {:.1} GMAC/s", secs * 1e3, macs / secs / 1e9);
+    }
+}

@@ -1,0 +1,474 @@
+//! The f32 GEMM of the float convs (issue 11, "a float path at least as fast as ONNX Runtime"):
+//! `C = epilogue(bias + A·W)` with `A` the im2col rows (or a 1×1's input pixels), `W` the
+//! conv's folded weights prepacked once at load, and the bias, residual and ReLU applied in
+//! registers before the one store of each output (no second pass over `C`).
+//!
+//! Layout and blocking (the MLAS / BLIS recipe):
+//! - weights in panels of [`NR`] = 32 output channels, `[panel][k][32]`, the last panel zero
+//!   padded, so a K-block of a panel is one contiguous `kc × 32` run that stays in L1 while
+//!   the row blocks stream past it;
+//! - `A` is read in place (row stride `lda`), one broadcast per row and k;
+//! - on AVX-512 a 12 × 32 register tile (24 accumulators, two weight vectors; 14 rows made
+//!   LLVM spill accumulators in the inner loop); K in blocks of
+//!   [`KC`], the partial sums parked in `C` between blocks.
+//!
+//! Every output is `fma(a_k, w_k, …fma(a_0, w_0, bias))` in k order, then `+ residual`, then
+//! the ReLU, on every path that has FMA: the AVX-512 kernel, the portable kernel built for
+//! AVX2 + FMA, and [`reference`] (`f32::mul_add`) give the same bits, which the tests assert.
+//! Only a CPU without FMA (the portable kernel's plain build) rounds products separately.
+#[cfg(target_arch = "x86_64")]
+use std::arch::x86_64::*;
+use std::mem::MaybeUninit;
+
+/// Output channels per weight panel.
+pub const NR: usize = 32;
+/// K per block: a `KC × 32` panel slice is 32 KiB, in L1 beside the A rows it meets.
+pub const KC: usize = 256;
+/// Rows per AVX-512 register tile.
+const MR: usize = 14;
+/// Rows per portable register tile.
+const MR_PORTABLE: usize = 4;
+
+/// `w` (`k × co`, row-major: `[tap][ci][co]` for a conv) as `[panel][k][NR]` panels.
+pub fn pack(w: &[f32], k: usize, co: usize) -> Vec<f32> {
+    assert_eq!(w.len(), k * co, "sgemm::pack: weights are not k × co");
+    let panels = co.div_ceil(NR);
+    let mut p = vec![0.0f32; panels * k * NR];
+    for kk in 0..k {
+        for o in 0..co {
+            p[((o / NR) * k + kk) * NR + o % NR] = w[kk * co + o];
+        }
+    }
+    p
+}
+
+/// The inverse of [`pack`]: `k × co` row-major.
+pub fn unpack(p: &[f32], k: usize, co: usize) -> Vec<f32> {
+    let mut w = vec![0.0f32; k * co];
+    for kk in 0..k {
+        for o in 0..co {
+            w[kk * co + o] = p[((o / NR) * k + kk) * NR + o % NR];
+        }
+    }
+    w
+}
+
+/// Row `kk` of the packed weights, panel by panel: `co` values in order.
+pub fn row(p: &[f32], k: usize, co: usize, kk: usize) -> impl Iterator<Item = &[f32]> {
+    (0..co.div_ceil(NR)).map(move |panel| {
+        let start = (panel * k + kk) * NR;
+        &p[start..start + NR.min(co - panel * NR)]
+    })
+}
+
+/// One GEMM: `c[r][o] = relu?(bias[o] + Σ_k a[r·lda + k]·W[k][o] + residual[r][o])` for
+/// `rows × co`, `c` and `residual` row-major with row stride `co`.
+pub struct Gemm<'a> {
+    pub a: &'a [f32],
+    pub lda: usize,
+    pub rows: usize,
+    pub k: usize,
+    pub co: usize,
+    /// [`pack`]ed weights.
+    pub panels: &'a [f32],
+    pub bias: &'a [f32],
+    pub residual: Option<&'a [f32]>,
+    pub relu: bool,
+}
+
+impl Gemm<'_> {
+    fn check(&self, c: &[MaybeUninit<f32>]) {
+        let (rows, k, co) = (self.rows, self.k, self.co);
+        assert!(rows == 0 || self.a.len() >= (rows - 1) * self.lda + k, "sgemm: A too small");
+        assert!(self.lda >= k, "sgemm: lda < k");
+        assert_eq!(self.panels.len(), co.div_ceil(NR) * k * NR, "sgemm: weights are not packed k × co");
+        assert_eq!(self.bias.len(), co, "sgemm: bias length");
+        assert!(c.len() >= rows * co, "sgemm: C too small");
+        if let Some(r) = self.residual {
+            assert!(r.len() >= rows * co, "sgemm: residual too small");
+        }
+    }
+
+    /// Runs on the fastest kernel this CPU has (single-threaded; callers split the rows).
+    pub fn run(&self, c: &mut [f32]) {
+        self.run_uninit(as_uninit(c))
+    }
+
+    /// [`run`](Self::run) into memory that need not be initialised: the first K-block writes
+    /// every `rows × co` output before any is read, so a conv's output needs no zeroing
+    /// first (that memset was 15 % of a ResNet 1×1 expansion).
+    pub fn run_uninit(&self, c: &mut [MaybeUninit<f32>]) {
+        self.check(c);
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                // SAFETY: AVX-512 F is present; the sizes were checked above.
+                return unsafe { self.run_avx512(c) };
+            }
+            if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+                // SAFETY: AVX2 and FMA are present.
+                return unsafe { self.run_portable_fma(c) };
+            }
+        }
+        self.run_portable::<false>(c)
+    }
+
+    /// The portable kernel with FMA everywhere (what AVX2 CPUs run); public for the tests.
+    pub fn run_portable_checked(&self, c: &mut [f32]) -> bool {
+        let c = as_uninit(c);
+        self.check(c);
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+            // SAFETY: as in `run`.
+            unsafe { self.run_portable_fma(c) };
+            return true;
+        }
+        false
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn run_portable_fma(&self, c: &mut [MaybeUninit<f32>]) {
+        self.run_portable::<true>(c)
+    }
+
+    #[inline(always)]
+    fn run_portable<const FMA: bool>(&self, c: &mut [MaybeUninit<f32>]) {
+        let (rows, k, co) = (self.rows, self.k, self.co);
+        for k0 in (0..k.max(1)).step_by(KC) {
+            let kc = KC.min(k - k0.min(k));
+            let (first, last) = (k0 == 0, k0 + KC >= k);
+            for panel in 0..co.div_ceil(NR) {
+                let o0 = panel * NR;
+                let n = NR.min(co - o0);
+                let b = &self.panels[(panel * k + k0) * NR..(panel * k + k0 + kc) * NR];
+                for r0 in (0..rows).step_by(MR_PORTABLE) {
+                    let m = MR_PORTABLE.min(rows - r0);
+                    let mut acc = [[0.0f32; NR]; MR_PORTABLE];
+                    for (r, acc) in acc.iter_mut().enumerate().take(m) {
+                        for (j, s) in acc[..n].iter_mut().enumerate() {
+                            // SAFETY: past the first K-block every output was written by it.
+                            *s = if first { self.bias[o0 + j] } else { unsafe { c[(r0 + r) * co + o0 + j].assume_init() } };
+                        }
+                    }
+                    for kk in 0..kc {
+                        let w = &b[kk * NR..(kk + 1) * NR];
+                        for (r, acc) in acc.iter_mut().enumerate().take(m) {
+                            let av = self.a[(r0 + r) * self.lda + k0 + kk];
+                            for (s, &wv) in acc.iter_mut().zip(w) {
+                                *s = if FMA { av.mul_add(wv, *s) } else { *s + av * wv };
+                            }
+                        }
+                    }
+                    for (r, acc) in acc.iter_mut().enumerate().take(m) {
+                        let dst = &mut c[(r0 + r) * co + o0..(r0 + r) * co + o0 + n];
+                        if last {
+                            epilogue(&mut acc[..n], self.residual.map(|x| &x[(r0 + r) * co + o0..]), self.relu);
+                        }
+                        for (d, &v) in dst.iter_mut().zip(&acc[..n]) {
+                            d.write(v);
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    /// # Safety
+    /// AVX-512 F; sizes checked by [`check`](Self::check).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn run_avx512(&self, c: &mut [MaybeUninit<f32>]) {
+        let (rows, k, co) = (self.rows, self.k, self.co);
+        let cp = c.as_mut_ptr() as *mut f32;
+        for k0 in (0..k.max(1)).step_by(KC) {
+            let kc = KC.min(k - k0.min(k));
+            let first = k0 == 0;
+            let last = k0 + KC >= k;
+            for panel in 0..co.div_ceil(NR) {
+                let o0 = panel * NR;
+                let n = NR.min(co - o0);
+                let masks = [lane_mask(n.min(16)), lane_mask(n.saturating_sub(16))];
+                let b = self.panels.as_ptr().add((panel * k + k0) * NR);
+                let tile = Tile {
+                    b,
+                    kc,
+                    ldc: co,
+                    masks,
+                    bias: if first { Some(self.bias.as_ptr().add(o0)) } else { None },
+                    residual: if last { self.residual.map(|r| r.as_ptr().add(o0)) } else { None },
+                    relu: last && self.relu,
+                };
+                let mut r0 = 0;
+                while r0 < rows {
+                    let m = MR.min(rows - r0);
+                    let a = self.a.as_ptr().add(r0 * self.lda + k0);
+                    let cr = cp.add(r0 * co + o0);
+                    let res = tile.residual.map(|p| p.add(r0 * co));
+                    match m {
+                        14 => micro::<14>(a, self.lda, cr, res, &tile),
+                        13 => micro::<13>(a, self.lda, cr, res, &tile),
+                        12 => micro::<12>(a, self.lda, cr, res, &tile),
+                        11 => micro::<11>(a, self.lda, cr, res, &tile),
+                        10 => micro::<10>(a, self.lda, cr, res, &tile),
+                        9 => micro::<9>(a, self.lda, cr, res, &tile),
+                        8 => micro::<8>(a, self.lda, cr, res, &tile),
+                        7 => micro::<7>(a, self.lda, cr, res, &tile),
+                        6 => micro::<6>(a, self.lda, cr, res, &tile),
+                        5 => micro::<5>(a, self.lda, cr, res, &tile),
+                        4 => micro::<4>(a, self.lda, cr, res, &tile),
+                        3 => micro::<3>(a, self.lda, cr, res, &tile),
+                        2 => micro::<2>(a, self.lda, cr, res, &tile),
+                        _ => micro::<1>(a, self.lda, cr, res, &tile),
+                    }
+                    r0 += m;
+                }
+            }
+        }
+    }
+}
+
+/// `&mut [f32]` as memory the kernels only write initialised values into.
+pub fn as_uninit(c: &mut [f32]) -> &mut [MaybeUninit<f32>] {
+    // SAFETY: same layout; a `MaybeUninit` view of initialised memory is only ever written
+    // with initialised values here.
+    unsafe { &mut *(c as *mut [f32] as *mut [MaybeUninit<f32>]) }
+}
+
+/// `+ residual`, then the ReLU (the order of [`reference`]).
+#[inline(always)]
+fn epilogue(acc: &mut [f32], residual: Option<&[f32]>, relu: bool) {
+    if let Some(r) = residual {
+        for (s, &r) in acc.iter_mut().zip(r) {
+            *s += r;
+        }
+    }
+    if relu {
+        for s in acc.iter_mut() {
+            *s = s.max(0.0);
+        }
+    }
+}
+
+/// What one panel × K-block pass shares across its row blocks.
+#[cfg(target_arch = "x86_64")]
+struct Tile {
+    b: *const f32,
+    kc: usize,
+    ldc: usize,
+    masks: [__mmask16; 2],
+    /// Start from the bias (first K-block) instead of the partial sums in C.
+    bias: Option<*const f32>,
+    /// The residual's first column of this panel (last K-block only).
+    residual: Option<*const f32>,
+    relu: bool,
+}
+
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+fn lane_mask(n: usize) -> __mmask16 {
+    ((1u32 << n) - 1) as __mmask16
+}
+
+/// `M × 32` outputs over one K-block.
+///
+/// # Safety
+/// AVX-512 F; `a` has `M` rows of `kc` at stride `lda`, `c` (and `residual`) `M` rows at
+/// stride `ldc` with the masked columns in bounds.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn micro<const M: usize>(a: *const f32, lda: usize, c: *mut f32, residual: Option<*const f32>, t: &Tile) {
+    let [m0, m1] = t.masks;
+    let mut acc = [[_mm512_setzero_ps(); 2]; M];
+    match t.bias {
+        Some(bias) => {
+            let (b0, b1) = (_mm512_maskz_loadu_ps(m0, bias), _mm512_maskz_loadu_ps(m1, bias.add(16)));
+            for row in acc.iter_mut() {
+                *row = [b0, b1];
+            }
+        }
+        None => {
+            for (r, row) in acc.iter_mut().enumerate() {
+                let p = c.add(r * t.ldc);
+                *row = [_mm512_maskz_loadu_ps(m0, p), _mm512_maskz_loadu_ps(m1, p.add(16))];
+            }
+        }
+    }
+    if M == 14 {
+        // SAFETY: M is 14, so this is the same array.
+        inner14(a, lda, t.b, t.kc, &mut *(acc.as_mut_ptr() as *mut [[__m512; 2]; 14]));
+    } else {
+        // Separate lo/hi arrays (not `acc` itself): with the nested array LLVM stored
+        // accumulators to the stack on every k.
+        let mut lo = [_mm512_setzero_ps(); M];
+        let mut hi = [_mm512_setzero_ps(); M];
+        let mut rows = [a; M];
+        for r in 0..M {
+            (lo[r], hi[r]) = (acc[r][0], acc[r][1]);
+            rows[r] = a.add(r * lda);
+        }
+        for kk in 0..t.kc {
+            let (w0, w1) = (_mm512_loadu_ps(t.b.add(kk * NR)), _mm512_loadu_ps(t.b.add(kk * NR + 16)));
+            for r in 0..M {
+                let av = _mm512_set1_ps(*rows[r].add(kk));
+                lo[r] = _mm512_fmadd_ps(av, w0, lo[r]);
+                hi[r] = _mm512_fmadd_ps(av, w1, hi[r]);
+            }
+        }
+        for r in 0..M {
+            acc[r] = [lo[r], hi[r]];
+        }
+    }
+    let zero = _mm512_setzero_ps();
+    for (r, row) in acc.iter_mut().enumerate() {
+        if let Some(res) = residual {
+            let p = res.add(r * t.ldc);
+            row[0] = _mm512_add_ps(row[0], _mm512_maskz_loadu_ps(m0, p));
+            row[1] = _mm512_add_ps(row[1], _mm512_maskz_loadu_ps(m1, p.add(16)));
+        }
+        if t.relu {
+            row[0] = _mm512_max_ps(row[0], zero);
+            row[1] = _mm512_max_ps(row[1], zero);
+        }
+        let p = c.add(r * t.ldc);
+        _mm512_mask_storeu_ps(p, m0, row[0]);
+        _mm512_mask_storeu_ps(p.add(16), m1, row[1]);
+    }
+}
+
+/// The 14-row inner loop in `asm!`: LLVM's version chained the fourteen row addresses
+/// through one register (13 dependent adds per k, as long as the 14 cycles of FMAs), which
+/// held the intrinsic kernel to ~75 % of peak. Here five row bases (rows 0, 3, 6, 9, 12) each
+/// reach the next two rows with `lda` and `2·lda` addressing, and advance independently.
+///
+/// # Safety
+/// AVX-512 F; `kc ≥ 1`; `a` has 14 rows of `kc` floats at stride `lda`, `b` `kc × 32`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn inner14(a: *const f32, lda: usize, b: *const f32, kc: usize, acc: &mut [[__m512; 2]; 14]) {
+    debug_assert!(kc >= 1);
+    std::arch::asm!(
+        "lea {a3}, [{a} + 2*{lda}]",
+        "add {a3}, {lda}",
+        "lea {a6}, [{a3} + 2*{lda}]",
+        "add {a6}, {lda}",
+        "lea {a9}, [{a6} + 2*{lda}]",
+        "add {a9}, {lda}",
+        "lea {a12}, [{a9} + 2*{lda}]",
+        "add {a12}, {lda}",
+        "2:",
+        "vmovups zmm28, [{b}]",
+        "vmovups zmm29, [{b} + 64]",
+        "vbroadcastss zmm30, dword ptr [{a}]",
+        "vfmadd231ps zmm0, zmm30, zmm28",
+        "vfmadd231ps zmm1, zmm30, zmm29",
+        "vbroadcastss zmm31, dword ptr [{a} + {lda}]",
+        "vfmadd231ps zmm2, zmm31, zmm28",
+        "vfmadd231ps zmm3, zmm31, zmm29",
+        "vbroadcastss zmm30, dword ptr [{a} + 2*{lda}]",
+        "vfmadd231ps zmm4, zmm30, zmm28",
+        "vfmadd231ps zmm5, zmm30, zmm29",
+        "vbroadcastss zmm31, dword ptr [{a3}]",
+        "vfmadd231ps zmm6, zmm31, zmm28",
+        "vfmadd231ps zmm7, zmm31, zmm29",
+        "vbroadcastss zmm30, dword ptr [{a3} + {lda}]",
+        "vfmadd231ps zmm8, zmm30, zmm28",
+        "vfmadd231ps zmm9, zmm30, zmm29",
+        "vbroadcastss zmm31, dword ptr [{a3} + 2*{lda}]",
+        "vfmadd231ps zmm10, zmm31, zmm28",
+        "vfmadd231ps zmm11, zmm31, zmm29",
+        "vbroadcastss zmm30, dword ptr [{a6}]",
+        "vfmadd231ps zmm12, zmm30, zmm28",
+        "vfmadd231ps zmm13, zmm30, zmm29",
+        "vbroadcastss zmm31, dword ptr [{a6} + {lda}]",
+        "vfmadd231ps zmm14, zmm31, zmm28",
+        "vfmadd231ps zmm15, zmm31, zmm29",
+        "vbroadcastss zmm30, dword ptr [{a6} + 2*{lda}]",
+        "vfmadd231ps zmm16, zmm30, zmm28",
+        "vfmadd231ps zmm17, zmm30, zmm29",
+        "vbroadcastss zmm31, dword ptr [{a9}]",
+        "vfmadd231ps zmm18, zmm31, zmm28",
+        "vfmadd231ps zmm19, zmm31, zmm29",
+        "vbroadcastss zmm30, dword ptr [{a9} + {lda}]",
+        "vfmadd231ps zmm20, zmm30, zmm28",
+        "vfmadd231ps zmm21, zmm30, zmm29",
+        "vbroadcastss zmm31, dword ptr [{a9} + 2*{lda}]",
+        "vfmadd231ps zmm22, zmm31, zmm28",
+        "vfmadd231ps zmm23, zmm31, zmm29",
+        "vbroadcastss zmm30, dword ptr [{a12}]",
+        "vfmadd231ps zmm24, zmm30, zmm28",
+        "vfmadd231ps zmm25, zmm30, zmm29",
+        "vbroadcastss zmm31, dword ptr [{a12} + {lda}]",
+        "vfmadd231ps zmm26, zmm31, zmm28",
+        "vfmadd231ps zmm27, zmm31, zmm29",
+        "add {a}, 4",
+        "add {a3}, 4",
+        "add {a6}, 4",
+        "add {a9}, 4",
+        "add {a12}, 4",
+        "add {b}, 128",
+        "dec {n}",
+        "jnz 2b",
+        a = inout(reg) a => _,
+        lda = in(reg) lda * 4,
+        b = inout(reg) b => _,
+        n = inout(reg) kc => _,
+        a3 = out(reg) _,
+        a6 = out(reg) _,
+        a9 = out(reg) _,
+        a12 = out(reg) _,
+        inout("zmm0") acc[0][0],
+        inout("zmm1") acc[0][1],
+        inout("zmm2") acc[1][0],
+        inout("zmm3") acc[1][1],
+        inout("zmm4") acc[2][0],
+        inout("zmm5") acc[2][1],
+        inout("zmm6") acc[3][0],
+        inout("zmm7") acc[3][1],
+        inout("zmm8") acc[4][0],
+        inout("zmm9") acc[4][1],
+        inout("zmm10") acc[5][0],
+        inout("zmm11") acc[5][1],
+        inout("zmm12") acc[6][0],
+        inout("zmm13") acc[6][1],
+        inout("zmm14") acc[7][0],
+        inout("zmm15") acc[7][1],
+        inout("zmm16") acc[8][0],
+        inout("zmm17") acc[8][1],
+        inout("zmm18") acc[9][0],
+        inout("zmm19") acc[9][1],
+        inout("zmm20") acc[10][0],
+        inout("zmm21") acc[10][1],
+        inout("zmm22") acc[11][0],
+        inout("zmm23") acc[11][1],
+        inout("zmm24") acc[12][0],
+        inout("zmm25") acc[12][1],
+        inout("zmm26") acc[13][0],
+        inout("zmm27") acc[13][1],
+        out("zmm28") _,
+        out("zmm29") _,
+        out("zmm30") _,
+        out("zmm31") _,
+        options(nostack, readonly),
+    );
+}
+
+/// Plain reference: each output `fma` over k in order from the bias (as the kernels do, in
+/// K-blocks whose partial sums round-trip through f32 exactly), then residual, then ReLU.
+pub fn reference(g: &Gemm, c: &mut [f32]) {
+    g.check(as_uninit(c));
+    let w = unpack(g.panels, g.k, g.co);
+    for r in 0..g.rows {
+        for o in 0..g.co {
+            let mut s = g.bias[o];
+            for kk in 0..g.k {
+                s = g.a[r * g.lda + kk].mul_add(w[kk * g.co + o], s);
+            }
+            let mut v = [s];
+            epilogue(&mut v, g.residual.map(|x| &x[r * g.co + o..]), g.relu);
+            c[r * g.co + o] = v[0];
+        }
+    }
+}

@@ -1,0 +1,85 @@
+//! The f32 GEMM kernels (`kernels::sgemm`) against the scalar reference: every output is the
+//! same chain of fused multiply-adds in k order from the bias, so the AVX-512 kernel, the
+//! portable FMA kernel and the reference must agree bit for bit, on odd row counts (register
+//! tile tails), K off the block size, channel counts off the 32-wide panels, with and without
+//! the residual and the ReLU.
+mod common;
+use bdc_engine::kernels::sgemm::{pack, reference, unpack, Gemm, KC, NR};
+use common::Rng;
+
+#[test]
+fn sgemm_kernels_match_the_reference_bit_for_bit() {
+    let mut rng = Rng::new(5);
+    let shapes = [
+        (1usize, 1usize, 1usize),
+        (13, 3, 7),
+        (14, 17, 32),
+        (15, 64, 33),
+        (29, KC, 16),
+        (30, KC + 1, 17),
+        (100, 2 * KC + 37, 70),
+        (5, 600, 1),
+        (43, 147, 64),
+    ];
+    for &(rows, k, co) in &shapes {
+        for &(with_residual, relu) in &[(false, false), (true, false), (false, true), (true, true)] {
+            // A row stride above k, as a sub-matrix would have.
+            let lda = k + 3;
+            let a = rng.vec(rows * lda);
+            let w = rng.vec(k * co);
+            let panels = pack(&w, k, co);
+            assert_eq!(unpack(&panels, k, co), w, "pack/unpack round trip");
+            assert_eq!(panels.len(), co.div_ceil(NR) * k * NR);
+            let bias = rng.vec(co);
+            let residual = rng.vec(rows * co);
+            let g = Gemm { a: &a, lda, rows, k, co, panels: &panels, bias: &bias, residual: with_residual.then_some(&residual[..]), relu };
+            let mut want = vec![0.0f32; rows * co];
+            reference(&g, &mut want);
+            // Garbage in C first: the kernels must write every output, never read one unset.
+            let mut got = vec![f32::NAN; rows * co];
+            g.run(&mut got);
+            let what = format!("rows {rows} k {k} co {co} residual {with_residual} relu {relu}");
+            assert_eq!(got.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), want.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), "{what}");
+            let mut portable = vec![f32::NAN; rows * co];
+            if g.run_portable_checked(&mut portable) {
+                assert_eq!(
+                    portable.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                    want.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                    "portable, {what}"
+                );
+            }
+            // And near the f64 sum (the reference is not checking itself).
+            for r in 0..rows {
+                for o in 0..co {
+                    let mut s = bias[o] as f64;
+                    for kk in 0..k {
+                        s += a[r * lda + kk] as f64 * w[kk * co + o] as f64;
+                    }
+                    if with_residual {
+                        s += residual[r * co + o] as f64;
+                    }
+                    if relu {
+                        s = s.max(0.0);
+                    }
+                    assert!(
+                        (s - want[r * co + o] as f64).abs() <= 1e-4 * (1.0 + s.abs()) * (k as f64).sqrt(),
+                        "{what}: f64 {s} vs {}",
+                        want[r * co + o]
+                    );
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn weight_rows_walk_the_panels_in_channel_order() {
+    let mut rng = Rng::new(9);
+    let (k, co) = (5, 70);
+    let w = rng.vec(k * co);
+    let panels = pack(&w, k, co);
+    for kk in 0..k {
+        let row: Vec<f32> = bdc_engine::kernels::sgemm::row(&panels, k, co, kk).flatten().copied().collect();
+        assert_eq!(row, w[kk * co..(kk + 1) * co]);
+    }
+}
