@@ -38,6 +38,11 @@ fn main() {
         (64, 64, 176, 64, 3, 1),
         (64, 64, 176, 256, 1, 1),
         (256, 16, 44, 256, 3, 1),
+        (512, 8, 22, 512, 3, 1),
+        (512, 48, 22, 512, 3, 1),
+        (128, 64, 176, 128, 3, 2),
+        (1024, 16, 44, 256, 1, 1),
+        (256, 16, 44, 1024, 1, 1),
     ];
     let only: Option<usize> = std::env::args().nth(2).and_then(|s| s.parse().ok());
     for &(c, h, w, co, k, s) in shapes.iter().enumerate().filter(|(i, _)| only.is_none_or(|o| o == *i)).map(|(_, s)| s) {

@@ -485,7 +485,7 @@ pub struct InferArgs {
     #[arg(long)]
     pub overwrite: bool,
     /// Float precision of the float convs, GEMMs and the MLP: f32 (default) or bf16 (bf16
-    /// products, f32 accumulation, on AMX-BF16; binary layers stay exact).
+    /// products, f32 accumulation, on AMX-BF16, else AVX512-BF16; binary layers stay exact).
     #[arg(long, default_value = "f32")]
     pub precision: String,
 }
@@ -549,7 +549,7 @@ pub struct CheckEngineArgs {
     #[arg(long)]
     pub json: bool,
     /// Float precision of the float convs, GEMMs and the MLP: f32 (default) or bf16 (bf16
-    /// products, f32 accumulation, on AMX-BF16; binary layers stay exact).
+    /// products, f32 accumulation, on AMX-BF16, else AVX512-BF16; binary layers stay exact).
     #[arg(long, default_value = "f32")]
     pub precision: String,
 }
@@ -610,7 +610,7 @@ pub struct BenchArgs {
     #[arg(long)]
     pub peers: bool,
     /// Float precision of the float convs, GEMMs and the MLP: f32 (default) or bf16 (bf16
-    /// products, f32 accumulation, on AMX-BF16; binary layers stay exact).
+    /// products, f32 accumulation, on AMX-BF16, else AVX512-BF16; binary layers stay exact).
     #[arg(long, default_value = "f32")]
     pub precision: String,
 }
