@@ -735,6 +735,7 @@ impl Persist for ViewTransformer {
             in_channels: r.usize("view transformer input")?,
             out_channels: r.usize("view transformer output")?,
             downsample: r.usize("downsample")?,
+            sid: false,
         };
         if depth_net.co != depth_bins + out_channels || depth_bins == 0 || grid.iter().any(|&g| g == 0 || g > 4096) {
             return corrupt("view transformer shape");

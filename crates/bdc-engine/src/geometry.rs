@@ -45,11 +45,33 @@ pub struct LssConfig {
     pub in_channels: usize,
     pub out_channels: usize,
     pub downsample: usize,
+    /// Spacing-increasing depth (the 4D-stereo configs' `sid=True`): see [`LssConfig::depth_values`].
+    pub sid: bool,
 }
 
 impl LssConfig {
     pub fn depth_channels(&self) -> usize {
         self.grid.depth_bins().len()
+    }
+
+    /// The depth of each bin: `arange(d0, d1, step)`, or with SID (fixtures-4d README §2,
+    /// `create_frustum` with `sid`) `exp(log d0 + i/(D−1)·log((d1 − 1)/d0))`, i = 0..D−1, D the
+    /// `arange` count, computed in f32 as the authors' code does (note `d1 − 1`: [1, 45]
+    /// gives 44^(i/(D−1)), so the last bin sits at 44 m, not 45).
+    pub fn depth_values(&self) -> Vec<f64> {
+        let linear = self.grid.depth_bins();
+        if !self.sid {
+            return linear;
+        }
+        let n = linear.len();
+        let (d0, d1) = (self.grid.depth[0] as f32, self.grid.depth[1] as f32);
+        let span = ((d1 - 1.0) / d0).ln();
+        (0..n)
+            .map(|i| {
+                let t = if n > 1 { i as f32 / (n - 1) as f32 } else { 0.0 };
+                (d0.ln() + t * span).exp() as f64
+            })
+            .collect()
     }
 
     pub fn feature_size(&self) -> [usize; 2] {
@@ -60,6 +82,8 @@ impl LssConfig {
 /// A row-major 4×4 / 3×3 matrix in f64.
 pub type Mat4 = [[f64; 4]; 4];
 pub type Mat3 = [[f64; 3]; 3];
+
+pub const IDENTITY4: Mat4 = [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]];
 
 /// The calibration of one batch: per sample and camera.
 #[derive(Debug, Clone)]
@@ -190,6 +214,64 @@ pub fn mat3_mul(a: &Mat3, b: &Mat3) -> Mat3 {
     r
 }
 
+/// `inv(key_ego2global[b]) · ego2global[b][n] · sensor2ego[b][n]` in f64, rounded to f32 (the
+/// reference's `prepare_inputs` returns f32), per sample and camera.
+pub fn sensor2keyegos(geo: &CameraGeometry, key_ego2global: &[Mat4]) -> Result<Vec<Vec<Mat4>>> {
+    let mut out = Vec::new();
+    for (bi, key) in key_ego2global.iter().enumerate() {
+        let global2key = invert4(key).ok_or_else(|| GeometryError("ego2global of the key camera is singular".into()))?;
+        let row = (0..geo.sensor2egos[bi].len())
+            .map(|ni| {
+                mat_mul4(&mat_mul4(&global2key, &geo.ego2globals[bi][ni]), &geo.sensor2egos[bi][ni]).map(|r| r.map(|v| v as f32 as f64))
+            })
+            .collect();
+        out.push(row);
+    }
+    Ok(out)
+}
+
+/// The 4D model's `curr2adjsensor`: each camera of the current frame into the same camera of
+/// the adjacent one, `inv(E_adj · S_adj) · E_curr · S_curr` in f64, rounded to f32.
+pub fn curr2adjsensor(curr: &CameraGeometry, adj: &CameraGeometry) -> Result<Vec<Vec<Mat4>>> {
+    let mut out = Vec::new();
+    for bi in 0..curr.sensor2egos.len() {
+        let mut row = Vec::new();
+        for ni in 0..curr.sensor2egos[bi].len() {
+            let adj2global = mat_mul4(&adj.ego2globals[bi][ni], &adj.sensor2egos[bi][ni]);
+            let global2adj = invert4(&adj2global).ok_or_else(|| GeometryError(format!("adjacent camera {ni} pose is singular")))?;
+            let curr2global = mat_mul4(&curr.ego2globals[bi][ni], &curr.sensor2egos[bi][ni]);
+            row.push(mat_mul4(&global2adj, &curr2global).map(|r| r.map(|v| v as f32 as f64)));
+        }
+        out.push(row);
+    }
+    Ok(out)
+}
+
+/// The depth net's camera vector (`get_mlp_input`, 27 values per camera, f32): fx, fy, cx, cy,
+/// `post_rot[0][0..2]`, `post_tran[0]`, `post_rot[1][0..2]`, `post_tran[1]`, `bda` 00 01 10
+/// 11 22, then `sensor2keyego[0..3][0..4]` row-major. `[b][n]`.
+pub fn mlp_input(geo: &CameraGeometry, sensor2keyego: &[Vec<Mat4>]) -> Vec<Vec<[f32; 27]>> {
+    (0..geo.intrins.len())
+        .map(|bi| {
+            let bda = &geo.bda[bi];
+            (0..geo.intrins[bi].len())
+                .map(|ni| {
+                    let (k, pr, pt, s) = (&geo.intrins[bi][ni], &geo.post_rots[bi][ni], &geo.post_trans[bi][ni], &sensor2keyego[bi][ni]);
+                    let mut v = [0.0f32; 27];
+                    let head = [
+                        k[0][0], k[1][1], k[0][2], k[1][2], pr[0][0], pr[0][1], pt[0], pr[1][0], pr[1][1], pt[1], bda[0][0], bda[0][1],
+                        bda[1][0], bda[1][1], bda[2][2],
+                    ];
+                    for (d, x) in v.iter_mut().zip(head.iter().chain(s[..3].iter().flatten())) {
+                        *d = *x as f32;
+                    }
+                    v
+                })
+                .collect()
+        })
+        .collect()
+}
+
 /// The frustum points in the key-ego frame and the BEV cell each falls in.
 #[derive(Debug, Clone)]
 pub struct Lifted {
@@ -209,8 +291,19 @@ impl LssConfig {
     /// Lifts the frustum of every camera into the key ego frame (CAM_FRONT_LEFT, index 0, is
     /// the key; spec pitfall 7) and assigns voxels by truncation toward zero (`.long()`).
     pub fn lift(&self, geo: &CameraGeometry) -> Result<Lifted> {
+        let keys: Vec<Mat4> = geo.ego2globals.iter().map(|row| row.first().copied().unwrap_or(IDENTITY4)).collect();
+        self.lift_with_key(geo, &keys)
+    }
+
+    /// [`lift`](Self::lift) into the ego frame `key_ego2global[b]` instead of the first camera's:
+    /// the 4D model lifts the previous frame's cameras into the *key* frame's ego (no BEV
+    /// warping afterwards; fixtures-4d README §2 step 1).
+    pub fn lift_with_key(&self, geo: &CameraGeometry, key_ego2global: &[Mat4]) -> Result<Lifted> {
         let b = geo.sensor2egos.len();
-        let bins = self.grid.depth_bins();
+        if key_ego2global.len() != b {
+            return Err(GeometryError(format!("{} key poses for {b} samples", key_ego2global.len())));
+        }
+        let bins = self.depth_values();
         let [fh, fw] = self.feature_size();
         let [ih, iw] = self.input_size;
         let lin = |n: usize, end: f64| -> Vec<f64> {
@@ -235,7 +328,7 @@ impl LssConfig {
         let bad = |what: &str| GeometryError(format!("{what} is singular"));
         for bi in 0..b {
             let n = geo.sensor2egos[bi].len();
-            let global2key = invert4(&geo.ego2globals[bi][0]).ok_or_else(|| bad("ego2global of the key camera"))?;
+            let global2key = invert4(&key_ego2global[bi]).ok_or_else(|| bad("ego2global of the key camera"))?;
             let mut s2k_row = Vec::new();
             for ni in 0..n {
                 let s2k = mat_mul4(&mat_mul4(&global2key, &geo.ego2globals[bi][ni]), &geo.sensor2egos[bi][ni]);

@@ -14,6 +14,7 @@ pub mod layer;
 pub mod net;
 pub mod ops;
 pub mod output;
+pub mod stereo;
 pub mod tensor;
 pub mod unit;
 

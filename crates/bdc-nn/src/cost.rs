@@ -456,6 +456,11 @@ impl Cost for NeckLayer {
             NeckLayer::Step(s) => match s.kind {
                 StepKind::Relu => relu(x, c),
                 StepKind::Softplus => x,
+                // mmcv counts AdaptiveAvgPool2d by its input elements.
+                StepKind::GlobalAvgPool => {
+                    c.float(numel(x), 0);
+                    [x[0], x[1], 1, 1]
+                }
                 StepKind::Upsample2 => {
                     // nn.Upsample: output elements.
                     let y = [x[0], x[1], 2 * x[2], 2 * x[3]];

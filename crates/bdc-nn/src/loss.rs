@@ -14,3 +14,78 @@ pub fn occupancy_loss(logits: Tensor<5>, labels: Tensor<4, Int>, mask: Tensor<4>
     let total = m.clone().sum();
     (picked.neg() * m).sum() / (total + f32::EPSILON as f64)
 }
+
+/// The depth targets of one batch (`get_downsampled_gt_depth`, fixtures-4d README §3): per
+/// `downsample × downsample` patch of the sparse lidar depth map, the smallest non-zero depth
+/// (1e5 for an empty patch), its continuous bin index, and the bin it falls in, if any.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DepthTargets {
+    /// `(B·N, fH, fW)`.
+    pub patch_min: Vec<f32>,
+    /// The continuous index before the range test: SID `(ln d − ln d0)·(D−1)/ln((d1−1)/d0) + 1`,
+    /// linear `(d − (d0 − step))/step` (f32, the authors' op order).
+    pub index: Vec<f32>,
+    /// The 0-based bin (`one_hot(index.long(), D+1)[:, 1:]`), `None` for background: an empty
+    /// patch, a minimum below `d0` (index < 1 → class 0, dropped, even if the patch has other
+    /// valid points) or beyond the range.
+    pub bin: Vec<Option<usize>>,
+}
+
+impl DepthTargets {
+    /// `gt` is `(B·N, H, W)` row-major metres (0 = no point); `H`, `W` multiples of `downsample`.
+    pub fn new(gt: &[f32], cameras: usize, h: usize, w: usize, downsample: usize, lss: &crate::net::lss::LssConfig) -> Self {
+        let (fh, fw) = (h / downsample, w / downsample);
+        let d = lss.depth_channels();
+        let [d0, d1, step] = lss.grid.depth.map(|v| v as f32);
+        let mut t = DepthTargets { patch_min: Vec::new(), index: Vec::new(), bin: Vec::new() };
+        for cam in 0..cameras {
+            for py in 0..fh {
+                for px in 0..fw {
+                    let mut m = f32::INFINITY;
+                    for y in py * downsample..(py + 1) * downsample {
+                        for x in px * downsample..(px + 1) * downsample {
+                            let v = gt[(cam * h + y) * w + x];
+                            m = m.min(if v == 0.0 { 1e5 } else { v });
+                        }
+                    }
+                    let s =
+                        if lss.sid { (m.ln() - d0.ln()) * (d - 1) as f32 / ((d1 - 1.0) / d0).ln() + 1.0 } else { (m - (d0 - step)) / step };
+                    let class = if s < (d + 1) as f32 && s >= 0.0 { s as usize } else { 0 };
+                    t.patch_min.push(m);
+                    t.index.push(s);
+                    t.bin.push(class.checked_sub(1));
+                }
+            }
+        }
+        t
+    }
+
+    pub fn foreground(&self) -> usize {
+        self.bin.iter().filter(|b| b.is_some()).count()
+    }
+}
+
+/// The SID depth loss (`get_depth_loss`): `weight · Σ BCE(p[fg], onehot[fg]) / max(1, n_fg)`
+/// over the foreground patches, `depth_probs` the depth net's softmax `(B·N, D, fH, fW)`;
+/// PyTorch's BCE clamps each log at −100.
+pub fn depth_loss(depth_probs: Tensor<4>, targets: &DepthTargets, weight: f64) -> Tensor<1> {
+    use burn::tensor::TensorData;
+    let [bn, d, fh, fw] = depth_probs.dims();
+    let device = depth_probs.device();
+    let fg: Vec<i64> = targets.bin.iter().enumerate().filter_map(|(i, b)| b.map(|_| i as i64)).collect();
+    if fg.is_empty() || targets.bin.len() != bn * fh * fw {
+        return depth_probs.sum() * 0.0;
+    }
+    let rows = depth_probs.permute([0, 2, 3, 1]).reshape([bn * fh * fw, d]);
+    let n = fg.len();
+    let p = rows.select(0, Tensor::<1, Int>::from_data(TensorData::new(fg, [n]), &device));
+    let mut onehot = vec![0.0f32; n * d];
+    for (r, b) in targets.bin.iter().flatten().enumerate() {
+        onehot[r * d + b] = 1.0;
+    }
+    let y = Tensor::<2>::from_data(TensorData::new(onehot, [n, d]), &device);
+    let log_p = p.clone().log().clamp_min(-100.0);
+    let log_q = (p.neg() + 1.0).log().clamp_min(-100.0);
+    let bce = (y.clone() * log_p + (y.neg() + 1.0) * log_q).neg();
+    bce.sum() * (weight / n.max(1) as f64)
+}

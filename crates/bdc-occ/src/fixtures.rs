@@ -97,11 +97,11 @@ fn to_tensor(e: &Entry, device: &Device) -> Tensor<4> {
     Tensor::from_data(TensorData::new(e.values.clone(), shape), device)
 }
 
-fn host<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+pub(crate) fn host<const D: usize>(t: Tensor<D>) -> Vec<f32> {
     t.into_data().convert::<f32>().try_into_vec::<f32>().unwrap_or_default()
 }
 
-fn tolerance(json: &Value) -> Tolerance {
+pub(crate) fn tolerance(json: &Value) -> Tolerance {
     let t = json.get("tolerance");
     let get = |k: &str, d: f64| t.and_then(|t| t.get(k)).and_then(Value::as_f64).unwrap_or(d);
     Tolerance { abs: get("abs", 1e-5), rel: get("rel", 1e-4) }
@@ -154,8 +154,12 @@ fn run_fixture(json_path: &Path) -> Result<Outcome> {
     let json = read_json(json_path)?;
     let kind = json.get("kind").and_then(Value::as_str).unwrap_or("");
     let pth = json_path.with_extension("pth");
-    if kind == "BEVDetOCC" {
-        return run_network_fixture(&json, &pth);
+    match kind {
+        "BEVDetOCC" => return run_network_fixture(&json, &pth),
+        "BEVStereo4DOCC" => return crate::fixtures4d::run_network(&json, &pth),
+        "DepthNet.calculate_cost_volumn" => return crate::fixtures4d::run_cost_volume(&json, &pth),
+        "LSSViewTransformerBEVDepth.get_depth_loss" => return crate::fixtures4d::run_depth_loss(&json, &pth),
+        _ => {}
     }
     let spec = ModuleSpec::from_json(&json)?;
     let train = json.get("mode").and_then(Value::as_str) == Some("train");
@@ -176,7 +180,7 @@ fn run_fixture(json_path: &Path) -> Result<Outcome> {
     if y.dims().to_vec() != y_ref.shape {
         bail!("output shape {:?}, reference {:?}", y.dims(), y_ref.shape);
     }
-    let mut c = Checker { tol, failures: Vec::new(), total: Deviation::default() };
+    let mut c = Checker::new(tol);
     c.check("y", &host(y.clone()), y_ref);
 
     if train {
@@ -261,7 +265,7 @@ fn run_network_fixture(json: &Value, pth: &Path) -> Result<Outcome> {
     let imgs_t = Tensor::<5>::from_data(TensorData::new(imgs.values.clone(), [s[0], s[1], s[2], s[3], s[4]]), &device);
     let geometry = geometry_from_inputs(&inputs)?;
     let out = net.forward(imgs_t, &geometry)?;
-    let mut c = Checker { tol: tolerance(json), failures: Vec::new(), total: Deviation::default() };
+    let mut c = Checker::new(tolerance(json));
     let compare_named = |c: &mut Checker, name: &str, got: Vec<f32>| {
         if let Some(reference) = outputs.get(name) {
             c.check(name, &got, reference)
@@ -296,7 +300,7 @@ fn run_network_fixture(json: &Value, pth: &Path) -> Result<Outcome> {
 
 /// Voxels whose argmax differs from the reference's beyond a near-tie (a reference gap within
 /// tolerance may flip either way).
-fn argmax_mismatches(logits: &[f32], ref_logits: &Entry, ref_argmax: &Entry, tol: Tolerance) -> usize {
+pub(crate) fn argmax_mismatches(logits: &[f32], ref_logits: &Entry, ref_argmax: &Entry, tol: Tolerance) -> usize {
     let classes = *ref_logits.shape.last().unwrap_or(&1);
     let mut bad = 0;
     for (v, (ours, theirs)) in logits.chunks(classes).zip(ref_logits.values.chunks(classes)).enumerate() {
@@ -311,14 +315,21 @@ fn argmax_mismatches(logits: &[f32], ref_logits: &Entry, ref_argmax: &Entry, tol
 }
 
 /// Accumulates the comparisons of one fixture.
-struct Checker {
-    tol: Tolerance,
-    failures: Vec<String>,
-    total: Deviation,
+pub(crate) struct Checker {
+    pub tol: Tolerance,
+    pub failures: Vec<String>,
+    pub total: Deviation,
+    /// The names compared so far.
+    pub compared: Vec<String>,
 }
 
 impl Checker {
-    fn check(&mut self, what: &str, got: &[f32], reference: &Entry) {
+    pub(crate) fn new(tol: Tolerance) -> Self {
+        Self { tol, failures: Vec::new(), total: Deviation::default(), compared: Vec::new() }
+    }
+
+    pub(crate) fn check(&mut self, what: &str, got: &[f32], reference: &Entry) {
+        self.compared.push(what.to_string());
         if got.len() != reference.values.len() {
             self.failures.push(format!("{what}: {} values, reference has {}", got.len(), reference.values.len()));
             return;
@@ -378,6 +389,9 @@ fn run_engine_fixture(json_path: &Path) -> Result<Outcome> {
     if kind == "BEVDetOCC" {
         return run_engine_network_fixture(&json, &pth);
     }
+    if matches!(kind, "BEVStereo4DOCC" | "DepthNet.calculate_cost_volumn" | "LSSViewTransformerBEVDepth.get_depth_loss") {
+        return Ok(Outcome::Skipped(format!("`{kind}`: the 4D model is not lowered into the engine yet (issue 12)")));
+    }
     let weights = StateDict::from_pth_key(&pth, Some("state_dict"))?;
     let inputs = StateDict::from_pth_key(&pth, Some("inputs"))?;
     let outputs = StateDict::from_pth_key(&pth, Some("outputs"))?;
@@ -389,7 +403,7 @@ fn run_engine_fixture(json_path: &Path) -> Result<Outcome> {
     let y_ref = outputs.get("y").ok_or_else(|| anyhow!("{}: outputs lack `y`", pth.display()))?;
     let [n, c, h, w] = x.shape[..] else { bail!("input `x` has shape {:?}, expected NCHW", x.shape) };
     let x = EngineTensor::from_nchw(n, c, h, w, &x.values);
-    let mut c = Checker { tol: tolerance(&json), failures: Vec::new(), total: Deviation::default() };
+    let mut c = Checker::new(tolerance(&json));
     let mut first: Option<Vec<f32>> = None;
     for isa in Isa::available() {
         let y = unit.forward(isa, &x);
@@ -422,7 +436,7 @@ fn run_engine_network_fixture(json: &Value, pth: &Path) -> Result<Outcome> {
     let x = EngineTensor::from_nchw(b * n, c, h, w, &imgs.values);
     let geometry = geometry_from_inputs(&inputs)?;
     let plan = crate::lower::pool_plan(&net, &geometry)?;
-    let mut ck = Checker { tol: tolerance(json), failures: Vec::new(), total: Deviation::default() };
+    let mut ck = Checker::new(tolerance(json));
     let mut first: Option<Vec<f32>> = None;
     for isa in Isa::available() {
         let out = engine.forward(isa, &x, &plan, b);

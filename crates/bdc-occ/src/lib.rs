@@ -7,6 +7,7 @@ pub mod deploy;
 pub mod devices;
 pub mod eval;
 pub mod fixtures;
+pub mod fixtures4d;
 pub mod lower;
 pub mod outputs;
 pub mod panics;

@@ -495,7 +495,7 @@ pub fn network(net: &BevDetOcc) -> Result<Network> {
                         _ => bail!("`{p}`: a ReLU that does not follow a conv"),
                     },
                     StepKind::Upsample2 => out.push(NeckLayer::Upsample2),
-                    StepKind::Softplus => bail!("`{p}`: softplus in a BEV neck"),
+                    StepKind::Softplus | StepKind::GlobalAvgPool => bail!("`{p}`: {:?} in a BEV neck", s.kind),
                 },
             }
         }

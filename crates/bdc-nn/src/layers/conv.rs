@@ -12,6 +12,9 @@ pub struct Conv2d {
     pub stride: usize,
     #[module(skip)]
     pub padding: usize,
+    /// 1 except in the depth net's ASPP (dilations 6, 12, 18 with padding = dilation).
+    #[module(skip)]
+    pub dilation: usize,
 }
 
 impl Conv2d {
@@ -24,11 +27,18 @@ impl Conv2d {
             bias: bias.then(|| Param::from_tensor(Tensor::random([co], dist, device))),
             stride,
             padding,
+            dilation: 1,
         }
     }
 
+    /// The same conv with its taps `dilation` pixels apart.
+    pub fn with_dilation(mut self, dilation: usize) -> Self {
+        self.dilation = dilation;
+        self
+    }
+
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        let options = ConvOptions::new([self.stride; 2], [self.padding; 2], [1, 1], 1);
+        let options = ConvOptions::new([self.stride; 2], [self.padding; 2], [self.dilation; 2], 1);
         conv2d(x, self.weight.val(), self.bias.as_ref().map(|b| b.val()), options)
     }
 }

@@ -100,6 +100,28 @@ impl BevBackbone {
         Ok(Self { layers })
     }
 
+    /// The 4D model's `pre_process_net`: float `CustomResNet` (basic blocks, the first with a
+    /// biased 3×3 shortcut even at stride 1) or `BinaryResNetBDC`, whose first block's
+    /// shortcut is a BDC unit *with* BN (unlike the BEV encoder's, fixtures-4d README §2).
+    pub fn pre_process(config: &BevBackboneConfig, recipe: Option<&BinaryRecipe>, device: &Device) -> Result<Self> {
+        let Some(r) = recipe else { return Self::new(config, None, device) };
+        let mut layers = Vec::new();
+        let mut ci = config.in_channels;
+        for (i, &co) in config.num_channels.iter().enumerate() {
+            let s = *config.stride.get(i).unwrap_or(&1);
+            let mut stage = Vec::new();
+            for j in 0..*config.num_layer.get(i).unwrap_or(&1) {
+                let (cin, stride) = if j == 0 { (ci, s) } else { (co, 1) };
+                let ds = if j == 0 { Some(r.unit(cin, co, stride, 3, device)?) } else { None };
+                let block = BinaryBlock::new(r.unit(cin, co, stride, 3, device)?, r.unit(co, co, 1, 3, device)?, ds, co, device);
+                stage.push(StageBlock::Binary(AnyModule::Block(block)));
+            }
+            layers.push(stage);
+            ci = co;
+        }
+        Ok(Self { layers })
+    }
+
     /// The output of every stage.
     pub fn forward(&self, x: Tensor<4>) -> Vec<Tensor<4>> {
         let mut feats = Vec::new();

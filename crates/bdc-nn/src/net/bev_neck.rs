@@ -28,6 +28,8 @@ pub enum StepKind {
     Upsample2,
     /// PyTorch `Softplus` (β = 1, linear above 20).
     Softplus,
+    /// `AdaptiveAvgPool2d(1)` (the depth net's ASPP image-pooling branch).
+    GlobalAvgPool,
 }
 
 #[derive(Module, Debug)]
@@ -47,6 +49,7 @@ impl Forward for NeckLayer {
             NeckLayer::Step(s) => match s.kind {
                 StepKind::Relu => relu(x),
                 StepKind::Softplus => burn::tensor::activation::softplus(x, 1.0),
+                StepKind::GlobalAvgPool => crate::layers::ops::global_avg_pool(x),
                 StepKind::Upsample2 => {
                     let [_, _, h, w] = x.dims();
                     interpolate(x, bilinear(true, [2 * h, 2 * w]))

@@ -57,6 +57,24 @@ pub struct ImgBackboneCfg {
     /// Gradient checkpointing: memory only, any value.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub with_cp: Option<bool>,
+    /// mmdet training bookkeeping of the 4D configs: no frozen stages (−1), trainable BN
+    /// (`{type = "BN", requires_grad = true}`), BN not frozen in training.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub frozen_stages: Option<i64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub norm_cfg: Option<NormCfg>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub norm_eval: Option<bool>,
+}
+
+/// mmcv's `norm_cfg`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct NormCfg {
+    #[serde(rename = "type")]
+    pub kind: String,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub requires_grad: Option<bool>,
 }
 
 fn resnet() -> String {
@@ -109,6 +127,65 @@ pub struct ViewTransformerCfg {
     /// The single-frame LSS collapses z into one BEV plane: must be true.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub collapse_z: Option<bool>,
+    /// 4D: the weight of the SID depth loss (`get_depth_loss`), 0.05 in the authors' configs.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub loss_depth_weight: Option<f64>,
+    /// 4D: the stereo depth net.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub depthnet_cfg: Option<DepthNetCfg>,
+}
+
+/// The 4D view transformer's `depthnet_cfg`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DepthNetCfg {
+    /// Deformable conv after the ASPP: must be false (the authors' 4D configs).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub use_dcn: Option<bool>,
+    pub aspp_mid_channels: usize,
+    /// The stereo cost volume: must be true.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stereo: Option<bool>,
+    /// Added to the L1 cost where the warped previous feature is exactly zero (5 in the
+    /// authors' configs).
+    #[serde(default = "default_stereo_bias")]
+    pub bias: f64,
+}
+
+fn default_stereo_bias() -> f64 {
+    5.0
+}
+
+/// The 4D model's `pre_process` net (applied to each frame's BEV before concatenation).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PreProcessCfg {
+    #[serde(rename = "type")]
+    pub kind: String,
+    #[serde(rename = "numC_input")]
+    pub num_c_input: usize,
+    pub num_layer: Vec<usize>,
+    pub num_channels: Vec<usize>,
+    pub stride: Vec<usize>,
+    /// Which stage outputs are returned: `[0]`, the one stage.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub backbone_output_ids: Option<Vec<usize>>,
+    #[serde(default)]
+    pub with_bn: bool,
+}
+
+/// The head's `loss_occ` (mmdet `CrossEntropyLoss`): only the authors' values.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LossOccCfg {
+    #[serde(rename = "type")]
+    pub kind: String,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub use_sigmoid: Option<bool>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ignore_index: Option<i64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub loss_weight: Option<f64>,
 }
 
 fn lss_view_transformer() -> String {
@@ -164,6 +241,8 @@ pub struct HeadCfg {
     /// Class-wise loss weights: must be false.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub class_wise: Option<bool>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub loss_occ: Option<LossOccCfg>,
 }
 
 /// BDC unit options for the ablations (paper Tables 3–5); absent means the final BDConv.
@@ -183,14 +262,24 @@ pub struct BdcOptions {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ModelConfig {
-    /// The detector class: `BEVDetOCC` (the single-frame model) when given.
+    /// The detector class: `BEVDetOCC` (the single-frame model, the default) or
+    /// `BEVStereo4DOCC` (the two-frame 4D-stereo model).
     #[serde(rename = "type", default, skip_serializing_if = "Option::is_none")]
     pub kind: Option<String>,
+    /// 4D: the previous BEV is not warped into the key frame (must be false), one adjacent
+    /// frame (must be 1).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub align_after_view_transfromation: Option<bool>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub num_adj: Option<usize>,
     pub img_backbone: ImgBackboneCfg,
     pub img_neck: ImgNeckCfg,
     pub img_view_transformer: ViewTransformerCfg,
     pub img_bev_encoder_backbone: BevBackboneCfg,
     pub img_bev_encoder_neck: BevNeckCfg,
+    /// 4D only; in the authors' key order it comes after the BEV neck.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pre_process: Option<PreProcessCfg>,
     pub occ_head: HeadCfg,
     #[serde(default)]
     pub bdc: Option<BdcOptions>,
@@ -319,6 +408,17 @@ impl ModelConfig {
     pub fn head_recipe(&self) -> Result<Option<BinaryRecipe>> {
         self.recipe(Slot::Head, &self.occ_head.kind, self.occ_head.with_bn)
     }
+    pub fn pre_process_recipe(&self) -> Result<Option<BinaryRecipe>> {
+        match &self.pre_process {
+            Some(p) => self.recipe(Slot::PreProcess, &p.kind, p.with_bn),
+            None => Ok(None),
+        }
+    }
+
+    /// Whether this is the 4D-stereo model (`type = "BEVStereo4DOCC"`).
+    pub fn is_stereo(&self) -> bool {
+        self.kind.as_deref() == Some("BEVStereo4DOCC")
+    }
 
     pub fn lss(&self) -> LssConfig {
         let v = &self.img_view_transformer;
@@ -329,6 +429,7 @@ impl ModelConfig {
             in_channels: v.in_channels,
             out_channels: v.out_channels,
             downsample: v.downsample,
+            sid: v.sid.unwrap_or(false),
         }
     }
 }
@@ -341,6 +442,8 @@ pub enum Slot {
     BevBackbone,
     BevNeck,
     Head,
+    /// The 4D model's `pre_process` (float `CustomResNet`, or `BinaryResNetBDC`).
+    PreProcess,
 }
 
 const FAMILIES: [Family; 5] = [Family::Bdc, Family::Bbcu, Family::BiSRNet, Family::ReActNet, Family::BiMatting];
@@ -353,6 +456,7 @@ impl Slot {
             Slot::BevBackbone => "img_bev_encoder_backbone",
             Slot::BevNeck => "img_bev_encoder_neck",
             Slot::Head => "occ_head",
+            Slot::PreProcess => "pre_process",
         }
     }
 
@@ -364,6 +468,7 @@ impl Slot {
             Slot::BevBackbone => "CustomResNet",
             Slot::BevNeck => "FPN_LSS",
             Slot::Head => "BEVOCCHead2D",
+            Slot::PreProcess => "CustomResNet",
         }
     }
 
@@ -380,6 +485,7 @@ impl Slot {
             },
             Slot::BevNeck => format!("Binary_FPN_LSS_{tag}_Up"),
             Slot::Head => format!("BEVOCCHead2D{tag}"),
+            Slot::PreProcess => format!("BinaryResNet{tag}"),
         }
     }
 

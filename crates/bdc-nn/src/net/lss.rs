@@ -45,28 +45,34 @@ impl LssViewTransformer {
 
     /// `feat`: image-neck output `(B·N, C_in, fH, fW)`; `lifted`: from [`LssConfig::lift`].
     pub fn forward(&self, feat: Tensor<4>, lifted: &Lifted, batch: usize) -> LssOutput {
-        let device = feat.device();
         let x = self.depth_net.forward(feat);
-        let [bn, _, fh, fw] = x.dims();
-        let (d, c) = (self.depth_bins, self.out_channels);
-        let depth = softmax(x.clone().slice([0..bn, 0..d, 0..fh, 0..fw]), 1);
-        let context = x.clone().slice([0..bn, d..d + c, 0..fh, 0..fw]);
-        // Context rows per pixel: (B·N·fH·fW, C).
-        let context_rows = context.permute([0, 2, 3, 1]).reshape([bn * fh * fw, c]);
-        let depth_flat = depth.clone().reshape([bn * d * fh * fw]);
-        let [dx, dy, dz] = self.grid_size;
-        let cells = batch * dz * dy * dx;
-        let k = lifted.point_index.len();
-        let bev_rows = if k == 0 {
-            Tensor::<2>::zeros([cells, c], &device)
-        } else {
-            let idx = |v: &Vec<i64>| Tensor::<1, Int>::from_data(TensorData::new(v.clone(), [k]), &device);
-            let w = depth_flat.select(0, idx(&lifted.point_index)).reshape([k, 1]);
-            let values = context_rows.select(0, idx(&lifted.pixel_index)) * w;
-            Tensor::<2>::zeros([cells, c], &device).select_assign(0, idx(&lifted.cell_index), values, IndexingUpdateOp::Add)
-        };
-        // (B, Dz, Dy, Dx, C) → (B, C, Dz, Dy, Dx) → collapse z into channels as `cat(unbind(2), 1)`.
-        let bev = bev_rows.reshape([batch, dz, dy, dx, c]).permute([0, 1, 4, 2, 3]).reshape([batch, dz * c, dy, dx]);
-        LssOutput { depth_net: x, depth, bev }
+        pool(x, lifted, batch, self.depth_bins, self.out_channels, self.grid_size)
     }
+}
+
+/// The LSS lift-splat from a depth net's output `x = cat[depth logits (D), context (C)]`:
+/// softmax over depth, then every kept frustum point's `depth · context` summed into its BEV
+/// cell, z collapsed into channels (shared by the single-frame and the 4D view transformers).
+pub fn pool(x: Tensor<4>, lifted: &Lifted, batch: usize, d: usize, c: usize, grid_size: [usize; 3]) -> LssOutput {
+    let device = x.device();
+    let [bn, _, fh, fw] = x.dims();
+    let depth = softmax(x.clone().slice([0..bn, 0..d, 0..fh, 0..fw]), 1);
+    let context = x.clone().slice([0..bn, d..d + c, 0..fh, 0..fw]);
+    // Context rows per pixel: (B·N·fH·fW, C).
+    let context_rows = context.permute([0, 2, 3, 1]).reshape([bn * fh * fw, c]);
+    let depth_flat = depth.clone().reshape([bn * d * fh * fw]);
+    let [dx, dy, dz] = grid_size;
+    let cells = batch * dz * dy * dx;
+    let k = lifted.point_index.len();
+    let bev_rows = if k == 0 {
+        Tensor::<2>::zeros([cells, c], &device)
+    } else {
+        let idx = |v: &Vec<i64>| Tensor::<1, Int>::from_data(TensorData::new(v.clone(), [k]), &device);
+        let w = depth_flat.select(0, idx(&lifted.point_index)).reshape([k, 1]);
+        let values = context_rows.select(0, idx(&lifted.pixel_index)) * w;
+        Tensor::<2>::zeros([cells, c], &device).select_assign(0, idx(&lifted.cell_index), values, IndexingUpdateOp::Add)
+    };
+    // (B, Dz, Dy, Dx, C) → (B, C, Dz, Dy, Dx) → collapse z into channels as `cat(unbind(2), 1)`.
+    let bev = bev_rows.reshape([batch, dz, dy, dx, c]).permute([0, 1, 4, 2, 3]).reshape([batch, dz * c, dy, dx]);
+    LssOutput { depth_net: x, depth, bev }
 }

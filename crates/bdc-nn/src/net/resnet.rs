@@ -138,8 +138,14 @@ impl<B: Module + crate::units::Forward> ResNetLayout<B> {
 
     /// The feature maps of the `out_indices` stages, in stage order.
     pub fn forward(&self, x: Tensor<4>) -> Vec<Tensor<4>> {
+        self.forward_stages(x, &self.out_indices)
+    }
+
+    /// The feature maps of the stages `indices`, running no stage past the last of them (the
+    /// 4D model's extra reference frame needs only the stem and `layer1`).
+    pub fn forward_stages(&self, x: Tensor<4>, indices: &[usize]) -> Vec<Tensor<4>> {
         let h = stem(&self.conv1, &self.bn1, x);
-        run_stages([&self.layer1, &self.layer2, &self.layer3, &self.layer4], &self.out_indices, h)
+        run_stages([&self.layer1, &self.layer2, &self.layer3, &self.layer4], indices, h)
     }
 }
 
@@ -251,6 +257,13 @@ impl ImgBackbone {
         match self {
             ImgBackbone::Float(r) => r.forward(x),
             ImgBackbone::Binary(r) => r.forward(x),
+        }
+    }
+
+    pub fn forward_stages(&self, x: Tensor<4>, indices: &[usize]) -> Vec<Tensor<4>> {
+        match self {
+            ImgBackbone::Float(r) => r.forward_stages(x, indices),
+            ImgBackbone::Binary(r) => r.forward_stages(x, indices),
         }
     }
 }

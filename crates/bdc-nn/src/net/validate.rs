@@ -61,12 +61,11 @@ fn flag(field: &str, v: Option<bool>, expected: bool, why: &str) -> Result<()> {
 impl ModelConfig {
     /// Checks every field; the first problem is returned, naming the field and the value.
     pub fn validate(&self) -> Result<()> {
-        if let Some(k) = &self.kind {
-            if k != "BEVDetOCC" {
-                let hint = if k == "BEVStereo4DOCC" { " (the 4D-stereo model is not implemented yet)" } else { "" };
-                return bad("model.type", format!("`{k}`: only `BEVDetOCC` (the single-frame model) is supported{hint}"));
-            }
-        }
+        let stereo = match self.kind.as_deref() {
+            None | Some("BEVDetOCC") => false,
+            Some("BEVStereo4DOCC") => true,
+            Some(k) => return bad("model.type", format!("`{k}`: expected `BEVDetOCC` (single frame) or `BEVStereo4DOCC` (4D stereo)")),
+        };
         // Exact class names in every place.
         let b = &self.img_backbone;
         Slot::ImgBackbone.family(&b.kind)?;
@@ -74,9 +73,18 @@ impl ModelConfig {
         Slot::BevBackbone.family(&self.img_bev_encoder_backbone.kind)?;
         Slot::BevNeck.family(&self.img_bev_encoder_neck.kind)?;
         Slot::Head.family(&self.occ_head.kind)?;
-        if self.img_view_transformer.kind != "LSSViewTransformer" {
-            return bad("img_view_transformer.type", format!("`{}`: expected LSSViewTransformer", self.img_view_transformer.kind));
+        let vt_class = if stereo { "LSSViewTransformerBEVStereo" } else { "LSSViewTransformer" };
+        if self.img_view_transformer.kind != vt_class {
+            return bad(
+                "img_view_transformer.type",
+                format!(
+                    "`{}`: the {} model's view transformer is {vt_class}",
+                    self.img_view_transformer.kind,
+                    if stereo { "4D" } else { "single-frame" }
+                ),
+            );
         }
+        self.validate_bookkeeping(stereo)?;
 
         // Image backbone: ResNet-18/34/50 in the pytorch style with four stages.
         if ![18, 34, 50].contains(&b.depth) {
@@ -94,12 +102,23 @@ impl ModelConfig {
         if b.style.as_deref().is_some_and(|s| s != "pytorch") {
             return bad("img_backbone.style", format!("`{}`; only `pytorch` is supported", b.style.as_deref().unwrap_or("")));
         }
-        let oi = &b.out_indices;
-        if oi.is_empty() || oi.iter().any(|&i| i > 3) || oi.windows(2).any(|w| w[0] >= w[1]) {
-            return bad("img_backbone.out_indices", format!("{oi:?}; expected increasing stage indices 0 to 3"));
+        let all_oi = &b.out_indices;
+        if all_oi.is_empty() || all_oi.iter().any(|&i| i > 3) || all_oi.windows(2).any(|w| w[0] >= w[1]) {
+            return bad("img_backbone.out_indices", format!("{all_oi:?}; expected increasing stage indices 0 to 3"));
         }
+        // The 4D model takes its stereo feature from stage 0 (`layer1`), the neck the rest.
+        if stereo && (all_oi.len() < 2 || all_oi[0] != 0) {
+            return bad(
+                "img_backbone.out_indices",
+                format!("{all_oi:?}: the 4D model needs stage 0 (the stereo feature) first, then the neck's stages"),
+            );
+        }
+        let oi = if stereo { &all_oi[1..] } else { &all_oi[..] };
         let expansion = if b.depth >= 50 { 4 } else { 1 };
         let stage_channels: Vec<usize> = oi.iter().map(|&i| (b.base_channels * expansion) << i).collect();
+        if stereo && b.base_channels * expansion < crate::net::depthnet::STEREO_GROUP {
+            return bad("img_backbone.base_channels", format!("{}: the stereo feature needs at least 4 channels", b.base_channels));
+        }
 
         // Image neck: one output at the first level, fed by the backbone's chosen stages.
         let n = &self.img_neck;
@@ -113,7 +132,9 @@ impl ModelConfig {
 
         // View transformer: the image grid, the depth bins, the BEV grid.
         let v = &self.img_view_transformer;
-        flag("img_view_transformer.sid", v.sid, false, "spacing-increasing depth is a 4D-stereo option")?;
+        if !stereo {
+            flag("img_view_transformer.sid", v.sid, false, "spacing-increasing depth is a 4D-stereo option")?;
+        }
         flag("img_view_transformer.collapse_z", v.collapse_z, true, "the single-frame model collapses z")?;
         let [h, w] = v.input_size;
         if h == 0 || w == 0 || h > MAX_IMAGE_SIDE || w > MAX_IMAGE_SIDE {
@@ -128,6 +149,14 @@ impl ModelConfig {
         }
         if h % v.downsample != 0 || w % v.downsample != 0 {
             return bad("img_view_transformer.input_size", format!("{:?} is not divisible by downsample = {}", v.input_size, v.downsample));
+        }
+        // The cost volume is at 1/4 of the image and two stride-2 convs must bring it to the
+        // depth net's 1/16.
+        if stereo && v.downsample != 16 {
+            return bad(
+                "img_view_transformer.downsample",
+                format!("{}: the 4D model's cost volume needs the neck at stride 16", v.downsample),
+            );
         }
         if v.in_channels != n.out_channels {
             return bad("img_view_transformer.in_channels", format!("{}, but the image neck gives {}", v.in_channels, n.out_channels));
@@ -148,6 +177,10 @@ impl ModelConfig {
         if !(1.0..=MAX_DEPTH_BINS as f64).contains(&bins) {
             return bad("grid_config.depth", format!("{:?} gives {bins} depth bins; expected 1 to {MAX_DEPTH_BINS}", g.depth));
         }
+        // SID spans log((d1 − 1)/d0) over D − 1 steps.
+        if v.sid == Some(true) && (d0 <= 0.0 || d1 - 1.0 <= d0 || bins < 2.0) {
+            return bad("grid_config.depth", format!("{:?}: SID depth needs min > 0, max − 1 > min and at least 2 bins", g.depth));
+        }
         let frustum = 6 * bins as u128 * (h / v.downsample) as u128 * (w / v.downsample) as u128;
         if frustum * (v.out_channels as u128).max(1) > MAX_ELEMENTS * 8 {
             return bad("img_view_transformer", format!("{frustum} frustum points × {} channels is too large", v.out_channels));
@@ -155,10 +188,12 @@ impl ModelConfig {
 
         // BEV encoder: three stride-2 stages, so that the neck's ×4 upsample meets the first.
         let bb = &self.img_bev_encoder_backbone;
-        if bb.num_c_input != v.out_channels {
+        // The 4D model concatenates two frames' pre-processed BEVs.
+        let bev_in = if stereo { 2 * self.validate_pre_process(v.out_channels)? } else { v.out_channels };
+        if bb.num_c_input != bev_in {
             return bad(
                 "img_bev_encoder_backbone.numC_input",
-                format!("{}, but the view transformer gives {}", bb.num_c_input, v.out_channels),
+                format!("{}, but the view transformer{} gives {bev_in}", bb.num_c_input, if stereo { " (two frames)" } else { "" }),
             );
         }
         if bb.num_channels.len() != 3 {
@@ -234,6 +269,103 @@ impl ModelConfig {
         self.bev_backbone_recipe()?;
         self.bev_neck_recipe()?;
         self.head_recipe()?;
+        self.pre_process_recipe()?;
         Ok(())
+    }
+
+    /// The mmdet bookkeeping fields and the 4D-only fields: only the values implemented.
+    fn validate_bookkeeping(&self, stereo: bool) -> Result<()> {
+        let b = &self.img_backbone;
+        if b.frozen_stages.is_some_and(|f| f != -1) {
+            return bad("img_backbone.frozen_stages", format!("{}; only −1 (nothing frozen) is supported", b.frozen_stages.unwrap_or(0)));
+        }
+        if let Some(n) = &b.norm_cfg {
+            if n.kind != "BN" || n.requires_grad == Some(false) {
+                return bad("img_backbone.norm_cfg", format!("{n:?}; only {{type = \"BN\", requires_grad = true}} is supported"));
+            }
+        }
+        flag("img_backbone.norm_eval", b.norm_eval, false, "BN is trained")?;
+        if let Some(l) = &self.occ_head.loss_occ {
+            let ok = l.kind == "CrossEntropyLoss"
+                && l.use_sigmoid != Some(true)
+                && l.ignore_index.is_none_or(|i| i == 255)
+                && l.loss_weight.is_none_or(|w| w == 1.0);
+            if !ok {
+                return bad(
+                    "occ_head.loss_occ",
+                    format!("{l:?}; only CrossEntropyLoss, use_sigmoid = false, ignore_index = 255, loss_weight = 1 is supported"),
+                );
+            }
+        }
+        let v = &self.img_view_transformer;
+        if !stereo {
+            let four_d = [
+                ("pre_process", self.pre_process.is_some()),
+                ("align_after_view_transfromation", self.align_after_view_transfromation.is_some()),
+                ("num_adj", self.num_adj.is_some()),
+                ("img_view_transformer.depthnet_cfg", v.depthnet_cfg.is_some()),
+                ("img_view_transformer.loss_depth_weight", v.loss_depth_weight.is_some()),
+            ];
+            if let Some((field, _)) = four_d.iter().find(|(_, set)| *set) {
+                return bad(field, "is a 4D-stereo field; set model.type = \"BEVStereo4DOCC\" or remove it");
+            }
+            return Ok(());
+        }
+        flag("align_after_view_transfromation", self.align_after_view_transfromation, false, "the previous BEV is not warped")?;
+        if self.num_adj.is_some_and(|n| n != 1) {
+            return bad("num_adj", format!("{}; one adjacent frame is supported", self.num_adj.unwrap_or(0)));
+        }
+        flag("img_view_transformer.collapse_z", v.collapse_z, true, "the model collapses z")?;
+        let Some(d) = &v.depthnet_cfg else {
+            return bad("img_view_transformer.depthnet_cfg", "the 4D model needs its depth net config ({aspp_mid_channels, bias, …})");
+        };
+        flag("img_view_transformer.depthnet_cfg.use_dcn", d.use_dcn, false, "the deformable conv is not implemented")?;
+        flag("img_view_transformer.depthnet_cfg.stereo", d.stereo, true, "the 4D model is the stereo one")?;
+        channels("img_view_transformer.depthnet_cfg.aspp_mid_channels", d.aspp_mid_channels)?;
+        if !d.bias.is_finite() || d.bias < 0.0 || d.bias > 1e6 {
+            return bad("img_view_transformer.depthnet_cfg.bias", format!("{}; expected a finite cost ≥ 0", d.bias));
+        }
+        if v.loss_depth_weight.is_some_and(|w| !w.is_finite() || w < 0.0) {
+            return bad(
+                "img_view_transformer.loss_depth_weight",
+                format!("{}; expected a finite weight ≥ 0", v.loss_depth_weight.unwrap_or(0.0)),
+            );
+        }
+        Ok(())
+    }
+
+    /// The 4D `pre_process` net: one stride-1 stage `numC → numC` on the view transformer's
+    /// output; returns its width.
+    fn validate_pre_process(&self, bev_channels: usize) -> Result<usize> {
+        let Some(p) = &self.pre_process else {
+            return bad("pre_process", "the 4D model needs its pre_process net (CustomResNet or BinaryResNetBDC)");
+        };
+        let family = Slot::PreProcess.family(&p.kind)?;
+        if family.is_some_and(|f| f != crate::net::Family::Bdc) {
+            return bad("pre_process.type", format!("`{}`: only CustomResNet and BinaryResNetBDC exist in the authors' 4D code", p.kind));
+        }
+        if p.num_c_input != bev_channels {
+            return bad("pre_process.numC_input", format!("{}, but the view transformer gives {bev_channels}", p.num_c_input));
+        }
+        if p.num_channels.len() != 1 || p.num_layer.len() != 1 || p.stride != [1] || p.num_layer[0] == 0 || p.num_layer[0] > 64 {
+            return bad(
+                "pre_process",
+                format!(
+                    "num_channels {:?}, num_layer {:?}, stride {:?}: one stride-1 stage of 1 to 64 blocks is supported",
+                    p.num_channels, p.num_layer, p.stride
+                ),
+            );
+        }
+        if p.backbone_output_ids.as_ref().is_some_and(|ids| ids != &[0]) {
+            return bad("pre_process.backbone_output_ids", "only [0] is supported");
+        }
+        let c = channels("pre_process.num_channels", p.num_channels[0])?;
+        if c != bev_channels {
+            return bad(
+                "pre_process.num_channels",
+                format!("{c}: the pre_process net keeps the view transformer's {bev_channels} channels"),
+            );
+        }
+        Ok(c)
     }
 }
