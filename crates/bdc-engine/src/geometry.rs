@@ -326,9 +326,9 @@ impl LssConfig {
             cell_index: Vec::new(),
         };
         let bad = |what: &str| GeometryError(format!("{what} is singular"));
-        for bi in 0..b {
+        for (bi, key) in key_ego2global.iter().enumerate() {
             let n = geo.sensor2egos[bi].len();
-            let global2key = invert4(&key_ego2global[bi]).ok_or_else(|| bad("ego2global of the key camera"))?;
+            let global2key = invert4(key).ok_or_else(|| bad("ego2global of the key camera"))?;
             let mut s2k_row = Vec::new();
             for ni in 0..n {
                 let s2k = mat_mul4(&mat_mul4(&global2key, &geo.ego2globals[bi][ni]), &geo.sensor2egos[bi][ni]);

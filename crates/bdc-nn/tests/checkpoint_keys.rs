@@ -83,3 +83,38 @@ fn mmcv_checkpoint_loads_strictly_and_bad_ones_are_refused_clearly() {
     let err = StateDict::from_pth(&p).unwrap_err();
     assert!(err.to_string().contains("bdc-truncated"), "{err}");
 }
+
+/// The 4D-stereo configs against the real 4D checkpoints' key lists (562, 1423, 1758 keys).
+fn check_4d(config: &str, keys: &str) {
+    use bdc_nn::net::BevStereo4DOcc;
+    let cfg = NetConfig::from_file(&repo(&format!("configs/{config}.toml"))).unwrap();
+    let net = BevStereo4DOcc::new(&cfg.model, &Device::flex()).unwrap();
+    let ours: Vec<String> = module_keys(&net).into_iter().map(|(k, s)| format!("{k}\t{s:?}")).collect();
+    let text = std::fs::read_to_string(repo(&format!("../shared/spec/keys/{keys}.keys.txt"))).unwrap();
+    let theirs: Vec<&str> = text.lines().filter(|l| !l.trim().is_empty()).collect();
+    let first_diff = ours.iter().zip(&theirs).position(|(a, b)| a != b);
+    assert!(
+        ours.len() == theirs.len() && first_diff.is_none(),
+        "{config}: {} keys vs {} in {keys}; first difference at {:?}: ours {:?} theirs {:?}",
+        ours.len(),
+        theirs.len(),
+        first_diff,
+        first_diff.map(|i| &ours[i]),
+        first_diff.map(|i| theirs[i])
+    );
+}
+
+#[test]
+fn flashocc_4d_keys() {
+    check_4d("flashocc-r50-4d", "flashocc-r50-4d-stereo");
+}
+
+#[test]
+fn bdc_b_4d_keys() {
+    check_4d("bdc-b-4d", "flashocc-r50-4d-stereo_BDC-B");
+}
+
+#[test]
+fn bdc_t_4d_keys() {
+    check_4d("bdc-t-4d", "flashocc-r50-4d-stereo_BDC-T");
+}

@@ -77,12 +77,75 @@ fn the_collected_bad_configs_are_refused_by_name() {
     assert!(msg.contains("pre_process"), "{msg}");
     let msg = refusal(&format!("[train]\nepochs = 3\n{}", demo_text()));
     assert!(msg.contains("train"), "{msg}");
+    // A single-frame config declared 4D is refused by what it lacks.
     let msg = refusal(&edited("[model.img_backbone]", "[model]\ntype = \"BEVStereo4DOCC\"\n\n[model.img_backbone]"));
-    assert!(msg.contains("model.type") && msg.contains("4D"), "{msg}");
+    assert!(msg.contains("img_view_transformer.type") && msg.contains("4D"), "{msg}");
+    let msg = refusal(&edited("[model.img_backbone]", "[model]\ntype = \"BEVFusion\"\n\n[model.img_backbone]"));
+    assert!(msg.contains("model.type") && msg.contains("BEVFusion"), "{msg}");
     // mmdet bookkeeping is accepted with the values we follow, refused with others.
     assert!(NetConfig::from_toml_str(&edited("depth = 50", "depth = 50\nnum_stages = 4\nstyle = \"pytorch\"")).is_ok());
     let msg = refusal(&edited("depth = 50", "depth = 50\nstyle = \"caffe\""));
     assert!(msg.contains("img_backbone.style") && msg.contains("caffe"), "{msg}");
+}
+
+fn config_text(name: &str) -> String {
+    std::fs::read_to_string(PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(format!("../../configs/{name}.toml"))).unwrap()
+}
+
+#[test]
+fn bad_4d_configs_are_refused_by_name() {
+    let text = config_text("bdc-t-4d");
+    assert!(NetConfig::from_toml_str(&text).is_ok());
+    let edit = |from: &str, to: &str| {
+        assert_eq!(text.matches(from).count(), 1, "`{from}` must occur once in bdc-t-4d.toml");
+        text.replace(from, to)
+    };
+    let cases: &[(&str, &str, &[&str])] = &[
+        ("align_after_view_transfromation = false", "align_after_view_transfromation = true", &["align_after_view_transfromation"]),
+        ("num_adj = 1", "num_adj = 2", &["num_adj", "2"]),
+        ("use_dcn = false", "use_dcn = true", &["use_dcn"]),
+        ("stereo = true", "stereo = false", &["depthnet_cfg.stereo"]),
+        ("aspp_mid_channels = 96", "aspp_mid_channels = 0", &["aspp_mid_channels", "0"]),
+        ("bias = 5.0", "bias = -1.0", &["depthnet_cfg.bias"]),
+        ("bias = 5.0", "bias = nan", &["depthnet_cfg.bias"]),
+        ("out_indices = [0, 2, 3]", "out_indices = [2, 3]", &["out_indices", "stereo"]),
+        ("numC_input = 160", "numC_input = 80", &["img_bev_encoder_backbone.numC_input", "two frames"]),
+        ("numC_input = 80", "numC_input = 64", &["pre_process.numC_input", "64"]),
+        ("num_channels = [80]", "num_channels = [96]", &["pre_process.num_channels", "96"]),
+        ("stride = [1]", "stride = [2]", &["pre_process"]),
+        ("type = \"BinaryResNetBDC\"", "type = \"BinaryResNetBBCU\"", &["pre_process.type", "BinaryResNetBBCU"]),
+        ("type = \"BinaryResNetBDC\"", "type = \"ResNetBDC\"", &["pre_process.type"]),
+        ("type = \"LSSViewTransformerBEVStereo\"", "type = \"LSSViewTransformer\"", &["img_view_transformer.type", "4D"]),
+        ("loss_depth_weight = 0.05", "loss_depth_weight = -0.05", &["loss_depth_weight"]),
+        ("depth = [1.0, 45.0, 0.5]", "depth = [0.0, 45.0, 0.5]", &["grid_config.depth", "SID"]),
+        ("downsample = 16", "downsample = 32", &["downsample"]),
+        ("frozen_stages = -1", "frozen_stages = 1", &["img_backbone.frozen_stages"]),
+        ("norm_eval = false", "norm_eval = true", &["img_backbone.norm_eval"]),
+        ("requires_grad = true", "requires_grad = false", &["img_backbone.norm_cfg"]),
+        ("ignore_index = 255", "ignore_index = 0", &["occ_head.loss_occ"]),
+        ("aspp_mid_channels = 96", "aspp_mid_channel = 96", &["did you mean `aspp_mid_channels`"]),
+    ];
+    for (from, to, needles) in cases {
+        let msg = refusal(&edit(from, to));
+        for n in *needles {
+            assert!(msg.contains(n), "`{to}`: the message must contain `{n}`:\n{msg}");
+        }
+    }
+    // Without its depth net config or pre_process net the 4D model is refused by name.
+    let cut = |section: &str| -> String {
+        let start = text.find(section).unwrap();
+        let end = text[start + section.len()..].find("\n[").map_or(text.len(), |e| start + section.len() + e + 1);
+        format!("{}{}", &text[..start], &text[end..])
+    };
+    assert!(refusal(&cut("[model.img_view_transformer.depthnet_cfg]")).contains("depthnet_cfg"));
+    assert!(refusal(&cut("[model.pre_process]")).contains("pre_process"));
+    // A 4D config is never built as the single-frame network (that would silently drop a frame).
+    let cfg = NetConfig::from_toml_str(&text).unwrap();
+    let err = BevDetOcc::new(&cfg.model, &Device::flex()).map(|_| ()).unwrap_err().to_string();
+    assert!(err.contains("BEVStereo4DOCC"), "{err}");
+    // And 4D-only fields in a single-frame config are named.
+    let msg = refusal(&edited("[model.img_backbone]", "[model]\nnum_adj = 1\n\n[model.img_backbone]"));
+    assert!(msg.contains("num_adj") && msg.contains("4D"), "{msg}");
 }
 
 /// A small deterministic generator.

@@ -59,6 +59,11 @@ impl BevDetOcc {
     /// would not build).
     pub fn new(cfg: &ModelConfig, device: &Device) -> Result<Self> {
         cfg.validate()?;
+        if cfg.is_stereo() {
+            return Err(NnError::Config(
+                "model.type = BEVStereo4DOCC: the 4D-stereo model is `BevStereo4DOcc`, not the single-frame network".into(),
+            ));
+        }
         let b = &cfg.img_backbone;
         let resnet_cfg =
             ResNetConfig { depth: b.depth, base_channels: b.base_channels, out_indices: b.out_indices.clone(), in_channels: 3 };
