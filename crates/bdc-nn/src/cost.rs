@@ -96,7 +96,8 @@ fn conv_out(x: Shape, co: usize, k: usize, s: usize, p: usize) -> Shape {
 impl Cost for Conv2d {
     fn cost(&self, x: Shape, c: &mut Counter) -> Shape {
         let [co, cig, k, _] = self.weight.dims();
-        let y = conv_out(x, co, k, self.stride, self.padding);
+        // A dilated kernel spans dilation·(k − 1) + 1 pixels (the depth net's ASPP).
+        let y = conv_out(x, co, self.dilation * (k - 1) + 1, self.stride, self.padding);
         let positions = (y[0] * y[2] * y[3]) as u64;
         let bias = self.bias.is_some() as u64 * co as u64;
         c.float((k * k * cig * co) as u64 * positions + bias * positions, (co * cig * k * k) as u64 + bias);
@@ -389,6 +390,12 @@ fn stages_cost<B: Cost>(stages: [&Vec<B>; 4], out_indices: &[usize], mut h: Shap
 }
 
 impl<B: Module + Cost> crate::net::resnet::ResNetLayout<B> {
+    /// The stem and the stages up to the last of `indices`.
+    pub fn cost_stages(&self, x: Shape, indices: &[usize], c: &mut Counter) -> Vec<Shape> {
+        let h = stem_cost(&self.conv1, &self.bn1, x, c);
+        stages_cost([&self.layer1, &self.layer2, &self.layer3, &self.layer4], indices, h, c)
+    }
+
     /// Shapes of the returned stages.
     pub fn cost(&self, x: Shape, c: &mut Counter) -> Vec<Shape> {
         let h = stem_cost(&self.conv1, &self.bn1, x, c);
@@ -517,6 +524,156 @@ impl LssViewTransformer {
         self.depth_net.cost(x, c);
         let [dx, dy, dz] = self.grid_size;
         [1, self.out_channels * dz, dy, dx]
+    }
+}
+
+impl Cost for crate::net::depthnet::DepthNet {
+    /// `x`: the image neck's output `[cameras, C, fH, fW]`; the cost volume is
+    /// `[cameras, D, 4fH, 4fW]` and the camera vector `[cameras, 27]`. sigmoid and the gates'
+    /// products are not mmcv modules (0).
+    fn cost(&self, x: Shape, c: &mut Counter) -> Shape {
+        use crate::net::depthnet::{DepthConvLayer, PoolLayer, MLP_INPUT};
+        let cams = x[0];
+        self.bn.cost([cams, MLP_INPUT, 1, 1], c);
+        let mut h = x;
+        for layer in &self.reduce_conv {
+            h = match layer {
+                ConvOrNorm::Conv(m) => m.cost(h, c),
+                ConvOrNorm::Norm(m) => relu(m.cost(h, c), c),
+            };
+        }
+        for (mlp, se) in [(&self.context_mlp, &self.context_se), (&self.depth_mlp, &self.depth_se)] {
+            let z = relu(mlp.fc1.cost([cams, MLP_INPUT, 1, 1], c), c);
+            let z = mlp.fc2.cost(z, c);
+            let z = relu(se.conv_reduce.cost(z, c), c);
+            se.conv_expand.cost(z, c);
+        }
+        let context = self.context_conv.cost(h, c);
+        let d = self
+            .cost_volumn_net
+            .iter()
+            .find_map(|l| if let ConvOrNorm::Conv(m) = l { Some(m.weight.dims()[1]) } else { None })
+            .unwrap_or(0);
+        let mut cv = [cams, d, 4 * x[2], 4 * x[3]];
+        for layer in &self.cost_volumn_net {
+            cv = match layer {
+                ConvOrNorm::Conv(m) => m.cost(cv, c),
+                ConvOrNorm::Norm(m) => m.cost(cv, c),
+            };
+        }
+        let mut y = with_channels(h, h[1] + cv[1]);
+        for layer in &self.depth_conv {
+            y = match layer {
+                DepthConvLayer::Block(b) => {
+                    if let Some(ds) = &b.downsample {
+                        ds.cost(y, c);
+                    }
+                    let t = relu(b.bn1.cost(b.conv1.cost(y, c), c), c);
+                    relu(b.bn2.cost(b.conv2.cost(t, c), c), c)
+                }
+                DepthConvLayer::Aspp(a) => {
+                    let mut mid = 0;
+                    for br in [&a.aspp1, &a.aspp2, &a.aspp3, &a.aspp4] {
+                        let o = relu(br.bn.cost(br.atrous_conv.cost(y, c), c), c);
+                        mid += o[1];
+                    }
+                    let mut g = y;
+                    for l in &a.global_avg_pool {
+                        g = match l {
+                            PoolLayer::Step(s) if s.kind == StepKind::GlobalAvgPool => pool(g, c, [g[0], g[1], 1, 1]),
+                            PoolLayer::Step(_) => relu(g, c),
+                            PoolLayer::Conv(m) => m.cost(g, c),
+                            PoolLayer::Norm(m) => m.cost(g, c),
+                        };
+                    }
+                    mid += g[1];
+                    relu(a.bn1.cost(a.conv1.cost(with_channels(y, mid), c), c), c)
+                }
+                DepthConvLayer::Conv(m) => m.cost(y, c),
+            };
+        }
+        with_channels(y, y[1] + context[1])
+    }
+}
+
+/// The 4D model's counts (issue 12: the paper never reported them, mmcv's counter refuses
+/// stereo configs). Parts marked "per frame" run once per frame: the authors' forward of one
+/// sample runs them for the key and the previous frame, plus the stem and `layer1` of the
+/// extra stereo reference; a video stream with the previous frame cached runs them once.
+pub fn network_cost_4d(net: &crate::net::BevStereo4DOcc, cameras: usize) -> NetworkCost {
+    use crate::net::resnet::ImgBackbone;
+    let [h, w] = net.lss.input_size;
+    let mut parts = Vec::new();
+    let mut part = |name: &str, f: &mut dyn FnMut(&mut Counter)| {
+        let mut c = Counter::default();
+        f(&mut c);
+        parts.push((name.to_string(), c.counts));
+    };
+    let mut feats = Vec::new();
+    let x = [cameras, 3, h, w];
+    part("image backbone (per frame)", &mut |c| {
+        feats = match &net.img_backbone {
+            ImgBackbone::Float(r) => r.cost(x, c),
+            ImgBackbone::Binary(r) => r.cost(x, c),
+        }
+    });
+    part("stereo reference: stem + layer1 (per sample)", &mut |c| {
+        match &net.img_backbone {
+            ImgBackbone::Float(r) => r.cost_stages(x, &[0], c),
+            ImgBackbone::Binary(r) => r.cost_stages(x, &[0], c),
+        };
+    });
+    let mut neck = [0; 4];
+    part("image neck (per frame)", &mut |c| {
+        neck = match &net.img_neck {
+            ImgNeck::Float(n) => n.cost(&feats[1..], c),
+            ImgNeck::Binary(n) => n.cost(&feats[1..], c),
+        }
+    });
+    part("depth net (per frame)", &mut |c| {
+        net.img_view_transformer.depth_net.cost(neck, c);
+    });
+    let [dx, dy, dz] = net.lss.grid.size();
+    let bev = [1, net.lss.out_channels * dz, dy, dx];
+    let mut pre = [0; 4];
+    part("pre_process net (per frame)", &mut |c| pre = net.pre_process_net.cost(bev, c)[0]);
+    let mut stages = Vec::new();
+    part("BEV backbone", &mut |c| stages = net.img_bev_encoder_backbone.cost(with_channels(pre, 2 * pre[1]), c));
+    let mut bev_neck = [0; 4];
+    part("BEV neck", &mut |c| bev_neck = net.img_bev_encoder_neck.cost(stages[0], stages[stages.len() - 1], c));
+    part("occupancy head", &mut |c| {
+        net.occ_head.cost(bev_neck, c);
+    });
+    NetworkCost { parts }
+}
+
+impl NetworkCost {
+    /// The 4D totals: one sample as the authors run it (two frames through the per-frame
+    /// parts, the stereo reference once, the BEV parts once), and one streaming step (one new
+    /// frame, the previous frame's stereo feature and BEV cached). Parameters count once:
+    /// both frames share the weights, and the stereo reference's stem and `layer1` are the
+    /// image backbone's own.
+    pub fn totals_4d(&self) -> (Counts, Counts) {
+        let (mut sample, mut step) = (Counts::default(), Counts::default());
+        for (name, c) in &self.parts {
+            let (sample_runs, step_runs, own_params) = if name.ends_with("(per frame)") {
+                (2, 1, true)
+            } else if name.ends_with("(per sample)") {
+                (1, 0, false)
+            } else {
+                (1, 1, true)
+            };
+            for (total, runs) in [(&mut sample, sample_runs), (&mut step, step_runs)] {
+                total.float_macs += runs * c.float_macs;
+                total.binary_macs += runs * c.binary_macs;
+                if own_params {
+                    total.counted_params += c.counted_params;
+                    total.loose_params += c.loose_params;
+                    total.binary_params += c.binary_params;
+                }
+            }
+        }
+        (sample, step)
     }
 }
 

@@ -78,3 +78,35 @@ fn json_has_both_conventions_and_parts() {
     assert!(v["true"]["params_m"].as_f64().unwrap() > v["paper"]["params_m"].as_f64().unwrap());
     assert_eq!(v["parts"].as_object().unwrap().len(), 6);
 }
+
+/// Every parameter of a 4D checkpoint (its key list, running statistics excluded) is counted
+/// once: as an mmcv-counted float parameter, a loose one or a binary latent weight.
+#[test]
+fn the_4d_models_count_every_checkpoint_parameter_once() {
+    for (config, keys) in [
+        ("flashocc-r50-4d", "flashocc-r50-4d-stereo"),
+        ("bdc-b-4d", "flashocc-r50-4d-stereo_BDC-B"),
+        ("bdc-t-4d", "flashocc-r50-4d-stereo_BDC-T"),
+    ] {
+        let r = cost(config);
+        assert!(r.stereo);
+        let path = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(format!("../../../shared/spec/keys/{keys}.keys.txt"));
+        let text = std::fs::read_to_string(path).unwrap();
+        let in_checkpoint: u64 = text
+            .lines()
+            .filter(|l| !l.contains("running_") && !l.contains("num_batches_tracked"))
+            .filter_map(|l| l.split('\t').nth(1))
+            .map(|s| {
+                s.trim_matches(|c| c == '[' || c == ']')
+                    .split(',')
+                    .filter(|d| !d.trim().is_empty())
+                    .map(|d| d.trim().parse::<u64>().unwrap())
+                    .product::<u64>()
+            })
+            .sum();
+        let (sample, step) = r.cost.totals_4d();
+        assert_eq!(sample.counted_params + sample.loose_params + sample.binary_params, in_checkpoint, "{config}");
+        // Streaming runs one frame instead of two (and no stereo reference): fewer MACs, the same weights.
+        assert!(step.float_macs < sample.float_macs && step.counted_params == sample.counted_params, "{config}");
+    }
+}
