@@ -112,6 +112,11 @@ pub struct SampleInfo {
     pub labels: PathBuf,
     /// The lidar sweep, when the sample has one.
     pub lidar: Option<PathBuf>,
+    /// The sweep's calibration: lidar → ego, and ego → global at the sweep's timestamp.
+    pub lidar_pose: Option<(Mat4, Mat4)>,
+    /// The 4D model's adjacent frames, newest first (see [`NuScenes::sample_sequence`]);
+    /// empty for the single-frame model.
+    pub adjacent: Vec<SampleInfo>,
 }
 
 fn read_table<T: for<'de> Deserialize<'de>>(dir: &Path, name: &str) -> Result<Vec<T>> {
@@ -251,7 +256,17 @@ impl NuScenes {
                 timestamp: sd.timestamp,
             });
         }
-        let lidar = data.and_then(|d| d.get("LIDAR_TOP")).map(|t| self.root.join(&self.sample_data[t].filename));
+        let lidar_sd = data.and_then(|d| d.get("LIDAR_TOP")).map(|t| &self.sample_data[t]);
+        let lidar = lidar_sd.map(|sd| self.root.join(&sd.filename));
+        let lidar_pose = match lidar_sd {
+            Some(sd) => {
+                let from = format!("sample_data {}", sd.token);
+                let cs = get(&self.calibrated, "calibrated_sensor", &sd.calibrated_sensor_token, &from)?;
+                let ego = get(&self.ego_poses, "ego_pose", &sd.ego_pose_token, &from)?;
+                Some((pose(cs.rotation, cs.translation), pose(ego.rotation, ego.translation)))
+            }
+            None => None,
+        };
         Ok(SampleInfo {
             token: sample_token.to_string(),
             scene_name: scene.name.clone(),
@@ -259,7 +274,35 @@ impl NuScenes {
             cameras,
             labels: self.root.join("gts").join(&scene.name).join(sample_token).join("labels.npz"),
             lidar,
+            lidar_pose,
+            adjacent: Vec::new(),
         })
+    }
+
+    /// A key sample with its `adjacent` earlier frames for the 4D model (the authors'
+    /// `get_adj_info` with `multi_adj_frame_id_cfg = (1, 2, 1)` and stereo: frames t−1 and
+    /// t−2). A frame that would lie before the start of the scene is the key sample itself,
+    /// as the authors' pipeline substitutes the current info (so the first sample of a scene
+    /// is its own previous frame, and the second one's t−2 is itself, not the first).
+    pub fn sample_sequence(&self, sample_token: &str, adjacent: usize) -> Result<SampleInfo> {
+        let mut key = self.sample_info(sample_token)?;
+        let scene = get(&self.samples, "sample", sample_token, "the caller")?.scene_token.clone();
+        let mut frames = Vec::new();
+        for k in 1..=adjacent {
+            let mut token = sample_token.to_string();
+            let mut steps = 0;
+            while steps < k {
+                let s = get(&self.samples, "sample", &token, &format!("the prev chain of {sample_token}"))?;
+                if s.prev.is_empty() || self.samples.get(&s.prev).is_none_or(|p| p.scene_token != scene) {
+                    break;
+                }
+                token = s.prev.clone();
+                steps += 1;
+            }
+            frames.push(if steps == k { self.sample_info(&token)? } else { key.clone() });
+        }
+        key.adjacent = frames;
+        Ok(key)
     }
 }
 

@@ -50,8 +50,14 @@ fn synthetic_world_reads_back_like_real_data() {
     assert!(labels.mask_camera.contains(&1) && labels.mask_lidar.contains(&1));
     assert!(info.lidar.as_ref().is_some_and(|p| p.is_file() && std::fs::metadata(p).unwrap().len() % 20 == 0));
     // Network inputs in test mode: 6 × 3 × 64 × 176, the fixtures' reduced geometry.
-    let popts =
-        PrepareOptions { aug: AugConfig::nuscenes((64, 176)), train: false, label_dims: Some([40, 40, 16]), with_labels: true, seed: 0 };
+    let popts = PrepareOptions {
+        aug: AugConfig::nuscenes((64, 176)),
+        train: false,
+        label_dims: Some([40, 40, 16]),
+        with_labels: true,
+        depth_range: None,
+        seed: 0,
+    };
     let p = prepare(&info, &popts, 0).unwrap();
     assert_eq!(p.imgs.len(), 6 * 3 * 64 * 176);
     assert!(p.imgs.iter().all(|v| v.is_finite()));
@@ -99,7 +105,14 @@ fn broken_files_give_errors_that_name_them() {
     // A missing camera image.
     let mut missing = info.clone();
     missing.cameras[2].image = dir.join("nope.jpg");
-    let popts = PrepareOptions { aug: AugConfig::nuscenes((64, 176)), train: true, label_dims: None, with_labels: true, seed: 1 };
+    let popts = PrepareOptions {
+        aug: AugConfig::nuscenes((64, 176)),
+        train: true,
+        label_dims: None,
+        with_labels: true,
+        depth_range: None,
+        seed: 1,
+    };
     let e = prepare(&missing, &popts, 0).unwrap_err();
     assert!(matches!(e, DataError::Image { .. }) && e.to_string().contains("nope.jpg"), "{e}");
     // A corrupt JPEG.
@@ -132,8 +145,14 @@ fn bev_flips_are_involutions_and_prefetch_keeps_order() {
     assert_eq!(f.apply_labels(&f.apply_labels(&l)), l);
     assert_ne!(f.apply_labels(&l), l);
     assert_eq!(l.semantics[l.index(0, 0, 3)], f.apply_labels(&l).semantics[l.index(39, 39, 3)]);
-    let popts =
-        PrepareOptions { aug: AugConfig::nuscenes((64, 176)), train: true, label_dims: Some([40, 40, 16]), with_labels: true, seed: 3 };
+    let popts = PrepareOptions {
+        aug: AugConfig::nuscenes((64, 176)),
+        train: true,
+        label_dims: Some([40, 40, 16]),
+        with_labels: true,
+        depth_range: None,
+        seed: 3,
+    };
     let order = vec![3, 0, 2, 1, 3];
     let got: Vec<String> = Prefetcher::new(Arc::new(infos.clone()), order.clone(), popts, 2, 2).map(|r| r.unwrap().token).collect();
     assert_eq!(got, order.iter().map(|&i| infos[i].token.clone()).collect::<Vec<_>>());
@@ -256,7 +275,14 @@ fn hostile_tables_labels_and_images_are_read_right_or_refused() {
     // An image whose size is not the one sample_data records.
     let mut resized = info.clone();
     resized.cameras[3].height += 2;
-    let popts = PrepareOptions { aug: AugConfig::nuscenes((64, 176)), train: false, label_dims: None, with_labels: false, seed: 0 };
+    let popts = PrepareOptions {
+        aug: AugConfig::nuscenes((64, 176)),
+        train: false,
+        label_dims: None,
+        with_labels: false,
+        depth_range: None,
+        seed: 0,
+    };
     let e = prepare(&resized, &popts, 0).unwrap_err().to_string();
     assert!(e.contains("sample_data records") && e.contains(".jpg"), "{e}");
 

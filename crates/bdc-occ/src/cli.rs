@@ -661,7 +661,8 @@ impl BenchPeakArgs {
 
 /// Synthesize a tiny world, train a small BDC-T on it, evaluate on held-out scenes, render;
 /// ends with `mIoU: NN.NN`. Lays out DIR/data, DIR/run, DIR/eval.json, DIR/predictions,
-/// DIR/renders. Run again on the same DIR, it reuses the world and continues the run.
+/// DIR/renders (with --stereo: DIR/run-4d, DIR/eval-4d.json, DIR/predictions-4d,
+/// DIR/renders-4d). Run again on the same DIR, it reuses the world and continues the run.
 #[derive(clap::Args)]
 pub struct DemoArgs {
     #[arg(long, default_value = "demo")]
@@ -671,6 +672,10 @@ pub struct DemoArgs {
     pub train_seconds: f64,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// The 4D-stereo model (BDC-T-4D at demo size: key, previous and stereo-reference frames,
+    /// the cost volume and the SID depth loss) instead of the single-frame one.
+    #[arg(long)]
+    pub stereo: bool,
 }
 
 impl DemoArgs {
@@ -678,7 +683,12 @@ impl DemoArgs {
         if !(self.train_seconds.is_finite() && self.train_seconds >= 0.0 && self.train_seconds <= 7.0 * 86400.0) {
             bail!("--train-seconds {}: expected 0 to one week", self.train_seconds);
         }
-        crate::demo::demo(&crate::demo::DemoOptions { out: self.out, train_seconds: self.train_seconds, seed: self.seed })?;
+        crate::demo::demo(&crate::demo::DemoOptions {
+            out: self.out,
+            train_seconds: self.train_seconds,
+            seed: self.seed,
+            stereo: self.stereo,
+        })?;
         Ok(())
     }
 }

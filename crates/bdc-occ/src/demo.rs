@@ -41,7 +41,12 @@ pub struct DemoOptions {
     pub out: std::path::PathBuf,
     pub train_seconds: f64,
     pub seed: u64,
+    /// The 4D-stereo demo network (`configs/demo-bdc-t-4d.toml`).
+    pub stereo: bool,
 }
+
+/// The 4D-stereo demo network (`demo --stereo`).
+pub const DEMO_4D_CONFIG: &str = include_str!("../../../configs/demo-bdc-t-4d.toml");
 
 pub fn demo(o: &DemoOptions) -> Result<f64> {
     let t0 = std::time::Instant::now();
@@ -57,12 +62,14 @@ pub fn demo(o: &DemoOptions) -> Result<f64> {
         println!("[1/4] reusing the world in {}", data.display());
     }
     // The demo's own files: the config is written once (an edited one is kept and used).
-    let config = o.out.join("demo-bdc-t.toml");
+    let (config_name, config_text, run_name) =
+        if o.stereo { ("demo-bdc-t-4d.toml", DEMO_4D_CONFIG, "run-4d") } else { ("demo-bdc-t.toml", DEMO_CONFIG, "run") };
+    let config = o.out.join(config_name);
     if !config.exists() {
-        std::fs::write(&config, DEMO_CONFIG).with_context(|| format!("cannot write {}", config.display()))?;
+        std::fs::write(&config, config_text).with_context(|| format!("cannot write {}", config.display()))?;
     }
-    println!("[2/4] training BDC-T (demo size) for about {:.0} s", o.train_seconds);
-    let run = o.out.join("run");
+    println!("[2/4] training BDC-T{} (demo size) for about {:.0} s", if o.stereo { "-4D" } else { "" }, o.train_seconds);
+    let run = o.out.join(run_name);
     let mut t = TrainOptions::new(config, data.clone(), run.clone());
     t.epochs = 1000;
     t.batch = 2;
@@ -80,19 +87,20 @@ pub fn demo(o: &DemoOptions) -> Result<f64> {
         println!("      {} iterations, loss {a:.3} -> {b:.3}", losses.len());
     }
     println!("[3/4] evaluating on the held-out scenes");
-    let predictions = o.out.join("predictions");
+    let predictions = o.out.join(if o.stereo { "predictions-4d" } else { "predictions" });
     let r = evaluate(&ModelSource::run(&run, true)?, &data, "val", Some(&predictions))?;
     print!("{}", r.table());
-    std::fs::write(o.out.join("eval.json"), serde_json::to_string_pretty(&r.to_json())?)?;
+    let eval_json = o.out.join(if o.stereo { "eval-4d.json" } else { "eval.json" });
+    std::fs::write(&eval_json, serde_json::to_string_pretty(&r.to_json())?)?;
     let baseline = height_majority_baseline(&data)?;
     println!("[4/4] rendering");
-    let renders = o.out.join("renders");
+    let renders = o.out.join(if o.stereo { "renders-4d" } else { "renders" });
     crate::render::viz(&data, &predictions, "val", Some(&run), &renders, 3)?;
     println!(
         "world {}\nrun {}\neval {}\npredictions {}\nrenders {}",
         data.display(),
         run.display(),
-        o.out.join("eval.json").display(),
+        eval_json.display(),
         predictions.display(),
         renders.display()
     );

@@ -22,11 +22,23 @@ pub struct ExportReport {
     pub checkpoint_bytes: u64,
 }
 
+/// The single-frame network of `net`: the 4D model is not lowered into the engine yet.
+fn single_frame(net: &bdc_nn::net::OccNet) -> Result<&bdc_nn::net::BevDetOcc> {
+    match net {
+        bdc_nn::net::OccNet::Single(n) => Ok(n),
+        bdc_nn::net::OccNet::Stereo(_) => {
+            anyhow::bail!(
+                "the 4D-stereo model (BEVStereo4DOCC) is not lowered into the engine yet; train and eval it in the training graph"
+            )
+        }
+    }
+}
+
 /// Lowers `src` (our safetensors run or the authors' `.pth`, loaded strictly) into `out`.
 pub fn export(src: &ModelSource, out: &Path) -> Result<ExportReport> {
     let config_text = std::fs::read_to_string(&src.config).with_context(|| format!("cannot read {}", src.config.display()))?;
     let (_, net) = load_net(src)?;
-    let engine = crate::lower::network(&net)?;
+    let engine = crate::lower::network(single_frame(&net)?)?;
     if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     }
@@ -170,7 +182,7 @@ pub struct Agreement {
 pub fn agreement(src: &ModelSource, data: &Path, split: &str) -> Result<Agreement> {
     let (cfg, net) = load_net(src)?;
     let device = Device::flex();
-    let deployed = Deployed { network: crate::lower::network(&net)?, config: cfg.clone() };
+    let deployed = Deployed { network: crate::lower::network(single_frame(&net)?)?, config: cfg.clone() };
     let stream = test_stream(&cfg, data, split, Some(true))?;
     let classes = deployed.network.head.num_classes;
     let isas = Isa::available();

@@ -8,7 +8,7 @@ use bdc_data::nuscenes::NuScenes;
 use bdc_data::occ3d::{Occ3dLabels, CLASS_NAMES, NUM_CLASSES};
 use bdc_data::pipeline::AugConfig;
 use bdc_nn::burn::tensor::Device;
-use bdc_nn::net::{BevDetOcc, NetConfig};
+use bdc_nn::net::{NetConfig, OccNet};
 use bdc_nn::state_dict::{self, LoadMode, StateDict};
 use serde_json::json;
 use std::path::{Path, PathBuf};
@@ -72,11 +72,11 @@ fn save_prediction(path: &Path, dims: [usize; 3], semantics: Vec<u8>) -> Result<
 }
 
 /// A model source loaded strictly into the training graph (flex).
-pub fn load_net(src: &ModelSource) -> Result<(NetConfig, BevDetOcc)> {
+pub fn load_net(src: &ModelSource) -> Result<(NetConfig, OccNet)> {
     let cfg = NetConfig::from_file(&src.config)?;
     let device = Device::flex();
     let sd = StateDict::from_file(&src.checkpoint)?;
-    let (net, _) = state_dict::load(BevDetOcc::new(&cfg.model, &device)?, &sd, LoadMode::Strict, &device)
+    let (net, _) = state_dict::load(OccNet::new(&cfg.model, &device)?, &sd, LoadMode::Strict, &device)
         .with_context(|| format!("loading {}", src.checkpoint.display()))?;
     Ok((cfg, net))
 }
@@ -88,7 +88,7 @@ pub fn test_stream(cfg: &NetConfig, data: &Path, split: &str, with_labels: Optio
     if tokens.is_empty() {
         bail!("{}: the {split} split is empty", data.display());
     }
-    let infos = Arc::new(tokens.iter().map(|t| ns.sample_info(t)).collect::<Result<Vec<_>, _>>()?);
+    let infos = Arc::new(crate::train::sample_infos(&ns, &tokens, cfg)?);
     let [h, w] = cfg.model.img_view_transformer.input_size;
     // Labels are loaded when asked, or (None) when every sample has them.
     let with_labels = with_labels.unwrap_or_else(|| infos.iter().all(|i| i.labels.is_file()));
@@ -97,6 +97,7 @@ pub fn test_stream(cfg: &NetConfig, data: &Path, split: &str, with_labels: Optio
         train: false,
         label_dims: Some(label_dims(cfg)),
         with_labels,
+        depth_range: None,
         seed: 0,
     };
     Ok(Prefetcher::new(infos.clone(), (0..infos.len()).collect(), popts, 2, 4))

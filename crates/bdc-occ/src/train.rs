@@ -11,8 +11,8 @@ use bdc_data::synth::world::Rng;
 use bdc_nn::burn::module::{Module, ModuleVisitor, Param};
 use bdc_nn::burn::optim::{AdamWConfig, GradientsParams};
 use bdc_nn::burn::tensor::{Device, Int, Tensor, TensorData};
-use bdc_nn::loss::occupancy_loss;
-use bdc_nn::net::{BevDetOcc, CameraGeometry, NetConfig};
+use bdc_nn::loss::{depth_loss, occupancy_loss};
+use bdc_nn::net::{CameraGeometry, NetConfig, OccNet};
 use bdc_nn::state_dict::{self, LoadMode, StateDict};
 use serde::{Deserialize, Serialize};
 use std::io::Write;
@@ -192,7 +192,9 @@ pub fn batch_inputs(samples: &[PreparedSample], device: &Device) -> (Tensor<5>, 
     for s in samples {
         imgs.extend_from_slice(&s.imgs);
     }
-    let x = Tensor::<5>::from_data(TensorData::new(imgs, [samples.len(), 6, 3, h as usize, w as usize]), device);
+    // 6 cameras, or 6 × 3 frames for the 4D model.
+    let images = samples[0].imgs.len() / (3 * (h * w) as usize);
+    let x = Tensor::<5>::from_data(TensorData::new(imgs, [samples.len(), images, 3, h as usize, w as usize]), device);
     (x, batch_geometry(samples))
 }
 
@@ -225,6 +227,21 @@ pub fn batch_labels(samples: &[PreparedSample], device: &Device) -> Result<(Tens
     ))
 }
 
+/// The samples of `tokens`: with their two earlier frames for the 4D model.
+pub fn sample_infos(ns: &NuScenes, tokens: &[String], cfg: &NetConfig) -> Result<Vec<bdc_data::nuscenes::SampleInfo>> {
+    let adjacent = if cfg.model.is_stereo() { 2 } else { 0 };
+    Ok(tokens
+        .iter()
+        .map(|t| if adjacent > 0 { ns.sample_sequence(t, adjacent) } else { ns.sample_info(t) })
+        .collect::<Result<Vec<_>, _>>()?)
+}
+
+/// The depth range of the 4D model's depth maps (`grid_config.depth`), `None` otherwise.
+pub fn depth_range(cfg: &NetConfig) -> Option<[f64; 2]> {
+    let d = cfg.model.img_view_transformer.grid_config.depth;
+    cfg.model.is_stereo().then_some([d[0], d[1]])
+}
+
 /// The label grid (X, Y, Z) a config predicts.
 pub fn label_dims(cfg: &NetConfig) -> [usize; 3] {
     let g = &cfg.model.img_view_transformer.grid_config;
@@ -247,9 +264,23 @@ fn ema_update(ema: &mut StateDict, current: &StateDict, decay: f64) {
     }
 }
 
+/// The 4D model's depth targets of a batch (the key frame's sparse depth maps).
+pub fn batch_depth_targets(samples: &[PreparedSample], lss: &bdc_nn::net::lss::LssConfig) -> Result<bdc_nn::loss::DepthTargets> {
+    let (h, w) = samples[0].input_size;
+    let mut gt = Vec::new();
+    for s in samples {
+        gt.extend_from_slice(s.gt_depth.as_deref().ok_or_else(|| anyhow!("sample {} has no depth map (no lidar sweep?)", s.token))?);
+    }
+    let cameras = gt.len() / (h * w) as usize;
+    Ok(bdc_nn::loss::DepthTargets::new(&gt, cameras, h as usize, w as usize, lss.downsample, lss))
+}
+
 /// What one optimizer step reports to the run's bookkeeping.
 struct StepRecord {
     loss: f64,
+    /// The two terms of the 4D model's loss (occupancy CE, SID depth BCE).
+    loss_occ: f64,
+    loss_depth: Option<f64>,
     lr: f64,
     grad_norm: f64,
     samples_per_s: f64,
@@ -260,6 +291,8 @@ struct StepRecord {
 #[derive(Clone)]
 struct EpochPlan {
     epoch: usize,
+    /// The 4D model's depth-loss weight (`loss_depth_weight`).
+    depth_weight: f64,
     order: Vec<usize>,
     iterations: usize,
     start_iteration: usize,
@@ -289,7 +322,7 @@ fn shard(plan: &EpochPlan, rank: usize, world: usize, batch: usize) -> Vec<usize
 /// gradients when there are several replicas), global-norm clipping, AdamW.
 #[allow(clippy::too_many_arguments)]
 fn run_epoch(
-    mut net: BevDetOcc,
+    mut net: OccNet,
     optim: &mut ModuleOptimizer,
     device: &Device,
     infos: &Arc<Vec<bdc_data::nuscenes::SampleInfo>>,
@@ -297,8 +330,8 @@ fn run_epoch(
     opts: &TrainOptions,
     plan: &EpochPlan,
     (rank, world): (usize, usize),
-    on_step: &mut dyn FnMut(&BevDetOcc, StepRecord) -> Result<()>,
-) -> Result<BevDetOcc> {
+    on_step: &mut dyn FnMut(&OccNet, StepRecord) -> Result<()>,
+) -> Result<OccNet> {
     let mut stream = Prefetcher::new(infos.clone(), shard(plan, rank, world, opts.batch), popts.clone(), opts.workers, 2 * opts.batch);
     for i in 0..plan.iterations {
         let mut batch = Vec::new();
@@ -316,7 +349,18 @@ fn run_epoch(
         let (x, geo) = batch_inputs(&batch, device);
         let (labels, mask) = batch_labels(&batch, device)?;
         let out = net.forward(x, &geo)?;
-        let loss = occupancy_loss(out.logits, labels, mask);
+        let occ = occupancy_loss(out.logits, labels, mask);
+        let loss_occ = occ.clone().into_scalar::<f32>() as f64;
+        // The 4D model adds the SID depth loss of its key frame (`loss_depth_weight`).
+        let (loss, loss_depth) = match out.depth {
+            Some(depth) => {
+                let targets = batch_depth_targets(&batch, net.lss())?;
+                let d = depth_loss(depth, &targets, plan.depth_weight);
+                let v = d.clone().into_scalar::<f32>() as f64;
+                (occ + d, Some(v))
+            }
+            None => (occ, None),
+        };
         let value = loss.clone().into_scalar::<f32>() as f64;
         if !value.is_finite() {
             bail!(
@@ -331,7 +375,7 @@ fn run_epoch(
         let lr = learning_rate(opts.lr, iteration, opts.warmup_iters, opts.warmup_ratio);
         net = optim.step(lr, net, grads);
         let samples_per_s = (batch.len() * world) as f64 / t0.elapsed().as_secs_f64();
-        on_step(&net, StepRecord { loss: value, lr, grad_norm, samples_per_s })?;
+        on_step(&net, StepRecord { loss: value, loss_occ, loss_depth, lr, grad_norm, samples_per_s })?;
     }
     Ok(net)
 }
@@ -407,13 +451,14 @@ pub fn train(opts: &TrainOptions) -> Result<Vec<f64>> {
     if tokens.is_empty() {
         bail!("{}: the train split is empty", opts.data.display());
     }
-    let infos = Arc::new(tokens.iter().map(|t| ns.sample_info(t)).collect::<Result<Vec<_>, _>>()?);
+    let infos = Arc::new(sample_infos(&ns, &tokens, &cfg)?);
     let [h, w] = cfg.model.img_view_transformer.input_size;
     let popts = PrepareOptions {
         aug: AugConfig::nuscenes((h as u32, w as u32)),
         train: true,
         label_dims: Some(label_dims(&cfg)),
         with_labels: true,
+        depth_range: depth_range(&cfg),
         seed: opts.seed,
     };
     // The data is checked before the run folder is written.
@@ -445,7 +490,8 @@ pub fn train(opts: &TrainOptions) -> Result<Vec<f64>> {
     device.seed(opts.seed);
     // Ids from key paths: the optimizer state saved with a checkpoint must find its
     // parameters again when a later process resumes the run.
-    let mut net = state_dict::with_path_ids(BevDetOcc::new(&cfg.model, &device)?);
+    let mut net = state_dict::with_path_ids(OccNet::new(&cfg.model, &device)?);
+    let depth_weight = cfg.model.img_view_transformer.loss_depth_weight.unwrap_or(0.05);
     let mut optim = new_optimizer(opts);
     let mut state = RunState { epoch: 0, iteration: 0, ema_updates: 0, seed: opts.seed };
     let mut ema = StateDict::default();
@@ -516,7 +562,7 @@ pub fn train(opts: &TrainOptions) -> Result<Vec<f64>> {
             order.swap(i, (rng.next_u64() % (i as u64 + 1)) as usize);
         }
         let iterations = opts.max_iters.map_or(per_epoch, |m| per_epoch.min(m.saturating_sub(state.iteration)));
-        let plan = EpochPlan { epoch, order, iterations, start_iteration: state.iteration };
+        let plan = EpochPlan { epoch, depth_weight, order, iterations, start_iteration: state.iteration };
         for (tx, _) in &workers {
             tx.send(plan.clone()).map_err(|_| anyhow!("a training replica stopped"))?;
         }
@@ -531,11 +577,14 @@ pub fn train(opts: &TrainOptions) -> Result<Vec<f64>> {
             state.ema_updates += 1;
             ema_update(&mut ema, &state_dict::collect(net), ema_decay(state.ema_updates));
             losses.push(r.loss);
-            writeln!(
-                metrics,
-                "{}",
-                serde_json::json!({"epoch": epoch + 1, "iter": state.iteration, "loss": r.loss, "lr": r.lr, "grad_norm": r.grad_norm, "samples_per_s": r.samples_per_s})
-            )?;
+            writeln!(metrics, "{}", {
+                let mut line = serde_json::json!({"epoch": epoch + 1, "iter": state.iteration, "loss": r.loss, "lr": r.lr, "grad_norm": r.grad_norm, "samples_per_s": r.samples_per_s});
+                if let Some(d) = r.loss_depth {
+                    line["loss_occ"] = serde_json::json!(r.loss_occ);
+                    line["loss_depth"] = serde_json::json!(d);
+                }
+                line
+            })?;
             bar.set_message(format!("loss {:.4} lr {:.2e} {:.2} samples/s", r.loss, r.lr, r.samples_per_s));
             bar.inc(1);
             Ok(())

@@ -325,3 +325,44 @@ fn export_then_infer_agrees_with_the_training_graph() {
     let err = bdc_occ::deploy::infer(&cut, world(), "val", None, bdc_engine::Isa::Scalar, true).err().expect("must fail");
     assert!(format!("{err:#}").contains("truncated"), "{err:#}");
 }
+
+/// The 4D-stereo demo network trains with both losses logged, resumes to the same weights as
+/// an uninterrupted run, and evaluates.
+#[test]
+fn the_4d_model_trains_resumes_and_evaluates() {
+    let _turn = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let config = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../configs/demo-bdc-t-4d.toml");
+    let four_d = |out: &Path| {
+        let mut o = options(out);
+        o.config = Some(config.clone());
+        o
+    };
+    let whole = tmp("4d-whole");
+    let mut o = four_d(&whole);
+    o.epochs = 2;
+    let losses = train(&o).unwrap();
+    assert_eq!(losses.len(), 2);
+    let lines: Vec<serde_json::Value> =
+        std::fs::read_to_string(whole.join("metrics.jsonl")).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    for l in &lines {
+        let (total, occ, depth) = (l["loss"].as_f64().unwrap(), l["loss_occ"].as_f64().unwrap(), l["loss_depth"].as_f64().unwrap());
+        assert!(depth > 0.0 && occ > 0.0 && ((occ + depth) - total).abs() < 1e-4 * total, "{l}");
+    }
+    // Resumed after epoch 1: the same weights as the uninterrupted run.
+    let split = tmp("4d-split");
+    let mut a = four_d(&split);
+    a.epochs = 1;
+    train(&a).unwrap();
+    let mut b = four_d(&split);
+    b.epochs = 2;
+    b.resume = true;
+    b.config = None;
+    train(&b).unwrap();
+    assert_same_weights(&whole, &split);
+    let r = evaluate(&ModelSource::run(&whole, true).unwrap(), world(), "val", None).unwrap();
+    assert_eq!(r.samples, 2);
+    assert!(r.miou().is_finite());
+    // The engine does not take the 4D model yet: export says so.
+    let err = bdc_occ::deploy::export(&ModelSource::run(&whole, true).unwrap(), &tmp("4d-export").join("m.bdc")).map(|_| ()).unwrap_err();
+    assert!(err.to_string().contains("4D"), "{err}");
+}

@@ -10,6 +10,7 @@ pub mod family;
 pub mod fpn;
 pub mod head;
 pub mod lss;
+pub mod occ_net;
 pub mod resnet;
 pub mod validate;
 
@@ -19,4 +20,5 @@ pub use config::{ModelConfig, NetConfig};
 pub use family::{BinaryRecipe, Family};
 pub use fpn::CustomFpn;
 pub use lss::CameraGeometry;
+pub use occ_net::{OccNet, OccOutput};
 pub use resnet::{ResNet, ResNetConfig};
