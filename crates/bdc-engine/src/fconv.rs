@@ -17,6 +17,8 @@ pub struct FloatConv {
     pub k: usize,
     pub stride: usize,
     pub pad: usize,
+    /// Tap spacing: 1, except the 4D depth net's ASPP (6, 12, 18 with `pad = dilation`).
+    pub dilation: usize,
     panels: Vec<f32>,
     pub bias: Vec<f32>,
     /// The weights as bf16 AMX tiles `(tiles, kpad, copad)`, made on the first AMX bf16 run.
@@ -28,7 +30,7 @@ pub struct FloatConv {
 /// Equal convs are equal whether or not their bf16 copy has been made.
 impl PartialEq for FloatConv {
     fn eq(&self, o: &Self) -> bool {
-        (self.co, self.ci, self.k, self.stride, self.pad) == (o.co, o.ci, o.k, o.stride, o.pad)
+        (self.co, self.ci, self.k, self.stride, self.pad, self.dilation) == (o.co, o.ci, o.k, o.stride, o.pad, o.dilation)
             && self.panels == o.panels
             && self.bias == o.bias
     }
@@ -205,7 +207,7 @@ impl FloatConv {
     /// From folded weights `[tap][ci][co]` and the bias (the deploy file).
     pub fn new(co: usize, ci: usize, k: usize, stride: usize, pad: usize, weight: Vec<f32>, bias: Vec<f32>) -> Self {
         let panels = sgemm::pack(&weight, k * k * ci, co);
-        Self { co, ci, k, stride, pad, panels, bias, bf16: std::sync::OnceLock::new(), bf16_pairs: std::sync::OnceLock::new() }
+        Self { co, ci, k, stride, pad, dilation: 1, panels, bias, bf16: std::sync::OnceLock::new(), bf16_pairs: std::sync::OnceLock::new() }
     }
 
     /// The folded weights, `[tap][ci][co]` row-major (unpacked from the panels).
@@ -222,8 +224,19 @@ impl FloatConv {
         self.k * self.k * self.ci
     }
 
+    /// The same conv with its taps `dilation` pixels apart.
+    pub fn with_dilation(mut self, dilation: usize) -> Self {
+        self.dilation = dilation.max(1);
+        self
+    }
+
+    /// The span of the kernel in input pixels.
+    fn span(&self) -> usize {
+        self.dilation * (self.k - 1) + 1
+    }
+
     pub fn out_size(&self, h: usize, w: usize) -> (usize, usize) {
-        ((h + 2 * self.pad - self.k) / self.stride + 1, (w + 2 * self.pad - self.k) / self.stride + 1)
+        ((h + 2 * self.pad - self.span()) / self.stride + 1, (w + 2 * self.pad - self.span()) / self.stride + 1)
     }
 
     /// Output pixels per GEMM tile for `m` pixels in all: at most 252 (18 register tiles, so a
@@ -402,8 +415,8 @@ impl FloatConv {
                         let mut acc = self.bias[o] as f64;
                         for ky in 0..self.k {
                             for kx in 0..self.k {
-                                let iy = (oy * self.stride + ky) as isize - self.pad as isize;
-                                let ix = (ox * self.stride + kx) as isize - self.pad as isize;
+                                let iy = (oy * self.stride + ky * self.dilation) as isize - self.pad as isize;
+                                let ix = (ox * self.stride + kx * self.dilation) as isize - self.pad as isize;
                                 if iy < 0 || ix < 0 || iy >= x.h as isize || ix >= x.w as isize {
                                     continue;
                                 }
@@ -464,6 +477,24 @@ fn for_each_run(x: &Tensor, conv: &FloatConv, ho: usize, wo: usize, m: usize, mu
     let (k, ci) = (conv.k, conv.ci);
     let (b, rem) = (m / (ho * wo), m % (ho * wo));
     let (oy, ox) = (rem / wo, rem % wo);
+    if conv.dilation > 1 {
+        // Dilated taps are not adjacent pixels: one run per tap.
+        let d = conv.dilation;
+        for ky in 0..k {
+            let iy = (oy * conv.stride + ky * d) as isize - conv.pad as isize;
+            for kx in 0..k {
+                let ix = (ox * conv.stride + kx * d) as isize - conv.pad as isize;
+                let start = (ky * k + kx) * ci;
+                if iy < 0 || ix < 0 || iy >= x.h as isize || ix >= x.w as isize {
+                    f(start, ci, None);
+                } else {
+                    let q = (b * x.h + iy as usize) * x.w + ix as usize;
+                    f(start, ci, Some(&x.data[q * ci..(q + 1) * ci]));
+                }
+            }
+        }
+        return;
+    }
     let ix0 = (ox * conv.stride) as isize - conv.pad as isize;
     let kx_lo = (-ix0).clamp(0, k as isize) as usize;
     let kx_hi = (x.w as isize - ix0).clamp(kx_lo as isize, k as isize) as usize;

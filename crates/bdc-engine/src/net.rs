@@ -187,16 +187,21 @@ pub struct ResNet {
 
 impl ResNet {
     pub fn forward(&self, x: &Tensor) -> Vec<Tensor> {
+        self.forward_stages(x, &self.out_indices)
+    }
+
+    /// The outputs of the stages `indices`, running no stage past the last of them.
+    pub fn forward_stages(&self, x: &Tensor, indices: &[usize]) -> Vec<Tensor> {
         let mut h = ops::max_pool3s2(&self.stem.forward(x, Epilogue { residual: None, relu: true }));
         let mut outs = Vec::new();
         for (k, stage) in self.stages.iter().enumerate() {
             for b in stage {
                 h = b.forward(&h);
             }
-            if self.out_indices.contains(&k) {
+            if indices.contains(&k) {
                 outs.push(h.clone());
             }
-            if self.out_indices.iter().all(|&i| i <= k) {
+            if indices.iter().all(|&i| i <= k) {
                 break;
             }
         }
@@ -298,8 +303,21 @@ impl ViewTransformer {
     /// The depth net with the softmax over its first `D` channels (the rest is the context).
     pub fn depth_and_context(&self, feat: &Tensor) -> Tensor {
         let mut x = self.depth_net.forward(feat, Epilogue::default());
-        let d = self.depth_bins;
-        let stride = d + self.out_channels;
+        softmax_depth(&mut x, self.depth_bins, self.out_channels);
+        x
+    }
+
+    /// Sum-pools `depth ⊗ context` (from `depth_and_context`, all cameras) into the BEV grid.
+    pub fn pool(&self, x: &Tensor, plan: &PoolPlan, batch: usize) -> Tensor {
+        pool_bev(x, plan, batch, self.depth_bins, self.out_channels, self.grid)
+    }
+}
+
+/// The softmax over the first `d` channels of every pixel of `x` (`d` depth logits, then `c`
+/// context channels), in place.
+pub fn softmax_depth(x: &mut Tensor, d: usize, c: usize) {
+    {
+        let stride = d + c;
         x.data.par_chunks_mut(stride).for_each(|px| {
             let depth = &mut px[..d];
             let max = depth.iter().cloned().fold(f32::NEG_INFINITY, f32::max);
@@ -312,14 +330,15 @@ impl ViewTransformer {
                 *v /= sum;
             }
         });
-        x
     }
+}
 
-    /// Sum-pools `depth ⊗ context` (from `depth_and_context`, all cameras) into the BEV grid.
-    pub fn pool(&self, x: &Tensor, plan: &PoolPlan, batch: usize) -> Tensor {
-        let (d, c) = (self.depth_bins, self.out_channels);
+/// Sum-pools `depth ⊗ context` (`x` from [`softmax_depth`], all cameras) into the BEV grid
+/// `[dx, dy, dz]` along `plan`: the BEV map `(B, Dy, Dx, Dz·C)`.
+pub fn pool_bev(x: &Tensor, plan: &PoolPlan, batch: usize, d: usize, c: usize, grid: [usize; 3]) -> Tensor {
+    {
         let stride = d + c;
-        let [dx, dy, dz] = self.grid;
+        let [dx, dy, dz] = grid;
         assert_eq!(plan.cells, batch * dz * dy * dx, "pool plan does not match the grid");
         // Cell rows (B, Dz, Dy, Dx) × C, gathered per cell in parallel.
         let mut rows = vec![0.0f32; plan.cells * c];

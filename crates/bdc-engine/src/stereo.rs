@@ -161,6 +161,34 @@ pub struct CostVolume {
 /// The cost volume of `curr` against the adjacent frame's `prev`, both `(B·N, C, h, w)` f32
 /// (NCHW, batch-major cameras), along `plan`. Cameras run in parallel.
 pub fn cost_volume(plan: &StereoPlan, prev: &[f32], curr: &[f32], channels: usize, bias: f32, keep_warped: bool) -> Result<CostVolume> {
+    cost_volume_in::<false>(plan, prev, curr, channels, bias, keep_warped)
+}
+
+/// [`cost_volume`] on NHWC features `(B·N, h, w, C)` (the engine's layout), returning the
+/// cost volume NHWC too, `(B·N, h, w, D)`: the same sums in the same order.
+pub fn cost_volume_nhwc(plan: &StereoPlan, prev: &[f32], curr: &[f32], channels: usize, bias: f32) -> Result<Vec<f32>> {
+    let cv = cost_volume_in::<true>(plan, prev, curr, channels, bias, false)?;
+    let (d, plane) = (plan.depth, plan.h * plan.w);
+    let mut out = vec![0.0f32; cv.cost_volume.len()];
+    for (cam, src) in cv.cost_volume.chunks(d * plane).enumerate() {
+        let dst = &mut out[cam * d * plane..(cam + 1) * d * plane];
+        for k in 0..d {
+            for p in 0..plane {
+                dst[p * d + k] = src[k * plane + p];
+            }
+        }
+    }
+    Ok(out)
+}
+
+fn cost_volume_in<const NHWC: bool>(
+    plan: &StereoPlan,
+    prev: &[f32],
+    curr: &[f32],
+    channels: usize,
+    bias: f32,
+    keep_warped: bool,
+) -> Result<CostVolume> {
     use rayon::prelude::*;
     let (cams, d, h, w) = (plan.cameras, plan.depth, plan.h, plan.w);
     let plane = h * w;
@@ -196,10 +224,11 @@ pub fn cost_volume(plan: &StereoPlan, prev: &[f32], curr: &[f32], channels: usiz
             let prev = &prev[cam * channels * plane..(cam + 1) * channels * plane];
             let curr = &curr[cam * channels * plane..(cam + 1) * channels * plane];
             let taps = &plan.taps[cam * per_cam..(cam + 1) * per_cam];
+            // Element (channel c, pixel i) of a camera's feature in either layout.
+            let at = |f: &[f32], c: usize, i: usize| if NHWC { f[i * channels + c] } else { f[c * plane + i] };
             let sample = |c: usize, t: &[(u32, f32); 4]| -> f32 {
-                let p = &prev[c * plane..(c + 1) * plane];
                 // nw, ne, sw, se in grid_sample's order; off-map taps weigh 0.
-                t.iter().fold(0.0f32, |acc, &(i, wt)| acc + p[i as usize] * wt)
+                t.iter().fold(0.0f32, |acc, &(i, wt)| acc + at(prev, c, i as usize) * wt)
             };
             for (s, t) in taps.iter().enumerate() {
                 let (y, x) = ((s / w) % h, s % w);
@@ -214,7 +243,7 @@ pub fn cost_volume(plan: &StereoPlan, prev: &[f32], curr: &[f32], channels: usiz
                         if c == test_channel {
                             inv[s] = v == 0.0;
                         }
-                        group += (curr[c * plane + y * w + x] - v).abs();
+                        group += (at(curr, c, y * w + x) - v).abs();
                     }
                     cost += group;
                 }

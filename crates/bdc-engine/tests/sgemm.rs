@@ -83,3 +83,27 @@ fn weight_rows_walk_the_panels_in_channel_order() {
         assert_eq!(row, w[kk * co..(kk + 1) * co]);
     }
 }
+
+/// Dilated float convs (the 4D depth net's ASPP: 3×3 with dilation = padding 6, 12, 18, on
+/// maps smaller than the dilation) against the direct reference, with and without the epilogue.
+#[test]
+fn dilated_float_convs_match_the_reference() {
+    use bdc_engine::fconv::{Epilogue, FloatConv};
+    use bdc_engine::Tensor;
+    let mut rng = Rng::new(21);
+    for &(n, h, w, ci, co, dil) in
+        &[(1usize, 3usize, 11usize, 8usize, 5usize, 6usize), (2, 7, 9, 3, 16, 2), (1, 16, 44, 17, 33, 12), (1, 5, 5, 4, 4, 18)]
+    {
+        let x = Tensor::from_vec(n, h, w, ci, rng.vec(n * h * w * ci));
+        let conv = FloatConv::from_oihw(&rng.vec(co * ci * 9), Some(&rng.vec(co)), None, co, ci, 3, 1, dil).with_dilation(dil);
+        assert_eq!(conv.out_size(h, w), (h, w), "padding = dilation keeps the size");
+        let residual = rng.vec(n * h * w * co);
+        for epi in [Epilogue::default(), Epilogue { residual: Some(&residual), relu: true }] {
+            let want = conv.reference(&x, epi);
+            let got = conv.forward(&x, epi);
+            assert_eq!(got.shape(), want.shape());
+            let worst = got.data.iter().zip(&want.data).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+            assert!(worst < 1e-4, "dilation {dil}, {h}×{w}×{ci} → {co}: max diff {worst}");
+        }
+    }
+}

@@ -389,8 +389,11 @@ fn run_engine_fixture(json_path: &Path) -> Result<Outcome> {
     if kind == "BEVDetOCC" {
         return run_engine_network_fixture(&json, &pth);
     }
-    if matches!(kind, "BEVStereo4DOCC" | "DepthNet.calculate_cost_volumn" | "LSSViewTransformerBEVDepth.get_depth_loss") {
-        return Ok(Outcome::Skipped(format!("`{kind}`: the 4D model is not lowered into the engine yet (issue 12)")));
+    match kind {
+        "BEVStereo4DOCC" => return crate::fixtures4d::run_engine_network(&json, &pth),
+        "DepthNet.calculate_cost_volumn" => return crate::fixtures4d::run_engine_cost_volume(&json, &pth),
+        "LSSViewTransformerBEVDepth.get_depth_loss" => return Ok(Outcome::Skipped("a training loss (the engine has no losses)".into())),
+        _ => {}
     }
     let weights = StateDict::from_pth_key(&pth, Some("state_dict"))?;
     let inputs = StateDict::from_pth_key(&pth, Some("inputs"))?;

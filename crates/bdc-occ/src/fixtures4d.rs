@@ -225,3 +225,110 @@ pub fn run_depth_loss(json: &Value, pth: &Path) -> Result<Outcome> {
     }
     Ok(done(c))
 }
+
+/// A whole 4D network through the engine on every ISA path: the frames' stereo features, necks,
+/// cost volumes, depth probabilities, BEVs and pre-processed BEVs, `bev_cat` and the logits
+/// within tolerance, the argmax except at near-ties, and the logits identical across paths.
+pub fn run_engine_network(json: &Value, pth: &Path) -> Result<Outcome> {
+    use bdc_engine::{Isa, Tensor as EngineTensor};
+    let cfg = NetConfig::from_fixture_args(json.get("args").unwrap_or(&Value::Null))?;
+    let device = Device::flex();
+    let (weights, inputs, outputs) = parts(pth)?;
+    let (net, _) = bdc_nn::state_dict::load(BevStereo4DOcc::new(&cfg.model, &device)?, &weights, LoadMode::Strict, &device)?;
+    let engine = crate::lower::stereo_network(&net)?;
+    let imgs = inputs.get("imgs").ok_or_else(|| anyhow!("inputs lack `imgs`"))?;
+    let [b, n3, c, h, w] = imgs.shape[..] else { bail!("imgs must be (B, 3·N, 3, H, W), got {:?}", imgs.shape) };
+    let n = n3 / 3;
+    // Camera-major `n·3 + f` → one NHWC batch per frame.
+    let plane = c * h * w;
+    let frame = |f: usize| {
+        let mut v = Vec::with_capacity(b * n * plane);
+        for bi in 0..b {
+            for ni in 0..n {
+                let i = bi * n3 + ni * 3 + f;
+                v.extend_from_slice(&imgs.values[i * plane..(i + 1) * plane]);
+            }
+        }
+        EngineTensor::from_nchw(b * n, c, h, w, &v)
+    };
+    let xs = [frame(0), frame(1), frame(2)];
+    let geo = StereoGeometry::from_frame_major(&geometry_from_inputs(&inputs)?, n)?;
+    let mut ck = Checker::new(tolerance(json));
+    let mut first: Option<Vec<f32>> = None;
+    let d = engine.depth_net.depth_bins;
+    for isa in Isa::available() {
+        let out =
+            engine.forward(isa, [&xs[0], &xs[1], &xs[2]], [&geo.frames[0], &geo.frames[1], &geo.frames[2]]).map_err(|e| anyhow!(e))?;
+        let mut named = |name: &str, got: Vec<f32>| {
+            if let Some(reference) = outputs.get(name) {
+                ck.check(&format!("{name} ({isa})"), &got, reference);
+            }
+        };
+        for f in 0..2 {
+            let (im, bev) = (&out.frames[f], &out.bevs[f]);
+            named(&format!("frame{f}.stereo_feat"), im.stereo_feat.to_nchw());
+            named(&format!("frame{f}.neck"), im.neck.to_nchw());
+            named(&format!("frame{f}.cost_volume"), im.cost_volume.to_nchw());
+            let dn = bev.depth_net.to_nchw();
+            let per = bev.depth_net.h * bev.depth_net.w;
+            let ch = bev.depth_net.c;
+            named(&format!("frame{f}.depth"), (0..bev.depth_net.n).flat_map(|k| dn[k * ch * per..(k * ch + d) * per].to_vec()).collect());
+            named(&format!("frame{f}.bev"), bev.bev.to_nchw());
+            named(&format!("frame{f}.pre_process"), bev.pre_process.to_nchw());
+        }
+        named("bev_cat", out.bev_cat.to_nchw());
+        named("occ_logits", out.logits.clone());
+        if let (Some(ref_logits), Some(ref_argmax)) = (outputs.get("occ_logits"), outputs.get("occ_argmax")) {
+            let bad = crate::fixtures::argmax_mismatches(&out.logits, ref_logits, ref_argmax, ck.tol);
+            if bad > 0 {
+                ck.failures.push(format!("occ_argmax ({isa}): {bad} voxel(s) differ beyond near-ties"));
+            }
+        }
+        match &first {
+            None => first = Some(out.logits),
+            Some(f) if *f != out.logits => ck.failures.push(format!("{isa}: logits differ from the {} path", Isa::Scalar)),
+            _ => {}
+        }
+    }
+    if !ck.compared.iter().any(|k| k.starts_with("occ_logits")) {
+        ck.failures.push("no occ_logits to compare".into());
+    }
+    Ok(done(ck))
+}
+
+/// The cost volume through the engine's NHWC path: the same values as the reference layout.
+pub fn run_engine_cost_volume(json: &Value, pth: &Path) -> Result<Outcome> {
+    // The NCHW run (the training graph's) must pass first; then the NHWC path must give the
+    // same cost volume bit for bit.
+    let nchw = run_cost_volume(json, pth)?;
+    let (_, inputs, _) = parts(pth)?;
+    let get = |k: &str| inputs.get(k).ok_or_else(|| anyhow!("inputs lack `{k}`"));
+    let (prev, curr, fr) = (get("prev")?, get("curr")?, get("frustum")?);
+    let [cams, ch, h, w] = prev.shape[..] else { bail!("prev must be (B·N, C, H, W)") };
+    let d = fr.shape[0];
+    let frustum: Vec<[f64; 3]> = fr.values.chunks(3).map(|p| [p[0] as f64, p[1] as f64, p[2] as f64]).collect();
+    let k2s = mats::<4, 4>(get("k2s_sensor")?)?;
+    let intrins = mats::<3, 3>(get("intrins")?)?;
+    let post_rots = mats::<3, 3>(get("post_rots")?)?;
+    let pt = get("post_trans")?;
+    let post_trans: Vec<Vec<[f64; 3]>> = (0..pt.shape[0])
+        .map(|b| (0..pt.shape[1]).map(|n| std::array::from_fn(|i| pt.values[(b * pt.shape[1] + n) * 3 + i] as f64)).collect())
+        .collect();
+    let plan = StereoPlan::new(
+        &StereoCalibration { k2s: &k2s, intrins: &intrins, post_rots: &post_rots, post_trans: &post_trans },
+        &frustum,
+        d,
+        h,
+        w,
+    )?;
+    let bias = json.pointer("/args/bias").and_then(Value::as_f64).unwrap_or(5.0) as f32;
+    let to_nhwc = |v: &[f32]| bdc_engine::Tensor::from_nchw(cams, ch, h, w, v).data;
+    let nhwc = stereo::cost_volume_nhwc(&plan, &to_nhwc(&prev.values), &to_nhwc(&curr.values), ch, bias)?;
+    let reference = stereo::cost_volume(&plan, &prev.values, &curr.values, ch, bias, false)?.cost_volume;
+    let back = bdc_engine::Tensor::from_vec(cams, h, w, d, nhwc).to_nchw();
+    Ok(match nchw {
+        Outcome::Passed(dev) if back == reference => Outcome::Passed(dev),
+        Outcome::Passed(_) => Outcome::Failed("the NHWC cost volume differs from the NCHW one".into(), Default::default()),
+        other => other,
+    })
+}

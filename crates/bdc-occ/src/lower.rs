@@ -163,7 +163,7 @@ fn float_conv(sd: &StateDict, prefix: &str, conv: &Conv2d, bn_prefix: Option<&st
     let (co, ci, k) = conv_shape(w, &key(prefix, "weight"))?;
     let bias = if conv.bias.is_some() { Some(get(sd, prefix, "bias", Some(&[co]))?.values.as_slice()) } else { None };
     let affine = bn_prefix.map(|p| bn(sd, p, co)).transpose()?;
-    Ok(FloatConv::from_oihw(&w.values, bias, affine.as_ref(), co, ci, k, conv.stride, conv.padding))
+    Ok(FloatConv::from_oihw(&w.values, bias, affine.as_ref(), co, ci, k, conv.stride, conv.padding).with_dilation(conv.dilation))
 }
 
 /// The sign in front of a unit: `k·x + b` (redistribution) or `x + b` (learnable bias).
@@ -382,12 +382,10 @@ pub fn any_module(sd: &StateDict, prefix: &str, m: &AnyModule) -> Result<StageBl
     }
 }
 
-/// Lowers a whole network (its weights as `net` holds them).
-pub fn network(net: &BevDetOcc) -> Result<Network> {
-    let sd = bdc_nn::state_dict::collect(net);
-    let sd = &sd;
+/// The float image backbone (mmdet's ResNet).
+fn lower_resnet(sd: &StateDict, backbone: &ImgBackbone) -> Result<ResNet> {
     // Image backbone: mmdet's ResNet (float).
-    let ImgBackbone::Float(r) = &net.img_backbone else {
+    let ImgBackbone::Float(r) = backbone else {
         bail!("the engine does not lower the binarized image backbone of BDC-S yet");
     };
     let mut stages = Vec::new();
@@ -413,12 +411,16 @@ pub fn network(net: &BevDetOcc) -> Result<Network> {
         }
         stages.push(out);
     }
-    let img_backbone = ResNet {
+    Ok(ResNet {
         stem: float_conv(sd, "img_backbone.conv1", &r.conv1, Some("img_backbone.bn1"))?,
         stages,
         out_indices: r.out_indices.clone(),
-    };
-    let img_neck = match &net.img_neck {
+    })
+}
+
+/// The image neck (float `CustomFPN` or the binary one).
+fn lower_img_neck(sd: &StateDict, neck: &NnImgNeck) -> Result<ImgNeck> {
+    Ok(match neck {
         NnImgNeck::Float(n) => ImgNeck::Float {
             laterals: n
                 .lateral_convs
@@ -449,20 +451,17 @@ pub fn network(net: &BevDetOcc) -> Result<Network> {
             }
             ImgNeck::Binary { laterals, fpn: any_unit(sd, "img_neck.fpn_convs.0", &n.fpn_convs[0])? }
         }
-    };
-    let vt = &net.img_view_transformer;
-    let view_transformer = ViewTransformer {
-        depth_net: float_conv(sd, "img_view_transformer.depth_net", &vt.depth_net, None)?,
-        depth_bins: vt.depth_bins,
-        out_channels: vt.out_channels,
-        grid: vt.grid_size,
-        lss: net.lss.clone(),
-    };
+    })
+}
+
+/// The stages of a `CustomResNet`-style BEV net at `prefix` (the BEV encoder backbone, the 4D
+/// model's `pre_process_net`).
+fn lower_stages(sd: &StateDict, prefix: &str, layers: &[Vec<NnStageBlock>]) -> Result<Vec<Vec<StageBlock>>> {
     let mut bev_backbone = Vec::new();
-    for (i, stage) in net.img_bev_encoder_backbone.layers.iter().enumerate() {
+    for (i, stage) in layers.iter().enumerate() {
         let mut blocks = Vec::new();
         for (j, b) in stage.iter().enumerate() {
-            let p = format!("img_bev_encoder_backbone.layers.{i}.{j}");
+            let p = format!("{prefix}.layers.{i}.{j}");
             blocks.push(match b {
                 NnStageBlock::Float(f) => StageBlock::Float(FloatBlock {
                     convs: vec![
@@ -476,7 +475,11 @@ pub fn network(net: &BevDetOcc) -> Result<Network> {
         }
         bev_backbone.push(blocks);
     }
-    let neck = &net.img_bev_encoder_neck;
+    Ok(bev_backbone)
+}
+
+/// The BEV neck (`FPN_LSS` or a binary `_Up` neck).
+fn lower_bev_neck(sd: &StateDict, neck: &bdc_nn::net::bev_neck::BevNeck) -> Result<BevNeck> {
     let neck_layers = |name: &str, layers: &[NnNeckLayer]| -> Result<Vec<NeckLayer>> {
         let mut out: Vec<NeckLayer> = Vec::new();
         for (i, l) in layers.iter().enumerate() {
@@ -501,12 +504,15 @@ pub fn network(net: &BevDetOcc) -> Result<Network> {
         }
         Ok(out)
     };
-    let bev_neck = BevNeck {
+    Ok(BevNeck {
         up: neck.up.iter().enumerate().map(|(i, u)| any_unit(sd, &format!("img_bev_encoder_neck.up.{i}"), u)).collect::<Result<_>>()?,
         conv: neck_layers("conv", &neck.conv)?,
         up2: neck_layers("up2", &neck.up2)?,
-    };
-    let head = &net.occ_head;
+    })
+}
+
+/// The occupancy head.
+fn lower_head(sd: &StateDict, head: &bdc_nn::net::head::OccHead) -> Result<OccHead> {
     let final_conv = match &head.final_conv {
         NnFinalConv::Float(c) => FinalConv::Float(float_conv(sd, "occ_head.final_conv.conv", &c.conv, None)?),
         NnFinalConv::Binary(u) => FinalConv::Binary(any_unit(sd, "occ_head.final_conv", u)?),
@@ -519,14 +525,127 @@ pub fn network(net: &BevDetOcc) -> Result<Network> {
         let b = get(sd, &p, "bias", Some(&[out]))?;
         Ok(FloatConv::from_oihw(&w.values, Some(&b.values), None, out, inp, 1, 1, 0))
     };
+    Ok(OccHead { final_conv, hidden: linear(0)?, out: linear(2)?, dz: head.dz, num_classes: head.num_classes })
+}
+
+/// Lowers a whole network (its weights as `net` holds them).
+pub fn network(net: &BevDetOcc) -> Result<Network> {
+    let sd = bdc_nn::state_dict::collect(net);
+    let sd = &sd;
+    let vt = &net.img_view_transformer;
+    let view_transformer = ViewTransformer {
+        depth_net: float_conv(sd, "img_view_transformer.depth_net", &vt.depth_net, None)?,
+        depth_bins: vt.depth_bins,
+        out_channels: vt.out_channels,
+        grid: vt.grid_size,
+        lss: net.lss.clone(),
+    };
     Ok(Network {
-        img_backbone,
-        img_neck,
+        img_backbone: lower_resnet(sd, &net.img_backbone)?,
+        img_neck: lower_img_neck(sd, &net.img_neck)?,
         view_transformer,
-        bev_backbone,
-        bev_neck,
-        head: OccHead { final_conv, hidden: linear(0)?, out: linear(2)?, dz: head.dz, num_classes: head.num_classes },
+        bev_backbone: lower_stages(sd, "img_bev_encoder_backbone", &net.img_bev_encoder_backbone.layers)?,
+        bev_neck: lower_bev_neck(sd, &net.img_bev_encoder_neck)?,
+        head: lower_head(sd, &net.occ_head)?,
         input_size: net.lss.input_size,
+    })
+}
+
+/// `nn.Linear` at `prefix` as a 1×1 conv.
+fn linear_conv(sd: &StateDict, prefix: &str) -> Result<FloatConv> {
+    let w = get(sd, prefix, "weight", None)?;
+    let [out, inp] = w.shape[..] else { bail!("`{prefix}.weight` has shape {:?}, expected (out, in)", w.shape) };
+    let b = get(sd, prefix, "bias", Some(&[out]))?;
+    Ok(FloatConv::from_oihw(&w.values, Some(&b.values), None, out, inp, 1, 1, 0))
+}
+
+/// The 4D model's stereo depth net (float; BN folded into every conv).
+fn lower_stereo_depth_net(
+    sd: &StateDict,
+    dn: &bdc_nn::net::depthnet::DepthNet,
+    depth_bins: usize,
+    context: usize,
+) -> Result<bdc_engine::stereo_net::StereoDepthNet> {
+    use bdc_engine::stereo_net::{Aspp, DepthBlock, StereoDepthNet, TwoLayer};
+    use bdc_nn::net::depthnet::{DepthConvLayer, PoolLayer};
+    let p = "img_view_transformer.depth_net";
+    fn conv_of(layers: &[ConvOrNorm], i: usize) -> Result<&Conv2d> {
+        match layers.get(i) {
+            Some(ConvOrNorm::Conv(c)) => Ok(c),
+            _ => bail!("depth net: layer {i} is not a conv"),
+        }
+    }
+    let two = |a: &str, b: &str| -> Result<TwoLayer> { Ok(TwoLayer { first: linear_conv(sd, a)?, second: linear_conv(sd, b)? }) };
+    let se = |name: &str, se: &bdc_nn::net::depthnet::SeLayer| -> Result<TwoLayer> {
+        Ok(TwoLayer {
+            first: float_conv(sd, &format!("{p}.{name}.conv_reduce"), &se.conv_reduce, None)?,
+            second: float_conv(sd, &format!("{p}.{name}.conv_expand"), &se.conv_expand, None)?,
+        })
+    };
+    let mut blocks = Vec::new();
+    let (mut aspp, mut out) = (None, None);
+    for (i, layer) in dn.depth_conv.iter().enumerate() {
+        let q = format!("{p}.depth_conv.{i}");
+        match layer {
+            DepthConvLayer::Block(b) => blocks.push(DepthBlock {
+                conv1: float_conv(sd, &key(&q, "conv1"), &b.conv1, Some(&key(&q, "bn1")))?,
+                conv2: float_conv(sd, &key(&q, "conv2"), &b.conv2, Some(&key(&q, "bn2")))?,
+                downsample: b.downsample.as_ref().map(|d| float_conv(sd, &key(&q, "downsample"), d, None)).transpose()?,
+            }),
+            DepthConvLayer::Aspp(a) => {
+                let branches = [&a.aspp1, &a.aspp2, &a.aspp3, &a.aspp4]
+                    .iter()
+                    .enumerate()
+                    .map(|(j, br)| {
+                        float_conv(sd, &format!("{q}.aspp{}.atrous_conv", j + 1), &br.atrous_conv, Some(&format!("{q}.aspp{}.bn", j + 1)))
+                    })
+                    .collect::<Result<Vec<_>>>()?;
+                let pool_conv = match (a.global_avg_pool.get(1), a.global_avg_pool.get(2)) {
+                    (Some(PoolLayer::Conv(c)), Some(PoolLayer::Norm(_))) => {
+                        float_conv(sd, &format!("{q}.global_avg_pool.1"), c, Some(&format!("{q}.global_avg_pool.2")))?
+                    }
+                    _ => bail!("`{q}.global_avg_pool`: expected pool, conv, BN, ReLU"),
+                };
+                aspp = Some(Aspp { branches, pool_conv, conv1: float_conv(sd, &key(&q, "conv1"), &a.conv1, Some(&key(&q, "bn1")))? });
+            }
+            DepthConvLayer::Conv(c) => out = Some(float_conv(sd, &q, c, None)?),
+        }
+    }
+    Ok(StereoDepthNet {
+        camera_bn: bn(sd, &format!("{p}.bn"), bdc_nn::net::depthnet::MLP_INPUT)?,
+        reduce_conv: float_conv(sd, &format!("{p}.reduce_conv.0"), conv_of(&dn.reduce_conv, 0)?, Some(&format!("{p}.reduce_conv.1")))?,
+        context_conv: float_conv(sd, &format!("{p}.context_conv"), &dn.context_conv, None)?,
+        depth_mlp: two(&format!("{p}.depth_mlp.fc1"), &format!("{p}.depth_mlp.fc2"))?,
+        depth_se: se("depth_se", &dn.depth_se)?,
+        context_mlp: two(&format!("{p}.context_mlp.fc1"), &format!("{p}.context_mlp.fc2"))?,
+        context_se: se("context_se", &dn.context_se)?,
+        cost_volume_net: vec![
+            float_conv(sd, &format!("{p}.cost_volumn_net.0"), conv_of(&dn.cost_volumn_net, 0)?, Some(&format!("{p}.cost_volumn_net.1")))?,
+            float_conv(sd, &format!("{p}.cost_volumn_net.2"), conv_of(&dn.cost_volumn_net, 2)?, Some(&format!("{p}.cost_volumn_net.3")))?,
+        ],
+        blocks,
+        aspp: aspp.ok_or_else(|| anyhow::anyhow!("`{p}.depth_conv` has no ASPP"))?,
+        out: out.ok_or_else(|| anyhow::anyhow!("`{p}.depth_conv` has no output conv"))?,
+        depth_bins,
+        context,
+    })
+}
+
+/// Lowers the 4D-stereo network.
+pub fn stereo_network(net: &bdc_nn::net::BevStereo4DOcc) -> Result<bdc_engine::stereo_net::StereoNetwork> {
+    let sd = bdc_nn::state_dict::collect(net);
+    let sd = &sd;
+    Ok(bdc_engine::stereo_net::StereoNetwork {
+        img_backbone: lower_resnet(sd, &net.img_backbone)?,
+        img_neck: lower_img_neck(sd, &net.img_neck)?,
+        depth_net: lower_stereo_depth_net(sd, &net.img_view_transformer.depth_net, net.lss.depth_channels(), net.lss.out_channels)?,
+        pre_process: lower_stages(sd, "pre_process_net", &net.pre_process_net.layers)?,
+        bev_backbone: lower_stages(sd, "img_bev_encoder_backbone", &net.img_bev_encoder_backbone.layers)?,
+        bev_neck: lower_bev_neck(sd, &net.img_bev_encoder_neck)?,
+        head: lower_head(sd, &net.occ_head)?,
+        lss: net.lss.clone(),
+        stereo_bias: net.stereo_bias,
+        stereo_channels: net.stereo_channels,
     })
 }
 
