@@ -27,7 +27,9 @@ use crate::unit::{BasicUnit, BbcuShape, BdcUnit, BiMattingUnit, ChannelWeightBra
 use std::path::Path;
 
 pub const MAGIC: &[u8; 8] = b"BDCOCC\r\n";
-pub const VERSION: u32 = 1;
+/// 2 adds the model kind (single-frame or 4D stereo) after the metadata; version-1 files
+/// (single-frame only) are still read.
+pub const VERSION: u32 = 2;
 const HEADER: usize = 32;
 const ALIGN: usize = 64;
 /// No tensor in a BDC-Occ network comes near this; a larger length is corruption.
@@ -39,7 +41,7 @@ pub enum FormatError {
     Io { path: String, source: std::io::Error },
     #[error("not a bdc-occ model file (bad magic)")]
     Magic,
-    #[error("model file format version {found}, this build reads version {VERSION}; re-export the model")]
+    #[error("model file format version {found}, this build reads versions 1 to {VERSION}; re-export the model")]
     Version { found: u32 },
     #[error("model file is truncated: {0}")]
     Truncated(String),
@@ -836,15 +838,248 @@ impl Persist for Network {
     }
 }
 
+/// A conv whose padding may exceed what [`FloatConv`]'s reader allows (the ASPP's dilated
+/// 3×3s: padding = dilation up to 18): dilation and padding are written first.
+struct Dilated(FloatConv);
+
+impl Persist for Dilated {
+    fn write(&self, w: &mut Writer) {
+        w.usize(self.0.dilation);
+        w.usize(self.0.pad);
+        let mut c = self.0.clone();
+        c.pad = 0;
+        c.write(w);
+    }
+    fn read(r: &mut Reader) -> Result<Self> {
+        let (dilation, pad) = (r.usize("dilation")?, r.usize("padding")?);
+        let mut c = FloatConv::read(r)?;
+        if dilation == 0 || dilation > 64 || pad > dilation * c.k {
+            return corrupt(format!("dilated conv: dilation {dilation}, padding {pad}"));
+        }
+        c.pad = pad;
+        Ok(Dilated(c.with_dilation(dilation)))
+    }
+}
+
+impl Persist for crate::stereo_net::TwoLayer {
+    fn write(&self, w: &mut Writer) {
+        self.first.write(w);
+        self.second.write(w);
+    }
+    fn read(r: &mut Reader) -> Result<Self> {
+        let (first, second) = (FloatConv::read(r)?, FloatConv::read(r)?);
+        if first.k != 1 || second.k != 1 || second.ci != first.co {
+            return corrupt("depth net MLP/SE shape");
+        }
+        Ok(Self { first, second })
+    }
+}
+
+impl Persist for crate::stereo_net::DepthBlock {
+    fn write(&self, w: &mut Writer) {
+        self.conv1.write(w);
+        self.conv2.write(w);
+        self.downsample.write(w);
+    }
+    fn read(r: &mut Reader) -> Result<Self> {
+        Ok(Self { conv1: FloatConv::read(r)?, conv2: FloatConv::read(r)?, downsample: Option::read(r)? })
+    }
+}
+
+impl Persist for crate::stereo_net::StereoDepthNet {
+    fn write(&self, w: &mut Writer) {
+        self.camera_bn.write(w);
+        self.reduce_conv.write(w);
+        self.context_conv.write(w);
+        self.depth_mlp.write(w);
+        self.depth_se.write(w);
+        self.context_mlp.write(w);
+        self.context_se.write(w);
+        self.cost_volume_net.write(w);
+        self.blocks.write(w);
+        w.usize(self.aspp.branches.len());
+        for b in &self.aspp.branches {
+            Dilated(b.clone()).write(w);
+        }
+        self.aspp.pool_conv.write(w);
+        self.aspp.conv1.write(w);
+        self.out.write(w);
+        w.usize(self.depth_bins);
+        w.usize(self.context);
+    }
+    fn read(r: &mut Reader) -> Result<Self> {
+        let camera_bn = Affine::read(r)?;
+        let (reduce_conv, context_conv) = (FloatConv::read(r)?, FloatConv::read(r)?);
+        let (depth_mlp, depth_se, context_mlp, context_se) = (
+            crate::stereo_net::TwoLayer::read(r)?,
+            crate::stereo_net::TwoLayer::read(r)?,
+            crate::stereo_net::TwoLayer::read(r)?,
+            crate::stereo_net::TwoLayer::read(r)?,
+        );
+        let cost_volume_net = Vec::read(r)?;
+        let blocks = Vec::read(r)?;
+        let n = r.usize("ASPP branches")?;
+        if n != 4 {
+            return corrupt(format!("{n} ASPP branches"));
+        }
+        let branches = (0..n).map(|_| Dilated::read(r).map(|d| d.0)).collect::<Result<Vec<_>>>()?;
+        let aspp = crate::stereo_net::Aspp { branches, pool_conv: FloatConv::read(r)?, conv1: FloatConv::read(r)? };
+        let out = FloatConv::read(r)?;
+        let (depth_bins, context) = (r.usize("depth bins")?, r.usize("context channels")?);
+        if out.co != depth_bins || context_conv.co != context || camera_bn.scale.len() != 27 || depth_bins == 0 {
+            return corrupt("stereo depth net shape");
+        }
+        Ok(Self {
+            camera_bn,
+            reduce_conv,
+            context_conv,
+            depth_mlp,
+            depth_se,
+            context_mlp,
+            context_se,
+            cost_volume_net,
+            blocks,
+            aspp,
+            out,
+            depth_bins,
+            context,
+        })
+    }
+}
+
+fn write_lss(l: &LssConfig, w: &mut Writer) {
+    for a in [l.grid.x, l.grid.y, l.grid.z, l.grid.depth] {
+        for v in a {
+            w.f64(v);
+        }
+    }
+    for v in [l.input_size[0], l.input_size[1], l.in_channels, l.out_channels, l.downsample] {
+        w.usize(v);
+    }
+    w.u8(l.sid as u8);
+}
+
+fn read_lss(r: &mut Reader) -> Result<LssConfig> {
+    let mut axis = |name: &str| -> Result<[f64; 3]> { Ok([r.f64(name)?, r.f64(name)?, r.f64(name)?]) };
+    let grid = GridConfig { x: axis("grid x")?, y: axis("grid y")?, z: axis("grid z")?, depth: axis("depth bins")? };
+    let lss = LssConfig {
+        grid,
+        input_size: [r.usize("input height")?, r.usize("input width")?],
+        in_channels: r.usize("view transformer input")?,
+        out_channels: r.usize("view transformer output")?,
+        downsample: r.usize("downsample")?,
+        sid: r.u8("sid flag")? != 0,
+    };
+    let ok =
+        [lss.grid.x, lss.grid.y, lss.grid.z, lss.grid.depth].iter().all(|a| a.iter().all(|v| v.is_finite()) && a[2] > 0.0 && a[1] > a[0])
+            && lss.downsample == 16
+            && lss.input_size.iter().all(|&s| s > 0 && s <= 8192 && s % 16 == 0)
+            && lss.grid.size().iter().all(|&g| g > 0 && g <= 4096);
+    if !ok {
+        return corrupt("4D view transformer geometry");
+    }
+    Ok(lss)
+}
+
+impl Persist for crate::stereo_net::StereoNetwork {
+    fn write(&self, w: &mut Writer) {
+        self.img_backbone.write(w);
+        self.img_neck.write(w);
+        self.depth_net.write(w);
+        self.pre_process.write(w);
+        self.bev_backbone.write(w);
+        self.bev_neck.write(w);
+        self.head.write(w);
+        write_lss(&self.lss, w);
+        w.f32s(&[self.stereo_bias]);
+        w.usize(self.stereo_channels);
+    }
+    fn read(r: &mut Reader) -> Result<Self> {
+        let net = Self {
+            img_backbone: ResNet::read(r)?,
+            img_neck: ImgNeck::read(r)?,
+            depth_net: crate::stereo_net::StereoDepthNet::read(r)?,
+            pre_process: Vec::read(r)?,
+            bev_backbone: Vec::read(r)?,
+            bev_neck: BevNeck::read(r)?,
+            head: OccHead::read(r)?,
+            lss: read_lss(r)?,
+            stereo_bias: r.f32s_n(1, "stereo bias")?[0],
+            stereo_channels: r.usize("stereo channels")?,
+        };
+        if net.bev_backbone.is_empty()
+            || net.pre_process.is_empty()
+            || net.img_backbone.stem.ci != 3
+            || net.img_backbone.out_indices.first() != Some(&0)
+            || net.stereo_channels < crate::stereo::GROUP
+            || !net.stereo_bias.is_finite()
+            || net.depth_net.depth_bins != net.lss.depth_channels()
+            || net.depth_net.context != net.lss.out_channels
+        {
+            return corrupt("4D network shape");
+        }
+        Ok(net)
+    }
+}
+
+/// Either model a deploy file holds.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Model {
+    Single(Network),
+    Stereo(crate::stereo_net::StereoNetwork),
+}
+
+/// A model to write, borrowed.
+#[derive(Debug, Clone, Copy)]
+pub enum ModelRef<'a> {
+    Single(&'a Network),
+    Stereo(&'a crate::stereo_net::StereoNetwork),
+}
+
 /// The file's bytes for `net` with `meta`.
 pub fn to_bytes(net: &Network, meta: &str) -> Vec<u8> {
+    model_to_bytes(ModelRef::Single(net), meta)
+}
+
+/// The file's bytes for either model with `meta`.
+pub fn model_to_bytes(model: ModelRef, meta: &str) -> Vec<u8> {
+    encode(model, meta, VERSION)
+}
+
+/// A version-1 file (single-frame only, no model-kind byte), as earlier builds wrote it: kept
+/// so that the compatibility of the reader is tested against real version-1 bytes.
+#[doc(hidden)]
+pub fn to_bytes_version1(net: &Network, meta: &str) -> Vec<u8> {
+    encode(ModelRef::Single(net), meta, 1)
+}
+
+fn encode(model: ModelRef, meta: &str, version: u32) -> Vec<u8> {
     let mut w = Writer::default();
     w.bytes(meta.as_bytes());
-    net.write(&mut w);
-    let payload = w.buf;
+    if version == 1 {
+        if let ModelRef::Single(net) = model {
+            net.write(&mut w);
+        }
+        return frame(w.buf, version);
+    }
+    match model {
+        ModelRef::Single(net) => {
+            w.u8(0);
+            net.write(&mut w);
+        }
+        ModelRef::Stereo(net) => {
+            w.u8(1);
+            net.write(&mut w);
+        }
+    }
+    frame(w.buf, version)
+}
+
+/// Header (magic, version, CRC-32, length, reserved) + payload.
+fn frame(payload: Vec<u8>, version: u32) -> Vec<u8> {
     let mut out = Vec::with_capacity(HEADER + payload.len());
     out.extend_from_slice(MAGIC);
-    out.extend_from_slice(&VERSION.to_le_bytes());
+    out.extend_from_slice(&version.to_le_bytes());
     out.extend_from_slice(&crc32fast::hash(&payload).to_le_bytes());
     out.extend_from_slice(&(payload.len() as u64).to_le_bytes());
     out.extend_from_slice(&0u64.to_le_bytes());
@@ -852,8 +1087,17 @@ pub fn to_bytes(net: &Network, meta: &str) -> Vec<u8> {
     out
 }
 
-/// Parses a file's bytes; `(network, meta)`.
+/// Parses a single-frame model file's bytes; `(network, meta)` (a 4D model is refused with a
+/// pointer to [`model_from_bytes`]).
 pub fn from_bytes(bytes: &[u8]) -> Result<(Network, String)> {
+    match model_from_bytes(bytes)? {
+        (Model::Single(net), meta) => Ok((net, meta)),
+        (Model::Stereo(_), _) => corrupt("this file holds a 4D-stereo model, not a single-frame one"),
+    }
+}
+
+/// Parses a model file's bytes (either model); `(model, meta)`.
+pub fn model_from_bytes(bytes: &[u8]) -> Result<(Model, String)> {
     if bytes.len() < 8 || &bytes[..8] != MAGIC {
         return Err(FormatError::Magic);
     }
@@ -861,7 +1105,7 @@ pub fn from_bytes(bytes: &[u8]) -> Result<(Network, String)> {
         return Err(FormatError::Truncated(format!("{} bytes, the header alone is {HEADER}", bytes.len())));
     }
     let version = u32::from_le_bytes(bytes[8..12].try_into().expect("4 bytes"));
-    if version != VERSION {
+    if version == 0 || version > VERSION {
         return Err(FormatError::Version { found: version });
     }
     let expected = u32::from_le_bytes(bytes[12..16].try_into().expect("4 bytes"));
@@ -877,27 +1121,51 @@ pub fn from_bytes(bytes: &[u8]) -> Result<(Network, String)> {
     if found != expected {
         return Err(FormatError::Checksum { found, expected });
     }
-    parse_payload(payload)
+    parse_model_payload(payload, version)
 }
 
 /// Parses the payload without the checksum (what a corruption that keeps the checksum would
 /// reach; the fuzz test drives it directly).
 pub fn parse_payload(payload: &[u8]) -> Result<(Network, String)> {
+    match parse_model_payload(payload, VERSION)? {
+        (Model::Single(net), meta) => Ok((net, meta)),
+        (Model::Stereo(_), _) => corrupt("this file holds a 4D-stereo model, not a single-frame one"),
+    }
+}
+
+/// The payload of a `version` file: metadata, then (from version 2) the model kind, then the network.
+pub fn parse_model_payload(payload: &[u8], version: u32) -> Result<(Model, String)> {
     let mut r = Reader { buf: payload, pos: 0 };
     let meta = std::str::from_utf8(r.bytes("metadata")?).map_err(|_| FormatError::Corrupt("metadata is not UTF-8".into()))?.to_string();
-    let net = Network::read(&mut r)?;
+    let kind = if version >= 2 { r.u8("model kind")? } else { 0 };
+    let model = match kind {
+        0 => Model::Single(Network::read(&mut r)?),
+        1 => Model::Stereo(crate::stereo_net::StereoNetwork::read(&mut r)?),
+        k => return corrupt(format!("model kind {k}")),
+    };
     if r.pos != payload.len() {
         return corrupt(format!("{} bytes left after the network", payload.len() - r.pos));
     }
-    Ok((net, meta))
+    Ok((model, meta))
 }
 
 /// Writes atomically: a temporary file beside `path`, then a rename.
 pub fn save(net: &Network, meta: &str, path: &Path) -> Result<()> {
+    save_model(ModelRef::Single(net), meta, path)
+}
+
+/// [`save`] for either model.
+pub fn save_model(model: ModelRef, meta: &str, path: &Path) -> Result<()> {
     let io = |e| FormatError::Io { path: path.display().to_string(), source: e };
     let tmp = path.with_extension("bdc.tmp");
-    std::fs::write(&tmp, to_bytes(net, meta)).map_err(io)?;
+    std::fs::write(&tmp, model_to_bytes(model, meta)).map_err(io)?;
     std::fs::rename(&tmp, path).map_err(io)
+}
+
+/// Reads either model from a file.
+pub fn load_model(path: &Path) -> Result<(Model, String)> {
+    let bytes = std::fs::read(path).map_err(|e| FormatError::Io { path: path.display().to_string(), source: e })?;
+    model_from_bytes(&bytes)
 }
 
 pub fn load(path: &Path) -> Result<(Network, String)> {

@@ -22,27 +22,20 @@ pub struct ExportReport {
     pub checkpoint_bytes: u64,
 }
 
-/// The single-frame network of `net`: the 4D model is not lowered into the engine yet.
-fn single_frame(net: &bdc_nn::net::OccNet) -> Result<&bdc_nn::net::BevDetOcc> {
-    match net {
-        bdc_nn::net::OccNet::Single(n) => Ok(n),
-        bdc_nn::net::OccNet::Stereo(_) => {
-            anyhow::bail!(
-                "the 4D-stereo model (BEVStereo4DOCC) is not lowered into the engine yet; train and eval it in the training graph"
-            )
-        }
-    }
-}
-
 /// Lowers `src` (our safetensors run or the authors' `.pth`, loaded strictly) into `out`.
 pub fn export(src: &ModelSource, out: &Path) -> Result<ExportReport> {
     let config_text = std::fs::read_to_string(&src.config).with_context(|| format!("cannot read {}", src.config.display()))?;
     let (_, net) = load_net(src)?;
-    let engine = crate::lower::network(single_frame(&net)?)?;
     if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     }
-    bdc_engine::format::save(&engine, &config_text, out)?;
+    match &net {
+        bdc_nn::net::OccNet::Single(n) => bdc_engine::format::save(&crate::lower::network(n)?, &config_text, out)?,
+        bdc_nn::net::OccNet::Stereo(n) => {
+            let engine = crate::lower::stereo_network(n)?;
+            bdc_engine::format::save_model(bdc_engine::format::ModelRef::Stereo(&engine), &config_text, out)?
+        }
+    }
     Ok(ExportReport { bytes: std::fs::metadata(out)?.len(), checkpoint_bytes: std::fs::metadata(&src.checkpoint)?.len() })
 }
 
@@ -126,23 +119,91 @@ pub fn argmax(logits: &[f32], classes: usize) -> Vec<u8> {
     logits.chunks_exact(classes).map(|c| c.iter().enumerate().max_by(|a, b| a.1.total_cmp(b.1)).map_or(0, |m| m.0) as u8).collect()
 }
 
+/// A loaded 4D-stereo deploy file and its embedded config.
+pub struct DeployedStereo {
+    pub network: bdc_engine::stereo_net::StereoNetwork,
+    pub config: NetConfig,
+}
+
+impl DeployedStereo {
+    /// The network and its embedded config, checked against each other.
+    pub fn new(network: bdc_engine::stereo_net::StereoNetwork, meta: &str) -> Result<Self> {
+        let config = NetConfig::from_toml_str(meta).context("its embedded config is invalid")?;
+        let m = &config.model;
+        if !m.is_stereo() {
+            bail!("the network is a 4D-stereo one but its embedded config is the single-frame model");
+        }
+        if network.lss != m.lss() || network.head.dz != m.occ_head.dz || network.head.num_classes != m.occ_head.num_classes {
+            bail!("the network and its embedded config disagree on the geometry or the head: {:?} vs {:?}", network.lss, m.lss());
+        }
+        Ok(Self { network, config })
+    }
+
+    /// One prepared 4D sample (`18 × 3 × H × W` camera-major images, frame-major geometry):
+    /// the authors' three-frame forward; the logits `(X, Y, Z, classes)`.
+    pub fn run(&self, isa: Isa, sample: &bdc_data::loader::PreparedSample) -> Result<Vec<f32>> {
+        let [h, w] = self.network.lss.input_size;
+        let plane = 3 * h * w;
+        if sample.frames != 3 || sample.imgs.len() != 18 * plane {
+            bail!("{} input values in {} frame(s), the 4D model expects 3 frames × 6 × 3 × {h} × {w}", sample.imgs.len(), sample.frames);
+        }
+        let frame = |f: usize| {
+            let v: Vec<f32> = (0..6).flat_map(|n| sample.imgs[(n * 3 + f) * plane..(n * 3 + f + 1) * plane].iter().copied()).collect();
+            Tensor::from_nchw(6, 3, h, w, &v)
+        };
+        let geo = bdc_nn::net::StereoGeometry::from_frame_major(&batch_geometry(std::slice::from_ref(sample)), 6)?;
+        let xs = [frame(0), frame(1), frame(2)];
+        crate::panics::guard(|| self.network.forward(isa, [&xs[0], &xs[1], &xs[2]], [&geo.frames[0], &geo.frames[1], &geo.frames[2]]))
+            .map_err(|m| anyhow!("the model file's layers do not fit together (a corrupt or hand-edited file): {m}"))?
+            .map(|o| o.logits)
+            .map_err(|e| anyhow!(e))
+    }
+}
+
 pub fn infer(model: &Path, data: &Path, split: &str, out: Option<&Path>, isa: Isa, quiet: bool) -> Result<InferResult> {
-    let deployed = Deployed::load(model)?;
-    let cfg = &deployed.config;
+    let bytes = std::fs::read(model).with_context(|| format!("cannot read {}", model.display()))?;
+    if let (bdc_engine::format::Model::Stereo(net), meta) =
+        bdc_engine::format::model_from_bytes(&bytes).with_context(|| format!("cannot load {}", model.display()))?
+    {
+        let deployed = DeployedStereo::new(net, &meta).with_context(|| format!("cannot load {}", model.display()))?;
+        // The 4D model's plans depend on the frames' relative poses, so they are part of each
+        // sample's time.
+        return infer_with(&deployed.config, deployed.network.head.num_classes, data, split, out, isa, quiet, |s| {
+            let t = Instant::now();
+            Ok((deployed.run(isa, s)?, t.elapsed().as_secs_f64()))
+        });
+    }
+    let deployed = Deployed::from_bytes(&bytes).with_context(|| format!("cannot load {}", model.display()))?;
+    let classes = deployed.network.head.num_classes;
+    infer_with(&deployed.config, classes, data, split, out, isa, quiet, |sample| {
+        let plan = deployed.plan(&batch_geometry(std::slice::from_ref(sample)))?;
+        let t = Instant::now();
+        Ok((deployed.run(isa, &sample.imgs, &plan)?, t.elapsed().as_secs_f64()))
+    })
+}
+
+/// The loop of `infer` over a split: `run` gives one sample's logits and its engine time.
+fn infer_with(
+    cfg: &NetConfig,
+    classes: usize,
+    data: &Path,
+    split: &str,
+    out: Option<&Path>,
+    isa: Isa,
+    quiet: bool,
+    run: impl Fn(&bdc_data::loader::PreparedSample) -> Result<(Vec<f32>, f64)>,
+) -> Result<InferResult> {
     let dims = label_dims(cfg);
     // Labels are optional here: a deployment may have none.
     let stream = test_stream(cfg, data, split, None)?;
-    let classes = deployed.network.head.num_classes;
     let mut confusion = Confusion::default();
     let (mut latencies, mut labelled) = (Vec::new(), true);
     let bar = if quiet { indicatif::ProgressBar::hidden() } else { indicatif::ProgressBar::new(stream.len() as u64) };
     for sample in stream {
         let sample = sample?;
         labelled &= sample.labels.is_some();
-        let plan = deployed.plan(&batch_geometry(std::slice::from_ref(&sample)))?;
-        let t = Instant::now();
-        let logits = deployed.run(isa, &sample.imgs, &plan)?;
-        latencies.push(t.elapsed().as_secs_f64());
+        let (logits, seconds) = run(&sample)?;
+        latencies.push(seconds);
         let pred = argmax(&logits, classes);
         if let Some(labels) = &sample.labels {
             confusion.add(&labels.semantics, &pred, &labels.mask_camera)?;
@@ -182,9 +243,20 @@ pub struct Agreement {
 pub fn agreement(src: &ModelSource, data: &Path, split: &str) -> Result<Agreement> {
     let (cfg, net) = load_net(src)?;
     let device = Device::flex();
-    let deployed = Deployed { network: crate::lower::network(single_frame(&net)?)?, config: cfg.clone() };
+    // Either model: a run of one sample on one ISA path.
+    let (single, stereo) = match &net {
+        bdc_nn::net::OccNet::Single(n) => (Some(Deployed { network: crate::lower::network(n)?, config: cfg.clone() }), None),
+        bdc_nn::net::OccNet::Stereo(n) => (None, Some(DeployedStereo { network: crate::lower::stereo_network(n)?, config: cfg.clone() })),
+    };
+    let run = |isa: Isa, sample: &bdc_data::loader::PreparedSample, geo: &bdc_nn::net::CameraGeometry| -> Result<Vec<f32>> {
+        match (&single, &stereo) {
+            (Some(d), _) => d.run(isa, &sample.imgs, &d.plan(geo)?),
+            (_, Some(d)) => d.run(isa, sample),
+            _ => unreachable!("one of the two is built"),
+        }
+    };
+    let classes = cfg.model.occ_head.num_classes;
     let stream = test_stream(&cfg, data, split, Some(true))?;
-    let classes = deployed.network.head.num_classes;
     let isas = Isa::available();
     let mut graph_conf = Confusion::default();
     let mut confs = vec![Confusion::default(); isas.len()];
@@ -199,10 +271,9 @@ pub fn agreement(src: &ModelSource, data: &Path, split: &str) -> Result<Agreemen
         let graph: Vec<f32> = net.forward(x, &geo)?.logits.into_data().convert::<f32>().try_into_vec::<f32>().unwrap_or_default();
         let graph_pred = argmax(&graph, classes);
         graph_conf.add(&labels.semantics, &graph_pred, &labels.mask_camera)?;
-        let plan = deployed.plan(&geo)?;
         let mut first: Option<Vec<f32>> = None;
         for (k, &isa) in isas.iter().enumerate() {
-            let logits = deployed.run(isa, &sample.imgs, &plan)?;
+            let logits = run(isa, &sample, &geo)?;
             let pred = argmax(&logits, classes);
             equal[k] += pred.iter().zip(&graph_pred).filter(|(a, b)| a == b).count();
             confs[k].add(&labels.semantics, &pred, &labels.mask_camera)?;

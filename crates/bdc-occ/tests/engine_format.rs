@@ -40,11 +40,15 @@ fn round_trip_and_refusals() {
     let mut bad = bytes.clone();
     bad[bytes.len() / 3] ^= 0x10;
     assert!(matches!(format::from_bytes(&bad).unwrap_err(), FormatError::Checksum { .. }));
-    // Another version, another magic.
-    let mut v2 = bytes.clone();
-    v2[8] = 2;
-    let err = format::from_bytes(&v2).unwrap_err();
-    assert!(err.to_string().contains("version 2"), "{err}");
+    // A future version is refused; a version-1 file (before the model-kind byte) still loads.
+    let mut v3 = bytes.clone();
+    v3[8] = 3;
+    let err = format::from_bytes(&v3).unwrap_err();
+    assert!(err.to_string().contains("version 3"), "{err}");
+    let (net, meta) = format::from_bytes(&bytes).unwrap();
+    let v1 = format::to_bytes_version1(&net, &meta);
+    assert_eq!(u32::from_le_bytes(v1[8..12].try_into().unwrap()), 1);
+    assert!(format::from_bytes(&v1).unwrap() == (net, meta), "a version-1 file reads as before");
     let mut m = bytes.clone();
     m[0] = b'X';
     assert!(matches!(format::from_bytes(&m).unwrap_err(), FormatError::Magic));
@@ -61,7 +65,23 @@ fn round_trip_and_refusals() {
 
 #[test]
 fn random_mutations_of_the_payload_never_panic() {
-    let bytes = format::to_bytes(&lowered("net_bdc_t"), "meta");
+    mutate_and_parse(&format::to_bytes(&lowered("net_bdc_t"), "meta"));
+}
+
+/// The same for a 4D-stereo deploy file (the fixture's BDC-T-4D, lowered).
+#[test]
+fn random_mutations_of_a_4d_payload_never_panic() {
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(bdc_nn::fixtures_4d_root().join("net4d_bdc_t.json")).unwrap()).unwrap();
+    let cfg = NetConfig::from_fixture_args(&json["args"]).unwrap();
+    let net = bdc_nn::net::BevStereo4DOcc::new(&cfg.model, &bdc_nn::burn::tensor::Device::flex()).unwrap();
+    let engine = bdc_occ::lower::stereo_network(&net).unwrap();
+    let bytes = format::model_to_bytes(format::ModelRef::Stereo(&engine), "meta");
+    assert!(matches!(format::model_from_bytes(&bytes).unwrap().0, format::Model::Stereo(ref e) if *e == engine));
+    mutate_and_parse(&bytes);
+}
+
+fn mutate_and_parse(bytes: &[u8]) {
     let payload = &bytes[32..];
     let mut state = 0x2545_F491_4F6C_DD1Du64;
     let mut next = move || {
@@ -97,7 +117,7 @@ fn random_mutations_of_the_payload_never_panic() {
                 }
             }
         }
-        match std::panic::catch_unwind(|| format::parse_payload(&p).map(|_| ())) {
+        match std::panic::catch_unwind(|| format::parse_model_payload(&p, format::VERSION).map(|_| ())) {
             Ok(Ok(())) => ok += 1,
             Ok(Err(e)) => {
                 assert!(!e.to_string().is_empty());

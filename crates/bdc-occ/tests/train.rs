@@ -327,7 +327,7 @@ fn export_then_infer_agrees_with_the_training_graph() {
 }
 
 /// The 4D-stereo demo network trains with both losses logged, resumes to the same weights as
-/// an uninterrupted run, and evaluates.
+/// an uninterrupted run, evaluates, exports and runs in the engine with the same mIoU.
 #[test]
 fn the_4d_model_trains_resumes_and_evaluates() {
     let _turn = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
@@ -362,7 +362,19 @@ fn the_4d_model_trains_resumes_and_evaluates() {
     let r = evaluate(&ModelSource::run(&whole, true).unwrap(), world(), "val", None).unwrap();
     assert_eq!(r.samples, 2);
     assert!(r.miou().is_finite());
-    // The engine does not take the 4D model yet: export says so.
-    let err = bdc_occ::deploy::export(&ModelSource::run(&whole, true).unwrap(), &tmp("4d-export").join("m.bdc")).map(|_| ()).unwrap_err();
-    assert!(err.to_string().contains("4D"), "{err}");
+    // Exported, the deploy file reads back to the same network and `infer` gives the same
+    // mIoU as the training graph's eval; a damaged file is refused.
+    let model = tmp("4d-export").join("m.bdc");
+    bdc_occ::deploy::export(&ModelSource::run(&whole, true).unwrap(), &model).unwrap();
+    let bytes = std::fs::read(&model).unwrap();
+    let (m, meta) = bdc_engine::format::model_from_bytes(&bytes).unwrap();
+    let bdc_engine::format::Model::Stereo(net) = &m else { panic!("a 4D export must hold the stereo model") };
+    assert_eq!(bdc_engine::format::model_to_bytes(bdc_engine::format::ModelRef::Stereo(net), &meta), bytes);
+    assert!(bdc_engine::format::from_bytes(&bytes).unwrap_err().to_string().contains("4D"));
+    let inferred = bdc_occ::deploy::infer(&model, world(), "val", None, bdc_engine::Isa::best(), true).unwrap();
+    assert!((inferred.eval.unwrap().miou() - r.miou()).abs() < 1e-6 && inferred.latencies.len() == 2);
+    let bad = model.with_extension("cut.bdc");
+    std::fs::write(&bad, &bytes[..bytes.len() / 2]).unwrap();
+    let err = bdc_occ::deploy::infer(&bad, world(), "val", None, bdc_engine::Isa::best(), true).map(|_| ()).unwrap_err();
+    assert!(format!("{err:#}").contains("cut.bdc"), "{err:#}");
 }
