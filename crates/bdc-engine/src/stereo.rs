@@ -93,10 +93,12 @@ impl StereoPlan {
             return Err(StereoError("the calibration arrays disagree on samples × cameras".into()));
         }
         let (hi, wi) = ((4 * h) as f64, (4 * w) as f64);
-        let samples = depth * h * w;
-        let mut grid = Vec::with_capacity(b * n * samples);
-        for bi in 0..b {
-            for ni in 0..n {
+        // Cameras in parallel: each is a few million f64 projections at full size.
+        use rayon::prelude::*;
+        let per_camera: Vec<Result<Vec<[f32; 2]>>> = (0..b * n)
+            .into_par_iter()
+            .map(|cam| {
+                let (bi, ni) = (cam / n, cam % n);
                 let k = &calib.intrins[bi][ni];
                 let pr = &calib.post_rots[bi][ni];
                 let pt = calib.post_trans[bi][ni];
@@ -106,21 +108,28 @@ impl StereoPlan {
                 let inv_k = invert3(k).ok_or_else(|| singular("the intrinsic matrix"))?;
                 let rot: Mat3 = [0, 1, 2].map(|i| [s[i][0], s[i][1], s[i][2]]);
                 let combine = mat3_mul(&rot, &inv_k);
-                for f in frustum {
-                    let p = mat3_vec(&inv_pr, [f[0] - pt[0], f[1] - pt[1], f[2] - pt[2]]);
-                    let p = [p[0] * p[2], p[1] * p[2], p[2]];
-                    let p = mat3_vec(&combine, p);
-                    let p = [p[0] + s[0][3], p[1] + s[1][3], p[2] + s[2][3]];
-                    let behind = p[2] < 1e-3;
-                    let p = mat3_vec(k, p);
-                    let uv = [p[0] / p[2], p[1] / p[2]];
-                    let uv = [pr[0][0] * uv[0] + pr[0][1] * uv[1] + pt[0], pr[1][0] * uv[0] + pr[1][1] * uv[1] + pt[1]];
-                    let g = if behind { [-2.0, -2.0] } else { [uv[0] / (wi - 1.0) * 2.0 - 1.0, uv[1] / (hi - 1.0) * 2.0 - 1.0] };
-                    grid.push(g.map(|v| v as f32));
-                }
-            }
+                Ok(frustum
+                    .iter()
+                    .map(|f| {
+                        let p = mat3_vec(&inv_pr, [f[0] - pt[0], f[1] - pt[1], f[2] - pt[2]]);
+                        let p = [p[0] * p[2], p[1] * p[2], p[2]];
+                        let p = mat3_vec(&combine, p);
+                        let p = [p[0] + s[0][3], p[1] + s[1][3], p[2] + s[2][3]];
+                        let behind = p[2] < 1e-3;
+                        let p = mat3_vec(k, p);
+                        let uv = [p[0] / p[2], p[1] / p[2]];
+                        let uv = [pr[0][0] * uv[0] + pr[0][1] * uv[1] + pt[0], pr[1][0] * uv[0] + pr[1][1] * uv[1] + pt[1]];
+                        let g = if behind { [-2.0, -2.0] } else { [uv[0] / (wi - 1.0) * 2.0 - 1.0, uv[1] / (hi - 1.0) * 2.0 - 1.0] };
+                        g.map(|v| v as f32)
+                    })
+                    .collect())
+            })
+            .collect();
+        let mut grid = Vec::with_capacity(b * n * depth * h * w);
+        for cam in per_camera {
+            grid.extend(cam?);
         }
-        let taps = grid.iter().map(|g| bilinear_taps(g, h, w)).collect();
+        let taps = grid.par_iter().map(|g| bilinear_taps(g, h, w)).collect();
         Ok(Self { cameras: b * n, depth, h, w, grid, taps })
     }
 }
@@ -230,24 +239,48 @@ fn cost_volume_in<const NHWC: bool>(
                 // nw, ne, sw, se in grid_sample's order; off-map taps weigh 0.
                 t.iter().fold(0.0f32, |acc, &(i, wt)| acc + at(prev, c, i as usize) * wt)
             };
-            for (s, t) in taps.iter().enumerate() {
-                let (y, x) = ((s / w) % h, s % w);
-                let mut cost = 0.0f32;
-                for g in 0..groups {
-                    let mut group = 0.0f32;
-                    for c in g * GROUP..(g + 1) * GROUP {
-                        let v = sample(c, t);
-                        if !warped.is_empty() {
-                            warped[c * per_cam + s] = v;
+            if NHWC && warped.is_empty() {
+                // NHWC: each tap is a contiguous channel row, so the warped feature is four
+                // axpys over the channels and the L1 cost a row operation; per channel the
+                // same sums in the same order as below, so the same bits.
+                let mut wv = vec![0.0f32; channels];
+                let mut sums = vec![0.0f32; groups];
+                for (s, t) in taps.iter().enumerate() {
+                    let (y, x) = ((s / w) % h, s % w);
+                    wv.fill(0.0);
+                    for &(i, wt) in t {
+                        let row = &prev[i as usize * channels..(i as usize + 1) * channels];
+                        for (a, &p) in wv.iter_mut().zip(row) {
+                            *a += p * wt;
                         }
-                        if c == test_channel {
-                            inv[s] = v == 0.0;
-                        }
-                        group += (at(curr, c, y * w + x) - v).abs();
                     }
-                    cost += group;
+                    inv[s] = wv[test_channel] == 0.0;
+                    let crow = &curr[(y * w + x) * channels..(y * w + x + 1) * channels];
+                    for ((g, c4), w4) in sums.iter_mut().zip(crow.chunks_exact(GROUP)).zip(wv.chunks_exact(GROUP)) {
+                        *g = (((c4[0] - w4[0]).abs() + (c4[1] - w4[1]).abs()) + (c4[2] - w4[2]).abs()) + (c4[3] - w4[3]).abs();
+                    }
+                    l1[s] = sums.iter().fold(0.0f32, |acc, &g| acc + g);
                 }
-                l1[s] = cost;
+            } else {
+                for (s, t) in taps.iter().enumerate() {
+                    let (y, x) = ((s / w) % h, s % w);
+                    let mut cost = 0.0f32;
+                    for g in 0..groups {
+                        let mut group = 0.0f32;
+                        for c in g * GROUP..(g + 1) * GROUP {
+                            let v = sample(c, t);
+                            if !warped.is_empty() {
+                                warped[c * per_cam + s] = v;
+                            }
+                            if c == test_channel {
+                                inv[s] = v == 0.0;
+                            }
+                            group += (at(curr, c, y * w + x) - v).abs();
+                        }
+                        cost += group;
+                    }
+                    l1[s] = cost;
+                }
             }
             // −(cost + bias·invalid), softmax over depth per pixel.
             for p in 0..plane {

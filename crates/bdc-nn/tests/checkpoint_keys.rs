@@ -12,7 +12,12 @@ fn repo(rel: &str) -> PathBuf {
 fn check(config: &str, keys: &str) {
     let cfg = NetConfig::from_file(&repo(&format!("configs/{config}.toml"))).unwrap();
     let net = BevDetOcc::new(&cfg.model, &Device::flex()).unwrap();
-    let ours: Vec<String> = module_keys(&net).into_iter().map(|(k, s)| format!("{k}\t{s:?}")).collect();
+    compare(module_keys(&net), config, keys);
+}
+
+/// Our keys and shapes against the key list `keys`, in order.
+fn compare(module: Vec<(String, Vec<usize>)>, config: &str, keys: &str) {
+    let ours: Vec<String> = module.into_iter().map(|(k, s)| format!("{k}\t{s:?}")).collect();
     let text = std::fs::read_to_string(repo(&format!("../shared/spec/keys/{keys}.keys.txt"))).unwrap();
     let theirs: Vec<&str> = text.lines().filter(|l| !l.trim().is_empty()).collect();
     let first_diff = ours.iter().zip(&theirs).position(|(a, b)| a != b);
@@ -86,22 +91,8 @@ fn mmcv_checkpoint_loads_strictly_and_bad_ones_are_refused_clearly() {
 
 /// The 4D-stereo configs against the real 4D checkpoints' key lists (562, 1423, 1758 keys).
 fn check_4d(config: &str, keys: &str) {
-    use bdc_nn::net::BevStereo4DOcc;
     let cfg = NetConfig::from_file(&repo(&format!("configs/{config}.toml"))).unwrap();
-    let net = BevStereo4DOcc::new(&cfg.model, &Device::flex()).unwrap();
-    let ours: Vec<String> = module_keys(&net).into_iter().map(|(k, s)| format!("{k}\t{s:?}")).collect();
-    let text = std::fs::read_to_string(repo(&format!("../shared/spec/keys/{keys}.keys.txt"))).unwrap();
-    let theirs: Vec<&str> = text.lines().filter(|l| !l.trim().is_empty()).collect();
-    let first_diff = ours.iter().zip(&theirs).position(|(a, b)| a != b);
-    assert!(
-        ours.len() == theirs.len() && first_diff.is_none(),
-        "{config}: {} keys vs {} in {keys}; first difference at {:?}: ours {:?} theirs {:?}",
-        ours.len(),
-        theirs.len(),
-        first_diff,
-        first_diff.map(|i| &ours[i]),
-        first_diff.map(|i| theirs[i])
-    );
+    compare(module_keys(&bdc_nn::net::BevStereo4DOcc::new(&cfg.model, &Device::flex()).unwrap()), config, keys);
 }
 
 #[test]

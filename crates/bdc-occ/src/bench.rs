@@ -452,6 +452,7 @@ pub fn run_full(configs: &Path, threads: usize, min_seconds: f64, work: &Path) -
             });
             out.push(record("bdc_t_network_6x256x704", i.name(), threads, ms, "training_graph_eval", graph_ms));
         }
+        out.extend(bench_4d(configs, threads)?);
         Ok(())
     })?;
     // Peak memory, each side in its own process holding only its model.
@@ -496,6 +497,65 @@ pub fn run_full(configs: &Path, threads: usize, min_seconds: f64, work: &Path) -
         macs_per_cycle_per_core: None,
         precision: bdc_engine::fconv::Precision::current().name().into(),
     });
+    Ok(out)
+}
+
+/// The three frames of a 4D sample on the benchmark rig: the ego 4 m further ahead per frame
+/// (8 m/s at nuScenes' 0.5 s between key frames).
+pub fn rig_4d(input: [usize; 2]) -> bdc_nn::net::StereoGeometry {
+    let frames = (0..3)
+        .map(|f| {
+            let mut g = rig(1, input);
+            for m in g.ego2globals[0].iter_mut() {
+                m[0][3] = -4.0 * f as f64;
+            }
+            g
+        })
+        .collect();
+    bdc_nn::net::StereoGeometry { frames }
+}
+
+/// `bench --full`'s 4D part: the whole BDC-T-4D at 6 × 256 × 704, the training graph's
+/// three-frame forward against the engine's (same work) and against one video-stream step
+/// (one new frame, the previous frame's image features cached).
+pub fn bench_4d(configs: &Path, threads: usize) -> Result<Vec<Record>> {
+    let cfg = NetConfig::from_file(&configs.join("bdc-t-4d.toml"))?;
+    let device = Device::flex();
+    device.seed(11);
+    let net = bdc_nn::net::BevStereo4DOcc::new(&cfg.model, &device)?;
+    let engine = crate::lower::stereo_network(&net)?;
+    let [h, w] = net.lss.input_size;
+    let geo = rig_4d([h, w]);
+    let x = BurnTensor::<5>::random([1, 18, 3, h, w], Distribution::Normal(0.0, 1.0), &device);
+    let xv = x.clone().into_data().convert::<f32>().try_into_vec::<f32>().unwrap_or_default();
+    let graph_ms = time_ms(0.0, || {
+        let _ = net.forward(x.clone(), &geo).map(|o| o.logits.into_data());
+    });
+    drop(net);
+    // Camera-major `n·3 + f` → one NHWC batch per frame.
+    let plane = 3 * h * w;
+    let frame = |f: usize| {
+        let v: Vec<f32> = (0..6).flat_map(|n| xv[(n * 3 + f) * plane..(n * 3 + f + 1) * plane].iter().copied()).collect();
+        Tensor::from_nchw(6, 3, h, w, &v)
+    };
+    let xs = [frame(0), frame(1), frame(2)];
+    let mut out = Vec::new();
+    for i in Isa::available().into_iter().filter(|i| *i >= Isa::Avx2) {
+        let full = time_ms(0.0, || {
+            let _ = engine.forward(i, [&xs[0], &xs[1], &xs[2]], [&geo.frames[0], &geo.frames[1], &geo.frames[2]]);
+        });
+        out.push(record("bdc_t_4d_network_6x256x704", i.name(), threads, full, "training_graph_eval_3_frames", graph_ms));
+        // The stream sees t−2 and t−1 first; each timed step is then a new frame with the
+        // previous one cached (its plans included: the relative pose changes every frame).
+        let mut stream = bdc_engine::stereo_net::StereoStream::new();
+        for f in [2, 1] {
+            stream.step(&engine, i, &xs[f], &geo.frames[f]).map_err(|e| anyhow::anyhow!(e))?;
+        }
+        let step = time_ms(0.0, || {
+            let _ = stream.step(&engine, i, &xs[0], &geo.frames[0]);
+        });
+        out.push(record("bdc_t_4d_stream_step_6x256x704", i.name(), threads, step, "training_graph_eval_3_frames", graph_ms));
+    }
     Ok(out)
 }
 

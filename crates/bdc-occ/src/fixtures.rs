@@ -289,13 +289,19 @@ fn run_network_fixture(json: &Value, pth: &Path) -> Result<Outcome> {
     compare_named(&mut c, "occ_head.final_conv", host(out.final_conv.clone()));
     let logits = host(out.logits.clone());
     compare_named(&mut c, "occ_logits", logits.clone());
+    check_argmax(&mut c, "occ_argmax", &logits, &outputs);
+    Ok(if c.failures.is_empty() { Outcome::Passed(c.total) } else { Outcome::Failed(c.failures.join("; "), c.total) })
+}
+
+/// Records a failure `what` when `logits`' argmax differs from the fixture's `occ_argmax`
+/// beyond near-ties (when the fixture has one).
+pub(crate) fn check_argmax(c: &mut Checker, what: &str, logits: &[f32], outputs: &StateDict) {
     if let (Some(ref_logits), Some(ref_argmax)) = (outputs.get("occ_logits"), outputs.get("occ_argmax")) {
-        let bad = argmax_mismatches(&logits, ref_logits, ref_argmax, c.tol);
+        let bad = argmax_mismatches(logits, ref_logits, ref_argmax, c.tol);
         if bad > 0 {
-            c.failures.push(format!("occ_argmax: {bad} voxel(s) differ beyond near-ties"));
+            c.failures.push(format!("{what}: {bad} voxel(s) differ beyond near-ties"));
         }
     }
-    Ok(if c.failures.is_empty() { Outcome::Passed(c.total) } else { Outcome::Failed(c.failures.join("; "), c.total) })
 }
 
 /// Voxels whose argmax differs from the reference's beyond a near-tie (a reference gap within
@@ -455,12 +461,7 @@ fn run_engine_network_fixture(json: &Value, pth: &Path) -> Result<Outcome> {
         }
         named("bev_neck", out.bev_neck.to_nchw());
         named("occ_logits", out.logits.clone());
-        if let (Some(ref_logits), Some(ref_argmax)) = (outputs.get("occ_logits"), outputs.get("occ_argmax")) {
-            let bad = argmax_mismatches(&out.logits, ref_logits, ref_argmax, ck.tol);
-            if bad > 0 {
-                ck.failures.push(format!("occ_argmax ({isa}): {bad} voxel(s) differ beyond near-ties"));
-            }
-        }
+        check_argmax(&mut ck, &format!("occ_argmax ({isa})"), &out.logits, &outputs);
         match &first {
             None => first = Some(out.logits),
             Some(f) if *f != out.logits => ck.failures.push(format!("{isa}: logits differ from the {} path", Isa::Scalar)),

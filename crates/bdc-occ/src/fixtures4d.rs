@@ -94,12 +94,7 @@ pub fn run_network(json: &Value, pth: &Path) -> Result<Outcome> {
     cmp(&mut c, "occ_head.final_conv", host(out.final_conv.clone()));
     let logits = host(out.logits.clone());
     cmp(&mut c, "occ_logits", logits.clone());
-    if let (Some(ref_logits), Some(ref_argmax)) = (outputs.get("occ_logits"), outputs.get("occ_argmax")) {
-        let bad = crate::fixtures::argmax_mismatches(&logits, ref_logits, ref_argmax, c.tol);
-        if bad > 0 {
-            c.failures.push(format!("occ_argmax: {bad} voxel(s) differ beyond near-ties"));
-        }
-    }
+    crate::fixtures::check_argmax(&mut c, "occ_argmax", &logits, &outputs);
     // Every recorded output must have been compared: a name we do not produce is a failure.
     let missed: Vec<String> = outputs.entries.keys().filter(|k| *k != "occ_argmax" && !c.compared.contains(k)).cloned().collect();
     for k in missed {
@@ -125,13 +120,22 @@ fn mats<const R: usize, const C: usize>(e: &Entry) -> Result<Vec<Vec<[[f64; C]; 
         .collect())
 }
 
-/// `DepthNet.calculate_cost_volumn`: the grid, the warped previous feature, the L1 cost, the
-/// exact-zero `invalid` mask (compared exactly) and the cost volume.
-pub fn run_cost_volume(json: &Value, pth: &Path) -> Result<Outcome> {
-    let (_, inputs, outputs) = parts(pth)?;
+/// The cost-volume fixture's inputs: the plan from its calibration and frustum, the two
+/// features (NCHW), their channels and map size, and the bias.
+struct CostVolumeCase {
+    plan: StereoPlan,
+    prev: Vec<f32>,
+    curr: Vec<f32>,
+    channels: usize,
+    cameras: usize,
+    hw: [usize; 2],
+    bias: f32,
+}
+
+fn cost_volume_case(json: &Value, inputs: &StateDict) -> Result<CostVolumeCase> {
     let get = |k: &str| inputs.get(k).ok_or_else(|| anyhow!("inputs lack `{k}`"));
     let (prev, curr) = (get("prev")?, get("curr")?);
-    let [_, ch, h, w] = prev.shape[..] else { bail!("prev must be (B·N, C, H, W), got {:?}", prev.shape) };
+    let [cameras, ch, h, w] = prev.shape[..] else { bail!("prev must be (B·N, C, H, W), got {:?}", prev.shape) };
     let fr = get("frustum")?;
     let [d, fh, fw, 3] = fr.shape[..] else { bail!("frustum must be (D, H, W, 3), got {:?}", fr.shape) };
     if (fh, fw) != (h, w) {
@@ -146,9 +150,24 @@ pub fn run_cost_volume(json: &Value, pth: &Path) -> Result<Outcome> {
         .map(|b| (0..pt.shape[1]).map(|n| std::array::from_fn(|i| pt.values[(b * pt.shape[1] + n) * 3 + i] as f64)).collect())
         .collect();
     let calib = StereoCalibration { k2s: &k2s, intrins: &intrins, post_rots: &post_rots, post_trans: &post_trans };
-    let plan = StereoPlan::new(&calib, &frustum, d, h, w)?;
-    let bias = json.pointer("/args/bias").and_then(Value::as_f64).unwrap_or(5.0) as f32;
-    let cv = stereo::cost_volume(&plan, &prev.values, &curr.values, ch, bias, true)?;
+    Ok(CostVolumeCase {
+        plan: StereoPlan::new(&calib, &frustum, d, h, w)?,
+        prev: prev.values.clone(),
+        curr: curr.values.clone(),
+        channels: ch,
+        cameras,
+        hw: [h, w],
+        bias: json.pointer("/args/bias").and_then(Value::as_f64).unwrap_or(5.0) as f32,
+    })
+}
+
+/// `DepthNet.calculate_cost_volumn`: the grid, the warped previous feature, the L1 cost, the
+/// exact-zero `invalid` mask (compared exactly) and the cost volume.
+pub fn run_cost_volume(json: &Value, pth: &Path) -> Result<Outcome> {
+    let (_, inputs, outputs) = parts(pth)?;
+    let case = cost_volume_case(json, &inputs)?;
+    let plan = &case.plan;
+    let cv = stereo::cost_volume(plan, &case.prev, &case.curr, case.channels, case.bias, true)?;
     let mut c = Checker::new(tolerance(json));
     let cmp = |c: &mut Checker, name: &str, got: &[f32]| match outputs.get(name) {
         Some(reference) => c.check(name, got, reference),
@@ -278,12 +297,7 @@ pub fn run_engine_network(json: &Value, pth: &Path) -> Result<Outcome> {
         }
         named("bev_cat", out.bev_cat.to_nchw());
         named("occ_logits", out.logits.clone());
-        if let (Some(ref_logits), Some(ref_argmax)) = (outputs.get("occ_logits"), outputs.get("occ_argmax")) {
-            let bad = crate::fixtures::argmax_mismatches(&out.logits, ref_logits, ref_argmax, ck.tol);
-            if bad > 0 {
-                ck.failures.push(format!("occ_argmax ({isa}): {bad} voxel(s) differ beyond near-ties"));
-            }
-        }
+        crate::fixtures::check_argmax(&mut ck, &format!("occ_argmax ({isa})"), &out.logits, &outputs);
         match &first {
             None => first = Some(out.logits),
             Some(f) if *f != out.logits => ck.failures.push(format!("{isa}: logits differ from the {} path", Isa::Scalar)),
@@ -302,30 +316,12 @@ pub fn run_engine_cost_volume(json: &Value, pth: &Path) -> Result<Outcome> {
     // same cost volume bit for bit.
     let nchw = run_cost_volume(json, pth)?;
     let (_, inputs, _) = parts(pth)?;
-    let get = |k: &str| inputs.get(k).ok_or_else(|| anyhow!("inputs lack `{k}`"));
-    let (prev, curr, fr) = (get("prev")?, get("curr")?, get("frustum")?);
-    let [cams, ch, h, w] = prev.shape[..] else { bail!("prev must be (B·N, C, H, W)") };
-    let d = fr.shape[0];
-    let frustum: Vec<[f64; 3]> = fr.values.chunks(3).map(|p| [p[0] as f64, p[1] as f64, p[2] as f64]).collect();
-    let k2s = mats::<4, 4>(get("k2s_sensor")?)?;
-    let intrins = mats::<3, 3>(get("intrins")?)?;
-    let post_rots = mats::<3, 3>(get("post_rots")?)?;
-    let pt = get("post_trans")?;
-    let post_trans: Vec<Vec<[f64; 3]>> = (0..pt.shape[0])
-        .map(|b| (0..pt.shape[1]).map(|n| std::array::from_fn(|i| pt.values[(b * pt.shape[1] + n) * 3 + i] as f64)).collect())
-        .collect();
-    let plan = StereoPlan::new(
-        &StereoCalibration { k2s: &k2s, intrins: &intrins, post_rots: &post_rots, post_trans: &post_trans },
-        &frustum,
-        d,
-        h,
-        w,
-    )?;
-    let bias = json.pointer("/args/bias").and_then(Value::as_f64).unwrap_or(5.0) as f32;
-    let to_nhwc = |v: &[f32]| bdc_engine::Tensor::from_nchw(cams, ch, h, w, v).data;
-    let nhwc = stereo::cost_volume_nhwc(&plan, &to_nhwc(&prev.values), &to_nhwc(&curr.values), ch, bias)?;
-    let reference = stereo::cost_volume(&plan, &prev.values, &curr.values, ch, bias, false)?.cost_volume;
-    let back = bdc_engine::Tensor::from_vec(cams, h, w, d, nhwc).to_nchw();
+    let c = cost_volume_case(json, &inputs)?;
+    let ([h, w], ch, d) = (c.hw, c.channels, c.plan.depth);
+    let to_nhwc = |v: &[f32]| bdc_engine::Tensor::from_nchw(c.cameras, ch, h, w, v).data;
+    let nhwc = stereo::cost_volume_nhwc(&c.plan, &to_nhwc(&c.prev), &to_nhwc(&c.curr), ch, c.bias)?;
+    let reference = stereo::cost_volume(&c.plan, &c.prev, &c.curr, ch, c.bias, false)?.cost_volume;
+    let back = bdc_engine::Tensor::from_vec(c.cameras, h, w, d, nhwc).to_nchw();
     Ok(match nchw {
         Outcome::Passed(dev) if back == reference => Outcome::Passed(dev),
         Outcome::Passed(_) => Outcome::Failed("the NHWC cost volume differs from the NCHW one".into(), Default::default()),

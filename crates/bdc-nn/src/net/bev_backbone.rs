@@ -25,12 +25,18 @@ pub struct FloatBasicBlock {
 
 impl FloatBasicBlock {
     fn new(ci: usize, co: usize, stride: usize, downsample: bool, device: &Device) -> Self {
+        Self::with_shortcut(ci, co, stride, downsample.then_some(3), device)
+    }
+
+    /// With a biased `k × k` shortcut conv when `shortcut` is `Some(k)` (3 in `CustomResNet`,
+    /// 1 in the 4D depth net's first block).
+    pub fn with_shortcut(ci: usize, co: usize, stride: usize, shortcut: Option<usize>, device: &Device) -> Self {
         Self {
             conv1: Conv2d::new(ci, co, 3, stride, 1, false, device),
             bn1: BatchNorm2d::new(co, device),
             conv2: Conv2d::new(co, co, 3, 1, 1, false, device),
             bn2: BatchNorm2d::new(co, device),
-            downsample: downsample.then(|| Conv2d::new(ci, co, 3, stride, 1, true, device)),
+            downsample: shortcut.map(|k| Conv2d::new(ci, co, k, stride, k / 2, true, device)),
         }
     }
 }
@@ -68,6 +74,12 @@ pub struct BevBackboneConfig {
     pub num_channels: Vec<usize>,
     pub num_layer: Vec<usize>,
     pub stride: Vec<usize>,
+}
+
+impl BevBackboneConfig {
+    pub fn new(in_channels: usize, num_channels: &[usize], num_layer: &[usize], stride: &[usize]) -> Self {
+        Self { in_channels, num_channels: num_channels.to_vec(), num_layer: num_layer.to_vec(), stride: stride.to_vec() }
+    }
 }
 
 #[derive(Module, Debug)]

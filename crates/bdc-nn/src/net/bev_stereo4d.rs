@@ -17,15 +17,13 @@
 //! results are detached, so no gradient flows into them, while BN still sees them in training
 //! mode as PyTorch's does.
 use super::bev_backbone::{BevBackbone, BevBackboneConfig};
-use super::bev_neck::{BevNeck, BevNeckConfig};
+use super::bev_neck::BevNeck;
 use super::bevdet_occ::ImgNeck;
-use super::binary_fpn::BinaryCustomFpn;
 use super::config::ModelConfig;
 use super::depthnet::{DepthNet, DepthNetOutput, MLP_INPUT};
-use super::fpn::CustomFpn;
 use super::head::OccHead;
 use super::lss::{pool, CameraGeometry, Lifted, LssConfig, Mat4};
-use super::resnet::{BinaryResNet, ImgBackbone, ResNet, ResNetConfig};
+use super::resnet::ImgBackbone;
 use crate::error::{NnError, Result};
 use bdc_engine::geometry;
 use bdc_engine::stereo::{self, StereoCalibration, StereoPlan};
@@ -141,52 +139,24 @@ impl BevStereo4DOcc {
         if !cfg.is_stereo() {
             return Err(NnError::Config("model.type: this config is the single-frame BEVDetOCC; build it with BevDetOcc".into()));
         }
-        let b = &cfg.img_backbone;
-        let resnet_cfg =
-            ResNetConfig { depth: b.depth, base_channels: b.base_channels, out_indices: b.out_indices.clone(), in_channels: 3 };
-        let img_backbone = match cfg.img_backbone_recipe()? {
-            None => ImgBackbone::Float(ResNet::new(&resnet_cfg, device)?),
-            Some(r) => ImgBackbone::Binary(BinaryResNet::new(&resnet_cfg, &r, device)?),
-        };
-        let n = &cfg.img_neck;
-        let img_neck = match cfg.img_neck_recipe()? {
-            None => ImgNeck::Float(CustomFpn::new(&n.in_channels, n.out_channels, device)?),
-            Some(r) => ImgNeck::Binary(BinaryCustomFpn::new(&r, &n.in_channels, n.out_channels, device)?),
-        };
+        let (img_backbone, img_neck) = super::bevdet_occ::image_encoder(cfg, device)?;
+        let (img_bev_encoder_backbone, img_bev_encoder_neck, occ_head) = super::bevdet_occ::bev_encoder(cfg, device)?;
         let lss = cfg.lss();
         let v = &cfg.img_view_transformer;
         let d = v.depthnet_cfg.as_ref().ok_or_else(|| NnError::Config("img_view_transformer.depthnet_cfg is missing".into()))?;
         let depth_net = DepthNet::new(v.in_channels, lss.depth_channels(), v.out_channels, d.aspp_mid_channels, device);
-        let bb = &cfg.img_bev_encoder_backbone;
-        let bev_backbone_cfg = BevBackboneConfig {
-            in_channels: bb.num_c_input,
-            num_channels: bb.num_channels.clone(),
-            num_layer: bb.num_layer.clone(),
-            stride: bb.stride.clone(),
-        };
-        let nk = &cfg.img_bev_encoder_neck;
-        let in_channels_up = *bb.num_channels.last().ok_or_else(|| NnError::Config("BEV backbone has no stages".into()))?;
         let p = cfg.pre_process.as_ref().ok_or_else(|| NnError::Config("pre_process is missing".into()))?;
-        let pre_cfg = BevBackboneConfig {
-            in_channels: p.num_c_input,
-            num_channels: p.num_channels.clone(),
-            num_layer: p.num_layer.clone(),
-            stride: p.stride.clone(),
-        };
-        let h = &cfg.occ_head;
+        let pre_cfg = BevBackboneConfig::new(p.num_c_input, &p.num_channels, &p.num_layer, &p.stride);
+        let b = &cfg.img_backbone;
         let expansion = if b.depth >= 50 { 4 } else { 1 };
         Ok(Self {
             img_backbone,
             img_neck,
             img_view_transformer: StereoViewTransformer { depth_net },
-            img_bev_encoder_backbone: BevBackbone::new(&bev_backbone_cfg, cfg.bev_backbone_recipe()?.as_ref(), device)?,
-            img_bev_encoder_neck: BevNeck::new(
-                &BevNeckConfig { in_channels: nk.in_channels, out_channels: nk.out_channels, in_channels_up },
-                cfg.bev_neck_recipe()?.as_ref(),
-                device,
-            )?,
+            img_bev_encoder_backbone,
+            img_bev_encoder_neck,
             pre_process_net: BevBackbone::pre_process(&pre_cfg, cfg.pre_process_recipe()?.as_ref(), device)?,
-            occ_head: OccHead::new(h.in_dim, h.out_dim, h.dz, h.num_classes, cfg.head_recipe()?.as_ref(), device)?,
+            occ_head,
             lss,
             stereo_bias: d.bias as f32,
             stereo_channels: b.base_channels * expansion,

@@ -27,6 +27,43 @@ impl ImgNeck {
     }
 }
 
+/// The image backbone and neck of a config (both detectors build them the same way).
+pub(crate) fn image_encoder(cfg: &ModelConfig, device: &Device) -> Result<(ImgBackbone, ImgNeck)> {
+    let b = &cfg.img_backbone;
+    let resnet_cfg = ResNetConfig { depth: b.depth, base_channels: b.base_channels, out_indices: b.out_indices.clone(), in_channels: 3 };
+    let img_backbone = match cfg.img_backbone_recipe()? {
+        None if b.kind == "ResNet" => ImgBackbone::Float(ResNet::new(&resnet_cfg, device)?),
+        None => return Err(NnError::Config(format!("image backbone `{}`: expected ResNet or a binary ResNet", b.kind))),
+        Some(r) => ImgBackbone::Binary(BinaryResNet::new(&resnet_cfg, &r, device)?),
+    };
+    let n = &cfg.img_neck;
+    let img_neck = match cfg.img_neck_recipe()? {
+        None => ImgNeck::Float(CustomFpn::new(&n.in_channels, n.out_channels, device)?),
+        Some(r) => ImgNeck::Binary(BinaryCustomFpn::new(&r, &n.in_channels, n.out_channels, device)?),
+    };
+    Ok((img_backbone, img_neck))
+}
+
+/// The BEV encoder backbone, neck and occupancy head of a config (both detectors).
+pub(crate) fn bev_encoder(cfg: &ModelConfig, device: &Device) -> Result<(BevBackbone, BevNeck, OccHead)> {
+    let bb = &cfg.img_bev_encoder_backbone;
+    let bev_backbone_cfg = BevBackboneConfig::new(bb.num_c_input, &bb.num_channels, &bb.num_layer, &bb.stride);
+    let nk = &cfg.img_bev_encoder_neck;
+    // The binary neck computes its upsampling width as int(in·0.8) (spec §3.3), which
+    // `validate` has checked to be the deepest stage's width.
+    let in_channels_up = *bb.num_channels.last().ok_or_else(|| NnError::Config("BEV backbone has no stages".into()))?;
+    let h = &cfg.occ_head;
+    Ok((
+        BevBackbone::new(&bev_backbone_cfg, cfg.bev_backbone_recipe()?.as_ref(), device)?,
+        BevNeck::new(
+            &BevNeckConfig { in_channels: nk.in_channels, out_channels: nk.out_channels, in_channels_up },
+            cfg.bev_neck_recipe()?.as_ref(),
+            device,
+        )?,
+        OccHead::new(h.in_dim, h.out_dim, h.dz, h.num_classes, cfg.head_recipe()?.as_ref(), device)?,
+    ))
+}
+
 #[derive(Module, Debug)]
 pub struct BevDetOcc {
     pub img_backbone: ImgBackbone,
@@ -64,44 +101,16 @@ impl BevDetOcc {
                 "model.type = BEVStereo4DOCC: the 4D-stereo model is `BevStereo4DOcc`, not the single-frame network".into(),
             ));
         }
-        let b = &cfg.img_backbone;
-        let resnet_cfg =
-            ResNetConfig { depth: b.depth, base_channels: b.base_channels, out_indices: b.out_indices.clone(), in_channels: 3 };
-        let img_backbone = match cfg.img_backbone_recipe()? {
-            None if b.kind == "ResNet" => ImgBackbone::Float(ResNet::new(&resnet_cfg, device)?),
-            None => return Err(NnError::Config(format!("image backbone `{}`: expected ResNet or a binary ResNet", b.kind))),
-            Some(r) => ImgBackbone::Binary(BinaryResNet::new(&resnet_cfg, &r, device)?),
-        };
-        let n = &cfg.img_neck;
-        let img_neck = match cfg.img_neck_recipe()? {
-            None => ImgNeck::Float(CustomFpn::new(&n.in_channels, n.out_channels, device)?),
-            Some(r) => ImgNeck::Binary(BinaryCustomFpn::new(&r, &n.in_channels, n.out_channels, device)?),
-        };
+        let (img_backbone, img_neck) = image_encoder(cfg, device)?;
+        let (img_bev_encoder_backbone, img_bev_encoder_neck, occ_head) = bev_encoder(cfg, device)?;
         let lss = cfg.lss();
-        let bb = &cfg.img_bev_encoder_backbone;
-        let bev_backbone_cfg = BevBackboneConfig {
-            in_channels: bb.num_c_input,
-            num_channels: bb.num_channels.clone(),
-            num_layer: bb.num_layer.clone(),
-            stride: bb.stride.clone(),
-        };
-        let nk = &cfg.img_bev_encoder_neck;
-        let neck_recipe = cfg.bev_neck_recipe()?;
-        // The binary neck computes its upsampling width as int(in·0.8) (spec §3.3), which
-        // `validate` has checked to be the deepest stage's width.
-        let in_channels_up = *bb.num_channels.last().ok_or_else(|| NnError::Config("BEV backbone has no stages".into()))?;
-        let h = &cfg.occ_head;
         Ok(Self {
             img_backbone,
             img_neck,
             img_view_transformer: LssViewTransformer::new(&lss, device),
-            img_bev_encoder_backbone: BevBackbone::new(&bev_backbone_cfg, cfg.bev_backbone_recipe()?.as_ref(), device)?,
-            img_bev_encoder_neck: BevNeck::new(
-                &BevNeckConfig { in_channels: nk.in_channels, out_channels: nk.out_channels, in_channels_up },
-                neck_recipe.as_ref(),
-                device,
-            )?,
-            occ_head: OccHead::new(h.in_dim, h.out_dim, h.dz, h.num_classes, cfg.head_recipe()?.as_ref(), device)?,
+            img_bev_encoder_backbone,
+            img_bev_encoder_neck,
+            occ_head,
             lss,
         })
     }

@@ -14,10 +14,12 @@
 //! `Mlp = Linear → ReLU → Linear`; `SE(x, z) = x · σ(conv_expand(ReLU(conv_reduce(z))))` with
 //! biased 1×1 convs on the `(B·N, mid, 1, 1)` MLP output. The key names (`reduce_conv.0`,
 //! `depth_conv.3.aspp2.atrous_conv`, `global_avg_pool.1`, …) are the module tree.
+use super::bev_backbone::FloatBasicBlock;
 use super::bev_neck::{Step, StepKind};
 use super::head::Linear;
 use super::resnet::ConvOrNorm;
 use crate::layers::{BatchNorm2d, Conv2d};
+use crate::units::Forward;
 use burn::module::Module;
 use burn::tensor::activation::{relu, sigmoid};
 use burn::tensor::{Device, Tensor};
@@ -61,38 +63,6 @@ impl SeLayer {
     /// `x · σ(conv_expand(ReLU(conv_reduce(z))))`, `z` `(B·N, C, 1, 1)`.
     fn forward(&self, x: Tensor<4>, z: Tensor<4>) -> Tensor<4> {
         x * sigmoid(self.conv_expand.forward(relu(self.conv_reduce.forward(z))))
-    }
-}
-
-/// mmdet's `BasicBlock` (two 3×3 convs without bias, BN, ReLU) with an optional biased 1×1
-/// shortcut conv (the first block changes the width mid + D → mid).
-#[derive(Module, Debug)]
-pub struct DepthBasicBlock {
-    pub conv1: Conv2d,
-    pub bn1: BatchNorm2d,
-    pub conv2: Conv2d,
-    pub bn2: BatchNorm2d,
-    pub downsample: Option<Conv2d>,
-}
-
-impl DepthBasicBlock {
-    fn new(ci: usize, co: usize, device: &Device) -> Self {
-        Self {
-            conv1: Conv2d::new(ci, co, 3, 1, 1, false, device),
-            bn1: BatchNorm2d::new(co, device),
-            conv2: Conv2d::new(co, co, 3, 1, 1, false, device),
-            bn2: BatchNorm2d::new(co, device),
-            downsample: (ci != co).then(|| Conv2d::new(ci, co, 1, 1, 0, true, device)),
-        }
-    }
-
-    fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        let identity = match &self.downsample {
-            Some(d) => d.forward(x.clone()),
-            None => x.clone(),
-        };
-        let h = relu(self.bn1.forward(self.conv1.forward(x)));
-        relu(self.bn2.forward(self.conv2.forward(h)) + identity)
     }
 }
 
@@ -182,7 +152,8 @@ impl Aspp {
 /// `depth_conv = Sequential(BasicBlock, BasicBlock, BasicBlock, ASPP, Conv1×1)`.
 #[derive(Module, Debug)]
 pub enum DepthConvLayer {
-    Block(DepthBasicBlock),
+    /// mmdet's `BasicBlock` with a biased 1×1 shortcut where the width changes (mid + D → mid).
+    Block(FloatBasicBlock),
     Aspp(Aspp),
     Conv(Conv2d),
 }
@@ -232,9 +203,9 @@ impl DepthNet {
             context_se: SeLayer::new(c, device),
             cost_volumn_net: conv_bn(depth, depth, 2).into_iter().chain(conv_bn(depth, depth, 2)).collect(),
             depth_conv: vec![
-                DepthConvLayer::Block(DepthBasicBlock::new(c + depth, c, device)),
-                DepthConvLayer::Block(DepthBasicBlock::new(c, c, device)),
-                DepthConvLayer::Block(DepthBasicBlock::new(c, c, device)),
+                DepthConvLayer::Block(FloatBasicBlock::with_shortcut(c + depth, c, 1, Some(1), device)),
+                DepthConvLayer::Block(FloatBasicBlock::with_shortcut(c, c, 1, None, device)),
+                DepthConvLayer::Block(FloatBasicBlock::with_shortcut(c, c, 1, None, device)),
                 DepthConvLayer::Aspp(Aspp::new(c, aspp_mid, device)),
                 DepthConvLayer::Conv(Conv2d::new(c, depth, 1, 1, 0, true, device)),
             ],
