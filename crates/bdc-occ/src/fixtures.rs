@@ -398,7 +398,7 @@ fn run_engine_fixture(json_path: &Path) -> Result<Outcome> {
     match kind {
         "BEVStereo4DOCC" => return crate::fixtures4d::run_engine_network(&json, &pth),
         "DepthNet.calculate_cost_volumn" => return crate::fixtures4d::run_engine_cost_volume(&json, &pth),
-        "LSSViewTransformerBEVDepth.get_depth_loss" => return Ok(Outcome::Skipped("a training loss (the engine has no losses)".into())),
+        "LSSViewTransformerBEVDepth.get_depth_loss" => return crate::fixtures4d::run_engine_depth_loss(&json, &pth),
         _ => {}
     }
     let weights = StateDict::from_pth_key(&pth, Some("state_dict"))?;

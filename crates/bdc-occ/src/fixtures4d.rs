@@ -192,6 +192,16 @@ pub fn run_cost_volume(json: &Value, pth: &Path) -> Result<Outcome> {
 /// `get_depth_loss`: the patch minima, SID indices, one-hot labels and foreground mask
 /// (exactly), and the loss.
 pub fn run_depth_loss(json: &Value, pth: &Path) -> Result<Outcome> {
+    run_depth_loss_with(json, pth, false)
+}
+
+/// `--engine`: the same targets, and the loss summed in plain f64 on the host (no burn), as a
+/// deployment that monitors its depth head would compute it.
+pub fn run_engine_depth_loss(json: &Value, pth: &Path) -> Result<Outcome> {
+    run_depth_loss_with(json, pth, true)
+}
+
+fn run_depth_loss_with(json: &Value, pth: &Path, host_sum: bool) -> Result<Outcome> {
     use bdc_nn::loss::{depth_loss, DepthTargets};
     let (_, inputs, outputs) = parts(pth)?;
     let args = json.get("args").ok_or_else(|| anyhow!("no args"))?;
@@ -217,7 +227,21 @@ pub fn run_depth_loss(json: &Value, pth: &Path) -> Result<Outcome> {
     let targets = DepthTargets::new(&gt.values, bn, h, w, downsample, &lss);
     let device = Device::flex();
     let p = Tensor::<4>::from_data(TensorData::new(preds.values.clone(), [bn, d, fh, fw]), &device);
-    let loss = host(depth_loss(p, &targets, weight));
+    let loss = if host_sum {
+        // BCE over the foreground rows, each log clamped at −100 as PyTorch's.
+        let mut sum = 0.0f64;
+        for (row, bin) in targets.bin.iter().enumerate() {
+            let Some(k) = bin else { continue };
+            let (cam, pix) = (row / (fh * fw), row % (fh * fw));
+            for dd in 0..d {
+                let q = preds.values[(cam * d + dd) * fh * fw + pix] as f64;
+                sum -= if dd == *k { q.ln().max(-100.0) } else { (1.0 - q).ln().max(-100.0) };
+            }
+        }
+        vec![(weight * sum / targets.foreground().max(1) as f64) as f32]
+    } else {
+        host(depth_loss(p, &targets, weight))
+    };
     let mut c = Checker::new(tolerance(json));
     let exact = |c: &mut Checker, name: &str, got: &[f32]| match outputs.get(name) {
         Some(r) if r.values.len() == got.len() => {

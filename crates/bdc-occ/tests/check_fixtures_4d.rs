@@ -78,16 +78,15 @@ fn sid_depth_bins_are_the_authors_f32_values() {
 }
 
 #[test]
-fn every_4d_network_passes_through_the_engine_on_every_isa() {
+fn every_4d_fixture_passes_through_the_engine_on_every_isa() {
     use bdc_occ::fixtures::{check_all_with, Runner};
     let d = dir();
     let mut out = Vec::new();
     let (passed, failed, skipped) = check_all_with(std::slice::from_ref(&d), Runner::Engine, &mut out).unwrap();
     let text = String::from_utf8(out).unwrap();
     assert_eq!(failed, 0, "{text}");
-    // Only the depth loss (a training loss) is not an engine fixture.
-    assert_eq!((passed, skipped), (4, 1), "{text}");
-    for name in ["net4d_fp_flashocc ", "net4d_bdc_b ", "net4d_bdc_t ", "stereo_cost_volume "] {
+    assert_eq!((passed, skipped), (5, 0), "{text}");
+    for name in ["net4d_fp_flashocc ", "net4d_bdc_b ", "net4d_bdc_t ", "stereo_cost_volume ", "depth_loss_sid "] {
         assert!(text.lines().any(|l| l.starts_with("ok") && l.contains(name)), "{name}: {text}");
     }
 }
