@@ -7,6 +7,15 @@ mod common;
 use bdc_engine::kernels::sgemm::{pack, reference, unpack, Gemm, KC, NR};
 use common::Rng;
 
+/// Whether `Gemm::run` takes an FMA kernel on this CPU (AVX-512, or AVX2 + FMA).
+fn has_fma() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    return std::arch::is_x86_feature_detected!("avx512f")
+        || (std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma"));
+    #[cfg(not(target_arch = "x86_64"))]
+    false
+}
+
 #[test]
 fn sgemm_kernels_match_the_reference_bit_for_bit() {
     let mut rng = Rng::new(5);
@@ -39,7 +48,15 @@ fn sgemm_kernels_match_the_reference_bit_for_bit() {
             let mut got = vec![f32::NAN; rows * co];
             g.run(&mut got);
             let what = format!("rows {rows} k {k} co {co} residual {with_residual} relu {relu}");
-            assert_eq!(got.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), want.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), "{what}");
+            // Bit for bit where the kernels fuse multiply-adds (AVX2+FMA, AVX-512); a CPU
+            // without FMA rounds products separately and is checked against f64 below only.
+            if has_fma() {
+                assert_eq!(
+                    got.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                    want.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                    "{what}"
+                );
+            }
             let mut portable = vec![f32::NAN; rows * co];
             if g.run_portable_checked(&mut portable) {
                 assert_eq!(
@@ -48,7 +65,10 @@ fn sgemm_kernels_match_the_reference_bit_for_bit() {
                     "portable, {what}"
                 );
             }
-            // And near the f64 sum (the reference is not checking itself).
+            // And near the f64 sum (the reference is not checking itself), the kernel too.
+            for (g, w) in got.iter().zip(&want) {
+                assert!((g - w).abs() <= 1e-4 * (1.0 + w.abs()) * (k as f32).sqrt(), "{what}: kernel {g} vs reference {w}");
+            }
             for r in 0..rows {
                 for o in 0..co {
                     let mut s = bias[o] as f64;
