@@ -368,6 +368,10 @@ pub struct EvalArgs {
     /// With --run: use the raw weights instead of the EMA.
     #[arg(long)]
     pub no_ema: bool,
+    /// mIoU over every voxel instead of the camera-visible ones (the paper's metric uses the
+    /// Occ3D camera mask; Panoptic-FlashOcc also reports this one).
+    #[arg(long)]
+    pub no_camera_mask: bool,
     /// Replace an existing --json file / write into a non-empty --save-predictions folder.
     #[arg(long)]
     pub overwrite: bool,
@@ -383,10 +387,15 @@ impl EvalArgs {
         if let Some(p) = &self.save_predictions {
             check_dir("--save-predictions", p, self.overwrite, &inputs)?;
         }
-        let r = crate::eval::evaluate(&src, &self.data, &self.split, self.save_predictions.as_deref())?;
+        let r = crate::eval::evaluate_masked(&src, &self.data, &self.split, self.save_predictions.as_deref(), !self.no_camera_mask)?;
+        if self.no_camera_mask {
+            println!("mIoU over every voxel (no camera mask)");
+        }
         print!("{}", r.table());
         if let Some(p) = &self.json {
-            write_json(p, &r.to_json())?;
+            let mut v = r.to_json();
+            v["camera_mask"] = serde_json::json!(!self.no_camera_mask);
+            write_json(p, &v)?;
         }
         Ok(())
     }

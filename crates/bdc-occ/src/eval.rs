@@ -104,6 +104,12 @@ pub fn test_stream(cfg: &NetConfig, data: &Path, split: &str, with_labels: Optio
 }
 
 pub fn evaluate(src: &ModelSource, data: &Path, split: &str, save: Option<&Path>) -> Result<EvalResult> {
+    evaluate_masked(src, data, split, save, true)
+}
+
+/// [`evaluate`], with the Occ3D camera mask (`camera_mask`, the paper's metric) or over every
+/// voxel (`false`: the `--no-camera-mask` mIoU that Panoptic-FlashOcc also reports).
+pub fn evaluate_masked(src: &ModelSource, data: &Path, split: &str, save: Option<&Path>, camera_mask: bool) -> Result<EvalResult> {
     let (cfg, net) = load_net(src)?;
     let device = Device::flex();
     let dims = label_dims(&cfg);
@@ -116,7 +122,14 @@ pub fn evaluate(src: &ModelSource, data: &Path, split: &str, save: Option<&Path>
         let pred: Vec<u8> =
             logits.argmax(4).into_data().convert::<i64>().try_into_vec::<i64>().unwrap_or_default().into_iter().map(|v| v as u8).collect();
         let labels = sample.labels.as_ref().expect("eval loads labels");
-        confusion.add(&labels.semantics, &pred, &labels.mask_camera)?;
+        let everywhere;
+        let mask = if camera_mask {
+            &labels.mask_camera
+        } else {
+            everywhere = vec![1u8; labels.semantics.len()];
+            &everywhere
+        };
+        confusion.add(&labels.semantics, &pred, mask)?;
         if let Some(dir) = save {
             save_prediction(&dir.join(&sample.token).join("pred.npz"), dims, pred)?;
         }

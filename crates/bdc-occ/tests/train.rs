@@ -362,6 +362,12 @@ fn the_4d_model_trains_resumes_and_evaluates() {
     let r = evaluate(&ModelSource::run(&whole, true).unwrap(), world(), "val", None).unwrap();
     assert_eq!(r.samples, 2);
     assert!(r.miou().is_finite());
+    // Without the camera mask every voxel of both samples counts (40 × 40 × 16 each), with it
+    // only the camera-visible ones.
+    let all = bdc_occ::eval::evaluate_masked(&ModelSource::run(&whole, true).unwrap(), world(), "val", None, false).unwrap();
+    let total = |c: &bdc_data::metric::Confusion| c.hist.iter().flatten().sum::<u64>();
+    assert_eq!(total(&all.confusion), 2 * 40 * 40 * 16);
+    assert!(total(&r.confusion) < total(&all.confusion));
     // Exported, the deploy file reads back to the same network and `infer` gives the same
     // mIoU as the training graph's eval; a damaged file is refused.
     let model = tmp("4d-export").join("m.bdc");
