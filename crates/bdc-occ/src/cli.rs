@@ -307,6 +307,10 @@ pub struct TrainArgs {
     /// Image-loading threads.
     #[arg(long, default_value_t = 2)]
     pub workers: usize,
+    /// The EMA's starting update count (the authors' MEGVII EMA hook: 10560, a first decay of
+    /// ≈ 0.994; 0 makes the EMA follow the weights closely from the start, as short runs want).
+    #[arg(long, default_value_t = crate::train::EMA_INIT_UPDATES)]
+    pub ema_init_updates: usize,
 }
 
 impl TrainArgs {
@@ -338,6 +342,7 @@ impl TrainArgs {
         o.weight_decay = self.weight_decay;
         o.warmup_iters = self.warmup_iters;
         o.devices = self.devices;
+        o.ema_init_updates = self.ema_init_updates;
         o.workers = check_threads("--workers", self.workers)?;
         let losses = crate::train::train(&o)?;
         match (losses.first(), losses.last()) {

@@ -77,6 +77,9 @@ pub fn demo(o: &DemoOptions) -> Result<f64> {
     t.warmup_iters = 20;
     t.seed = o.seed;
     t.max_seconds = Some(o.train_seconds);
+    // A few hundred steps: the authors' EMA offset (10560) would average mostly the first,
+    // untrained weights into the evaluated EMA; start it at 0 instead.
+    t.ema_init_updates = 0;
     // A second demo in the same folder continues the first one's run.
     t.resume = run.join(crate::run_dir::CONFIG).is_file();
     if t.resume {

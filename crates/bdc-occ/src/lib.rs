@@ -8,6 +8,7 @@ pub mod devices;
 pub mod eval;
 pub mod fixtures;
 pub mod fixtures4d;
+pub mod init;
 pub mod lower;
 pub mod outputs;
 pub mod panics;

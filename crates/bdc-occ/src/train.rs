@@ -55,7 +55,13 @@ pub struct TrainOptions {
     /// Fault injection for tests: fail this filesystem step of the epoch commits.
     #[doc(hidden)]
     pub fail_commit_step: Option<usize>,
+    /// The MEGVII EMA's `init_updates`: the update count its decay starts from (10560 in the
+    /// authors' configs, a first decay of ≈ 0.994).
+    pub ema_init_updates: usize,
 }
+
+/// The authors' `MEGVIIEMAHook(init_updates=10560)`.
+pub const EMA_INIT_UPDATES: usize = 10560;
 
 impl TrainOptions {
     pub fn new(config: PathBuf, data: PathBuf, out: PathBuf) -> Self {
@@ -80,6 +86,7 @@ impl TrainOptions {
             quiet: false,
             devices: DeviceChoice::Cpu,
             fail_commit_step: None,
+            ema_init_updates: EMA_INIT_UPDATES,
         }
     }
 }
@@ -91,6 +98,18 @@ pub struct RunState {
     pub iteration: usize,
     pub ema_updates: usize,
     pub seed: u64,
+    /// The EMA's offset (`init_updates`): its decay after `ema_updates` updates is that of
+    /// `ema_init_updates + ema_updates`.
+    #[serde(default)]
+    pub ema_init_updates: usize,
+    /// Samples per optimizer step over all devices (`samples_per_gpu` × GPUs), the device
+    /// count and the iterations of an epoch, so that a run states its schedule.
+    #[serde(default)]
+    pub total_batch: usize,
+    #[serde(default)]
+    pub devices: usize,
+    #[serde(default)]
+    pub iterations_per_epoch: usize,
 }
 
 /// The settings a resumed run must repeat to give the weights of an uninterrupted one
@@ -105,6 +124,8 @@ pub struct RunSettings {
     pub warmup_ratio: f64,
     pub clip_norm: f64,
     pub devices: usize,
+    #[serde(default)]
+    pub ema_init_updates: usize,
 }
 
 impl RunSettings {
@@ -118,6 +139,7 @@ impl RunSettings {
             warmup_ratio: o.warmup_ratio,
             clip_norm: o.clip_norm,
             devices,
+            ema_init_updates: o.ema_init_updates,
         }
     }
 
@@ -132,6 +154,7 @@ impl RunSettings {
             ("warm-up ratio", self.warmup_ratio.to_string(), run.warmup_ratio.to_string()),
             ("clip norm", self.clip_norm.to_string(), run.clip_norm.to_string()),
             ("--devices (count)", self.devices.to_string(), run.devices.to_string()),
+            ("--ema-init-updates", self.ema_init_updates.to_string(), run.ema_init_updates.to_string()),
         ];
         pairs.into_iter().find(|(_, a, b)| a != b).map(|(f, a, b)| format!("{f} {a}, the run was started with {b}"))
     }
@@ -493,8 +516,17 @@ pub fn train(opts: &TrainOptions) -> Result<Vec<f64>> {
     let mut net = state_dict::with_path_ids(OccNet::new(&cfg.model, &device)?);
     let depth_weight = cfg.model.img_view_transformer.loss_depth_weight.unwrap_or(0.05);
     let mut optim = new_optimizer(opts);
-    let mut state = RunState { epoch: 0, iteration: 0, ema_updates: 0, seed: opts.seed };
-    let mut ema = StateDict::default();
+    let mut state = RunState {
+        epoch: 0,
+        iteration: 0,
+        ema_updates: 0,
+        seed: opts.seed,
+        ema_init_updates: opts.ema_init_updates,
+        total_batch: opts.batch * world,
+        devices: world,
+        iterations_per_epoch: per_epoch,
+    };
+    let mut ema;
     let metrics_path = opts.out.join(run_dir::METRICS);
     let resume_dir = latest.as_ref().map(|(_, dir)| dir.clone());
     if let Some(dir) = &resume_dir {
@@ -513,11 +545,20 @@ pub fn train(opts: &TrainOptions) -> Result<Vec<f64>> {
             println!("{} has no finished epoch: starting from the beginning", opts.out.display());
         }
         if let Some(init) = &opts.init {
-            let sd = StateDict::from_file(init)?;
+            let sd = crate::init::for_network(StateDict::from_file(init)?);
             let (n, report) = state_dict::load(net, &sd, LoadMode::MatchingOnly, &device)?;
             net = n;
             println!("--init {}: {}", init.display(), report.summary());
+            print!("{}", crate::init::prefix_report(&report));
+        } else if !opts.data.join("synth.json").is_file() && !opts.quiet {
+            eprintln!(
+                "warning: training from random weights on {}; the paper's numbers start from ImageNet ResNet-50 \
+                 and a BEVDet checkpoint: pass --init bevdet-r50-cbgs.pth (single frame) or bevdet-r50-4d-stereo-cbgs.pth (4D)",
+                opts.data.display()
+            );
         }
+        // The authors' EMA is a copy of the model after `load_from`, before the first step.
+        ema = state_dict::collect(&net);
     }
     // Lines past the last commit belong to an epoch that will be trained again.
     run_dir::truncate_metrics(&metrics_path, state.iteration)?;
@@ -575,10 +616,10 @@ pub fn train(opts: &TrainOptions) -> Result<Vec<f64>> {
         net = run_epoch(net, &mut optim, &device, &infos, &popts, opts, &plan, (0, world), &mut |net, r| {
             state.iteration += 1;
             state.ema_updates += 1;
-            ema_update(&mut ema, &state_dict::collect(net), ema_decay(state.ema_updates));
+            ema_update(&mut ema, &state_dict::collect(net), ema_decay(state.ema_init_updates + state.ema_updates));
             losses.push(r.loss);
             writeln!(metrics, "{}", {
-                let mut line = serde_json::json!({"epoch": epoch + 1, "iter": state.iteration, "loss": r.loss, "lr": r.lr, "grad_norm": r.grad_norm, "samples_per_s": r.samples_per_s});
+                let mut line = serde_json::json!({"epoch": epoch + 1, "iter": state.iteration, "loss": r.loss, "lr": r.lr, "grad_norm": r.grad_norm, "samples_per_s": r.samples_per_s, "total_batch": state.total_batch, "devices": state.devices, "iterations_per_epoch": state.iterations_per_epoch});
                 if let Some(d) = r.loss_depth {
                     line["loss_occ"] = serde_json::json!(r.loss_occ);
                     line["loss_depth"] = serde_json::json!(d);

@@ -384,3 +384,81 @@ fn the_4d_model_trains_resumes_and_evaluates() {
     let err = bdc_occ::deploy::infer(&bad, world(), "val", None, bdc_engine::Isa::best(), true).map(|_| ()).unwrap_err();
     assert!(format!("{err:#}").contains("cut.bdc"), "{err:#}");
 }
+
+/// The authors' EMA (MEGVII hook, `init_updates = 10560`): a copy of the model after
+/// `--init`, before the first step, so after one step every EMA tensor is
+/// `d·init + (1 − d)·weights` with `d` the decay of update 10561 (≈ 0.994); and the run
+/// records its total batch, device count and iterations per epoch.
+#[test]
+fn the_ema_starts_from_the_initial_weights_with_the_authors_offset() {
+    let _turn = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    // Weights to start from: a short run's checkpoint.
+    let source = tmp("ema-source");
+    let mut o = options(&source);
+    o.epochs = 1;
+    train(&o).unwrap();
+    let init = ModelSource::run(&source, false).unwrap().checkpoint;
+    let out = tmp("ema-run");
+    let mut o = options(&out);
+    o.epochs = 1;
+    o.init = Some(init.clone());
+    assert_eq!(o.ema_init_updates, bdc_occ::train::EMA_INIT_UPDATES);
+    train(&o).unwrap();
+    let load = |p: &Path| bdc_nn::state_dict::StateDict::from_safetensors(p).unwrap();
+    let (x0, w1, ema) =
+        (load(&init), load(&ModelSource::run(&out, false).unwrap().checkpoint), load(&ModelSource::run(&out, true).unwrap().checkpoint));
+    let d = bdc_occ::train::ema_decay(10561);
+    assert!((d - 0.9939).abs() < 1e-3, "{d}");
+    let mut checked = 0;
+    for (k, e) in &ema.entries {
+        if e.integer || k.contains("running_") {
+            continue;
+        }
+        let (a, b) = (&x0.entries[k].values, &w1.entries[k].values);
+        for ((&e, &a), &b) in e.values.iter().zip(a).zip(b) {
+            let want = d * a as f64 + (1.0 - d) * b as f64;
+            assert!((e as f64 - want).abs() <= 1e-6 * (1.0 + want.abs()), "{k}: ema {e}, expected {want}");
+        }
+        checked += 1;
+    }
+    assert!(checked > 100, "{checked} tensors checked");
+    let state: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("epoch_0001/state.json")).unwrap()).unwrap();
+    assert_eq!(
+        (state["total_batch"].as_u64(), state["devices"].as_u64(), state["iterations_per_epoch"].as_u64()),
+        (Some(2), Some(1), Some(1))
+    );
+    assert_eq!(state["ema_init_updates"].as_u64(), Some(10560));
+    let line: serde_json::Value =
+        serde_json::from_str(std::fs::read_to_string(out.join("metrics.jsonl")).unwrap().lines().next().unwrap()).unwrap();
+    assert_eq!(line["total_batch"].as_u64(), Some(2));
+}
+
+/// torchvision's ImageNet ResNet-50 keys land under `img_backbone.`, its classifier is dropped,
+/// and the report says which parts were loaded and which stay random.
+#[test]
+fn torchvision_resnet_keys_map_onto_the_image_backbone() {
+    use bdc_nn::state_dict::{Entry, StateDict};
+    let mut sd = StateDict::default();
+    for k in ["conv1.weight", "bn1.weight", "layer1.0.conv1.weight", "fc.weight", "fc.bias"] {
+        sd.entries.insert(k.into(), Entry { shape: vec![1], values: vec![0.5], integer: false });
+    }
+    let mapped = bdc_occ::init::for_network(sd.clone());
+    let keys: Vec<&String> = mapped.entries.keys().collect();
+    assert_eq!(keys, ["img_backbone.bn1.weight", "img_backbone.conv1.weight", "img_backbone.layer1.0.conv1.weight"]);
+    // A checkpoint of the whole network is left as it is.
+    let mut whole = StateDict::default();
+    whole.entries.insert("img_backbone.layer1.0.conv1.weight".into(), Entry { shape: vec![1], values: vec![0.5], integer: false });
+    assert_eq!(bdc_occ::init::for_network(whole.clone()), whole);
+    let report = bdc_nn::state_dict::LoadReport {
+        loaded: vec!["img_backbone.conv1.weight".into()],
+        missing: vec![("occ_head.predicter.0.weight".into(), vec![2, 2])],
+        mismatched: vec![],
+        unexpected: vec![],
+        invalid: vec![],
+    };
+    let text = bdc_occ::init::prefix_report(&report);
+    assert!(
+        text.contains("img_backbone: 1 tensors loaded, loaded") && text.contains("occ_head: 0 tensors loaded, left at random"),
+        "{text}"
+    );
+}
