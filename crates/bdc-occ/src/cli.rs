@@ -342,6 +342,9 @@ impl TrainArgs {
         o.weight_decay = self.weight_decay;
         o.warmup_iters = self.warmup_iters;
         o.devices = self.devices;
+        if self.ema_init_updates > 1_000_000_000 {
+            bail!("--ema-init-updates {}: expected 0 to 10^9 (the authors use 10560)", self.ema_init_updates);
+        }
         o.ema_init_updates = self.ema_init_updates;
         o.workers = check_threads("--workers", self.workers)?;
         let losses = crate::train::train(&o)?;
