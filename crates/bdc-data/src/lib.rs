@@ -10,6 +10,7 @@ pub mod metric;
 pub mod nuscenes;
 pub mod occ3d;
 pub mod pipeline;
+pub mod rayiou;
 pub mod synth;
 
 pub use error::{DataError, Result};

@@ -380,6 +380,10 @@ pub struct EvalArgs {
     /// Occ3D camera mask; Panoptic-FlashOcc also reports this one).
     #[arg(long)]
     pub no_camera_mask: bool,
+    /// `miou` (the default), `rayiou` (SparseOcc's ray-based IoU at 1, 2 and 4 m, cast on the
+    /// CPU from the scene's lidar origins) or `both`.
+    #[arg(long, default_value = "miou")]
+    pub metric: String,
     /// Replace an existing --json file / write into a non-empty --save-predictions folder.
     #[arg(long)]
     pub overwrite: bool,
@@ -395,7 +399,13 @@ impl EvalArgs {
         if let Some(p) = &self.save_predictions {
             check_dir("--save-predictions", p, self.overwrite, &inputs)?;
         }
-        let r = crate::eval::evaluate_masked(&src, &self.data, &self.split, self.save_predictions.as_deref(), !self.no_camera_mask)?;
+        let rayiou = match self.metric.as_str() {
+            "miou" => false,
+            "rayiou" | "both" => true,
+            m => bail!("--metric {m}: expected miou, rayiou or both"),
+        };
+        let r =
+            crate::eval::evaluate_masked(&src, &self.data, &self.split, self.save_predictions.as_deref(), !self.no_camera_mask, rayiou)?;
         if self.no_camera_mask {
             println!("mIoU over every voxel (no camera mask)");
         }

@@ -217,7 +217,7 @@ fn infer_with(
     }
     bar.finish_and_clear();
     let samples = latencies.len();
-    Ok(InferResult { eval: labelled.then_some(EvalResult { confusion, samples }), latencies, isa })
+    Ok(InferResult { eval: labelled.then_some(EvalResult { confusion, samples, ray: None }), latencies, isa })
 }
 
 /// How the engine agrees with the training graph's eval forward on one ISA path.

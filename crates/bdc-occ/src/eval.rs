@@ -17,6 +17,8 @@ use std::sync::Arc;
 pub struct EvalResult {
     pub confusion: Confusion,
     pub samples: usize,
+    /// RayIoU's counts, when asked for (`eval --metric rayiou|both`).
+    pub ray: Option<bdc_data::rayiou::RayIou>,
 }
 
 impl EvalResult {
@@ -31,7 +33,25 @@ impl EvalResult {
             .zip(iou.iter())
             .map(|(n, v)| (n.to_string(), if v.is_nan() { serde_json::Value::Null } else { json!(100.0 * v) }))
             .collect();
-        json!({"mIoU": self.miou(), "per_class_iou": per_class, "samples": self.samples, "confusion": self.confusion.hist.to_vec()})
+        let mut v =
+            json!({"mIoU": self.miou(), "per_class_iou": per_class, "samples": self.samples, "confusion": self.confusion.hist.to_vec()});
+        if let Some(r) = &self.ray {
+            let iou = r.iou();
+            let per_class: serde_json::Map<String, serde_json::Value> = CLASS_NAMES
+                .iter()
+                .take(NUM_CLASSES - 1)
+                .enumerate()
+                .map(|(c, n)| {
+                    (n.to_string(), json!(iou.iter().map(|t| if t[c].is_nan() { None } else { Some(100.0 * t[c]) }).collect::<Vec<_>>()))
+                })
+                .collect();
+            v["RayIoU"] = json!(r.mean());
+            v["RayIoU@1"] = json!(r.at(0));
+            v["RayIoU@2"] = json!(r.at(1));
+            v["RayIoU@4"] = json!(r.at(2));
+            v["ray_iou_per_class_at_1_2_4m"] = serde_json::Value::Object(per_class);
+        }
+        v
     }
 
     /// The paper's per-class table (IoU in %, 2 decimals).
@@ -43,6 +63,9 @@ impl EvalResult {
             s += &format!("{name:<22} {v}\n");
         }
         s += &format!("{:<22} {:6.2}\n", "mIoU", self.miou());
+        if let Some(r) = &self.ray {
+            s += &format!("{:<22} {:6.2}  (@1 m {:.2}, @2 m {:.2}, @4 m {:.2})\n", "RayIoU", r.mean(), r.at(0), r.at(1), r.at(2));
+        }
         s
     }
 }
@@ -104,17 +127,56 @@ pub fn test_stream(cfg: &NetConfig, data: &Path, split: &str, with_labels: Optio
 }
 
 pub fn evaluate(src: &ModelSource, data: &Path, split: &str, save: Option<&Path>) -> Result<EvalResult> {
-    evaluate_masked(src, data, split, save, true)
+    evaluate_masked(src, data, split, save, true, false)
+}
+
+/// The RayIoU origins of every sample of `split`: each scene's lidar poses in time order.
+fn ray_origins(data: &Path, split: &str, grid: &bdc_data::rayiou::RayGrid) -> Result<std::collections::HashMap<String, Vec<[f64; 3]>>> {
+    let ns = NuScenes::open(data, &NuScenes::detect_version(data)?)?;
+    let wanted: std::collections::HashSet<String> = ns.split_samples(split, None)?.into_iter().collect();
+    let mut out = std::collections::HashMap::new();
+    for scene in &ns.scenes {
+        let tokens = ns.scene_samples(scene)?;
+        if !tokens.iter().any(|t| wanted.contains(t)) {
+            continue;
+        }
+        let poses = tokens
+            .iter()
+            .map(|t| {
+                ns.sample_info(t)?
+                    .lidar_pose
+                    .ok_or_else(|| anyhow::anyhow!("sample {t} has no LIDAR_TOP pose (RayIoU casts from the lidar)"))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        for (i, t) in tokens.iter().enumerate().filter(|(_, t)| wanted.contains(*t)) {
+            out.insert(t.clone(), bdc_data::rayiou::origins(&poses, i, grid));
+        }
+    }
+    Ok(out)
 }
 
 /// [`evaluate`], with the Occ3D camera mask (`camera_mask`, the paper's metric) or over every
 /// voxel (`false`: the `--no-camera-mask` mIoU that Panoptic-FlashOcc also reports).
-pub fn evaluate_masked(src: &ModelSource, data: &Path, split: &str, save: Option<&Path>, camera_mask: bool) -> Result<EvalResult> {
+/// With `rayiou`, RayIoU too (rays from the scene's lidar origins through the ground truth and
+/// the prediction, `bdc_data::rayiou`).
+pub fn evaluate_masked(
+    src: &ModelSource,
+    data: &Path,
+    split: &str,
+    save: Option<&Path>,
+    camera_mask: bool,
+    rayiou: bool,
+) -> Result<EvalResult> {
     let (cfg, net) = load_net(src)?;
     let device = Device::flex();
     let dims = label_dims(&cfg);
     let mut confusion = Confusion::default();
     let mut n = 0;
+    let g = &cfg.model.img_view_transformer.grid_config;
+    let grid =
+        bdc_data::rayiou::RayGrid { dims, lower: [g.x[0], g.y[0], g.z[0]], voxel: [g.x[2], g.y[2], (g.z[1] - g.z[0]) / dims[2] as f64] };
+    let (origins, rays) = if rayiou { (ray_origins(data, split, &grid)?, bdc_data::rayiou::lidar_rays()) } else { Default::default() };
+    let mut ray = rayiou.then(bdc_data::rayiou::RayIou::default);
     for sample in test_stream(&cfg, data, split, Some(true))? {
         let sample = sample?;
         let (x, geo) = batch_inputs(std::slice::from_ref(&sample), &device);
@@ -130,10 +192,14 @@ pub fn evaluate_masked(src: &ModelSource, data: &Path, split: &str, save: Option
             &everywhere
         };
         confusion.add(&labels.semantics, &pred, mask)?;
+        if let Some(r) = ray.as_mut() {
+            let o = origins.get(&sample.token).ok_or_else(|| anyhow::anyhow!("no lidar origins for sample {}", sample.token))?;
+            r.add(&labels.semantics, &pred, &grid, o, &rays);
+        }
         if let Some(dir) = save {
             save_prediction(&dir.join(&sample.token).join("pred.npz"), dims, pred)?;
         }
         n += 1;
     }
-    Ok(EvalResult { confusion, samples: n })
+    Ok(EvalResult { confusion, samples: n, ray })
 }

@@ -364,10 +364,16 @@ fn the_4d_model_trains_resumes_and_evaluates() {
     assert!(r.miou().is_finite());
     // Without the camera mask every voxel of both samples counts (40 × 40 × 16 each), with it
     // only the camera-visible ones.
-    let all = bdc_occ::eval::evaluate_masked(&ModelSource::run(&whole, true).unwrap(), world(), "val", None, false).unwrap();
+    let all = bdc_occ::eval::evaluate_masked(&ModelSource::run(&whole, true).unwrap(), world(), "val", None, false, false).unwrap();
     let total = |c: &bdc_data::metric::Confusion| c.hist.iter().flatten().sum::<u64>();
     assert_eq!(total(&all.confusion), 2 * 40 * 40 * 16);
     assert!(total(&r.confusion) < total(&all.confusion));
+    // RayIoU beside it: the same mIoU, and a RayIoU in [0, 100] from the scene's lidar origins.
+    let both = bdc_occ::eval::evaluate_masked(&ModelSource::run(&whole, true).unwrap(), world(), "val", None, true, true).unwrap();
+    assert_eq!(both.miou().to_bits(), r.miou().to_bits());
+    let ray = both.ray.as_ref().unwrap();
+    assert!(ray.gt.iter().sum::<u64>() > 0 && (0.0..=100.0).contains(&ray.mean()), "{ray:?}");
+    assert!(both.to_json()["RayIoU@4"].is_number());
     // Exported, the deploy file reads back to the same network and `infer` gives the same
     // mIoU as the training graph's eval; a damaged file is refused.
     let model = tmp("4d-export").join("m.bdc");
