@@ -14,14 +14,21 @@
 //! voxel (the ray caster records the exit distance of each voxel); a ray that meets nothing
 //! reports the exit distance and the class of the last voxel inside the grid; voxel indices of
 //! the origin truncate toward zero; at most 1000 traversal steps per ray.
+//!
+//! Sources (SparseOcc, commit af4d9df): `loaders/ray_metrics.py` (rays: lines 55–65; free
+//! class: 83–86; thresholds: 139; rays with free ground truth dropped: 191; the mean: 200),
+//! `loaders/ego_pose_dataset.py` (origins within ±39 m: 77; at most 8: 81–82), `lib/dvr/dvr.cu`
+//! (at most 1000 steps: 13; origin voxel by truncation: 124; the last voxel's exit distance
+//! when nothing is hit: 263; occupied means > 0.5: 275).
 use crate::geometry::{invert4, mat_mul4, Mat4};
 use rayon::prelude::*;
 
-/// The distance thresholds (m).
+/// The distance thresholds (m): `thresholds = [1, 2, 4]`, ray_metrics.py:139.
 pub const THRESHOLDS: [f64; 3] = [1.0, 2.0, 4.0];
-/// Occ3D's free class.
+/// Occ3D's free class: `free_id = len(occ_class_names) - 1`, ray_metrics.py:83.
 pub const FREE: u8 = 17;
 const CLASSES: usize = 18;
+/// `#define MAX_STEP 1000`, dvr.cu:13.
 const MAX_STEP: usize = 1000;
 
 /// The grid the labels live in: cells per axis (x, y, z), the lower corner and the cell size (m).
