@@ -339,14 +339,19 @@ impl StereoStream {
     pub fn step(&mut self, net: &StereoNetwork, isa: Isa, imgs: &Tensor, geometry: &CameraGeometry) -> Result<Vec<f32>, String> {
         let key = net.key_frame(geometry)?;
         let batch = geometry.sensor2egos.len();
-        let (prev, prev_geo) = match self.prev.take() {
-            Some(p) => p,
+        let (prev, prev_geo, curr) = match self.prev.take() {
+            Some((prev, prev_geo)) => {
+                let curr = net.image_features(isa, imgs, &prev.stereo_feat, &net.stereo_plan(geometry, &prev_geo)?)?;
+                (prev, prev_geo, curr)
+            }
+            // The first frame is its own previous frame: its features against its own stereo
+            // feature serve as both (computing them twice would give the same values).
             None => {
                 let own = net.stereo_feature(imgs);
-                (net.image_features(isa, imgs, &own, &net.stereo_plan(geometry, geometry)?)?, geometry.clone())
+                let f = net.image_features(isa, imgs, &own, &net.stereo_plan(geometry, geometry)?)?;
+                (f.clone(), geometry.clone(), f)
             }
         };
-        let curr = net.image_features(isa, imgs, &prev.stereo_feat, &net.stereo_plan(geometry, &prev_geo)?)?;
         let prev_bev = net.frame_bev(isa, &prev, &key, &net.pool_plan(&prev_geo, &key)?, batch)?;
         let curr_bev = net.frame_bev(isa, &curr, &key, &net.pool_plan(geometry, &key)?, batch)?;
         let (_, logits) = net.fuse(isa, &prev_bev.pre_process, &curr_bev.pre_process);

@@ -166,6 +166,11 @@ fn cost_volume_case(json: &Value, inputs: &StateDict) -> Result<CostVolumeCase> 
 pub fn run_cost_volume(json: &Value, pth: &Path) -> Result<Outcome> {
     let (_, inputs, outputs) = parts(pth)?;
     let case = cost_volume_case(json, &inputs)?;
+    Ok(check_cost_volume(json, &case, &outputs)?.0)
+}
+
+/// The NCHW cost volume of `case` checked against the fixture's outputs; also returns it.
+fn check_cost_volume(json: &Value, case: &CostVolumeCase, outputs: &StateDict) -> Result<(Outcome, Vec<f32>)> {
     let plan = &case.plan;
     let cv = stereo::cost_volume(plan, &case.prev, &case.curr, case.channels, case.bias, true)?;
     let mut c = Checker::new(tolerance(json));
@@ -186,7 +191,7 @@ pub fn run_cost_volume(json: &Value, pth: &Path) -> Result<Outcome> {
         }
         _ => c.failures.push("invalid: missing or of another size".into()),
     }
-    Ok(done(c))
+    Ok((done(c), cv.cost_volume))
 }
 
 /// `get_depth_loss`: the patch minima, SID indices, one-hot labels and foreground mask
@@ -338,13 +343,12 @@ pub fn run_engine_network(json: &Value, pth: &Path) -> Result<Outcome> {
 pub fn run_engine_cost_volume(json: &Value, pth: &Path) -> Result<Outcome> {
     // The NCHW run (the training graph's) must pass first; then the NHWC path must give the
     // same cost volume bit for bit.
-    let nchw = run_cost_volume(json, pth)?;
-    let (_, inputs, _) = parts(pth)?;
+    let (_, inputs, outputs) = parts(pth)?;
     let c = cost_volume_case(json, &inputs)?;
+    let (nchw, reference) = check_cost_volume(json, &c, &outputs)?;
     let ([h, w], ch, d) = (c.hw, c.channels, c.plan.depth);
     let to_nhwc = |v: &[f32]| bdc_engine::Tensor::from_nchw(c.cameras, ch, h, w, v).data;
     let nhwc = stereo::cost_volume_nhwc(&c.plan, &to_nhwc(&c.prev), &to_nhwc(&c.curr), ch, c.bias)?;
-    let reference = stereo::cost_volume(&c.plan, &c.prev, &c.curr, ch, c.bias, false)?.cost_volume;
     let back = bdc_engine::Tensor::from_vec(c.cameras, h, w, d, nhwc).to_nchw();
     Ok(match nchw {
         Outcome::Passed(dev) if back == reference => Outcome::Passed(dev),
