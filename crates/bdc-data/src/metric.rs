@@ -62,6 +62,19 @@ impl Confusion {
         out
     }
 
+    /// The mean IoU (%) over the ten object classes (barrier, bicycle, bus, car, construction
+    /// vehicle, motorcycle, pedestrian, traffic cone, trailer, truck: Occ3D ids 1–10), NaN
+    /// where absent left out as in `miou`.
+    pub fn object_miou(&self) -> f64 {
+        let iou = self.iou();
+        let valid: Vec<f64> = iou[1..=10].iter().copied().filter(|v| !v.is_nan()).collect();
+        if valid.is_empty() {
+            f64::NAN
+        } else {
+            100.0 * valid.iter().sum::<f64>() / valid.len() as f64
+        }
+    }
+
     /// `nanmean(IoU[0..17]) · 100`; NaN when every class is absent.
     pub fn miou(&self) -> f64 {
         let iou = self.iou();

@@ -319,3 +319,55 @@ fn hostile_tables_labels_and_images_are_read_right_or_refused() {
     let e = (ns.split_samples("train", None).and(ns.split_samples("val", None))).unwrap_err().to_string();
     assert!(e.contains("belongs to scene") && e.contains(&scene_b_first), "{e}");
 }
+
+/// The renderer casts each pixel only against the boxes whose projected corner hull holds it;
+/// the image must equal casting against every box, on every camera (boxes beside, behind and
+/// partly behind the camera, at several instants and seeds, moving vehicles included).
+#[test]
+fn culled_render_equals_the_unculled_reference() {
+    use bdc_data::synth::render::{camera_rig, ego_pose, render_camera, render_camera_reference};
+    use bdc_data::synth::world::World;
+    let cams = camera_rig(96, 54);
+    for (seed, t) in [(3u64, 0.0), (11, 1.5), (29, 3.25)] {
+        let world = World::generate(seed, 60.0);
+        let ego = ego_pose(&world, t, 8.0);
+        for cam in &cams {
+            let fast = render_camera(&world, cam, &ego, t);
+            let plain = render_camera_reference(&world, cam, &ego, t);
+            let differing = fast.pixels().zip(plain.pixels()).filter(|(a, b)| a != b).count();
+            assert_eq!(differing, 0, "seed {seed}, t {t}, {}: {differing} pixels differ", cam.channel);
+        }
+    }
+}
+
+/// Samples are synthesized in parallel; the world must not depend on the thread count.
+#[test]
+fn synthesis_is_the_same_on_one_thread_and_on_several() {
+    let one = tmp("one-thread");
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
+    pool.install(|| synthesize(&one, &opts(7), &|_, _| {})).unwrap();
+    let several = world();
+    let mut files = Vec::new();
+    fn walk(root: &Path, dir: &Path, out: &mut Vec<PathBuf>) {
+        for e in std::fs::read_dir(dir).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                walk(root, &p, out)
+            } else {
+                out.push(p.strip_prefix(root).unwrap().to_path_buf())
+            }
+        }
+    }
+    walk(&one, &one, &mut files);
+    files.sort();
+    assert!(files.len() > 20, "{} files", files.len());
+    for f in &files {
+        if f.extension().is_some_and(|e| e == "npz") {
+            // The zip entries carry their write time; compare the arrays.
+            let (a, b) = (Occ3dLabels::load(&one.join(f), None).unwrap(), Occ3dLabels::load(&several.join(f), None).unwrap());
+            assert!(a.semantics == b.semantics && a.mask_camera == b.mask_camera && a.mask_lidar == b.mask_lidar, "{}", f.display());
+        } else {
+            assert!(std::fs::read(one.join(f)).unwrap() == std::fs::read(several.join(f)).unwrap(), "{} differs", f.display());
+        }
+    }
+}

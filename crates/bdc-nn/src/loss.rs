@@ -4,7 +4,39 @@
 use burn::tensor::activation::log_softmax;
 use burn::tensor::{Int, Tensor};
 
-/// `logits` (B, X, Y, Z, C); `labels` (B, X, Y, Z) class ids; `mask` (B, X, Y, Z) 0/1.
+/// The voxel counts per class of Occ3D-nuScenes' training set, as FlashOcc's
+/// `bev_occ_head.py` lists them (`nusc_class_frequencies`, classes 0–17, free last).
+pub const NUSC_CLASS_FREQUENCIES: [f64; 18] = [
+    944004.0,
+    1897170.0,
+    152386.0,
+    2391677.0,
+    16957802.0,
+    724139.0,
+    189027.0,
+    2074468.0,
+    413451.0,
+    2384460.0,
+    5916653.0,
+    175883646.0,
+    4275424.0,
+    51393615.0,
+    61411620.0,
+    105975596.0,
+    116424404.0,
+    1892500630.0,
+];
+
+/// FlashOcc's `class_balance` weights, `1 / ln(f_c + 0.001)` over the first `classes`
+/// nuScenes frequencies (`BEVOCCHead2D.__init__`). The loss with them is
+/// `Σ_v m_v·w_{y_v}·CE_v / Σ_v m_v·w_{y_v}` (its `avg_factor` is the weights' sum over the
+/// visible voxels), i.e. `occupancy_loss` with the mask scaled by each voxel's weight.
+pub fn class_balance_weights(classes: usize) -> Vec<f32> {
+    NUSC_CLASS_FREQUENCIES.iter().take(classes).map(|f| (1.0 / (f + 0.001).ln()) as f32).collect()
+}
+
+/// `logits` (B, X, Y, Z, C); `labels` (B, X, Y, Z) class ids; `mask` (B, X, Y, Z): 0/1, or
+/// the class-balanced voxel weights.
 pub fn occupancy_loss(logits: Tensor<5>, labels: Tensor<4, Int>, mask: Tensor<4>) -> Tensor<1> {
     let [b, x, y, z, c] = logits.dims();
     let n = b * x * y * z;

@@ -311,6 +311,10 @@ pub struct TrainArgs {
     /// ≈ 0.994; 0 makes the EMA follow the weights closely from the start, as short runs want).
     #[arg(long, default_value_t = crate::train::EMA_INIT_UPDATES)]
     pub ema_init_updates: usize,
+    /// After the warm-up: `step` keeps the rate constant (the authors' schedule), `cosine`
+    /// anneals it to 10⁻³ of `--lr` over `--epochs`.
+    #[arg(long, value_enum, default_value = "step")]
+    pub lr_schedule: crate::train::LrSchedule,
 }
 
 impl TrainArgs {
@@ -346,6 +350,7 @@ impl TrainArgs {
             bail!("--ema-init-updates {}: expected 0 to 10^9 (the authors use 10560)", self.ema_init_updates);
         }
         o.ema_init_updates = self.ema_init_updates;
+        o.lr_schedule = self.lr_schedule;
         o.workers = check_threads("--workers", self.workers)?;
         let losses = crate::train::train(&o)?;
         match (losses.first(), losses.last()) {
@@ -694,9 +699,13 @@ impl BenchPeakArgs {
 pub struct DemoArgs {
     #[arg(long, default_value = "demo")]
     pub out: PathBuf,
-    /// Training time budget in seconds (whole epochs; checked at each epoch's end).
-    #[arg(long, default_value_t = 420.0)]
-    pub train_seconds: f64,
+    /// Training epochs [default: 12, or 6 with --stereo: about 7 minutes on 2 cores].
+    #[arg(long)]
+    pub epochs: Option<usize>,
+    /// An optional cap on the training time in seconds (whole epochs; checked at each
+    /// epoch's end; a timed run is no longer the same on every machine).
+    #[arg(long)]
+    pub train_seconds: Option<f64>,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// The 4D-stereo model (BDC-T-4D at demo size: key, previous and stereo-reference frames,
@@ -707,11 +716,15 @@ pub struct DemoArgs {
 
 impl DemoArgs {
     pub fn run(self) -> Result<()> {
-        if !(self.train_seconds.is_finite() && self.train_seconds >= 0.0 && self.train_seconds <= 7.0 * 86400.0) {
-            bail!("--train-seconds {}: expected 0 to one week", self.train_seconds);
+        if let Some(s) = self.train_seconds.filter(|s| !(s.is_finite() && *s >= 0.0 && *s <= 7.0 * 86400.0)) {
+            bail!("--train-seconds {s}: expected 0 to one week");
+        }
+        if let Some(e) = self.epochs.filter(|e| !(1..=10_000).contains(e)) {
+            bail!("--epochs {e}: expected 1 to 10000");
         }
         crate::demo::demo(&crate::demo::DemoOptions {
             out: self.out,
+            epochs: self.epochs,
             train_seconds: self.train_seconds,
             seed: self.seed,
             stereo: self.stereo,

@@ -37,9 +37,23 @@ pub fn height_majority_baseline(data: &Path) -> Result<f64> {
     Ok(conf.miou())
 }
 
+/// The demo's world: many short scenes rather than a few long ones, so that the network sees
+/// many streets (the synthesis runs its samples in parallel, ~0.15 s each on 2 cores); a
+/// quarter of the scenes are held out.
+pub const DEMO_SCENES: usize = 20;
+pub const DEMO_SAMPLES_PER_SCENE: usize = 8;
+
+/// Training epochs over the demo world's train scenes (fixed rather than timed, so that a
+/// seed gives one result on any machine), sized to fit the 10-minute budget on 2 cores.
+pub const DEMO_EPOCHS: usize = 12;
+pub const DEMO_4D_EPOCHS: usize = 6;
+
 pub struct DemoOptions {
     pub out: std::path::PathBuf,
-    pub train_seconds: f64,
+    /// `None`: `DEMO_EPOCHS` (`DEMO_4D_EPOCHS` with `stereo`).
+    pub epochs: Option<usize>,
+    /// An optional wall-clock cap on training (checked at each epoch's end).
+    pub train_seconds: Option<f64>,
     pub seed: u64,
     /// The 4D-stereo demo network (`configs/demo-bdc-t-4d.toml`).
     pub stereo: bool,
@@ -54,8 +68,14 @@ pub fn demo(o: &DemoOptions) -> Result<f64> {
     std::fs::create_dir_all(&o.out).with_context(|| format!("cannot create {}", o.out.display()))?;
     if !data.join("synth.json").is_file() {
         println!("[1/4] synthesizing a tiny world in {}", data.display());
-        let opts = SynthOptions { preset: Preset::Tiny, scenes: 4, samples_per_scene: 8, seed: o.seed, val_fraction: 0.25 };
-        let bar = indicatif::ProgressBar::new(32);
+        let opts = SynthOptions {
+            preset: Preset::Tiny,
+            scenes: DEMO_SCENES,
+            samples_per_scene: DEMO_SAMPLES_PER_SCENE,
+            seed: o.seed,
+            val_fraction: 0.25,
+        };
+        let bar = indicatif::ProgressBar::new((DEMO_SCENES * DEMO_SAMPLES_PER_SCENE) as u64);
         synthesize(&data, &opts, &|d, _| bar.set_position(d as u64))?;
         bar.finish();
     } else {
@@ -68,15 +88,19 @@ pub fn demo(o: &DemoOptions) -> Result<f64> {
     if !config.exists() {
         std::fs::write(&config, config_text).with_context(|| format!("cannot write {}", config.display()))?;
     }
-    println!("[2/4] training BDC-T{} (demo size) for about {:.0} s", if o.stereo { "-4D" } else { "" }, o.train_seconds);
+    let epochs = o.epochs.unwrap_or(if o.stereo { DEMO_4D_EPOCHS } else { DEMO_EPOCHS });
+    println!("[2/4] training BDC-T{} (demo size) for {epochs} epochs", if o.stereo { "-4D" } else { "" });
     let run = o.out.join(run_name);
     let mut t = TrainOptions::new(config, data.clone(), run.clone());
-    t.epochs = 1000;
+    t.epochs = epochs;
     t.batch = 2;
     t.lr = 2e-3;
     t.warmup_iters = 20;
     t.seed = o.seed;
-    t.max_seconds = Some(o.train_seconds);
+    t.max_seconds = o.train_seconds;
+    // A few hundred steps: anneal the rate so that the last steps settle (BENCHMARKS.md,
+    // "A demo that sees objects").
+    t.lr_schedule = crate::train::LrSchedule::Cosine;
     // A few hundred steps: the authors' EMA offset (10560) would average mostly the first,
     // untrained weights into the evaluated EMA; start it at 0 instead.
     t.ema_init_updates = 0;
@@ -109,6 +133,7 @@ pub fn demo(o: &DemoOptions) -> Result<f64> {
     );
     println!("trivial baseline (majority class per voxel height): mIoU {baseline:.2}");
     println!("total time {:.0} s", t0.elapsed().as_secs_f64());
+    println!("objects (the ten object classes): mIoU {:.2}", r.confusion.object_miou());
     println!("mIoU: {:.2}", r.miou());
     Ok(r.miou())
 }

@@ -33,8 +33,7 @@ impl EvalResult {
             .zip(iou.iter())
             .map(|(n, v)| (n.to_string(), if v.is_nan() { serde_json::Value::Null } else { json!(100.0 * v) }))
             .collect();
-        let mut v =
-            json!({"mIoU": self.miou(), "per_class_iou": per_class, "samples": self.samples, "confusion": self.confusion.hist.to_vec()});
+        let mut v = json!({"mIoU": self.miou(), "objects_mIoU": self.confusion.object_miou(), "per_class_iou": per_class, "samples": self.samples, "confusion": self.confusion.hist.to_vec()});
         if let Some(r) = &self.ray {
             let iou = r.iou();
             let per_class: serde_json::Map<String, serde_json::Value> = CLASS_NAMES
@@ -62,6 +61,7 @@ impl EvalResult {
             let v = if iou[c].is_nan() { "   nan".to_string() } else { format!("{:6.2}", 100.0 * iou[c]) };
             s += &format!("{name:<22} {v}\n");
         }
+        s += &format!("{:<22} {:6.2}\n", "objects (10 classes)", self.confusion.object_miou());
         s += &format!("{:<22} {:6.2}\n", "mIoU", self.miou());
         if let Some(r) = &self.ray {
             s += &format!("{:<22} {:6.2}  (@1 m {:.2}, @2 m {:.2}, @4 m {:.2})\n", "RayIoU", r.mean(), r.at(0), r.at(1), r.at(2));

@@ -58,6 +58,7 @@ pub struct TrainOptions {
     /// The MEGVII EMA's `init_updates`: the update count its decay starts from (10560 in the
     /// authors' configs, a first decay of ≈ 0.994).
     pub ema_init_updates: usize,
+    pub lr_schedule: LrSchedule,
 }
 
 /// The authors' `MEGVIIEMAHook(init_updates=10560)`.
@@ -87,6 +88,7 @@ impl TrainOptions {
             devices: DeviceChoice::Cpu,
             fail_commit_step: None,
             ema_init_updates: EMA_INIT_UPDATES,
+            lr_schedule: LrSchedule::Step,
         }
     }
 }
@@ -126,6 +128,34 @@ pub struct RunSettings {
     pub devices: usize,
     #[serde(default)]
     pub ema_init_updates: usize,
+    /// `step` (the authors': constant after the warm-up) or `cosine`.
+    #[serde(default)]
+    pub lr_schedule: LrSchedule,
+    /// The cosine schedule's length in iterations (`--epochs` × iterations per epoch).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cosine_iterations: Option<usize>,
+}
+
+/// The learning-rate policy after the linear warm-up.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum LrSchedule {
+    /// The authors' `policy='step', step=[24]` over 24 epochs: constant (spec §3.5).
+    #[default]
+    Step,
+    /// mmcv's `CosineAnnealing` by iteration down to 10⁻³ of the base rate at the last
+    /// iteration of `--epochs`: for short runs (the demo), where the constant rate's noise
+    /// is never annealed away.
+    Cosine,
+}
+
+impl LrSchedule {
+    fn name(self) -> &'static str {
+        match self {
+            LrSchedule::Step => "step",
+            LrSchedule::Cosine => "cosine",
+        }
+    }
 }
 
 impl RunSettings {
@@ -140,6 +170,8 @@ impl RunSettings {
             clip_norm: o.clip_norm,
             devices,
             ema_init_updates: o.ema_init_updates,
+            lr_schedule: o.lr_schedule,
+            cosine_iterations: None,
         }
     }
 
@@ -155,6 +187,12 @@ impl RunSettings {
             ("clip norm", self.clip_norm.to_string(), run.clip_norm.to_string()),
             ("--devices (count)", self.devices.to_string(), run.devices.to_string()),
             ("--ema-init-updates", self.ema_init_updates.to_string(), run.ema_init_updates.to_string()),
+            ("--lr-schedule", self.lr_schedule.name().to_string(), run.lr_schedule.name().to_string()),
+            (
+                "the cosine schedule's length (--epochs × iterations per epoch)",
+                format!("{:?}", self.cosine_iterations),
+                format!("{:?}", run.cosine_iterations),
+            ),
         ];
         pairs.into_iter().find(|(_, a, b)| a != b).map(|(f, a, b)| format!("{f} {a}, the run was started with {b}"))
     }
@@ -167,6 +205,21 @@ pub fn learning_rate(base: f64, it: usize, warmup: usize, ratio: f64) -> f64 {
     } else {
         base * (1.0 - (1.0 - it as f64 / warmup as f64) * (1.0 - ratio))
     }
+}
+
+/// The rate at iteration `it` of a schedule `total` iterations long: mmcv's linear warm-up
+/// applied to the regular rate, which is constant (`Step`) or `CosineAnnealing`'s
+/// `min + (base − min)·(1 + cos(π·it/total))/2`, `min = 10⁻³·base`.
+pub fn scheduled_learning_rate(schedule: LrSchedule, base: f64, it: usize, total: usize, warmup: usize, ratio: f64) -> f64 {
+    let regular = match schedule {
+        LrSchedule::Step => base,
+        LrSchedule::Cosine => {
+            let min = 1e-3 * base;
+            let progress = (it as f64 / total.max(1) as f64).min(1.0);
+            min + (base - min) * 0.5 * (1.0 + (std::f64::consts::PI * progress).cos())
+        }
+    };
+    learning_rate(regular, it, warmup, ratio)
 }
 
 /// MEGVII EMA decay after `updates` updates.
@@ -234,14 +287,25 @@ pub fn batch_geometry(samples: &[PreparedSample]) -> CameraGeometry {
 }
 
 /// Labels and camera masks of a batch as `(B, X, Y, Z)` tensors.
-pub fn batch_labels(samples: &[PreparedSample], device: &Device) -> Result<(Tensor<4, Int>, Tensor<4>)> {
+/// The labels and the loss's voxel weights of a batch: the camera mask, times each voxel's
+/// class weight under `class_balance`.
+pub fn batch_labels(samples: &[PreparedSample], class_weights: Option<&[f32]>, device: &Device) -> Result<(Tensor<4, Int>, Tensor<4>)> {
     let l0 = samples[0].labels.as_ref().ok_or_else(|| anyhow!("sample {} has no labels", samples[0].token))?;
     let [x, y, z] = l0.dims;
     let (mut sem, mut mask) = (Vec::new(), Vec::new());
     for s in samples {
         let l = s.labels.as_ref().ok_or_else(|| anyhow!("sample {} has no labels", s.token))?;
         sem.extend(l.semantics.iter().map(|&v| v as i64));
-        mask.extend(l.mask_camera.iter().map(|&v| v as f32));
+        match class_weights {
+            Some(w) => mask.extend(l.semantics.iter().zip(&l.mask_camera).map(|(&c, &m)| {
+                if m == 0 {
+                    0.0
+                } else {
+                    w.get(c as usize).copied().unwrap_or(0.0)
+                }
+            })),
+            None => mask.extend(l.mask_camera.iter().map(|&v| v as f32)),
+        }
     }
     let b = samples.len();
     Ok((
@@ -259,10 +323,22 @@ pub fn sample_infos(ns: &NuScenes, tokens: &[String], cfg: &NetConfig) -> Result
         .collect::<Result<Vec<_>, _>>()?)
 }
 
-/// The depth range of the 4D model's depth maps (`grid_config.depth`), `None` otherwise.
+/// The weight of a config's depth loss: the 4D model's (0.05 unless set), a single-frame
+/// model's only where its config asks for depth supervision.
+pub fn depth_weight(cfg: &NetConfig) -> Option<f64> {
+    let w = cfg.model.img_view_transformer.loss_depth_weight;
+    if cfg.model.is_stereo() {
+        Some(w.unwrap_or(0.05))
+    } else {
+        w
+    }
+}
+
+/// The depth range of the lidar depth maps (`grid_config.depth`) of a model trained with a
+/// depth loss, `None` otherwise.
 pub fn depth_range(cfg: &NetConfig) -> Option<[f64; 2]> {
     let d = cfg.model.img_view_transformer.grid_config.depth;
-    cfg.model.is_stereo().then_some([d[0], d[1]])
+    depth_weight(cfg).map(|_| [d[0], d[1]])
 }
 
 /// The label grid (X, Y, Z) a config predicts.
@@ -287,7 +363,7 @@ fn ema_update(ema: &mut StateDict, current: &StateDict, decay: f64) {
     }
 }
 
-/// The 4D model's depth targets of a batch (the key frame's sparse depth maps).
+/// The depth targets of a batch (the key frame's sparse depth maps).
 pub fn batch_depth_targets(samples: &[PreparedSample], lss: &bdc_nn::net::lss::LssConfig) -> Result<bdc_nn::loss::DepthTargets> {
     let (h, w) = samples[0].input_size;
     let mut gt = Vec::new();
@@ -314,8 +390,12 @@ struct StepRecord {
 #[derive(Clone)]
 struct EpochPlan {
     epoch: usize,
-    /// The 4D model's depth-loss weight (`loss_depth_weight`).
-    depth_weight: f64,
+    /// The depth-loss weight (`loss_depth_weight`), `None` without a depth loss.
+    depth_weight: Option<f64>,
+    /// The head's `class_balance` or `class_weights` weights, `None` when off.
+    class_weights: Option<Vec<f32>>,
+    /// The whole run's iterations (`--epochs` × per epoch), the cosine schedule's length.
+    total_iterations: usize,
     order: Vec<usize>,
     iterations: usize,
     start_iteration: usize,
@@ -370,19 +450,20 @@ fn run_epoch(
         let t0 = std::time::Instant::now();
         let iteration = plan.start_iteration + i;
         let (x, geo) = batch_inputs(&batch, device);
-        let (labels, mask) = batch_labels(&batch, device)?;
+        let (labels, mask) = batch_labels(&batch, plan.class_weights.as_deref(), device)?;
         let out = net.forward(x, &geo)?;
         let occ = occupancy_loss(out.logits, labels, mask);
         let loss_occ = occ.clone().into_scalar::<f32>() as f64;
-        // The 4D model adds the SID depth loss of its key frame (`loss_depth_weight`).
-        let (loss, loss_depth) = match out.depth {
-            Some(depth) => {
+        // The 4D model adds the SID depth loss of its key frame (`loss_depth_weight`); a
+        // single-frame config may ask for the same on its linear bins.
+        let (loss, loss_depth) = match (out.depth, plan.depth_weight) {
+            (Some(depth), Some(weight)) => {
                 let targets = batch_depth_targets(&batch, net.lss())?;
-                let d = depth_loss(depth, &targets, plan.depth_weight);
+                let d = depth_loss(depth, &targets, weight);
                 let v = d.clone().into_scalar::<f32>() as f64;
                 (occ + d, Some(v))
             }
-            None => (occ, None),
+            _ => (occ, None),
         };
         let value = loss.clone().into_scalar::<f32>() as f64;
         if !value.is_finite() {
@@ -395,7 +476,7 @@ fn run_epoch(
         }
         let mut grads = GradientsParams::from_grads(loss.backward(), &net);
         let grad_norm = clip_global_norm(&net, &mut grads, opts.clip_norm);
-        let lr = learning_rate(opts.lr, iteration, opts.warmup_iters, opts.warmup_ratio);
+        let lr = scheduled_learning_rate(opts.lr_schedule, opts.lr, iteration, plan.total_iterations, opts.warmup_iters, opts.warmup_ratio);
         net = optim.step(lr, net, grads);
         let samples_per_s = (batch.len() * world) as f64 / t0.elapsed().as_secs_f64();
         on_step(&net, StepRecord { loss: value, loss_occ, loss_depth, lr, grad_norm, samples_per_s })?;
@@ -467,7 +548,7 @@ pub fn train(opts: &TrainOptions) -> Result<Vec<f64>> {
     let devices: Vec<Device> = opts.devices.devices()?.into_iter().map(|d| d.autodiff()).collect();
     let world = devices.len();
     let device = devices[0].clone();
-    let settings = RunSettings::of(opts, world);
+    let mut settings = RunSettings::of(opts, world);
     let version = NuScenes::detect_version(&opts.data)?;
     let ns = NuScenes::open(&opts.data, &version)?;
     let tokens = ns.split_samples("train", None)?;
@@ -490,6 +571,12 @@ pub fn train(opts: &TrainOptions) -> Result<Vec<f64>> {
     let per_epoch = if world == 1 { infos.len().div_ceil(opts.batch) } else { infos.len() / (opts.batch * world) };
     if per_epoch == 0 {
         bail!("the train split has {} samples, fewer than batch {} × {world} devices", infos.len(), opts.batch);
+    }
+    // The schedule's length is the planned run (`--epochs`); an early stop (`max_iters`, the
+    // time cap) ends it without shortening it, so that a resumed run continues the same curve.
+    let total_iterations = opts.epochs * per_epoch;
+    if opts.lr_schedule == LrSchedule::Cosine {
+        settings.cosine_iterations = Some(total_iterations);
     }
 
     let settings_path = opts.out.join(run_dir::SETTINGS);
@@ -514,7 +601,13 @@ pub fn train(opts: &TrainOptions) -> Result<Vec<f64>> {
     // Ids from key paths: the optimizer state saved with a checkpoint must find its
     // parameters again when a later process resumes the run.
     let mut net = state_dict::with_path_ids(OccNet::new(&cfg.model, &device)?);
-    let depth_weight = cfg.model.img_view_transformer.loss_depth_weight.unwrap_or(0.05);
+    let depth_weight = depth_weight(&cfg);
+    let head = &cfg.model.occ_head;
+    let class_weights = match (&head.class_weights, head.class_balance) {
+        (Some(w), _) => Some(w.iter().map(|&v| v as f32).collect::<Vec<f32>>()),
+        (None, Some(true)) => Some(bdc_nn::loss::class_balance_weights(head.num_classes)),
+        _ => None,
+    };
     let mut optim = new_optimizer(opts);
     let mut state = RunState {
         epoch: 0,
@@ -603,7 +696,15 @@ pub fn train(opts: &TrainOptions) -> Result<Vec<f64>> {
             order.swap(i, (rng.next_u64() % (i as u64 + 1)) as usize);
         }
         let iterations = opts.max_iters.map_or(per_epoch, |m| per_epoch.min(m.saturating_sub(state.iteration)));
-        let plan = EpochPlan { epoch, depth_weight, order, iterations, start_iteration: state.iteration };
+        let plan = EpochPlan {
+            epoch,
+            depth_weight,
+            class_weights: class_weights.clone(),
+            total_iterations,
+            order,
+            iterations,
+            start_iteration: state.iteration,
+        };
         for (tx, _) in &workers {
             tx.send(plan.clone()).map_err(|_| anyhow!("a training replica stopped"))?;
         }

@@ -468,3 +468,70 @@ fn torchvision_resnet_keys_map_onto_the_image_backbone() {
         "{text}"
     );
 }
+
+/// The cosine schedule: the base rate after the warm-up, 10⁻³ of it at the end, half-way
+/// between at the middle; the step schedule stays constant; both warm up as mmcv does.
+#[test]
+fn cosine_schedule_anneals_and_step_stays_constant() {
+    use bdc_occ::train::{scheduled_learning_rate as lr, LrSchedule};
+    let (base, total) = (2e-3, 1000);
+    assert_eq!(lr(LrSchedule::Step, base, 999, total, 20, 1e-3), base);
+    assert!((lr(LrSchedule::Cosine, base, 0, total, 0, 1e-3) - base).abs() < 1e-15);
+    assert!((lr(LrSchedule::Cosine, base, total, total, 0, 1e-3) - 1e-3 * base).abs() < 1e-15);
+    let mid = lr(LrSchedule::Cosine, base, total / 2, total, 0, 1e-3);
+    assert!((mid - (1e-3 * base + base) / 2.0).abs() < 1e-12, "{mid}");
+    let falling: Vec<f64> = (20..=total).step_by(10).map(|i| lr(LrSchedule::Cosine, base, i, total, 20, 1e-3)).collect();
+    assert!(falling.windows(2).all(|w| w[1] < w[0]));
+    // Warm-up: starts at ratio × the regular rate.
+    assert!((lr(LrSchedule::Cosine, base, 0, total, 20, 1e-3) - 1e-3 * base).abs() < 1e-12);
+}
+
+/// A cosine run resumed half-way equals the uninterrupted one (the schedule's length is kept
+/// in the run), and resuming with another `--epochs` (another length) is refused.
+#[test]
+fn a_cosine_run_resumes_exactly_and_keeps_its_length() {
+    use bdc_occ::train::LrSchedule;
+    let _turn = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let (a, b) = (tmp("cosine-straight"), tmp("cosine-resumed"));
+    let mut o = options(&a);
+    o.lr_schedule = LrSchedule::Cosine;
+    o.epochs = 2;
+    train(&o).unwrap();
+    let mut o = options(&b);
+    o.lr_schedule = LrSchedule::Cosine;
+    o.epochs = 2;
+    o.max_iters = Some(1);
+    train(&o).unwrap();
+    o.max_iters = None;
+    o.resume = true;
+    o.epochs = 3;
+    let e = train(&o).unwrap_err().to_string();
+    assert!(e.contains("cosine"), "{e}");
+    o.epochs = 2;
+    train(&o).unwrap();
+    assert_same_weights(&a, &b);
+    let lrs = |run: &Path| -> Vec<f64> {
+        std::fs::read_to_string(run.join("metrics.jsonl"))
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["lr"].as_f64().unwrap())
+            .collect()
+    };
+    assert_eq!(lrs(&a), lrs(&b));
+    assert!(lrs(&a)[1] < lrs(&a)[0], "{:?}", lrs(&a));
+}
+
+/// The demo config asks for depth supervision and class balancing: a single-frame run logs
+/// both loss terms, their sum is the loss, and the depth term is positive.
+#[test]
+fn a_single_frame_config_with_a_depth_weight_trains_on_lidar_depth() {
+    let _turn = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let out = tmp("single-depth");
+    let mut o = options(&out);
+    o.epochs = 1;
+    train(&o).unwrap();
+    let text = std::fs::read_to_string(out.join("metrics.jsonl")).unwrap();
+    let l: serde_json::Value = serde_json::from_str(text.lines().next().unwrap()).unwrap();
+    let (total, occ, depth) = (l["loss"].as_f64().unwrap(), l["loss_occ"].as_f64().unwrap(), l["loss_depth"].as_f64().unwrap());
+    assert!(depth > 0.0 && occ > 0.0 && (occ + depth - total).abs() < 1e-4 * total, "{l}");
+}

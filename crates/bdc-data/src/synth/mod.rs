@@ -8,11 +8,15 @@ use crate::error::{io_err, DataError, Result};
 use crate::geometry::{mat_to_quat, Mat3, Mat4};
 use crate::nuscenes::{CalibratedSensor, EgoPose, Sample, SampleData, Scene, Sensor, SplitFile, CAMERAS};
 use crate::occ3d::Occ3dLabels;
+use rayon::prelude::*;
 use render::{camera_mask, camera_rig, ego_pose, render_camera, voxelize, Grid, Lidar};
 use serde::Serialize;
 use serde_json::json;
 use std::path::Path;
 use world::{Rng, World};
+
+/// One sensor file of a sample: channel index, timestamp, ego pose, relative path, image size, format.
+type ChannelFile = (usize, i64, Mat4, String, u32, u32, &'static str);
 
 /// Size presets.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -138,7 +142,7 @@ pub fn synthesize(out: &Path, opts: &SynthOptions, progress: &(dyn Fn(usize, usi
     let mut sample_data: Vec<SampleData> = Vec::new();
     let mut ego_poses = Vec::new();
     let total = opts.scenes * opts.samples_per_scene;
-    let mut done = 0;
+    let finished = std::sync::atomic::AtomicUsize::new(0);
     let n_val = ((opts.scenes as f64 * opts.val_fraction).round() as usize).clamp(1, opts.scenes.max(1));
     let mut splits = SplitFile::default();
     for s in 0..opts.scenes {
@@ -156,9 +160,48 @@ pub fn synthesize(out: &Path, opts: &SynthOptions, progress: &(dyn Fn(usize, usi
         let sample_tokens: Vec<String> = (0..opts.samples_per_scene).map(|_| token(&mut rng)).collect();
         // Per channel, the previous sample_data token (for the prev/next chains).
         let mut prev_sd: Vec<Option<usize>> = vec![None; cams.len() + 1];
-        for (k, st) in sample_tokens.iter().enumerate() {
+        // The sensors of every sample, in parallel (they draw nothing from `rng`); the tables
+        // are then written in order, so a seed gives the same world on any thread count.
+        let sensor_files: Vec<Vec<ChannelFile>> = sample_tokens
+            .par_iter()
+            .enumerate()
+            .map(|(k, st)| -> Result<Vec<ChannelFile>> {
+                let ts = start_us + k as i64 * SAMPLE_PERIOD_US;
+                let t = (ts - start_us) as f64 / 1e6;
+                // Labels in the ego frame of the sample (lidar) timestamp.
+                let ego = ego_pose(&world, t, EGO_SPEED);
+                let semantics = voxelize(&world, &grid, &ego, t);
+                let mask_camera = camera_mask(&grid, &semantics, &cams, opts.preset.mask_stride());
+                let (points, mask_lidar) = lidar.sweep(&world, &grid, &semantics, &ego, t);
+                let labels = Occ3dLabels { dims: grid.dims(), semantics, mask_lidar, mask_camera };
+                labels.save(&out.join("gts").join(&name).join(st).join("labels.npz"))?;
+                // Sensors: each camera at its own timestamp and ego pose.
+                let mut channel_files = Vec::new();
+                for (ci, cam) in cams.iter().enumerate() {
+                    let cts = ts + cam.time_offset_us;
+                    let ct = (cts - start_us) as f64 / 1e6;
+                    let cego = ego_pose(&world, ct, EGO_SPEED);
+                    let img = render_camera(&world, cam, &cego, ct);
+                    let rel = format!("samples/{}/{}__{}__{}.jpg", cam.channel, name, cam.channel, cts);
+                    let path = out.join(&rel);
+                    std::fs::create_dir_all(path.parent().unwrap()).map_err(|e| io_err(&path, e))?;
+                    img.save_with_format(&path, image::ImageFormat::Jpeg)
+                        .map_err(|source| DataError::ImageCodec { path: path.clone(), source })?;
+                    channel_files.push((ci, cts, cego, rel, w, h, "jpg"));
+                }
+                let rel = format!("samples/LIDAR_TOP/{name}__LIDAR_TOP__{ts}.pcd.bin");
+                let path = out.join(&rel);
+                std::fs::create_dir_all(path.parent().unwrap()).map_err(|e| io_err(&path, e))?;
+                let bytes: Vec<u8> = points.iter().flat_map(|p| p.iter().flat_map(|v| v.to_le_bytes())).collect();
+                std::fs::write(&path, bytes).map_err(|e| io_err(&path, e))?;
+                channel_files.push((cams.len(), ts, ego, rel, 0, 0, "pcd"));
+                let finished = finished.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+                progress(finished, total);
+                Ok(channel_files)
+            })
+            .collect::<Result<_>>()?;
+        for ((k, st), channel_files) in sample_tokens.iter().enumerate().zip(sensor_files) {
             let ts = start_us + k as i64 * SAMPLE_PERIOD_US;
-            let t = (ts - start_us) as f64 / 1e6;
             samples.push(Sample {
                 token: st.clone(),
                 timestamp: ts,
@@ -166,33 +209,6 @@ pub fn synthesize(out: &Path, opts: &SynthOptions, progress: &(dyn Fn(usize, usi
                 next: sample_tokens.get(k + 1).cloned().unwrap_or_default(),
                 scene_token: scene_token.clone(),
             });
-            // Labels in the ego frame of the sample (lidar) timestamp.
-            let ego = ego_pose(&world, t, EGO_SPEED);
-            let semantics = voxelize(&world, &grid, &ego, t);
-            let mask_camera = camera_mask(&grid, &semantics, &cams, opts.preset.mask_stride());
-            let (points, mask_lidar) = lidar.sweep(&world, &grid, &semantics, &ego, t);
-            let labels = Occ3dLabels { dims: grid.dims(), semantics, mask_lidar, mask_camera };
-            labels.save(&out.join("gts").join(&name).join(st).join("labels.npz"))?;
-            // Sensors: each camera at its own timestamp and ego pose.
-            let mut channel_files = Vec::new();
-            for (ci, cam) in cams.iter().enumerate() {
-                let cts = ts + cam.time_offset_us;
-                let ct = (cts - start_us) as f64 / 1e6;
-                let cego = ego_pose(&world, ct, EGO_SPEED);
-                let img = render_camera(&world, cam, &cego, ct);
-                let rel = format!("samples/{}/{}__{}__{}.jpg", cam.channel, name, cam.channel, cts);
-                let path = out.join(&rel);
-                std::fs::create_dir_all(path.parent().unwrap()).map_err(|e| io_err(&path, e))?;
-                img.save_with_format(&path, image::ImageFormat::Jpeg)
-                    .map_err(|source| DataError::ImageCodec { path: path.clone(), source })?;
-                channel_files.push((ci, cts, cego, rel, w, h, "jpg"));
-            }
-            let rel = format!("samples/LIDAR_TOP/{name}__LIDAR_TOP__{ts}.pcd.bin");
-            let path = out.join(&rel);
-            std::fs::create_dir_all(path.parent().unwrap()).map_err(|e| io_err(&path, e))?;
-            let bytes: Vec<u8> = points.iter().flat_map(|p| p.iter().flat_map(|v| v.to_le_bytes())).collect();
-            std::fs::write(&path, bytes).map_err(|e| io_err(&path, e))?;
-            channel_files.push((cams.len(), ts, ego, rel, 0, 0, "pcd"));
             for (ci, cts, pose, rel, w, h, fmt) in channel_files {
                 let et = token(&mut rng);
                 ego_poses.push(EgoPose {
@@ -222,8 +238,6 @@ pub fn synthesize(out: &Path, opts: &SynthOptions, progress: &(dyn Fn(usize, usi
                 });
                 prev_sd[ci] = Some(idx);
             }
-            done += 1;
-            progress(done, total);
         }
         scenes.push(Scene {
             token: scene_token,

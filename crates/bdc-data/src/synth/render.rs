@@ -2,7 +2,7 @@
 //! colour, procedural texture, Lambert shading, fog), a spinning 32-beam lidar, and the Occ3D
 //! labels with `mask_camera` / `mask_lidar` from ray marching through the voxel grid (a voxel is
 //! observed when a sensor ray reaches it before, or as, the first occupied voxel; Occ3D §3).
-use super::world::{class::*, World};
+use super::world::{class::*, PosedBox, World};
 use crate::geometry::{apply, mat3_vec, rot_z, Mat3, Mat4};
 use crate::occ3d::FREE;
 use rayon::prelude::*;
@@ -183,16 +183,74 @@ pub fn render_camera(world: &World, cam: &CameraRig, ego2global: &Mat4, t: f64) 
     let candidates = world.near(origin[0], origin[1], 120.0, t);
     let k = cam.intrinsic;
     let (w, h) = (cam.width as usize, cam.height as usize);
+    // Each box's pixel rectangle: the hull of its projected corners (a box lies inside the
+    // hull of its corners, and so does its image while all corners are in front of the
+    // camera). A box partly behind the camera may cover any pixel; one wholly behind it none.
+    // Only the boxes whose rectangle holds a pixel are cast against, in their original order,
+    // so the nearest hit and its ties are those of casting against every candidate.
+    let to_cam = |p: [f64; 3]| {
+        let q = [p[0] - origin[0], p[1] - origin[1], p[2] - origin[2]];
+        [0, 1, 2].map(|j| rot[0][j] * q[0] + rot[1][j] * q[1] + rot[2][j] * q[2])
+    };
+    let everywhere = [f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY];
+    let culled: Vec<(PosedBox, [f64; 4])> = candidates
+        .iter()
+        .filter_map(|&i| {
+            let b = world.boxes[i].posed(t, i);
+            let cs = b.corners().map(to_cam);
+            if cs.iter().all(|c| c[2] <= 0.0) {
+                return None;
+            }
+            if cs.iter().any(|c| c[2] <= 1e-3) {
+                return Some((b, everywhere));
+            }
+            let mut r = [f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY];
+            for c in &cs {
+                let (u, v) = (k[0][0] * c[0] / c[2] + k[0][2], k[1][1] * c[1] / c[2] + k[1][2]);
+                r = [r[0].min(u), r[1].max(u), r[2].min(v), r[3].max(v)];
+            }
+            // One pixel of margin against rounding; pixel (u, v) casts through (u + ½, v + ½).
+            let r = [r[0] - 1.0, r[1] + 1.0, r[2] - 1.0, r[3] + 1.0];
+            (r[1] >= 0.0 && r[0] <= w as f64 && r[3] >= 0.0 && r[2] <= h as f64).then_some((b, r))
+        })
+        .collect();
     let mut buf = vec![0u8; w * h * 3];
     buf.par_chunks_mut(w * 3).enumerate().for_each(|(v, row)| {
+        let pv = v as f64 + 0.5;
+        let in_row: Vec<&(PosedBox, [f64; 4])> = culled.iter().filter(|(_, r)| pv >= r[2] && pv <= r[3]).collect();
+        for u in 0..w {
+            let pu = u as f64 + 0.5;
+            let dc = [(pu - k[0][2]) / k[0][0], (pv - k[1][2]) / k[1][1], 1.0];
+            let n = (dc[0] * dc[0] + dc[1] * dc[1] + 1.0).sqrt();
+            let d = mat3_vec(&rot, dc.map(|x| x / n));
+            let boxes = in_row.iter().filter(|(_, r)| pu >= r[0] && pu <= r[1]).map(|(b, _)| b);
+            let hit = world.raycast_posed(origin, d, boxes, 300.0);
+            row[u * 3..u * 3 + 3].copy_from_slice(&shade(world, hit, origin, d));
+        }
+    });
+    image::RgbImage::from_raw(cam.width, cam.height, buf).expect("buffer size")
+}
+
+/// The plain reference of `render_camera`: every pixel cast against every box within 120 m
+/// (a test checks that the culled renderer gives the same image).
+#[doc(hidden)]
+pub fn render_camera_reference(world: &World, cam: &CameraRig, ego2global: &Mat4, t: f64) -> image::RgbImage {
+    let cam2global = crate::geometry::mat_mul4(ego2global, &cam.sensor2ego);
+    let origin = apply(&cam2global, [0.0, 0.0, 0.0]);
+    let rot: Mat3 = [0, 1, 2].map(|i| [cam2global[i][0], cam2global[i][1], cam2global[i][2]]);
+    let candidates = world.near(origin[0], origin[1], 120.0, t);
+    let k = cam.intrinsic;
+    let (w, h) = (cam.width as usize, cam.height as usize);
+    let mut buf = vec![0u8; w * h * 3];
+    for v in 0..h {
         for u in 0..w {
             let dc = [(u as f64 + 0.5 - k[0][2]) / k[0][0], (v as f64 + 0.5 - k[1][2]) / k[1][1], 1.0];
             let n = (dc[0] * dc[0] + dc[1] * dc[1] + 1.0).sqrt();
             let d = mat3_vec(&rot, dc.map(|x| x / n));
             let hit = world.raycast(origin, d, t, &candidates, 300.0);
-            row[u * 3..u * 3 + 3].copy_from_slice(&shade(world, hit, origin, d));
+            buf[(v * w + u) * 3..(v * w + u) * 3 + 3].copy_from_slice(&shade(world, hit, origin, d));
         }
-    });
+    }
     image::RgbImage::from_raw(cam.width, cam.height, buf).expect("buffer size")
 }
 
@@ -351,13 +409,13 @@ impl Lidar {
     pub fn sweep(&self, world: &World, grid: &Grid, semantics: &[u8], ego2global: &Mat4, t: f64) -> (Vec<[f32; 5]>, Vec<u8>) {
         let og = apply(ego2global, self.origin);
         let rot: Mat3 = [0, 1, 2].map(|i| [ego2global[i][0], ego2global[i][1], ego2global[i][2]]);
-        let candidates = world.near(og[0], og[1], 80.0, t);
+        let posed: Vec<PosedBox> = world.near(og[0], og[1], 80.0, t).into_iter().map(|i| world.boxes[i].posed(t, i)).collect();
         let mut points = Vec::new();
         let mut visible = vec![0u8; semantics.len()];
         for ring in 0..self.beams {
             for a in 0..self.azimuths {
                 let d = self.direction(ring, a);
-                if let Some((dist, class, _, _)) = world.raycast(og, mat3_vec(&rot, d), t, &candidates, 70.0) {
+                if let Some((dist, class, _, _)) = world.raycast_posed(og, mat3_vec(&rot, d), posed.iter(), 70.0) {
                     let intensity = 10.0 + 12.0 * class as f64;
                     points.push([(d[0] * dist) as f32, (d[1] * dist) as f32, (d[2] * dist) as f32, intensity as f32, ring as f32]);
                 }

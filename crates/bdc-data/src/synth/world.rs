@@ -90,8 +90,50 @@ impl Box3 {
 
     /// Ray intersection (slab test in box coordinates): the entry distance and the normal.
     pub fn intersect(&self, o: [f64; 3], d: [f64; 3], t: f64) -> Option<(f64, [f64; 3])> {
-        let lo = self.local(o, t);
-        let (s, c) = self.yaw.sin_cos();
+        self.posed(t, 0).intersect(o, d)
+    }
+
+    /// The box at time `t` with its heading's sine and cosine computed once: a camera casts
+    /// 90 000 rays against the same boxes, and each used to recompute them (same arithmetic,
+    /// so the same images).
+    pub fn posed(&self, t: f64, index: usize) -> PosedBox {
+        let (sin, cos) = self.yaw.sin_cos();
+        PosedBox { centre: self.at(t), sin, cos, size: self.size, index }
+    }
+
+    /// Bounding radius in the plane (for culling).
+    pub fn radius(&self) -> f64 {
+        0.5 * (self.size[0].hypot(self.size[1]))
+    }
+}
+
+/// A box frozen at one instant (`Box3::posed`); `index` is its place in `World::boxes`.
+#[derive(Debug, Clone, Copy)]
+pub struct PosedBox {
+    pub centre: [f64; 3],
+    pub sin: f64,
+    pub cos: f64,
+    pub size: [f64; 3],
+    pub index: usize,
+}
+
+impl PosedBox {
+    /// The 8 corners in world coordinates.
+    pub fn corners(&self) -> [[f64; 3]; 8] {
+        let (hx, hy) = (self.size[0] / 2.0, self.size[1] / 2.0);
+        std::array::from_fn(|i| {
+            let lx = if i & 1 == 0 { -hx } else { hx };
+            let ly = if i & 2 == 0 { -hy } else { hy };
+            let lz = if i & 4 == 0 { 0.0 } else { self.size[2] };
+            [self.centre[0] + self.cos * lx - self.sin * ly, self.centre[1] + self.sin * lx + self.cos * ly, self.centre[2] + lz]
+        })
+    }
+
+    /// Slab test in box coordinates: the entry distance and the world normal of the entry face.
+    pub fn intersect(&self, o: [f64; 3], d: [f64; 3]) -> Option<(f64, [f64; 3])> {
+        let (s, c) = (self.sin, self.cos);
+        let (dx, dy) = (o[0] - self.centre[0], o[1] - self.centre[1]);
+        let lo = [c * dx + s * dy, -s * dx + c * dy, o[2] - self.centre[2]];
         let ld = [c * d[0] + s * d[1], -s * d[0] + c * d[1], d[2]];
         let half = [self.size[0] / 2.0, self.size[1] / 2.0];
         let bounds = [(-half[0], half[0]), (-half[1], half[1]), (0.0, self.size[2])];
@@ -126,11 +168,6 @@ impl Box3 {
         ln[axis] = sign;
         let n = [c * ln[0] - s * ln[1], s * ln[0] + c * ln[1], ln[2]];
         Some((tmin, n))
-    }
-
-    /// Bounding radius in the plane (for culling).
-    pub fn radius(&self) -> f64 {
-        0.5 * (self.size[0].hypot(self.size[1]))
     }
 }
 
@@ -444,6 +481,18 @@ impl World {
 
     /// Nearest hit of a ray: (distance, class, normal, box index or None for the ground).
     pub fn raycast(&self, o: [f64; 3], d: [f64; 3], t: f64, candidates: &[usize], max: f64) -> Option<(f64, u8, [f64; 3], Option<usize>)> {
+        let posed: Vec<PosedBox> = candidates.iter().map(|&i| self.boxes[i].posed(t, i)).collect();
+        self.raycast_posed(o, d, posed.iter(), max)
+    }
+
+    /// `raycast` against boxes already posed at the ray's instant.
+    pub fn raycast_posed<'a>(
+        &self,
+        o: [f64; 3],
+        d: [f64; 3],
+        boxes: impl Iterator<Item = &'a PosedBox>,
+        max: f64,
+    ) -> Option<(f64, u8, [f64; 3], Option<usize>)> {
         let mut best: Option<(f64, u8, [f64; 3], Option<usize>)> = None;
         if d[2] < -1e-9 {
             let s = -o[2] / d[2];
@@ -452,10 +501,10 @@ impl World {
                 best = Some((s, self.ground_class(x, y), [0.0, 0.0, 1.0], None));
             }
         }
-        for &i in candidates {
-            if let Some((s, n)) = self.boxes[i].intersect(o, d, t) {
-                if s < max && best.as_ref().is_none_or(|b| s < b.0) {
-                    best = Some((s, self.boxes[i].class, n, Some(i)));
+        for b in boxes {
+            if let Some((s, n)) = b.intersect(o, d) {
+                if s < max && best.as_ref().is_none_or(|h| s < h.0) {
+                    best = Some((s, self.boxes[b.index].class, n, Some(b.index)));
                 }
             }
         }

@@ -127,7 +127,10 @@ pub struct ViewTransformerCfg {
     /// The single-frame LSS collapses z into one BEV plane: must be true.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub collapse_z: Option<bool>,
-    /// 4D: the weight of the SID depth loss (`get_depth_loss`), 0.05 in the authors' configs.
+    /// The weight of the depth loss (`get_depth_loss`, fixtures-4d README §3): 0.05 in the
+    /// authors' 4D configs (unset means 0.05 there). A single-frame config that sets it adds
+    /// BEVDepth's lidar depth supervision on its linear bins, which the paper's single-frame
+    /// BEVDetOCC does not have (unset: no depth loss); the demo config uses it.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub loss_depth_weight: Option<f64>,
     /// 4D: the stereo depth net.
@@ -241,6 +244,18 @@ pub struct HeadCfg {
     /// Class-wise loss weights: must be false.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub class_wise: Option<bool>,
+    /// FlashOcc's `class_balance` (`BEVOCCHead2D`): weights each voxel's CE by
+    /// `1/ln(f_c + 0.001)` of its label's nuScenes frequency and divides by the weights' sum
+    /// (`crate::loss::class_balance_weights`). Off in every BDC config (spec §3.5); the demo
+    /// uses it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub class_balance: Option<bool>,
+    /// Explicit per-class loss weights (one per class, free last), used like `class_balance`'s
+    /// (weighted mean over the visible voxels). Not in any authors' config: the demo lowers
+    /// free's weight, which fills ~90 % of the visible voxels and otherwise wins every voxel
+    /// the network is unsure of (BENCHMARKS.md, "A demo that sees objects").
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub class_weights: Option<Vec<f64>>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub loss_occ: Option<LossOccCfg>,
 }

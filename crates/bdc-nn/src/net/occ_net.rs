@@ -20,7 +20,7 @@ pub enum OccNet {
 pub struct OccOutput {
     /// `(B, Dx, Dy, Dz, classes)`.
     pub logits: Tensor<5>,
-    /// The 4D model's key-frame depth probabilities `(B·N, D, fH, fW)` (the depth loss's input).
+    /// The (key-frame) depth probabilities `(B·N, D, fH, fW)`, the depth loss's input.
     pub depth: Option<Tensor<4>>,
 }
 
@@ -48,7 +48,10 @@ impl OccNet {
     /// of `frames·N` cameras (frame-major), as the data loader prepares them.
     pub fn forward(&self, imgs: Tensor<5>, geometry: &CameraGeometry) -> Result<OccOutput> {
         match self {
-            OccNet::Single(n) => Ok(OccOutput { logits: n.forward(imgs, geometry)?.logits, depth: None }),
+            OccNet::Single(n) => {
+                let out = n.forward(imgs, geometry)?;
+                Ok(OccOutput { logits: out.logits, depth: Some(out.depth) })
+            }
             OccNet::Stereo(n) => {
                 let cams = imgs.dims()[1] / FRAMES;
                 let out = n.forward(imgs, &StereoGeometry::from_frame_major(geometry, cams)?)?;

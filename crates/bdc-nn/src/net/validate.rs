@@ -257,6 +257,20 @@ impl ModelConfig {
         flag("occ_head.use_mask", hd.use_mask, true, "the loss is masked by the camera mask")?;
         flag("occ_head.use_predicter", hd.use_predicter, true, "the head always has its MLP predicter")?;
         flag("occ_head.class_wise", hd.class_wise, false, "class-wise loss weights are not implemented")?;
+        if let Some(w) = &hd.class_weights {
+            if hd.class_balance == Some(true) {
+                return bad("occ_head.class_weights", "is given with class_balance = true; choose one");
+            }
+            if w.len() != hd.num_classes {
+                return bad("occ_head.class_weights", format!("{} weights for {} classes", w.len(), hd.num_classes));
+            }
+            if let Some((i, v)) = w.iter().enumerate().find(|(_, v)| !v.is_finite() || !(0.0..=1e3).contains(*v)) {
+                return bad("occ_head.class_weights", format!("weight {i} is {v}; expected a finite weight from 0 to 1000"));
+            }
+            if w.iter().all(|&v| v == 0.0) {
+                return bad("occ_head.class_weights", "every weight is 0");
+            }
+        }
 
         if let Some(o) = &self.bdc {
             if o.mul_biconv_n.is_some_and(|n| n > 16) {
@@ -298,13 +312,20 @@ impl ModelConfig {
             }
         }
         let v = &self.img_view_transformer;
+        // Single-frame configs may set it too: BEVDepth's explicit depth supervision, which
+        // the authors' single-frame BEVDetOCC does not use (the demo does; see `depth_weight`).
+        if v.loss_depth_weight.is_some_and(|w| !w.is_finite() || !(0.0..=1e3).contains(&w)) {
+            return bad(
+                "img_view_transformer.loss_depth_weight",
+                format!("{}; expected a finite weight from 0 to 1000", v.loss_depth_weight.unwrap_or(0.0)),
+            );
+        }
         if !stereo {
             let four_d = [
                 ("pre_process", self.pre_process.is_some()),
                 ("align_after_view_transfromation", self.align_after_view_transfromation.is_some()),
                 ("num_adj", self.num_adj.is_some()),
                 ("img_view_transformer.depthnet_cfg", v.depthnet_cfg.is_some()),
-                ("img_view_transformer.loss_depth_weight", v.loss_depth_weight.is_some()),
             ];
             if let Some((field, _)) = four_d.iter().find(|(_, set)| *set) {
                 return bad(field, "is a 4D-stereo field; set model.type = \"BEVStereo4DOCC\" or remove it");
@@ -324,12 +345,6 @@ impl ModelConfig {
         channels("img_view_transformer.depthnet_cfg.aspp_mid_channels", d.aspp_mid_channels)?;
         if !d.bias.is_finite() || d.bias < 0.0 || d.bias > 1e6 {
             return bad("img_view_transformer.depthnet_cfg.bias", format!("{}; expected a finite cost ≥ 0", d.bias));
-        }
-        if v.loss_depth_weight.is_some_and(|w| !w.is_finite() || w < 0.0) {
-            return bad(
-                "img_view_transformer.loss_depth_weight",
-                format!("{}; expected a finite weight ≥ 0", v.loss_depth_weight.unwrap_or(0.0)),
-            );
         }
         Ok(())
     }
