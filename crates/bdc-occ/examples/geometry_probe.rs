@@ -58,7 +58,7 @@ fn main() -> anyhow::Result<()> {
                             continue;
                         }
                         let px = src.get_pixel(sx as u32, sy as u32).0;
-                        let i = (v * w as usize + u) as usize;
+                        let i = v * w as usize + u;
                         let got: [f32; 3] = [0, 1, 2].map(|c| s.imgs[(n * 3 + c) * plane + i] * STD[c] + MEAN[c]);
                         // got is BGR order of channel c = RGB 2 − c
                         diffs[k] += (0..3).map(|c| (got[c] - px[2 - c] as f32).abs() as f64).sum::<f64>() / 3.0;
