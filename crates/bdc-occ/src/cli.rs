@@ -699,7 +699,7 @@ impl BenchPeakArgs {
 pub struct DemoArgs {
     #[arg(long, default_value = "demo")]
     pub out: PathBuf,
-    /// Training epochs [default: 12, or 6 with --stereo: about 7 minutes on 2 cores].
+    /// Training epochs [default: 14, or 6 with --stereo: about 8 and 6 minutes on 2 cores].
     #[arg(long)]
     pub epochs: Option<usize>,
     /// An optional cap on the training time in seconds (whole epochs; checked at each

@@ -45,7 +45,7 @@ pub const DEMO_SAMPLES_PER_SCENE: usize = 8;
 
 /// Training epochs over the demo world's train scenes (fixed rather than timed, so that a
 /// seed gives one result on any machine), sized to fit the 10-minute budget on 2 cores.
-pub const DEMO_EPOCHS: usize = 12;
+pub const DEMO_EPOCHS: usize = 14;
 pub const DEMO_4D_EPOCHS: usize = 6;
 
 pub struct DemoOptions {

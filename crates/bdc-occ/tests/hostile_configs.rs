@@ -69,8 +69,8 @@ fn the_collected_bad_configs_are_refused_by_name() {
         ("loss_depth_weight = 0.05", "loss_depth_weight = -1.0", &["loss_depth_weight", "-1"]),
         ("loss_depth_weight = 0.05", "loss_depth_weight = 1e9", &["loss_depth_weight"]),
         ("class_weights = [", "class_weights = [2.0, ", &["occ_head.class_weights", "19 weights for 18 classes"]),
-        ("class_weights = [1.0,", "class_weights = [nan,", &["occ_head.class_weights", "weight 0 is NaN"]),
-        ("class_weights = [1.0,", "class_weights = [-1.0,", &["occ_head.class_weights", "weight 0 is -1"]),
+        ("class_weights = [2.0,", "class_weights = [nan,", &["occ_head.class_weights", "weight 0 is NaN"]),
+        ("class_weights = [2.0,", "class_weights = [-1.0,", &["occ_head.class_weights", "weight 0 is -1"]),
         ("class_weights = [", "class_balance = true\nclass_weights = [", &["occ_head.class_weights", "choose one"]),
     ];
     for (from, to, needles) in cases {
