@@ -175,12 +175,17 @@ fn shade(world: &World, hit: Option<(f64, u8, [f64; 3], Option<usize>)>, o: [f64
     c.map(|v| (v.clamp(0.0, 1.0).powf(1.0 / 2.2) * 255.0).round() as u8)
 }
 
-/// Renders one camera at scene time `t` (seconds) given the ego pose at that time.
-pub fn render_camera(world: &World, cam: &CameraRig, ego2global: &Mat4, t: f64) -> image::RgbImage {
+/// A camera's centre and rotation in the world at scene time `t`, and the boxes within 120 m.
+fn camera_in_world(world: &World, cam: &CameraRig, ego2global: &Mat4, t: f64) -> ([f64; 3], Mat3, Vec<usize>) {
     let cam2global = crate::geometry::mat_mul4(ego2global, &cam.sensor2ego);
     let origin = apply(&cam2global, [0.0, 0.0, 0.0]);
     let rot: Mat3 = [0, 1, 2].map(|i| [cam2global[i][0], cam2global[i][1], cam2global[i][2]]);
-    let candidates = world.near(origin[0], origin[1], 120.0, t);
+    (origin, rot, world.near(origin[0], origin[1], 120.0, t))
+}
+
+/// Renders one camera at scene time `t` (seconds) given the ego pose at that time.
+pub fn render_camera(world: &World, cam: &CameraRig, ego2global: &Mat4, t: f64) -> image::RgbImage {
+    let (origin, rot, candidates) = camera_in_world(world, cam, ego2global, t);
     let k = cam.intrinsic;
     let (w, h) = (cam.width as usize, cam.height as usize);
     // Each box's pixel rectangle: the hull of its projected corners (a box lies inside the
@@ -235,10 +240,7 @@ pub fn render_camera(world: &World, cam: &CameraRig, ego2global: &Mat4, t: f64) 
 /// (a test checks that the culled renderer gives the same image).
 #[doc(hidden)]
 pub fn render_camera_reference(world: &World, cam: &CameraRig, ego2global: &Mat4, t: f64) -> image::RgbImage {
-    let cam2global = crate::geometry::mat_mul4(ego2global, &cam.sensor2ego);
-    let origin = apply(&cam2global, [0.0, 0.0, 0.0]);
-    let rot: Mat3 = [0, 1, 2].map(|i| [cam2global[i][0], cam2global[i][1], cam2global[i][2]]);
-    let candidates = world.near(origin[0], origin[1], 120.0, t);
+    let (origin, rot, candidates) = camera_in_world(world, cam, ego2global, t);
     let k = cam.intrinsic;
     let (w, h) = (cam.width as usize, cam.height as usize);
     let mut buf = vec![0u8; w * h * 3];
