@@ -99,10 +99,9 @@ pub fn demo(o: &DemoOptions) -> Result<f64> {
     t.seed = o.seed;
     t.max_seconds = o.train_seconds;
     // A few hundred steps: anneal the rate so that the last steps settle (BENCHMARKS.md,
-    // "A demo that sees objects").
+    // "A demo that sees objects"), and start the EMA at 0, since the authors' offset (10560)
+    // would average mostly the first, untrained weights into the evaluated EMA.
     t.lr_schedule = crate::train::LrSchedule::Cosine;
-    // A few hundred steps: the authors' EMA offset (10560) would average mostly the first,
-    // untrained weights into the evaluated EMA; start it at 0 instead.
     t.ema_init_updates = 0;
     // A second demo in the same folder continues the first one's run.
     t.resume = run.join(crate::run_dir::CONFIG).is_file();

@@ -286,9 +286,8 @@ pub fn batch_geometry(samples: &[PreparedSample]) -> CameraGeometry {
     }
 }
 
-/// Labels and camera masks of a batch as `(B, X, Y, Z)` tensors.
-/// The labels and the loss's voxel weights of a batch: the camera mask, times each voxel's
-/// class weight under `class_balance`.
+/// The labels and the loss's voxel weights of a batch as `(B, X, Y, Z)` tensors: the camera
+/// mask, times each voxel's class weight when the head has any (`HeadCfg::loss_class_weights`).
 pub fn batch_labels(samples: &[PreparedSample], class_weights: Option<&[f32]>, device: &Device) -> Result<(Tensor<4, Int>, Tensor<4>)> {
     let l0 = samples[0].labels.as_ref().ok_or_else(|| anyhow!("sample {} has no labels", samples[0].token))?;
     let [x, y, z] = l0.dims;
@@ -602,12 +601,7 @@ pub fn train(opts: &TrainOptions) -> Result<Vec<f64>> {
     // parameters again when a later process resumes the run.
     let mut net = state_dict::with_path_ids(OccNet::new(&cfg.model, &device)?);
     let depth_weight = depth_weight(&cfg);
-    let head = &cfg.model.occ_head;
-    let class_weights = match (&head.class_weights, head.class_balance) {
-        (Some(w), _) => Some(w.iter().map(|&v| v as f32).collect::<Vec<f32>>()),
-        (None, Some(true)) => Some(bdc_nn::loss::class_balance_weights(head.num_classes)),
-        _ => None,
-    };
+    let class_weights = cfg.model.occ_head.loss_class_weights();
     let mut optim = new_optimizer(opts);
     let mut state = RunState {
         epoch: 0,

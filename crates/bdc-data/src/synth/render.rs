@@ -228,7 +228,7 @@ pub fn render_camera(world: &World, cam: &CameraRig, ego2global: &Mat4, t: f64) 
             let dc = [(pu - k[0][2]) / k[0][0], (pv - k[1][2]) / k[1][1], 1.0];
             let n = (dc[0] * dc[0] + dc[1] * dc[1] + 1.0).sqrt();
             let d = mat3_vec(&rot, dc.map(|x| x / n));
-            let boxes = in_row.iter().filter(|(_, r)| pu >= r[0] && pu <= r[1]).map(|(b, _)| b);
+            let boxes = in_row.iter().filter(|(_, r)| pu >= r[0] && pu <= r[1]).map(|(b, _)| *b);
             let hit = world.raycast_posed(origin, d, boxes, 300.0);
             row[u * 3..u * 3 + 3].copy_from_slice(&shade(world, hit, origin, d));
         }
@@ -417,7 +417,7 @@ impl Lidar {
         for ring in 0..self.beams {
             for a in 0..self.azimuths {
                 let d = self.direction(ring, a);
-                if let Some((dist, class, _, _)) = world.raycast_posed(og, mat3_vec(&rot, d), posed.iter(), 70.0) {
+                if let Some((dist, class, _, _)) = world.raycast_posed(og, mat3_vec(&rot, d), posed.iter().copied(), 70.0) {
                     let intensity = 10.0 + 12.0 * class as f64;
                     points.push([(d[0] * dist) as f32, (d[1] * dist) as f32, (d[2] * dist) as f32, intensity as f32, ring as f32]);
                 }

@@ -88,11 +88,6 @@ impl Box3 {
         l[0].abs() <= self.size[0] / 2.0 && l[1].abs() <= self.size[1] / 2.0 && l[2] >= 0.0 && l[2] <= self.size[2]
     }
 
-    /// Ray intersection (slab test in box coordinates): the entry distance and the normal.
-    pub fn intersect(&self, o: [f64; 3], d: [f64; 3], t: f64) -> Option<(f64, [f64; 3])> {
-        self.posed(t, 0).intersect(o, d)
-    }
-
     /// The box at time `t` with its heading's sine and cosine computed once: a camera casts
     /// 90 000 rays against the same boxes, and each used to recompute them (same arithmetic,
     /// so the same images).
@@ -481,16 +476,15 @@ impl World {
 
     /// Nearest hit of a ray: (distance, class, normal, box index or None for the ground).
     pub fn raycast(&self, o: [f64; 3], d: [f64; 3], t: f64, candidates: &[usize], max: f64) -> Option<(f64, u8, [f64; 3], Option<usize>)> {
-        let posed: Vec<PosedBox> = candidates.iter().map(|&i| self.boxes[i].posed(t, i)).collect();
-        self.raycast_posed(o, d, posed.iter(), max)
+        self.raycast_posed(o, d, candidates.iter().map(|&i| self.boxes[i].posed(t, i)), max)
     }
 
     /// `raycast` against boxes already posed at the ray's instant.
-    pub fn raycast_posed<'a>(
+    pub fn raycast_posed(
         &self,
         o: [f64; 3],
         d: [f64; 3],
-        boxes: impl Iterator<Item = &'a PosedBox>,
+        boxes: impl Iterator<Item = PosedBox>,
         max: f64,
     ) -> Option<(f64, u8, [f64; 3], Option<usize>)> {
         let mut best: Option<(f64, u8, [f64; 3], Option<usize>)> = None;

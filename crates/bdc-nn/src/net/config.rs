@@ -260,6 +260,18 @@ pub struct HeadCfg {
     pub loss_occ: Option<LossOccCfg>,
 }
 
+impl HeadCfg {
+    /// The per-class weights of the occupancy loss: the explicit `class_weights`, else
+    /// FlashOcc's `class_balance` weights, else `None` (the plain masked mean).
+    pub fn loss_class_weights(&self) -> Option<Vec<f32>> {
+        match (&self.class_weights, self.class_balance) {
+            (Some(w), _) => Some(w.iter().map(|&v| v as f32).collect()),
+            (None, Some(true)) => Some(crate::loss::class_balance_weights(self.num_classes)),
+            _ => None,
+        }
+    }
+}
+
 /// BDC unit options for the ablations (paper Tables 3–5); absent means the final BDConv.
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
