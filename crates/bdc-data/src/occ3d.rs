@@ -55,6 +55,71 @@ pub const CLASS_NAMES: [&str; NUM_CLASSES] = [
     "free",
 ];
 
+fn open_npz(path: &Path) -> Result<npyz::npz::NpzArchive<std::io::BufReader<std::fs::File>>> {
+    if !path.is_file() {
+        return Err(DataError::Labels { path: path.to_path_buf(), reason: "file not found".into() });
+    }
+    npyz::npz::NpzArchive::open(path).map_err(|source| DataError::LabelsRead {
+        path: path.to_path_buf(),
+        what: "not a readable npz archive".into(),
+        source,
+    })
+}
+
+/// One uint8 (or bool) array of an npz archive, in C order, with its shape; at most
+/// `expected`'s voxels (or [`MAX_VOXELS`]) before anything is allocated.
+fn read_u8_array(
+    npz: &mut npyz::npz::NpzArchive<std::io::BufReader<std::fs::File>>,
+    path: &Path,
+    name: &str,
+    expected: Option<[usize; 3]>,
+) -> Result<(Vec<usize>, Vec<u8>)> {
+    let bad = |reason: String| DataError::Labels { path: path.to_path_buf(), reason };
+    let unreadable = |what: String| move |source: std::io::Error| DataError::LabelsRead { path: path.to_path_buf(), what, source };
+    let arr = npz
+        .by_name(name)
+        .map_err(unreadable(format!("array `{name}` is unreadable")))?
+        .ok_or_else(|| bad(format!("array `{name}` is missing")))?;
+    let shape: Vec<usize> = arr.shape().iter().map(|&v| v as usize).collect();
+    let dtype = arr.dtype().descr().trim_matches(|c| c == '\'' || c == '"').to_string();
+    let limit = expected.map_or(MAX_VOXELS, |e| e.iter().product());
+    let n = shape
+        .iter()
+        .try_fold(1usize, |a, &d| a.checked_mul(d))
+        .filter(|&n| n <= limit)
+        .ok_or_else(|| bad(format!("array `{name}` has shape {shape:?}, more than the {limit} voxels expected")))?;
+    let fortran = arr.order() == npyz::Order::Fortran;
+    let values: Vec<u8> = if dtype.ends_with("u1") {
+        arr.into_vec::<u8>().map_err(unreadable(format!("array `{name}` is truncated")))?
+    } else if dtype.ends_with("b1") {
+        arr.into_vec::<bool>().map_err(unreadable(format!("array `{name}` is truncated")))?.into_iter().map(u8::from).collect()
+    } else {
+        return Err(bad(format!("array `{name}` has dtype {dtype}, expected uint8")));
+    };
+    if values.len() != n {
+        return Err(bad(format!("array `{name}` holds {} values for shape {shape:?}", values.len())));
+    }
+    // `np.asfortranarray` data (fortran_order: True) is rearranged, not misread.
+    let values = if fortran && shape.len() > 1 { fortran_to_c(&values, &shape) } else { values };
+    Ok((shape, values))
+}
+
+/// The `semantics` array of a prediction file (`<token>/pred.npz`, as `eval --save-predictions`
+/// writes it or any other tool with an (X, Y, Z) uint8 `semantics`): shape `expected`, classes
+/// 0..17. The masks a labels file carries are not required.
+pub fn load_semantics(path: &Path, expected: [usize; 3]) -> Result<Vec<u8>> {
+    let bad = |reason: String| DataError::Labels { path: path.to_path_buf(), reason };
+    let mut npz = open_npz(path)?;
+    let (shape, semantics) = read_u8_array(&mut npz, path, "semantics", Some(expected))?;
+    if shape != expected {
+        return Err(bad(format!("`semantics` has shape {shape:?}, the labels have {expected:?}")));
+    }
+    if let Some(v) = semantics.iter().find(|&&v| v as usize >= NUM_CLASSES) {
+        return Err(bad(format!("semantics holds class {v}, classes are 0..17")));
+    }
+    Ok(semantics)
+}
+
 #[derive(Debug, Clone, PartialEq)]
 pub struct Occ3dLabels {
     pub dims: [usize; 3],
@@ -71,39 +136,8 @@ impl Occ3dLabels {
     /// Reads and validates a `labels.npz`. `expected` (X, Y, Z) is checked when given.
     pub fn load(path: &Path, expected: Option<[usize; 3]>) -> Result<Self> {
         let bad = |reason: String| DataError::Labels { path: path.to_path_buf(), reason };
-        if !path.is_file() {
-            return Err(bad("file not found".into()));
-        }
-        let unreadable = |what: String| move |source: std::io::Error| DataError::LabelsRead { path: path.to_path_buf(), what, source };
-        let mut npz = npyz::npz::NpzArchive::open(path).map_err(unreadable("not a readable npz archive".into()))?;
-        let mut read = |name: &str| -> Result<(Vec<usize>, Vec<u8>)> {
-            let arr = npz
-                .by_name(name)
-                .map_err(unreadable(format!("array `{name}` is unreadable")))?
-                .ok_or_else(|| bad(format!("array `{name}` is missing")))?;
-            let shape: Vec<usize> = arr.shape().iter().map(|&v| v as usize).collect();
-            let dtype = arr.dtype().descr().trim_matches(|c| c == '\'' || c == '"').to_string();
-            let limit = expected.map_or(MAX_VOXELS, |e| e.iter().product());
-            let n = shape
-                .iter()
-                .try_fold(1usize, |a, &d| a.checked_mul(d))
-                .filter(|&n| n <= limit)
-                .ok_or_else(|| bad(format!("array `{name}` has shape {shape:?}, more than the {limit} voxels expected")))?;
-            let fortran = arr.order() == npyz::Order::Fortran;
-            let values: Vec<u8> = if dtype.ends_with("u1") {
-                arr.into_vec::<u8>().map_err(unreadable(format!("array `{name}` is truncated")))?
-            } else if dtype.ends_with("b1") {
-                arr.into_vec::<bool>().map_err(unreadable(format!("array `{name}` is truncated")))?.into_iter().map(u8::from).collect()
-            } else {
-                return Err(bad(format!("array `{name}` has dtype {dtype}, expected uint8")));
-            };
-            if values.len() != n {
-                return Err(bad(format!("array `{name}` holds {} values for shape {shape:?}", values.len())));
-            }
-            // `np.asfortranarray` data (fortran_order: True) is rearranged, not misread.
-            let values = if fortran && shape.len() > 1 { fortran_to_c(&values, &shape) } else { values };
-            Ok((shape, values))
-        };
+        let mut npz = open_npz(path)?;
+        let mut read = |name: &str| read_u8_array(&mut npz, path, name, expected);
         let (shape, semantics) = read("semantics")?;
         let (shape_l, mask_lidar) = read("mask_lidar")?;
         let (shape_c, mask_camera) = read("mask_camera")?;

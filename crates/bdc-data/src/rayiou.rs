@@ -13,7 +13,10 @@
 //! Quirks of the reference kept: the distance is where the ray *leaves* the first occupied
 //! voxel (the ray caster records the exit distance of each voxel); a ray that meets nothing
 //! reports the exit distance and the class of the last voxel inside the grid; voxel indices of
-//! the origin truncate toward zero; at most 1000 traversal steps per ray.
+//! the origin truncate toward zero; at most 1000 traversal steps per ray; its float32 roundings
+//! (origins, end points, distances and their differences), so that a ray on a threshold's edge
+//! counts as it does there. `scripts/rayiou_reference.py` is a NumPy transcription of the
+//! reference that `bdc-occ score --metric rayiou` is checked against (BENCHMARKS.md).
 //!
 //! Sources (SparseOcc, commit af4d9df): `loaders/ray_metrics.py` (rays: lines 55–65; free
 //! class: 83–86; thresholds: 139; rays with free ground truth dropped: 191; the mean: 200),
@@ -59,19 +62,38 @@ pub fn lidar_rays() -> Vec<[f64; 3]> {
     rays
 }
 
-/// The first occupied voxel along the ray from `origin` (m, ego frame) in direction `dir`:
-/// `(distance where the ray leaves it, its class)`, as the reference's ray caster in test mode.
-pub fn cast(labels: &[u8], grid: &RayGrid, origin: [f64; 3], dir: [f64; 3]) -> (f64, u8) {
+/// The first occupied voxel along the ray from `origin` (m, ego frame) in direction `dir` (a
+/// unit vector, float32 values): `(distance where the ray leaves it, its class)`, as the
+/// reference's ray caster in test mode computes it, rounding included.
+///
+/// The reference (ray_metrics.py:104–117, dvr.cu:114–238) works in voxel units: origin and end
+/// point `(p − lower) / voxel`, with `voxel` a float32 tensor, rounded to float32; the direction
+/// is their normalised difference in double; the traversal is Amanatides–Woo in double; the
+/// distance is stored as float32 and multiplied by the voxel size in float32
+/// (`pred_dist *= _voxel_size`). It only knows cubic voxels (`_voxel_size = 0.4`); for the
+/// anisotropic cells of a coarse grid (the demo's 2 m × 2 m × 0.4 m) the distance in voxel units
+/// is converted to metres by the length, in metres, of one voxel-unit step along the ray,
+/// `|d ⊙ voxel|`, which is the voxel size itself for cubes.
+pub fn cast(labels: &[u8], grid: &RayGrid, origin: [f64; 3], dir: [f64; 3]) -> (f32, u8) {
     let [nx, ny, nz] = grid.dims;
-    let norm = (dir[0] * dir[0] + dir[1] * dir[1] + dir[2] * dir[2]).sqrt();
-    // Position in voxel units: vo + t·dv, with t in metres along the unit direction.
-    let vo: [f64; 3] = std::array::from_fn(|i| (origin[i] - grid.lower[i]) / grid.voxel[i]);
-    let dv: [f64; 3] = std::array::from_fn(|i| dir[i] / norm / grid.voxel[i]);
-    let mut v: [i64; 3] = std::array::from_fn(|i| vo[i] as i64);
-    let step: [i64; 3] = std::array::from_fn(|i| if dv[i] >= 0.0 { 1 } else { -1 });
+    let voxel32: [f64; 3] = std::array::from_fn(|i| grid.voxel[i] as f32 as f64);
+    let o: [f64; 3] = std::array::from_fn(|i| ((origin[i] - grid.lower[i]) / voxel32[i]) as f32 as f64);
+    let e: [f64; 3] = std::array::from_fn(|i| ((dir[i] + origin[i] - grid.lower[i]) / voxel32[i]) as f32 as f64);
+    let r: [f64; 3] = std::array::from_fn(|i| e[i] - o[i]);
+    let len = (r[0] * r[0] + r[1] * r[1] + r[2] * r[2]).sqrt();
+    let d: [f64; 3] = std::array::from_fn(|i| r[i] / len);
+    let cubic = grid.voxel[0] == grid.voxel[1] && grid.voxel[1] == grid.voxel[2];
+    let scale = if cubic {
+        grid.voxel[0] as f32
+    } else {
+        let m: [f64; 3] = std::array::from_fn(|i| d[i] * grid.voxel[i]);
+        (m[0] * m[0] + m[1] * m[1] + m[2] * m[2]).sqrt() as f32
+    };
+    let mut v: [i64; 3] = std::array::from_fn(|i| o[i] as i64);
+    let step: [i64; 3] = std::array::from_fn(|i| if d[i] >= 0.0 { 1 } else { -1 });
     let mut t_max: [f64; 3] =
-        std::array::from_fn(|i| if dv[i] != 0.0 { ((v[i] + if step[i] < 0 { 0 } else { 1 }) as f64 - vo[i]) / dv[i] } else { f64::MAX });
-    let t_delta: [f64; 3] = std::array::from_fn(|i| if dv[i] != 0.0 { step[i] as f64 / dv[i] } else { f64::MAX });
+        std::array::from_fn(|i| if d[i] != 0.0 { ((v[i] + if step[i] < 0 { 0 } else { 1 }) as f64 - o[i]) / d[i] } else { f64::MAX });
+    let t_delta: [f64; 3] = std::array::from_fn(|i| if d[i] != 0.0 { step[i] as f64 / d[i] } else { f64::MAX });
     let at = |v: [i64; 3]| labels[(v[0] as usize * ny + v[1] as usize) * nz + v[2] as usize];
     let (mut was_inside, mut last): (bool, Option<(f64, u8)>) = (false, None);
     for _ in 0..=MAX_STEP {
@@ -93,19 +115,21 @@ pub fn cast(labels: &[u8], grid: &RayGrid, origin: [f64; 3], dir: [f64; 3]) -> (
         } else {
             2
         };
-        let d = t_max[axis];
+        let s = t_max[axis];
         v[axis] += step[axis];
         t_max[axis] += t_delta[axis];
         if inside {
             let class = at(here);
             if class != FREE {
-                return (d, class);
+                return ((s as f32) * scale, class);
             }
-            last = Some((d, class));
+            last = Some((s, class));
         }
     }
-    // Nothing occupied: the last voxel inside; never inside: the reference's zeroed outputs.
-    last.unwrap_or((0.0, labels[0]))
+    // Nothing occupied: the last voxel inside. Never inside: the reference's initial outputs,
+    // distance −1 voxel and voxel (0, 0, 0) (dvr.cu:356–359).
+    let (s, class) = last.unwrap_or((-1.0, labels[0]));
+    ((s as f32) * scale, class)
 }
 
 /// The accumulated counts of RayIoU over samples.
@@ -136,7 +160,8 @@ impl RayIou {
                     c.pred[(lp as usize).min(CLASSES - 1)] += 1;
                     if lg == lp {
                         for (j, &t) in THRESHOLDS.iter().enumerate() {
-                            if (dp - dg).abs() < t {
+                            // float32, as the reference's `np.abs(depth_pred - depth_gt) < threshold`.
+                            if (dp - dg).abs() < t as f32 {
                                 c.tp[j][lg as usize] += 1;
                             }
                         }
@@ -205,7 +230,8 @@ pub fn origins(scene: &[(Mat4, Mat4)], reference: usize, grid: &RayGrid) -> Vec<
             [0.0, 0.0, 0.0]
         } else {
             let m = mat_mul4(&ref_lidar_from_global, &mat_mul4(&e2g, &l2e));
-            [m[0][3], m[1][3], m[2][3]]
+            // `np.array(ref_from_curr[:3, 3], dtype=np.float32)`, ego_pose_dataset.py:72.
+            [m[0][3] as f32 as f64, m[1][3] as f32 as f64, m[2][3] as f32 as f64]
         };
         let p = crate::geometry::apply(&ref_l2e, in_ref_lidar);
         if p[0] > grid.lower[0] + 1.0 && p[0] < hi[0] - 1.0 && p[1] > grid.lower[1] + 1.0 && p[1] < hi[1] - 1.0 {

@@ -14,15 +14,24 @@ fn the_ray_caster_reports_where_the_ray_leaves_the_first_occupied_voxel() {
     let (labels, grid) = line_grid();
     let (d, c) = cast(&labels, &grid, [0.5, 0.5, 0.5], [1.0, 0.0, 0.0]);
     assert_eq!(c, 3);
-    assert!((d - 5.5).abs() < 1e-12, "{d}");
+    assert!((d - 5.5).abs() < 1e-6, "{d}");
     // Backwards nothing is occupied: the last voxel inside, free, and its exit distance.
     let (d, c) = cast(&labels, &grid, [0.5, 0.5, 0.5], [-1.0, 0.0, 0.0]);
-    assert_eq!((c, (d * 1e6).round() / 1e6), (FREE, 0.5));
+    assert_eq!((c, (d * 1e5).round() / 1e5), (FREE, 0.5));
     // Anisotropic cells: distances stay in metres.
     let grid2 = RayGrid { voxel: [2.0, 1.0, 1.0], ..grid };
     let (d, c) = cast(&labels, &grid2, [1.0, 0.5, 0.5], [1.0, 0.0, 0.0]);
     assert_eq!(c, 3);
-    assert!((d - 11.0).abs() < 1e-9, "{d}");
+    assert!((d - 11.0).abs() < 1e-5, "{d}");
+    // A ray that never enters the grid: the reference's initial outputs, distance −1 voxel and
+    // the class of voxel (0, 0, 0).
+    let (d, c) = cast(&labels, &grid, [0.5, 5.5, 0.5], [0.0, 1.0, 0.0]);
+    assert_eq!((c, d), (FREE, -1.0));
+    // Cubic cells of 0.4 m: distances are float32 voxel counts times float32(0.4), as
+    // `pred_dist *= _voxel_size` on a float32 tensor.
+    let grid4 = RayGrid { voxel: [0.4; 3], ..grid };
+    let (d, c) = cast(&labels, &grid4, [0.2, 0.2, 0.2], [1.0, 0.0, 0.0]);
+    assert_eq!((c, d), (3, 5.5f32 * 0.4f32));
 }
 
 #[test]

@@ -404,11 +404,7 @@ impl EvalArgs {
         if let Some(p) = &self.save_predictions {
             check_dir("--save-predictions", p, self.overwrite, &inputs)?;
         }
-        let rayiou = match self.metric.as_str() {
-            "miou" => false,
-            "rayiou" | "both" => true,
-            m => bail!("--metric {m}: expected miou, rayiou or both"),
-        };
+        let rayiou = parse_metric(&self.metric)?;
         let r =
             crate::eval::evaluate_masked(&src, &self.data, &self.split, self.save_predictions.as_deref(), !self.no_camera_mask, rayiou)?;
         if self.no_camera_mask {
@@ -421,6 +417,60 @@ impl EvalArgs {
             write_json(p, &v)?;
         }
         Ok(())
+    }
+}
+
+/// Score saved predictions (`PRED/<token>/pred.npz`, `semantics` uint8 (X, Y, Z)) against a
+/// dataset's labels without a model: the same mIoU and RayIoU as `eval`, for predictions from
+/// `eval --save-predictions`, `demo`, or any other tool.
+#[derive(clap::Args)]
+pub struct ScoreArgs {
+    #[arg(long)]
+    pub data: PathBuf,
+    #[arg(long)]
+    pub predictions: PathBuf,
+    #[arg(long, default_value = "val")]
+    pub split: String,
+    /// mIoU over every voxel instead of the camera-visible ones.
+    #[arg(long)]
+    pub no_camera_mask: bool,
+    /// `miou` (the default), `rayiou` or `both`, as `eval --metric`.
+    #[arg(long, default_value = "miou")]
+    pub metric: String,
+    /// Write the result as JSON (the same fields as `eval --json`).
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+    /// Replace an existing --json file.
+    #[arg(long)]
+    pub overwrite: bool,
+}
+
+impl ScoreArgs {
+    pub fn run(self) -> Result<()> {
+        let rayiou = parse_metric(&self.metric)?;
+        if let Some(p) = &self.json {
+            check_file("--json", p, self.overwrite, &[self.data.as_path(), self.predictions.as_path()])?;
+        }
+        let r = crate::eval::score_predictions(&self.data, &self.predictions, &self.split, !self.no_camera_mask, rayiou)?;
+        if self.no_camera_mask {
+            println!("mIoU over every voxel (no camera mask)");
+        }
+        print!("{}", r.table());
+        if let Some(p) = &self.json {
+            let mut v = r.to_json();
+            v["camera_mask"] = serde_json::json!(!self.no_camera_mask);
+            write_json(p, &v)?;
+        }
+        Ok(())
+    }
+}
+
+/// `--metric`: whether RayIoU is asked for.
+fn parse_metric(m: &str) -> Result<bool> {
+    match m {
+        "miou" => Ok(false),
+        "rayiou" | "both" => Ok(true),
+        m => bail!("--metric {m}: expected miou, rayiou or both"),
     }
 }
 

@@ -184,22 +184,87 @@ pub fn evaluate_masked(
         let pred: Vec<u8> =
             logits.argmax(4).into_data().convert::<i64>().try_into_vec::<i64>().unwrap_or_default().into_iter().map(|v| v as u8).collect();
         let labels = sample.labels.as_ref().expect("eval loads labels");
-        let everywhere;
-        let mask = if camera_mask {
-            &labels.mask_camera
-        } else {
-            everywhere = vec![1u8; labels.semantics.len()];
-            &everywhere
-        };
-        confusion.add(&labels.semantics, &pred, mask)?;
-        if let Some(r) = ray.as_mut() {
-            let o = origins.get(&sample.token).ok_or_else(|| anyhow::anyhow!("no lidar origins for sample {}", sample.token))?;
-            r.add(&labels.semantics, &pred, &grid, o, &rays);
-        }
+        let ray_job = ray.as_mut().map(|r| (r, &origins, &rays[..], &grid));
+        score_sample(&mut confusion, ray_job, &sample.token, labels, &pred, camera_mask)?;
         if let Some(dir) = save {
             save_prediction(&dir.join(&sample.token).join("pred.npz"), dims, pred)?;
         }
         n += 1;
     }
     Ok(EvalResult { confusion, samples: n, ray })
+}
+
+/// One sample's share of the metrics: the mIoU confusion (over the camera-visible voxels, or
+/// all), and with `ray` its RayIoU counts.
+type RayJob<'a> = (&'a mut bdc_data::rayiou::RayIou, &'a std::collections::HashMap<String, Vec<[f64; 3]>>, &'a [[f64; 3]], &'a bdc_data::rayiou::RayGrid);
+
+fn score_sample(confusion: &mut Confusion, ray: Option<RayJob>, token: &str, labels: &Occ3dLabels, pred: &[u8], camera_mask: bool) -> Result<()> {
+    let everywhere;
+    let mask = if camera_mask {
+        &labels.mask_camera
+    } else {
+        everywhere = vec![1u8; labels.semantics.len()];
+        &everywhere
+    };
+    confusion.add(&labels.semantics, pred, mask)?;
+    if let Some((r, origins, rays, grid)) = ray {
+        let o = origins.get(token).ok_or_else(|| anyhow::anyhow!("no lidar origins for sample {token}"))?;
+        r.add(&labels.semantics, pred, grid, o, rays);
+    }
+    Ok(())
+}
+
+/// The grid of a dataset's labels, for RayIoU: the synthetic world's (its `synth.json`), or
+/// Occ3D-nuScenes' (±40 m at 0.4 m, z −1 to 5.4 m in 16 cells; spec §4) for any other dataset.
+/// Checked against the first labels file's shape by the caller.
+pub fn dataset_grid(data: &Path) -> Result<bdc_data::rayiou::RayGrid> {
+    let occ3d = bdc_data::rayiou::RayGrid { dims: [200, 200, 16], lower: [-40.0, -40.0, -1.0], voxel: [0.4, 0.4, 0.4] };
+    let path = data.join("synth.json");
+    if !path.is_file() {
+        return Ok(occ3d);
+    }
+    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?)
+        .with_context(|| format!("{} is not JSON", path.display()))?;
+    let axis = |k: &str| -> Result<[f64; 3]> {
+        let a: Vec<f64> = v["grid"][k].as_array().map(|a| a.iter().filter_map(|x| x.as_f64()).collect()).unwrap_or_default();
+        match a[..] {
+            [lo, hi, step] if lo.is_finite() && hi.is_finite() && step.is_finite() && step > 0.0 && hi > lo && (hi - lo) / step <= 10_000.0 => {
+                Ok([lo, hi, step])
+            }
+            _ => bail!("{}: grid.{k} is {:?}, expected [start, end, step] with end > start and step > 0", path.display(), v["grid"][k]),
+        }
+    };
+    let (x, y, z) = (axis("x")?, axis("y")?, axis("z")?);
+    let n = |a: [f64; 3]| ((a[1] - a[0]) / a[2]).round() as usize;
+    Ok(bdc_data::rayiou::RayGrid { dims: [n(x), n(y), n(z)], lower: [x[0], y[0], z[0]], voxel: [x[2], y[2], z[2]] })
+}
+
+/// `bdc-occ score`: the metrics of saved predictions (`PRED/<token>/pred.npz` with an (X, Y, Z)
+/// uint8 `semantics`), no model needed, so that predictions from any tool (the authors'
+/// PyTorch dumps included) are scored the same way as ours.
+pub fn score_predictions(data: &Path, predictions: &Path, split: &str, camera_mask: bool, rayiou: bool) -> Result<EvalResult> {
+    let ns = NuScenes::open(data, &NuScenes::detect_version(data)?)?;
+    let tokens = ns.split_samples(split, None)?;
+    if tokens.is_empty() {
+        bail!("{}: the {split} split is empty", data.display());
+    }
+    let grid = dataset_grid(data)?;
+    let (origins, rays) = if rayiou { (ray_origins(data, split, &grid)?, bdc_data::rayiou::lidar_rays()) } else { Default::default() };
+    let mut ray = rayiou.then(bdc_data::rayiou::RayIou::default);
+    let mut confusion = Confusion::default();
+    for token in &tokens {
+        let info = ns.sample_info(token)?;
+        let labels = Occ3dLabels::load(&info.labels, None)?;
+        if rayiou && labels.dims != grid.dims {
+            bail!("{}: labels of shape {:?}, the dataset's grid has {:?} cells", info.labels.display(), labels.dims, grid.dims);
+        }
+        let path = predictions.join(token).join("pred.npz");
+        if !path.is_file() {
+            bail!("no prediction for sample {token}: {} is missing", path.display());
+        }
+        let pred = bdc_data::occ3d::load_semantics(&path, labels.dims)?;
+        let ray_job = ray.as_mut().map(|r| (r, &origins, &rays[..], &grid));
+        score_sample(&mut confusion, ray_job, token, &labels, &pred, camera_mask)?;
+    }
+    Ok(EvalResult { confusion, samples: tokens.len(), ray })
 }

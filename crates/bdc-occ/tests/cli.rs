@@ -72,6 +72,30 @@ fn the_command_refuses_what_would_lose_data_or_crash() {
     }
     refused(&["eval", "--run", p(&run), "--data", p(&world), "--json", p(&run.join("config.toml"))], &["is an input"]);
 
+    // score: saved predictions give the same mIoU and RayIoU as eval; a missing or mis-shaped
+    // prediction is named.
+    let preds = tmp("preds");
+    let (eval_json, score_json) = (run.join("eval.json"), run.join("score.json"));
+    let common = ["--data", p(&world), "--split", "train", "--metric", "both"];
+    ok(&[&["eval", "--run", p(&run), "--save-predictions", p(&preds), "--json", p(&eval_json)][..], &common].concat());
+    ok(&[&["score", "--predictions", p(&preds), "--json", p(&score_json)][..], &common].concat());
+    let read = |f: &Path| -> serde_json::Value { serde_json::from_str(&std::fs::read_to_string(f).unwrap()).unwrap() };
+    let (e, s) = (read(&eval_json), read(&score_json));
+    for k in ["mIoU", "objects_mIoU", "RayIoU", "RayIoU@1", "RayIoU@4", "ray_iou_per_class_at_1_2_4m", "confusion"] {
+        assert!(e[k] == s[k] && !e[k].is_null(), "{k}: eval {} score {}", e[k], s[k]);
+    }
+    refused(&[&["score", "--predictions", p(&preds), "--json", p(&score_json)][..], &common].concat(), &["already exists", "--overwrite"]);
+    let one = std::fs::read_dir(&preds).unwrap().next().unwrap().unwrap().path();
+    let moved = preds.join("moved.npz");
+    std::fs::rename(one.join("pred.npz"), &moved).unwrap();
+    refused(&[&["score", "--predictions", p(&preds)][..], &common].concat(), &["no prediction for sample", "pred.npz"]);
+    std::fs::write(one.join("pred.npz"), b"PK\x03\x04 not really").unwrap();
+    refused(&[&["score", "--predictions", p(&preds)][..], &common].concat(), &["pred.npz"]);
+    let small = bdc_data::occ3d::Occ3dLabels { dims: [2, 2, 2], semantics: vec![17; 8], mask_lidar: vec![1; 8], mask_camera: vec![1; 8] };
+    small.save(&one.join("pred.npz")).unwrap();
+    refused(&[&["score", "--predictions", p(&preds)][..], &common].concat(), &["pred.npz", "[2, 2, 2]"]);
+    refused(&["score", "--predictions", p(&preds), "--data", p(&world), "--metric", "ray"], &["--metric ray"]);
+
     // infer: thread counts capped, outputs guarded, corrupt files refused without a panic.
     refused(&["infer", "--model", p(&model), "--data", p(&world), "--threads", "100000"], &["--threads 100000", "at most"]);
     refused(&["infer", "--model", p(&model), "--data", p(&world), "--out", p(&world)], &["holds", "input"]);
