@@ -420,6 +420,88 @@ impl EvalArgs {
     }
 }
 
+/// The paper's comparisons on one dataset: every row of a study (BDC V0–V3; the unit's kernel
+/// plans; the binarized families at -B and -T and the float FlashOcc) built from one base
+/// config, trained for the same budget with the same seeds and data order, scored on the
+/// held-out split; `OUT/results.md` and `results.json` give per row the mean ± sd over seeds,
+/// the per-class IoU, Params/OPs and the paper's number, and per adjacent pair of the paper's
+/// ordering whether the paired difference exceeds the seed-to-seed spread. Interrupted, it
+/// continues where it stopped; a finished (row, seed) is never rerun.
+#[derive(clap::Args)]
+pub struct AblateArgs {
+    /// `units`, `kernels`, `families`, `all`, or a comma list.
+    #[arg(long, default_value = "all")]
+    pub study: String,
+    #[arg(long)]
+    pub data: PathBuf,
+    #[arg(long)]
+    pub out: PathBuf,
+    #[arg(long, default_value_t = 3)]
+    pub seeds: usize,
+    /// Epochs per run (the reproducible budget; cosine schedule).
+    #[arg(long, default_value_t = 4)]
+    pub epochs: usize,
+    /// Train each run for this many seconds instead (to the end of the epoch past it, at most
+    /// --epochs; constant rate). Equal wall time, not equal steps: not bit-reproducible.
+    #[arg(long)]
+    pub budget_seconds: Option<f64>,
+    /// The base config every row is derived from (default: the demo's BDC-T).
+    #[arg(long)]
+    pub base: Option<PathBuf>,
+    /// Use `DIR/<row>.toml` instead of the derived config where it exists (rows are named as
+    /// in OUT/configs/: bdc-v0 … bdc-v3, bdc-v1-k33, bdc-v1-k11, bdc-v1-k331, flashocc,
+    /// bdc-t, bdc-b, bisrnet-t, …).
+    #[arg(long)]
+    pub configs_from: Option<PathBuf>,
+    #[arg(long, default_value_t = 2)]
+    pub batch: usize,
+    #[arg(long, default_value_t = 2e-3)]
+    pub lr: f64,
+    /// Skip RayIoU (mIoU only).
+    #[arg(long)]
+    pub no_rayiou: bool,
+}
+
+impl AblateArgs {
+    pub fn run(self) -> Result<()> {
+        let studies = crate::ablate::Study::parse_list(&self.study)?;
+        if self.epochs == 0 || self.epochs > 10_000 {
+            bail!("--epochs {}: expected 1 to 10000", self.epochs);
+        }
+        if let Some(s) = self.budget_seconds {
+            if !(s.is_finite() && s > 0.0 && s <= 1e7) {
+                bail!("--budget-seconds {s}: expected a positive number of seconds");
+            }
+        }
+        if self.batch == 0 || self.batch > 1024 {
+            bail!("--batch {}: expected 1 to 1024", self.batch);
+        }
+        if !(self.lr.is_finite() && self.lr > 0.0 && self.lr < 1.0) {
+            bail!("--lr {}: expected a rate between 0 and 1", self.lr);
+        }
+        let base_config = match &self.base {
+            Some(p) => std::fs::read_to_string(p).with_context(|| format!("--base {}", p.display()))?,
+            None => crate::demo::DEMO_CONFIG.to_string(),
+        };
+        let o = crate::ablate::AblateOptions {
+            studies,
+            data: self.data,
+            out: self.out,
+            seeds: self.seeds,
+            epochs: self.epochs,
+            budget_seconds: self.budget_seconds,
+            base_config,
+            configs_from: self.configs_from,
+            batch: self.batch,
+            lr: self.lr,
+            rayiou: !self.no_rayiou,
+            quiet: false,
+        };
+        crate::ablate::run(&o)?;
+        Ok(())
+    }
+}
+
 /// Score saved predictions (`PRED/<token>/pred.npz`, `semantics` uint8 (X, Y, Z)) against a
 /// dataset's labels without a model: the same mIoU and RayIoU as `eval`, for predictions from
 /// `eval --save-predictions`, `demo`, or any other tool.

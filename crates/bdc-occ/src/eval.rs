@@ -196,9 +196,17 @@ pub fn evaluate_masked(
 
 /// One sample's share of the metrics: the mIoU confusion (over the camera-visible voxels, or
 /// all), and with `ray` its RayIoU counts.
-type RayJob<'a> = (&'a mut bdc_data::rayiou::RayIou, &'a std::collections::HashMap<String, Vec<[f64; 3]>>, &'a [[f64; 3]], &'a bdc_data::rayiou::RayGrid);
+type RayJob<'a> =
+    (&'a mut bdc_data::rayiou::RayIou, &'a std::collections::HashMap<String, Vec<[f64; 3]>>, &'a [[f64; 3]], &'a bdc_data::rayiou::RayGrid);
 
-fn score_sample(confusion: &mut Confusion, ray: Option<RayJob>, token: &str, labels: &Occ3dLabels, pred: &[u8], camera_mask: bool) -> Result<()> {
+fn score_sample(
+    confusion: &mut Confusion,
+    ray: Option<RayJob>,
+    token: &str,
+    labels: &Occ3dLabels,
+    pred: &[u8],
+    camera_mask: bool,
+) -> Result<()> {
     let everywhere;
     let mask = if camera_mask {
         &labels.mask_camera
@@ -223,12 +231,15 @@ pub fn dataset_grid(data: &Path) -> Result<bdc_data::rayiou::RayGrid> {
     if !path.is_file() {
         return Ok(occ3d);
     }
-    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?)
-        .with_context(|| format!("{} is not JSON", path.display()))?;
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?)
+            .with_context(|| format!("{} is not JSON", path.display()))?;
     let axis = |k: &str| -> Result<[f64; 3]> {
         let a: Vec<f64> = v["grid"][k].as_array().map(|a| a.iter().filter_map(|x| x.as_f64()).collect()).unwrap_or_default();
         match a[..] {
-            [lo, hi, step] if lo.is_finite() && hi.is_finite() && step.is_finite() && step > 0.0 && hi > lo && (hi - lo) / step <= 10_000.0 => {
+            [lo, hi, step]
+                if lo.is_finite() && hi.is_finite() && step.is_finite() && step > 0.0 && hi > lo && (hi - lo) / step <= 10_000.0 =>
+            {
                 Ok([lo, hi, step])
             }
             _ => bail!("{}: grid.{k} is {:?}, expected [start, end, step] with end > start and step > 0", path.display(), v["grid"][k]),

@@ -1,4 +1,5 @@
 //! Library side of the `bdc-occ` command, so that tests can call what the subcommands do.
+pub mod ablate;
 pub mod bench;
 pub mod cli;
 pub mod cost;

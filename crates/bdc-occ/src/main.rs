@@ -28,6 +28,7 @@ enum Command {
     #[command(hide = true)]
     BenchPeak(BenchPeakArgs),
     Demo(DemoArgs),
+    Ablate(AblateArgs),
 }
 
 fn main() {
@@ -59,5 +60,6 @@ fn run() -> anyhow::Result<()> {
         Command::Bench(a) => a.run(),
         Command::BenchPeak(a) => a.run(),
         Command::Demo(a) => a.run(),
+        Command::Ablate(a) => a.run(),
     }
 }

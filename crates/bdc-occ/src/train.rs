@@ -59,6 +59,9 @@ pub struct TrainOptions {
     /// authors' configs, a first decay of ≈ 0.994).
     pub ema_init_updates: usize,
     pub lr_schedule: LrSchedule,
+    /// An outer progress bar (`ablate`'s, over a whole study) advanced once per iteration,
+    /// instead of this run's own bar per epoch.
+    pub progress: Option<indicatif::ProgressBar>,
 }
 
 /// The authors' `MEGVIIEMAHook(init_updates=10560)`.
@@ -88,6 +91,7 @@ impl TrainOptions {
             devices: DeviceChoice::Cpu,
             fail_commit_step: None,
             ema_init_updates: EMA_INIT_UPDATES,
+            progress: None,
             lr_schedule: LrSchedule::Step,
         }
     }
@@ -702,12 +706,19 @@ pub fn train(opts: &TrainOptions) -> Result<Vec<f64>> {
         for (tx, _) in &workers {
             tx.send(plan.clone()).map_err(|_| anyhow!("a training replica stopped"))?;
         }
-        let bar = if opts.quiet { indicatif::ProgressBar::hidden() } else { indicatif::ProgressBar::new(iterations as u64) };
-        bar.set_style(
-            indicatif::ProgressStyle::with_template("epoch {prefix} {bar:30} {pos}/{len} {msg} [{elapsed_precise}<{eta_precise}]")
-                .expect("template"),
-        );
-        bar.set_prefix(format!("{}/{}", epoch + 1, opts.epochs));
+        let own_bar = opts.progress.is_none();
+        let bar = match &opts.progress {
+            Some(outer) => outer.clone(),
+            None if opts.quiet => indicatif::ProgressBar::hidden(),
+            None => indicatif::ProgressBar::new(iterations as u64),
+        };
+        if own_bar {
+            bar.set_style(
+                indicatif::ProgressStyle::with_template("epoch {prefix} {bar:30} {pos}/{len} {msg} [{elapsed_precise}<{eta_precise}]")
+                    .expect("template"),
+            );
+            bar.set_prefix(format!("{}/{}", epoch + 1, opts.epochs));
+        }
         net = run_epoch(net, &mut optim, &device, &infos, &popts, opts, &plan, (0, world), &mut |net, r| {
             state.iteration += 1;
             state.ema_updates += 1;
@@ -721,11 +732,15 @@ pub fn train(opts: &TrainOptions) -> Result<Vec<f64>> {
                 }
                 line
             })?;
-            bar.set_message(format!("loss {:.4} lr {:.2e} {:.2} samples/s", r.loss, r.lr, r.samples_per_s));
+            if own_bar {
+                bar.set_message(format!("loss {:.4} lr {:.2e} {:.2} samples/s", r.loss, r.lr, r.samples_per_s));
+            }
             bar.inc(1);
             Ok(())
         })?;
-        bar.finish();
+        if own_bar {
+            bar.finish();
+        }
         state.epoch = epoch + 1;
         // The epoch is committed as a unit: all four files or none (see run_dir).
         metrics.flush().with_context(|| format!("cannot write {}", metrics_path.display()))?;

@@ -476,7 +476,16 @@ pub enum Slot {
 const FAMILIES: [Family; 5] = [Family::Bdc, Family::Bbcu, Family::BiSRNet, Family::ReActNet, Family::BiMatting];
 
 impl Slot {
-    fn field(self) -> &'static str {
+    /// Every place, in the config's order.
+    pub const ALL: [Slot; 6] = [Slot::ImgBackbone, Slot::ImgNeck, Slot::BevBackbone, Slot::BevNeck, Slot::Head, Slot::PreProcess];
+
+    /// The class name of this place for `family` (`None`: the float class).
+    pub fn class_name(self, family: Option<Family>) -> String {
+        family.map_or_else(|| self.float_class().to_string(), |f| self.binary_class(f))
+    }
+
+    /// The config table of this place (`img_neck`, `occ_head`, …).
+    pub fn field(self) -> &'static str {
         match self {
             Slot::ImgBackbone => "img_backbone",
             Slot::ImgNeck => "img_neck",
