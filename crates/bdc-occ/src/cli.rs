@@ -438,11 +438,12 @@ pub struct AblateArgs {
     pub out: PathBuf,
     #[arg(long, default_value_t = 3)]
     pub seeds: usize,
-    /// Epochs per run (the reproducible budget; cosine schedule).
-    #[arg(long, default_value_t = 4)]
-    pub epochs: usize,
-    /// Train each run for this many seconds instead (to the end of the epoch past it, at most
-    /// --epochs; constant rate). Equal wall time, not equal steps: not bit-reproducible.
+    /// Epochs per run (the reproducible budget; cosine schedule). Default 4; with
+    /// --budget-seconds, the most a run may take (default 1000).
+    #[arg(long)]
+    pub epochs: Option<usize>,
+    /// Train each run for this many seconds instead (to the end of the epoch past it; constant
+    /// rate). Equal wall time, not equal steps: not bit-reproducible.
     #[arg(long)]
     pub budget_seconds: Option<f64>,
     /// The base config every row is derived from (default: the demo's BDC-T).
@@ -465,8 +466,9 @@ pub struct AblateArgs {
 impl AblateArgs {
     pub fn run(self) -> Result<()> {
         let studies = crate::ablate::Study::parse_list(&self.study)?;
-        if self.epochs == 0 || self.epochs > 10_000 {
-            bail!("--epochs {}: expected 1 to 10000", self.epochs);
+        let epochs = self.epochs.unwrap_or(if self.budget_seconds.is_some() { 1000 } else { 4 });
+        if epochs == 0 || epochs > 10_000 {
+            bail!("--epochs {epochs}: expected 1 to 10000");
         }
         if let Some(s) = self.budget_seconds {
             if !(s.is_finite() && s > 0.0 && s <= 1e7) {
@@ -488,7 +490,7 @@ impl AblateArgs {
             data: self.data,
             out: self.out,
             seeds: self.seeds,
-            epochs: self.epochs,
+            epochs,
             budget_seconds: self.budget_seconds,
             base_config,
             configs_from: self.configs_from,
