@@ -602,8 +602,40 @@ fn write_results(
                 None => md.push_str(&format!("- {} vs {}: not run yet\n", a.label, b.label)),
             }
         }
+        // Table 1's claims: BDC ahead of every other family at its level, BDC-T within 1.6 %
+        // (relative) of the float FlashOcc (37.24 against 37.84).
+        let mut claims = Vec::new();
+        if study == Study::Families {
+            md.push_str("\nThe paper's claims (Table 1), paired over seeds:\n\n");
+            let find = |label: &str| rs.iter().find(|r| r.label == label);
+            for level in ["T", "B"] {
+                let Some(bdc) = find(&format!("BDC-{level}")) else { continue };
+                for other in ["BiSRNet", "BBCU", "ReActNet", "BiMatting"] {
+                    let Some(o) = find(&format!("{other}-{level}")) else { continue };
+                    let gap = bdc.paper_miou.unwrap_or(0.0) - o.paper_miou.unwrap_or(0.0);
+                    if let Some(p) = paired(&seeds_of(&bdc.slug, "mIoU"), &seeds_of(&o.slug, "mIoU")) {
+                        md.push_str(&format!("- {}\n", verdict(&bdc.label, &o.label, gap, &p)));
+                        claims.push(json!({"a": bdc.label, "b": o.label, "paper_gap": gap, "mean": p.mean, "sd": p.sd, "exceeds_spread": p.exceeds_spread, "holds": p.mean > 0.0}));
+                    }
+                }
+            }
+            if let (Some(t), Some(f)) = (find("BDC-T"), find("FlashOcc (float)")) {
+                let (mt, mf): (Vec<f64>, Vec<f64>) = (seeds_of(&t.slug, "mIoU").iter().map(|x| x.1).collect(), seeds_of(&f.slug, "mIoU").iter().map(|x| x.1).collect());
+                if !mt.is_empty() && !mf.is_empty() {
+                    let rel = 100.0 * (mean_sd(&mf).0 - mean_sd(&mt).0) / mean_sd(&mf).0;
+                    md.push_str(&format!(
+                        "- BDC-T against the float FlashOcc: paper 1.59 % below (37.24 vs 37.84); here {:.1} % {} ({:.2} vs {:.2})\n",
+                        rel.abs(),
+                        if rel >= 0.0 { "below" } else { "above" },
+                        mean_sd(&mt).0,
+                        mean_sd(&mf).0
+                    ));
+                    claims.push(json!({"bdc_t_below_flashocc_percent": rel}));
+                }
+            }
+        }
         md.push('\n');
-        studies.push(json!({"study": study.name(), "rows": jrows, "pairs": pairs}));
+        studies.push(json!({"study": study.name(), "rows": jrows, "pairs": pairs, "claims": claims}));
     }
     let v = json!({
         "data": o.data, "seeds": o.seeds, "epochs": o.epochs, "budget_seconds": o.budget_seconds, "batch": o.batch, "lr": o.lr,
