@@ -454,9 +454,23 @@ pub struct Paired {
     pub diffs: Vec<f64>,
     pub mean: f64,
     pub sd: f64,
-    /// Whether |mean| exceeds twice its standard error (sd/√n), with at least two seeds: the
-    /// difference is larger than the seed-to-seed spread of the differences can explain.
+    /// Whether the two-sided 95 % interval of the mean difference excludes 0 (|mean| > t·sd/√n,
+    /// Student's t with n − 1 degrees of freedom; at least two seeds): the difference is larger
+    /// than the seed-to-seed spread of the differences can explain.
     pub exceeds_spread: bool,
+}
+
+/// Student's t, two-sided 95 %, for `dof` degrees of freedom (1.96 beyond 30).
+pub fn t95(dof: usize) -> f64 {
+    const T: [f64; 30] = [
+        12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145, 2.131, 2.120, 2.110, 2.101,
+        2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048, 2.045, 2.042,
+    ];
+    match dof {
+        0 => f64::INFINITY,
+        d if d <= 30 => T[d - 1],
+        _ => 1.96,
+    }
 }
 
 pub fn paired(a: &[(u64, f64)], b: &[(u64, f64)]) -> Option<Paired> {
@@ -466,7 +480,7 @@ pub fn paired(a: &[(u64, f64)], b: &[(u64, f64)]) -> Option<Paired> {
     }
     let (mean, sd) = mean_sd(&diffs);
     let se = sd / (diffs.len() as f64).sqrt();
-    let exceeds_spread = diffs.len() >= 2 && mean.abs() > 2.0 * se && mean != 0.0;
+    let exceeds_spread = diffs.len() >= 2 && mean.abs() > t95(diffs.len() - 1) * se && mean != 0.0;
     Some(Paired { diffs, mean, sd, exceeds_spread })
 }
 
@@ -484,9 +498,12 @@ pub fn verdict(a: &str, b: &str, paper_gap: f64, p: &Paired) -> String {
     let signal = if n < 2 {
         "one seed: no spread to judge it by".to_string()
     } else if p.exceeds_spread {
-        format!("the difference exceeds the seed-to-seed spread (|Δ| > 2·SE, SE {:.2})", p.sd / (n as f64).sqrt())
+        format!(
+            "the difference exceeds the seed-to-seed spread (its 95 % interval ±{:.2} excludes 0)",
+            t95(n - 1) * p.sd / (n as f64).sqrt()
+        )
     } else {
-        format!("within the seed-to-seed spread (|Δ| ≤ 2·SE, SE {:.2})", p.sd / (n as f64).sqrt())
+        format!("within the seed-to-seed spread (its 95 % interval ±{:.2} includes 0)", t95(n - 1) * p.sd / (n as f64).sqrt())
     };
     format!(
         "{a} vs {b}: paper {paper_gap:+.2}; here {:+.2} ± {:.2} over {n} seeds ({agree}/{n} with {a} ahead): {order}, {signal}",
@@ -620,7 +637,8 @@ fn write_results(
                 }
             }
             if let (Some(t), Some(f)) = (find("BDC-T"), find("FlashOcc (float)")) {
-                let (mt, mf): (Vec<f64>, Vec<f64>) = (seeds_of(&t.slug, "mIoU").iter().map(|x| x.1).collect(), seeds_of(&f.slug, "mIoU").iter().map(|x| x.1).collect());
+                let (mt, mf): (Vec<f64>, Vec<f64>) =
+                    (seeds_of(&t.slug, "mIoU").iter().map(|x| x.1).collect(), seeds_of(&f.slug, "mIoU").iter().map(|x| x.1).collect());
                 if !mt.is_empty() && !mf.is_empty() {
                     let rel = 100.0 * (mean_sd(&mf).0 - mean_sd(&mt).0) / mean_sd(&mf).0;
                     md.push_str(&format!(

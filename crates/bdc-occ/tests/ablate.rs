@@ -69,6 +69,10 @@ fn paired_differences_tell_signal_from_seed_noise() {
     // Only seeds both rows have are paired; none in common gives nothing.
     assert_eq!(paired(&a, &[(1, 30.0)]).unwrap().diffs, vec![5.0]);
     assert!(paired(&a, &[(7, 30.0)]).is_none());
+    // Three seeds need |Δ| > 4.30 SE (Student's t, 2 degrees of freedom), not 2 SE.
+    let p = paired(&[(0, 1.0), (1, 2.0), (2, 2.5)], &[(0, 0.0), (1, 0.0), (2, 0.0)]).unwrap();
+    assert!(!p.exceeds_spread, "mean 1.83, SE 0.44: t 4.2 < 4.30");
+    assert!(paired(&[(0, 1.0), (1, 2.0), (2, 2.0)], &[(0, 0.0), (1, 0.0), (2, 0.0)]).unwrap().exceeds_spread);
     assert!(verdict("A", "D", 0.5, &paired(&a, &[(1, 30.0)]).unwrap()).contains("one seed"));
 }
 
