@@ -66,23 +66,21 @@ impl Confusion {
     /// vehicle, motorcycle, pedestrian, traffic cone, trailer, truck: Occ3D ids 1–10), NaN
     /// where absent left out as in `miou`.
     pub fn object_miou(&self) -> f64 {
-        let iou = self.iou();
-        let valid: Vec<f64> = iou[1..=10].iter().copied().filter(|v| !v.is_nan()).collect();
-        if valid.is_empty() {
-            f64::NAN
-        } else {
-            100.0 * valid.iter().sum::<f64>() / valid.len() as f64
-        }
+        100.0 * nanmean(self.iou()[1..=10].iter().copied())
     }
 
     /// `nanmean(IoU[0..17]) · 100`; NaN when every class is absent.
     pub fn miou(&self) -> f64 {
-        let iou = self.iou();
-        let valid: Vec<f64> = iou[..NUM_CLASSES - 1].iter().copied().filter(|v| !v.is_nan()).collect();
-        if valid.is_empty() {
-            f64::NAN
-        } else {
-            100.0 * valid.iter().sum::<f64>() / valid.len() as f64
-        }
+        100.0 * nanmean(self.iou()[..NUM_CLASSES - 1].iter().copied())
+    }
+}
+
+/// NumPy's `nanmean`: the mean of the values that are not NaN; NaN when none is.
+pub fn nanmean(v: impl Iterator<Item = f64>) -> f64 {
+    let (s, n) = v.filter(|x| !x.is_nan()).fold((0.0, 0usize), |(s, n), x| (s + x, n + 1));
+    if n == 0 {
+        f64::NAN
+    } else {
+        s / n as f64
     }
 }

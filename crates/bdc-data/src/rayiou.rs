@@ -24,6 +24,7 @@
 //! (at most 1000 steps: 13; origin voxel by truncation: 124; the last voxel's exit distance
 //! when nothing is hit: 263; occupied means > 0.5: 275).
 use crate::geometry::{invert4, mat_mul4, Mat4};
+use crate::metric::nanmean;
 use rayon::prelude::*;
 
 /// The distance thresholds (m): `thresholds = [1, 2, 4]`, ray_metrics.py:139.
@@ -204,15 +205,6 @@ impl RayIou {
     /// RayIoU: the mean over the three thresholds and all classes, ×100.
     pub fn mean(&self) -> f64 {
         nanmean(self.iou().iter().flatten().copied()) * 100.0
-    }
-}
-
-fn nanmean(v: impl Iterator<Item = f64>) -> f64 {
-    let (s, n) = v.filter(|x| !x.is_nan()).fold((0.0, 0usize), |(s, n), x| (s + x, n + 1));
-    if n == 0 {
-        f64::NAN
-    } else {
-        s / n as f64
     }
 }
 

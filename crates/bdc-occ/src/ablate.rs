@@ -289,7 +289,7 @@ pub fn run(o: &AblateOptions) -> Result<Value> {
                 bail!("{} holds another network than this study's {} row; use another --out", path.display(), r.label)
             }
             Ok(_) => {}
-            Err(_) => atomic_write(&path, text.as_bytes())?,
+            Err(_) => crate::run_dir::replace_file(&path, text.as_bytes())?,
         }
         for seed in 0..o.seeds as u64 {
             if !jobs.contains(&(r.slug.clone(), seed)) {
@@ -302,7 +302,8 @@ pub fn run(o: &AblateOptions) -> Result<Value> {
     let train_samples = bdc_data::nuscenes::NuScenes::open(&o.data, &bdc_data::nuscenes::NuScenes::detect_version(&o.data)?)?
         .split_samples("train", None)?
         .len();
-    let per_run = o.epochs * train_samples.div_ceil(o.batch);
+    let per_epoch = train_samples.div_ceil(o.batch);
+    let per_run = o.epochs * per_epoch;
     let bar = if o.quiet {
         indicatif::ProgressBar::hidden()
     } else if o.budget_seconds.is_some() {
@@ -359,20 +360,13 @@ pub fn run(o: &AblateOptions) -> Result<Value> {
             t.resume = run.join(crate::run_dir::CONFIG).is_file();
             if t.resume {
                 // Iterations of the epochs already committed count as done.
-                if let Ok((_, dir)) = crate::run_dir::latest_epoch(&run) {
-                    let done = dir
-                        .file_name()
-                        .and_then(|n| n.to_str())
-                        .and_then(|n| n.strip_prefix("epoch_"))
-                        .and_then(|n| n.parse::<usize>().ok());
-                    if let (Some(e), None) = (done, o.budget_seconds) {
-                        bar.inc((e * train_samples.div_ceil(o.batch)) as u64);
-                    }
+                if let (Ok(Some((done, _))), None) = (crate::run_dir::RunDir::new(&run).latest(), o.budget_seconds) {
+                    bar.inc((done * per_epoch) as u64);
                 }
                 t.config = None;
             }
             train(&t).with_context(|| format!("training {slug} seed {seed} in {}", run.display()))?;
-            atomic_write(&trained, format!("{:.1}\n", started.elapsed().as_secs_f64()).as_bytes())?;
+            crate::run_dir::replace_file(&trained, format!("{:.1}\n", started.elapsed().as_secs_f64()).as_bytes())?;
         }
         let r = evaluate_masked(&ModelSource::run(&run, true)?, &o.data, "val", None, true, o.rayiou)
             .with_context(|| format!("evaluating {slug} seed {seed}"))?;
@@ -380,7 +374,7 @@ pub fn run(o: &AblateOptions) -> Result<Value> {
         v["seed"] = json!(seed);
         v["row"] = json!(slug);
         v["train_seconds"] = json!(std::fs::read_to_string(&trained).ok().and_then(|s| s.trim().parse::<f64>().ok()));
-        atomic_write(&eval_path(slug, *seed), serde_json::to_string_pretty(&v)?.as_bytes())?;
+        crate::run_dir::replace_file(&eval_path(slug, *seed), serde_json::to_string_pretty(&v)?.as_bytes())?;
         scores.insert((slug.clone(), *seed), v);
         if o.budget_seconds.is_some() {
             bar.inc(1);
@@ -429,13 +423,7 @@ fn prepare_out(out: &Path, settings: &StudySettings) -> Result<()> {
         bail!("{} is not empty and holds no study ({SETTINGS} is missing); choose another --out", out.display());
     }
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
-    atomic_write(&path, serde_json::to_string_pretty(settings)?.as_bytes())
-}
-
-fn atomic_write(path: &Path, bytes: &[u8]) -> Result<()> {
-    let tmp = path.with_extension("tmp");
-    std::fs::write(&tmp, bytes).with_context(|| format!("cannot write {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("cannot write {}", path.display()))
+    crate::run_dir::replace_file(&path, serde_json::to_string_pretty(settings)?.as_bytes())
 }
 
 /// Mean and sample standard deviation (0 for one value).
@@ -660,8 +648,8 @@ fn write_results(
         "studies": studies,
         "runs": scores.len(),
     });
-    atomic_write(&o.out.join("results.json"), serde_json::to_string_pretty(&v)?.as_bytes())?;
-    atomic_write(&o.out.join("results.md"), md.as_bytes())?;
+    crate::run_dir::replace_file(&o.out.join("results.json"), serde_json::to_string_pretty(&v)?.as_bytes())?;
+    crate::run_dir::replace_file(&o.out.join("results.md"), md.as_bytes())?;
     Ok(v)
 }
 

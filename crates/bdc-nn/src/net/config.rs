@@ -246,8 +246,8 @@ pub struct HeadCfg {
     pub class_wise: Option<bool>,
     /// FlashOcc's `class_balance` (`BEVOCCHead2D`): weights each voxel's CE by
     /// `1/ln(f_c + 0.001)` of its label's nuScenes frequency and divides by the weights' sum
-    /// (`crate::loss::class_balance_weights`). Off in every BDC config (spec §3.5); the demo
-    /// uses it.
+    /// (`crate::loss::class_balance_weights`). Off in every BDC config (spec §3.5) and in the
+    /// demo's, which sets `class_weights` instead.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub class_balance: Option<bool>,
     /// Explicit per-class loss weights (one per class, free last), used like `class_balance`'s
