@@ -22,6 +22,13 @@ onnx, onnxruntime and openvino come from PyPI (`pip install onnx onnxruntime ope
 are benchmark tools, not dependencies of bdc-occ.
 
     python3 scripts/bench_peers.py --threads 2 [--min-seconds 2] [--only resnet]
+
+With `--model M.onnx` it times a whole network written by `bdc-occ export --onnx` instead (the
+same weights as our engine's file), fed the `input.npy` of its `--check DIR` when given, and
+checks each runtime's logits against that folder's `logits.npy` (our training graph's): the
+largest |Δ| relative to the largest logit, and the share of identical argmax labels.
+
+    python3 scripts/bench_peers.py --threads 2 --model model.onnx --check check/
 """
 import argparse
 import json
@@ -186,19 +193,55 @@ def ov_runner(model, feeds, threads, precision):
     return (lambda: req.infer(feeds)), ov.__version__, used
 
 
+def exported(path, check):
+    """A model of `bdc-occ export --onnx`: its bytes, its feeds and our logits (or None)."""
+    import os
+
+    with open(path, "rb") as f:
+        model = f.read()
+    graph = onnx.load_from_string(model).graph
+    name = graph.input[0].name
+    shape = [d.dim_value for d in graph.input[0].type.tensor_type.shape.dim]
+    if check:
+        x = np.load(os.path.join(check, "input.npy"))
+        ref = np.load(os.path.join(check, "logits.npy"))
+        if list(x.shape) != shape:
+            sys.exit(f"{check}/input.npy is {list(x.shape)}, the model takes {shape}")
+    else:
+        x, ref = np.random.default_rng(7).standard_normal(shape, dtype=np.float32), None
+    return model, {name: x}, ref
+
+
+def agreement(out, ref):
+    """Largest |Δ| over the largest |logit|, and the share of identical argmax labels."""
+    out = np.asarray(out).reshape(ref.shape)
+    rel = float(np.abs(out - ref).max() / max(np.abs(ref).max(), 1e-30))
+    same = float((out.argmax(-1) == ref.argmax(-1)).mean())
+    return rel, same
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--min-seconds", type=float, default=2.0)
     ap.add_argument("--only", default="", help="substring of the parts to run")
+    ap.add_argument("--model", help="an exported network (bdc-occ export --onnx) instead of the parts")
+    ap.add_argument("--check", help="with --model: the export's --check folder (input.npy, logits.npy)")
     a = ap.parse_args()
     rng = np.random.default_rng(7)
     records = []
-    for name, build in PARTS.items():
-        if a.only not in name:
-            continue
-        model, shapes = build()
-        feeds = {k: rng.standard_normal(s, dtype=np.float32) for k, s in shapes.items()}
+    if a.model:
+        import os
+
+        model, feeds, ref = exported(a.model, a.check)
+        parts = {os.path.basename(a.model): (model, feeds, ref)}
+    else:
+        parts = {}
+        for name, build in PARTS.items():
+            if a.only in name:
+                model, shapes = build()
+                parts[name] = (model, {k: rng.standard_normal(s, dtype=np.float32) for k, s in shapes.items()}, None)
+    for name, (model, feeds, ref) in parts.items():
         runners = []
         try:
             run, version = ort_runner(model, feeds, a.threads)
@@ -212,9 +255,16 @@ def main():
         except ImportError as e:
             print(f"skipping OpenVINO: {e}", file=sys.stderr)
         for engine, precision, run, version in runners:
+            record = {"name": name, "engine": engine, "precision": precision, "threads": a.threads, "version": version}
+            if ref is not None:
+                out = run()
+                out = out[0] if isinstance(out, list) else next(iter(out.values()))
+                record["max_rel_diff"], record["argmax_agree"] = agreement(out, ref)
             ms, n = timed(run, a.min_seconds)
-            records.append({"name": name, "engine": engine, "precision": precision, "threads": a.threads, "ms": ms, "runs": n, "version": version})
-            print(f"{name} {engine} {precision}: {ms:.1f} ms", file=sys.stderr)
+            record.update({"ms": ms, "runs": n})
+            records.append(record)
+            extra = f" (|Δ|/max {record['max_rel_diff']:.1e}, argmax {100 * record['argmax_agree']:.3f} %)" if ref is not None else ""
+            print(f"{name} {engine} {precision}: {ms:.1f} ms{extra}", file=sys.stderr)
     print(json.dumps(records))
 
 

@@ -55,3 +55,42 @@ fn class_balanced_cross_entropy_by_hand() {
     // Not the unweighted mean.
     assert!((got - (ce0 + ce1) / 2.0).abs() > 1e-3);
 }
+
+/// `logit_adjustment` folded into the predicter's last bias moves every logit of class c by
+/// exactly −τ·ln w_c (the head's output is affine in that bias), at every height and cell; a
+/// mis-shaped bias is named with both shapes.
+#[test]
+fn logit_adjustment_folds_into_the_predicter_bias() {
+    use bdc_nn::net::head::{fold_logit_adjustment, OccHead, PREDICTER_OUT_BIAS};
+    use bdc_nn::state_dict::{collect, load, LoadMode, StateDict};
+    let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/demo-bdc-t.toml")).unwrap();
+    let mut cfg = bdc_nn::net::NetConfig::from_toml_str(&text).unwrap().model.occ_head;
+    let (dz, classes) = (3, cfg.num_classes);
+    cfg.dz = dz;
+    let tau = cfg.logit_adjustment.expect("the demo config adjusts its logits");
+    let weights = cfg.loss_class_weights().unwrap();
+    let d = Device::flex();
+    let head = OccHead::new(4, 4, dz, classes, None, &d).unwrap();
+    let x = Tensor::<4>::random([1, 4, 2, 3], bdc_nn::burn::tensor::Distribution::Normal(0.0, 1.0), &d);
+    let before = head.forward(x.clone()).logits.into_data().convert::<f32>().try_into_vec::<f32>().unwrap();
+    let mut sd = StateDict::default();
+    for (k, e) in collect(&head).entries {
+        sd.entries.insert(format!("occ_head.{k}"), e);
+    }
+    assert!(fold_logit_adjustment(&cfg, &mut sd).unwrap());
+    let (head, _) = load(head, &sd.sub("occ_head"), LoadMode::Strict, &d).unwrap();
+    let after = head.forward(x).logits.into_data().convert::<f32>().try_into_vec::<f32>().unwrap();
+    for (i, (a, b)) in after.iter().zip(&before).enumerate() {
+        let want = b - tau as f32 * weights[i % classes].ln();
+        assert!((a - want).abs() < 1e-5, "logit {i} (class {}): {a} vs {want}", i % classes);
+    }
+    // Free (weight 0.1) goes up, the objects (weight 4) go down.
+    assert!(after[17] > before[17] && after[4] < before[4]);
+    // Off: nothing changes. A bias of the wrong size is refused by name.
+    let mut off = cfg.clone();
+    off.logit_adjustment = None;
+    assert!(!fold_logit_adjustment(&off, &mut sd.clone()).unwrap());
+    sd.insert(PREDICTER_OUT_BIAS, vec![5], vec![0.0; 5]);
+    let msg = fold_logit_adjustment(&cfg, &mut sd).unwrap_err().to_string();
+    assert!(msg.contains(PREDICTER_OUT_BIAS) && msg.contains("[5]") && msg.contains(&format!("[{}]", dz * classes)), "{msg}");
+}

@@ -595,31 +595,88 @@ impl VizArgs {
 
 /// Lower a trained model into the engine's deploy file (versioned, aligned, checksummed;
 /// binary weights as bits, BN folded): from a run (EMA weights) or a checkpoint (our
-/// safetensors or the authors' `.pth`) with its config.
+/// safetensors or the authors' `.pth`) with its config. With `--onnx`, write the whole
+/// single-frame network as one standard ONNX graph instead (opset 17, no custom ops; binary
+/// layers as their float simulation), its view transform fixed to one sample's calibration.
 #[derive(clap::Args)]
 pub struct ExportArgs {
     #[command(flatten)]
     pub model: ModelArgs,
-    #[arg(long, default_value = "model.bdc")]
-    pub out: PathBuf,
-    /// Replace an existing --out file (never one of the inputs).
+    /// Default: model.bdc (model.onnx with --onnx).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Replace existing outputs (never one of the inputs).
     #[arg(long)]
     pub overwrite: bool,
+    /// Write ONNX (runs in ONNX Runtime, OpenVINO, TensorRT) instead of the engine's file.
+    #[arg(long, requires = "data")]
+    pub onnx: bool,
+    /// With --onnx: the dataset whose sample calibration the view transform is built for.
+    #[arg(long)]
+    pub data: Option<PathBuf>,
+    #[arg(long, default_value = "val")]
+    pub split: String,
+    /// With --onnx: that sample's calibration (default: the split's first sample).
+    #[arg(long)]
+    pub sample: Option<String>,
+    /// With --onnx: write the sample's input tensor and our training graph's logits here as
+    /// `input.npy` and `logits.npy`, to check any runtime's output against.
+    #[arg(long, requires = "onnx")]
+    pub check: Option<PathBuf>,
 }
 
 impl ExportArgs {
     pub fn run(self) -> Result<()> {
         let src = self.model.source(true)?;
-        check_file("--out", &self.out, self.overwrite, &[&src.config, &src.checkpoint])?;
-        let r = crate::deploy::export(&src, &self.out)?;
+        let inputs = [src.config.as_path(), src.checkpoint.as_path()];
+        if !self.onnx {
+            if self.data.is_some() || self.sample.is_some() {
+                bail!("--data and --sample belong to --onnx (the engine's file plans its view transform per sample)");
+            }
+            let out = self.out.unwrap_or_else(|| PathBuf::from("model.bdc"));
+            check_file("--out", &out, self.overwrite, &inputs)?;
+            let r = crate::deploy::export(&src, &out)?;
+            println!(
+                "wrote {} ({:.1} MiB; the checkpoint {} is {:.1} MiB, {:.2}×)",
+                out.display(),
+                r.bytes as f64 / 1048576.0,
+                src.checkpoint.display(),
+                r.checkpoint_bytes as f64 / 1048576.0,
+                r.checkpoint_bytes as f64 / r.bytes as f64
+            );
+            return Ok(());
+        }
+        let data = self.data.ok_or_else(|| anyhow!("--onnx needs --data (the calibration comes from one of its samples)"))?;
+        let out = self.out.unwrap_or_else(|| PathBuf::from("model.onnx"));
+        check_file("--out", &out, self.overwrite, &inputs)?;
+        if let Some(dir) = &self.check {
+            for name in [crate::onnx::CHECK_INPUT, crate::onnx::CHECK_LOGITS] {
+                check_file("--check", &dir.join(name), self.overwrite, &inputs)?;
+            }
+        }
+        let o = crate::onnx::OnnxOptions { data, split: self.split, sample: self.sample, out: out.clone(), check: self.check.clone() };
+        let r = crate::onnx::export(&src, &o)?;
         println!(
-            "wrote {} ({:.1} MiB; the checkpoint {} is {:.1} MiB, {:.2}×)",
-            self.out.display(),
+            "wrote {} ({:.1} MiB, opset {}, {} nodes, {} binary convolutions as float simulation): {} {:?} -> {} {:?}",
+            out.display(),
             r.bytes as f64 / 1048576.0,
-            src.checkpoint.display(),
-            r.checkpoint_bytes as f64 / 1048576.0,
-            r.checkpoint_bytes as f64 / r.bytes as f64
+            crate::onnx::OPSET,
+            r.nodes,
+            r.binary_convs,
+            crate::onnx::INPUT,
+            r.input_shape,
+            crate::onnx::OUTPUT,
+            r.output_shape
         );
+        println!("the view transform holds the calibration of sample {} ({} frustum points in the grid)", r.sample, r.points);
+        if let Some(dir) = &self.check {
+            println!(
+                "wrote {} and {} in {}: feed the first to any runtime and compare with the second",
+                crate::onnx::CHECK_INPUT,
+                crate::onnx::CHECK_LOGITS,
+                dir.display()
+            );
+        }
         Ok(())
     }
 }
@@ -827,13 +884,14 @@ impl BenchPeakArgs {
 
 /// Synthesize a tiny world, train a small BDC-T on it, evaluate on held-out scenes, render;
 /// ends with `mIoU: NN.NN`. Lays out DIR/data, DIR/run, DIR/eval.json, DIR/predictions,
-/// DIR/renders (with --stereo: DIR/run-4d, DIR/eval-4d.json, DIR/predictions-4d,
+/// DIR/renders (with --stereo: DIR/data-4d, DIR/run-4d, DIR/eval-4d.json, DIR/predictions-4d,
 /// DIR/renders-4d). Run again on the same DIR, it reuses the world and continues the run.
 #[derive(clap::Args)]
 pub struct DemoArgs {
     #[arg(long, default_value = "demo")]
     pub out: PathBuf,
-    /// Training epochs [default: 14, or 6 with --stereo: about 8 and 6 minutes on 2 cores].
+    /// Training epochs [default: 11, or 6 with --stereo: about 9 and 6 minutes on 2 cores;
+    /// 14 reach held-out mIoU 25 in about 11 minutes].
     #[arg(long)]
     pub epochs: Option<usize>,
     /// An optional cap on the training time in seconds (whole epochs; checked at each

@@ -39,13 +39,20 @@ pub fn height_majority_baseline(data: &Path) -> Result<f64> {
 
 /// The demo's world: many short scenes rather than a few long ones, so that the network sees
 /// many streets (the synthesis runs its samples in parallel, ~0.15 s each on 2 cores); a
-/// quarter of the scenes are held out.
-pub const DEMO_SCENES: usize = 20;
-pub const DEMO_SAMPLES_PER_SCENE: usize = 8;
+/// quarter of the scenes are held out. 80 scenes of 2 samples held out 2.5 mIoU more than 20 of
+/// 8 at the same training cost (BENCHMARKS.md, "A demo that sees objects").
+pub const DEMO_SCENES: usize = 80;
+pub const DEMO_SAMPLES_PER_SCENE: usize = 2;
+/// The 4D demo's world (`DIR/data-4d`): its network needs each key frame's previous frames, so
+/// it keeps fewer, longer scenes.
+pub const DEMO_4D_SCENES: usize = 20;
+pub const DEMO_4D_SAMPLES_PER_SCENE: usize = 8;
 
 /// Training epochs over the demo world's train scenes (fixed rather than timed, so that a
-/// seed gives one result on any machine), sized to fit the 10-minute budget on 2 cores.
-pub const DEMO_EPOCHS: usize = 14;
+/// seed gives one result on any machine), sized to fit the 10-minute budget on 2 cores:
+/// ResNet-18 × 32 steps ~17 % slower than the earlier ResNet-50 × 8, so 11 epochs (660 steps)
+/// instead of 14; `--epochs 14` scores 25.05 held-out (BENCHMARKS.md, "A demo that sees objects").
+pub const DEMO_EPOCHS: usize = 11;
 pub const DEMO_4D_EPOCHS: usize = 6;
 
 pub struct DemoOptions {
@@ -64,18 +71,16 @@ pub const DEMO_4D_CONFIG: &str = include_str!("../../../configs/demo-bdc-t-4d.to
 
 pub fn demo(o: &DemoOptions) -> Result<f64> {
     let t0 = std::time::Instant::now();
-    let data = o.out.join("data");
+    let (data, scenes, samples_per_scene) = if o.stereo {
+        (o.out.join("data-4d"), DEMO_4D_SCENES, DEMO_4D_SAMPLES_PER_SCENE)
+    } else {
+        (o.out.join("data"), DEMO_SCENES, DEMO_SAMPLES_PER_SCENE)
+    };
     std::fs::create_dir_all(&o.out).with_context(|| format!("cannot create {}", o.out.display()))?;
     if !data.join("synth.json").is_file() {
         println!("[1/4] synthesizing a tiny world in {}", data.display());
-        let opts = SynthOptions {
-            preset: Preset::Tiny,
-            scenes: DEMO_SCENES,
-            samples_per_scene: DEMO_SAMPLES_PER_SCENE,
-            seed: o.seed,
-            val_fraction: 0.25,
-        };
-        let bar = indicatif::ProgressBar::new((DEMO_SCENES * DEMO_SAMPLES_PER_SCENE) as u64);
+        let opts = SynthOptions { preset: Preset::Tiny, scenes, samples_per_scene, seed: o.seed, val_fraction: 0.25 };
+        let bar = indicatif::ProgressBar::new((scenes * samples_per_scene) as u64);
         synthesize(&data, &opts, &|d, _| bar.set_position(d as u64))?;
         bar.finish();
     } else {

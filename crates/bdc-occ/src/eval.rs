@@ -98,7 +98,11 @@ fn save_prediction(path: &Path, dims: [usize; 3], semantics: Vec<u8>) -> Result<
 pub fn load_net(src: &ModelSource) -> Result<(NetConfig, OccNet)> {
     let cfg = NetConfig::from_file(&src.config)?;
     let device = Device::flex();
-    let sd = StateDict::from_file(&src.checkpoint)?;
+    let mut sd = StateDict::from_file(&src.checkpoint)?;
+    // Inference only: the head's `logit_adjustment` goes into its last bias here, so that
+    // eval, the engine lowered from this net and an export all see the same logits.
+    bdc_nn::net::head::fold_logit_adjustment(&cfg.model.occ_head, &mut sd)
+        .with_context(|| format!("{}: folding occ_head.logit_adjustment", src.checkpoint.display()))?;
     let (net, _) = state_dict::load(OccNet::new(&cfg.model, &device)?, &sd, LoadMode::Strict, &device)
         .with_context(|| format!("loading {}", src.checkpoint.display()))?;
     Ok((cfg, net))

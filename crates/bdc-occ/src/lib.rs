@@ -11,6 +11,7 @@ pub mod fixtures;
 pub mod fixtures4d;
 pub mod init;
 pub mod lower;
+pub mod onnx;
 pub mod outputs;
 pub mod panics;
 pub mod render;

@@ -72,6 +72,26 @@ fn the_command_refuses_what_would_lose_data_or_crash() {
     }
     refused(&["eval", "--run", p(&run), "--data", p(&world), "--json", p(&run.join("config.toml"))], &["is an input"]);
 
+    // export --onnx: needs a dataset (the calibration), never overwrites a model or --check
+    // files unasked, names an unknown sample.
+    let onnx = run.join("model.onnx");
+    let check = run.join("check");
+    ok(&["export", "--onnx", "--run", p(&run), "--data", p(&world), "--split", "train", "--out", p(&onnx), "--check", p(&check)]);
+    assert!(check.join("input.npy").is_file() && check.join("logits.npy").is_file());
+    refused(&["export", "--onnx", "--run", p(&run), "--data", p(&world), "--split", "train", "--out", p(&onnx)], &["already exists"]);
+    let other = run.join("other.onnx");
+    refused(
+        &["export", "--onnx", "--run", p(&run), "--data", p(&world), "--split", "train", "--out", p(&other), "--check", p(&check)],
+        &["input.npy", "already exists"],
+    );
+    refused(
+        &["export", "--onnx", "--run", p(&run), "--data", p(&world), "--split", "train", "--out", p(&other), "--sample", "nope"],
+        &["--sample nope", "train split"],
+    );
+    assert!(!other.exists());
+    let o = bdc(&["export", "--onnx", "--run", p(&run), "--out", p(&other)]);
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("--data"));
+
     // score: saved predictions give the same mIoU and RayIoU as eval; a missing or mis-shaped
     // prediction is named.
     let preds = tmp("preds");

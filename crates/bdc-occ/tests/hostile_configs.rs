@@ -63,7 +63,7 @@ fn the_collected_bad_configs_are_refused_by_name() {
         ("num_channels = [32, 64, 128]", "num_channels = [32, 64, 128, 256]", &["num_channels", "three stages"]),
         ("num_layer = [2, 2, 2]", "num_layer = [2, 0, 2]", &["num_layer"]),
         ("stride = [2, 2, 2]", "stride = [2, 2, 1]", &["stride"]),
-        ("depth = 50", "depth = 51", &["img_backbone.depth", "51"]),
+        ("depth = 18", "depth = 51", &["img_backbone.depth", "51"]),
         ("out_indices = [1, 2]", "out_indices = [2, 1]", &["out_indices"]),
         // The demo's loss options: absurd weights, a wrong count, both balancing schemes.
         ("loss_depth_weight = 0.05", "loss_depth_weight = -1.0", &["loss_depth_weight", "-1"]),
@@ -72,6 +72,11 @@ fn the_collected_bad_configs_are_refused_by_name() {
         ("class_weights = [2.0,", "class_weights = [nan,", &["occ_head.class_weights", "weight 0 is NaN"]),
         ("class_weights = [2.0,", "class_weights = [-1.0,", &["occ_head.class_weights", "weight 0 is -1"]),
         ("class_weights = [", "class_balance = true\nclass_weights = [", &["occ_head.class_weights", "choose one"]),
+        // Logit adjustment: an absurd τ, no weights to undo, a weight whose log is −∞.
+        ("logit_adjustment = 0.5", "logit_adjustment = -1.0", &["occ_head.logit_adjustment", "-1"]),
+        ("logit_adjustment = 0.5", "logit_adjustment = inf", &["occ_head.logit_adjustment", "inf"]),
+        ("class_weights = [", "# class_weights = [", &["occ_head.logit_adjustment", "needs class_weights"]),
+        ("1.0, 0.1]", "1.0, 0.0]", &["occ_head.logit_adjustment", "class weight 17 is 0"]),
     ];
     for (from, to, needles) in cases {
         let msg = refusal(&edited(from, to));
@@ -90,8 +95,8 @@ fn the_collected_bad_configs_are_refused_by_name() {
     let msg = refusal(&edited("[model.img_backbone]", "[model]\ntype = \"BEVFusion\"\n\n[model.img_backbone]"));
     assert!(msg.contains("model.type") && msg.contains("BEVFusion"), "{msg}");
     // mmdet bookkeeping is accepted with the values we follow, refused with others.
-    assert!(NetConfig::from_toml_str(&edited("depth = 50", "depth = 50\nnum_stages = 4\nstyle = \"pytorch\"")).is_ok());
-    let msg = refusal(&edited("depth = 50", "depth = 50\nstyle = \"caffe\""));
+    assert!(NetConfig::from_toml_str(&edited("depth = 18", "depth = 18\nnum_stages = 4\nstyle = \"pytorch\"")).is_ok());
+    let msg = refusal(&edited("depth = 18", "depth = 18\nstyle = \"caffe\""));
     assert!(msg.contains("img_backbone.style") && msg.contains("caffe"), "{msg}");
 }
 

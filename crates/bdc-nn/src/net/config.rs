@@ -256,6 +256,16 @@ pub struct HeadCfg {
     /// the network is unsure of (BENCHMARKS.md, "A demo that sees objects").
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub class_weights: Option<Vec<f64>>,
+    /// Post-hoc logit adjustment τ (Menon et al., "Long-tail learning via logit adjustment",
+    /// ICLR 2021, §4): a loss that weights class c by w_c moves the optimal logits by
+    /// +ln w_c, so a network trained with `class_weights` (or `class_balance`) over-predicts
+    /// the up-weighted classes. At inference the head's logits get −τ·ln w_c (τ = 1 undoes the
+    /// weighting fully, 0 keeps it). Training is unchanged: the offset is folded into the
+    /// predicter's last bias when a checkpoint is loaded for inference
+    /// ([`crate::net::head::fold_logit_adjustment`]), so `eval`, the engine and exports agree.
+    /// Not in any authors' config; the demo uses 0.5 (BENCHMARKS.md, "A demo that sees objects").
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub logit_adjustment: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub loss_occ: Option<LossOccCfg>,
 }
@@ -269,6 +279,14 @@ impl HeadCfg {
             (None, Some(true)) => Some(crate::loss::class_balance_weights(self.num_classes)),
             _ => None,
         }
+    }
+
+    /// The per-class offsets −τ·ln w_c that `logit_adjustment` adds to the logits at
+    /// inference, `None` when it is off (validation guarantees weights > 0 when it is on).
+    pub fn logit_offsets(&self) -> Option<Vec<f32>> {
+        let tau = self.logit_adjustment.filter(|&t| t != 0.0)?;
+        let w = self.loss_class_weights()?;
+        Some(w.iter().map(|&v| (-tau * (v as f64).ln()) as f32).collect())
     }
 }
 

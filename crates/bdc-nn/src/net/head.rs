@@ -106,3 +106,25 @@ impl OccHead {
         HeadOutput { final_conv: f, logits: h.reshape([b, dx, dy, self.dz, self.num_classes]) }
     }
 }
+
+/// The key of the predicter's last bias, `(Dz·classes)` with index `z·classes + cls`.
+pub const PREDICTER_OUT_BIAS: &str = "occ_head.predicter.2.bias";
+
+/// Folds `cfg.logit_adjustment` (−τ·ln w_c per class, [`crate::net::HeadCfg::logit_offsets`])
+/// into a whole network's state dict for inference; a no-op when it is off. The offset is the
+/// same for every height, so one add to `predicter.2.bias` is exact: the logits are affine in it.
+/// Returns whether it changed anything. Never applied to a checkpoint that trains.
+pub fn fold_logit_adjustment(cfg: &crate::net::config::HeadCfg, sd: &mut crate::state_dict::StateDict) -> Result<bool> {
+    let Some(offsets) = cfg.logit_offsets() else { return Ok(false) };
+    let n = cfg.dz * cfg.num_classes;
+    let key = PREDICTER_OUT_BIAS.to_string();
+    let e =
+        sd.entries.get_mut(PREDICTER_OUT_BIAS).ok_or_else(|| crate::error::NnError::MissingKey { key: key.clone(), expected: vec![n] })?;
+    if e.shape != [n] {
+        return Err(crate::error::NnError::ShapeMismatch { key, found: e.shape.clone(), expected: vec![n] });
+    }
+    for (i, b) in e.values.iter_mut().enumerate() {
+        *b += offsets[i % cfg.num_classes];
+    }
+    Ok(true)
+}

@@ -271,6 +271,19 @@ impl ModelConfig {
                 return bad("occ_head.class_weights", "every weight is 0");
             }
         }
+        if let Some(t) = hd.logit_adjustment {
+            if !t.is_finite() || !(0.0..=10.0).contains(&t) {
+                return bad("occ_head.logit_adjustment", format!("{t}; expected a finite τ from 0 to 10"));
+            }
+            match hd.loss_class_weights() {
+                None => return bad("occ_head.logit_adjustment", "needs class_weights or class_balance = true (it undoes their bias)"),
+                Some(w) => {
+                    if let Some((i, v)) = w.iter().enumerate().find(|(_, v)| **v <= 0.0) {
+                        return bad("occ_head.logit_adjustment", format!("class weight {i} is {v}; ln w needs every weight above 0"));
+                    }
+                }
+            }
+        }
 
         if let Some(o) = &self.bdc {
             if o.mul_biconv_n.is_some_and(|n| n > 16) {

@@ -1,0 +1,276 @@
+//! `bdc-occ export --onnx`: a whole single-frame network as one standard ONNX graph (opset 17,
+//! the default domain only), so that ONNX Runtime, OpenVINO, TensorRT or any NPU toolchain
+//! runs it without our engine.
+//!
+//! - Input `images` `(1, N, 3, H, W)`: the six normalised camera images, exactly the tensor
+//!   `eval` feeds the training graph (`--check` writes one). Output `logits`
+//!   `(1, Dx, Dy, Dz, classes)`.
+//! - The view transform (`bev_pool`, a custom CUDA op in the authors' code that no runtime
+//!   has) depends on the calibration only, so it is lowered for one sample's calibration to
+//!   standard operators: the kept frustum points' depth and pixel indices as constant
+//!   `Gather`s, and their BEV cells as a constant `ScatterND` with `reduction = "add"`
+//!   (opset 16+). The model's metadata says which sample's calibration it holds.
+//! - Binary layers are written as their float simulation (`Sign`, α·sign(W) constants, zero
+//!   padding after the sign; `emit`), and the metadata lists every binary convolution.
+//! - The walk is over the training graph's module tree (bdc-nn), not the engine's lowered
+//!   structs, so the export computes what `eval` computes.
+pub mod emit;
+pub mod graph;
+
+use crate::eval::{load_net, test_stream, ModelSource};
+use anyhow::{bail, Context, Result};
+use bdc_nn::net::{BevDetOcc, CameraGeometry, OccNet};
+use graph::{Graph, V};
+use std::path::{Path, PathBuf};
+use tract_onnx::pb;
+
+/// The opset every node is written for.
+pub const OPSET: i64 = 17;
+/// ONNX IR version 8 goes with opset 17 (onnx/docs/Versioning.md).
+pub const IR_VERSION: i64 = 8;
+pub const INPUT: &str = "images";
+pub const OUTPUT: &str = "logits";
+
+/// What `--check` writes beside the model.
+pub const CHECK_INPUT: &str = "input.npy";
+pub const CHECK_LOGITS: &str = "logits.npy";
+
+pub struct OnnxOptions {
+    pub data: PathBuf,
+    pub split: String,
+    /// The sample whose calibration the model holds (`None`: the split's first).
+    pub sample: Option<String>,
+    pub out: PathBuf,
+    /// Write the sample's input and the training graph's logits as `.npy` here.
+    pub check: Option<PathBuf>,
+}
+
+pub struct OnnxReport {
+    pub bytes: u64,
+    pub nodes: usize,
+    pub binary_convs: usize,
+    pub sample: String,
+    /// Frustum points that land in the grid (the scatter's rows).
+    pub points: usize,
+    pub input_shape: Vec<usize>,
+    pub output_shape: Vec<usize>,
+}
+
+/// The `(1, N, 3, H, W)` images and the calibration of one sample of `split`.
+pub struct ExportSample {
+    pub token: String,
+    pub images: Vec<f32>,
+    pub input_shape: Vec<usize>,
+    pub geometry: CameraGeometry,
+}
+
+/// `sample`, or the split's first one, prepared as `eval` prepares it.
+pub fn find_sample(cfg: &bdc_nn::net::NetConfig, data: &Path, split: &str, sample: Option<&str>) -> Result<ExportSample> {
+    let mut seen = 0;
+    for s in test_stream(cfg, data, split, Some(false))? {
+        let s = s?;
+        seen += 1;
+        if sample.is_none_or(|t| t == s.token) {
+            let (h, w) = s.input_size;
+            let n = s.imgs.len() / (3 * (h * w) as usize);
+            let geometry = crate::train::batch_geometry(std::slice::from_ref(&s));
+            return Ok(ExportSample {
+                token: s.token.clone(),
+                images: s.imgs,
+                input_shape: vec![1, n, 3, h as usize, w as usize],
+                geometry,
+            });
+        }
+    }
+    bail!("--sample {}: not among the {seen} samples of the {split} split of {}", sample.unwrap_or("?"), data.display())
+}
+
+/// The single-frame network as a graph for one calibration.
+pub fn build_graph(net: &BevDetOcc, input_shape: &[usize], geometry: &CameraGeometry) -> Result<(Graph, V, V, usize)> {
+    let [b, n, c, h, w] = <[usize; 5]>::try_from(input_shape).map_err(|_| anyhow::anyhow!("input shape {input_shape:?}"))?;
+    if b != 1 {
+        bail!("the ONNX export is for batch 1 (its view transform holds one sample's calibration), got {b}");
+    }
+    if [h, w] != net.lss.input_size {
+        bail!("images are {h}×{w}, the config expects {:?}", net.lss.input_size);
+    }
+    let lifted = net.lss.lift(geometry)?;
+    let mut g = Graph::default();
+    let input = V { name: g.fresh(INPUT), shape: input_shape.to_vec() };
+    let x = g.reshape(&input, &[n, c, h, w]);
+    let feats = emit::img_backbone(&net.img_backbone, &mut g, &x)?;
+    let neck = emit::img_neck(&net.img_neck, &mut g, &feats)?;
+    let bev = view_transform(net, &mut g, &neck, &lifted)?;
+    let bev_feats = emit::bev_backbone(&net.img_bev_encoder_backbone, &mut g, &bev)?;
+    let (first, deepest) = match (bev_feats.first(), bev_feats.last()) {
+        (Some(f), Some(d)) => (f.clone(), d.clone()),
+        _ => bail!("the BEV backbone has no stages"),
+    };
+    let bev_neck = emit::bev_neck(&net.img_bev_encoder_neck, &mut g, &first, &deepest)?;
+    let logits = emit::occ_head(&net.occ_head, &mut g, &bev_neck)?;
+    Ok((g, input, logits, lifted.point_index.len()))
+}
+
+/// `LssViewTransformer::forward` + `lss::pool` for a fixed calibration: the depth net, the
+/// depth softmax, and the lift-splat as constant gathers and an add-scatter into the cells.
+fn view_transform(net: &BevDetOcc, g: &mut Graph, feat: &V, lifted: &bdc_nn::net::lss::Lifted) -> Result<V> {
+    use emit::Emit;
+    let vt = &net.img_view_transformer;
+    let x = vt.depth_net.emit(g, "img_view_transformer.depth_net", feat)?;
+    let (bn, fh, fw) = (x.dim(0), x.dim(2), x.dim(3));
+    let (d, c) = (vt.depth_bins, vt.out_channels);
+    let logits = g.channels(&x, 0, d);
+    let depth = g.softmax(&logits, 1);
+    let context = g.channels(&x, d, d + c);
+    let context = g.transpose(&context, &[0, 2, 3, 1]);
+    let context_rows = g.reshape(&context, &[bn * fh * fw, c]);
+    let depth_flat = g.reshape(&depth, &[bn * d * fh * fw]);
+    let [dx, dy, dz] = vt.grid_size;
+    let cells = dz * dy * dx;
+    let k = lifted.point_index.len();
+    let rows = if k == 0 {
+        g.zeros("img_view_transformer/bev_rows", &[cells, c])
+    } else {
+        let point = g.ints("img_view_transformer/point_index", &lifted.point_index);
+        let pixel = g.ints("img_view_transformer/pixel_index", &lifted.pixel_index);
+        let cell = g.ints_shaped("img_view_transformer/cell_index", &[k, 1], &lifted.cell_index);
+        let weight = g.gather_rows(&depth_flat, &point);
+        let weight = g.reshape(&weight, &[k, 1]);
+        let picked = g.gather_rows(&context_rows, &pixel);
+        let values = g.mul(&picked, &weight);
+        let zeros = g.zeros("img_view_transformer/bev_zeros", &[cells, c]);
+        g.scatter_add_rows("img_view_transformer/bev_rows", &zeros, &cell, &values)
+    };
+    let bev = g.reshape(&rows, &[1, dz, dy, dx, c]);
+    let bev = g.transpose(&bev, &[0, 1, 4, 2, 3]);
+    Ok(g.reshape(&bev, &[1, dz * c, dy, dx]))
+}
+
+fn entry(key: &str, value: String) -> pb::StringStringEntryProto {
+    pb::StringStringEntryProto { key: key.to_string(), value }
+}
+
+/// The model file: the graph, its input and output, and the metadata.
+pub fn model_proto(g: Graph, input: &V, logits: &V, metadata: Vec<(&str, String)>) -> pb::ModelProto {
+    let graph = pb::GraphProto {
+        name: "bdc_occ".into(),
+        node: g.nodes,
+        initializer: g.initializers,
+        input: vec![graph::value_info(&input.name, &input.shape)],
+        output: vec![graph::value_info(&logits.name, &logits.shape)],
+        ..Default::default()
+    };
+    pb::ModelProto {
+        ir_version: IR_VERSION,
+        opset_import: vec![pb::OperatorSetIdProto { domain: String::new(), version: OPSET }],
+        producer_name: "bdc-occ".into(),
+        producer_version: env!("CARGO_PKG_VERSION").into(),
+        graph: Some(graph),
+        metadata_props: metadata.into_iter().map(|(k, v)| entry(k, v)).collect(),
+        ..Default::default()
+    }
+}
+
+/// The single-frame network of `src` as ONNX bytes for `sample`'s calibration, and the
+/// report's counts (without `bytes`).
+pub fn export_bytes(src: &ModelSource, sample: &ExportSample, split: &str) -> Result<(Vec<u8>, OnnxReport)> {
+    let (cfg, net) = load_net(src)?;
+    let net = match &net {
+        OccNet::Single(n) => n,
+        OccNet::Stereo(_) => bail!(
+            "{}: the 4D-stereo network cannot be exported to ONNX yet: its cost volume warps the previous frames by \
+             poses that change every sample, which a graph with a fixed view transform cannot hold (export the \
+             single-frame network, or use `bdc-occ export` for the engine)",
+            src.config.display()
+        ),
+    };
+    let (g, input, logits, points) = build_graph(net, &sample.input_shape, &sample.geometry)?;
+    let binary = serde_json::to_string(&g.binary_convs)?;
+    let binary_convs = g.binary_convs.len();
+    let nodes = g.nodes.len();
+    let calibration = serde_json::json!({
+        "sample": sample.token,
+        "split": split,
+        "frustum_points_in_grid": points,
+        "sensor2ego": sample.geometry.sensor2egos[0],
+        "intrinsics": sample.geometry.intrins[0],
+        "post_rot": sample.geometry.post_rots[0],
+        "post_tran": sample.geometry.post_trans[0],
+        "bda": sample.geometry.bda[0],
+    });
+    let config_text = std::fs::read_to_string(&src.config).with_context(|| format!("cannot read {}", src.config.display()))?;
+    let metadata = vec![
+        ("bdc_occ.config", config_text),
+        ("bdc_occ.checkpoint", src.checkpoint.display().to_string()),
+        (
+            "bdc_occ.calibration",
+            format!(
+                "the view transform holds the calibration of sample {} ({split}); other rigs or image augmentations need \
+                 a new export: {calibration}",
+                sample.token
+            ),
+        ),
+        ("bdc_occ.binary_convolutions", binary),
+        (
+            "bdc_occ.binary_convolutions_note",
+            "float simulation: each listed Conv's input is a Sign output and its weight is alpha*sign(W) per output \
+             channel, so a runtime may pack both to bits and compute it with XNOR/popcount"
+                .to_string(),
+        ),
+        ("bdc_occ.input", format!("{INPUT} {:?}: the normalised camera images (mmcv BGR mean/std), as `eval` feeds them", input.shape)),
+        ("bdc_occ.output", format!("{OUTPUT} {:?}: (1, Dx, Dy, Dz, classes) logits, class 17 = free", logits.shape)),
+        ("bdc_occ.model", cfg.name.clone()),
+    ];
+    let (input_shape, output_shape) = (input.shape.clone(), logits.shape.clone());
+    let model = model_proto(g, &input, &logits, metadata);
+    let bytes = prost::Message::encode_to_vec(&model);
+    Ok((bytes, OnnxReport { bytes: 0, nodes, binary_convs, sample: sample.token.clone(), points, input_shape, output_shape }))
+}
+
+/// The training graph's logits for one sample (what `--check` writes and the tests compare).
+pub fn reference_logits(src: &ModelSource, sample: &ExportSample) -> Result<Vec<f32>> {
+    use bdc_nn::burn::tensor::{Device, Tensor, TensorData};
+    let (_, net) = load_net(src)?;
+    let device = Device::flex();
+    let x = Tensor::<5>::from_data(TensorData::new(sample.images.clone(), sample.input_shape.clone()), &device);
+    let logits = net.forward(x, &sample.geometry)?.logits;
+    Ok(logits.into_data().convert::<f32>().try_into_vec::<f32>().map_err(|e| anyhow::anyhow!("{e:?}"))?)
+}
+
+fn write_npy(path: &Path, shape: &[usize], values: &[f32]) -> Result<()> {
+    use npyz::WriterBuilder;
+    let mut bytes = Vec::new();
+    {
+        let shape: Vec<u64> = shape.iter().map(|&d| d as u64).collect();
+        let mut w = npyz::WriteOptions::new().default_dtype().shape(&shape).writer(&mut bytes).begin_nd()?;
+        w.extend(values.iter().copied())?;
+        w.finish()?;
+    }
+    crate::run_dir::replace_file(path, &bytes)
+}
+
+/// `export --onnx`: writes `o.out` (and with `check`, the sample's input and our logits).
+pub fn export(src: &ModelSource, o: &OnnxOptions) -> Result<OnnxReport> {
+    let cfg = bdc_nn::net::NetConfig::from_file(&src.config)?;
+    if cfg.model.is_stereo() {
+        bail!(
+            "{}: the 4D-stereo network cannot be exported to ONNX yet: its cost volume warps the previous frames by \
+             poses that change every sample, which a graph with a fixed view transform cannot hold",
+            src.config.display()
+        );
+    }
+    let sample = find_sample(&cfg, &o.data, &o.split, o.sample.as_deref())?;
+    let (bytes, mut report) = export_bytes(src, &sample, &o.split)?;
+    if let Some(dir) = o.out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    }
+    crate::run_dir::replace_file(&o.out, &bytes)?;
+    report.bytes = bytes.len() as u64;
+    if let Some(dir) = &o.check {
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+        write_npy(&dir.join(CHECK_INPUT), &sample.input_shape, &sample.images)?;
+        let logits = reference_logits(src, &sample)?;
+        write_npy(&dir.join(CHECK_LOGITS), &report.output_shape, &logits)?;
+    }
+    Ok(report)
+}

@@ -1,0 +1,145 @@
+//! The ONNX export against the training graph, run by a pure-Rust ONNX runtime (tract), so the
+//! suite needs nothing installed: every shipped config (at the fixtures' reduced geometry, with
+//! fresh weights) exports, loads and gives our logits (float: within 1e-4 of the largest;
+//! binarized: the same argmax but for near-ties); the command's files (`--check`) hold the
+//! sample's input and our logits; the metadata names the calibration and every binary conv;
+//! what cannot be exported is refused with the reason.
+use bdc_nn::burn::tensor::{Device, Tensor, TensorData};
+use bdc_nn::net::{BevDetOcc, NetConfig};
+use bdc_nn::state_dict::StateDict;
+use bdc_occ::onnx;
+use std::path::{Path, PathBuf};
+use tract_onnx::prelude::*;
+
+fn run_tract(bytes: &[u8], input: &[f32], shape: &[usize]) -> Vec<f32> {
+    let model = tract_onnx::onnx().model_for_read(&mut &bytes[..]).expect("tract reads the model");
+    let plan = model.into_optimized().expect("tract optimises it").into_runnable().expect("and plans it");
+    let x: tract_onnx::prelude::Tensor = tract_ndarray::ArrayD::from_shape_vec(shape.to_vec(), input.to_vec()).unwrap().into();
+    let out = plan.run(tvec!(x.into())).expect("tract runs it");
+    out[0].to_array_view::<f32>().unwrap().iter().copied().collect()
+}
+
+fn argmax(v: &[f32], classes: usize) -> Vec<usize> {
+    v.chunks(classes).map(|c| (0..classes).max_by(|&a, &b| c[a].total_cmp(&c[b])).unwrap()).collect()
+}
+
+fn read_npy(path: &Path) -> (Vec<usize>, Vec<f32>) {
+    let bytes = std::fs::read(path).unwrap();
+    let npy = npyz::NpyFile::new(&bytes[..]).unwrap();
+    let shape = npy.shape().iter().map(|&d| d as usize).collect();
+    (shape, npy.into_vec::<f32>().unwrap())
+}
+
+#[test]
+fn every_config_exports_and_tract_gives_our_logits() {
+    let fixture: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(bdc_nn::fixtures_root().join("net_bdc_t.json")).unwrap()).unwrap();
+    let reduced = NetConfig::from_fixture_args(&fixture["args"]).unwrap();
+    let inputs = StateDict::from_pth_key(&bdc_nn::fixtures_root().join("net_bdc_t.pth"), Some("inputs")).unwrap();
+    let geometry = bdc_occ::fixtures::geometry_from_inputs(&inputs).unwrap();
+    let imgs = inputs.get("imgs").unwrap();
+    let s = imgs.shape.clone();
+    let device = Device::flex();
+    let configs = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../configs");
+    let mut names: Vec<PathBuf> = std::fs::read_dir(&configs).unwrap().map(|e| e.unwrap().path()).collect();
+    names.sort();
+    let (mut float_seen, mut binary_seen) = (0, 0);
+    for path in names.iter().filter(|p| p.extension().is_some_and(|e| e == "toml")) {
+        let full = NetConfig::from_file(path).unwrap();
+        let m = bdc_occ::fixtures::with_parts_of(&reduced.model, &full.model);
+        let net = BevDetOcc::new(&m, &device).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        let (g, input, logits, points) = onnx::build_graph(&net, &s, &geometry).unwrap_or_else(|e| panic!("{}: {e:#}", path.display()));
+        assert!(points > 0, "{}: no frustum point lands in the grid", path.display());
+        let binary_convs = g.binary_convs.len();
+        let output_shape = logits.shape.clone();
+        let bytes = prost::Message::encode_to_vec(&onnx::model_proto(g, &input, &logits, vec![]));
+        let x = Tensor::<5>::from_data(TensorData::new(imgs.values.clone(), [s[0], s[1], s[2], s[3], s[4]]), &device);
+        let ours = net.forward(x, &geometry).unwrap().logits;
+        assert_eq!(ours.dims().to_vec(), output_shape, "{}", path.display());
+        let ours = ours.into_data().convert::<f32>().try_into_vec::<f32>().unwrap();
+        let theirs = run_tract(&bytes, &imgs.values, &s);
+        assert_eq!(theirs.len(), ours.len(), "{}", path.display());
+        let largest = ours.iter().fold(0f32, |m, v| m.max(v.abs()));
+        let worst = ours.iter().zip(&theirs).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+        let binarized = full.model.img_bev_encoder_backbone.kind != "CustomResNet";
+        if binarized {
+            assert!(binary_convs > 0, "{}: no binary convolution listed", path.display());
+            let (a, b) = (argmax(&ours, 18), argmax(&theirs, 18));
+            let same = a.iter().zip(&b).filter(|(x, y)| x == y).count();
+            assert!(same as f64 >= 0.999 * a.len() as f64, "{}: {same} of {} labels agree", path.display(), a.len());
+            binary_seen += 1;
+        } else {
+            assert_eq!(binary_convs, 0, "{}", path.display());
+            assert!(worst <= 1e-4 * largest, "{}: |Δ| {worst} against the largest logit {largest}", path.display());
+            float_seen += 1;
+        }
+        eprintln!("{}: {} binary convs, |Δ|max {worst:.2e} of {largest:.2e}", path.display(), binary_convs);
+    }
+    assert!(float_seen >= 2 && binary_seen >= 11, "float {float_seen}, binarized {binary_seen}");
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("bdc-onnx-test-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+#[test]
+fn the_command_writes_a_model_and_check_files_that_agree() {
+    use bdc_data::synth::{synthesize, Preset, SynthOptions};
+    let dir = tmp("cli");
+    let world = dir.join("world");
+    synthesize(&world, &SynthOptions { preset: Preset::Tiny, scenes: 2, samples_per_scene: 1, seed: 9, val_fraction: 0.5 }, &|_, _| {})
+        .unwrap();
+    // The demo network with fresh weights (its logit adjustment folded in, as eval does).
+    let config = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../configs/demo-bdc-t.toml");
+    let cfg = NetConfig::from_file(&config).unwrap();
+    let net = BevDetOcc::new(&cfg.model, &Device::flex()).unwrap();
+    let checkpoint = dir.join("fresh.safetensors");
+    bdc_nn::state_dict::collect(&net).save_safetensors(&checkpoint).unwrap();
+    let src = bdc_occ::eval::ModelSource { config: config.clone(), checkpoint: checkpoint.clone() };
+    let out = dir.join("model.onnx");
+    let check = dir.join("check");
+    let o = onnx::OnnxOptions { data: world.clone(), split: "val".into(), sample: None, out: out.clone(), check: Some(check.clone()) };
+    let report = onnx::export(&src, &o).unwrap();
+    assert_eq!(report.bytes, std::fs::metadata(&out).unwrap().len());
+    let (in_shape, input) = read_npy(&check.join(onnx::CHECK_INPUT));
+    let (out_shape, ours) = read_npy(&check.join(onnx::CHECK_LOGITS));
+    assert_eq!(in_shape, vec![1, 6, 3, 64, 176]);
+    assert_eq!(out_shape, vec![1, 40, 40, 16, 18]);
+    let bytes = std::fs::read(&out).unwrap();
+    let theirs = run_tract(&bytes, &input, &in_shape);
+    let (a, b) = (argmax(&ours, 18), argmax(&theirs, 18));
+    let same = a.iter().zip(&b).filter(|(x, y)| x == y).count();
+    assert!(same as f64 >= 0.999 * a.len() as f64, "{same} of {} labels agree", a.len());
+
+    // The metadata: opset 17, the sample whose calibration it holds, every binary conv.
+    let model: tract_onnx::pb::ModelProto = prost::Message::decode(&bytes[..]).unwrap();
+    assert_eq!(model.opset_import[0].version, 17);
+    let meta = |k: &str| model.metadata_props.iter().find(|e| e.key == k).map(|e| e.value.clone()).unwrap_or_default();
+    assert!(meta("bdc_occ.calibration").contains(&report.sample), "{}", meta("bdc_occ.calibration"));
+    let listed: Vec<serde_json::Value> = serde_json::from_str(&meta("bdc_occ.binary_convolutions")).unwrap();
+    assert_eq!(listed.len(), report.binary_convs);
+    let graph = model.graph.unwrap();
+    let sign_outputs: std::collections::HashSet<&str> =
+        graph.node.iter().filter(|n| n.op_type == "Sign").map(|n| n.output[0].as_str()).collect();
+    for b in &listed {
+        let node = graph.node.iter().find(|n| n.name == b["node"].as_str().unwrap()).expect("listed node exists");
+        assert_eq!(node.op_type, "Conv");
+        assert!(sign_outputs.contains(node.input[0].as_str()), "{}: its input is not a Sign output", node.name);
+    }
+    assert!(graph.node.iter().all(|n| n.domain.is_empty()), "a node outside the default domain");
+    assert!(graph.node.iter().any(|n| n.op_type == "ScatterND"), "the view transform's scatter is missing");
+
+    // Another sample by token; an unknown one is named; the 4D network is refused with the reason.
+    let o2 = onnx::OnnxOptions { sample: Some("no-such-token".into()), out: dir.join("b.onnx"), check: None, ..o };
+    let err = format!("{:#}", onnx::export(&src, &o2).unwrap_err());
+    assert!(err.contains("no-such-token") && err.contains("val"), "{err}");
+    assert!(!dir.join("b.onnx").exists());
+    let stereo = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../configs/demo-bdc-t-4d.toml");
+    let src4d = bdc_occ::eval::ModelSource { config: stereo, checkpoint };
+    let o3 = onnx::OnnxOptions { sample: None, ..o2 };
+    let err = format!("{:#}", onnx::export(&src4d, &o3).unwrap_err());
+    assert!(err.contains("4D") && err.contains("cannot be exported"), "{err}");
+}
