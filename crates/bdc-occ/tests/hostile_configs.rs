@@ -38,14 +38,14 @@ fn the_collected_bad_configs_are_refused_by_name() {
     assert!(NetConfig::from_toml_str(&demo_text()).is_ok());
     let cases: &[(&str, &str, &[&str])] = &[
         // A typo: named, with the closest valid field.
-        ("base_channels = 8", "base_channel = 8", &["base_channel", "did you mean `base_channels`"]),
+        ("base_channels = 32", "base_channel = 32", &["base_channel", "did you mean `base_channels`"]),
         // Class names match exactly, never by substring.
         ("type = \"BEVOCCHead2DBDC\"", "type = \"BEVOCCHead3D\"", &["occ_head.type", "BEVOCCHead3D"]),
         ("type = \"BinaryResNetBDCDown\"", "type = \"BinaryResNetXYZ\"", &["img_bev_encoder_backbone.type", "BinaryResNetXYZ"]),
         ("type = \"BinaryResNetBDCDown\"", "type = \"BEVFormer\"", &["img_bev_encoder_backbone.type", "BEVFormer"]),
         ("type = \"LSSViewTransformer\"", "type = \"LSSViewTransformerBEVDepth\"", &["img_view_transformer.type"]),
         // Numbers that used to panic, spin or allocate terabytes.
-        ("base_channels = 8", "base_channels = 0", &["img_backbone.base_channels", "0"]),
+        ("base_channels = 32", "base_channels = 0", &["img_backbone.base_channels", "0"]),
         ("num_classes = 18", "num_classes = 0", &["occ_head.num_classes", "0"]),
         ("num_classes = 18", "num_classes = 17", &["occ_head.num_classes", "17"]),
         ("downsample = 8", "downsample = 0", &["img_view_transformer.downsample", "0"]),

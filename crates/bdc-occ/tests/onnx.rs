@@ -16,7 +16,7 @@ fn run_tract(bytes: &[u8], input: &[f32], shape: &[usize]) -> Vec<f32> {
     let plan = model.into_optimized().expect("tract optimises it").into_runnable().expect("and plans it");
     let x: tract_onnx::prelude::Tensor = tract_ndarray::ArrayD::from_shape_vec(shape.to_vec(), input.to_vec()).unwrap().into();
     let out = plan.run(tvec!(x.into())).expect("tract runs it");
-    out[0].to_array_view::<f32>().unwrap().iter().copied().collect()
+    out[0].to_plain_array_view::<f32>().unwrap().iter().copied().collect()
 }
 
 fn argmax(v: &[f32], classes: usize) -> Vec<usize> {
@@ -28,6 +28,30 @@ fn read_npy(path: &Path) -> (Vec<usize>, Vec<f32>) {
     let npy = npyz::NpyFile::new(&bytes[..]).unwrap();
     let shape = npy.shape().iter().map(|&d| d as usize).collect();
     (shape, npy.into_vec::<f32>().unwrap())
+}
+
+/// Fresh weights with small random pre-sign shifts (LearnableBias, ReDistribution's b, the
+/// RPReLU biases). At their zero init, every empty BEV cell reaches a `Sign` as exactly 0,
+/// and a count of ±α terms that is exactly 0 in exact arithmetic comes out of a float conv as
+/// 0 or ±1 ulp depending on the summation order, so the next sign is 0 in one runtime and ±1
+/// in another: the families without BN chain many signs and agreed on only 69–99.5 % of
+/// labels that way (BDC, with BN everywhere, on 100 %). A trained network has no such ties.
+fn with_shifts(net: BevDetOcc, device: &Device) -> BevDetOcc {
+    use bdc_nn::state_dict::{collect, load, LoadMode};
+    let mut sd = collect(&net);
+    let mut state = 0x2545_f491_4f6c_dd1du64;
+    for (k, e) in sd.entries.iter_mut() {
+        let shift = (k.ends_with(".bias") && e.shape.len() == 4) || k.ends_with(".b");
+        if shift {
+            for v in e.values.iter_mut() {
+                state ^= state << 13;
+                state ^= state >> 7;
+                state ^= state << 17;
+                *v = ((state >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 0.2;
+            }
+        }
+    }
+    load(net, &sd, LoadMode::Strict, device).unwrap().0
 }
 
 #[test]
@@ -43,11 +67,11 @@ fn every_config_exports_and_tract_gives_our_logits() {
     let configs = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../configs");
     let mut names: Vec<PathBuf> = std::fs::read_dir(&configs).unwrap().map(|e| e.unwrap().path()).collect();
     names.sort();
-    let (mut float_seen, mut binary_seen) = (0, 0);
+    let (mut float_seen, mut binary_seen, mut failures) = (0, 0, Vec::new());
     for path in names.iter().filter(|p| p.extension().is_some_and(|e| e == "toml")) {
         let full = NetConfig::from_file(path).unwrap();
         let m = bdc_occ::fixtures::with_parts_of(&reduced.model, &full.model);
-        let net = BevDetOcc::new(&m, &device).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        let net = with_shifts(BevDetOcc::new(&m, &device).unwrap_or_else(|e| panic!("{}: {e}", path.display())), &device);
         let (g, input, logits, points) = onnx::build_graph(&net, &s, &geometry).unwrap_or_else(|e| panic!("{}: {e:#}", path.display()));
         assert!(points > 0, "{}: no frustum point lands in the grid", path.display());
         let binary_convs = g.binary_convs.len();
@@ -62,19 +86,27 @@ fn every_config_exports_and_tract_gives_our_logits() {
         let largest = ours.iter().fold(0f32, |m, v| m.max(v.abs()));
         let worst = ours.iter().zip(&theirs).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
         let binarized = full.model.img_bev_encoder_backbone.kind != "CustomResNet";
-        if binarized {
-            assert!(binary_convs > 0, "{}: no binary convolution listed", path.display());
-            let (a, b) = (argmax(&ours, 18), argmax(&theirs, 18));
-            let same = a.iter().zip(&b).filter(|(x, y)| x == y).count();
-            assert!(same as f64 >= 0.999 * a.len() as f64, "{}: {same} of {} labels agree", path.display(), a.len());
-            binary_seen += 1;
-        } else {
+        let agree = |a: &[f32], b: &[f32]| {
+            let (a, b) = (argmax(a, 18), argmax(b, 18));
+            (a.iter().zip(&b).filter(|(x, y)| x == y).count(), a.len())
+        };
+        if !binarized {
             assert_eq!(binary_convs, 0, "{}", path.display());
-            assert!(worst <= 1e-4 * largest, "{}: |Δ| {worst} against the largest logit {largest}", path.display());
+            if worst > 1e-4 * largest {
+                failures.push(format!("{}: |Δ| {worst} against the largest logit {largest}", path.display()));
+            }
             float_seen += 1;
+        } else {
+            assert!(binary_convs > 0, "{}: no binary convolution listed", path.display());
+            let (same, n) = agree(&ours, &theirs);
+            if (same as f64) < 0.999 * n as f64 {
+                failures.push(format!("{}: {same} of {n} labels agree (|Δ|max {worst:.2e} of {largest:.2e})", path.display()));
+            }
+            binary_seen += 1;
         }
         eprintln!("{}: {} binary convs, |Δ|max {worst:.2e} of {largest:.2e}", path.display(), binary_convs);
     }
+    assert!(failures.is_empty(), "{}", failures.join("\n"));
     assert!(float_seen >= 2 && binary_seen >= 11, "float {float_seen}, binarized {binary_seen}");
 }
 
@@ -124,11 +156,18 @@ fn the_command_writes_a_model_and_check_files_that_agree() {
     let graph = model.graph.unwrap();
     let sign_outputs: std::collections::HashSet<&str> =
         graph.node.iter().filter(|n| n.op_type == "Sign").map(|n| n.output[0].as_str()).collect();
+    let mut popcount = 0;
     for b in &listed {
         let node = graph.node.iter().find(|n| n.name == b["node"].as_str().unwrap()).expect("listed node exists");
         assert_eq!(node.op_type, "Conv");
-        assert!(sign_outputs.contains(node.input[0].as_str()), "{}: its input is not a Sign output", node.name);
+        assert_eq!(sign_outputs.contains(node.input[0].as_str()), b["input_sign"].as_bool().unwrap(), "{}", node.name);
+        popcount += b["input_sign"].as_bool().unwrap() as usize;
+        // Its weights are ±1 (or 0), its α follows.
+        let w = graph.initializer.iter().find(|t| t.name == node.input[1]).expect("the weight is an initializer");
+        assert!(w.raw_data.chunks(4).all(|c| [-1.0f32, 0.0, 1.0].contains(&f32::from_le_bytes(c.try_into().unwrap()))), "{}", w.name);
+        assert!(graph.node.iter().any(|n| n.op_type == "Mul" && n.input[0] == node.output[0]), "{}: no α after it", node.name);
     }
+    assert!(popcount > 0 && popcount < listed.len(), "{popcount} of {} take a Sign output", listed.len());
     assert!(graph.node.iter().all(|n| n.domain.is_empty()), "a node outside the default domain");
     assert!(graph.node.iter().any(|n| n.op_type == "ScatterND"), "the view transform's scatter is missing");
 
@@ -142,4 +181,53 @@ fn the_command_writes_a_model_and_check_files_that_agree() {
     let o3 = onnx::OnnxOptions { sample: None, ..o2 };
     let err = format!("{:#}", onnx::export(&src4d, &o3).unwrap_err());
     assert!(err.contains("4D") && err.contains("cannot be exported"), "{err}");
+}
+
+/// One unit of each family, alone, with fresh weights: the exported nodes compute what the
+/// unit's `forward` computes (a failure here names the unit, where the whole-network test
+/// above can only name the config). 8×10 pixels: stride 2 needs even sizes, and neither is a
+/// multiple of a SIMD width.
+#[test]
+fn every_unit_exports_exactly() {
+    use bdc_nn::units::basic::{BasicFamily, BasicUnitConfig};
+    use bdc_nn::units::bbcu_shapes::{BbcuShape, BbcuShapeModule};
+    use bdc_nn::units::{BasicUnit, BbcuUnit, BdcConfig, BdcUnit, BiMattingUnit, Forward};
+    use bdc_occ::onnx::emit::Emit;
+    use bdc_occ::onnx::graph::{Graph, V};
+    fn both<U: Forward + Emit + Clone + 'static>(u: U) -> (Box<dyn Forward>, Box<dyn Emit>) {
+        (Box::new(u.clone()), Box::new(u))
+    }
+    let d = Device::flex();
+    let basic = |f, k, norm| BasicUnitConfig::new(f, k).with_norm(norm);
+    let units: Vec<(&str, usize, (Box<dyn Forward>, Box<dyn Emit>))> = vec![
+        ("BDC V3 8->16 s2", 8, both(BdcUnit::new(&BdcConfig::v3(true), 8, 16, 2, &d).unwrap())),
+        ("BDC V3 8->8", 8, both(BdcUnit::new(&BdcConfig::v3(false), 8, 8, 1, &d).unwrap())),
+        ("ReActNet 8->8 norm", 8, both(BasicUnit::new(&basic(BasicFamily::ReActNet, 3, true), 8, 8, 1, &d).unwrap())),
+        ("ReActNet 8->4", 8, both(BasicUnit::new(&basic(BasicFamily::ReActNet, 3, false), 8, 4, 1, &d).unwrap())),
+        ("BiSRNet 8->16 s2", 8, both(BasicUnit::new(&basic(BasicFamily::BiSRNet, 3, false), 8, 16, 2, &d).unwrap())),
+        ("BBCU 8->8", 8, both(BbcuUnit::new(3, 1, 8, 8, 1, &d).unwrap())),
+        ("BBCU down 8->16", 8, both(BbcuShapeModule::new(BbcuShape::Down, 8, 16, 1, 1, &d).unwrap())),
+        ("BBCU up 8->8", 8, both(BbcuShapeModule::new(BbcuShape::Up, 8, 8, 1, 1, &d).unwrap())),
+        ("BiMatting 8->16 s2", 8, both(BiMattingUnit::new(8, 16, 2, &d).unwrap())),
+        ("BiMatting 8->4", 8, both(BiMattingUnit::new(8, 4, 1, &d).unwrap())),
+    ];
+    let mut failures = Vec::new();
+    for (name, ci, (fwd, emit)) in units {
+        let shape = [1usize, ci, 8, 10];
+        let x = Tensor::<4>::random(shape, bdc_nn::burn::tensor::Distribution::Normal(0.0, 1.0), &d);
+        let xv = x.clone().into_data().convert::<f32>().try_into_vec::<f32>().unwrap();
+        let ours = fwd.forward(x).into_data().convert::<f32>().try_into_vec::<f32>().unwrap();
+        let mut g = Graph::default();
+        let input = V { name: g.fresh("x"), shape: shape.to_vec() };
+        let y = emit.emit(&mut g, "unit", &input).unwrap();
+        let bytes = prost::Message::encode_to_vec(&onnx::model_proto(g, &input, &y, vec![]));
+        let theirs = run_tract(&bytes, &xv, &shape);
+        assert_eq!(ours.len(), theirs.len(), "{name}");
+        let worst = ours.iter().zip(&theirs).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+        let largest = ours.iter().fold(0f32, |m, v| m.max(v.abs()));
+        if worst > 1e-5 * largest.max(1.0) {
+            failures.push(format!("{name}: |Δ|max {worst} of {largest}"));
+        }
+    }
+    assert!(failures.is_empty(), "{}", failures.join("\n"));
 }

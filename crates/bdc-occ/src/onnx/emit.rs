@@ -65,16 +65,31 @@ impl Emit for Conv2d {
 }
 
 impl Emit for BinaryConv2d {
+    /// `Conv(x, sign(W)) · α`: the same value as the training graph's `conv(x, α·sign(W))`,
+    /// but with ±1 weights the convolution of a `Sign` output sums integers, which f32 holds
+    /// exactly in any order, so every runtime gets the same exact counts (and zeros) as our
+    /// engine's popcount; α·sign(W) weights would round differently per summation order and
+    /// turn exact zeros into ±1 ulp, which the next `Sign` amplifies.
     fn emit(&self, g: &mut Graph, p: &str, x: &V) -> Result<V> {
-        // Outside autodiff `binarized_weight` is exactly α·sign(W) (no STE terms).
+        // Outside autodiff `binarized_weight` is exactly α·sign(W) (no STE terms): every
+        // non-zero entry of an output channel is ±α.
         let wb = self.binarized_weight();
         let shape = wb.dims().to_vec();
-        let w = g.constant(&key(p, "weight"), &shape, &values(wb));
-        let y = g.conv(p, x, &w, None, self.stride, self.padding, 1, self.groups);
+        let values = values(wb);
+        let per_out = values.len() / shape[0];
+        let alpha: Vec<f32> = values.chunks(per_out).map(|c| c.iter().fold(0f32, |m, v| m.max(v.abs()))).collect();
+        let signs: Vec<f32> = values.iter().enumerate().map(|(i, v)| if *v == 0.0 { 0.0 } else { v.signum() }).collect();
+        let input_sign = g.is_sign(&x.name);
+        let w = g.constant(&key(p, "weight_sign"), &shape, &signs);
+        let a = g.constant(&key(p, "alpha"), &[shape[0], 1, 1], &alpha);
+        let counts = g.conv(p, x, &w, None, self.stride, self.padding, 1, self.groups);
+        let y = g.mul(&counts, &a);
         g.binary_convs.push(BinaryConvInfo {
             module: p.to_string(),
-            node: y.name.clone(),
+            node: counts.name.clone(),
             weight: w.name.clone(),
+            alpha: a.name.clone(),
+            input_sign,
             shape,
             stride: self.stride,
             padding: self.padding,

@@ -19,15 +19,20 @@ impl V {
 }
 
 /// One binary convolution of the exported graph, for the model's metadata: a runtime or a
-/// later pass can pack these (their weights are exactly α·sign(W) per output channel, and
-/// their input is a `Sign` output, so the convolution is a popcount over {−1, +1}).
+/// later pass can pack these. Its weight holds sign(W) (±1, 0 where W is exactly 0) and a
+/// `Mul` by the per-output-channel α follows it. Where `input_sign` is true its input is a
+/// `Sign` output, so the convolution is an XNOR/popcount over {−1, 0, +1}; elsewhere (the BDC
+/// unit's 1×1 after its 3×3, the per-channel weight branch) it is a binary-weight
+/// convolution of a float input (additions and subtractions).
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct BinaryConvInfo {
     /// The checkpoint key path of the convolution (`img_bev_encoder_backbone.layers.0.0...`).
     pub module: String,
-    /// The ONNX node and its weight initializer.
+    /// The ONNX `Conv` node, its ±1 weight initializer and its α initializer (`[C, 1, 1]`).
     pub node: String,
     pub weight: String,
+    pub alpha: String,
+    pub input_sign: bool,
     /// `[out, in/groups, k, k]`.
     pub shape: Vec<usize>,
     pub stride: usize,
@@ -41,6 +46,7 @@ pub struct Graph {
     pub initializers: Vec<pb::TensorProto>,
     pub binary_convs: Vec<BinaryConvInfo>,
     used: std::collections::HashSet<String>,
+    signs: std::collections::HashSet<String>,
 }
 
 pub enum Attr {
@@ -174,11 +180,25 @@ impl Graph {
     }
 
     pub fn sign(&mut self, x: &V) -> V {
-        self.unary("Sign", x)
+        let y = self.unary("Sign", x);
+        self.signs.insert(y.name.clone());
+        y
     }
 
+    /// Whether `name` is the output of a `Sign` node.
+    pub fn is_sign(&self, name: &str) -> bool {
+        self.signs.contains(name)
+    }
+
+    /// PyTorch's `Softplus` (β = 1, threshold 20): `x` above 20, `ln(1 + eˣ)` below. ONNX's
+    /// `Softplus` alone is `ln(1 + eˣ)` everywhere, which some runtimes overflow to ∞ for a
+    /// large `x`; the `Where` keeps PyTorch's linear branch (an ∞ in the branch it drops is
+    /// harmless).
     pub fn softplus(&mut self, x: &V) -> V {
-        self.unary("Softplus", x)
+        let soft = self.unary("Softplus", x);
+        let threshold = self.constant(&format!("{}/threshold", x.name), &[], &[20.0]);
+        let above = self.node("Greater", &format!("{}/above", x.name), &[&x.name, &threshold.name], vec![], x.shape.clone());
+        self.node("Where", &format!("{}/softplus_pt", x.name), &[&above.name, &x.name, &soft.name], vec![], x.shape.clone())
     }
 
     /// Element-wise `op` with NumPy broadcasting (the output has `a`'s shape: every use here

@@ -45,6 +45,7 @@ pub struct OnnxOptions {
     pub check: Option<PathBuf>,
 }
 
+#[derive(Debug)]
 pub struct OnnxReport {
     pub bytes: u64,
     pub nodes: usize,
@@ -213,8 +214,9 @@ pub fn export_bytes(src: &ModelSource, sample: &ExportSample, split: &str) -> Re
         ("bdc_occ.binary_convolutions", binary),
         (
             "bdc_occ.binary_convolutions_note",
-            "float simulation: each listed Conv's input is a Sign output and its weight is alpha*sign(W) per output \
-             channel, so a runtime may pack both to bits and compute it with XNOR/popcount"
+            "each listed Conv has weights sign(W) in {-1, 0, +1} and is followed by a Mul by its per-output-channel \
+             alpha; where input_sign is true its input is a Sign output, so a runtime may pack both to bits and \
+             compute it with XNOR/popcount (elsewhere it is a binary-weight conv of a float input)"
                 .to_string(),
         ),
         ("bdc_occ.input", format!("{INPUT} {:?}: the normalised camera images (mmcv BGR mean/std), as `eval` feeds them", input.shape)),
