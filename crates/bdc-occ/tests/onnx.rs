@@ -194,12 +194,14 @@ fn every_unit_exports_exactly() {
     use bdc_nn::units::{BasicUnit, BbcuUnit, BdcConfig, BdcUnit, BiMattingUnit, Forward};
     use bdc_occ::onnx::emit::Emit;
     use bdc_occ::onnx::graph::{Graph, V};
-    fn both<U: Forward + Emit + Clone + 'static>(u: U) -> (Box<dyn Forward>, Box<dyn Emit>) {
+    /// The unit twice: its training-graph forward and its export.
+    type Twin = (Box<dyn Forward>, Box<dyn Emit>);
+    fn both<U: Forward + Emit + Clone + 'static>(u: U) -> Twin {
         (Box::new(u.clone()), Box::new(u))
     }
     let d = Device::flex();
     let basic = |f, k, norm| BasicUnitConfig::new(f, k).with_norm(norm);
-    let units: Vec<(&str, usize, (Box<dyn Forward>, Box<dyn Emit>))> = vec![
+    let units: Vec<(&str, usize, Twin)> = vec![
         ("BDC V3 8->16 s2", 8, both(BdcUnit::new(&BdcConfig::v3(true), 8, 16, 2, &d).unwrap())),
         ("BDC V3 8->8", 8, both(BdcUnit::new(&BdcConfig::v3(false), 8, 8, 1, &d).unwrap())),
         ("ReActNet 8->8 norm", 8, both(BasicUnit::new(&basic(BasicFamily::ReActNet, 3, true), 8, 8, 1, &d).unwrap())),

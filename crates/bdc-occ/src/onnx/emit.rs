@@ -78,7 +78,7 @@ impl Emit for BinaryConv2d {
         let values = values(wb);
         let per_out = values.len() / shape[0];
         let alpha: Vec<f32> = values.chunks(per_out).map(|c| c.iter().fold(0f32, |m, v| m.max(v.abs()))).collect();
-        let signs: Vec<f32> = values.iter().enumerate().map(|(i, v)| if *v == 0.0 { 0.0 } else { v.signum() }).collect();
+        let signs: Vec<f32> = values.iter().map(|v| if *v == 0.0 { 0.0 } else { v.signum() }).collect();
         let input_sign = g.is_sign(&x.name);
         let w = g.constant(&key(p, "weight_sign"), &shape, &signs);
         let a = g.constant(&key(p, "alpha"), &[shape[0], 1, 1], &alpha);

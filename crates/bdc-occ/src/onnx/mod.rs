@@ -236,7 +236,7 @@ pub fn reference_logits(src: &ModelSource, sample: &ExportSample) -> Result<Vec<
     let device = Device::flex();
     let x = Tensor::<5>::from_data(TensorData::new(sample.images.clone(), sample.input_shape.clone()), &device);
     let logits = net.forward(x, &sample.geometry)?.logits;
-    Ok(logits.into_data().convert::<f32>().try_into_vec::<f32>().map_err(|e| anyhow::anyhow!("{e:?}"))?)
+    logits.into_data().convert::<f32>().try_into_vec::<f32>().map_err(|e| anyhow::anyhow!("{e:?}"))
 }
 
 fn write_npy(path: &Path, shape: &[usize], values: &[f32]) -> Result<()> {
