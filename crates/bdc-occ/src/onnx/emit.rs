@@ -628,14 +628,5 @@ pub fn occ_head(h: &OccHead, g: &mut Graph, x: &V) -> Result<V> {
             MlpLayer::Softplus(_) => g.softplus(&r),
         };
     }
-    let s = g.ints(&format!("{}/shape", r.name), &[b as i64, dx as i64, dy as i64, h.dz as i64, h.num_classes as i64]);
-    let name = g.fresh("logits");
-    g.nodes.push(tract_onnx::pb::NodeProto {
-        input: vec![r.name.clone(), s.name.clone()],
-        output: vec![name.clone()],
-        name: name.clone(),
-        op_type: "Reshape".into(),
-        ..Default::default()
-    });
-    Ok(V { name, shape: vec![b, dx, dy, h.dz, h.num_classes] })
+    Ok(g.reshape_named(super::OUTPUT, &r, &[b, dx, dy, h.dz, h.num_classes]))
 }

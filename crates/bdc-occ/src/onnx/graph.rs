@@ -308,9 +308,14 @@ impl Graph {
     }
 
     pub fn reshape(&mut self, x: &V, shape: &[usize]) -> V {
+        self.reshape_named(&format!("{}/reshape", x.name), x, shape)
+    }
+
+    /// [`Graph::reshape`] with the output named from `hint` (the graph's `logits`).
+    pub fn reshape_named(&mut self, hint: &str, x: &V, shape: &[usize]) -> V {
         debug_assert_eq!(x.shape.iter().product::<usize>(), shape.iter().product::<usize>(), "{}", x.name);
         let s = self.ints(&format!("{}/shape", x.name), &shape.iter().map(|&d| d as i64).collect::<Vec<_>>());
-        self.node("Reshape", &format!("{}/reshape", x.name), &[&x.name, &s.name], vec![], shape.to_vec())
+        self.node("Reshape", hint, &[&x.name, &s.name], vec![], shape.to_vec())
     }
 
     pub fn transpose(&mut self, x: &V, perm: &[usize]) -> V {

@@ -10,8 +10,9 @@
 //!   standard operators: the kept frustum points' depth and pixel indices as constant
 //!   `Gather`s, and their BEV cells as a constant `ScatterND` with `reduction = "add"`
 //!   (opset 16+). The model's metadata says which sample's calibration it holds.
-//! - Binary layers are written as their float simulation (`Sign`, α·sign(W) constants, zero
-//!   padding after the sign; `emit`), and the metadata lists every binary convolution.
+//! - Binary layers are written as their float simulation (`Sign`, a convolution with sign(W)
+//!   weights and zero padding after the sign, then × α; `emit`), and the metadata lists every
+//!   binary convolution.
 //! - The walk is over the training graph's module tree (bdc-nn), not the engine's lowered
 //!   structs, so the export computes what `eval` computes.
 pub mod emit;
@@ -172,19 +173,25 @@ pub fn model_proto(g: Graph, input: &V, logits: &V, metadata: Vec<(&str, String)
     }
 }
 
-/// The single-frame network of `src` as ONNX bytes for `sample`'s calibration, and the
-/// report's counts (without `bytes`).
-pub fn export_bytes(src: &ModelSource, sample: &ExportSample, split: &str) -> Result<(Vec<u8>, OnnxReport)> {
-    let (cfg, net) = load_net(src)?;
-    let net = match &net {
-        OccNet::Single(n) => n,
-        OccNet::Stereo(_) => bail!(
-            "{}: the 4D-stereo network cannot be exported to ONNX yet: its cost volume warps the previous frames by \
-             poses that change every sample, which a graph with a fixed view transform cannot hold (export the \
-             single-frame network, or use `bdc-occ export` for the engine)",
-            src.config.display()
-        ),
-    };
+/// Why a 4D-stereo network is refused, before its weights are read.
+fn stereo_refusal(config: &Path) -> anyhow::Error {
+    anyhow::anyhow!(
+        "{}: the 4D-stereo network cannot be exported to ONNX yet: its cost volume warps the previous frames by \
+         poses that change every sample, which a graph with a fixed view transform cannot hold (export the \
+         single-frame network, or use `bdc-occ export` for the engine)",
+        config.display()
+    )
+}
+
+/// The single-frame network `net` (loaded from `src`, whose config text the metadata keeps) as
+/// ONNX bytes for `sample`'s calibration, and the report's counts (without `bytes`).
+pub fn export_bytes(
+    src: &ModelSource,
+    cfg: &bdc_nn::net::NetConfig,
+    net: &BevDetOcc,
+    sample: &ExportSample,
+    split: &str,
+) -> Result<(Vec<u8>, OnnxReport)> {
     let (g, input, logits, points) = build_graph(net, &sample.input_shape, &sample.geometry)?;
     let binary = serde_json::to_string(&g.binary_convs)?;
     let binary_convs = g.binary_convs.len();
@@ -230,11 +237,9 @@ pub fn export_bytes(src: &ModelSource, sample: &ExportSample, split: &str) -> Re
 }
 
 /// The training graph's logits for one sample (what `--check` writes and the tests compare).
-pub fn reference_logits(src: &ModelSource, sample: &ExportSample) -> Result<Vec<f32>> {
+pub fn reference_logits(net: &BevDetOcc, sample: &ExportSample) -> Result<Vec<f32>> {
     use bdc_nn::burn::tensor::{Device, Tensor, TensorData};
-    let (_, net) = load_net(src)?;
-    let device = Device::flex();
-    let x = Tensor::<5>::from_data(TensorData::new(sample.images.clone(), sample.input_shape.clone()), &device);
+    let x = Tensor::<5>::from_data(TensorData::new(sample.images.clone(), sample.input_shape.clone()), &Device::flex());
     let logits = net.forward(x, &sample.geometry)?.logits;
     logits.into_data().convert::<f32>().try_into_vec::<f32>().map_err(|e| anyhow::anyhow!("{e:?}"))
 }
@@ -253,16 +258,14 @@ fn write_npy(path: &Path, shape: &[usize], values: &[f32]) -> Result<()> {
 
 /// `export --onnx`: writes `o.out` (and with `check`, the sample's input and our logits).
 pub fn export(src: &ModelSource, o: &OnnxOptions) -> Result<OnnxReport> {
-    let cfg = bdc_nn::net::NetConfig::from_file(&src.config)?;
-    if cfg.model.is_stereo() {
-        bail!(
-            "{}: the 4D-stereo network cannot be exported to ONNX yet: its cost volume warps the previous frames by \
-             poses that change every sample, which a graph with a fixed view transform cannot hold",
-            src.config.display()
-        );
+    if bdc_nn::net::NetConfig::from_file(&src.config)?.model.is_stereo() {
+        return Err(stereo_refusal(&src.config));
     }
+    // The weights are read once: the graph and the `--check` logits come from the same net.
+    let (cfg, net) = load_net(src)?;
+    let OccNet::Single(net) = &net else { return Err(stereo_refusal(&src.config)) };
     let sample = find_sample(&cfg, &o.data, &o.split, o.sample.as_deref())?;
-    let (bytes, mut report) = export_bytes(src, &sample, &o.split)?;
+    let (bytes, mut report) = export_bytes(src, &cfg, net, &sample, &o.split)?;
     if let Some(dir) = o.out.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     }
@@ -271,7 +274,7 @@ pub fn export(src: &ModelSource, o: &OnnxOptions) -> Result<OnnxReport> {
     if let Some(dir) = &o.check {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
         write_npy(&dir.join(CHECK_INPUT), &sample.input_shape, &sample.images)?;
-        let logits = reference_logits(src, &sample)?;
+        let logits = reference_logits(net, &sample)?;
         write_npy(&dir.join(CHECK_LOGITS), &report.output_shape, &logits)?;
     }
     Ok(report)
