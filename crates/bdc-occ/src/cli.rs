@@ -299,8 +299,9 @@ pub struct TrainArgs {
     /// Linear warm-up iterations (from 1e-3 of --lr).
     #[arg(long, default_value_t = 200)]
     pub warmup_iters: usize,
-    /// `cpu` (burn's flex backend), or CUDA GPUs: `cuda`, `cuda:0,1` or `0,1`. Several
-    /// GPUs train data-parallel (burn's all-reduce over NCCL), --batch samples each.
+    /// `cpu` (burn's flex backend), `cpu:N` (N data-parallel replicas on the CPU, one
+    /// thread each), or CUDA GPUs: `cuda`, `cuda:0,1` or `0,1`. Several replicas or GPUs
+    /// train data-parallel, --batch samples each, batch norm per replica (no SyncBN).
     /// CUDA needs a binary built with `--features cuda`.
     #[arg(long, default_value = "cpu")]
     pub devices: crate::devices::DeviceChoice,

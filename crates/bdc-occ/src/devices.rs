@@ -2,7 +2,14 @@
 //! are picked by index (`cuda`, `cuda:1`, `cuda:0,1,2,3`, or just `0,1`) and need a binary
 //! built with `--features cuda`. Several GPUs train data-parallel with burn's own
 //! collective all-reduce (NCCL on CUDA); flex has no collective operations, so multi-device
-//! training is a CUDA-only mode.
+//! training across devices is a CUDA-only mode.
+//!
+//! `cpu:N` trains N data-parallel replicas on the CPU inside one process, one thread each
+//! (`train.rs`, `CpuReplicas`), `--batch` samples each: DDP without SyncBN, as the authors'
+//! multi-GPU runs, with the gradients and the batch-norm running statistics averaged. Each
+//! replica's batch norm sees only its own samples, so `cpu:2 --batch 1` is not `cpu --batch
+//! 2`: on the demo the per-sample statistics cost 4.8 held-out mIoU (BENCHMARKS.md,
+//! "Training throughput"). It pays where a machine has more cores than one replica keeps busy.
 use anyhow::{bail, Result};
 use bdc_nn::burn::tensor::Device;
 use std::fmt;
@@ -12,6 +19,8 @@ use std::str::FromStr;
 pub enum DeviceChoice {
     #[default]
     Cpu,
+    /// `cpu:N` (N ≥ 2): N replicas on the CPU, one thread each.
+    CpuReplicas(usize),
     Cuda(Vec<usize>),
 }
 
@@ -21,6 +30,18 @@ impl FromStr for DeviceChoice {
         let s = s.trim();
         if s.eq_ignore_ascii_case("cpu") || s.eq_ignore_ascii_case("flex") {
             return Ok(DeviceChoice::Cpu);
+        }
+        if let Some(n) = s.strip_prefix("cpu:").or_else(|| s.strip_prefix("flex:")) {
+            let n: usize = n
+                .trim()
+                .parse()
+                .map_err(|_| anyhow::anyhow!("--devices {s:?}: expected `cpu:N` with N the number of CPU replicas, e.g. `cpu:2`"))?;
+            return match n {
+                0 => bail!("--devices {s:?}: at least one CPU replica is needed"),
+                1 => Ok(DeviceChoice::Cpu),
+                n if n > MAX_CPU_REPLICAS => bail!("--devices {s:?}: at most {MAX_CPU_REPLICAS} CPU replicas"),
+                n => Ok(DeviceChoice::CpuReplicas(n)),
+            };
         }
         let list = if s.eq_ignore_ascii_case("cuda") {
             "0"
@@ -48,6 +69,7 @@ impl fmt::Display for DeviceChoice {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
             DeviceChoice::Cpu => write!(f, "cpu"),
+            DeviceChoice::CpuReplicas(n) => write!(f, "cpu:{n}"),
             DeviceChoice::Cuda(ids) => {
                 write!(f, "cuda:{}", ids.iter().map(|i| i.to_string()).collect::<Vec<_>>().join(","))
             }
@@ -55,17 +77,30 @@ impl fmt::Display for DeviceChoice {
     }
 }
 
+/// More CPU replicas than this is a typo, not a machine (each holds a copy of the graph).
+pub const MAX_CPU_REPLICAS: usize = 256;
+
 impl DeviceChoice {
-    /// The inference devices (without autodiff), in rank order.
+    /// The inference devices (without autodiff), in rank order; `cpu:N` is one device.
     pub fn devices(&self) -> Result<Vec<Device>> {
         match self {
-            DeviceChoice::Cpu => Ok(vec![Device::flex()]),
+            DeviceChoice::Cpu | DeviceChoice::CpuReplicas(_) => Ok(vec![Device::flex()]),
             #[cfg(feature = "cuda")]
             DeviceChoice::Cuda(ids) => Ok(ids.iter().map(|&i| Device::cuda(i)).collect()),
             #[cfg(not(feature = "cuda"))]
             DeviceChoice::Cuda(_) => {
                 bail!("--devices {self}: this bdc-occ was built without CUDA; rebuild with `cargo build --release --features cuda`")
             }
+        }
+    }
+}
+
+impl DeviceChoice {
+    /// How many replicas share each device: N for `cpu:N`, else 1.
+    pub fn replicas_per_device(&self) -> usize {
+        match self {
+            DeviceChoice::CpuReplicas(n) => *n,
+            _ => 1,
         }
     }
 }

@@ -8,7 +8,7 @@ use bdc_data::loader::{Prefetcher, PrepareOptions, PreparedSample};
 use bdc_data::nuscenes::NuScenes;
 use bdc_data::pipeline::AugConfig;
 use bdc_data::synth::world::Rng;
-use bdc_nn::burn::module::{Module, ModuleVisitor, Param};
+use bdc_nn::burn::module::{Module, ModuleVisitor, Param, ParamId};
 use bdc_nn::burn::optim::{AdamWConfig, GradientsParams};
 use bdc_nn::burn::tensor::{Device, Int, Tensor, TensorData};
 use bdc_nn::loss::{depth_loss, occupancy_loss};
@@ -25,6 +25,7 @@ use crate::run_dir::{self, Existing, Faults, RunDir};
 use bdc_nn::burn::module::ModuleMapper;
 use bdc_nn::burn::optim::ModuleOptimizer;
 use bdc_nn::burn::tensor::distributed::{DistributedConfig, DistributedContext, ReduceOperation};
+use bdc_nn::layers::sync_batch_norm::{in_sync_group, SyncGroup};
 
 #[derive(Debug, Clone)]
 pub struct TrainOptions {
@@ -424,6 +425,276 @@ fn shard(plan: &EpochPlan, rank: usize, world: usize, batch: usize) -> Vec<usize
     plan.order.iter().copied().skip(rank).step_by(world).take(plan.iterations * batch).collect()
 }
 
+/// The loss values of one step (or of one replica's share of it).
+#[derive(Debug, Clone, Copy)]
+pub struct StepLosses {
+    pub loss: f64,
+    pub loss_occ: f64,
+    pub loss_depth: Option<f64>,
+}
+
+/// Forward and masked loss of `batch` on `net`: the values, and the loss tensor to
+/// differentiate.
+fn replica_loss(net: &OccNet, batch: &[PreparedSample], device: &Device, plan: &EpochPlan) -> Result<(StepLosses, Tensor<1>)> {
+    let (x, geo) = batch_inputs(batch, device);
+    let (labels, mask) = batch_labels(batch, plan.class_weights.as_deref(), device)?;
+    let out = net.forward(x, &geo)?;
+    let occ = occupancy_loss(out.logits, labels, mask);
+    let loss_occ = occ.clone().into_scalar::<f32>() as f64;
+    // The 4D model adds the SID depth loss of its key frame (`loss_depth_weight`); a
+    // single-frame config may ask for the same on its linear bins.
+    let (loss, loss_depth) = match (out.depth, plan.depth_weight) {
+        (Some(depth), Some(weight)) => {
+            let targets = batch_depth_targets(batch, net.lss())?;
+            let d = depth_loss(depth, &targets, weight);
+            let v = d.clone().into_scalar::<f32>() as f64;
+            (occ + d, Some(v))
+        }
+        _ => (occ, None),
+    };
+    let value = loss.clone().into_scalar::<f32>() as f64;
+    Ok((StepLosses { loss: value, loss_occ, loss_depth }, loss))
+}
+
+fn check_finite(step: &StepLosses, plan: &EpochPlan, iteration: usize, rank: usize, opts: &TrainOptions) -> Result<()> {
+    if !step.loss.is_finite() {
+        bail!(
+            "loss became {} at epoch {}, iteration {} (device {rank}): stopping; the last good checkpoint is in {}",
+            step.loss,
+            plan.epoch + 1,
+            iteration + 1,
+            opts.out.display()
+        );
+    }
+    Ok(())
+}
+
+/// The extra replicas of `--devices cpu:N` (N − 1 of them; the trained net is replica 0).
+///
+/// Each step, every extra replica is given the net's current values, and the replicas run
+/// forward and backward on their own `--batch` samples in their own threads. Each has its
+/// own autodiff leaves, since burn merges the graphs of tensors that share a node under one
+/// mutex (`burn-autodiff`'s `GraphMutexClient`), and its own batch-norm running
+/// statistics: our `BatchNorm2d` folds an update in as soon as it is made, so replicas that
+/// shared one `RunningState` would see each other's updates in whatever order the threads
+/// ran. The step then averages the gradients (in replica order, so that the run stays
+/// deterministic) and the running statistics, as DDP with a mean all-reduce and no SyncBN.
+pub struct CpuReplicas<M> {
+    extra: Vec<M>,
+}
+
+impl CpuReplicas<OccNet> {
+    /// `count − 1` fresh networks of `cfg` with the trained net's parameter ids (key paths).
+    pub fn new(cfg: &bdc_nn::net::config::ModelConfig, device: &Device, count: usize) -> Result<Self> {
+        let extra = (1..count).map(|_| Ok(state_dict::with_path_ids(OccNet::new(cfg, device)?))).collect::<Result<Vec<_>>>()?;
+        Ok(Self { extra })
+    }
+}
+
+impl<M: Module + Sync> CpuReplicas<M> {
+    /// Replicas built by the caller; they must carry the net's parameter ids and share no
+    /// running state with it (build them, don't clone them).
+    pub fn from_replicas(extra: Vec<M>) -> Self {
+        Self { extra }
+    }
+
+    fn none() -> Self {
+        Self { extra: Vec::new() }
+    }
+
+    fn is_empty(&self) -> bool {
+        self.extra.is_empty()
+    }
+
+    /// Replicas in all, the trained net included.
+    pub fn count(&self) -> usize {
+        self.extra.len() + 1
+    }
+
+    /// One data-parallel step: `loss(replica, r)` for every replica r (0 is `net`, in this
+    /// thread; r ≥ 1 in a thread of its own, with the net's current values). Returns the
+    /// replicas' mean losses and mean gradients; `net`'s running statistics are left for
+    /// [`Self::average_running_statistics`].
+    pub fn step<F>(&mut self, net: &M, loss: F) -> Result<(StepLosses, GradientsParams)>
+    where
+        F: Fn(&M, usize) -> Result<(StepLosses, Tensor<1>)> + Sync,
+    {
+        let values = FloatValues::of(net, false);
+        self.extra = std::mem::take(&mut self.extra).into_iter().map(|r| r.map(&mut values.copier())).collect();
+        // One batch norm over all the replicas' samples (`sync_batch_norm`).
+        let group = SyncGroup::new(self.count());
+        let group = &group;
+        let loss = &loss;
+        let results: Vec<Result<(StepLosses, GradientsParams)>> = std::thread::scope(|scope| {
+            let handles: Vec<_> = self
+                .extra
+                .iter()
+                .enumerate()
+                .map(|(i, replica)| {
+                    scope.spawn(move || -> Result<(StepLosses, GradientsParams)> {
+                        in_sync_group(group, i + 1, || {
+                            let (step, l) = loss(replica, i + 1)?;
+                            Ok((step, GradientsParams::from_grads(l.backward(), replica)))
+                        })
+                    })
+                })
+                .collect();
+            let first = in_sync_group(group, 0, || loss(net, 0).map(|(step, l)| (step, GradientsParams::from_grads(l.backward(), net))));
+            std::iter::once(first)
+                .chain(handles.into_iter().map(|h| h.join().unwrap_or_else(|_| Err(anyhow!("a CPU training replica panicked")))))
+                .collect()
+        });
+        let mut steps = Vec::with_capacity(results.len());
+        let mut grads = Vec::with_capacity(results.len());
+        for r in results {
+            let (s, g) = r?;
+            steps.push(s);
+            grads.push(g);
+        }
+        let n = steps.len() as f64;
+        let mean = StepLosses {
+            loss: steps.iter().map(|s| s.loss).sum::<f64>() / n,
+            loss_occ: steps.iter().map(|s| s.loss_occ).sum::<f64>() / n,
+            loss_depth: steps.iter().map(|s| s.loss_depth).sum::<Option<f64>>().map(|d| d / n),
+        };
+        Ok((mean, mean_gradients(net, grads)))
+    }
+
+    /// The net's batch-norm running statistics become the mean of every replica's (each
+    /// updated them from its own samples during the step).
+    pub fn average_running_statistics(&self, net: M) -> M {
+        let per_replica: Vec<FloatValues> = self.extra.iter().map(|r| FloatValues::of(r, true)).collect();
+        net.map(&mut AverageBuffers { others: &per_replica, fields: Vec::new() })
+    }
+}
+
+/// Whether the field a walk is in holds a batch-norm running statistic (names, since burn
+/// hands a `RunningState` to visitors and mappers as a `Param` like any other).
+fn in_running_statistic(fields: &[String]) -> bool {
+    fields.last().is_some_and(|f| bdc_nn::layers::batch_norm::RUNNING_STATISTICS.contains(&f.as_str()))
+}
+
+/// A module's float tensors by parameter id (`buffers_only`: only the running statistics).
+struct FloatValues(std::collections::HashMap<ParamId, Box<dyn std::any::Any + Send + Sync>>);
+
+impl FloatValues {
+    fn of<M: Module>(module: &M, buffers_only: bool) -> Self {
+        struct Collect<'a> {
+            out: &'a mut FloatValues,
+            buffers_only: bool,
+            fields: Vec<String>,
+        }
+        impl ModuleVisitor for Collect<'_> {
+            fn enter_module(&mut self, name: &str, _: &str) {
+                self.fields.push(name.to_string());
+            }
+            fn exit_module(&mut self, _: &str, _: &str) {
+                self.fields.pop();
+            }
+            fn visit_float<const D: usize>(&mut self, p: &Param<Tensor<D>>) {
+                if !self.buffers_only || in_running_statistic(&self.fields) {
+                    self.out.0.insert(p.id, Box::new(p.val()));
+                }
+            }
+        }
+        let mut out = FloatValues(Default::default());
+        module.visit(&mut Collect { out: &mut out, buffers_only, fields: Vec::new() });
+        out
+    }
+
+    fn get<const D: usize>(&self, id: &ParamId) -> Option<&Tensor<D>> {
+        self.0.get(id).and_then(|b| b.downcast_ref::<Tensor<D>>())
+    }
+
+    /// A mapper giving each tensor these values, the parameters as fresh autodiff leaves.
+    fn copier(&self) -> CopyValues<'_> {
+        CopyValues { values: self, fields: Vec::new() }
+    }
+}
+
+struct CopyValues<'a> {
+    values: &'a FloatValues,
+    fields: Vec<String>,
+}
+
+impl ModuleMapper for CopyValues<'_> {
+    fn enter_module(&mut self, name: &str, _: &str) {
+        self.fields.push(name.to_string());
+    }
+    fn exit_module(&mut self, _: &str, _: &str) {
+        self.fields.pop();
+    }
+    fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+        let (id, tensor, mapper) = param.consume();
+        let value = match self.values.get::<D>(&id) {
+            Some(v) if in_running_statistic(&self.fields) => v.clone().detach(),
+            // `detach` gives a new node: this replica's graph shares nothing with the net's.
+            Some(v) => v.clone().detach().require_grad(),
+            None => tensor,
+        };
+        Param::from_mapped_value(id, value, mapper)
+    }
+}
+
+struct AverageBuffers<'a> {
+    others: &'a [FloatValues],
+    fields: Vec<String>,
+}
+
+impl ModuleMapper for AverageBuffers<'_> {
+    fn enter_module(&mut self, name: &str, _: &str) {
+        self.fields.push(name.to_string());
+    }
+    fn exit_module(&mut self, _: &str, _: &str) {
+        self.fields.pop();
+    }
+    fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+        let (id, tensor, mapper) = param.consume();
+        if !in_running_statistic(&self.fields) {
+            return Param::from_mapped_value(id, tensor, mapper);
+        }
+        let mut sum = tensor.clone();
+        let mut n = 1usize;
+        for other in self.others {
+            if let Some(v) = other.get::<D>(&id) {
+                sum = sum + v.clone();
+                n += 1;
+            }
+        }
+        let mean = if n == 1 { tensor } else { (sum / n as f64).detach() };
+        Param::from_mapped_value(id, mean, mapper)
+    }
+}
+
+/// The mean over replicas of each parameter's gradient (a replica whose graph did not reach
+/// a parameter counts as a zero, as in an all-reduce), summed in replica order.
+fn mean_gradients<M: Module>(net: &M, mut per_replica: Vec<GradientsParams>) -> GradientsParams {
+    struct Mean<'a> {
+        per_replica: &'a mut [GradientsParams],
+        out: GradientsParams,
+    }
+    impl ModuleVisitor for Mean<'_> {
+        fn visit_float<const D: usize>(&mut self, p: &Param<Tensor<D>>) {
+            let n = self.per_replica.len() as f64;
+            let mut sum: Option<Tensor<D>> = None;
+            for g in self.per_replica.iter_mut() {
+                if let Some(t) = g.remove::<D>(p.id) {
+                    sum = Some(match sum {
+                        Some(s) => s + t,
+                        None => t,
+                    });
+                }
+            }
+            if let Some(s) = sum {
+                self.out.register::<D>(p.id, s / n);
+            }
+        }
+    }
+    let mut m = Mean { per_replica: &mut per_replica, out: GradientsParams::new() };
+    net.visit(&mut m);
+    m.out
+}
+
 /// Runs one replica through one epoch: forward, masked loss, backward (all-reducing the
 /// gradients when there are several replicas), global-norm clipping, AdamW.
 #[allow(clippy::too_many_arguments)]
@@ -436,12 +707,15 @@ fn run_epoch(
     opts: &TrainOptions,
     plan: &EpochPlan,
     (rank, world): (usize, usize),
+    cpu: &mut CpuReplicas<OccNet>,
     on_step: &mut dyn FnMut(&OccNet, StepRecord) -> Result<()>,
 ) -> Result<OccNet> {
-    let mut stream = Prefetcher::new(infos.clone(), shard(plan, rank, world, opts.batch), popts.clone(), opts.workers, 2 * opts.batch);
+    // With CPU replicas this rank takes `batch` samples for each of them per step.
+    let per_step = opts.batch * cpu.count();
+    let mut stream = Prefetcher::new(infos.clone(), shard(plan, rank, world, per_step), popts.clone(), opts.workers, 2 * per_step);
     for i in 0..plan.iterations {
         let mut batch = Vec::new();
-        for _ in 0..opts.batch {
+        for _ in 0..per_step {
             match stream.next() {
                 Some(s) => batch.push(s?),
                 None => break,
@@ -452,32 +726,23 @@ fn run_epoch(
         }
         let t0 = std::time::Instant::now();
         let iteration = plan.start_iteration + i;
-        let (x, geo) = batch_inputs(&batch, device);
-        let (labels, mask) = batch_labels(&batch, plan.class_weights.as_deref(), device)?;
-        let out = net.forward(x, &geo)?;
-        let occ = occupancy_loss(out.logits, labels, mask);
-        let loss_occ = occ.clone().into_scalar::<f32>() as f64;
-        // The 4D model adds the SID depth loss of its key frame (`loss_depth_weight`); a
-        // single-frame config may ask for the same on its linear bins.
-        let (loss, loss_depth) = match (out.depth, plan.depth_weight) {
-            (Some(depth), Some(weight)) => {
-                let targets = batch_depth_targets(&batch, net.lss())?;
-                let d = depth_loss(depth, &targets, weight);
-                let v = d.clone().into_scalar::<f32>() as f64;
-                (occ + d, Some(v))
+        let (step, mut grads) = if cpu.is_empty() {
+            let (step, loss) = replica_loss(&net, &batch, device, plan)?;
+            check_finite(&step, plan, iteration, rank, opts)?;
+            (step, GradientsParams::from_grads(loss.backward(), &net))
+        } else {
+            let chunks: Vec<&[PreparedSample]> = batch.chunks(opts.batch).collect();
+            if chunks.len() < cpu.count() {
+                bail!("a data-parallel step got {} samples for {} CPU replicas of --batch {}", batch.len(), cpu.count(), opts.batch);
             }
-            _ => (occ, None),
+            let (step, grads) = cpu.step(&net, |replica, r| replica_loss(replica, chunks[r], device, plan))?;
+            check_finite(&step, plan, iteration, rank, opts)?;
+            (step, grads)
         };
-        let value = loss.clone().into_scalar::<f32>() as f64;
-        if !value.is_finite() {
-            bail!(
-                "loss became {value} at epoch {}, iteration {} (device {rank}): stopping; the last good checkpoint is in {}",
-                plan.epoch + 1,
-                iteration + 1,
-                opts.out.display()
-            );
+        if !cpu.is_empty() {
+            net = cpu.average_running_statistics(net);
         }
-        let mut grads = GradientsParams::from_grads(loss.backward(), &net);
+        let StepLosses { loss: value, loss_occ, loss_depth } = step;
         let grad_norm = clip_global_norm(&net, &mut grads, opts.clip_norm);
         let lr = scheduled_learning_rate(opts.lr_schedule, opts.lr, iteration, plan.total_iterations, opts.warmup_iters, opts.warmup_ratio);
         net = optim.step(lr, net, grads);
@@ -551,7 +816,10 @@ pub fn train(opts: &TrainOptions) -> Result<Vec<f64>> {
     let devices: Vec<Device> = opts.devices.devices()?.into_iter().map(|d| d.autodiff()).collect();
     let world = devices.len();
     let device = devices[0].clone();
-    let mut settings = RunSettings::of(opts, world);
+    // `cpu:N`: N replicas on the one CPU device, counted as N devices in the run's records.
+    let per_device = opts.devices.replicas_per_device();
+    let replicas = world * per_device;
+    let mut settings = RunSettings::of(opts, replicas);
     let version = NuScenes::detect_version(&opts.data)?;
     let ns = NuScenes::open(&opts.data, &version)?;
     let tokens = ns.split_samples("train", None)?;
@@ -571,9 +839,9 @@ pub fn train(opts: &TrainOptions) -> Result<Vec<f64>> {
     // The data is checked before the run folder is written.
     // One replica keeps its last partial batch; several drop it, so that every replica
     // takes the same number of steps (each step is a collective).
-    let per_epoch = if world == 1 { infos.len().div_ceil(opts.batch) } else { infos.len() / (opts.batch * world) };
+    let per_epoch = if replicas == 1 { infos.len().div_ceil(opts.batch) } else { infos.len() / (opts.batch * replicas) };
     if per_epoch == 0 {
-        bail!("the train split has {} samples, fewer than batch {} × {world} devices", infos.len(), opts.batch);
+        bail!("the train split has {} samples, fewer than batch {} × {replicas} devices", infos.len(), opts.batch);
     }
     // The schedule's length is the planned run (`--epochs`); an early stop (`max_iters`, the
     // time cap) ends it without shortening it, so that a resumed run continues the same curve.
@@ -613,8 +881,8 @@ pub fn train(opts: &TrainOptions) -> Result<Vec<f64>> {
         ema_updates: 0,
         seed: opts.seed,
         ema_init_updates: opts.ema_init_updates,
-        total_batch: opts.batch * world,
-        devices: world,
+        total_batch: opts.batch * replicas,
+        devices: replicas,
         iterations_per_epoch: per_epoch,
     };
     let mut ema;
@@ -669,7 +937,18 @@ pub fn train(opts: &TrainOptions) -> Result<Vec<f64>> {
                 optim = load_optimizer(optim, &dir.join(run_dir::OPTIMIZER))?;
             }
             while let Ok(plan) = rx.recv() {
-                net = run_epoch(net, &mut optim, &dev, &infos, &popts, &wopts, &plan, (rank, world), &mut |_, _| Ok(()))?;
+                net = run_epoch(
+                    net,
+                    &mut optim,
+                    &dev,
+                    &infos,
+                    &popts,
+                    &wopts,
+                    &plan,
+                    (rank, world),
+                    &mut CpuReplicas::none(),
+                    &mut |_, _| Ok(()),
+                )?;
             }
             Ok(())
         });
@@ -678,6 +957,7 @@ pub fn train(opts: &TrainOptions) -> Result<Vec<f64>> {
     if world > 1 {
         net = net.map(&mut MarkDistributed);
     }
+    let mut cpu = CpuReplicas::new(&cfg.model, &device, per_device)?;
 
     let mut metrics = std::fs::OpenOptions::new()
         .create(true)
@@ -719,7 +999,7 @@ pub fn train(opts: &TrainOptions) -> Result<Vec<f64>> {
             );
             bar.set_prefix(format!("{}/{}", epoch + 1, opts.epochs));
         }
-        net = run_epoch(net, &mut optim, &device, &infos, &popts, opts, &plan, (0, world), &mut |net, r| {
+        net = run_epoch(net, &mut optim, &device, &infos, &popts, opts, &plan, (0, world), &mut cpu, &mut |net, r| {
             state.iteration += 1;
             state.ema_updates += 1;
             ema_update(&mut ema, &state_dict::collect(net), ema_decay(state.ema_init_updates + state.ema_updates));

@@ -285,6 +285,14 @@ fn devices_parse_and_cuda_needs_the_feature() {
     assert!("gpu".parse::<DeviceChoice>().is_err());
     assert_eq!(DeviceChoice::Cuda(vec![0, 1]).to_string(), "cuda:0,1");
     assert_eq!(DeviceChoice::Cpu.devices().unwrap().len(), 1);
+    assert_eq!("cpu:2".parse::<DeviceChoice>().unwrap(), DeviceChoice::CpuReplicas(2));
+    assert_eq!("cpu:1".parse::<DeviceChoice>().unwrap(), DeviceChoice::Cpu);
+    assert_eq!(DeviceChoice::CpuReplicas(3).to_string(), "cpu:3");
+    assert_eq!(DeviceChoice::CpuReplicas(3).devices().unwrap().len(), 1, "one CPU device, three replicas");
+    assert_eq!(DeviceChoice::CpuReplicas(3).replicas_per_device(), 3);
+    for bad in ["cpu:0", "cpu:two", "cpu:", "cpu:100000"] {
+        assert!(bad.parse::<DeviceChoice>().is_err(), "{bad} was accepted");
+    }
     #[cfg(not(feature = "cuda"))]
     {
         let err = DeviceChoice::Cuda(vec![0]).devices().unwrap_err().to_string();
@@ -534,4 +542,123 @@ fn a_single_frame_config_with_a_depth_weight_trains_on_lidar_depth() {
     let l: serde_json::Value = serde_json::from_str(text.lines().next().unwrap()).unwrap();
     let (total, occ, depth) = (l["loss"].as_f64().unwrap(), l["loss_occ"].as_f64().unwrap(), l["loss_depth"].as_f64().unwrap());
     assert!(depth > 0.0 && occ > 0.0 && (occ + depth - total).abs() < 1e-4 * total, "{l}");
+}
+
+/// `--devices cpu:2 --batch 1` is `--batch 2`: with the batch norms synchronised across the
+/// replicas, the step's mean gradient and the running statistics are those of one net on
+/// both samples, and the replicas are handed the net's current values each step (here they
+/// start from other random weights).
+#[test]
+fn cpu_replicas_train_what_one_net_trains_on_their_samples_together() {
+    use bdc_nn::burn::module::{Module, ModuleVisitor, Param};
+    use bdc_nn::burn::optim::GradientsParams;
+    use bdc_nn::burn::tensor::{Device, Distribution, Tensor};
+    use bdc_nn::layers::{BatchNorm2d, Conv2d};
+    use bdc_nn::state_dict::{self, with_path_ids, LoadMode};
+    use bdc_occ::train::{CpuReplicas, StepLosses};
+    type Tiny = (Conv2d, BatchNorm2d);
+
+    let _turn = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let device = Device::flex().autodiff();
+    let build = || -> Tiny { with_path_ids((Conv2d::new(3, 4, 3, 2, 1, true, &device), BatchNorm2d::new(4, &device))) };
+    let net = build();
+    let values = state_dict::collect(&net);
+    let copy = || state_dict::load(build(), &values, LoadMode::Strict, &device).unwrap().0;
+    let x = Tensor::<4>::random([2, 3, 7, 9], Distribution::Normal(0.5, 2.0), &device);
+    let upstream = Tensor::<4>::random([2, 4, 4, 5], Distribution::Normal(0.0, 1.0), &device);
+    // The mean over the batch of each sample's weighted sum, as the occupancy loss is a mean.
+    let loss = |m: &Tiny, x: Tensor<4>, up: Tensor<4>| {
+        let b = x.dims()[0] as f64;
+        let l = (m.1.forward(m.0.forward(x)) * up).sum() / b;
+        (StepLosses { loss: l.clone().into_scalar::<f32>() as f64, loss_occ: 0.0, loss_depth: None }, l)
+    };
+
+    /// Every float tensor's values in visit order (parameters, then the running statistics).
+    struct Values(Vec<Vec<f32>>);
+    impl ModuleVisitor for Values {
+        fn visit_float<const D: usize>(&mut self, p: &Param<Tensor<D>>) {
+            self.0.push(p.val().into_data().convert::<f32>().try_to_vec::<f32>().unwrap());
+        }
+    }
+    struct Grads<'a>(&'a GradientsParams, Vec<Vec<f32>>);
+    impl ModuleVisitor for Grads<'_> {
+        fn visit_float<const D: usize>(&mut self, p: &Param<Tensor<D>>) {
+            if let Some(g) = self.0.get::<D>(p.id) {
+                self.1.push(g.into_data().convert::<f32>().try_to_vec::<f32>().unwrap());
+            }
+        }
+    }
+    let grads_of = |m: &Tiny, g: &GradientsParams| {
+        let mut v = Grads(g, Vec::new());
+        m.visit(&mut v);
+        v.1
+    };
+    let values_of = |m: &Tiny| {
+        let mut v = Values(Vec::new());
+        m.visit(&mut v);
+        v.0
+    };
+    let close = |got: &[f32], want: &[f32], what: &str| {
+        let scale = want.iter().fold(1e-3f32, |m, v| m.max(v.abs()));
+        let diff = got.iter().zip(want).fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+        assert!(diff <= 2e-5 * scale, "{what}: {got:?} against {want:?}");
+    };
+
+    // One net on both samples.
+    let together = copy();
+    let (_, l) = loss(&together, x.clone(), upstream.clone());
+    let want_grads = grads_of(&together, &GradientsParams::from_grads(l.backward(), &together));
+    let want_stats = values_of(&together);
+
+    let mut replicas = CpuReplicas::from_replicas(vec![build()]);
+    assert_eq!(replicas.count(), 2);
+    let before = values_of(&net);
+    let sample = |t: &Tensor<4>, r: usize| t.clone().slice([r..r + 1]);
+    let (step, grads) = replicas.step(&net, |m, r| Ok(loss(m, sample(&x, r), sample(&upstream, r)))).unwrap();
+    let mean = grads_of(&net, &grads);
+    assert_eq!(mean.len(), 4, "conv weight and bias, batch-norm weight and bias");
+    for (i, g) in mean.iter().enumerate() {
+        close(g, &want_grads[i], &format!("gradient {i}"));
+    }
+    assert!(step.loss.is_finite());
+
+    let net = replicas.average_running_statistics(net);
+    let after = values_of(&net);
+    // The parameters are untouched (the optimizer steps them later) ...
+    assert_eq!(after[..4], before[..4]);
+    // ... and running mean, running var and the batch count are the batch's.
+    for i in 4..after.len() {
+        close(&after[i], &want_stats[i], &format!("running statistic {i}"));
+    }
+    assert_eq!(after.last().unwrap(), &vec![1.0], "one batch tracked");
+}
+
+/// A `cpu:2` run records two devices and resumes to the weights of an uninterrupted one.
+#[test]
+fn a_cpu_replica_run_records_its_devices_and_resumes_exactly() {
+    let _turn = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let (a, b) = (tmp("replicas-straight"), tmp("replicas-resumed"));
+    let replicated = |out: &Path, epochs: usize, resume: bool| {
+        let mut o = options(out);
+        o.batch = 1;
+        o.devices = "cpu:2".parse().unwrap();
+        o.epochs = epochs;
+        o.resume = resume;
+        train(&o).unwrap()
+    };
+    let straight = replicated(&a, 2, false);
+    assert_eq!(straight.len(), 2, "two samples, two replicas of batch 1: one step per epoch");
+    let first = replicated(&b, 1, false);
+    let second = replicated(&b, 2, true);
+    assert_eq!(straight, [first, second].concat());
+    assert_same_weights(&a, &b);
+    let state: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(a.join("epoch_0002/state.json")).unwrap()).unwrap();
+    assert_eq!((state["devices"].as_u64(), state["total_batch"].as_u64()), (Some(2), Some(2)));
+    // Resuming with another replica count is refused by name.
+    let mut o = options(&b);
+    o.batch = 1;
+    o.epochs = 3;
+    o.resume = true;
+    let err = train(&o).unwrap_err().to_string();
+    assert!(err.contains("--devices"), "{err}");
 }

@@ -9,6 +9,9 @@ use burn::tensor::module::{batch_norm, batch_norm_train};
 use burn::tensor::{Device, Tensor};
 
 pub const BN_EPS: f64 = 1e-5;
+/// The field names of the running statistics: buffers, not optimizer targets (what a
+/// data-parallel step averages across replicas instead of differentiating).
+pub const RUNNING_STATISTICS: [&str; 3] = ["running_mean", "running_var", "num_batches_tracked"];
 pub const BN_MOMENTUM: f64 = 0.1;
 
 #[derive(Module, Debug)]
@@ -54,11 +57,33 @@ impl BatchNorm2d {
     }
 
     fn forward_train(&self, x: Tensor<4>) -> Tensor<4> {
+        if let Some(sync) = super::sync_batch_norm::current() {
+            return self.forward_train_synchronised(x, sync);
+        }
         let [b, _, h, w] = x.dims();
         let n = (b * h * w) as f64;
         let out = batch_norm_train(x, self.weight.val(), self.bias.val(), BN_EPS);
         let unbiased = out.variance.detach() * (n / (n - 1.0).max(1.0));
-        let mean = out.mean.detach();
+        self.update_running_statistics(out.mean.detach(), unbiased);
+        out.output
+    }
+
+    /// Inside a CPU replica group: the statistics of every replica's samples
+    /// (`sync_batch_norm`), the same running statistics on every replica.
+    fn forward_train_synchronised(&self, x: Tensor<4>, sync: super::sync_batch_norm::SyncHandle) -> Tensor<4> {
+        let (mean, var, n) = super::sync_batch_norm::global_statistics(&x, &sync);
+        let device = x.device();
+        let c = mean.len();
+        let unbiased: Vec<f32> = var.iter().map(|v| v * (n as f32 / (n as f32 - 1.0).max(1.0))).collect();
+        let out = super::sync_batch_norm::sync_batch_norm(x, self.weight.val(), self.bias.val(), &mean, &var, n, BN_EPS, sync);
+        self.update_running_statistics(
+            Tensor::from_data(burn::tensor::TensorData::new(mean, [c]), &device),
+            Tensor::from_data(burn::tensor::TensorData::new(unbiased, [c]), &device),
+        );
+        out
+    }
+
+    fn update_running_statistics(&self, mean: Tensor<1>, unbiased: Tensor<1>) {
         let rm = self.running_mean.value_sync();
         let rv = self.running_var.value_sync();
         let nb = self.num_batches_tracked.value_sync();
@@ -68,6 +93,5 @@ impl BatchNorm2d {
         // burn keeps updates per thread until a sync; fold ours in now so that a visitor (state
         // dict, checkpoint) sees the stats of this step.
         let _ = (self.running_mean.value_sync(), self.running_var.value_sync(), self.num_batches_tracked.value_sync());
-        out.output
     }
 }

@@ -1,6 +1,6 @@
 //! Binary-weight convolution (`HardBinaryConv` / BiMatting's `BiConv2d`, spec §1.1).
+use super::gemm_conv::conv2d_train as conv2d;
 use burn::module::{Module, Param};
-use burn::tensor::module::conv2d;
 use burn::tensor::ops::ConvOptions;
 use burn::tensor::{Device, Distribution, Tensor};
 

@@ -1,6 +1,6 @@
 //! Full-precision `nn.Conv2d` with PyTorch's key names (`weight`, optional `bias`).
+use super::gemm_conv::conv2d_train as conv2d;
 use burn::module::{Module, Param};
-use burn::tensor::module::conv2d;
 use burn::tensor::ops::ConvOptions;
 use burn::tensor::{Device, Distribution, Tensor};
 

@@ -3,9 +3,11 @@ pub mod act_binarizer;
 pub mod batch_norm;
 pub mod binary_conv;
 pub mod conv;
+pub mod gemm_conv;
 pub mod learnable_bias;
 pub mod ops;
 pub mod rprelu;
+pub mod sync_batch_norm;
 
 pub use act_binarizer::{ActBinarizer, ActBinarizerKind};
 pub use batch_norm::BatchNorm2d;

@@ -1,0 +1,139 @@
+//! `conv2d_train` (the GEMM weight gradient, `layers/gemm_conv.rs`) against burn's own
+//! `conv2d` on random shapes: the forward bit for bit, the input and weight gradients (and
+//! the bias's) within float rounding, for odd sizes, strides 1–3, paddings 0–3 and kernels
+//! larger than the padded input's border.
+use bdc_nn::burn::tensor::module::conv2d;
+use bdc_nn::burn::tensor::ops::ConvOptions;
+use bdc_nn::burn::tensor::{Device, Tensor, TensorData};
+use bdc_nn::layers::gemm_conv::conv2d_train;
+
+/// A small xorshift generator: the cases are the same on every run.
+struct Rng(u64);
+
+impl Rng {
+    fn next(&mut self) -> u64 {
+        self.0 ^= self.0 << 13;
+        self.0 ^= self.0 >> 7;
+        self.0 ^= self.0 << 17;
+        self.0
+    }
+    fn below(&mut self, n: usize) -> usize {
+        (self.next() % n as u64) as usize
+    }
+    fn uniform(&mut self) -> f32 {
+        (self.next() >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0
+    }
+    fn tensor<const D: usize>(&mut self, shape: [usize; D], device: &Device) -> Tensor<D> {
+        let n = shape.iter().product();
+        let data: Vec<f32> = (0..n).map(|_| self.uniform()).collect();
+        Tensor::from_data(TensorData::new(data, shape), device)
+    }
+}
+
+fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data().convert::<f32>().try_into_vec::<f32>().unwrap()
+}
+
+/// Largest |a − b| relative to the largest |b| (gradients are sums of many products).
+fn relative_difference(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    let scale = b.iter().fold(0f32, |m, v| m.max(v.abs())).max(1e-6);
+    a.iter().zip(b).fold(0f32, |m, (x, y)| m.max((x - y).abs())) / scale
+}
+
+struct Case {
+    n: usize,
+    ci: usize,
+    co: usize,
+    h: usize,
+    w: usize,
+    k: usize,
+    stride: usize,
+    padding: usize,
+    bias: bool,
+}
+
+/// Output, input gradient, weight gradient and bias gradient of `sum(conv(x, w) · upstream)`.
+fn run(case: &Case, seed: u64, ours: bool) -> [Vec<f32>; 4] {
+    let device = Device::flex().autodiff();
+    let mut rng = Rng(seed);
+    let x = rng.tensor([case.n, case.ci, case.h, case.w], &device).require_grad();
+    let weight = rng.tensor([case.co, case.ci, case.k, case.k], &device).require_grad();
+    let bias = case.bias.then(|| rng.tensor([case.co], &device).require_grad());
+    let options = ConvOptions::new([case.stride; 2], [case.padding; 2], [1, 1], 1);
+    let y = if ours {
+        conv2d_train(x.clone(), weight.clone(), bias.clone(), options)
+    } else {
+        conv2d(x.clone(), weight.clone(), bias.clone(), options)
+    };
+    let upstream = rng.tensor(y.dims(), &device);
+    let grads = (y.clone() * upstream).sum().backward();
+    [
+        values(y),
+        values(x.grad(&grads).unwrap()),
+        values(weight.grad(&grads).unwrap()),
+        bias.map(|b| values(b.grad(&grads).unwrap())).unwrap_or_default(),
+    ]
+}
+
+#[test]
+fn the_gemm_weight_gradient_equals_burns_on_random_shapes() {
+    let mut rng = Rng(0x5eed_c0ff_ee12_3457);
+    let mut cases = vec![
+        // The demo's shapes: the image stem (7 × 7, stride 2), a 3 × 3 block, a 1 × 1 lateral.
+        Case { n: 3, ci: 3, co: 8, h: 16, w: 44, k: 7, stride: 2, padding: 3, bias: false },
+        Case { n: 2, ci: 16, co: 16, h: 9, w: 11, k: 3, stride: 1, padding: 1, bias: false },
+        Case { n: 2, ci: 5, co: 7, h: 6, w: 6, k: 1, stride: 1, padding: 0, bias: true },
+        // The kernel covers the whole padded input: one output position.
+        Case { n: 1, ci: 2, co: 3, h: 3, w: 4, k: 5, stride: 1, padding: 1, bias: false },
+    ];
+    for _ in 0..16 {
+        let k = [1, 2, 3, 5][rng.below(4)];
+        let padding = rng.below(4).min(k);
+        let stride = 1 + rng.below(3);
+        let h = k.saturating_sub(2 * padding).max(1) + rng.below(9);
+        let w = k.saturating_sub(2 * padding).max(1) + rng.below(9);
+        cases.push(Case {
+            n: 1 + rng.below(3),
+            ci: 1 + rng.below(7),
+            co: 1 + rng.below(9),
+            h,
+            w,
+            k,
+            stride,
+            padding,
+            bias: rng.below(2) == 1,
+        });
+    }
+    for (i, case) in cases.iter().enumerate() {
+        let seed = 1000 + i as u64;
+        let ours = run(case, seed, true);
+        let burns = run(case, seed, false);
+        let what = format!(
+            "case {i} (n {} ci {} co {} {}×{} k {} stride {} padding {})",
+            case.n, case.ci, case.co, case.h, case.w, case.k, case.stride, case.padding
+        );
+        if case.bias {
+            // The bias is added after the convolution rather than inside it.
+            assert!(relative_difference(&ours[0], &burns[0]) < 1e-6, "{what}: output");
+        } else {
+            assert_eq!(ours[0], burns[0], "{what}: the forward must be burn's, bit for bit");
+        }
+        assert_eq!(ours[1], burns[1], "{what}: the input gradient must be burn's, bit for bit");
+        let dw = relative_difference(&ours[2], &burns[2]);
+        assert!(dw < 1e-5, "{what}: weight gradient differs by {dw:e} of its largest entry");
+        if case.bias {
+            assert!(relative_difference(&ours[3], &burns[3]) < 1e-5, "{what}: bias gradient");
+        }
+    }
+}
+
+#[test]
+fn without_autodiff_it_is_burns_conv() {
+    let device = Device::flex();
+    let mut rng = Rng(77);
+    let x = rng.tensor([2, 3, 7, 9], &device);
+    let weight = rng.tensor([4, 3, 3, 3], &device);
+    let options = ConvOptions::new([2, 2], [1, 1], [1, 1], 1);
+    assert_eq!(values(conv2d_train(x.clone(), weight.clone(), None, options.clone())), values(conv2d(x, weight, None, options)));
+}
