@@ -49,14 +49,13 @@ pub const DEMO_4D_SCENES: usize = 20;
 pub const DEMO_4D_SAMPLES_PER_SCENE: usize = 8;
 
 /// Training epochs over the demo world's train scenes (fixed rather than timed, so that a
-/// seed gives one result on any machine), sized to the 10-minute budget on 2 cores: with the
-/// GEMM weight gradient and two synchronised CPU replicas an epoch takes about half as long as
-/// before, so 16 epochs instead of 11 (BENCHMARKS.md, "A demo that sees objects").
-pub const DEMO_EPOCHS: usize = 16;
+/// seed gives one result on any machine), sized to the 10-minute budget on 2 cores. The GEMM
+/// weight gradient made an epoch ~1.7× faster, not enough for the 14 epochs that reach 24–25
+/// held-out; two CPU replicas (`--devices cpu:2`) would be, but trained worse even with their
+/// batch norms synchronised (BENCHMARKS.md, "Training throughput"), so the demo keeps one
+/// replica of 2 and 11 epochs.
+pub const DEMO_EPOCHS: usize = 11;
 pub const DEMO_4D_EPOCHS: usize = 6;
-/// The single-frame demo's CPU replicas and the samples each takes per step.
-pub const DEMO_REPLICAS: usize = 2;
-pub const DEMO_REPLICAS_BATCH: usize = 1;
 
 pub struct DemoOptions {
     pub out: std::path::PathBuf,
@@ -101,17 +100,7 @@ pub fn demo(o: &DemoOptions) -> Result<f64> {
     let run = o.out.join(run_name);
     let mut t = TrainOptions::new(config, data.clone(), run.clone());
     t.epochs = epochs;
-    // Two data-parallel CPU replicas of one sample each, their batch norms synchronised, so
-    // a total batch of 2 as before: burn runs a step's many small operations on one core, and
-    // two replicas keep both busy (BENCHMARKS.md, "Training throughput"). Two on any machine,
-    // so that a seed gives the same weights everywhere. The 4D demo keeps one replica of 2
-    // (its numbers were measured so).
-    if o.stereo {
-        t.batch = 2;
-    } else {
-        t.batch = DEMO_REPLICAS_BATCH;
-        t.devices = crate::devices::DeviceChoice::CpuReplicas(DEMO_REPLICAS);
-    }
+    t.batch = 2;
     t.lr = 2e-3;
     t.warmup_iters = 20;
     t.seed = o.seed;

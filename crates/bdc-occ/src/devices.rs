@@ -5,11 +5,12 @@
 //! training across devices is a CUDA-only mode.
 //!
 //! `cpu:N` trains N data-parallel replicas on the CPU inside one process, one thread each
-//! (`train.rs`, `CpuReplicas`), `--batch` samples each: DDP without SyncBN, as the authors'
-//! multi-GPU runs, with the gradients and the batch-norm running statistics averaged. Each
-//! replica's batch norm sees only its own samples, so `cpu:2 --batch 1` is not `cpu --batch
-//! 2`: on the demo the per-sample statistics cost 4.8 held-out mIoU (BENCHMARKS.md,
-//! "Training throughput"). It pays where a machine has more cores than one replica keeps busy.
+//! (`train.rs`, `CpuReplicas`), `--batch` samples each, the gradients averaged and the batch
+//! norms synchronised across the replicas (`bdc_nn::layers::sync_batch_norm`). Each
+//! replica's losses are still normalised over its own samples, as DDP's; on the demo
+//! `cpu:2 --batch 1` trained worse than `--batch 2` (BENCHMARKS.md, "Training
+//! throughput"), so the demo does not use it. It pays on machines with many cores, where one
+//! replica keeps only one of them busy.
 use anyhow::{bail, Result};
 use bdc_nn::burn::tensor::Device;
 use std::fmt;

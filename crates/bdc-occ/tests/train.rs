@@ -598,8 +598,10 @@ fn cpu_replicas_train_what_one_net_trains_on_their_samples_together() {
         m.visit(&mut v);
         v.0
     };
+    // Relative to the entry's largest value, with a floor: the conv bias's gradient is zero
+    // up to rounding (batch norm removes any per-channel shift), ~1e-7 on either side.
     let close = |got: &[f32], want: &[f32], what: &str| {
-        let scale = want.iter().fold(1e-3f32, |m, v| m.max(v.abs()));
+        let scale = want.iter().fold(0.1f32, |m, v| m.max(v.abs()));
         let diff = got.iter().zip(want).fold(0f32, |m, (a, b)| m.max((a - b).abs()));
         assert!(diff <= 2e-5 * scale, "{what}: {got:?} against {want:?}");
     };

@@ -1,9 +1,10 @@
 //! Batch norm synchronised across the CPU replicas of one data-parallel step (PyTorch's
 //! `SyncBatchNorm`), so that `--devices cpu:2 --batch 1` trains what `--batch 2` trains.
 //!
-//! Why: without it each replica normalises with the statistics of its own samples. On the
-//! demo that cost 4.8 held-out mIoU (BENCHMARKS.md, "Training throughput"): the BEV encoder's
-//! deepest maps are 5 × 5, so one sample gives 25 values per channel.
+//! Why: without it each replica normalises with the statistics of its own samples, and the
+//! BEV encoder's deepest maps are 5 × 5, so one sample gives 25 values per channel (on the
+//! demo, per-replica batch norm trained 4.0 held-out mIoU below one net of batch 2:
+//! BENCHMARKS.md, "Training throughput").
 //!
 //! A [`SyncGroup`] is entered by every replica's thread for the step ([`in_sync_group`]).
 //! Every batch norm then sums per-channel statistics with its peers: the forward sums Σx,
