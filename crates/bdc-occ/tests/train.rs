@@ -615,7 +615,7 @@ fn cpu_replicas_train_what_one_net_trains_on_their_samples_together() {
     let mut replicas = CpuReplicas::from_replicas(vec![build()]);
     assert_eq!(replicas.count(), 2);
     let before = values_of(&net);
-    let sample = |t: &Tensor<4>, r: usize| t.clone().slice([r..r + 1]);
+    let sample = |t: &Tensor<4>, r: usize| t.clone().narrow(0, r, 1);
     let (step, grads) = replicas.step(&net, |m, r| Ok(loss(m, sample(&x, r), sample(&upstream, r)))).unwrap();
     let mean = grads_of(&net, &grads);
     assert_eq!(mean.len(), 4, "conv weight and bias, batch-norm weight and bias");
