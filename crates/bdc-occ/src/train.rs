@@ -477,8 +477,9 @@ fn check_finite(step: &StepLosses, plan: &EpochPlan, iteration: usize, rank: usi
 /// mutex (`burn-autodiff`'s `GraphMutexClient`), and its own batch-norm running
 /// statistics: our `BatchNorm2d` folds an update in as soon as it is made, so replicas that
 /// shared one `RunningState` would see each other's updates in whatever order the threads
-/// ran. The step then averages the gradients (in replica order, so that the run stays
-/// deterministic) and the running statistics, as DDP with a mean all-reduce and no SyncBN.
+/// ran. The batch norms are synchronised across the replicas (`sync_batch_norm`), so every
+/// replica, the net included, updates its running statistics to the same, whole-batch values;
+/// the step averages the gradients, in replica order, so that the run stays deterministic.
 pub struct CpuReplicas<M> {
     extra: Vec<M>,
 }
@@ -513,13 +514,13 @@ impl<M: Module + Sync> CpuReplicas<M> {
 
     /// One data-parallel step: `loss(replica, r)` for every replica r (0 is `net`, in this
     /// thread; r ≥ 1 in a thread of its own, with the net's current values). Returns the
-    /// replicas' mean losses and mean gradients; `net`'s running statistics are left for
-    /// [`Self::average_running_statistics`].
+    /// replicas' mean losses and mean gradients; `net`'s running statistics are already the
+    /// whole batch's (its own forward updated them with the synchronised statistics).
     pub fn step<F>(&mut self, net: &M, loss: F) -> Result<(StepLosses, GradientsParams)>
     where
         F: Fn(&M, usize) -> Result<(StepLosses, Tensor<1>)> + Sync,
     {
-        let values = FloatValues::of(net, false);
+        let values = FloatValues::of(net);
         self.extra = std::mem::take(&mut self.extra).into_iter().map(|r| r.map(&mut values.copier())).collect();
         // One batch norm over all the replicas' samples (`sync_batch_norm`).
         let group = SyncGroup::new(self.count());
@@ -559,13 +560,6 @@ impl<M: Module + Sync> CpuReplicas<M> {
         };
         Ok((mean, mean_gradients(net, grads)))
     }
-
-    /// The net's batch-norm running statistics become the mean of every replica's (each
-    /// updated them from its own samples during the step).
-    pub fn average_running_statistics(&self, net: M) -> M {
-        let per_replica: Vec<FloatValues> = self.extra.iter().map(|r| FloatValues::of(r, true)).collect();
-        net.map(&mut AverageBuffers { others: &per_replica, fields: Vec::new() })
-    }
 }
 
 /// Whether the field a walk is in holds a batch-norm running statistic (names, since burn
@@ -574,31 +568,19 @@ fn in_running_statistic(fields: &[String]) -> bool {
     fields.last().is_some_and(|f| bdc_nn::layers::batch_norm::RUNNING_STATISTICS.contains(&f.as_str()))
 }
 
-/// A module's float tensors by parameter id (`buffers_only`: only the running statistics).
+/// A module's float tensors by parameter id.
 struct FloatValues(std::collections::HashMap<ParamId, Box<dyn std::any::Any + Send + Sync>>);
 
 impl FloatValues {
-    fn of<M: Module>(module: &M, buffers_only: bool) -> Self {
-        struct Collect<'a> {
-            out: &'a mut FloatValues,
-            buffers_only: bool,
-            fields: Vec<String>,
-        }
+    fn of<M: Module>(module: &M) -> Self {
+        struct Collect<'a>(&'a mut FloatValues);
         impl ModuleVisitor for Collect<'_> {
-            fn enter_module(&mut self, name: &str, _: &str) {
-                self.fields.push(name.to_string());
-            }
-            fn exit_module(&mut self, _: &str, _: &str) {
-                self.fields.pop();
-            }
             fn visit_float<const D: usize>(&mut self, p: &Param<Tensor<D>>) {
-                if !self.buffers_only || in_running_statistic(&self.fields) {
-                    self.out.0.insert(p.id, Box::new(p.val()));
-                }
+                self.0 .0.insert(p.id, Box::new(p.val()));
             }
         }
         let mut out = FloatValues(Default::default());
-        module.visit(&mut Collect { out: &mut out, buffers_only, fields: Vec::new() });
+        module.visit(&mut Collect(&mut out));
         out
     }
 
@@ -633,36 +615,6 @@ impl ModuleMapper for CopyValues<'_> {
             None => tensor,
         };
         Param::from_mapped_value(id, value, mapper)
-    }
-}
-
-struct AverageBuffers<'a> {
-    others: &'a [FloatValues],
-    fields: Vec<String>,
-}
-
-impl ModuleMapper for AverageBuffers<'_> {
-    fn enter_module(&mut self, name: &str, _: &str) {
-        self.fields.push(name.to_string());
-    }
-    fn exit_module(&mut self, _: &str, _: &str) {
-        self.fields.pop();
-    }
-    fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
-        let (id, tensor, mapper) = param.consume();
-        if !in_running_statistic(&self.fields) {
-            return Param::from_mapped_value(id, tensor, mapper);
-        }
-        let mut sum = tensor.clone();
-        let mut n = 1usize;
-        for other in self.others {
-            if let Some(v) = other.get::<D>(&id) {
-                sum = sum + v.clone();
-                n += 1;
-            }
-        }
-        let mean = if n == 1 { tensor } else { (sum / n as f64).detach() };
-        Param::from_mapped_value(id, mean, mapper)
     }
 }
 
@@ -739,9 +691,6 @@ fn run_epoch(
             check_finite(&step, plan, iteration, rank, opts)?;
             (step, grads)
         };
-        if !cpu.is_empty() {
-            net = cpu.average_running_statistics(net);
-        }
         let StepLosses { loss: value, loss_occ, loss_depth } = step;
         let grad_norm = clip_global_norm(&net, &mut grads, opts.clip_norm);
         let lr = scheduled_learning_rate(opts.lr_schedule, opts.lr, iteration, plan.total_iterations, opts.warmup_iters, opts.warmup_ratio);

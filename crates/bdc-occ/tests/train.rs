@@ -624,7 +624,7 @@ fn cpu_replicas_train_what_one_net_trains_on_their_samples_together() {
     }
     assert!(step.loss.is_finite());
 
-    let net = replicas.average_running_statistics(net);
+    // The net's own forward updated its running statistics with the synchronised ones.
     let after = values_of(&net);
     // The parameters are untouched (the optimizer steps them later) ...
     assert_eq!(after[..4], before[..4]);

@@ -28,8 +28,7 @@ use burn::backend::{backend_extension, Backend, Dispatch, Flex, TensorMetadata};
 use burn::tensor::module::conv2d;
 use burn::tensor::ops::{ConvOptions, PadMode, UnfoldOptions};
 use burn::tensor::{Device, Shape, Tensor};
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Once;
+use std::sync::OnceLock;
 
 #[backend_extension(Flex, Autodiff)]
 pub trait GemmWeightGradConv: Backend {
@@ -95,25 +94,12 @@ fn weight_gradient<B: Backend>(
     B::float_reshape(summed, Shape::new([co, ci, kh, kw]))
 }
 
-/// Off: every convolution differentiates through burn's own `conv2d`. The environment
-/// variable `BDC_TRAIN_CONV=burn` turns it off at start-up, for the side-by-side timing of
-/// `scripts/train_throughput.sh`; the default is on.
-static GEMM_WEIGHT_GRADIENT: AtomicBool = AtomicBool::new(true);
-static FROM_ENVIRONMENT: Once = Once::new();
-
-/// Turns the GEMM weight gradient on or off for the whole process.
-pub fn set_gemm_weight_gradient(on: bool) {
-    FROM_ENVIRONMENT.call_once(|| {});
-    GEMM_WEIGHT_GRADIENT.store(on, Ordering::Relaxed);
-}
-
+/// `BDC_TRAIN_CONV=burn` in the environment: every convolution differentiates through
+/// burn's own `conv2d` instead (read once), for the side-by-side timing of
+/// `scripts/train_throughput.sh`.
 fn gemm_weight_gradient() -> bool {
-    FROM_ENVIRONMENT.call_once(|| {
-        if std::env::var("BDC_TRAIN_CONV").is_ok_and(|v| v == "burn") {
-            GEMM_WEIGHT_GRADIENT.store(false, Ordering::Relaxed);
-        }
-    });
-    GEMM_WEIGHT_GRADIENT.load(Ordering::Relaxed)
+    static ON: OnceLock<bool> = OnceLock::new();
+    *ON.get_or_init(|| std::env::var("BDC_TRAIN_CONV").map_or(true, |v| v != "burn"))
 }
 
 /// Whether `options` and the device take the GEMM weight-gradient path.

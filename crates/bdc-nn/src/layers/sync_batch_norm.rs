@@ -31,7 +31,6 @@ const PEER_TIMEOUT: Duration = Duration::from_secs(600);
 /// The rendezvous of `ranks` replicas: each contributes a vector, all get the sum.
 #[derive(Debug)]
 pub struct SyncGroup {
-    ranks: usize,
     state: Mutex<Round>,
     turned: Condvar,
 }
@@ -45,16 +44,7 @@ struct Round {
 
 impl SyncGroup {
     pub fn new(ranks: usize) -> Arc<Self> {
-        Arc::new(Self {
-            ranks,
-            state: Mutex::new(Round { contributions: vec![None; ranks], ..Default::default() }),
-            turned: Condvar::new(),
-        })
-    }
-
-    /// How many replicas meet.
-    pub fn ranks(&self) -> usize {
-        self.ranks
+        Arc::new(Self { state: Mutex::new(Round { contributions: vec![None; ranks], ..Default::default() }), turned: Condvar::new() })
     }
 
     /// The element-wise sum over the ranks of `local`, summed in rank order.
