@@ -1,17 +1,19 @@
 //! The synthetic world reads back through the reader used for real data; broken inputs give
 //! errors that name the file; the pipeline reproduces the reference's augmentation matrices.
+#[path = "../../../test-support/scratch.rs"]
+mod scratch;
 use bdc_data::loader::{prepare, Prefetcher, PrepareOptions};
 use bdc_data::nuscenes::NuScenes;
 use bdc_data::occ3d::Occ3dLabels;
 use bdc_data::pipeline::{AugConfig, BevAug};
 use bdc_data::synth::{synthesize, Preset, SynthOptions};
 use bdc_data::DataError;
+use scratch::{scratch, shared_scratch};
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, OnceLock};
 
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("bdc-data-test-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
+fn tmp(name: &str) -> scratch::Scratch {
+    let d = scratch(name);
     std::fs::create_dir_all(&d).unwrap();
     d
 }
@@ -24,7 +26,7 @@ fn opts(seed: u64) -> SynthOptions {
 fn world() -> &'static Path {
     static DIR: OnceLock<PathBuf> = OnceLock::new();
     DIR.get_or_init(|| {
-        let d = tmp("world");
+        let d = shared_scratch("world");
         synthesize(&d, &opts(7), &|_, _| {}).unwrap();
         d
     })
@@ -215,7 +217,7 @@ fn miou_against_a_hand_computed_confusion() {
 
 /// A copy of the world's tables under a new root (images stay where they are), and a helper
 /// that rewrites one table through JSON.
-fn copy_tables(name: &str) -> PathBuf {
+fn copy_tables(name: &str) -> scratch::Scratch {
     let copy = tmp(name);
     let tables = copy.join("v1.0-synth");
     std::fs::create_dir_all(&tables).unwrap();

@@ -2,18 +2,20 @@
 //! scene start is the key sample itself, as the authors' `get_adj_info` substitutes), the key
 //! frame's augmentation on the adjacent images, frame-major geometry, and the sparse lidar
 //! depth maps of the depth loss; the synthetic world moves the ego like a car in town.
+#[path = "../../../test-support/scratch.rs"]
+mod scratch;
 use bdc_data::loader::{depth_maps, prepare, read_lidar_points, PrepareOptions};
 use bdc_data::nuscenes::NuScenes;
 use bdc_data::pipeline::AugConfig;
 use bdc_data::synth::{synthesize, Preset, SynthOptions};
+use scratch::{scratch, shared_scratch};
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
 fn world() -> &'static Path {
     static DIR: OnceLock<PathBuf> = OnceLock::new();
     DIR.get_or_init(|| {
-        let d = std::env::temp_dir().join(format!("bdc-seq-test-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&d);
+        let d = shared_scratch("world");
         synthesize(&d, &SynthOptions { preset: Preset::Tiny, scenes: 2, samples_per_scene: 3, seed: 11, val_fraction: 0.5 }, &|_, _| {})
             .unwrap();
         d
@@ -116,7 +118,7 @@ fn a_truncated_lidar_sweep_is_refused_by_name() {
     let src = info.lidar.clone().unwrap();
     assert!(!read_lidar_points(&src).unwrap().is_empty());
     let bytes = std::fs::read(&src).unwrap();
-    let bad = std::env::temp_dir().join(format!("bdc-truncated-sweep-{}.pcd.bin", std::process::id()));
+    let bad = scratch("bdc-truncated-sweep.pcd.bin");
     std::fs::write(&bad, &bytes[..bytes.len() - 7]).unwrap();
     let err = read_lidar_points(&bad).unwrap_err().to_string();
     assert!(err.contains("bdc-truncated-sweep") && err.contains("truncated"), "{err}");

@@ -38,13 +38,25 @@ pub fn class_balance_weights(classes: usize) -> Vec<f32> {
 /// `logits` (B, X, Y, Z, C); `labels` (B, X, Y, Z) class ids; `mask` (B, X, Y, Z): 0/1, or
 /// the class-balanced voxel weights.
 pub fn occupancy_loss(logits: Tensor<5>, labels: Tensor<4, Int>, mask: Tensor<4>) -> Tensor<1> {
+    let total = mask.clone().sum();
+    weighted_cross_entropy_sum(logits, labels, mask) / (total + f32::EPSILON as f64)
+}
+
+/// `occupancy_loss` with its `avg_factor` given instead of taken from `mask`: a data-parallel
+/// replica (`--devices cpu:N`) holds only part of the step's batch, and divides its part of
+/// the sum by the whole batch's `Σ m_v / N`, so that the mean of the replicas' losses is one
+/// net's loss over the whole batch.
+pub fn occupancy_loss_over(logits: Tensor<5>, labels: Tensor<4, Int>, mask: Tensor<4>, avg_factor: f64) -> Tensor<1> {
+    weighted_cross_entropy_sum(logits, labels, mask) / avg_factor
+}
+
+/// `Σ_v m_v · CE(logits_v, label_v)`.
+fn weighted_cross_entropy_sum(logits: Tensor<5>, labels: Tensor<4, Int>, mask: Tensor<4>) -> Tensor<1> {
     let [b, x, y, z, c] = logits.dims();
     let n = b * x * y * z;
     let logp = log_softmax(logits.reshape([n, c]), 1);
     let picked = logp.gather(1, labels.reshape([n, 1])).reshape([n]);
-    let m = mask.reshape([n]);
-    let total = m.clone().sum();
-    (picked.neg() * m).sum() / (total + f32::EPSILON as f64)
+    (picked.neg() * mask.reshape([n])).sum()
 }
 
 /// The depth targets of one batch (`get_downsampled_gt_depth`, fixtures-4d README §3): per
@@ -101,6 +113,12 @@ impl DepthTargets {
 /// over the foreground patches, `depth_probs` the depth net's softmax `(B·N, D, fH, fW)`;
 /// PyTorch's BCE clamps each log at −100.
 pub fn depth_loss(depth_probs: Tensor<4>, targets: &DepthTargets, weight: f64) -> Tensor<1> {
+    depth_loss_over(depth_probs, targets, weight, targets.foreground().max(1) as f64)
+}
+
+/// `depth_loss` with its divisor given (`max(1, n_fg)` of the whole batch over the replicas,
+/// see `occupancy_loss_over`).
+pub fn depth_loss_over(depth_probs: Tensor<4>, targets: &DepthTargets, weight: f64, avg_factor: f64) -> Tensor<1> {
     use burn::tensor::TensorData;
     let [bn, d, fh, fw] = depth_probs.dims();
     let device = depth_probs.device();
@@ -119,5 +137,5 @@ pub fn depth_loss(depth_probs: Tensor<4>, targets: &DepthTargets, weight: f64) -
     let log_p = p.clone().log().clamp_min(-100.0);
     let log_q = (p.neg() + 1.0).log().clamp_min(-100.0);
     let bce = (y.clone() * log_p + (y.neg() + 1.0) * log_q).neg();
-    bce.sum() * (weight / n.max(1) as f64)
+    bce.sum() * (weight / avg_factor)
 }

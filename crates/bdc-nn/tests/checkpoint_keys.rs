@@ -1,8 +1,11 @@
 //! Our module tree for the shipped configs yields exactly the state-dict keys (names, shapes,
 //! order) of the authors' real checkpoints, dumped beside the spec (`../shared/spec/keys/`, data the test reads; ARCHITECTURE.md "Spec digest" §5).
+#[path = "../../../test-support/scratch.rs"]
+mod scratch;
 use bdc_nn::burn::tensor::Device;
 use bdc_nn::net::{BevDetOcc, NetConfig};
 use bdc_nn::state_dict::{load, module_keys, LoadMode, StateDict};
+use scratch::scratch;
 use std::path::PathBuf;
 
 fn repo(rel: &str) -> PathBuf {
@@ -83,7 +86,7 @@ fn mmcv_checkpoint_loads_strictly_and_bad_ones_are_refused_clearly() {
     assert_eq!(report.unexpected, vec!["occ_head.predictor.2.weight".to_string()]);
     // Truncated checkpoint.
     let bytes = std::fs::read(bdc_nn::fixtures_root().join("net_bdc_t_ckpt.pth")).unwrap();
-    let p = std::env::temp_dir().join(format!("bdc-truncated-{}.pth", std::process::id()));
+    let p = scratch("bdc-truncated.pth");
     std::fs::write(&p, &bytes[..bytes.len() * 2 / 3]).unwrap();
     let err = StateDict::from_pth(&p).unwrap_err();
     assert!(err.to_string().contains("bdc-truncated"), "{err}");

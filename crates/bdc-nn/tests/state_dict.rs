@@ -1,8 +1,11 @@
 //! Reading, applying and saving state dicts: the authors' key names, clear errors on bad files.
+#[path = "../../../test-support/scratch.rs"]
+mod scratch;
 use bdc_nn::burn::tensor::Device;
 use bdc_nn::state_dict::{collect, load, module_keys, LoadMode, StateDict};
 use bdc_nn::units::{BdcConfig, BdcUnit};
 use bdc_nn::NnError;
+use scratch::scratch;
 use std::path::PathBuf;
 
 fn fixture(name: &str) -> PathBuf {
@@ -16,10 +19,8 @@ fn unit(with_bn: bool) -> BdcUnit {
     BdcUnit::new(&BdcConfig::v3(with_bn), 16, 16, 1, &Device::flex()).unwrap()
 }
 
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("bdc-nn-test-{}", std::process::id()));
-    std::fs::create_dir_all(&d).unwrap();
-    d.join(name)
+fn tmp(name: &str) -> scratch::Scratch {
+    scratch(name)
 }
 
 #[test]

@@ -11,7 +11,7 @@ use bdc_data::synth::world::Rng;
 use bdc_nn::burn::module::{Module, ModuleVisitor, Param, ParamId};
 use bdc_nn::burn::optim::{AdamWConfig, GradientsParams};
 use bdc_nn::burn::tensor::{Device, Int, Tensor, TensorData};
-use bdc_nn::loss::{depth_loss, occupancy_loss};
+use bdc_nn::loss::{depth_loss, depth_loss_over, occupancy_loss, occupancy_loss_over};
 use bdc_nn::net::{CameraGeometry, NetConfig, OccNet};
 use bdc_nn::state_dict::{self, LoadMode, StateDict};
 use serde::{Deserialize, Serialize};
@@ -300,16 +300,7 @@ pub fn batch_labels(samples: &[PreparedSample], class_weights: Option<&[f32]>, d
     for s in samples {
         let l = s.labels.as_ref().ok_or_else(|| anyhow!("sample {} has no labels", s.token))?;
         sem.extend(l.semantics.iter().map(|&v| v as i64));
-        match class_weights {
-            Some(w) => mask.extend(l.semantics.iter().zip(&l.mask_camera).map(|(&c, &m)| {
-                if m == 0 {
-                    0.0
-                } else {
-                    w.get(c as usize).copied().unwrap_or(0.0)
-                }
-            })),
-            None => mask.extend(l.mask_camera.iter().map(|&v| v as f32)),
-        }
+        mask.extend(l.semantics.iter().zip(&l.mask_camera).map(|(&c, &m)| voxel_weight(class_weights, c, m) as f32));
     }
     let b = samples.len();
     Ok((
@@ -435,18 +426,32 @@ pub struct StepLosses {
 
 /// Forward and masked loss of `batch` on `net`: the values, and the loss tensor to
 /// differentiate.
-fn replica_loss(net: &OccNet, batch: &[PreparedSample], device: &Device, plan: &EpochPlan) -> Result<(StepLosses, Tensor<1>)> {
+/// The forward and loss of one replica's samples. `share`: the divisors of this replica's
+/// part of a data-parallel step (`None`: the batch is the whole step).
+fn replica_loss(
+    net: &OccNet,
+    batch: &[PreparedSample],
+    device: &Device,
+    plan: &EpochPlan,
+    share: Option<&StepShare>,
+) -> Result<(StepLosses, Tensor<1>)> {
     let (x, geo) = batch_inputs(batch, device);
     let (labels, mask) = batch_labels(batch, plan.class_weights.as_deref(), device)?;
     let out = net.forward(x, &geo)?;
-    let occ = occupancy_loss(out.logits, labels, mask);
+    let occ = match share {
+        Some(s) => occupancy_loss_over(out.logits, labels, mask, s.occupancy),
+        None => occupancy_loss(out.logits, labels, mask),
+    };
     let loss_occ = occ.clone().into_scalar::<f32>() as f64;
     // The 4D model adds the SID depth loss of its key frame (`loss_depth_weight`); a
     // single-frame config may ask for the same on its linear bins.
     let (loss, loss_depth) = match (out.depth, plan.depth_weight) {
         (Some(depth), Some(weight)) => {
             let targets = batch_depth_targets(batch, net.lss())?;
-            let d = depth_loss(depth, &targets, weight);
+            let d = match share {
+                Some(s) => depth_loss_over(depth, &targets, weight, s.depth),
+                None => depth_loss(depth, &targets, weight),
+            };
             let v = d.clone().into_scalar::<f32>() as f64;
             (occ + d, Some(v))
         }
@@ -454,6 +459,45 @@ fn replica_loss(net: &OccNet, batch: &[PreparedSample], device: &Device, plan: &
     };
     let value = loss.clone().into_scalar::<f32>() as f64;
     Ok((StepLosses { loss: value, loss_occ, loss_depth }, loss))
+}
+
+/// What each CPU replica divides its part of the step's loss sums by: the whole step's
+/// `avg_factor`s (Σ of the occupancy weights over the visible voxels; `max(1, n)` of the depth
+/// loss's foreground patches) over the number of replicas. The mean of the replicas' losses,
+/// and so of their gradients, is then one net's on all the step's samples: `cpu:2 --batch 1`
+/// trains as `--batch 2`. (The authors' multi-GPU runs normalise on each GPU over its own
+/// samples, as `--devices cuda:0,cuda:1` does; CPU replicas are a way to run one batch faster.)
+struct StepShare {
+    occupancy: f64,
+    depth: f64,
+}
+
+impl StepShare {
+    fn of(chunks: &[&[PreparedSample]], plan: &EpochPlan, lss: &bdc_nn::net::lss::LssConfig) -> Result<Self> {
+        let replicas = chunks.len() as f64;
+        let mut weight = 0f64;
+        let mut foreground = 0usize;
+        for chunk in chunks {
+            for s in chunk.iter() {
+                let l = s.labels.as_ref().ok_or_else(|| anyhow!("sample {} has no labels", s.token))?;
+                weight +=
+                    l.semantics.iter().zip(&l.mask_camera).map(|(&c, &m)| voxel_weight(plan.class_weights.as_deref(), c, m)).sum::<f64>();
+            }
+            if plan.depth_weight.is_some() && chunk.iter().all(|s| s.gt_depth.is_some()) {
+                foreground += batch_depth_targets(chunk, lss)?.foreground();
+            }
+        }
+        Ok(Self { occupancy: (weight + f32::EPSILON as f64) / replicas, depth: foreground.max(1) as f64 / replicas })
+    }
+}
+
+/// A voxel's weight in the occupancy loss, as `batch_labels` builds the mask.
+fn voxel_weight(class_weights: Option<&[f32]>, class: u8, camera_mask: u8) -> f64 {
+    match class_weights {
+        Some(_) if camera_mask == 0 => 0.0,
+        Some(w) => w.get(class as usize).copied().unwrap_or(0.0) as f64,
+        None => camera_mask as f64,
+    }
 }
 
 fn check_finite(step: &StepLosses, plan: &EpochPlan, iteration: usize, rank: usize, opts: &TrainOptions) -> Result<()> {
@@ -679,7 +723,7 @@ fn run_epoch(
         let t0 = std::time::Instant::now();
         let iteration = plan.start_iteration + i;
         let (step, mut grads) = if cpu.is_empty() {
-            let (step, loss) = replica_loss(&net, &batch, device, plan)?;
+            let (step, loss) = replica_loss(&net, &batch, device, plan, None)?;
             check_finite(&step, plan, iteration, rank, opts)?;
             (step, GradientsParams::from_grads(loss.backward(), &net))
         } else {
@@ -687,7 +731,8 @@ fn run_epoch(
             if chunks.len() < cpu.count() {
                 bail!("a data-parallel step got {} samples for {} CPU replicas of --batch {}", batch.len(), cpu.count(), opts.batch);
             }
-            let (step, grads) = cpu.step(&net, |replica, r| replica_loss(replica, chunks[r], device, plan))?;
+            let share = StepShare::of(&chunks, plan, net.lss())?;
+            let (step, grads) = cpu.step(&net, |replica, r| replica_loss(replica, chunks[r], device, plan, Some(&share)))?;
             check_finite(&step, plan, iteration, rank, opts)?;
             (step, grads)
         };

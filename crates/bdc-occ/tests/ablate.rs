@@ -1,14 +1,15 @@
 //! `bdc-occ ablate`: the rows each study derives from a base config, the paired statistics, and
 //! a study killed part-way that, continued, ends with exactly the results of an uninterrupted one.
+#[path = "../../../test-support/scratch.rs"]
+mod scratch;
 use bdc_occ::ablate::{mean_sd, paired, rows, verdict, Study};
 use bdc_occ::demo::DEMO_CONFIG;
-use std::path::{Path, PathBuf};
+use scratch::scratch;
+use std::path::Path;
 use std::process::Command;
 
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("bdc-ablate-test-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    d
+fn tmp(name: &str) -> scratch::Scratch {
+    scratch(name)
 }
 
 #[test]

@@ -1,6 +1,9 @@
 //! `check-fixtures` over the golden fixtures of `../shared/fixtures`: every unit, module and
 //! gradient fixture must pass; whole networks may only be skipped, never passed by default.
+#[path = "../../../test-support/scratch.rs"]
+mod scratch;
 use bdc_occ::fixtures::{check_all, check_one, Outcome};
+use scratch::scratch;
 use std::path::{Path, PathBuf};
 
 fn fixtures_dir() -> PathBuf {
@@ -34,7 +37,7 @@ fn copy_fixture(name: &str, to: &Path) -> PathBuf {
 
 #[test]
 fn a_wrong_module_description_fails() {
-    let tmp = std::env::temp_dir().join(format!("bdc-fixture-wrong-{}", std::process::id()));
+    let tmp = scratch("wrong");
     let json = copy_fixture("bdc_unit_c16_s1_bn", &tmp);
     // Claim the unit has no BN: the state dict then has unexpected keys.
     let text = std::fs::read_to_string(&json).unwrap().replace("\"with_bn\": true", "\"with_bn\": false");
@@ -48,7 +51,7 @@ fn a_wrong_module_description_fails() {
 
 #[test]
 fn a_perturbed_reference_fails_and_a_corrupt_file_is_reported() {
-    let tmp = std::env::temp_dir().join(format!("bdc-fixture-bad-{}", std::process::id()));
+    let tmp = scratch("bad");
     let json = copy_fixture("bisrnet_unit_c8_s1_odd", &tmp);
     let pth = json.with_extension("pth");
     let mut bytes = std::fs::read(&pth).unwrap();

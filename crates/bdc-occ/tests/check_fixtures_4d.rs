@@ -2,8 +2,11 @@
 //! `BDC_FIXTURES_4D`): the three whole networks (FP, BDC-B, BDC-T) with every intermediate, the
 //! cost volume and the SID depth loss must pass in the training graph; and a description that
 //! changes what the authors' code computes (no +5 bias, linear instead of SID bins) must fail.
+#[path = "../../../test-support/scratch.rs"]
+mod scratch;
 use bdc_occ::fixtures::{check_all, check_one, Outcome};
-use std::path::{Path, PathBuf};
+use scratch::scratch;
+use std::path::PathBuf;
 
 fn dir() -> PathBuf {
     let d = bdc_nn::fixtures_4d_root();
@@ -25,19 +28,21 @@ fn every_4d_fixture_passes_in_the_training_graph() {
     }
 }
 
-fn edited_copy(name: &str, tag: &str, from: &str, to: &str) -> PathBuf {
-    let tmp = std::env::temp_dir().join(format!("bdc-4d-{tag}-{}", std::process::id()));
+/// The copy's folder (removed when the guard drops) and its edited description.
+fn edited_copy(name: &str, tag: &str, from: &str, to: &str) -> (scratch::Scratch, PathBuf) {
+    let tmp = scratch(tag);
     std::fs::create_dir_all(&tmp).unwrap();
     let d = dir();
     std::fs::copy(d.join(format!("{name}.pth")), tmp.join(format!("{name}.pth"))).unwrap();
     let text = std::fs::read_to_string(d.join(format!("{name}.json"))).unwrap();
     assert!(text.contains(from), "`{from}` not in {name}.json");
     std::fs::write(tmp.join(format!("{name}.json")), text.replace(from, to)).unwrap();
-    tmp.join(format!("{name}.json"))
+    let json = tmp.join(format!("{name}.json"));
+    (tmp, json)
 }
 
-fn fails(json: &Path, what: &str) {
-    let r = check_one(json);
+fn fails((_folder, json): (scratch::Scratch, PathBuf), what: &str) {
+    let r = check_one(&json);
     assert!(matches!(r.outcome, Outcome::Failed(..)), "{what}: must fail, got {:?}", r.outcome);
     std::fs::remove_dir_all(json.parent().unwrap()).ok();
 }
@@ -45,11 +50,11 @@ fn fails(json: &Path, what: &str) {
 #[test]
 fn changing_what_the_authors_compute_fails() {
     // Without the +5 on exactly-zero warped samples the cost volume differs.
-    fails(&edited_copy("stereo_cost_volume", "nobias", "\"bias\": 5.0", "\"bias\": 0.0"), "cost volume without its bias");
+    fails(edited_copy("stereo_cost_volume", "nobias", "\"bias\": 5.0", "\"bias\": 0.0"), "cost volume without its bias");
     // Linear depth bins instead of SID move every frustum point and the depth net's input.
-    fails(&edited_copy("net4d_fp_flashocc", "nosid", "\"sid\": true", "\"sid\": false"), "a 4D network with linear bins");
+    fails(edited_copy("net4d_fp_flashocc", "nosid", "\"sid\": true", "\"sid\": false"), "a 4D network with linear bins");
     // The depth loss with linear bins labels other bins.
-    fails(&edited_copy("depth_loss_sid", "lin", "\"sid\": true", "\"sid\": false"), "the depth loss with linear bins");
+    fails(edited_copy("depth_loss_sid", "lin", "\"sid\": true", "\"sid\": false"), "the depth loss with linear bins");
 }
 
 #[test]

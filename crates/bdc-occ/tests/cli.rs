@@ -1,13 +1,14 @@
 //! The command as a hostile user drives it: outputs never land on inputs or on existing files
 //! unasked, absurd thread counts and corrupt model files give one-line errors (never a panic
 //! message or a backtrace), and a config typo is named with its correction.
+#[path = "../../../test-support/scratch.rs"]
+mod scratch;
+use scratch::scratch;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("bdc-cli-test-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    d
+fn tmp(name: &str) -> scratch::Scratch {
+    scratch(name)
 }
 
 fn bdc(args: &[&str]) -> Output {

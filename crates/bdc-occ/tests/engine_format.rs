@@ -1,10 +1,13 @@
 //! The deploy file: a lowered fixture network survives the round trip unchanged; truncated,
 //! corrupted and wrong-version files are refused with clear errors; and random mutations of
 //! the payload (past the checksum) never panic the parser.
+#[path = "../../../test-support/scratch.rs"]
+mod scratch;
 use bdc_engine::format::{self, FormatError};
 use bdc_nn::burn::tensor::Device;
 use bdc_nn::net::{BevDetOcc, NetConfig};
 use bdc_nn::state_dict::{LoadMode, StateDict};
+use scratch::scratch;
 use std::path::PathBuf;
 
 fn fixtures_dir() -> PathBuf {
@@ -53,7 +56,7 @@ fn round_trip_and_refusals() {
     m[0] = b'X';
     assert!(matches!(format::from_bytes(&m).unwrap_err(), FormatError::Magic));
     // Files on disk: saved atomically, loaded back; a missing file names its path.
-    let dir = std::env::temp_dir().join(format!("bdc-format-{}", std::process::id()));
+    let dir = scratch("format");
     std::fs::create_dir_all(&dir).unwrap();
     let path = dir.join("model.bdc");
     format::save(&lowered("net_bdc_b"), "x", &path).unwrap();

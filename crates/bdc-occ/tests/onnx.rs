@@ -4,10 +4,13 @@
 //! binarized: the same argmax but for near-ties); the command's files (`--check`) hold the
 //! sample's input and our logits; the metadata names the calibration and every binary conv;
 //! what cannot be exported is refused with the reason.
+#[path = "../../../test-support/scratch.rs"]
+mod scratch;
 use bdc_nn::burn::tensor::{Device, Tensor, TensorData};
 use bdc_nn::net::{BevDetOcc, NetConfig};
 use bdc_nn::state_dict::StateDict;
 use bdc_occ::onnx;
+use scratch::scratch;
 use std::path::{Path, PathBuf};
 use tract_onnx::prelude::*;
 
@@ -110,9 +113,8 @@ fn every_config_exports_and_tract_gives_our_logits() {
     assert!(float_seen >= 2 && binary_seen >= 11, "float {float_seen}, binarized {binary_seen}");
 }
 
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("bdc-onnx-test-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
+fn tmp(name: &str) -> scratch::Scratch {
+    let d = scratch(name);
     std::fs::create_dir_all(&d).unwrap();
     d
 }

@@ -2,6 +2,8 @@
 //! previous frame's image features, and gives the same logits, bit for bit, as the authors'
 //! three-frame forward of that sample (from the third step on; the first step equals the
 //! forward of a scene's first sample, which is its own previous frame).
+#[path = "../../../test-support/scratch.rs"]
+mod scratch;
 use bdc_data::loader::{prepare, PrepareOptions};
 use bdc_data::nuscenes::NuScenes;
 use bdc_data::pipeline::AugConfig;
@@ -10,12 +12,12 @@ use bdc_engine::stereo_net::StereoStream;
 use bdc_engine::{Isa, Tensor};
 use bdc_nn::burn::tensor::Device;
 use bdc_nn::net::{BevStereo4DOcc, CameraGeometry, NetConfig, StereoGeometry};
+use scratch::scratch;
 use std::path::PathBuf;
 
 #[test]
 fn a_stream_step_equals_the_three_frame_forward() {
-    let root = std::env::temp_dir().join(format!("bdc-stream-test-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&root);
+    let root = scratch("world");
     synthesize(&root, &SynthOptions { preset: Preset::Tiny, scenes: 1, samples_per_scene: 4, seed: 3, val_fraction: 0.0 }, &|_, _| {})
         .unwrap();
     let ns = NuScenes::open(&root, &NuScenes::detect_version(&root).unwrap()).unwrap();

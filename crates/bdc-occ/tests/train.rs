@@ -2,23 +2,24 @@
 //! failure at every step of an epoch's commit), the run folder is never overwritten unasked,
 //! the metric of `eval` is the Occ3D metric on the saved predictions, and a corrupt checkpoint
 //! is refused.
+#[path = "../../../test-support/scratch.rs"]
+mod scratch;
 use bdc_data::synth::{synthesize, Preset, SynthOptions};
 use bdc_occ::eval::{evaluate, ModelSource};
 use bdc_occ::train::{train, TrainOptions};
+use scratch::{scratch, shared_scratch};
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("bdc-train-test-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    d
+fn tmp(name: &str) -> scratch::Scratch {
+    scratch(name)
 }
 
 /// Two scenes of two samples: one train scene (one batch of 2), one val scene.
 fn world() -> &'static Path {
     static DIR: OnceLock<PathBuf> = OnceLock::new();
     DIR.get_or_init(|| {
-        let d = tmp("world");
+        let d = shared_scratch("world");
         synthesize(&d, &SynthOptions { preset: Preset::Tiny, scenes: 2, samples_per_scene: 2, seed: 5, val_fraction: 0.5 }, &|_, _| {})
             .unwrap();
         d
@@ -663,4 +664,61 @@ fn a_cpu_replica_run_records_its_devices_and_resumes_exactly() {
     o.resume = true;
     let err = train(&o).unwrap_err().to_string();
     assert!(err.contains("--devices"), "{err}");
+}
+
+/// The whole network's step, not only a conv and a batch norm: `--devices cpu:2 --batch 1`
+/// takes the step that `--batch 2` takes on the same two samples, from the same weights — the
+/// same loss and gradient norm (each replica divides its part of the loss by the whole batch's
+/// normaliser), and the same running statistics (synchronised batch norms). On the demo's
+/// float twin: in a binarized net the two summation orders of the batch statistics flip the
+/// sign of an activation here and there (a 1e-7 difference at a zero crossing), and the nets
+/// then part by far more than rounding.
+#[test]
+fn two_cpu_replicas_of_one_take_the_step_of_one_batch_of_two() {
+    let _turn = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let (a, b, config) = (tmp("one-batch-of-two"), tmp("two-replicas-of-one"), tmp("float-demo.toml"));
+    let demo = std::fs::read_to_string(PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../configs/demo-bdc-t.toml")).unwrap();
+    let float = demo
+        .replace("\"Binary_CustomFPN_BDC\"", "\"CustomFPN\"")
+        .replace("\"BinaryResNetBDCDown\"", "\"CustomResNet\"")
+        .replace("\"Binary_FPN_LSS_BDC_Up\"", "\"FPN_LSS\"")
+        .replace("\"BEVOCCHead2DBDC\"", "\"BEVOCCHead2D\"")
+        .lines()
+        .filter(|l| !l.starts_with("with_bn"))
+        .collect::<Vec<_>>()
+        .join("\n");
+    assert_ne!(float, demo);
+    std::fs::write(&config, float).unwrap();
+    let run = |out: &Path, batch: usize, devices: &str| {
+        let mut o = options(out);
+        o.config = Some(config.to_path_buf());
+        o.epochs = 1;
+        o.batch = batch;
+        o.devices = devices.parse().unwrap();
+        train(&o).unwrap();
+    };
+    run(&a, 2, "cpu");
+    run(&b, 1, "cpu:2");
+    let step = |run: &Path| -> serde_json::Value {
+        let text = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
+        let lines: Vec<&str> = text.lines().collect();
+        assert_eq!(lines.len(), 1, "one step: {text}");
+        serde_json::from_str(lines[0]).unwrap()
+    };
+    let (sa, sb) = (step(&a), step(&b));
+    for key in ["loss", "loss_occ", "loss_depth", "grad_norm"] {
+        let (x, y) = (sa[key].as_f64().unwrap(), sb[key].as_f64().unwrap());
+        assert!((x - y).abs() <= 1e-5 * x.abs(), "{key}: batch of 2 {x}, two replicas {y}");
+    }
+    let wa = bdc_nn::state_dict::StateDict::from_safetensors(&ModelSource::run(&a, false).unwrap().checkpoint).unwrap();
+    let wb = bdc_nn::state_dict::StateDict::from_safetensors(&ModelSource::run(&b, false).unwrap().checkpoint).unwrap();
+    let mut statistics = 0;
+    for (k, ea) in wa.entries.iter().filter(|(k, _)| k.ends_with("running_mean") || k.ends_with("running_var")) {
+        let eb = wb.get(k).unwrap();
+        let scale = ea.values.iter().fold(1e-3f32, |m, v| m.max(v.abs()));
+        let diff = ea.values.iter().zip(&eb.values).fold(0f32, |m, (x, y)| m.max((x - y).abs()));
+        assert!(diff <= 1e-5 * scale, "{k}: differs by {diff} (largest {scale})");
+        statistics += 1;
+    }
+    assert!(statistics > 20, "only {statistics} running statistics");
 }
