@@ -597,8 +597,9 @@ impl VizArgs {
 /// Lower a trained model into the engine's deploy file (versioned, aligned, checksummed;
 /// binary weights as bits, BN folded): from a run (EMA weights) or a checkpoint (our
 /// safetensors or the authors' `.pth`) with its config. With `--onnx`, write the whole
-/// single-frame network as one standard ONNX graph instead (opset 17, no custom ops; binary
-/// layers as their float simulation), its view transform fixed to one sample's calibration.
+/// network (single-frame, or 4D-stereo with its three frames) as one standard ONNX graph
+/// instead (opset 17, no custom ops; binary layers as their float simulation), its view
+/// transform (and the 4D cost volume) fixed to one sample's calibration and poses.
 #[derive(clap::Args)]
 pub struct ExportArgs {
     #[command(flatten)]
@@ -617,7 +618,8 @@ pub struct ExportArgs {
     pub data: Option<PathBuf>,
     #[arg(long, default_value = "val")]
     pub split: String,
-    /// With --onnx: that sample's calibration (default: the split's first sample).
+    /// With --onnx: that sample's calibration, and for a 4D network its frames' poses
+    /// (default: the split's first sample).
     #[arg(long)]
     pub sample: Option<String>,
     /// With --onnx: write the sample's input tensor and our training graph's logits here as

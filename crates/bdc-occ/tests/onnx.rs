@@ -178,11 +178,110 @@ fn the_command_writes_a_model_and_check_files_that_agree() {
     let err = format!("{:#}", onnx::export(&src, &o2).unwrap_err());
     assert!(err.contains("no-such-token") && err.contains("val"), "{err}");
     assert!(!dir.join("b.onnx").exists());
+    // A checkpoint of another network is refused by name before anything is written.
     let stereo = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../configs/demo-bdc-t-4d.toml");
     let src4d = bdc_occ::eval::ModelSource { config: stereo, checkpoint };
     let o3 = onnx::OnnxOptions { sample: None, ..o2 };
     let err = format!("{:#}", onnx::export(&src4d, &o3).unwrap_err());
-    assert!(err.contains("4D") && err.contains("cannot be exported"), "{err}");
+    assert!(err.contains("fresh.safetensors"), "{err}");
+    assert!(!dir.join("b.onnx").exists());
+}
+
+/// `export --onnx` of a 4D network end to end: the demo's BDC-T-4D with fresh weights on a
+/// synthetic world, its `--check` files, tract on the written model.
+#[test]
+fn the_command_exports_the_4d_network_with_its_frames() {
+    use bdc_data::synth::{synthesize, Preset, SynthOptions};
+    use bdc_nn::net::BevStereo4DOcc;
+    let dir = tmp("cli-4d");
+    let world = dir.join("world");
+    synthesize(&world, &SynthOptions { preset: Preset::Tiny, scenes: 2, samples_per_scene: 3, seed: 4, val_fraction: 0.5 }, &|_, _| {})
+        .unwrap();
+    let config = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../configs/demo-bdc-t-4d.toml");
+    let cfg = NetConfig::from_file(&config).unwrap();
+    let net = BevStereo4DOcc::new(&cfg.model, &Device::flex()).unwrap();
+    let checkpoint = dir.join("fresh-4d.safetensors");
+    bdc_nn::state_dict::collect(&net).save_safetensors(&checkpoint).unwrap();
+    let src = bdc_occ::eval::ModelSource { config, checkpoint };
+    let (out, check) = (dir.join("model-4d.onnx"), dir.join("check"));
+    // The scene's last sample: its previous frames are real ones, not the sample repeated.
+    let ns = bdc_data::nuscenes::NuScenes::open(&world, &bdc_data::nuscenes::NuScenes::detect_version(&world).unwrap()).unwrap();
+    let val = ns.split_samples("val", None).unwrap();
+    let token = val.last().unwrap().clone();
+    let o =
+        onnx::OnnxOptions { data: world, split: "val".into(), sample: Some(token.clone()), out: out.clone(), check: Some(check.clone()) };
+    let report = onnx::export(&src, &o).unwrap();
+    assert_eq!(report.sample, token);
+    let (in_shape, input) = read_npy(&check.join(onnx::CHECK_INPUT));
+    let (_, ours) = read_npy(&check.join(onnx::CHECK_LOGITS));
+    assert_eq!(in_shape, vec![1, 18, 3, 64, 176]);
+    let bytes = std::fs::read(&out).unwrap();
+    let theirs = run_tract(&bytes, &input, &in_shape);
+    let (a, b) = (argmax(&ours, 18), argmax(&theirs, 18));
+    let same = a.iter().zip(&b).filter(|(x, y)| x == y).count();
+    assert!(same as f64 >= 0.999 * a.len() as f64, "{same} of {} labels agree", a.len());
+    let model: tract_onnx::pb::ModelProto = prost::Message::decode(&bytes[..]).unwrap();
+    let meta = |k: &str| model.metadata_props.iter().find(|e| e.key == k).map(|e| e.value.clone()).unwrap_or_default();
+    assert!(
+        meta("bdc_occ.calibration").contains("poses") && meta("bdc_occ.calibration").contains(&token),
+        "{}",
+        meta("bdc_occ.calibration")
+    );
+    assert!(meta("bdc_occ.input").contains("camera-major"), "{}", meta("bdc_occ.input"));
+}
+
+/// The 4D-stereo networks of the fixtures (the authors' modules' weights and inputs, batch 1,
+/// three frames of six cameras): exported for the fixture's calibration and poses (the cost
+/// volume's warp and both frames' lifts as constant gathers), tract gives our logits — float
+/// within 1e-4 of the largest, binarized the same labels but for near-ties.
+#[test]
+fn the_4d_networks_export_and_tract_gives_our_logits() {
+    use bdc_nn::net::{BevStereo4DOcc, OccNet, StereoGeometry};
+    let device = Device::flex();
+    let mut failures = Vec::new();
+    for (name, binarized) in [("net4d_fp_flashocc", false), ("net4d_bdc_b", true), ("net4d_bdc_t", true)] {
+        let root = bdc_nn::fixtures_4d_root();
+        let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(root.join(format!("{name}.json"))).unwrap()).unwrap();
+        let cfg = NetConfig::from_fixture_args(&json["args"]).unwrap();
+        let pth = root.join(format!("{name}.pth"));
+        let weights = StateDict::from_pth_key(&pth, Some("state_dict")).unwrap();
+        let inputs = StateDict::from_pth_key(&pth, Some("inputs")).unwrap();
+        let (net, _) = bdc_nn::state_dict::load(
+            BevStereo4DOcc::new(&cfg.model, &device).unwrap(),
+            &weights,
+            bdc_nn::state_dict::LoadMode::Strict,
+            &device,
+        )
+        .unwrap();
+        let imgs = inputs.get("imgs").unwrap();
+        let s = imgs.shape.clone();
+        let frame_major = bdc_occ::fixtures::geometry_from_inputs(&inputs).unwrap();
+        let geometry = StereoGeometry::from_frame_major(&frame_major, s[1] / 3).unwrap();
+        let (g, input, logits, points) = onnx::stereo::build_stereo_graph(&net, &s, &geometry).unwrap_or_else(|e| panic!("{name}: {e:#}"));
+        assert!(points > 0, "{name}: no frustum point lands in the grid");
+        assert_eq!(g.binary_convs.is_empty(), !binarized, "{name}");
+        assert!(g.nodes.iter().any(|n| n.op_type == "Gather") && g.nodes.iter().all(|n| n.domain.is_empty()), "{name}");
+        // The two frames share the image encoder's and the depth net's weights: stored once.
+        let names: std::collections::HashSet<&str> = g.initializers.iter().map(|t| t.name.as_str()).collect();
+        assert!(names.contains("img_view_transformer.depth_net.reduce_conv.0.weight"), "{name}");
+        assert!(!names.contains("img_view_transformer.depth_net.reduce_conv.0.weight_1"), "{name}: the depth net is stored twice");
+        let output_shape = logits.shape.clone();
+        let bytes = prost::Message::encode_to_vec(&onnx::model_proto(g, &input, &logits, vec![]));
+        let x = Tensor::<5>::from_data(TensorData::new(imgs.values.clone(), [s[0], s[1], s[2], s[3], s[4]]), &device);
+        let ours = OccNet::Stereo(net).forward(x, &frame_major).unwrap().logits;
+        assert_eq!(ours.dims().to_vec(), output_shape, "{name}");
+        let ours = ours.into_data().convert::<f32>().try_into_vec::<f32>().unwrap();
+        let theirs = run_tract(&bytes, &imgs.values, &s);
+        let largest = ours.iter().fold(0f32, |m, v| m.max(v.abs()));
+        let worst = ours.iter().zip(&theirs).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+        let (a, b) = (argmax(&ours, 18), argmax(&theirs, 18));
+        let same = a.iter().zip(&b).filter(|(x, y)| x == y).count();
+        eprintln!("{name}: |Δ|max {worst:.2e} of {largest:.2e}, {same} of {} labels", a.len());
+        if (!binarized && worst > 1e-4 * largest) || (same as f64) < 0.999 * a.len() as f64 {
+            failures.push(format!("{name}: |Δ|max {worst:.2e} of {largest:.2e}, {same} of {} labels agree", a.len()));
+        }
+    }
+    assert!(failures.is_empty(), "{}", failures.join("\n"));
 }
 
 /// One unit of each family, alone, with fresh weights: the exported nodes compute what the

@@ -180,14 +180,8 @@ impl BevStereo4DOcc {
             return Err(NnError::Config(format!("camera geometry does not match {b} samples × {FRAMES} frames × {n} cameras")));
         }
         let device = imgs.device();
-        let keys = geometry.key_ego2globals();
+        let FramePoses { keys, sensor2keyegos: s2k, curr2adjsensor: c2a } = FramePoses::of(geometry)?;
         let geo_err = |e: geometry::GeometryError| NnError::Config(e.to_string());
-        let s2k: Vec<_> =
-            geometry.frames.iter().map(|g| geometry::sensor2keyegos(g, &keys)).collect::<std::result::Result<_, _>>().map_err(geo_err)?;
-        let c2a: Vec<_> = (0..FRAMES - 1)
-            .map(|f| geometry::curr2adjsensor(&geometry.frames[f], &geometry.frames[f + 1]))
-            .collect::<std::result::Result<_, _>>()
-            .map_err(geo_err)?;
         let frame_imgs = |f: usize| {
             imgs.clone().reshape([b, n, FRAMES, c, h, w]).slice([0..b, 0..n, f..f + 1, 0..c, 0..h, 0..w]).reshape([b * n, c, h, w])
         };
@@ -202,7 +196,7 @@ impl BevStereo4DOcc {
             let stereo_feat = feats[0].clone();
             let neck = self.img_neck.forward(feats[1..].to_vec());
             // The camera vector of every frame uses the key frame's sensor→key-ego.
-            let mlp: Vec<f32> = geometry::mlp_input(&geometry.frames[f], &s2k[0]).into_iter().flatten().flatten().collect();
+            let mlp = camera_vectors(&geometry.frames[f], &s2k[0]);
             let mlp_input = Tensor::<2>::from_data(TensorData::new(mlp, [b * n, MLP_INPUT]), &device);
             let cost_volume = self.cost_volume(&geometry.frames[f], &c2a[f], &depths, prev_stereo.clone(), stereo_feat.clone())?;
             let dn = self.img_view_transformer.depth_net.forward(neck.clone(), mlp_input.clone(), cost_volume.clone());
@@ -249,14 +243,50 @@ impl BevStereo4DOcc {
     fn cost_volume(&self, geo: &CameraGeometry, k2s: &[Vec<Mat4>], depths: &[f64], prev: Tensor<4>, curr: Tensor<4>) -> Result<Tensor<4>> {
         let [bn, ch, sh, sw] = curr.dims();
         let device = curr.device();
-        let calib = StereoCalibration { k2s, intrins: &geo.intrins, post_rots: &geo.post_rots, post_trans: &geo.post_trans };
-        let frustum = stereo::frustum(depths, self.lss.input_size, sh, sw);
         let err = |e: stereo::StereoError| NnError::Config(e.to_string());
-        let plan = StereoPlan::new(&calib, &frustum, depths.len(), sh, sw).map_err(err)?;
+        let plan = self.stereo_plan(geo, k2s, depths, sh, sw)?;
         let host = |t: Tensor<4>| {
             t.into_data().convert::<f32>().try_into_vec::<f32>().map_err(|e| NnError::Config(format!("stereo feature: {e:?}")))
         };
         let cv = stereo::cost_volume(&plan, &host(prev)?, &host(curr)?, ch, self.stereo_bias, false).map_err(err)?;
         Ok(Tensor::<4>::from_data(TensorData::new(cv.cost_volume, [bn, depths.len(), sh, sw]), &device))
     }
+
+    /// The bilinear taps of frame `geo`'s cost volume on its `sh × sw` stereo map: they depend
+    /// on the calibration and the poses only (the ONNX export holds them as constants).
+    pub fn stereo_plan(&self, geo: &CameraGeometry, k2s: &[Vec<Mat4>], depths: &[f64], sh: usize, sw: usize) -> Result<StereoPlan> {
+        let calib = StereoCalibration { k2s, intrins: &geo.intrins, post_rots: &geo.post_rots, post_trans: &geo.post_trans };
+        let frustum = stereo::frustum(depths, self.lss.input_size, sh, sw);
+        StereoPlan::new(&calib, &frustum, depths.len(), sh, sw).map_err(|e| NnError::Config(e.to_string()))
+    }
+}
+
+/// The poses a forward pass derives from the calibration.
+pub struct FramePoses {
+    /// The key frame's ego→global, per sample.
+    pub keys: Vec<Mat4>,
+    /// `[frame][b][n]`: every frame's sensor→key-ego.
+    pub sensor2keyegos: Vec<Vec<Vec<Mat4>>>,
+    /// `[frame 0 or 1][b][n]`: the frame's camera → the same camera of the next older frame.
+    pub curr2adjsensor: Vec<Vec<Vec<Mat4>>>,
+}
+
+impl FramePoses {
+    pub fn of(geometry: &StereoGeometry) -> Result<Self> {
+        let keys = geometry.key_ego2globals();
+        let geo_err = |e: geometry::GeometryError| NnError::Config(e.to_string());
+        let sensor2keyegos: Vec<_> =
+            geometry.frames.iter().map(|g| geometry::sensor2keyegos(g, &keys)).collect::<std::result::Result<_, _>>().map_err(geo_err)?;
+        let curr2adjsensor: Vec<_> = (0..FRAMES - 1)
+            .map(|f| geometry::curr2adjsensor(&geometry.frames[f], &geometry.frames[f + 1]))
+            .collect::<std::result::Result<_, _>>()
+            .map_err(geo_err)?;
+        Ok(Self { keys, sensor2keyegos, curr2adjsensor })
+    }
+}
+
+/// The depth net's camera vectors of one frame, `(B·N) × 27` row-major; every frame uses the
+/// key frame's sensor→key-ego `key_s2k`.
+pub fn camera_vectors(frame: &CameraGeometry, key_s2k: &[Vec<Mat4>]) -> Vec<f32> {
+    geometry::mlp_input(frame, key_s2k).into_iter().flatten().flatten().collect()
 }

@@ -417,7 +417,7 @@ impl Emit for AnyModule {
     }
 }
 
-fn conv_or_norm(layers: &[ConvOrNorm], g: &mut Graph, p: &str, x: &V) -> Result<V> {
+pub(crate) fn conv_or_norm(layers: &[ConvOrNorm], g: &mut Graph, p: &str, x: &V) -> Result<V> {
     let mut h = x.clone();
     for (i, l) in layers.iter().enumerate() {
         let lp = key(p, &i.to_string());
@@ -450,8 +450,8 @@ impl Emit for ResBlock {
     }
 }
 
-/// `ResNetLayout::forward`: the stem, then the stages up to the last requested one.
-fn resnet<B: Module + Emit>(r: &ResNetLayout<B>, g: &mut Graph, p: &str, x: &V) -> Result<Vec<V>> {
+/// `ResNetLayout::forward_stages`: the stem, then the stages up to the last of `indices`.
+fn resnet<B: Module + Emit>(r: &ResNetLayout<B>, g: &mut Graph, p: &str, x: &V, indices: &[usize]) -> Result<Vec<V>> {
     let h = r.conv1.emit(g, &key(p, "conv1"), x)?;
     let h = r.bn1.emit(g, &key(p, "bn1"), &h)?;
     let h = g.relu(&h);
@@ -461,10 +461,10 @@ fn resnet<B: Module + Emit>(r: &ResNetLayout<B>, g: &mut Graph, p: &str, x: &V) 
         for (i, b) in stage.iter().enumerate() {
             h = b.emit(g, &key(p, &format!("layer{}.{i}", k + 1)), &h)?;
         }
-        if r.out_indices.contains(&k) {
+        if indices.contains(&k) {
             outs.push(h.clone());
         }
-        if r.out_indices.iter().all(|&i| i <= k) {
+        if indices.iter().all(|&i| i <= k) {
             break;
         }
     }
@@ -472,10 +472,20 @@ fn resnet<B: Module + Emit>(r: &ResNetLayout<B>, g: &mut Graph, p: &str, x: &V) 
 }
 
 pub fn img_backbone(b: &ImgBackbone, g: &mut Graph, x: &V) -> Result<Vec<V>> {
+    let indices = match b {
+        ImgBackbone::Float(r) => r.out_indices.clone(),
+        ImgBackbone::Binary(r) => r.out_indices.clone(),
+    };
+    img_backbone_stages(b, g, x, &indices)
+}
+
+/// The image backbone's outputs at stages `indices` only (the 4D network's oldest frame gives
+/// its stage-0 stereo feature alone).
+pub fn img_backbone_stages(b: &ImgBackbone, g: &mut Graph, x: &V, indices: &[usize]) -> Result<Vec<V>> {
     let p = "img_backbone";
     match b {
-        ImgBackbone::Float(r) => resnet(r, g, p, x),
-        ImgBackbone::Binary(r) => resnet(r, g, p, x),
+        ImgBackbone::Float(r) => resnet(r, g, p, x, indices),
+        ImgBackbone::Binary(r) => resnet(r, g, p, x, indices),
     }
 }
 
@@ -551,11 +561,16 @@ impl Emit for FloatBasicBlock {
 }
 
 pub fn bev_backbone(b: &BevBackbone, g: &mut Graph, x: &V) -> Result<Vec<V>> {
+    bev_backbone_at(b, g, "img_bev_encoder_backbone", x)
+}
+
+/// A BEV backbone at key path `prefix` (the 4D network's `pre_process_net` is one too).
+pub fn bev_backbone_at(b: &BevBackbone, g: &mut Graph, prefix: &str, x: &V) -> Result<Vec<V>> {
     let mut h = x.clone();
     let mut feats = Vec::new();
     for (i, stage) in b.layers.iter().enumerate() {
         for (j, block) in stage.iter().enumerate() {
-            let p = format!("img_bev_encoder_backbone.layers.{i}.{j}");
+            let p = format!("{prefix}.layers.{i}.{j}");
             h = match block {
                 StageBlock::Float(m) => m.emit(g, &p, &h)?,
                 StageBlock::Binary(m) => m.emit(g, &p, &h)?,
@@ -603,7 +618,7 @@ pub fn bev_neck(n: &BevNeck, g: &mut Graph, first: &V, deepest: &V) -> Result<V>
     Ok(h)
 }
 
-fn linear(l: &Linear, g: &mut Graph, p: &str, x: &V) -> V {
+pub(crate) fn linear(l: &Linear, g: &mut Graph, p: &str, x: &V) -> V {
     let w = param(g, &key(p, "weight"), l.weight.val());
     let b = param(g, &key(p, "bias"), l.bias.val());
     g.linear(p, x, &w, &b)

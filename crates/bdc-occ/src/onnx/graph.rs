@@ -47,6 +47,9 @@ pub struct Graph {
     pub binary_convs: Vec<BinaryConvInfo>,
     used: std::collections::HashSet<String>,
     signs: std::collections::HashSet<String>,
+    /// Constants by hint, with a hash of their shape and bits: a module emitted twice (the 4D
+    /// network's image encoder and depth net run once per frame) stores its weights once.
+    constants: std::collections::HashMap<String, (V, u64)>,
 }
 
 pub enum Attr {
@@ -136,10 +139,22 @@ impl Graph {
     }
 
     pub fn constant(&mut self, hint: &str, shape: &[usize], values: &[f32]) -> V {
+        use std::hash::{Hash, Hasher};
         debug_assert_eq!(shape.iter().product::<usize>(), values.len(), "{hint}");
+        let mut h = std::collections::hash_map::DefaultHasher::new();
+        shape.hash(&mut h);
+        values.iter().for_each(|v| v.to_bits().hash(&mut h));
+        let digest = h.finish();
+        if let Some((v, d)) = self.constants.get(hint) {
+            if *d == digest {
+                return v.clone();
+            }
+        }
         let name = self.fresh(hint);
         self.initializers.push(f32_tensor(&name, shape, values));
-        V { name, shape: shape.to_vec() }
+        let v = V { name, shape: shape.to_vec() };
+        self.constants.insert(hint.to_string(), (v.clone(), digest));
+        v
     }
 
     pub fn ints(&mut self, hint: &str, values: &[i64]) -> V {
@@ -173,6 +188,10 @@ impl Graph {
 
     pub fn relu(&mut self, x: &V) -> V {
         self.unary("Relu", x)
+    }
+
+    pub fn abs(&mut self, x: &V) -> V {
+        self.unary("Abs", x)
     }
 
     pub fn sigmoid(&mut self, x: &V) -> V {
@@ -298,13 +317,39 @@ impl Graph {
 
     /// `x[:, from..to]` (axis 1).
     pub fn channels(&mut self, x: &V, from: usize, to: usize) -> V {
-        let p = format!("{}/ch{from}_{to}", x.name);
+        self.slice(x, 1, from, to)
+    }
+
+    /// `x[from..to]` along `axis`.
+    pub fn slice(&mut self, x: &V, axis: usize, from: usize, to: usize) -> V {
+        let p = if axis == 1 { format!("{}/ch{from}_{to}", x.name) } else { format!("{}/ax{axis}_{from}_{to}", x.name) };
         let starts = self.ints(&format!("{p}/starts"), &[from as i64]);
         let ends = self.ints(&format!("{p}/ends"), &[to as i64]);
-        let axes = self.ints(&format!("{p}/axes"), &[1]);
+        let axes = self.ints(&format!("{p}/axes"), &[axis as i64]);
         let mut shape = x.shape.clone();
-        shape[1] = to - from;
+        shape[axis] = to - from;
         self.node("Slice", &p, &[&x.name, &starts.name, &ends.name, &axes.name], vec![], shape)
+    }
+
+    /// The sum over `axis`, which is dropped (`ReduceSum`, axes as an input since opset 13).
+    pub fn reduce_sum(&mut self, x: &V, axis: usize) -> V {
+        let axes = self.ints(&format!("{}/sum_axes", x.name), &[axis as i64]);
+        let mut shape = x.shape.clone();
+        shape.remove(axis);
+        self.node("ReduceSum", &format!("{}/sum", x.name), &[&x.name, &axes.name], vec![("keepdims", Attr::Int(0))], shape)
+    }
+
+    /// 1.0 where `x` is exactly 0, else 0.0 (`Equal`, then `Cast` to float).
+    pub fn is_zero(&mut self, x: &V) -> V {
+        let zero = self.constant(&format!("{}/zero", x.name), &[], &[0.0]);
+        let eq = self.node("Equal", &format!("{}/is_zero", x.name), &[&x.name, &zero.name], vec![], x.shape.clone());
+        self.node(
+            "Cast",
+            &format!("{}/as_float", x.name),
+            &[&eq.name],
+            vec![("to", Attr::Int(pb::tensor_proto::DataType::Float as i64))],
+            x.shape.clone(),
+        )
     }
 
     pub fn reshape(&mut self, x: &V, shape: &[usize]) -> V {

@@ -1,4 +1,4 @@
-//! `bdc-occ export --onnx`: a whole single-frame network as one standard ONNX graph (opset 17,
+//! `bdc-occ export --onnx`: a whole network, single-frame or 4D-stereo (`stereo`), as one standard ONNX graph (opset 17,
 //! the default domain only), so that ONNX Runtime, OpenVINO, TensorRT or any NPU toolchain
 //! runs it without our engine.
 //!
@@ -17,6 +17,7 @@
 //!   structs, so the export computes what `eval` computes.
 pub mod emit;
 pub mod graph;
+pub mod stereo;
 
 use crate::eval::{load_net, test_stream, ModelSource};
 use anyhow::{bail, Context, Result};
@@ -119,33 +120,38 @@ fn view_transform(net: &BevDetOcc, g: &mut Graph, feat: &V, lifted: &bdc_nn::net
     use emit::Emit;
     let vt = &net.img_view_transformer;
     let x = vt.depth_net.emit(g, "img_view_transformer.depth_net", feat)?;
+    Ok(splat(g, "img_view_transformer", &x, vt.depth_bins, vt.out_channels, vt.grid_size, lifted))
+}
+
+/// `lss::pool` of one sample for a fixed calibration: `x` the depth net's output
+/// `(N, D + C, fH, fW)` (depth logits, then context); returns the BEV `(1, Dz·C, Dy, Dx)`.
+pub(crate) fn splat(g: &mut Graph, p: &str, x: &V, d: usize, c: usize, grid_size: [usize; 3], lifted: &bdc_nn::net::lss::Lifted) -> V {
     let (bn, fh, fw) = (x.dim(0), x.dim(2), x.dim(3));
-    let (d, c) = (vt.depth_bins, vt.out_channels);
-    let logits = g.channels(&x, 0, d);
+    let logits = g.channels(x, 0, d);
     let depth = g.softmax(&logits, 1);
-    let context = g.channels(&x, d, d + c);
+    let context = g.channels(x, d, d + c);
     let context = g.transpose(&context, &[0, 2, 3, 1]);
     let context_rows = g.reshape(&context, &[bn * fh * fw, c]);
     let depth_flat = g.reshape(&depth, &[bn * d * fh * fw]);
-    let [dx, dy, dz] = vt.grid_size;
+    let [dx, dy, dz] = grid_size;
     let cells = dz * dy * dx;
     let k = lifted.point_index.len();
     let rows = if k == 0 {
-        g.zeros("img_view_transformer/bev_rows", &[cells, c])
+        g.zeros(&format!("{p}/bev_rows"), &[cells, c])
     } else {
-        let point = g.ints("img_view_transformer/point_index", &lifted.point_index);
-        let pixel = g.ints("img_view_transformer/pixel_index", &lifted.pixel_index);
-        let cell = g.ints_shaped("img_view_transformer/cell_index", &[k, 1], &lifted.cell_index);
+        let point = g.ints(&format!("{p}/point_index"), &lifted.point_index);
+        let pixel = g.ints(&format!("{p}/pixel_index"), &lifted.pixel_index);
+        let cell = g.ints_shaped(&format!("{p}/cell_index"), &[k, 1], &lifted.cell_index);
         let weight = g.gather_rows(&depth_flat, &point);
         let weight = g.reshape(&weight, &[k, 1]);
         let picked = g.gather_rows(&context_rows, &pixel);
         let values = g.mul(&picked, &weight);
-        let zeros = g.zeros("img_view_transformer/bev_zeros", &[cells, c]);
-        g.scatter_add_rows("img_view_transformer/bev_rows", &zeros, &cell, &values)
+        let zeros = g.zeros(&format!("{p}/bev_zeros"), &[cells, c]);
+        g.scatter_add_rows(&format!("{p}/bev_rows"), &zeros, &cell, &values)
     };
     let bev = g.reshape(&rows, &[1, dz, dy, dx, c]);
     let bev = g.transpose(&bev, &[0, 1, 4, 2, 3]);
-    Ok(g.reshape(&bev, &[1, dz * c, dy, dx]))
+    g.reshape(&bev, &[1, dz * c, dy, dx])
 }
 
 fn entry(key: &str, value: String) -> pb::StringStringEntryProto {
@@ -173,26 +179,30 @@ pub fn model_proto(g: Graph, input: &V, logits: &V, metadata: Vec<(&str, String)
     }
 }
 
-/// Why a 4D-stereo network is refused, before its weights are read.
-fn stereo_refusal(config: &Path) -> anyhow::Error {
-    anyhow::anyhow!(
-        "{}: the 4D-stereo network cannot be exported to ONNX yet: its cost volume warps the previous frames by \
-         poses that change every sample, which a graph with a fixed view transform cannot hold (export the \
-         single-frame network, or use `bdc-occ export` for the engine)",
-        config.display()
-    )
+/// Either network as a graph for `sample` (the 4D one for its calibration and its frames'
+/// poses, `stereo`).
+pub fn build_any_graph(net: &OccNet, sample: &ExportSample) -> Result<(Graph, V, V, usize)> {
+    match net {
+        OccNet::Single(n) => build_graph(n, &sample.input_shape, &sample.geometry),
+        OccNet::Stereo(n) => {
+            let cameras = sample.input_shape[1] / bdc_nn::net::bev_stereo4d::FRAMES;
+            let geometry = bdc_nn::net::StereoGeometry::from_frame_major(&sample.geometry, cameras)?;
+            stereo::build_stereo_graph(n, &sample.input_shape, &geometry)
+        }
+    }
 }
 
-/// The single-frame network `net` (loaded from `src`, whose config text the metadata keeps) as
-/// ONNX bytes for `sample`'s calibration, and the report's counts (without `bytes`).
+/// The network `net` (loaded from `src`, whose config text the metadata keeps) as ONNX bytes
+/// for `sample`'s calibration (and, for the 4D network, its frames' poses), and the report's
+/// counts (without `bytes`).
 pub fn export_bytes(
     src: &ModelSource,
     cfg: &bdc_nn::net::NetConfig,
-    net: &BevDetOcc,
+    net: &OccNet,
     sample: &ExportSample,
     split: &str,
 ) -> Result<(Vec<u8>, OnnxReport)> {
-    let (g, input, logits, points) = build_graph(net, &sample.input_shape, &sample.geometry)?;
+    let (g, input, logits, points) = build_any_graph(net, sample)?;
     let binary = serde_json::to_string(&g.binary_convs)?;
     let binary_convs = g.binary_convs.len();
     let nodes = g.nodes.len();
@@ -205,7 +215,13 @@ pub fn export_bytes(
         "post_rot": sample.geometry.post_rots[0],
         "post_tran": sample.geometry.post_trans[0],
         "bda": sample.geometry.bda[0],
+        "ego2global": sample.geometry.ego2globals[0],
     });
+    let holds = if matches!(net, OccNet::Stereo(_)) {
+        "the view transforms and the stereo cost volumes hold the calibration and the three frames' poses"
+    } else {
+        "the view transform holds the calibration"
+    };
     let config_text = std::fs::read_to_string(&src.config).with_context(|| format!("cannot read {}", src.config.display()))?;
     let metadata = vec![
         ("bdc_occ.config", config_text),
@@ -213,8 +229,7 @@ pub fn export_bytes(
         (
             "bdc_occ.calibration",
             format!(
-                "the view transform holds the calibration of sample {} ({split}); other rigs or image augmentations need \
-                 a new export: {calibration}",
+                "{holds} of sample {} ({split}); other rigs, image augmentations or poses need a new export: {calibration}",
                 sample.token
             ),
         ),
@@ -226,7 +241,18 @@ pub fn export_bytes(
              compute it with XNOR/popcount (elsewhere it is a binary-weight conv of a float input)"
                 .to_string(),
         ),
-        ("bdc_occ.input", format!("{INPUT} {:?}: the normalised camera images (mmcv BGR mean/std), as `eval` feeds them", input.shape)),
+        (
+            "bdc_occ.input",
+            if matches!(net, OccNet::Stereo(_)) {
+                format!(
+                    "{INPUT} {:?}: the normalised camera images (mmcv BGR mean/std) of the key, previous and stereo-reference \
+                     frames, camera-major (camera n, frame f at n·3 + f), as `eval` feeds them",
+                    input.shape
+                )
+            } else {
+                format!("{INPUT} {:?}: the normalised camera images (mmcv BGR mean/std), as `eval` feeds them", input.shape)
+            },
+        ),
         ("bdc_occ.output", format!("{OUTPUT} {:?}: (1, Dx, Dy, Dz, classes) logits, class 17 = free", logits.shape)),
         ("bdc_occ.model", cfg.name.clone()),
     ];
@@ -237,7 +263,7 @@ pub fn export_bytes(
 }
 
 /// The training graph's logits for one sample (what `--check` writes and the tests compare).
-pub fn reference_logits(net: &BevDetOcc, sample: &ExportSample) -> Result<Vec<f32>> {
+pub fn reference_logits(net: &OccNet, sample: &ExportSample) -> Result<Vec<f32>> {
     use bdc_nn::burn::tensor::{Device, Tensor, TensorData};
     let x = Tensor::<5>::from_data(TensorData::new(sample.images.clone(), sample.input_shape.clone()), &Device::flex());
     let logits = net.forward(x, &sample.geometry)?.logits;
@@ -258,14 +284,10 @@ fn write_npy(path: &Path, shape: &[usize], values: &[f32]) -> Result<()> {
 
 /// `export --onnx`: writes `o.out` (and with `check`, the sample's input and our logits).
 pub fn export(src: &ModelSource, o: &OnnxOptions) -> Result<OnnxReport> {
-    if bdc_nn::net::NetConfig::from_file(&src.config)?.model.is_stereo() {
-        return Err(stereo_refusal(&src.config));
-    }
     // The weights are read once: the graph and the `--check` logits come from the same net.
     let (cfg, net) = load_net(src)?;
-    let OccNet::Single(net) = &net else { return Err(stereo_refusal(&src.config)) };
     let sample = find_sample(&cfg, &o.data, &o.split, o.sample.as_deref())?;
-    let (bytes, mut report) = export_bytes(src, &cfg, net, &sample, &o.split)?;
+    let (bytes, mut report) = export_bytes(src, &cfg, &net, &sample, &o.split)?;
     if let Some(dir) = o.out.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     }
@@ -274,7 +296,7 @@ pub fn export(src: &ModelSource, o: &OnnxOptions) -> Result<OnnxReport> {
     if let Some(dir) = &o.check {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
         write_npy(&dir.join(CHECK_INPUT), &sample.input_shape, &sample.images)?;
-        let logits = reference_logits(net, &sample)?;
+        let logits = reference_logits(&net, &sample)?;
         write_npy(&dir.join(CHECK_LOGITS), &report.output_shape, &logits)?;
     }
     Ok(report)
