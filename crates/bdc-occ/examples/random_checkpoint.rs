@@ -1,5 +1,7 @@
-//! Writes a randomly initialised checkpoint of a config (for timing and memory work without a
-//! trained model): `cargo run --release -p bdc-occ --example random_checkpoint -- configs/bdc-t.toml out.safetensors [--shifts]`
+//! Writes a randomly initialised checkpoint of a config (for timing, memory and export work
+//! without a trained model): `cargo run --release -p bdc-occ --example random_checkpoint --
+//! configs/bdc-t.toml out.safetensors [--shifts]`; the single-frame or the 4D-stereo network,
+//! as the config says.
 //!
 //! `--shifts` also draws the pre-sign shifts (LearnableBias, ReDistribution's b, the RPReLU
 //! biases) from U(−0.1, 0.1) instead of their zero init: with zero shifts every empty BEV cell
@@ -12,7 +14,8 @@ fn main() -> anyhow::Result<()> {
     let cfg = bdc_nn::net::NetConfig::from_file(std::path::Path::new(config))?;
     let device = bdc_nn::burn::tensor::Device::flex();
     device.seed(7);
-    let net = bdc_nn::net::BevDetOcc::new(&cfg.model, &device)?;
+    // Either network: the single-frame one or the 4D-stereo one, as the config says.
+    let net = bdc_nn::net::OccNet::new(&cfg.model, &device)?;
     let mut sd = bdc_nn::state_dict::collect(&net);
     if shifts {
         let mut state = 0x2545_f491_4f6c_dd1du64;

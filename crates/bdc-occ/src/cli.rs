@@ -893,8 +893,8 @@ impl BenchPeakArgs {
 pub struct DemoArgs {
     #[arg(long, default_value = "demo")]
     pub out: PathBuf,
-    /// Training epochs [default: 11, or 6 with --stereo: about 9 and 6 minutes on 2 cores;
-    /// 14 reach held-out mIoU 25 in about 11 minutes].
+    /// Training epochs [default: 17 (as two CPU replicas of one sample, about 8 minutes on
+    /// 2 cores, held-out mIoU 25.8), or 6 with --stereo (about 6 minutes)].
     #[arg(long)]
     pub epochs: Option<usize>,
     /// An optional cap on the training time in seconds (whole epochs; checked at each

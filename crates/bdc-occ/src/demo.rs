@@ -49,12 +49,14 @@ pub const DEMO_4D_SCENES: usize = 20;
 pub const DEMO_4D_SAMPLES_PER_SCENE: usize = 8;
 
 /// Training epochs over the demo world's train scenes (fixed rather than timed, so that a
-/// seed gives one result on any machine), sized to the 10-minute budget on 2 cores. The GEMM
-/// weight gradient made an epoch ~1.7× faster, not enough for the 14 epochs that reach 24–25
-/// held-out; two CPU replicas (`--devices cpu:2`) would be, but trained worse even with their
-/// batch norms synchronised (BENCHMARKS.md, "Training throughput"), so the demo keeps one
-/// replica of 2 and 11 epochs.
-pub const DEMO_EPOCHS: usize = 11;
+/// seed gives one result on any machine), sized to the 10-minute budget on 2 cores: the
+/// batch of 2 runs as two CPU replicas of 1 (`--devices cpu:2`, synchronised batch norms and
+/// a batch-wide loss normaliser, so the same steps as one net of batch 2), ~1.5× faster than
+/// one net, which buys 17 epochs where one net had time for 11 (BENCHMARKS.md, "Training
+/// throughput").
+pub const DEMO_EPOCHS: usize = 17;
+/// The demo's CPU replicas (one sample each).
+pub const DEMO_CPU_REPLICAS: usize = 2;
 pub const DEMO_4D_EPOCHS: usize = 6;
 
 pub struct DemoOptions {
@@ -100,7 +102,8 @@ pub fn demo(o: &DemoOptions) -> Result<f64> {
     let run = o.out.join(run_name);
     let mut t = TrainOptions::new(config, data.clone(), run.clone());
     t.epochs = epochs;
-    t.batch = 2;
+    t.batch = 1;
+    t.devices = crate::devices::DeviceChoice::CpuReplicas(DEMO_CPU_REPLICAS);
     t.lr = 2e-3;
     t.warmup_iters = 20;
     t.seed = o.seed;
