@@ -671,7 +671,12 @@ impl ExportArgs {
             crate::onnx::OUTPUT,
             r.output_shape
         );
-        println!("the view transform holds the calibration of sample {} ({} frustum points in the grid)", r.sample, r.points);
+        let holds = if r.stereo {
+            "the view transforms and the cost volumes hold the calibration and the frames' poses"
+        } else {
+            "the view transform holds the calibration"
+        };
+        println!("{holds} of sample {} ({} frustum points in the grid)", r.sample, r.points);
         if let Some(dir) = &self.check {
             println!(
                 "wrote {} and {} in {}: feed the first to any runtime and compare with the second",

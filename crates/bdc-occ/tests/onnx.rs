@@ -138,6 +138,7 @@ fn the_command_writes_a_model_and_check_files_that_agree() {
     let o = onnx::OnnxOptions { data: world.clone(), split: "val".into(), sample: None, out: out.clone(), check: Some(check.clone()) };
     let report = onnx::export(&src, &o).unwrap();
     assert_eq!(report.bytes, std::fs::metadata(&out).unwrap().len());
+    assert!(!report.stereo);
     let (in_shape, input) = read_npy(&check.join(onnx::CHECK_INPUT));
     let (out_shape, ours) = read_npy(&check.join(onnx::CHECK_LOGITS));
     assert_eq!(in_shape, vec![1, 6, 3, 64, 176]);
@@ -212,6 +213,7 @@ fn the_command_exports_the_4d_network_with_its_frames() {
         onnx::OnnxOptions { data: world, split: "val".into(), sample: Some(token.clone()), out: out.clone(), check: Some(check.clone()) };
     let report = onnx::export(&src, &o).unwrap();
     assert_eq!(report.sample, token);
+    assert!(report.stereo);
     let (in_shape, input) = read_npy(&check.join(onnx::CHECK_INPUT));
     let (_, ours) = read_npy(&check.join(onnx::CHECK_LOGITS));
     assert_eq!(in_shape, vec![1, 18, 3, 64, 176]);
@@ -279,6 +281,19 @@ fn the_4d_networks_export_and_tract_gives_our_logits() {
         eprintln!("{name}: |Δ|max {worst:.2e} of {largest:.2e}, {same} of {} labels", a.len());
         if (!binarized && worst > 1e-4 * largest) || (same as f64) < 0.999 * a.len() as f64 {
             failures.push(format!("{name}: |Δ|max {worst:.2e} of {largest:.2e}, {same} of {} labels agree", a.len()));
+        }
+        // The cost volume warped one depth bin at a time (as a full-size export does) computes
+        // the same sums in the same order.
+        if name == "net4d_bdc_t" {
+            let net = BevStereo4DOcc::new(&cfg.model, &device).unwrap();
+            let net = bdc_nn::state_dict::load(net, &weights, bdc_nn::state_dict::LoadMode::Strict, &device).unwrap().0;
+            let (g, input, logits, _) = onnx::stereo::build_stereo_graph_in_chunks(&net, &s, &geometry, 1).unwrap();
+            let chunks = g.nodes.iter().filter(|n| n.op_type == "Gather" && n.input[1].contains("tap0_index")).count();
+            let bins = net.lss.depth_channels();
+            assert_eq!(chunks, 2 * bins, "{name}: one chunk per depth bin and frame");
+            let bytes = prost::Message::encode_to_vec(&onnx::model_proto(g, &input, &logits, vec![]));
+            let chunked = run_tract(&bytes, &imgs.values, &s);
+            assert_eq!(chunked, theirs, "{name}: the chunked cost volume changed the logits");
         }
     }
     assert!(failures.is_empty(), "{}", failures.join("\n"));

@@ -57,6 +57,8 @@ pub struct OnnxReport {
     pub points: usize,
     pub input_shape: Vec<usize>,
     pub output_shape: Vec<usize>,
+    /// The 4D-stereo network (its graph holds the frames' poses too).
+    pub stereo: bool,
 }
 
 /// The `(1, N, 3, H, W)` images and the calibration of one sample of `split`.
@@ -259,7 +261,19 @@ pub fn export_bytes(
     let (input_shape, output_shape) = (input.shape.clone(), logits.shape.clone());
     let model = model_proto(g, &input, &logits, metadata);
     let bytes = prost::Message::encode_to_vec(&model);
-    Ok((bytes, OnnxReport { bytes: 0, nodes, binary_convs, sample: sample.token.clone(), points, input_shape, output_shape }))
+    Ok((
+        bytes,
+        OnnxReport {
+            bytes: 0,
+            nodes,
+            binary_convs,
+            sample: sample.token.clone(),
+            points,
+            input_shape,
+            output_shape,
+            stereo: matches!(net, OccNet::Stereo(_)),
+        },
+    ))
 }
 
 /// The training graph's logits for one sample (what `--check` writes and the tests compare).

@@ -29,6 +29,17 @@ use bdc_nn::net::{BevStereo4DOcc, StereoGeometry};
 /// The 4D network as a graph for one sample; returns the graph, its input and logits, and the
 /// frustum points in the grid over both lifted frames.
 pub fn build_stereo_graph(net: &BevStereo4DOcc, input_shape: &[usize], geometry: &StereoGeometry) -> Result<(Graph, V, V, usize)> {
+    build_stereo_graph_in_chunks(net, input_shape, geometry, CHUNK_VALUES)
+}
+
+/// [`build_stereo_graph`] with the cost volume warped in chunks of depth bins of at most
+/// `chunk_values` warped values (at least one bin).
+pub fn build_stereo_graph_in_chunks(
+    net: &BevStereo4DOcc,
+    input_shape: &[usize],
+    geometry: &StereoGeometry,
+    chunk_values: usize,
+) -> Result<(Graph, V, V, usize)> {
     let [b, n3, c, h, w] = <[usize; 5]>::try_from(input_shape).map_err(|_| anyhow::anyhow!("input shape {input_shape:?}"))?;
     if b != 1 {
         bail!("the ONNX export is for batch 1 (it holds one sample's calibration and poses), got {b}");
@@ -65,7 +76,7 @@ pub fn build_stereo_graph(net: &BevStereo4DOcc, input_shape: &[usize], geometry:
         let curr = g.slice(&stereo_recent, 0, f * n, (f + 1) * n);
         let prev = if f == 1 { stereo_oldest.clone() } else { g.slice(&stereo_recent, 0, n, 2 * n) };
         let plan = net.stereo_plan(frame, &poses.curr2adjsensor[f], &depths, sh, sw)?;
-        let cv = cost_volume(&mut g, &format!("frame{f}/cost_volume"), &plan, &prev, &curr, net.stereo_bias)?;
+        let cv = cost_volume(&mut g, &format!("frame{f}/cost_volume"), &plan, &prev, &curr, net.stereo_bias, chunk_values)?;
         let mlp = camera_vectors(frame, &poses.sensor2keyegos[0]);
         let mlp = g.constant(&format!("frame{f}/mlp_input"), &[n, MLP_INPUT], &mlp);
         let frame_neck = g.slice(&neck, 0, f * n, (f + 1) * n);
@@ -87,9 +98,12 @@ pub fn build_stereo_graph(net: &BevStereo4DOcc, input_shape: &[usize], geometry:
     Ok((g, input, logits, points))
 }
 
+/// Warped feature values a cost-volume chunk may hold (16 M, 64 MB in f32).
+const CHUNK_VALUES: usize = 1 << 24;
+
 /// `stereo::cost_volume` for one frame of batch 1: `prev`, `curr` `(N, C, h, w)`; returns
 /// `(N, D, h, w)`, the softmax over the depth bins of −(grouped L1 + bias·invalid).
-fn cost_volume(g: &mut Graph, p: &str, plan: &StereoPlan, prev: &V, curr: &V, bias: f32) -> Result<V> {
+fn cost_volume(g: &mut Graph, p: &str, plan: &StereoPlan, prev: &V, curr: &V, bias: f32, chunk_values: usize) -> Result<V> {
     let (n, c, h, w) = (prev.dim(0), prev.dim(1), prev.dim(2), prev.dim(3));
     let (d, plane) = (plan.depth, h * w);
     if plan.cameras != n || plan.h != h || plan.w != w || plan.taps.len() != n * d * plane {
@@ -98,44 +112,62 @@ fn cost_volume(g: &mut Graph, p: &str, plan: &StereoPlan, prev: &V, curr: &V, bi
     if c % GROUP != 0 || c == 0 {
         bail!("{p}: {c} stereo channels are not groups of {GROUP}");
     }
-    let samples = n * d * plane;
     // Every camera's pixels as rows `(N·h·w, C)`; tap t of sample s reads row cam·plane + pixel.
     let rows = g.transpose(prev, &[0, 2, 3, 1]);
     let rows = g.reshape(&rows, &[n * plane, c]);
-    let mut warped: Option<V> = None;
-    for t in 0..4 {
-        let mut index = Vec::with_capacity(samples);
-        let mut weight = Vec::with_capacity(samples);
-        for (s, taps) in plan.taps.iter().enumerate() {
-            let cam = s / (d * plane);
-            let (pixel, wt) = taps[t];
-            index.push((cam * plane + pixel as usize) as i64);
-            weight.push(wt);
-        }
-        let index = g.ints(&format!("{p}/tap{t}_index"), &index);
-        let weight = g.constant(&format!("{p}/tap{t}_weight"), &[samples, 1], &weight);
-        let picked = g.gather_rows(&rows, &index);
-        let term = g.mul(&picked, &weight);
-        // ((t0 + t1) + t2) + t3, the reference's fold from 0.
-        warped = Some(match warped {
-            Some(acc) => g.add(&acc, &term),
-            None => term,
-        });
-    }
-    let warped = warped.expect("four taps");
-    // Invalid where the warped test channel (the last group's first) is exactly zero.
-    let test = g.slice(&warped, 1, GROUP * (c / GROUP - 1), GROUP * (c / GROUP - 1) + 1);
-    let invalid = g.is_zero(&test);
-    let invalid = g.reshape(&invalid, &[n, d, plane]);
-    let penalty = g.scale(&invalid, bias);
-    // L1 over each group of 4 channels, then over the groups.
-    let warped = g.reshape(&warped, &[n, d, plane, c / GROUP, GROUP]);
     let current = g.transpose(curr, &[0, 2, 3, 1]);
     let current = g.reshape(&current, &[n, 1, plane, c / GROUP, GROUP]);
-    let diff = g.binary("Sub", &warped, &current);
-    let diff = g.abs(&diff);
-    let groups = g.reduce_sum(&diff, 4);
-    let l1 = g.reduce_sum(&groups, 3);
+    let test_channel = GROUP * (c / GROUP - 1);
+    // The warped features of a chunk of depth bins at a time, so that a runtime never holds
+    // more than ~`chunk_values` of them (at full size one bin is 6 × 64 × 176 rows of 256
+    // channels, 69 MB; all 88 at once would be 6 GB per tap).
+    let per_bin = n * plane * c;
+    let bins = (chunk_values / per_bin).clamp(1, d);
+    let (mut l1_parts, mut invalid_parts) = (Vec::new(), Vec::new());
+    for d0 in (0..d).step_by(bins) {
+        let dc = bins.min(d - d0);
+        let q = format!("{p}/bins{d0}_{}", d0 + dc);
+        let samples = n * dc * plane;
+        let mut warped: Option<V> = None;
+        for t in 0..4 {
+            let mut index = Vec::with_capacity(samples);
+            let mut weight = Vec::with_capacity(samples);
+            for cam in 0..n {
+                let taps = &plan.taps[cam * d * plane + d0 * plane..cam * d * plane + (d0 + dc) * plane];
+                for tap in taps {
+                    let (pixel, wt) = tap[t];
+                    index.push((cam * plane + pixel as usize) as i64);
+                    weight.push(wt);
+                }
+            }
+            let index = g.ints(&format!("{q}/tap{t}_index"), &index);
+            let weight = g.constant(&format!("{q}/tap{t}_weight"), &[samples, 1], &weight);
+            let picked = g.gather_rows(&rows, &index);
+            let term = g.mul(&picked, &weight);
+            // ((t0 + t1) + t2) + t3, the reference's fold from 0.
+            warped = Some(match warped {
+                Some(acc) => g.add(&acc, &term),
+                None => term,
+            });
+        }
+        let warped = warped.expect("four taps");
+        // Invalid where the warped test channel (the last group's first) is exactly zero.
+        let test = g.slice(&warped, 1, test_channel, test_channel + 1);
+        let invalid = g.is_zero(&test);
+        invalid_parts.push(g.reshape(&invalid, &[n, dc, plane]));
+        // L1 over each group of 4 channels, then over the groups.
+        let warped = g.reshape(&warped, &[n, dc, plane, c / GROUP, GROUP]);
+        let diff = g.binary("Sub", &warped, &current);
+        let diff = g.abs(&diff);
+        let groups = g.reduce_sum(&diff, 4);
+        l1_parts.push(g.reduce_sum(&groups, 3));
+    }
+    let (l1, invalid) = if l1_parts.len() == 1 {
+        (l1_parts.remove(0), invalid_parts.remove(0))
+    } else {
+        (g.concat(&l1_parts, 1), g.concat(&invalid_parts, 1))
+    };
+    let penalty = g.scale(&invalid, bias);
     let cost = g.add(&l1, &penalty);
     let z = g.scale(&cost, -1.0);
     let cv = g.softmax(&z, 1);
