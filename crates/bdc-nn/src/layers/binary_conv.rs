@@ -54,6 +54,17 @@ impl BinaryConv2d {
     /// `α_o · sign(W)` (after centring for BiMatting), with the clamp STE when autodiff tracks
     /// the weight: `(α·sign W).detach() − clamp(W).detach() + clamp(W)`.
     pub fn binarized_weight(&self) -> Tensor<4> {
+        let (w, alpha) = self.centred_and_alpha();
+        let binary = (w.clone().sign() * alpha).detach();
+        if !w.is_tracked() {
+            return binary;
+        }
+        let clipped = w.clamp(-1.0, 1.0);
+        binary - clipped.clone().detach() + clipped
+    }
+
+    /// The (centred) latent weight and the detached `α_o` `(O, 1, 1, 1)`.
+    fn centred_and_alpha(&self) -> (Tensor<4>, Tensor<4>) {
         let w = self.weight.val();
         let [o, i, kh, kw] = w.dims();
         let w = match self.binarizer {
@@ -64,16 +75,22 @@ impl BinaryConv2d {
             }
         };
         let alpha = w.clone().abs().reshape([o, i * kh * kw]).mean_dim(1).reshape([o, 1, 1, 1]).detach();
-        let binary = (w.clone().sign() * alpha).detach();
-        if !w.is_tracked() {
-            return binary;
-        }
-        let clipped = w.clamp(-1.0, 1.0);
-        binary - clipped.clone().detach() + clipped
+        (w, alpha)
     }
 
+    /// In training, `conv(x, α·sign W)` with the STE weight (`binarized_weight`). Without a
+    /// tracked weight (evaluation, export checks), `conv(x, sign W) · α`: the same value
+    /// (α is per output channel and detached), but the sum over ±1 weights of a signed input
+    /// is an exact integer in any order, so an exact cancellation stays 0 — as in the ONNX
+    /// export (±1-weight `Conv`, then `Mul` by α) and the engine's popcount — instead of
+    /// becoming ±1 ulp of α by summation order and flipping the next sign.
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
         let options = ConvOptions::new([self.stride, self.stride], [self.padding, self.padding], [1, 1], self.groups);
-        conv2d(x, self.binarized_weight(), None, options)
+        if self.weight.val().is_tracked() {
+            return conv2d(x, self.binarized_weight(), None, options);
+        }
+        let (w, alpha) = self.centred_and_alpha();
+        let o = alpha.dims()[0];
+        conv2d(x, w.sign(), None, options) * alpha.reshape([1, o, 1, 1])
     }
 }
