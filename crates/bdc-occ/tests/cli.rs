@@ -143,7 +143,7 @@ fn the_command_refuses_what_would_lose_data_or_crash() {
     assert!(o.status.code() == Some(1) && err.contains("RAYON_NUM_THREADS"), "{err}");
 
     // A config typo: named, with the correction.
-    let typo = run.with_extension("typo.toml");
+    let typo = tmp("run.typo.toml");
     std::fs::write(&typo, std::fs::read_to_string(&config).unwrap().replace("base_channels", "base_channel")).unwrap();
     refused(&["cost", "--config", p(&typo)], &["base_channel", "did you mean `base_channels`"]);
 }

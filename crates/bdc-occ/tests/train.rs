@@ -193,9 +193,9 @@ fn run_folders_are_never_overwritten_unasked() {
     let err = format!("{:#}", train(&r).unwrap_err());
     assert!(err.contains("--batch 1"), "{err}");
     r.batch = 2;
-    let other = out.with_extension("other.toml");
+    let other = tmp("guard.other.toml");
     std::fs::write(&other, String::from_utf8(config_bytes.clone()).unwrap().replace("out_dim = 32", "out_dim = 24")).unwrap();
-    r.config = Some(other);
+    r.config = Some(other.to_path_buf());
     let err = format!("{:#}", train(&r).unwrap_err());
     assert!(err.contains("differs from the run's own"), "{err}");
     // --resume where there is no run.
@@ -385,7 +385,8 @@ fn the_4d_model_trains_resumes_and_evaluates() {
     assert!(both.to_json()["RayIoU@4"].is_number());
     // Exported, the deploy file reads back to the same network and `infer` gives the same
     // mIoU as the training graph's eval; a damaged file is refused.
-    let model = tmp("4d-export").join("m.bdc");
+    let export_dir = tmp("4d-export");
+    let model = export_dir.join("m.bdc");
     bdc_occ::deploy::export(&ModelSource::run(&whole, true).unwrap(), &model).unwrap();
     let bytes = std::fs::read(&model).unwrap();
     let (m, meta) = bdc_engine::format::model_from_bytes(&bytes).unwrap();
