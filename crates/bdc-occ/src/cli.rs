@@ -300,9 +300,10 @@ pub struct TrainArgs {
     #[arg(long, default_value_t = 200)]
     pub warmup_iters: usize,
     /// `cpu` (burn's flex backend), `cpu:N` (N data-parallel replicas on the CPU, one
-    /// thread each), or CUDA GPUs: `cuda`, `cuda:0,1` or `0,1`. Several replicas or GPUs
-    /// train data-parallel, --batch samples each, batch norm per replica (no SyncBN).
-    /// CUDA needs a binary built with `--features cuda`.
+    /// thread each, --batch samples each, batch norms synchronised and the loss normalised
+    /// over the whole step: the steps of one net with N × --batch), or CUDA GPUs: `cuda`,
+    /// `cuda:0,1` or `0,1` (data-parallel, --batch samples each, batch norm per GPU as the
+    /// authors' runs). CUDA needs a binary built with `--features cuda`.
     #[arg(long, default_value = "cpu")]
     pub devices: crate::devices::DeviceChoice,
     /// Image-loading threads.

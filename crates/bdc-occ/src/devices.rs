@@ -6,11 +6,11 @@
 //!
 //! `cpu:N` trains N data-parallel replicas on the CPU inside one process, one thread each
 //! (`train.rs`, `CpuReplicas`), `--batch` samples each, the gradients averaged and the batch
-//! norms synchronised across the replicas (`bdc_nn::layers::sync_batch_norm`). Each
-//! replica's losses are still normalised over its own samples, as DDP's; on the demo
-//! `cpu:2 --batch 1` trained worse than `--batch 2` (BENCHMARKS.md, "Training
-//! throughput"), so the demo does not use it. It pays on machines with many cores, where one
-//! replica keeps only one of them busy.
+//! norms synchronised across the replicas (`bdc_nn::layers::sync_batch_norm`), and each
+//! replica's part of the loss divided by the whole step's normaliser (`train.rs`,
+//! `StepShare`): `cpu:N --batch B` takes the steps of one net with `--batch N·B`, N threads
+//! at a time. The demo trains its batch of 2 that way (`cpu:2 --batch 1`, ~1.5× faster per
+//! epoch on 2 cores; BENCHMARKS.md, "Training throughput").
 use anyhow::{bail, Result};
 use bdc_nn::burn::tensor::Device;
 use std::fmt;
