@@ -7,27 +7,15 @@ use bdc_nn::burn::tensor::ops::ConvOptions;
 use bdc_nn::burn::tensor::{Device, Tensor, TensorData};
 use bdc_nn::layers::gemm_conv::conv2d_train;
 
-/// A small xorshift generator: the cases are the same on every run.
-struct Rng(u64);
+#[path = "../../../test-support/rng.rs"]
+mod rng;
+use rng::Rng;
 
-impl Rng {
-    fn next(&mut self) -> u64 {
-        self.0 ^= self.0 << 13;
-        self.0 ^= self.0 >> 7;
-        self.0 ^= self.0 << 17;
-        self.0
-    }
-    fn below(&mut self, n: usize) -> usize {
-        (self.next() % n as u64) as usize
-    }
-    fn uniform(&mut self) -> f32 {
-        (self.next() >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0
-    }
-    fn tensor<const D: usize>(&mut self, shape: [usize; D], device: &Device) -> Tensor<D> {
-        let n = shape.iter().product();
-        let data: Vec<f32> = (0..n).map(|_| self.uniform()).collect();
-        Tensor::from_data(TensorData::new(data, shape), device)
-    }
+/// A tensor of `shape` with values uniform in [−1, 1).
+fn random_tensor<const D: usize>(rng: &mut Rng, shape: [usize; D], device: &Device) -> Tensor<D> {
+    let n = shape.iter().product();
+    let data: Vec<f32> = (0..n).map(|_| rng.uniform()).collect();
+    Tensor::from_data(TensorData::new(data, shape), device)
 }
 
 fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
@@ -57,16 +45,16 @@ struct Case {
 fn run(case: &Case, seed: u64, ours: bool) -> [Vec<f32>; 4] {
     let device = Device::flex().autodiff();
     let mut rng = Rng(seed);
-    let x = rng.tensor([case.n, case.ci, case.h, case.w], &device).require_grad();
-    let weight = rng.tensor([case.co, case.ci, case.k, case.k], &device).require_grad();
-    let bias = case.bias.then(|| rng.tensor([case.co], &device).require_grad());
+    let x = random_tensor(&mut rng, [case.n, case.ci, case.h, case.w], &device).require_grad();
+    let weight = random_tensor(&mut rng, [case.co, case.ci, case.k, case.k], &device).require_grad();
+    let bias = case.bias.then(|| random_tensor(&mut rng, [case.co], &device).require_grad());
     let options = ConvOptions::new([case.stride; 2], [case.padding; 2], [1, 1], 1);
     let y = if ours {
         conv2d_train(x.clone(), weight.clone(), bias.clone(), options)
     } else {
         conv2d(x.clone(), weight.clone(), bias.clone(), options)
     };
-    let upstream = rng.tensor(y.dims(), &device);
+    let upstream = random_tensor(&mut rng, y.dims(), &device);
     let grads = (y.clone() * upstream).sum().backward();
     [
         values(y),
@@ -132,8 +120,8 @@ fn the_gemm_weight_gradient_equals_burns_on_random_shapes() {
 fn without_autodiff_it_is_burns_conv() {
     let device = Device::flex();
     let mut rng = Rng(77);
-    let x = rng.tensor([2, 3, 7, 9], &device);
-    let weight = rng.tensor([4, 3, 3, 3], &device);
+    let x = random_tensor(&mut rng, [2, 3, 7, 9], &device);
+    let weight = random_tensor(&mut rng, [4, 3, 3, 3], &device);
     let options = ConvOptions::new([2, 2], [1, 1], [1, 1], 1);
     assert_eq!(values(conv2d_train(x.clone(), weight.clone(), None, options.clone())), values(conv2d(x, weight, None, options)));
 }

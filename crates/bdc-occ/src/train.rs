@@ -426,20 +426,20 @@ pub struct StepLosses {
 
 /// Forward and masked loss of `batch` on `net`: the values, and the loss tensor to
 /// differentiate.
-/// The forward and loss of one replica's samples. `share`: the divisors of this replica's
-/// part of a data-parallel step (`None`: the batch is the whole step).
+/// The forward and loss of one replica's samples. `share`: the divisors of a data-parallel
+/// step and this replica's rank in it (`None`: the batch is the whole step).
 fn replica_loss(
     net: &OccNet,
     batch: &[PreparedSample],
     device: &Device,
     plan: &EpochPlan,
-    share: Option<&StepShare>,
+    share: Option<(&StepShare, usize)>,
 ) -> Result<(StepLosses, Tensor<1>)> {
     let (x, geo) = batch_inputs(batch, device);
     let (labels, mask) = batch_labels(batch, plan.class_weights.as_deref(), device)?;
     let out = net.forward(x, &geo)?;
     let occ = match share {
-        Some(s) => occupancy_loss_over(out.logits, labels, mask, s.occupancy),
+        Some((s, _)) => occupancy_loss_over(out.logits, labels, mask, s.occupancy),
         None => occupancy_loss(out.logits, labels, mask),
     };
     let loss_occ = occ.clone().into_scalar::<f32>() as f64;
@@ -447,10 +447,13 @@ fn replica_loss(
     // single-frame config may ask for the same on its linear bins.
     let (loss, loss_depth) = match (out.depth, plan.depth_weight) {
         (Some(depth), Some(weight)) => {
-            let targets = batch_depth_targets(batch, net.lss())?;
             let d = match share {
-                Some(s) => depth_loss_over(depth, &targets, weight, s.depth),
-                None => depth_loss(depth, &targets, weight),
+                // The targets `StepShare` counted the foreground of.
+                Some((s, rank)) => {
+                    let targets = s.depth_targets[rank].as_ref().ok_or_else(|| anyhow!("replica {rank} has no depth targets"))?;
+                    depth_loss_over(depth, targets, weight, s.depth)
+                }
+                None => depth_loss(depth, &batch_depth_targets(batch, net.lss())?, weight),
             };
             let v = d.clone().into_scalar::<f32>() as f64;
             (occ + d, Some(v))
@@ -470,6 +473,9 @@ fn replica_loss(
 struct StepShare {
     occupancy: f64,
     depth: f64,
+    /// Each replica's depth targets, made once here for both the count and the loss (`None`
+    /// without a depth loss).
+    depth_targets: Vec<Option<bdc_nn::loss::DepthTargets>>,
 }
 
 impl StepShare {
@@ -477,17 +483,18 @@ impl StepShare {
         let replicas = chunks.len() as f64;
         let mut weight = 0f64;
         let mut foreground = 0usize;
+        let mut depth_targets = Vec::with_capacity(chunks.len());
         for chunk in chunks {
             for s in chunk.iter() {
                 let l = s.labels.as_ref().ok_or_else(|| anyhow!("sample {} has no labels", s.token))?;
                 weight +=
                     l.semantics.iter().zip(&l.mask_camera).map(|(&c, &m)| voxel_weight(plan.class_weights.as_deref(), c, m)).sum::<f64>();
             }
-            if plan.depth_weight.is_some() && chunk.iter().all(|s| s.gt_depth.is_some()) {
-                foreground += batch_depth_targets(chunk, lss)?.foreground();
-            }
+            let targets = plan.depth_weight.map(|_| batch_depth_targets(chunk, lss)).transpose()?;
+            foreground += targets.as_ref().map_or(0, |t| t.foreground());
+            depth_targets.push(targets);
         }
-        Ok(Self { occupancy: (weight + f32::EPSILON as f64) / replicas, depth: foreground.max(1) as f64 / replicas })
+        Ok(Self { occupancy: (weight + f32::EPSILON as f64) / replicas, depth: foreground.max(1) as f64 / replicas, depth_targets })
     }
 }
 
@@ -732,7 +739,7 @@ fn run_epoch(
                 bail!("a data-parallel step got {} samples for {} CPU replicas of --batch {}", batch.len(), cpu.count(), opts.batch);
             }
             let share = StepShare::of(&chunks, plan, net.lss())?;
-            let (step, grads) = cpu.step(&net, |replica, r| replica_loss(replica, chunks[r], device, plan, Some(&share)))?;
+            let (step, grads) = cpu.step(&net, |replica, r| replica_loss(replica, chunks[r], device, plan, Some((&share, r))))?;
             check_finite(&step, plan, iteration, rank, opts)?;
             (step, grads)
         };

@@ -160,19 +160,9 @@ fn bad_4d_configs_are_refused_by_name() {
     assert!(msg.contains("num_adj") && msg.contains("4D"), "{msg}");
 }
 
-/// A small deterministic generator.
-struct Rng(u64);
-impl Rng {
-    fn next(&mut self) -> u64 {
-        self.0 ^= self.0 << 13;
-        self.0 ^= self.0 >> 7;
-        self.0 ^= self.0 << 17;
-        self.0
-    }
-    fn pick<T: Clone>(&mut self, v: &[T]) -> T {
-        v[(self.next() % v.len() as u64) as usize].clone()
-    }
-}
+#[path = "../../../test-support/rng.rs"]
+mod rng;
+use rng::Rng;
 
 /// Every leaf of a TOML tree, as a path of keys / indices.
 fn leaves(v: &toml::Value, path: &mut Vec<String>, out: &mut Vec<Vec<String>>) {

@@ -119,20 +119,25 @@ fn tmp(name: &str) -> scratch::Scratch {
     d
 }
 
-#[test]
-fn the_command_writes_a_model_and_check_files_that_agree() {
+/// In `dir`: a tiny synthetic world of two scenes (one held out) and a fresh checkpoint
+/// (`fresh.safetensors`) of the shipped config `config`, either network.
+fn world_and_fresh_model(dir: &Path, config: &str, samples_per_scene: usize, seed: u64) -> (PathBuf, bdc_occ::eval::ModelSource) {
     use bdc_data::synth::{synthesize, Preset, SynthOptions};
-    let dir = tmp("cli");
     let world = dir.join("world");
-    synthesize(&world, &SynthOptions { preset: Preset::Tiny, scenes: 2, samples_per_scene: 1, seed: 9, val_fraction: 0.5 }, &|_, _| {})
-        .unwrap();
-    // The demo network with fresh weights (its logit adjustment folded in, as eval does).
-    let config = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../configs/demo-bdc-t.toml");
+    synthesize(&world, &SynthOptions { preset: Preset::Tiny, scenes: 2, samples_per_scene, seed, val_fraction: 0.5 }, &|_, _| {}).unwrap();
+    let config = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../configs").join(config);
     let cfg = NetConfig::from_file(&config).unwrap();
-    let net = BevDetOcc::new(&cfg.model, &Device::flex()).unwrap();
+    let net = bdc_nn::net::OccNet::new(&cfg.model, &Device::flex()).unwrap();
     let checkpoint = dir.join("fresh.safetensors");
     bdc_nn::state_dict::collect(&net).save_safetensors(&checkpoint).unwrap();
-    let src = bdc_occ::eval::ModelSource { config: config.clone(), checkpoint: checkpoint.clone() };
+    (world, bdc_occ::eval::ModelSource { config, checkpoint })
+}
+
+#[test]
+fn the_command_writes_a_model_and_check_files_that_agree() {
+    let dir = tmp("cli");
+    // The demo network with fresh weights (its logit adjustment folded in, as eval does).
+    let (world, src) = world_and_fresh_model(&dir, "demo-bdc-t.toml", 1, 9);
     let out = dir.join("model.onnx");
     let check = dir.join("check");
     let o = onnx::OnnxOptions { data: world.clone(), split: "val".into(), sample: None, out: out.clone(), check: Some(check.clone()) };
@@ -181,7 +186,7 @@ fn the_command_writes_a_model_and_check_files_that_agree() {
     assert!(!dir.join("b.onnx").exists());
     // A checkpoint of another network is refused by name before anything is written.
     let stereo = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../configs/demo-bdc-t-4d.toml");
-    let src4d = bdc_occ::eval::ModelSource { config: stereo, checkpoint };
+    let src4d = bdc_occ::eval::ModelSource { config: stereo, checkpoint: src.checkpoint.clone() };
     let o3 = onnx::OnnxOptions { sample: None, ..o2 };
     let err = format!("{:#}", onnx::export(&src4d, &o3).unwrap_err());
     assert!(err.contains("fresh.safetensors"), "{err}");
@@ -192,18 +197,8 @@ fn the_command_writes_a_model_and_check_files_that_agree() {
 /// synthetic world, its `--check` files, tract on the written model.
 #[test]
 fn the_command_exports_the_4d_network_with_its_frames() {
-    use bdc_data::synth::{synthesize, Preset, SynthOptions};
-    use bdc_nn::net::BevStereo4DOcc;
     let dir = tmp("cli-4d");
-    let world = dir.join("world");
-    synthesize(&world, &SynthOptions { preset: Preset::Tiny, scenes: 2, samples_per_scene: 3, seed: 4, val_fraction: 0.5 }, &|_, _| {})
-        .unwrap();
-    let config = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../configs/demo-bdc-t-4d.toml");
-    let cfg = NetConfig::from_file(&config).unwrap();
-    let net = BevStereo4DOcc::new(&cfg.model, &Device::flex()).unwrap();
-    let checkpoint = dir.join("fresh-4d.safetensors");
-    bdc_nn::state_dict::collect(&net).save_safetensors(&checkpoint).unwrap();
-    let src = bdc_occ::eval::ModelSource { config, checkpoint };
+    let (world, src) = world_and_fresh_model(&dir, "demo-bdc-t-4d.toml", 3, 4);
     let (out, check) = (dir.join("model-4d.onnx"), dir.join("check"));
     // The scene's last sample: its previous frames are real ones, not the sample repeated.
     let ns = bdc_data::nuscenes::NuScenes::open(&world, &bdc_data::nuscenes::NuScenes::detect_version(&world).unwrap()).unwrap();

@@ -618,6 +618,18 @@ pub fn bev_neck(n: &BevNeck, g: &mut Graph, first: &V, deepest: &V) -> Result<V>
     Ok(h)
 }
 
+/// Both networks' tail on their BEV feature: the BEV backbone, the neck on its first and
+/// deepest stages, the occupancy head (the `logits`).
+pub fn bev_encoder_and_head(backbone: &BevBackbone, neck: &BevNeck, head: &OccHead, g: &mut Graph, bev: &V) -> Result<V> {
+    let feats = bev_backbone(backbone, g, bev)?;
+    let (first, deepest) = match (feats.first(), feats.last()) {
+        (Some(f), Some(d)) => (f.clone(), d.clone()),
+        _ => anyhow::bail!("the BEV backbone has no stages"),
+    };
+    let bev_neck = bev_neck(neck, g, &first, &deepest)?;
+    occ_head(head, g, &bev_neck)
+}
+
 pub(crate) fn linear(l: &Linear, g: &mut Graph, p: &str, x: &V) -> V {
     let w = param(g, &key(p, "weight"), l.weight.val());
     let b = param(g, &key(p, "bias"), l.bias.val());

@@ -106,13 +106,7 @@ pub fn build_graph(net: &BevDetOcc, input_shape: &[usize], geometry: &CameraGeom
     let feats = emit::img_backbone(&net.img_backbone, &mut g, &x)?;
     let neck = emit::img_neck(&net.img_neck, &mut g, &feats)?;
     let bev = view_transform(net, &mut g, &neck, &lifted)?;
-    let bev_feats = emit::bev_backbone(&net.img_bev_encoder_backbone, &mut g, &bev)?;
-    let (first, deepest) = match (bev_feats.first(), bev_feats.last()) {
-        (Some(f), Some(d)) => (f.clone(), d.clone()),
-        _ => bail!("the BEV backbone has no stages"),
-    };
-    let bev_neck = emit::bev_neck(&net.img_bev_encoder_neck, &mut g, &first, &deepest)?;
-    let logits = emit::occ_head(&net.occ_head, &mut g, &bev_neck)?;
+    let logits = emit::bev_encoder_and_head(&net.img_bev_encoder_backbone, &net.img_bev_encoder_neck, &net.occ_head, &mut g, &bev)?;
     Ok((g, input, logits, lifted.point_index.len()))
 }
 

@@ -88,13 +88,7 @@ pub fn build_stereo_graph_in_chunks(
     }
     let [Some(pre0), Some(pre1)] = [pre[0].take(), pre[1].take()] else { bail!("both frames ran") };
     let bev = g.concat(&[pre1, pre0], 1);
-    let bev_feats = emit::bev_backbone(&net.img_bev_encoder_backbone, &mut g, &bev)?;
-    let (first, deepest) = match (bev_feats.first(), bev_feats.last()) {
-        (Some(f), Some(d)) => (f.clone(), d.clone()),
-        _ => bail!("the BEV backbone has no stages"),
-    };
-    let bev_neck = emit::bev_neck(&net.img_bev_encoder_neck, &mut g, &first, &deepest)?;
-    let logits = emit::occ_head(&net.occ_head, &mut g, &bev_neck)?;
+    let logits = emit::bev_encoder_and_head(&net.img_bev_encoder_backbone, &net.img_bev_encoder_neck, &net.occ_head, &mut g, &bev)?;
     Ok((g, input, logits, points))
 }
 
