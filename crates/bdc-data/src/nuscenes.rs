@@ -128,7 +128,11 @@ fn read_table<T: for<'de> Deserialize<'de>>(dir: &Path, name: &str) -> Result<Ve
 /// A pose record is usable: a finite translation and a rotation that is a unit quaternion up to
 /// rounding (nuScenes stores unit quaternions; a zero, huge or non-finite one is corruption,
 /// which normalising would silently turn into some rotation).
-fn check_pose(table: &str, token: &str, q: [f64; 4], t: [f64; 3]) -> Result<()> {
+///
+/// Translations are bounded too (`max_translation` metres per axis): a finite but absurd one
+/// (1e300) gave a silently lower mIoU and a `null` RayIoU, not an error. nuScenes' maps span a
+/// few kilometres, and a sensor sits within metres of the ego.
+fn check_pose(table: &str, token: &str, q: [f64; 4], t: [f64; 3], max_translation: f64) -> Result<()> {
     let norm = q.iter().map(|v| v * v).sum::<f64>().sqrt();
     if !norm.is_finite() || !(0.9..=1.1).contains(&norm) {
         return Err(DataError::Invalid(format!("{table} {token}: rotation {q:?} is not a unit quaternion (norm {norm})")));
@@ -136,8 +140,16 @@ fn check_pose(table: &str, token: &str, q: [f64; 4], t: [f64; 3]) -> Result<()> 
     if t.iter().any(|v| !v.is_finite()) {
         return Err(DataError::Invalid(format!("{table} {token}: translation {t:?} is not finite")));
     }
+    if t.iter().any(|v| v.abs() > max_translation) {
+        return Err(DataError::Invalid(format!("{table} {token}: translation {t:?} is beyond ±{max_translation} m on an axis")));
+    }
     Ok(())
 }
+
+/// The largest ego position per axis, in metres (nuScenes' largest map is about 3 km across).
+const MAX_EGO_TRANSLATION: f64 = 1.0e6;
+/// The largest sensor offset from the ego per axis, in metres.
+const MAX_SENSOR_TRANSLATION: f64 = 100.0;
 
 fn by_token<T>(v: Vec<T>, token: impl Fn(&T) -> String) -> HashMap<String, T> {
     v.into_iter().map(|r| (token(&r), r)).collect()
@@ -161,10 +173,10 @@ impl NuScenes {
         let calibrated = by_token(read_table::<CalibratedSensor>(&dir, "calibrated_sensor")?, |r| r.token.clone());
         let sensors = by_token(read_table::<Sensor>(&dir, "sensor")?, |r| r.token.clone());
         for e in ego_poses.values() {
-            check_pose("ego_pose", &e.token, e.rotation, e.translation)?;
+            check_pose("ego_pose", &e.token, e.rotation, e.translation, MAX_EGO_TRANSLATION)?;
         }
         for c in calibrated.values() {
-            check_pose("calibrated_sensor", &c.token, c.rotation, c.translation)?;
+            check_pose("calibrated_sensor", &c.token, c.rotation, c.translation, MAX_SENSOR_TRANSLATION)?;
         }
         let mut key_data: HashMap<String, HashMap<String, String>> = HashMap::new();
         for sd in sample_data.values().filter(|sd| sd.is_key_frame) {
@@ -239,7 +251,9 @@ impl NuScenes {
             if k.len() != 3 || k.iter().any(|r| r.len() != 3) {
                 return Err(DataError::Invalid(format!("calibrated_sensor {}: camera_intrinsic is not 3×3", cs.token)));
             }
-            if k.iter().flatten().any(|v| !v.is_finite()) || k[0][0] <= 0.0 || k[1][1] <= 0.0 {
+            // Focal lengths and the principal point within a million pixels: finite but absurd
+            // values would project every point off the image without a word.
+            if k.iter().flatten().any(|v| !v.is_finite() || v.abs() > 1e6) || k[0][0] <= 0.0 || k[1][1] <= 0.0 {
                 return Err(DataError::Invalid(format!("calibrated_sensor {}: camera_intrinsic {k:?} is not a camera matrix", cs.token)));
             }
             if sd.width == 0 || sd.height == 0 || sd.width > 16384 || sd.height > 16384 {
@@ -315,6 +329,9 @@ pub struct SplitFile {
     pub train: Vec<String>,
     #[serde(default)]
     pub val: Vec<String>,
+    /// Held-out scenes with labels (the synthetic world's; nuScenes' own test split has none).
+    #[serde(default)]
+    pub test: Vec<String>,
     #[serde(default)]
     pub mini_train: Vec<String>,
     #[serde(default)]
@@ -337,9 +354,10 @@ impl SplitFile {
         match split {
             "train" => Ok(&self.train),
             "val" => Ok(&self.val),
+            "test" => Ok(&self.test),
             "mini_train" => Ok(&self.mini_train),
             "mini_val" => Ok(&self.mini_val),
-            other => Err(DataError::Invalid(format!("unknown split `{other}` (train, val, mini_train or mini_val)"))),
+            other => Err(DataError::Invalid(format!("unknown split `{other}` (train, val, test, mini_train or mini_val)"))),
         }
     }
 }

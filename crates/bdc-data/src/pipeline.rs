@@ -158,7 +158,26 @@ pub fn load_image_sized(path: &Path, expected: Option<(u32, u32)>) -> Result<Rgb
             return Err(bad(format!("the image is {}×{}, sample_data records {w}×{h}", found.0, found.1)));
         }
     }
-    image::open(path).map(|i| i.to_rgb8()).map_err(|source| DataError::ImageCodec { path: path.to_path_buf(), source })
+    let bytes = std::fs::read(path).map_err(|e| bad(format!("cannot read: {e}")))?;
+    check_jpeg_complete(&bytes).map_err(bad)?;
+    let format = image::guess_format(&bytes).map_err(|source| DataError::ImageCodec { path: path.to_path_buf(), source })?;
+    image::load_from_memory_with_format(&bytes, format)
+        .map(|i| i.to_rgb8())
+        .map_err(|source| DataError::ImageCodec { path: path.to_path_buf(), source })
+}
+
+/// A JPEG (starts with SOI, `FF D8`) must end with its end-of-image marker (`FF D9`, trailing
+/// zero padding allowed): the decoder fills a truncated file's missing rows with grey without
+/// a word, and a network would then train or be scored on half a picture.
+pub fn check_jpeg_complete(bytes: &[u8]) -> std::result::Result<(), String> {
+    if !bytes.starts_with(&[0xFF, 0xD8]) {
+        return Ok(());
+    }
+    let end = bytes.iter().rposition(|&b| b != 0x00).map_or(0, |i| i + 1);
+    if end < 4 || !bytes[..end].ends_with(&[0xFF, 0xD9]) {
+        return Err(format!("a truncated JPEG ({} bytes, no end-of-image marker)", bytes.len()));
+    }
+    Ok(())
 }
 
 /// Decodes a camera image, naming the file on failure.

@@ -19,7 +19,7 @@ fn tmp(name: &str) -> scratch::Scratch {
 }
 
 fn opts(seed: u64) -> SynthOptions {
-    SynthOptions { preset: Preset::Tiny, scenes: 2, samples_per_scene: 2, seed, val_fraction: 0.5 }
+    SynthOptions { preset: Preset::Tiny, scenes: 2, samples_per_scene: 2, seed, val_fraction: 0.5, test_fraction: 0.0 }
 }
 
 /// One small world shared by the tests (written once).

@@ -16,8 +16,12 @@ fn world() -> &'static Path {
     static DIR: OnceLock<PathBuf> = OnceLock::new();
     DIR.get_or_init(|| {
         let d = shared_scratch("world");
-        synthesize(&d, &SynthOptions { preset: Preset::Tiny, scenes: 2, samples_per_scene: 3, seed: 11, val_fraction: 0.5 }, &|_, _| {})
-            .unwrap();
+        synthesize(
+            &d,
+            &SynthOptions { preset: Preset::Tiny, scenes: 2, samples_per_scene: 3, seed: 11, val_fraction: 0.5, test_fraction: 0.0 },
+            &|_, _| {},
+        )
+        .unwrap();
         d
     })
 }

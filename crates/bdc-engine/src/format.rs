@@ -1124,15 +1124,6 @@ pub fn model_from_bytes(bytes: &[u8]) -> Result<(Model, String)> {
     parse_model_payload(payload, version)
 }
 
-/// Parses the payload without the checksum (what a corruption that keeps the checksum would
-/// reach; the fuzz test drives it directly).
-pub fn parse_payload(payload: &[u8]) -> Result<(Network, String)> {
-    match parse_model_payload(payload, VERSION)? {
-        (Model::Single(net), meta) => Ok((net, meta)),
-        (Model::Stereo(_), _) => corrupt("this file holds a 4D-stereo model, not a single-frame one"),
-    }
-}
-
 /// The payload of a `version` file: metadata, then (from version 2) the model kind, then the network.
 pub fn parse_model_payload(payload: &[u8], version: u32) -> Result<(Model, String)> {
     let mut r = Reader { buf: payload, pos: 0 };
@@ -1160,12 +1151,6 @@ pub fn save_model(model: ModelRef, meta: &str, path: &Path) -> Result<()> {
     let tmp = path.with_extension("bdc.tmp");
     std::fs::write(&tmp, model_to_bytes(model, meta)).map_err(io)?;
     std::fs::rename(&tmp, path).map_err(io)
-}
-
-/// Reads either model from a file.
-pub fn load_model(path: &Path) -> Result<(Model, String)> {
-    let bytes = std::fs::read(path).map_err(|e| FormatError::Io { path: path.display().to_string(), source: e })?;
-    model_from_bytes(&bytes)
 }
 
 pub fn load(path: &Path) -> Result<(Network, String)> {

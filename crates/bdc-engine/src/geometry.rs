@@ -23,10 +23,16 @@ pub struct GridConfig {
     pub depth: AxisRange,
 }
 
+/// Cells along one axis, `(end − start) / step` rounded: the project's one copy of the
+/// formula (the grid, the labels, the synthetic world and RayIoU's grid all count with it).
+pub fn cells(a: AxisRange) -> usize {
+    ((a[1] - a[0]) / a[2]).round() as usize
+}
+
 impl GridConfig {
     /// Cells per axis, `(end − start) / step` (x, y, z).
     pub fn size(&self) -> [usize; 3] {
-        [self.x, self.y, self.z].map(|a| ((a[1] - a[0]) / a[2]).round() as usize)
+        [self.x, self.y, self.z].map(cells)
     }
 
     /// Depth bins `arange(start, end, step)`.

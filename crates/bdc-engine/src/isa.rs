@@ -1,8 +1,10 @@
 //! Which instruction set the kernels use, chosen at run time (ARCHITECTURE.md "Engine layout").
 //!
 //! `BDC_ENGINE_ISA=scalar|avx2|avx512|amx` forces a path (tests and benchmarks run every path
-//! side by side); asking for one the CPU lacks falls back to the best it has, so a forced
-//! path can never execute an illegal instruction.
+//! side by side). A user's request goes through [`Isa::require`]: an unknown name or a path
+//! this CPU lacks is an error, not a silent fallback (an `--isa amx` figure on a CPU without
+//! AMX was once an AVX-512 one). Inside the library every kernel still clamps the path it is
+//! given to what the CPU has, so no call can execute an illegal instruction.
 use std::sync::OnceLock;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
@@ -85,12 +87,33 @@ impl Isa {
         Isa::available().into_iter().rfind(|&i| i <= isa).unwrap_or(Isa::Scalar)
     }
 
-    /// The process-wide default: `BDC_ENGINE_ISA` if set, else the best path.
+    /// A path a user asked for (`what` names where: `--isa`, `BDC_ENGINE_ISA=`): an unknown
+    /// name, or a path this CPU cannot run, is an error naming what the CPU can run.
+    pub fn require(what: &str, value: &str) -> Result<Isa, String> {
+        let isa = Isa::parse(value).ok_or_else(|| format!("{what}{value}: expected scalar, avx2, avx512 or amx"))?;
+        if !isa.supported() {
+            let can: Vec<&str> = Isa::available().iter().map(|i| i.name()).collect();
+            return Err(format!("{what}{value}: this CPU cannot run the {isa} path (it can run {})", can.join(", ")));
+        }
+        Ok(isa)
+    }
+
+    /// `BDC_ENGINE_ISA`, checked as [`Isa::require`] checks; `None` when unset or empty.
+    pub fn from_env() -> Result<Option<Isa>, String> {
+        match std::env::var("BDC_ENGINE_ISA") {
+            Ok(v) if !v.trim().is_empty() => Isa::require("BDC_ENGINE_ISA=", &v).map(Some),
+            Ok(_) | Err(std::env::VarError::NotPresent) => Ok(None),
+            Err(std::env::VarError::NotUnicode(v)) => Err(format!("BDC_ENGINE_ISA={v:?}: not text")),
+        }
+    }
+
+    /// The process-wide default: `BDC_ENGINE_ISA` if set (the command checks it with
+    /// [`Isa::from_env`] before anything runs), else the best path.
     pub fn current() -> Isa {
         static CURRENT: OnceLock<Isa> = OnceLock::new();
-        *CURRENT.get_or_init(|| match std::env::var("BDC_ENGINE_ISA").ok().as_deref().and_then(Isa::parse) {
-            Some(forced) => Isa::clamp(forced),
-            None => Isa::best(),
+        *CURRENT.get_or_init(|| match Isa::from_env() {
+            Ok(Some(forced)) => forced,
+            _ => Isa::best(),
         })
     }
 }

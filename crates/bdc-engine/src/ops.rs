@@ -217,10 +217,6 @@ pub fn add_scaled_into(mut x: Tensor, y: &Tensor, scale: f32) -> Tensor {
     x
 }
 
-pub fn relu_inplace(x: &mut Tensor) {
-    x.data.par_iter_mut().for_each(|v| *v = v.max(0.0));
-}
-
 /// PyTorch `Softplus(β = 1, threshold = 20)`.
 pub fn softplus_inplace(x: &mut Tensor) {
     #[cfg(target_arch = "x86_64")]

@@ -60,9 +60,42 @@ fn binary_conv_matches_the_reference_on_every_isa() {
         let packed = bitpack::pack(Isa::Scalar, &x, &ones, &zeros);
         let weights = BinaryConvWeights::from_latent(&rng.vec(co * ci * k * k), co, ci, k);
         let want = bconv::reference(&packed, &weights, stride);
-        // The reference itself against floats: Σ sign(x)·sign(w) over in-image taps.
+        // The reference itself against floats: Σ sign(x)·sign(w) over in-image taps, the
+        // signs taken from the float activations and the latent weights' own signs (the tap
+        // order `ky·k + kx`, zero padding after the sign).
         let g = weights.geometry(h, w, stride);
         assert_eq!(want.len(), n * g.ho * g.wo * co);
+        let sign = |v: f32| {
+            if v > 0.0 {
+                1
+            } else if v < 0.0 {
+                -1
+            } else {
+                0
+            }
+        };
+        for b in 0..n {
+            for oy in 0..g.ho {
+                for ox in 0..g.wo {
+                    for o in 0..co {
+                        let mut sum = 0i32;
+                        for ky in 0..k {
+                            for kx in 0..k {
+                                let (iy, ix) = ((oy * stride + ky) as isize - g.pad as isize, (ox * stride + kx) as isize - g.pad as isize);
+                                if iy < 0 || ix < 0 || iy >= h as isize || ix >= w as isize {
+                                    continue;
+                                }
+                                for i in 0..ci {
+                                    let xv = x.data[((b * h + iy as usize) * w + ix as usize) * ci + i];
+                                    sum += sign(xv) * weights.sign(o, i, ky * k + kx);
+                                }
+                            }
+                        }
+                        assert_eq!(want[((b * g.ho + oy) * g.wo + ox) * co + o], sum, "reference at ({b}, {oy}, {ox}, {o})");
+                    }
+                }
+            }
+        }
         for isa in Isa::available() {
             let got = bconv::dots(isa, &packed, &weights, stride);
             assert_eq!(got, want, "bconv {n}×{h}×{w}×{ci} → {co}, k{k} s{stride}, {isa}");

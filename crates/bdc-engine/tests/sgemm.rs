@@ -127,3 +127,15 @@ fn dilated_float_convs_match_the_reference() {
         }
     }
 }
+
+/// An empty reduction is refused before any kernel runs (it once left C unwritten, and the
+/// AVX-512 loop counted down from 0 for 2^64 iterations).
+#[test]
+fn an_empty_reduction_is_refused() {
+    let (a, panels, bias) = (vec![1.0f32; 4], Vec::<f32>::new(), vec![0.0f32; 3]);
+    let g = Gemm { a: &a, lda: 4, rows: 1, k: 0, co: 3, panels: &panels, bias: &bias, residual: None, relu: false };
+    let mut c = vec![0f32; 3];
+    let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| g.run(&mut c)));
+    let msg = r.expect_err("k = 0 ran").downcast_ref::<&str>().map(|s| s.to_string()).unwrap_or_default();
+    assert!(msg.contains("k = 0"), "{msg}");
+}

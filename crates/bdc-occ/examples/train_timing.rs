@@ -51,7 +51,7 @@ fn step_timings(config: &str, batch: usize, runs: usize) -> anyhow::Result<()> {
     let mut net = BevDetOcc::new(&cfg.model, &device)?;
     let mut optim = AdamWConfig::new().with_weight_decay(1e-2).with_epsilon(1e-8).init();
     let [h, w] = cfg.model.img_view_transformer.input_size;
-    let [x, y, z] = bdc_occ::train::label_dims(&cfg);
+    let [x, y, z] = bdc_occ::inputs::label_dims(&cfg);
     let geometry: CameraGeometry = bdc_occ::bench::rig(batch, [h, w]);
     let (mut tf, mut tb, mut to, mut tt) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for i in 0..=runs {

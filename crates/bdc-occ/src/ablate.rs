@@ -234,6 +234,10 @@ pub struct AblateOptions {
     pub lr: f64,
     pub rayiou: bool,
     pub quiet: bool,
+    /// Fault injection for tests: counts the study's filesystem steps, its runs' included,
+    /// and may fail one (`run_dir::Faults`).
+    #[doc(hidden)]
+    pub faults: crate::run_dir::Faults,
 }
 
 const SETTINGS: &str = "study.json";
@@ -247,6 +251,9 @@ pub fn run(o: &AblateOptions) -> Result<Value> {
     }
     let mut rows = rows(&o.studies, &o.base_config)?;
     if let Some(dir) = &o.configs_from {
+        if !dir.is_dir() {
+            bail!("--configs-from {}: no such folder", dir.display());
+        }
         for r in &mut rows {
             let p = dir.join(format!("{}.toml", r.slug));
             if p.is_file() {
@@ -264,7 +271,7 @@ pub fn run(o: &AblateOptions) -> Result<Value> {
         batch: o.batch,
         lr: o.lr,
     };
-    prepare_out(&o.out, &settings)?;
+    prepare_out(&o.out, &settings, &o.faults)?;
     // Params/OPs of every row, before anything trains (this also builds each network once, so a
     // row that cannot be built stops the study now rather than hours in).
     let mut cost = BTreeMap::new();
@@ -289,7 +296,7 @@ pub fn run(o: &AblateOptions) -> Result<Value> {
                 bail!("{} holds another network than this study's {} row; use another --out", path.display(), r.label)
             }
             Ok(_) => {}
-            Err(_) => crate::run_dir::replace_file(&path, text.as_bytes())?,
+            Err(_) => crate::run_dir::replace_file_with(&path, text.as_bytes(), &o.faults)?,
         }
         for seed in 0..o.seeds as u64 {
             if !jobs.contains(&(r.slug.clone(), seed)) {
@@ -315,7 +322,7 @@ pub fn run(o: &AblateOptions) -> Result<Value> {
         indicatif::ProgressStyle::with_template("ablate {bar:30} {pos}/{len} {msg} [{elapsed_precise}<{eta_precise}]").expect("template"),
     );
     if !o.quiet {
-        println!(
+        crate::say!(
             "{} rows, {} distinct networks × {} seeds = {} runs ({} done); {}",
             rows.len(),
             cost.len(),
@@ -354,6 +361,7 @@ pub fn run(o: &AblateOptions) -> Result<Value> {
             t.lr_schedule = if o.budget_seconds.is_some() { LrSchedule::Step } else { LrSchedule::Cosine };
             t.max_seconds = o.budget_seconds;
             t.quiet = true;
+            t.faults = o.faults.clone();
             if o.budget_seconds.is_none() {
                 t.progress = Some(bar.clone());
             }
@@ -366,7 +374,7 @@ pub fn run(o: &AblateOptions) -> Result<Value> {
                 t.config = None;
             }
             train(&t).with_context(|| format!("training {slug} seed {seed} in {}", run.display()))?;
-            crate::run_dir::replace_file(&trained, format!("{:.1}\n", started.elapsed().as_secs_f64()).as_bytes())?;
+            crate::run_dir::replace_file_with(&trained, format!("{:.1}\n", started.elapsed().as_secs_f64()).as_bytes(), &o.faults)?;
         }
         let r = evaluate_masked(&ModelSource::run(&run, true)?, &o.data, "val", None, true, o.rayiou)
             .with_context(|| format!("evaluating {slug} seed {seed}"))?;
@@ -374,7 +382,7 @@ pub fn run(o: &AblateOptions) -> Result<Value> {
         v["seed"] = json!(seed);
         v["row"] = json!(slug);
         v["train_seconds"] = json!(std::fs::read_to_string(&trained).ok().and_then(|s| s.trim().parse::<f64>().ok()));
-        crate::run_dir::replace_file(&eval_path(slug, *seed), serde_json::to_string_pretty(&v)?.as_bytes())?;
+        crate::run_dir::replace_file_with(&eval_path(slug, *seed), serde_json::to_string_pretty(&v)?.as_bytes(), &o.faults)?;
         scores.insert((slug.clone(), *seed), v);
         if o.budget_seconds.is_some() {
             bar.inc(1);
@@ -384,13 +392,13 @@ pub fn run(o: &AblateOptions) -> Result<Value> {
     bar.finish_and_clear();
     let results = write_results(o, &rows, &cost, &scores)?;
     if !o.quiet {
-        println!("{}\n{}", o.out.join("results.md").display(), o.out.join("results.json").display());
+        crate::say!("{}\n{}", o.out.join("results.md").display(), o.out.join("results.json").display());
     }
     Ok(results)
 }
 
 /// A new study folder, or one this study may continue (same settings); anything else is refused.
-fn prepare_out(out: &Path, settings: &StudySettings) -> Result<()> {
+fn prepare_out(out: &Path, settings: &StudySettings, faults: &crate::run_dir::Faults) -> Result<()> {
     let path = out.join(SETTINGS);
     if path.is_file() {
         let text = std::fs::read_to_string(&path).with_context(|| format!("cannot read {}", path.display()))?;
@@ -419,11 +427,18 @@ fn prepare_out(out: &Path, settings: &StudySettings) -> Result<()> {
         }
         return Ok(());
     }
-    if out.exists() && std::fs::read_dir(out).with_context(|| format!("cannot read {}", out.display()))?.next().is_some() {
-        bail!("{} is not empty and holds no study ({SETTINGS} is missing); choose another --out", out.display());
+    // A study whose creation was cut short holds at most the temporary file of its settings.
+    let tmp = path.with_extension("tmp");
+    if out.exists() {
+        for e in std::fs::read_dir(out).with_context(|| format!("cannot read {}", out.display()))? {
+            let e = e.with_context(|| format!("cannot read {}", out.display()))?;
+            if e.path() != tmp {
+                bail!("{} is not empty and holds no study ({SETTINGS} is missing); choose another --out", out.display());
+            }
+        }
     }
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
-    crate::run_dir::replace_file(&path, serde_json::to_string_pretty(settings)?.as_bytes())
+    crate::run_dir::replace_file_with(&path, serde_json::to_string_pretty(settings)?.as_bytes(), faults)
 }
 
 /// Mean and sample standard deviation (0 for one value).

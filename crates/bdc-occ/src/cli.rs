@@ -85,7 +85,7 @@ impl KeysArgs {
         let spec = bdc_nn::spec::ModuleSpec::from_json(&json)?;
         let module = bdc_nn::spec::DescribedModule::build(&spec, &bdc_nn::burn::tensor::Device::flex())?;
         for (key, shape) in module.keys() {
-            println!("{key} {shape:?}");
+            crate::say!("{key} {shape:?}");
         }
         Ok(())
     }
@@ -109,9 +109,9 @@ impl CostArgs {
         let cfg = bdc_nn::net::NetConfig::from_file(&self.config)?;
         let report = crate::cost::report(&cfg)?;
         if self.json {
-            println!("{}", serde_json::to_string_pretty(&report.to_json())?);
+            crate::say!("{}", serde_json::to_string_pretty(&report.to_json())?);
         } else {
-            print!("{}", report.table());
+            crate::say_text!("{}", report.table());
         }
         Ok(())
     }
@@ -141,15 +141,15 @@ impl LoadArgs {
         let mode = if self.matching_only { LoadMode::MatchingOnly } else { LoadMode::Strict };
         let (_, report) = load(net, &sd, mode, &device)
             .with_context(|| format!("loading {} into {}", self.checkpoint.display(), self.config.display()))?;
-        println!("{}: {}", self.checkpoint.display(), report.summary());
+        crate::say!("{}: {}", self.checkpoint.display(), report.summary());
         for (k, s) in &report.missing {
-            println!("  missing    {k} {s:?}");
+            crate::say!("  missing    {k} {s:?}");
         }
         for (k, found, expected) in &report.mismatched {
-            println!("  mismatched {k}: checkpoint {found:?}, model {expected:?}");
+            crate::say!("  mismatched {k}: checkpoint {found:?}, model {expected:?}");
         }
         for k in &report.unexpected {
-            println!("  unexpected {k}");
+            crate::say!("  unexpected {k}");
         }
         Ok(())
     }
@@ -171,6 +171,12 @@ pub struct SynthArgs {
     pub samples_per_scene: usize,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Fraction of the scenes (at least one) in the `val` split, the one settings are tuned on.
+    #[arg(long, default_value_t = 0.25)]
+    pub val_fraction: f64,
+    /// Fraction of the scenes in a labelled `test` split, held out from all tuning (0: none).
+    #[arg(long, default_value_t = 0.0)]
+    pub test_fraction: f64,
     /// Write into an existing, non-empty folder.
     #[arg(long)]
     pub overwrite: bool,
@@ -187,8 +193,23 @@ impl SynthArgs {
         if scenes > 10_000 || samples_per_scene > 1_000 {
             bail!("--scenes {scenes} --samples-per-scene {samples_per_scene}: at most 10000 scenes of 1000 samples");
         }
+        for (name, f) in [("--val-fraction", self.val_fraction), ("--test-fraction", self.test_fraction)] {
+            if !(0.0..=1.0).contains(&f) {
+                bail!("{name} {f}: expected a fraction from 0 to 1");
+            }
+        }
+        if self.val_fraction + self.test_fraction >= 1.0 && scenes > 1 {
+            bail!("--val-fraction {} + --test-fraction {} leave no train scene", self.val_fraction, self.test_fraction);
+        }
         check_dir("--out", &self.out, self.overwrite, &[])?;
-        let opts = bdc_data::synth::SynthOptions { preset, scenes, samples_per_scene, seed: self.seed, val_fraction: 0.25 };
+        let opts = bdc_data::synth::SynthOptions {
+            preset,
+            scenes,
+            samples_per_scene,
+            seed: self.seed,
+            val_fraction: self.val_fraction,
+            test_fraction: self.test_fraction,
+        };
         let bar = indicatif::ProgressBar::new((scenes * samples_per_scene) as u64);
         bar.set_style(
             indicatif::ProgressStyle::with_template("synth {bar:40} {pos}/{len} samples [{elapsed_precise}<{eta_precise}]")
@@ -199,7 +220,7 @@ impl SynthArgs {
         bar.finish();
         let n = scenes * samples_per_scene;
         let s = t0.elapsed().as_secs_f64();
-        println!("wrote {n} samples ({scenes} scenes) to {} in {s:.1} s ({:.2} s/sample)", self.out.display(), s / n as f64);
+        crate::say!("wrote {n} samples ({scenes} scenes) to {} in {s:.1} s ({:.2} s/sample)", self.out.display(), s / n as f64);
         Ok(())
     }
 }
@@ -259,7 +280,7 @@ impl DataInfoArgs {
                 "labels": info.labels, "lidar": info.lidar, "cameras": cams,
             }));
         }
-        println!("{}", serde_json::to_string_pretty(&out)?);
+        crate::say!("{}", serde_json::to_string_pretty(&out)?);
         Ok(())
     }
 }
@@ -357,9 +378,9 @@ impl TrainArgs {
         let losses = crate::train::train(&o)?;
         match (losses.first(), losses.last()) {
             (Some(first), Some(last)) => {
-                println!("trained {} iterations: loss {first:.4} -> {last:.4}; run in {}", losses.len(), o.out.display())
+                crate::say!("trained {} iterations: loss {first:.4} -> {last:.4}; run in {}", losses.len(), o.out.display())
             }
-            _ => println!("{} is already trained to epoch {}; nothing to do", o.out.display(), o.epochs),
+            _ => crate::say!("{} is already trained to epoch {}; nothing to do", o.out.display(), o.epochs),
         }
         Ok(())
     }
@@ -410,9 +431,9 @@ impl EvalArgs {
         let r =
             crate::eval::evaluate_masked(&src, &self.data, &self.split, self.save_predictions.as_deref(), !self.no_camera_mask, rayiou)?;
         if self.no_camera_mask {
-            println!("mIoU over every voxel (no camera mask)");
+            crate::say!("mIoU over every voxel (no camera mask)");
         }
-        print!("{}", r.table());
+        crate::say_text!("{}", r.table());
         if let Some(p) = &self.json {
             let mut v = r.to_json();
             v["camera_mask"] = serde_json::json!(!self.no_camera_mask);
@@ -500,6 +521,7 @@ impl AblateArgs {
             lr: self.lr,
             rayiou: !self.no_rayiou,
             quiet: false,
+            faults: crate::run_dir::Faults::none(),
         };
         crate::ablate::run(&o)?;
         Ok(())
@@ -539,9 +561,9 @@ impl ScoreArgs {
         }
         let r = crate::eval::score_predictions(&self.data, &self.predictions, &self.split, !self.no_camera_mask, rayiou)?;
         if self.no_camera_mask {
-            println!("mIoU over every voxel (no camera mask)");
+            crate::say!("mIoU over every voxel (no camera mask)");
         }
-        print!("{}", r.table());
+        crate::say_text!("{}", r.table());
         if let Some(p) = &self.json {
             let mut v = r.to_json();
             v["camera_mask"] = serde_json::json!(!self.no_camera_mask);
@@ -590,7 +612,7 @@ impl VizArgs {
         inputs.extend(self.run.as_deref());
         check_dir("--out", &self.out, self.overwrite, &inputs)?;
         let n = crate::render::viz(&self.data, &self.predictions, &self.split, self.run.as_deref(), &self.out, self.limit)?;
-        println!("rendered {n} sample(s) into {}", self.out.display());
+        crate::say!("rendered {n} sample(s) into {}", self.out.display());
         Ok(())
     }
 }
@@ -640,7 +662,7 @@ impl ExportArgs {
             let out = self.out.unwrap_or_else(|| PathBuf::from("model.bdc"));
             check_file("--out", &out, self.overwrite, &inputs)?;
             let r = crate::deploy::export(&src, &out)?;
-            println!(
+            crate::say!(
                 "wrote {} ({:.1} MiB; the checkpoint {} is {:.1} MiB, {:.2}×)",
                 out.display(),
                 r.bytes as f64 / 1048576.0,
@@ -651,6 +673,7 @@ impl ExportArgs {
             return Ok(());
         }
         let data = self.data.ok_or_else(|| anyhow!("--onnx needs --data (the calibration comes from one of its samples)"))?;
+        let inputs = [src.config.as_path(), src.checkpoint.as_path(), data.as_path()];
         let out = self.out.unwrap_or_else(|| PathBuf::from("model.onnx"));
         check_file("--out", &out, self.overwrite, &inputs)?;
         if let Some(dir) = &self.check {
@@ -660,7 +683,7 @@ impl ExportArgs {
         }
         let o = crate::onnx::OnnxOptions { data, split: self.split, sample: self.sample, out: out.clone(), check: self.check.clone() };
         let r = crate::onnx::export(&src, &o)?;
-        println!(
+        crate::say!(
             "wrote {} ({:.1} MiB, opset {}, {} nodes, {} binary convolutions as float simulation): {} {:?} -> {} {:?}",
             out.display(),
             r.bytes as f64 / 1048576.0,
@@ -677,9 +700,9 @@ impl ExportArgs {
         } else {
             "the view transform holds the calibration"
         };
-        println!("{holds} of sample {} ({} frustum points in the grid)", r.sample, r.points);
+        crate::say!("{holds} of sample {} ({} frustum points in the grid)", r.sample, r.points);
         if let Some(dir) = &self.check {
-            println!(
+            crate::say!(
                 "wrote {} and {} in {}: feed the first to any runtime and compare with the second",
                 crate::onnx::CHECK_INPUT,
                 crate::onnx::CHECK_LOGITS,
@@ -726,10 +749,9 @@ impl InferArgs {
     pub fn run(self) -> Result<()> {
         set_precision(&self.precision)?;
         let isa = match &self.isa {
-            Some(s) => bdc_engine::Isa::parse(s).ok_or_else(|| anyhow!("--isa {s}: expected scalar, avx2, avx512 or amx"))?,
+            Some(s) => bdc_engine::Isa::require("--isa ", s).map_err(|e| anyhow!(e))?,
             None => bdc_engine::Isa::current(),
         };
-        let isa = bdc_engine::Isa::clamp(isa);
         let inputs = [self.model.as_path(), self.data.as_path()];
         if let Some(p) = &self.out {
             check_dir("--out", p, self.overwrite, &inputs)?;
@@ -747,7 +769,7 @@ impl InferArgs {
         if l.is_empty() {
             bail!("the {} split has no samples", self.split);
         }
-        println!(
+        crate::say!(
             "{} sample(s) on {} with {} thread(s): latency median {:.1} ms, mean {:.1} ms",
             l.len(),
             r.isa,
@@ -757,12 +779,12 @@ impl InferArgs {
         );
         match &r.eval {
             Some(e) => {
-                print!("{}", e.table());
+                crate::say_text!("{}", e.table());
                 if let Some(p) = &self.json {
                     write_json(p, &e.to_json())?;
                 }
             }
-            None => println!("no labels: mIoU not computed"),
+            None => crate::say!("no labels: mIoU not computed"),
         }
         Ok(())
     }
@@ -792,12 +814,12 @@ impl CheckEngineArgs {
         let src = self.model.source(true)?;
         let a = crate::deploy::agreement(&src, &self.data, &self.split)?;
         if self.json {
-            println!("{}", serde_json::to_string_pretty(&a)?);
+            crate::say!("{}", serde_json::to_string_pretty(&a)?);
             return Ok(());
         }
-        println!("{} sample(s); training graph mIoU {:.2}", a.samples, a.miou_graph);
+        crate::say!("{} sample(s); training graph mIoU {:.2}", a.samples, a.miou_graph);
         for p in &a.paths {
-            println!(
+            crate::say!(
                 "{:<7} argmax equal {:.4}%  mIoU {:.2} (Δ {:+.3})  max |Δlogit| {:.2e}  identical to scalar: {}",
                 p.isa,
                 100.0 * p.argmax_equal,
@@ -869,9 +891,9 @@ impl BenchArgs {
             records.extend(crate::bench::run_peers(&self.configs, t, self.min_seconds)?);
         }
         if self.json {
-            println!("{}", serde_json::to_string_pretty(&records)?);
+            crate::say!("{}", serde_json::to_string_pretty(&records)?);
         } else {
-            print!("{}", crate::bench::table(&records));
+            crate::say_text!("{}", crate::bench::table(&records));
         }
         Ok(())
     }
@@ -886,7 +908,7 @@ pub struct BenchPeakArgs {
 
 impl BenchPeakArgs {
     pub fn run(self) -> Result<()> {
-        println!("{:.1}", crate::bench::peak(&self.what, &self.arg)?);
+        crate::say!("{:.1}", crate::bench::peak(&self.what, &self.arg)?);
         Ok(())
     }
 }

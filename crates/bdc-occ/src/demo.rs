@@ -12,8 +12,8 @@ use std::path::Path;
 
 pub const DEMO_CONFIG: &str = include_str!("../../../configs/demo-bdc-t.toml");
 
-/// Per-height majority class over the camera-visible training voxels, scored on `val`.
-pub fn height_majority_baseline(data: &Path) -> Result<f64> {
+/// Per-height majority class over the camera-visible training voxels, scored on `split`.
+pub fn height_majority_baseline(data: &Path, split: &str) -> Result<f64> {
     let ns = NuScenes::open(data, &NuScenes::detect_version(data)?)?;
     let load = |split: &str| -> Result<Vec<Occ3dLabels>> {
         ns.split_samples(split, None)?.iter().map(|t| Ok(Occ3dLabels::load(&ns.sample_info(t)?.labels, None)?)).collect()
@@ -30,7 +30,7 @@ pub fn height_majority_baseline(data: &Path) -> Result<f64> {
     }
     let majority: Vec<u8> = counts.iter().map(|c| (0..NUM_CLASSES).max_by_key(|&k| c[k]).unwrap_or(FREE as usize) as u8).collect();
     let mut conf = Confusion::default();
-    for l in load("val")? {
+    for l in load(split)? {
         let pred: Vec<u8> = (0..l.semantics.len()).map(|i| majority[i % dz]).collect();
         conf.add(&l.semantics, &pred, &l.mask_camera)?;
     }
@@ -38,11 +38,17 @@ pub fn height_majority_baseline(data: &Path) -> Result<f64> {
 }
 
 /// The demo's world: many short scenes rather than a few long ones, so that the network sees
-/// many streets (the synthesis runs its samples in parallel, ~0.15 s each on 2 cores); a
-/// quarter of the scenes are held out. 80 scenes of 2 samples held out 2.5 mIoU more than 20 of
-/// 8 at the same training cost (BENCHMARKS.md, "A demo that sees objects").
-pub const DEMO_SCENES: usize = 80;
+/// many streets (the synthesis runs its samples in parallel, ~0.15 s each on 2 cores). 80
+/// scenes of 2 samples held out 2.5 mIoU more than 20 of 8 at the same training cost
+/// (BENCHMARKS.md, "A demo that sees objects"). Three parts: 60 train scenes, 20 validation
+/// scenes (every setting of the demo was chosen on them) and 20 test scenes, which the demo
+/// reports and nothing was tuned on.
+pub const DEMO_SCENES: usize = 100;
 pub const DEMO_SAMPLES_PER_SCENE: usize = 2;
+pub const DEMO_VAL_FRACTION: f64 = 0.2;
+pub const DEMO_TEST_FRACTION: f64 = 0.2;
+/// The split the demo reports.
+pub const DEMO_REPORT_SPLIT: &str = "test";
 /// The 4D demo's world (`DIR/data-4d`): its network needs each key frame's previous frames, so
 /// it keeps fewer, longer scenes.
 pub const DEMO_4D_SCENES: usize = 20;
@@ -73,6 +79,47 @@ pub struct DemoOptions {
 /// The 4D-stereo demo network (`demo --stereo`).
 pub const DEMO_4D_CONFIG: &str = include_str!("../../../configs/demo-bdc-t-4d.toml");
 
+/// What a demo folder holds; `demo --out` refuses a non-empty folder holding anything else.
+const DEMO_ENTRIES: [&str; 12] = [
+    "data",
+    "data-4d",
+    "demo-bdc-t.toml",
+    "demo-bdc-t-4d.toml",
+    "run",
+    "run-4d",
+    "predictions",
+    "predictions-4d",
+    "eval.json",
+    "eval-4d.json",
+    "renders",
+    "renders-4d",
+];
+
+fn check_demo_folder(out: &Path) -> Result<()> {
+    if !out.exists() {
+        return Ok(());
+    }
+    if !out.is_dir() {
+        anyhow::bail!("--out {} is a file, not a folder", out.display());
+    }
+    let mut foreign = Vec::new();
+    for e in std::fs::read_dir(out).with_context(|| format!("cannot read {}", out.display()))? {
+        let name = e.with_context(|| format!("cannot read {}", out.display()))?.file_name().to_string_lossy().to_string();
+        if !DEMO_ENTRIES.contains(&name.as_str()) && !name.ends_with(".tmp") {
+            foreign.push(name);
+        }
+    }
+    if !foreign.is_empty() {
+        foreign.sort();
+        anyhow::bail!(
+            "--out {} is not empty and is not a demo's folder (it holds {}); choose another --out",
+            out.display(),
+            foreign.iter().take(5).cloned().collect::<Vec<_>>().join(", ")
+        );
+    }
+    Ok(())
+}
+
 pub fn demo(o: &DemoOptions) -> Result<f64> {
     let t0 = std::time::Instant::now();
     let (data, scenes, samples_per_scene) = if o.stereo {
@@ -80,15 +127,30 @@ pub fn demo(o: &DemoOptions) -> Result<f64> {
     } else {
         (o.out.join("data"), DEMO_SCENES, DEMO_SAMPLES_PER_SCENE)
     };
+    check_demo_folder(&o.out)?;
     std::fs::create_dir_all(&o.out).with_context(|| format!("cannot create {}", o.out.display()))?;
     if !data.join("synth.json").is_file() {
-        println!("[1/4] synthesizing a tiny world in {}", data.display());
-        let opts = SynthOptions { preset: Preset::Tiny, scenes, samples_per_scene, seed: o.seed, val_fraction: 0.25 };
+        crate::say!("[1/4] synthesizing a tiny world in {}", data.display());
+        let opts = SynthOptions {
+            preset: Preset::Tiny,
+            scenes,
+            samples_per_scene,
+            seed: o.seed,
+            val_fraction: DEMO_VAL_FRACTION,
+            test_fraction: DEMO_TEST_FRACTION,
+        };
         let bar = indicatif::ProgressBar::new((scenes * samples_per_scene) as u64);
         synthesize(&data, &opts, &|d, _| bar.set_position(d as u64))?;
         bar.finish();
     } else {
-        println!("[1/4] reusing the world in {}", data.display());
+        crate::say!("[1/4] reusing the world in {}", data.display());
+        let ns = NuScenes::open(&data, &NuScenes::detect_version(&data)?)?;
+        if ns.split_samples(DEMO_REPORT_SPLIT, None)?.is_empty() {
+            anyhow::bail!(
+                "{} has no {DEMO_REPORT_SPLIT} split (a world of an older demo, before train / validation / test): remove it or choose another --out",
+                data.display()
+            );
+        }
     }
     // The demo's own files: the config is written once (an edited one is kept and used).
     let (config_name, config_text, run_name) =
@@ -98,7 +160,7 @@ pub fn demo(o: &DemoOptions) -> Result<f64> {
         std::fs::write(&config, config_text).with_context(|| format!("cannot write {}", config.display()))?;
     }
     let epochs = o.epochs.unwrap_or(if o.stereo { DEMO_4D_EPOCHS } else { DEMO_EPOCHS });
-    println!("[2/4] training BDC-T{} (demo size) for {epochs} epochs", if o.stereo { "-4D" } else { "" });
+    crate::say!("[2/4] training BDC-T{} (demo size) for {epochs} epochs", if o.stereo { "-4D" } else { "" });
     let run = o.out.join(run_name);
     let mut t = TrainOptions::new(config, data.clone(), run.clone());
     t.epochs = epochs;
@@ -120,19 +182,19 @@ pub fn demo(o: &DemoOptions) -> Result<f64> {
     }
     let losses = train(&t)?;
     if let (Some(a), Some(b)) = (losses.first(), losses.last()) {
-        println!("      {} iterations, loss {a:.3} -> {b:.3}", losses.len());
+        crate::say!("      {} iterations, loss {a:.3} -> {b:.3}", losses.len());
     }
-    println!("[3/4] evaluating on the held-out scenes");
+    crate::say!("[3/4] evaluating on the {DEMO_REPORT_SPLIT} scenes (held out from training and from every choice of settings)");
     let predictions = o.out.join(if o.stereo { "predictions-4d" } else { "predictions" });
-    let r = evaluate(&ModelSource::run(&run, true)?, &data, "val", Some(&predictions))?;
-    print!("{}", r.table());
+    let r = evaluate(&ModelSource::run(&run, true)?, &data, DEMO_REPORT_SPLIT, Some(&predictions))?;
+    crate::say_text!("{}", r.table());
     let eval_json = o.out.join(if o.stereo { "eval-4d.json" } else { "eval.json" });
     std::fs::write(&eval_json, serde_json::to_string_pretty(&r.to_json())?)?;
-    let baseline = height_majority_baseline(&data)?;
-    println!("[4/4] rendering");
+    let baseline = height_majority_baseline(&data, DEMO_REPORT_SPLIT)?;
+    crate::say!("[4/4] rendering");
     let renders = o.out.join(if o.stereo { "renders-4d" } else { "renders" });
-    crate::render::viz(&data, &predictions, "val", Some(&run), &renders, 3)?;
-    println!(
+    crate::render::viz(&data, &predictions, DEMO_REPORT_SPLIT, Some(&run), &renders, 3)?;
+    crate::say!(
         "world {}\nrun {}\neval {}\npredictions {}\nrenders {}",
         data.display(),
         run.display(),
@@ -140,9 +202,9 @@ pub fn demo(o: &DemoOptions) -> Result<f64> {
         predictions.display(),
         renders.display()
     );
-    println!("trivial baseline (majority class per voxel height): mIoU {baseline:.2}");
-    println!("total time {:.0} s", t0.elapsed().as_secs_f64());
-    println!("objects (the ten object classes): mIoU {:.2}", r.confusion.object_miou());
-    println!("mIoU: {:.2}", r.miou());
+    crate::say!("trivial baseline (majority class per voxel height): mIoU {baseline:.2}");
+    crate::say!("total time {:.0} s", t0.elapsed().as_secs_f64());
+    crate::say!("objects (the ten object classes), {DEMO_REPORT_SPLIT} split: mIoU {:.2}", r.confusion.object_miou());
+    crate::say!("mIoU, {DEMO_REPORT_SPLIT} split: {:.2}", r.miou());
     Ok(r.miou())
 }

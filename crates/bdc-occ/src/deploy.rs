@@ -5,8 +5,8 @@
 //! The frustum → BEV-cell plan is computed from each sample's calibration with the engine's
 //! f64 geometry (`bdc_engine::geometry`, which the training graph shares), and the network
 //! runs in `bdc-engine` only.
-use crate::eval::{load_net, test_stream, EvalResult, ModelSource};
-use crate::train::{batch_geometry, label_dims};
+use crate::eval::{load_net, EvalResult, ModelSource};
+use crate::inputs::{batch_geometry, label_dims, test_stream};
 use anyhow::{anyhow, bail, Context, Result};
 use bdc_data::metric::Confusion;
 use bdc_data::occ3d::Occ3dLabels;
@@ -267,7 +267,7 @@ pub fn agreement(src: &ModelSource, data: &Path, split: &str) -> Result<Agreemen
     for sample in stream {
         let sample = sample?;
         let labels = sample.labels.as_ref().ok_or_else(|| anyhow!("sample {} has no labels", sample.token))?;
-        let (x, geo) = crate::train::batch_inputs(std::slice::from_ref(&sample), &device);
+        let (x, geo) = crate::inputs::batch_inputs(std::slice::from_ref(&sample), &device);
         let graph: Vec<f32> = net.forward(x, &geo)?.logits.into_data().convert::<f32>().try_into_vec::<f32>().unwrap_or_default();
         let graph_pred = argmax(&graph, classes);
         graph_conf.add(&labels.semantics, &graph_pred, &labels.mask_camera)?;

@@ -1,18 +1,15 @@
 //! `bdc-occ eval`: the Occ3D mIoU of spec §4 over a split, per class, with optional saved
 //! predictions (`<token>/pred.npz`, `semantics` uint8 (X, Y, Z)).
-use crate::train::{batch_inputs, label_dims};
+use crate::inputs::{batch_inputs, label_dims, test_stream};
 use anyhow::{bail, Context, Result};
-use bdc_data::loader::{Prefetcher, PrepareOptions};
 use bdc_data::metric::Confusion;
 use bdc_data::nuscenes::NuScenes;
 use bdc_data::occ3d::{Occ3dLabels, CLASS_NAMES, NUM_CLASSES};
-use bdc_data::pipeline::AugConfig;
 use bdc_nn::burn::tensor::Device;
 use bdc_nn::net::{NetConfig, OccNet};
 use bdc_nn::state_dict::{self, LoadMode, StateDict};
 use serde_json::json;
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
 
 pub struct EvalResult {
     pub confusion: Confusion,
@@ -106,28 +103,6 @@ pub fn load_net(src: &ModelSource) -> Result<(NetConfig, OccNet)> {
     let (net, _) = state_dict::load(OccNet::new(&cfg.model, &device)?, &sd, LoadMode::Strict, &device)
         .with_context(|| format!("loading {}", src.checkpoint.display()))?;
     Ok((cfg, net))
-}
-
-/// The samples of `split`, prepared in test mode for `cfg`, two loader threads ahead.
-pub fn test_stream(cfg: &NetConfig, data: &Path, split: &str, with_labels: Option<bool>) -> Result<Prefetcher> {
-    let ns = NuScenes::open(data, &NuScenes::detect_version(data)?)?;
-    let tokens = ns.split_samples(split, None)?;
-    if tokens.is_empty() {
-        bail!("{}: the {split} split is empty", data.display());
-    }
-    let infos = Arc::new(crate::train::sample_infos(&ns, &tokens, cfg)?);
-    let [h, w] = cfg.model.img_view_transformer.input_size;
-    // Labels are loaded when asked, or (None) when every sample has them.
-    let with_labels = with_labels.unwrap_or_else(|| infos.iter().all(|i| i.labels.is_file()));
-    let popts = PrepareOptions {
-        aug: AugConfig::nuscenes((h as u32, w as u32)),
-        train: false,
-        label_dims: Some(label_dims(cfg)),
-        with_labels,
-        depth_range: None,
-        seed: 0,
-    };
-    Ok(Prefetcher::new(infos.clone(), (0..infos.len()).collect(), popts, 2, 4))
 }
 
 pub fn evaluate(src: &ModelSource, data: &Path, split: &str, save: Option<&Path>) -> Result<EvalResult> {
@@ -250,7 +225,7 @@ pub fn dataset_grid(data: &Path) -> Result<bdc_data::rayiou::RayGrid> {
         }
     };
     let (x, y, z) = (axis("x")?, axis("y")?, axis("z")?);
-    let n = |a: [f64; 3]| ((a[1] - a[0]) / a[2]).round() as usize;
+    let n = bdc_engine::geometry::cells;
     Ok(bdc_data::rayiou::RayGrid { dims: [n(x), n(y), n(z)], lower: [x[0], y[0], z[0]], voxel: [x[2], y[2], z[2]] })
 }
 

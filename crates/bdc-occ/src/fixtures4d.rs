@@ -93,6 +93,9 @@ pub fn run_network(json: &Value, pth: &Path) -> Result<Outcome> {
     cmp(&mut c, "bev_neck", host(out.bev_neck.clone()));
     cmp(&mut c, "occ_head.final_conv", host(out.final_conv.clone()));
     let logits = host(out.logits.clone());
+    if outputs.get("occ_logits").is_none() {
+        c.failures.push("outputs lack `occ_logits`, the main output".into());
+    }
     cmp(&mut c, "occ_logits", logits.clone());
     crate::fixtures::check_argmax(&mut c, "occ_argmax", &logits, &outputs);
     // Every recorded output must have been compared: a name we do not produce is a failure.
@@ -174,9 +177,12 @@ fn check_cost_volume(json: &Value, case: &CostVolumeCase, outputs: &StateDict) -
     let plan = &case.plan;
     let cv = stereo::cost_volume(plan, &case.prev, &case.curr, case.channels, case.bias, true)?;
     let mut c = Checker::new(tolerance(json));
+    // Every output the fixture records is compared; only the main one must be recorded (the
+    // intermediates were reassembled from captured calls, and a fixture may lack one).
     let cmp = |c: &mut Checker, name: &str, got: &[f32]| match outputs.get(name) {
         Some(reference) => c.check(name, got, reference),
-        None => c.failures.push(format!("outputs lack `{name}`")),
+        None if name == "cost_volume" => c.failures.push(format!("outputs lack `{name}`, the main output")),
+        None => {}
     };
     cmp(&mut c, "cost_volume", &cv.cost_volume);
     cmp(&mut c, "cost_l1", &cv.cost_l1);
@@ -189,7 +195,8 @@ fn check_cost_volume(json: &Value, case: &CostVolumeCase, outputs: &StateDict) -
                 c.failures.push(format!("invalid: {differ} of {} samples differ (must match exactly)", r.values.len()));
             }
         }
-        _ => c.failures.push("invalid: missing or of another size".into()),
+        Some(r) => c.failures.push(format!("invalid: {} values, {} computed", r.values.len(), cv.invalid.len())),
+        None => {}
     }
     Ok((done(c), cv.cost_volume))
 }
@@ -255,7 +262,8 @@ fn run_depth_loss_with(json: &Value, pth: &Path, host_sum: bool) -> Result<Outco
                 c.failures.push(format!("{name}: {differ} of {} values differ (must match exactly)", got.len()));
             }
         }
-        _ => c.failures.push(format!("{name}: missing or of another size")),
+        Some(r) => c.failures.push(format!("{name}: {} values, {} computed", r.values.len(), got.len())),
+        None => {}
     };
     let mut labels = vec![0.0f32; targets.bin.len() * d];
     for (i, bin) in targets.bin.iter().enumerate() {
@@ -268,7 +276,8 @@ fn run_depth_loss_with(json: &Value, pth: &Path, host_sum: bool) -> Result<Outco
     for (name, got) in [("gt_depth_patch_min", &targets.patch_min), ("gt_depth_sid_index", &targets.index), ("loss_depth", &loss)] {
         match outputs.get(name) {
             Some(r) => c.check(name, got, r),
-            None => c.failures.push(format!("outputs lack `{name}`")),
+            None if name == "loss_depth" => c.failures.push(format!("outputs lack `{name}`, the main output")),
+            None => {}
         }
     }
     Ok(done(c))

@@ -2,6 +2,7 @@
 pub mod ablate;
 pub mod bench;
 pub mod cli;
+pub mod console;
 pub mod cost;
 pub mod demo;
 pub mod deploy;
@@ -10,6 +11,7 @@ pub mod eval;
 pub mod fixtures;
 pub mod fixtures4d;
 pub mod init;
+pub mod inputs;
 pub mod lower;
 pub mod onnx;
 pub mod outputs;

@@ -35,7 +35,8 @@ fn main() {
     // Errors are reported as a message with its causes, never as a panic or a backtrace.
     bdc_occ::panics::install_hook();
     if let Err(e) = run() {
-        eprintln!("error: {e:#}");
+        // Written without `eprintln!`, which panics when standard error cannot be written.
+        let _ = std::io::Write::write_fmt(&mut std::io::stderr(), format_args!("error: {e:#}\n"));
         std::process::exit(1);
     }
 }
@@ -43,6 +44,7 @@ fn main() {
 fn run() -> anyhow::Result<()> {
     let command = Cli::parse().command;
     bdc_occ::outputs::check_env_threads()?;
+    bdc_engine::Isa::from_env().map_err(|e| anyhow::anyhow!(e))?;
     match command {
         Command::CheckFixtures(a) => a.run(),
         Command::Keys(a) => a.run(),

@@ -13,16 +13,50 @@ pub fn within(path: &Path, dir: &Path) -> bool {
     matches!((std::fs::canonicalize(path), std::fs::canonicalize(dir)), (Ok(p), Ok(d)) if p.starts_with(&d))
 }
 
-/// An output file: refused when it is one of `inputs`, or when it exists and `overwrite` is off.
+/// `path` made absolute through its deepest existing ancestor (symbolic links resolved), so that
+/// a path that does not exist yet can still be placed relative to existing folders.
+fn resolve(path: &Path) -> Option<std::path::PathBuf> {
+    let abs = if path.is_absolute() { path.to_path_buf() } else { std::env::current_dir().ok()?.join(path) };
+    let mut rest = Vec::new();
+    let mut base = abs.as_path();
+    loop {
+        if let Ok(c) = std::fs::canonicalize(base) {
+            let mut out = c;
+            for part in rest.iter().rev() {
+                out.push(part);
+            }
+            return Some(out);
+        }
+        rest.push(base.file_name()?.to_os_string());
+        base = base.parent()?;
+    }
+}
+
+/// Whether `out` (existing or not) is `input` or lies inside it (an input folder: every file a
+/// command reads from a dataset or run folder is an input, not only the ones it names).
+pub fn inside(out: &Path, input: &Path) -> bool {
+    matches!((resolve(out), std::fs::canonicalize(input)), (Some(o), Ok(i)) if o.starts_with(&i))
+}
+
+/// An output file: refused when it is one of `inputs` or lies in an input folder, when it
+/// exists and is not a regular file (a device, a FIFO, a socket: replacing it with a file
+/// would destroy it), or when it exists and `overwrite` is off.
 pub fn check_file(flag: &str, out: &Path, overwrite: bool, inputs: &[&Path]) -> Result<()> {
-    if let Some(i) = inputs.iter().find(|i| same(out, i)) {
-        bail!("{flag} {} is an input of this command ({}); choose another output", out.display(), i.display());
+    if let Some(i) = inputs.iter().find(|i| inside(out, i)) {
+        if same(out, i) {
+            bail!("{flag} {} is an input of this command ({}); choose another output", out.display(), i.display());
+        }
+        bail!("{flag} {} lies in {}, an input folder of this command; choose an output elsewhere", out.display(), i.display());
     }
     if out.is_dir() {
         bail!("{flag} {} is a folder; give a file name", out.display());
     }
-    if out.exists() && !overwrite {
-        bail!("{flag} {} already exists; pass --overwrite to replace it", out.display());
+    match std::fs::metadata(out) {
+        Ok(m) if !m.is_file() => {
+            bail!("{flag} {} exists and is not a regular file (a device, FIFO or socket); it is never replaced", out.display())
+        }
+        Ok(_) if !overwrite => bail!("{flag} {} already exists; pass --overwrite to replace it", out.display()),
+        _ => {}
     }
     Ok(())
 }
@@ -35,6 +69,9 @@ pub fn check_dir(flag: &str, out: &Path, overwrite: bool, inputs: &[&Path]) -> R
     }
     if let Some(i) = inputs.iter().find(|i| within(i, out)) {
         bail!("{flag} {} holds {}, an input of this command; choose another folder", out.display(), i.display());
+    }
+    if let Some(i) = inputs.iter().find(|i| inside(out, i)) {
+        bail!("{flag} {} lies in {}, an input folder of this command; choose an output elsewhere", out.display(), i.display());
     }
     let non_empty = std::fs::read_dir(out).map(|mut d| d.next().is_some()).unwrap_or(false);
     if non_empty && !overwrite {

@@ -2,6 +2,7 @@
 //! prints one line naming the internal fault; [`guard`] runs code whose panics become errors
 //! (the hook stays silent while a guard is active, on every thread, since the engine's work
 //! runs on rayon's threads too).
+use std::io::Write;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 static GUARDS: AtomicUsize = AtomicUsize::new(0);
@@ -15,7 +16,11 @@ pub fn install_hook() {
         }
         let msg = message(info.payload());
         let at = info.location().map(|l| format!(" ({}:{})", l.file(), l.line())).unwrap_or_default();
-        eprintln!("error: internal fault: {msg}{at}; this is a bug of bdc-occ, please report it with the command that caused it");
+        // A failed write here must not panic again (a panic in the hook aborts the process).
+        let _ = writeln!(
+            std::io::stderr(),
+            "error: internal fault: {msg}{at}; this is a bug of bdc-occ, please report it with the command that caused it"
+        );
     }));
 }
 

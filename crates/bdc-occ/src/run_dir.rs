@@ -29,20 +29,49 @@ pub const OPTIMIZER: &str = "optimizer.bin";
 pub const STATE: &str = "state.json";
 const MANIFEST: &str = "manifest.json";
 
-/// Counts the filesystem steps of commits and fails the `fail_at`-th one (tests only): a
-/// failed write leaves what a kill at that point would (a torn or missing file).
+/// Fault injection (tests): counts the filesystem steps of a run folder, its creation
+/// (`run.json`, `config.toml`), every metric append and the metric flush, the truncation of
+/// the metric log, the removal of stale partials and every step of a commit, and fails the
+/// `fail_at`-th one. A failed write leaves what a kill at that point would (no file, a torn
+/// one, or one renamed into place whose folder was not flushed: done, but reported failed).
+/// Clones share one count, so that `ablate` counts across the runs of a study.
 #[derive(Debug, Default, Clone)]
-pub struct Faults {
-    pub fail_at: Option<usize>,
-    pub steps: usize,
+pub struct Faults(Option<std::sync::Arc<FaultPlan>>);
+
+#[derive(Debug)]
+pub struct FaultPlan {
+    fail_at: Option<usize>,
+    steps: std::sync::Mutex<Vec<String>>,
 }
 
 impl Faults {
-    fn step(&mut self, what: &str) -> std::io::Result<()> {
-        let n = self.steps;
-        self.steps += 1;
-        if self.fail_at == Some(n) {
-            return Err(std::io::Error::other(format!("injected fault at commit step {n} ({what})")));
+    /// No injection, no counting.
+    pub fn none() -> Self {
+        Self(None)
+    }
+
+    /// Counts every step and fails step `n` (0-based).
+    pub fn at(n: usize) -> Self {
+        Self(Some(std::sync::Arc::new(FaultPlan { fail_at: Some(n), steps: Default::default() })))
+    }
+
+    /// Counts and names every step, fails none.
+    pub fn counting() -> Self {
+        Self(Some(std::sync::Arc::new(FaultPlan { fail_at: None, steps: Default::default() })))
+    }
+
+    /// The steps taken so far, by name (the failed one included).
+    pub fn steps(&self) -> Vec<String> {
+        self.0.as_ref().map(|p| p.steps.lock().unwrap_or_else(|e| e.into_inner()).clone()).unwrap_or_default()
+    }
+
+    pub fn step(&self, what: &str) -> std::io::Result<()> {
+        let Some(plan) = &self.0 else { return Ok(()) };
+        let mut steps = plan.steps.lock().unwrap_or_else(|e| e.into_inner());
+        let n = steps.len();
+        steps.push(what.to_string());
+        if plan.fail_at == Some(n) {
+            return Err(std::io::Error::other(format!("injected fault at step {n} ({what})")));
         }
         Ok(())
     }
@@ -59,7 +88,7 @@ fn sync_dir(dir: &Path) -> std::io::Result<()> {
 
 /// Writes `bytes` to `path` and flushes it, in three faultable steps (create, second half,
 /// flush), so a failure can leave no file, a torn file or an unflushed one.
-fn write_file(path: &Path, bytes: &[u8], faults: &mut Faults) -> Result<()> {
+fn write_file(path: &Path, bytes: &[u8], faults: &Faults) -> Result<()> {
     let name = path.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
     let io = |e: std::io::Error| anyhow!("cannot write {}: {e}", path.display());
     faults.step(&format!("create {name}")).map_err(io)?;
@@ -74,11 +103,22 @@ fn write_file(path: &Path, bytes: &[u8], faults: &mut Faults) -> Result<()> {
 
 /// A small file replaced atomically (temporary file, flush, rename, flush of the folder).
 pub fn replace_file(path: &Path, bytes: &[u8]) -> Result<()> {
+    replace_file_with(path, bytes, &Faults::none())
+}
+
+/// [`replace_file`] with its five steps (three of the write, the rename, the folder's flush)
+/// counted by `faults`.
+pub fn replace_file_with(path: &Path, bytes: &[u8], faults: &Faults) -> Result<()> {
     let tmp = path.with_extension("tmp");
-    write_file(&tmp, bytes, &mut Faults::default())?;
-    std::fs::rename(&tmp, path).with_context(|| format!("cannot move {} into place", path.display()))?;
+    write_file(&tmp, bytes, faults)?;
+    let name = path.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
+    let moved = || format!("cannot move {} into place", path.display());
+    faults.step(&format!("rename {name} into place")).with_context(moved)?;
+    std::fs::rename(&tmp, path).with_context(moved)?;
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-        sync_dir(dir).with_context(|| format!("cannot flush {}", dir.display()))?;
+        let flush = || format!("cannot flush {}", dir.display());
+        faults.step(&format!("flush the folder of {name}")).with_context(flush)?;
+        sync_dir(dir).with_context(flush)?;
     }
     Ok(())
 }
@@ -116,6 +156,10 @@ pub enum Existing {
     Fresh,
     /// A run of ours (it has `config.toml`), with its newest committed epoch if any.
     Run { latest: Option<usize> },
+    /// A run whose creation was cut short: only our own files, no `config.toml` yet (it is
+    /// written last, so its presence marks a created run). Nothing in it has value; `train`
+    /// removes it and starts the run.
+    Unborn,
     /// Something else: the names that are not a run's.
     Foreign(Vec<String>),
 }
@@ -140,7 +184,7 @@ impl RunDir {
     }
 
     fn ours(name: &str) -> bool {
-        [CONFIG, SETTINGS, METRICS, "config.tmp", "run.tmp", "metrics.tmp"].contains(&name)
+        [CONFIG, SETTINGS, METRICS, LOCK, "config.tmp", "run.tmp", "metrics.tmp"].contains(&name)
             || parse_epoch_dir(name).is_some()
             || is_partial(name)
     }
@@ -157,8 +201,15 @@ impl RunDir {
             return Ok(Existing::Fresh);
         }
         let foreign: Vec<String> = names.iter().filter(|n| !Self::ours(n)).cloned().collect();
-        if !foreign.is_empty() || !names.iter().any(|n| n == CONFIG) {
-            return Ok(Existing::Foreign(if foreign.is_empty() { names } else { foreign }));
+        if !foreign.is_empty() {
+            return Ok(Existing::Foreign(foreign));
+        }
+        if !names.iter().any(|n| n == CONFIG) {
+            // Committed epochs without a config are no creation cut short: refuse to guess.
+            if names.iter().any(|n| parse_epoch_dir(n).is_some()) {
+                return Ok(Existing::Foreign(names));
+            }
+            return Ok(Existing::Unborn);
         }
         Ok(Existing::Run { latest: self.committed()?.last().copied() })
     }
@@ -189,10 +240,11 @@ impl RunDir {
         Ok(Some((epoch, dir)))
     }
 
-    /// Removes what an interrupted commit left (`.epoch_*.partial`).
-    pub fn clean_partials(&self) -> Result<()> {
+    /// Removes what an interrupted commit left (`.epoch_*.partial`, `*.tmp`).
+    pub fn clean_partials(&self, faults: &Faults) -> Result<()> {
         for n in self.names()?.into_iter().filter(|n| is_partial(n) || n.ends_with(".tmp")) {
             let p = self.root.join(&n);
+            faults.step(&format!("remove the stale {n}")).with_context(|| format!("cannot remove the unfinished {}", p.display()))?;
             if p.is_dir() { std::fs::remove_dir_all(&p) } else { std::fs::remove_file(&p) }
                 .with_context(|| format!("cannot remove the unfinished {}", p.display()))?;
         }
@@ -202,7 +254,8 @@ impl RunDir {
     /// Removes every file of a run (and nothing else: a folder holding other files is refused
     /// before this is called).
     pub fn clear(&self) -> Result<()> {
-        for n in self.names()?.into_iter().filter(|n| Self::ours(n)) {
+        // The lock stays: the process clearing the folder holds it.
+        for n in self.names()?.into_iter().filter(|n| Self::ours(n) && n != LOCK) {
             let p = self.root.join(&n);
             if p.is_dir() { std::fs::remove_dir_all(&p) } else { std::fs::remove_file(&p) }
                 .with_context(|| format!("cannot remove {}", p.display()))?;
@@ -212,16 +265,17 @@ impl RunDir {
 
     /// Commits `epoch`: `files` written into `.epoch_NNNN.partial/` with a manifest, renamed
     /// to `epoch_NNNN`, the run folder flushed, then older epochs removed.
-    pub fn commit(&self, epoch: usize, files: &[(&str, &[u8])], faults: &mut Faults) -> Result<PathBuf> {
+    pub fn commit(&self, epoch: usize, files: &[(&str, &[u8])], faults: &Faults) -> Result<PathBuf> {
         let partial = self.root.join(format!(".{}.partial", epoch_dir_name(epoch)));
         let done = self.epoch_dir(epoch);
         if done.exists() {
             bail!("{} already exists: an epoch is never committed twice", done.display());
         }
-        if partial.exists() {
-            std::fs::remove_dir_all(&partial).with_context(|| format!("cannot remove {}", partial.display()))?;
-        }
         let io = |what: &str, p: &Path| format!("cannot {what} {}", p.display());
+        if partial.exists() {
+            faults.step("remove a stale partial epoch").with_context(|| io("remove", &partial))?;
+            std::fs::remove_dir_all(&partial).with_context(|| io("remove", &partial))?;
+        }
         faults.step("create the epoch folder").with_context(|| io("create", &partial))?;
         std::fs::create_dir(&partial).with_context(|| io("create", &partial))?;
         let mut manifest = Manifest { epoch, files: Vec::new() };
@@ -285,7 +339,7 @@ pub fn latest_epoch(run: &Path) -> Result<(PathBuf, PathBuf)> {
 
 /// Keeps the metric lines up to `iteration` (what the last commit covers) and drops the rest,
 /// a torn last line included.
-pub fn truncate_metrics(path: &Path, iteration: usize) -> Result<()> {
+pub fn truncate_metrics(path: &Path, iteration: usize, faults: &Faults) -> Result<()> {
     let Ok(text) = std::fs::read_to_string(path) else { return Ok(()) };
     let kept: Vec<&str> = text
         .lines()
@@ -300,5 +354,50 @@ pub fn truncate_metrics(path: &Path, iteration: usize) -> Result<()> {
     if !out.is_empty() {
         out.push('\n');
     }
-    replace_file(path, out.as_bytes())
+    replace_file_with(path, out.as_bytes(), faults)
+}
+
+/// The lock file of a run folder, held (`flock`) by the one `train` process writing it.
+pub const LOCK: &str = "lock";
+
+/// The exclusive hold of a run folder: a second `train` (or `ablate`) on the same folder is
+/// refused while this lives. The operating system releases the lock when its holder dies
+/// however it dies, so a stale lock file left by a killed process is taken over as it is,
+/// with no guess about whether its process still runs. The file records the holder's PID for
+/// the refusal's message.
+#[derive(Debug)]
+pub struct RunLock {
+    _file: std::fs::File,
+}
+
+impl RunLock {
+    pub fn take(root: &Path) -> Result<Self> {
+        let path = root.join(LOCK);
+        let mut file = std::fs::OpenOptions::new()
+            .read(true)
+            .write(true)
+            .create(true)
+            .truncate(false)
+            .open(&path)
+            .with_context(|| format!("cannot open the lock {}", path.display()))?;
+        match file.try_lock() {
+            Ok(()) => {}
+            Err(std::fs::TryLockError::WouldBlock) => {
+                let holder = std::fs::read_to_string(&path).unwrap_or_default();
+                let holder = holder.trim();
+                bail!(
+                    "{} is in use by another bdc-occ process{}; wait for it to finish or choose another --out",
+                    root.display(),
+                    if holder.is_empty() { String::new() } else { format!(" (pid {holder})") }
+                );
+            }
+            Err(std::fs::TryLockError::Error(e)) => return Err(anyhow!("cannot lock {}: {e}", path.display())),
+        }
+        use std::io::Seek;
+        file.set_len(0)
+            .and_then(|_| file.rewind())
+            .and_then(|_| write!(file, "{}", std::process::id()))
+            .with_context(|| format!("cannot write {}", path.display()))?;
+        Ok(Self { _file: file })
+    }
 }

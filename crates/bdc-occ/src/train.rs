@@ -6,13 +6,12 @@
 use anyhow::{anyhow, bail, Context, Result};
 use bdc_data::loader::{Prefetcher, PrepareOptions, PreparedSample};
 use bdc_data::nuscenes::NuScenes;
-use bdc_data::pipeline::AugConfig;
 use bdc_data::synth::world::Rng;
 use bdc_nn::burn::module::{Module, ModuleVisitor, Param, ParamId};
 use bdc_nn::burn::optim::{AdamWConfig, GradientsParams};
-use bdc_nn::burn::tensor::{Device, Int, Tensor, TensorData};
+use bdc_nn::burn::tensor::{Device, Tensor};
 use bdc_nn::loss::{depth_loss, depth_loss_over, occupancy_loss, occupancy_loss_over};
-use bdc_nn::net::{CameraGeometry, NetConfig, OccNet};
+use bdc_nn::net::{NetConfig, OccNet};
 use bdc_nn::state_dict::{self, LoadMode, StateDict};
 use serde::{Deserialize, Serialize};
 use std::io::Write;
@@ -20,6 +19,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use crate::devices::DeviceChoice;
+use crate::inputs::{batch_depth_targets, batch_inputs, batch_labels, depth_weight, prepare_options, sample_infos, voxel_weight};
 use crate::outputs::{same, within};
 use crate::run_dir::{self, Existing, Faults, RunDir};
 use bdc_nn::burn::module::ModuleMapper;
@@ -53,9 +53,10 @@ pub struct TrainOptions {
     pub quiet: bool,
     /// `cpu` (default) or CUDA GPUs; several GPUs train data-parallel, `batch` samples each.
     pub devices: DeviceChoice,
-    /// Fault injection for tests: fail this filesystem step of the epoch commits.
+    /// Fault injection for tests: counts the run folder's filesystem steps and may fail one
+    /// (`run_dir::Faults`).
     #[doc(hidden)]
-    pub fail_commit_step: Option<usize>,
+    pub faults: Faults,
     /// The MEGVII EMA's `init_updates`: the update count its decay starts from (10560 in the
     /// authors' configs, a first decay of ≈ 0.994).
     pub ema_init_updates: usize,
@@ -90,7 +91,7 @@ impl TrainOptions {
             max_seconds: None,
             quiet: false,
             devices: DeviceChoice::Cpu,
-            fail_commit_step: None,
+            faults: Faults::none(),
             ema_init_updates: EMA_INIT_UPDATES,
             progress: None,
             lr_schedule: LrSchedule::Step,
@@ -266,83 +267,6 @@ pub fn clip_global_norm<M: Module>(module: &M, grads: &mut GradientsParams, max_
     norm
 }
 
-/// Stacks prepared samples into the network's inputs.
-pub fn batch_inputs(samples: &[PreparedSample], device: &Device) -> (Tensor<5>, CameraGeometry) {
-    let (h, w) = samples[0].input_size;
-    let mut imgs = Vec::with_capacity(samples.len() * samples[0].imgs.len());
-    for s in samples {
-        imgs.extend_from_slice(&s.imgs);
-    }
-    // 6 cameras, or 6 × 3 frames for the 4D model.
-    let images = samples[0].imgs.len() / (3 * (h * w) as usize);
-    let x = Tensor::<5>::from_data(TensorData::new(imgs, [samples.len(), images, 3, h as usize, w as usize]), device);
-    (x, batch_geometry(samples))
-}
-
-/// The calibration of a batch.
-pub fn batch_geometry(samples: &[PreparedSample]) -> CameraGeometry {
-    CameraGeometry {
-        sensor2egos: samples.iter().map(|s| s.sensor2egos.clone()).collect(),
-        ego2globals: samples.iter().map(|s| s.ego2globals.clone()).collect(),
-        intrins: samples.iter().map(|s| s.intrins.clone()).collect(),
-        post_rots: samples.iter().map(|s| s.post_rots.clone()).collect(),
-        post_trans: samples.iter().map(|s| s.post_trans.clone()).collect(),
-        bda: samples.iter().map(|s| s.bda).collect(),
-    }
-}
-
-/// The labels and the loss's voxel weights of a batch as `(B, X, Y, Z)` tensors: the camera
-/// mask, times each voxel's class weight when the head has any (`HeadCfg::loss_class_weights`).
-pub fn batch_labels(samples: &[PreparedSample], class_weights: Option<&[f32]>, device: &Device) -> Result<(Tensor<4, Int>, Tensor<4>)> {
-    let l0 = samples[0].labels.as_ref().ok_or_else(|| anyhow!("sample {} has no labels", samples[0].token))?;
-    let [x, y, z] = l0.dims;
-    let (mut sem, mut mask) = (Vec::new(), Vec::new());
-    for s in samples {
-        let l = s.labels.as_ref().ok_or_else(|| anyhow!("sample {} has no labels", s.token))?;
-        sem.extend(l.semantics.iter().map(|&v| v as i64));
-        mask.extend(l.semantics.iter().zip(&l.mask_camera).map(|(&c, &m)| voxel_weight(class_weights, c, m) as f32));
-    }
-    let b = samples.len();
-    Ok((
-        Tensor::<4, Int>::from_data(TensorData::new(sem, [b, x, y, z]), device),
-        Tensor::<4>::from_data(TensorData::new(mask, [b, x, y, z]), device),
-    ))
-}
-
-/// The samples of `tokens`: with their two earlier frames for the 4D model.
-pub fn sample_infos(ns: &NuScenes, tokens: &[String], cfg: &NetConfig) -> Result<Vec<bdc_data::nuscenes::SampleInfo>> {
-    let adjacent = if cfg.model.is_stereo() { 2 } else { 0 };
-    Ok(tokens
-        .iter()
-        .map(|t| if adjacent > 0 { ns.sample_sequence(t, adjacent) } else { ns.sample_info(t) })
-        .collect::<Result<Vec<_>, _>>()?)
-}
-
-/// The weight of a config's depth loss: the 4D model's (0.05 unless set), a single-frame
-/// model's only where its config asks for depth supervision.
-pub fn depth_weight(cfg: &NetConfig) -> Option<f64> {
-    let w = cfg.model.img_view_transformer.loss_depth_weight;
-    if cfg.model.is_stereo() {
-        Some(w.unwrap_or(0.05))
-    } else {
-        w
-    }
-}
-
-/// The depth range of the lidar depth maps (`grid_config.depth`) of a model trained with a
-/// depth loss, `None` otherwise.
-pub fn depth_range(cfg: &NetConfig) -> Option<[f64; 2]> {
-    let d = cfg.model.img_view_transformer.grid_config.depth;
-    depth_weight(cfg).map(|_| [d[0], d[1]])
-}
-
-/// The label grid (X, Y, Z) a config predicts.
-pub fn label_dims(cfg: &NetConfig) -> [usize; 3] {
-    let g = &cfg.model.img_view_transformer.grid_config;
-    let n = |a: [f64; 3]| ((a[1] - a[0]) / a[2]).round() as usize;
-    [n(g.x), n(g.y), cfg.model.occ_head.dz]
-}
-
 fn ema_update(ema: &mut StateDict, current: &StateDict, decay: f64) {
     for (k, cur) in &current.entries {
         match ema.entries.get_mut(k) {
@@ -356,17 +280,6 @@ fn ema_update(ema: &mut StateDict, current: &StateDict, decay: f64) {
             }
         }
     }
-}
-
-/// The depth targets of a batch (the key frame's sparse depth maps).
-pub fn batch_depth_targets(samples: &[PreparedSample], lss: &bdc_nn::net::lss::LssConfig) -> Result<bdc_nn::loss::DepthTargets> {
-    let (h, w) = samples[0].input_size;
-    let mut gt = Vec::new();
-    for s in samples {
-        gt.extend_from_slice(s.gt_depth.as_deref().ok_or_else(|| anyhow!("sample {} has no depth map (no lidar sweep?)", s.token))?);
-    }
-    let cameras = gt.len() / (h * w) as usize;
-    Ok(bdc_nn::loss::DepthTargets::new(&gt, cameras, h as usize, w as usize, lss.downsample, lss))
 }
 
 /// What one optimizer step reports to the run's bookkeeping.
@@ -495,15 +408,6 @@ impl StepShare {
             depth_targets.push(targets);
         }
         Ok(Self { occupancy: (weight + f32::EPSILON as f64) / replicas, depth: foreground.max(1) as f64 / replicas, depth_targets })
-    }
-}
-
-/// A voxel's weight in the occupancy loss, as `batch_labels` builds the mask.
-fn voxel_weight(class_weights: Option<&[f32]>, class: u8, camera_mask: u8) -> f64 {
-    match class_weights {
-        Some(_) if camera_mask == 0 => 0.0,
-        Some(w) => w.get(class as usize).copied().unwrap_or(0.0) as f64,
-        None => camera_mask as f64,
     }
 }
 
@@ -772,13 +676,23 @@ pub fn train(opts: &TrainOptions) -> Result<Vec<f64>> {
     let own_config = opts.out.join(run_dir::CONFIG);
     // Which config, and whether the run folder may be written: an existing run is continued
     // only with --resume and replaced only with --overwrite; nothing else is ever touched.
-    let latest = match (&existing, opts.resume) {
+    // The folder itself is changed only later, under its lock, once the data is checked.
+    let resume = match (&existing, opts.resume) {
         (Existing::Foreign(names), _) => bail!(
             "{} already holds files that are not a bdc-occ run ({}); choose another --out",
             opts.out.display(),
             names.iter().take(5).cloned().collect::<Vec<_>>().join(", ")
         ),
         (Existing::Fresh, true) => bail!("--resume: {} holds no run to continue (no {})", opts.out.display(), run_dir::CONFIG),
+        // A creation cut short (a kill before its config was written) is started afresh; a
+        // resumption needs the config it never recorded.
+        (Existing::Unborn, true) if opts.config.is_none() => bail!(
+            "--resume: the run in {} was stopped while it was being created, before its {} was written; \
+             pass --config to start it",
+            opts.out.display(),
+            run_dir::CONFIG
+        ),
+        (Existing::Unborn, _) => false,
         (Existing::Run { latest }, false) if !opts.overwrite => bail!(
             "{} already holds a run ({}); pass --resume to continue it or --overwrite to replace it",
             opts.out.display(),
@@ -790,22 +704,18 @@ pub fn train(opts: &TrainOptions) -> Result<Vec<f64>> {
                     bail!("--overwrite would delete {}, an input of this run; copy it elsewhere first", input.display());
                 }
             }
-            run.clear()?;
-            None
+            false
         }
-        (Existing::Run { .. }, true) => {
-            run.clean_partials()?;
-            run.latest()?
-        }
-        (Existing::Fresh, false) => None,
+        (Existing::Run { .. }, true) => true,
+        (Existing::Fresh, false) => false,
     };
-    let config_path = match (&opts.config, opts.resume) {
+    let config_path = match (&opts.config, resume) {
         (Some(c), false) => c.clone(),
         (None, false) => bail!("--config is needed to start a run"),
         (_, true) => own_config.clone(),
     };
     let cfg = NetConfig::from_file(&config_path)?;
-    if let (Some(given), true) = (&opts.config, opts.resume) {
+    if let (Some(given), true) = (&opts.config, resume) {
         if !same(given, &own_config) && NetConfig::from_file(given)?.model != cfg.model {
             bail!(
                 "--config {} differs from the run's own {}; resume without --config (the run's config is used)",
@@ -828,15 +738,7 @@ pub fn train(opts: &TrainOptions) -> Result<Vec<f64>> {
         bail!("{}: the train split is empty", opts.data.display());
     }
     let infos = Arc::new(sample_infos(&ns, &tokens, &cfg)?);
-    let [h, w] = cfg.model.img_view_transformer.input_size;
-    let popts = PrepareOptions {
-        aug: AugConfig::nuscenes((h as u32, w as u32)),
-        train: true,
-        label_dims: Some(label_dims(&cfg)),
-        with_labels: true,
-        depth_range: depth_range(&cfg),
-        seed: opts.seed,
-    };
+    let popts = prepare_options(&cfg, true, true, opts.seed);
     // The data is checked before the run folder is written.
     // One replica keeps its last partial batch; several drop it, so that every replica
     // takes the same number of steps (each step is a collective).
@@ -851,22 +753,43 @@ pub fn train(opts: &TrainOptions) -> Result<Vec<f64>> {
         settings.cosine_iterations = Some(total_iterations);
     }
 
+    // From here on the folder is written: hold its lock (a second `train` on it is refused),
+    // and check that nothing changed it since it was inspected above.
+    std::fs::create_dir_all(&opts.out).with_context(|| format!("cannot create {}", opts.out.display()))?;
+    let _lock = run_dir::RunLock::take(&opts.out)?;
+    let now = run.inspect()?;
+    let unchanged = now == existing || matches!((&existing, &now), (Existing::Fresh, Existing::Unborn));
+    if !unchanged {
+        bail!("{} changed while this run was starting (another process?); run the command again", opts.out.display());
+    }
+    let faults = &opts.faults;
+    let latest = match (&existing, resume) {
+        (_, true) => {
+            run.clean_partials(faults)?;
+            run.latest()?
+        }
+        (Existing::Run { .. } | Existing::Unborn, false) => {
+            run.clear()?;
+            None
+        }
+        _ => None,
+    };
     let settings_path = opts.out.join(run_dir::SETTINGS);
-    if opts.resume {
+    if resume {
         let text = std::fs::read_to_string(&settings_path).with_context(|| format!("cannot read {}", settings_path.display()))?;
         let recorded: RunSettings = serde_json::from_str(&text).with_context(|| format!("{} is corrupt", settings_path.display()))?;
         if let Some(d) = settings.first_difference(&recorded) {
             bail!("cannot resume {} with other settings: {d}", opts.out.display());
         }
     } else {
-        std::fs::create_dir_all(&opts.out).with_context(|| format!("cannot create {}", opts.out.display()))?;
-        // The config is stored as TOML (a JSON config is converted), written once.
+        // The config is stored as TOML (a JSON config is converted), written once, and last:
+        // its presence marks a created run (`Existing::Unborn` before it).
         let text = match config_path.extension().and_then(|e| e.to_str()) {
             Some("json") => toml::to_string(&cfg).context("cannot write the config as TOML")?,
             _ => std::fs::read_to_string(&config_path).with_context(|| format!("cannot read {}", config_path.display()))?,
         };
-        run_dir::replace_file(&settings_path, serde_json::to_string_pretty(&settings)?.as_bytes())?;
-        run_dir::replace_file(&own_config, text.as_bytes())?;
+        run_dir::replace_file_with(&settings_path, serde_json::to_string_pretty(&settings)?.as_bytes(), faults)?;
+        run_dir::replace_file_with(&own_config, text.as_bytes(), faults)?;
     }
     // Seed the device's generator so that a run (and its resumption) is reproducible.
     device.seed(opts.seed);
@@ -898,20 +821,20 @@ pub fn train(opts: &TrainOptions) -> Result<Vec<f64>> {
         optim = load_optimizer(optim, &dir.join(run_dir::OPTIMIZER))?;
         ema = StateDict::from_safetensors(&dir.join(run_dir::EMA))?;
         if !opts.quiet {
-            println!("resuming {} after epoch {} (iteration {})", opts.out.display(), state.epoch, state.iteration);
+            crate::say!("resuming {} after epoch {} (iteration {})", opts.out.display(), state.epoch, state.iteration);
         }
     } else {
-        if opts.resume && !opts.quiet {
-            println!("{} has no finished epoch: starting from the beginning", opts.out.display());
+        if resume && !opts.quiet {
+            crate::say!("{} has no finished epoch: starting from the beginning", opts.out.display());
         }
         if let Some(init) = &opts.init {
             let sd = crate::init::for_network(StateDict::from_file(init)?);
             let (n, report) = state_dict::load(net, &sd, LoadMode::MatchingOnly, &device)?;
             net = n;
-            println!("--init {}: {}", init.display(), report.summary());
-            print!("{}", crate::init::prefix_report(&report));
+            crate::say!("--init {}: {}", init.display(), report.summary());
+            crate::say_text!("{}", crate::init::prefix_report(&report));
         } else if !opts.data.join("synth.json").is_file() && !opts.quiet {
-            eprintln!(
+            crate::warn_line!(
                 "warning: training from random weights on {}; the paper's numbers start from ImageNet ResNet-50 \
                  and a BEVDet checkpoint: pass --init bevdet-r50-cbgs.pth (single frame) or bevdet-r50-4d-stereo-cbgs.pth (4D)",
                 opts.data.display()
@@ -921,7 +844,7 @@ pub fn train(opts: &TrainOptions) -> Result<Vec<f64>> {
         ema = state_dict::collect(&net);
     }
     // Lines past the last commit belong to an epoch that will be trained again.
-    run_dir::truncate_metrics(&metrics_path, state.iteration)?;
+    run_dir::truncate_metrics(&metrics_path, state.iteration, faults)?;
 
     // Replicas 1.. run in their own threads, one epoch plan at a time.
     let _distributed =
@@ -965,7 +888,6 @@ pub fn train(opts: &TrainOptions) -> Result<Vec<f64>> {
         .append(true)
         .open(&metrics_path)
         .with_context(|| format!("cannot open {}", metrics_path.display()))?;
-    let mut faults = Faults { fail_at: opts.fail_commit_step, steps: 0 };
     let mut losses = Vec::new();
     let started = std::time::Instant::now();
     for epoch in state.epoch..opts.epochs {
@@ -1005,14 +927,16 @@ pub fn train(opts: &TrainOptions) -> Result<Vec<f64>> {
             state.ema_updates += 1;
             ema_update(&mut ema, &state_dict::collect(net), ema_decay(state.ema_init_updates + state.ema_updates));
             losses.push(r.loss);
-            writeln!(metrics, "{}", {
-                let mut line = serde_json::json!({"epoch": epoch + 1, "iter": state.iteration, "loss": r.loss, "lr": r.lr, "grad_norm": r.grad_norm, "samples_per_s": r.samples_per_s, "total_batch": state.total_batch, "devices": state.devices, "iterations_per_epoch": state.iterations_per_epoch});
-                if let Some(d) = r.loss_depth {
-                    line["loss_occ"] = serde_json::json!(r.loss_occ);
-                    line["loss_depth"] = serde_json::json!(d);
-                }
-                line
-            })?;
+            let mut line = serde_json::json!({"epoch": epoch + 1, "iter": state.iteration, "loss": r.loss, "lr": r.lr, "grad_norm": r.grad_norm, "samples_per_s": r.samples_per_s, "total_batch": state.total_batch, "devices": state.devices, "iterations_per_epoch": state.iterations_per_epoch});
+            if let Some(d) = r.loss_depth {
+                line["loss_occ"] = serde_json::json!(r.loss_occ);
+                line["loss_depth"] = serde_json::json!(d);
+            }
+            // One write per line, so that a kill tears at most the last line (dropped on
+            // resumption, with every line past the last commit).
+            let append = || format!("cannot write {}", metrics_path.display());
+            faults.step("append to metrics.jsonl").with_context(append)?;
+            metrics.write_all(format!("{line}\n").as_bytes()).with_context(append)?;
             if own_bar {
                 bar.set_message(format!("loss {:.4} lr {:.2e} {:.2} samples/s", r.loss, r.lr, r.samples_per_s));
             }
@@ -1024,7 +948,10 @@ pub fn train(opts: &TrainOptions) -> Result<Vec<f64>> {
         }
         state.epoch = epoch + 1;
         // The epoch is committed as a unit: all four files or none (see run_dir).
-        metrics.flush().with_context(|| format!("cannot write {}", metrics_path.display()))?;
+        // The epoch's metric lines reach the disk before the epoch is committed.
+        let flush = || format!("cannot flush {}", metrics_path.display());
+        faults.step("flush metrics.jsonl").with_context(flush)?;
+        metrics.sync_all().with_context(flush)?;
         let checkpoint = state_dict::collect(&net).to_safetensors_bytes()?;
         let ema_bytes = ema.to_safetensors_bytes()?;
         let optimizer = optim.into_bytes().map_err(|e| anyhow!("cannot serialise the optimizer state: {e:?}"))?;
@@ -1037,7 +964,7 @@ pub fn train(opts: &TrainOptions) -> Result<Vec<f64>> {
                 (run_dir::OPTIMIZER, &optimizer[..]),
                 (run_dir::STATE, state_bytes.as_bytes()),
             ],
-            &mut faults,
+            faults,
         )
         .with_context(|| format!("epoch {} was not saved; {} keeps the previous epoch", state.epoch, opts.out.display()))?;
         if opts.max_iters.is_some_and(|m| state.iteration >= m) || opts.max_seconds.is_some_and(|s| started.elapsed().as_secs_f64() >= s) {

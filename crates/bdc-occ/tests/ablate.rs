@@ -93,6 +93,31 @@ fn results(out: &Path) -> serde_json::Value {
     v
 }
 
+fn in_process(world: &Path, out: &Path, faults: bdc_occ::run_dir::Faults) -> bdc_occ::ablate::AblateOptions {
+    bdc_occ::ablate::AblateOptions {
+        studies: vec![Study::Units],
+        data: world.to_path_buf(),
+        out: out.to_path_buf(),
+        seeds: 2,
+        epochs: 2,
+        budget_seconds: None,
+        base_config: DEMO_CONFIG.to_string(),
+        configs_from: None,
+        batch: 2,
+        lr: 2e-3,
+        rayiou: false,
+        quiet: true,
+        faults,
+    }
+}
+
+fn scored_files(out: &Path) -> Vec<std::path::PathBuf> {
+    let Ok(dir) = std::fs::read_dir(out.join("evals")) else { return Vec::new() };
+    let mut v: Vec<_> = dir.map(|e| e.unwrap().path()).filter(|p| p.extension().is_some_and(|x| x == "json")).collect();
+    v.sort();
+    v
+}
+
 #[test]
 fn a_killed_study_continues_to_the_results_of_an_uninterrupted_one() {
     let world = tmp("world");
@@ -107,38 +132,53 @@ fn a_killed_study_continues_to_the_results_of_an_uninterrupted_one() {
     assert!(runs.iter().all(|r| r["mIoU_per_seed"].as_array().unwrap().len() == 2), "{expected}");
     assert_eq!(expected["studies"][0]["pairs"].as_array().unwrap().len(), 3);
 
-    // Killed once three runs are scored (the fourth is then training), then continued.
-    let cut = tmp("cut");
-    let mut child = study(&world, &cut).stdout(std::process::Stdio::null()).stderr(std::process::Stdio::null()).spawn().unwrap();
-    let scored = |d: &Path| {
-        std::fs::read_dir(d.join("evals"))
-            .map(|r| r.filter(|e| e.as_ref().unwrap().path().extension().is_some_and(|x| x == "json")).count())
-            .unwrap_or(0)
+    // The same study in-process, its filesystem steps counted and named: the windows a kill
+    // can land in are then hit on purpose, each in a fresh folder, and continued.
+    let counted = tmp("counted");
+    let faults = bdc_occ::run_dir::Faults::counting();
+    bdc_occ::ablate::run(&in_process(&world, &counted, faults.clone())).unwrap();
+    let miou = |v: &serde_json::Value| -> Vec<serde_json::Value> {
+        v["studies"][0]["rows"].as_array().unwrap().iter().map(|r| r["mIoU_per_seed"].clone()).collect()
     };
-    let t0 = std::time::Instant::now();
-    while scored(&cut) < 3 && t0.elapsed().as_secs() < 600 {
-        std::thread::sleep(std::time::Duration::from_millis(20));
+    assert_eq!(miou(&results(&counted)), miou(&expected), "the in-process study differs from the command's");
+    let steps = faults.steps();
+    // The windows: a later run's creation (only `run.tmp` exists: the
+    // continuation once refused that folder), a metric append, a commit renamed into place
+    // whose folder flush fails (done, but reported failed), the marker of a trained run, and
+    // the scores of a run.
+    let nth_where = |what: &str, n: usize, hit: &dyn Fn(&str) -> bool| {
+        steps
+            .iter()
+            .enumerate()
+            .filter(|(_, s)| hit(s))
+            .nth(n)
+            .map(|(i, _)| i)
+            .unwrap_or_else(|| panic!("no step {what} #{n} in {steps:?}"))
+    };
+    let nth = |name: &str, n: usize| nth_where(name, n, &|s| s == name);
+    let windows = [
+        nth("create run.tmp", 3),
+        nth("append to metrics.jsonl", 5),
+        nth("flush the run folder", 4),
+        nth("flush seed1.tmp", 1),
+        nth_where("the rename of a run's scores", 1, &|s| s.starts_with("rename ") && s.ends_with("-seed0.json into place")),
+    ];
+    for (k, &step) in windows.iter().enumerate() {
+        let cut = tmp(&format!("cut-{k}"));
+        let e = bdc_occ::ablate::run(&in_process(&world, &cut, bdc_occ::run_dir::Faults::at(step))).unwrap_err();
+        assert!(format!("{e:#}").contains(&format!("injected fault at step {step}")), "{}: {e:#}", steps[step]);
+        let before = scored_files(&cut);
+        let kept: Vec<Vec<u8>> = before.iter().map(|p| std::fs::read(p).unwrap()).collect();
+        let o = study(&world, &cut).output().unwrap();
+        assert!(o.status.success(), "after a fault at {} (step {step}): {}", steps[step], String::from_utf8_lossy(&o.stderr));
+        // Finished runs were not rerun, and the numbers are those of the uninterrupted study.
+        for (p, bytes) in before.iter().zip(&kept) {
+            assert_eq!(&std::fs::read(p).unwrap(), bytes, "{} was rewritten", p.display());
+        }
+        let got = results(&cut);
+        assert_eq!(miou(&got), miou(&expected), "after a fault at {} (step {step})", steps[step]);
     }
-    child.kill().unwrap();
-    child.wait().unwrap();
-    let before: Vec<_> = std::fs::read_dir(cut.join("evals"))
-        .unwrap()
-        .map(|e| e.unwrap().path())
-        .filter(|p| p.extension().is_some_and(|x| x == "json"))
-        .collect();
-    assert!(before.len() >= 3 && before.len() < 8, "{before:?}");
-    let kept: Vec<Vec<u8>> = before.iter().map(|p| std::fs::read(p).unwrap()).collect();
-    let o = study(&world, &cut).output().unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    assert!(String::from_utf8_lossy(&o.stdout).contains(&format!("({} done)", before.len())), "{}", String::from_utf8_lossy(&o.stdout));
-    // Finished runs were not rerun, and the numbers are those of the uninterrupted study.
-    for (p, bytes) in before.iter().zip(&kept) {
-        assert_eq!(&std::fs::read(p).unwrap(), bytes, "{} was rewritten", p.display());
-    }
-    let got = results(&cut);
-    for (a, b) in got["studies"][0]["rows"].as_array().unwrap().iter().zip(runs) {
-        assert_eq!(a["mIoU_per_seed"], b["mIoU_per_seed"], "{}", a["row"]);
-    }
+    let cut = counted;
 
     // Continuing with other settings, or into a foreign folder, is refused.
     let o = bdc()

@@ -124,7 +124,12 @@ fn tmp(name: &str) -> scratch::Scratch {
 fn world_and_fresh_model(dir: &Path, config: &str, samples_per_scene: usize, seed: u64) -> (PathBuf, bdc_occ::eval::ModelSource) {
     use bdc_data::synth::{synthesize, Preset, SynthOptions};
     let world = dir.join("world");
-    synthesize(&world, &SynthOptions { preset: Preset::Tiny, scenes: 2, samples_per_scene, seed, val_fraction: 0.5 }, &|_, _| {}).unwrap();
+    synthesize(
+        &world,
+        &SynthOptions { preset: Preset::Tiny, scenes: 2, samples_per_scene, seed, val_fraction: 0.5, test_fraction: 0.0 },
+        &|_, _| {},
+    )
+    .unwrap();
     let config = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../configs").join(config);
     let cfg = NetConfig::from_file(&config).unwrap();
     let net = bdc_nn::net::OccNet::new(&cfg.model, &Device::flex()).unwrap();

@@ -18,8 +18,12 @@ use std::path::PathBuf;
 #[test]
 fn a_stream_step_equals_the_three_frame_forward() {
     let root = scratch("world");
-    synthesize(&root, &SynthOptions { preset: Preset::Tiny, scenes: 1, samples_per_scene: 4, seed: 3, val_fraction: 0.0 }, &|_, _| {})
-        .unwrap();
+    synthesize(
+        &root,
+        &SynthOptions { preset: Preset::Tiny, scenes: 1, samples_per_scene: 4, seed: 3, val_fraction: 0.0, test_fraction: 0.0 },
+        &|_, _| {},
+    )
+    .unwrap();
     let ns = NuScenes::open(&root, &NuScenes::detect_version(&root).unwrap()).unwrap();
     let tokens = ns.scene_samples(&ns.scenes[0]).unwrap();
     let cfg = NetConfig::from_file(&PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../configs/demo-bdc-t-4d.toml")).unwrap();

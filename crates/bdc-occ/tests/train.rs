@@ -6,6 +6,7 @@
 mod scratch;
 use bdc_data::synth::{synthesize, Preset, SynthOptions};
 use bdc_occ::eval::{evaluate, ModelSource};
+use bdc_occ::run_dir::Faults;
 use bdc_occ::train::{train, TrainOptions};
 use scratch::{scratch, shared_scratch};
 use std::path::{Path, PathBuf};
@@ -20,8 +21,12 @@ fn world() -> &'static Path {
     static DIR: OnceLock<PathBuf> = OnceLock::new();
     DIR.get_or_init(|| {
         let d = shared_scratch("world");
-        synthesize(&d, &SynthOptions { preset: Preset::Tiny, scenes: 2, samples_per_scene: 2, seed: 5, val_fraction: 0.5 }, &|_, _| {})
-            .unwrap();
+        synthesize(
+            &d,
+            &SynthOptions { preset: Preset::Tiny, scenes: 2, samples_per_scene: 2, seed: 5, val_fraction: 0.5, test_fraction: 0.0 },
+            &|_, _| {},
+        )
+        .unwrap();
         d
     })
 }
@@ -118,11 +123,12 @@ fn metric_iterations(run: &Path) -> Vec<u64> {
         .collect()
 }
 
-/// A failure at each filesystem step of an epoch's commit in turn (what a kill or a full disk
-/// at that point leaves) followed by `--resume` ends with the weights of an uninterrupted run,
-/// and the metric log holds every iteration once.
+/// A failure at each filesystem step of a resumption in turn (the metric appends and their
+/// flush, the commit's every step, a rename whose folder flush then fails: what a kill or a
+/// full disk at that point leaves) followed by `--resume` ends with the weights of an
+/// uninterrupted run, and the metric log holds every iteration once.
 #[test]
-fn a_failure_at_every_commit_step_then_resume_equals_an_uninterrupted_run() {
+fn a_failure_at_every_step_then_resume_equals_an_uninterrupted_run() {
     let _turn = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let straight = tmp("faults-straight");
     let mut o = options(&straight);
@@ -140,25 +146,145 @@ fn a_failure_at_every_commit_step_then_resume_equals_an_uninterrupted_run() {
         o.epochs = 2;
         o.resume = true;
         o.config = None;
-        o.fail_commit_step = Some(step);
+        o.faults = Faults::at(step);
         let Err(e) = train(&o) else {
-            // Past the last step: the commit went through untouched.
-            let _ = std::fs::remove_dir_all(&run);
+            // Past the last step: the resumption went through untouched.
             break;
         };
         let msg = format!("{e:#}");
-        assert!(msg.contains("injected fault") && msg.contains("epoch 2 was not saved"), "step {step}: {msg}");
+        assert!(msg.contains(&format!("injected fault at step {step}")), "step {step}: {msg}");
         // The folder holds the previous epoch or the new one, complete either way.
         let committed = bdc_occ::run_dir::RunDir::new(&run).latest().unwrap().unwrap().0;
         assert!(committed == 1 || committed == 2, "step {step}: epoch {committed}");
-        o.fail_commit_step = None;
+        o.faults = Faults::none();
         train(&o).unwrap();
         assert_same_weights(&straight, &run);
         assert_eq!(metric_iterations(&run), vec![1, 2], "step {step}: the metric log repeats or misses iterations");
-        let _ = std::fs::remove_dir_all(&run);
         step += 1;
     }
-    assert!(step >= 15, "only {step} commit steps were exercised");
+    // One metric append per iteration (one here), its flush, and the commit's 20 steps: the
+    // epoch folder, three steps for each of the four files and the manifest, the folder's
+    // flush, the rename, the run folder's flush, the removal of the previous epoch.
+    assert_eq!(step, 1 + 1 + 20, "the steps exercised");
+}
+
+/// A failure at each step of a run's creation and first epoch (`run.json` and `config.toml`
+/// written, renamed, their folder flushed; the first commit), then the same command again, or
+/// `--resume` with the config, ends with the weights of an uninterrupted run: a kill at any
+/// instant leaves a folder that continues (one holding only `run.tmp` was once refused).
+#[test]
+fn a_failure_at_every_step_of_a_new_run_leaves_a_folder_that_continues() {
+    let _turn = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let straight = tmp("create-straight");
+    let mut o = options(&straight);
+    o.epochs = 1;
+    let counted = Faults::counting();
+    o.faults = counted.clone();
+    train(&o).unwrap();
+    let steps = counted.steps();
+    // run.json and config.toml: 5 steps each (create, the rest, flush, rename, folder flush),
+    // one metric append and its flush, a first commit without a previous epoch (19 steps).
+    assert_eq!(steps.len(), 5 + 5 + 1 + 1 + 19, "{steps:?}");
+    assert_eq!(steps[0], "create run.tmp");
+    for step in 0..steps.len() {
+        let run = tmp(&format!("create-{step}"));
+        let mut o = options(&run);
+        o.epochs = 1;
+        o.faults = Faults::at(step);
+        let e = train(&o).unwrap_err();
+        assert!(format!("{e:#}").contains(&format!("injected fault at step {step}")), "{}: {e:#}", steps[step]);
+        o.faults = Faults::none();
+        // Alternately the same command and a resumption with the config (what `demo` and
+        // `ablate` run).
+        o.resume = step % 2 == 1 && run.join("config.toml").is_file();
+        if let Err(e) = train(&o) {
+            // Without --resume a created run is refused, as any existing run is.
+            assert!(format!("{e:#}").contains("--resume"), "after a fault at {}: {e:#}", steps[step]);
+            o.resume = true;
+            train(&o).unwrap_or_else(|e| panic!("after a fault at {}: {e:#}", steps[step]));
+        }
+        assert_same_weights(&straight, &run);
+        assert_eq!(metric_iterations(&run), vec![1], "after a fault at {}", steps[step]);
+    }
+}
+
+/// Two `train` processes on one run folder: the second is refused while the first holds the
+/// folder's lock; a lock file left by a process that died is taken over.
+#[test]
+fn a_second_train_on_one_folder_is_refused_and_a_dead_holders_lock_is_taken_over() {
+    let _turn = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let run = tmp("locked");
+    std::fs::create_dir_all(&run).unwrap();
+    let held = bdc_occ::run_dir::RunLock::take(&run).unwrap();
+    let mut o = options(&run);
+    o.epochs = 1;
+    let e = format!("{:#}", train(&o).unwrap_err());
+    assert!(e.contains("in use by another bdc-occ process") && e.contains(&format!("pid {}", std::process::id())), "{e}");
+    drop(held);
+    // A dead holder: its lock file stays, with its PID, but no process holds the lock.
+    std::fs::write(run.join("lock"), "999999999").unwrap();
+    train(&o).unwrap();
+    assert_eq!(metric_iterations(&run), vec![1]);
+    // A second process on the same folder while this one holds it.
+    let held = bdc_occ::run_dir::RunLock::take(&run).unwrap();
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_bdc-occ"))
+        .args(["train", "--resume", "--epochs", "2", "--batch", "2", "--data"])
+        .arg(world())
+        .arg("--out")
+        .arg(&run)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.code() == Some(1) && err.contains("in use by another bdc-occ process"), "{err}");
+    drop(held);
+    assert_eq!(metric_iterations(&run), vec![1], "the refused process wrote metric lines");
+}
+
+/// A write failure on standard output or standard error (a full disk: `/dev/full`) ends
+/// `train` with a clear error and exit status 1, not an abort, and the run keeps its last
+/// committed epoch, from which `--resume` continues exactly.
+#[test]
+fn a_full_console_ends_train_with_an_error_and_keeps_the_last_epoch() {
+    let _turn = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    if !Path::new("/dev/full").exists() {
+        eprintln!("skipped: this system has no /dev/full to fail console writes");
+        return;
+    }
+    let straight = tmp("console-straight");
+    let mut o = options(&straight);
+    o.epochs = 2;
+    train(&o).unwrap();
+    let run = tmp("console");
+    let mut o = options(&run);
+    o.epochs = 1;
+    train(&o).unwrap();
+    let full = || std::fs::OpenOptions::new().write(true).open("/dev/full").unwrap();
+    for (stdout_full, name) in [(true, "standard output"), (false, "standard error")] {
+        let mut c = std::process::Command::new(env!("CARGO_BIN_EXE_bdc-occ"));
+        c.args(["train", "--resume", "--epochs", "2", "--batch", "2", "--lr", "2e-3", "--warmup-iters", "0", "--workers", "1", "--data"])
+            .arg(world())
+            .arg("--out")
+            .arg(&run);
+        let out = if stdout_full {
+            c.stdout(full()).output().unwrap()
+        } else {
+            // Standard error full too: the error message itself cannot be written, and the
+            // process still ends with status 1 rather than an abort.
+            c.stdout(full()).stderr(full()).output().unwrap()
+        };
+        assert_eq!(out.status.code(), Some(1), "{name}: {:?} {}", out.status, String::from_utf8_lossy(&out.stderr));
+        if stdout_full {
+            let err = String::from_utf8_lossy(&out.stderr);
+            assert!(err.contains("cannot write to standard output"), "{err}");
+        }
+        assert_eq!(bdc_occ::run_dir::RunDir::new(&run).latest().unwrap().unwrap().0, 1, "{name}");
+    }
+    let mut o = options(&run);
+    o.epochs = 2;
+    o.resume = true;
+    o.config = None;
+    train(&o).unwrap();
+    assert_same_weights(&straight, &run);
 }
 
 /// The run folder is written only as asked: an existing run needs --resume or --overwrite, a

@@ -79,6 +79,9 @@ pub struct SynthOptions {
     pub seed: u64,
     /// Fraction of scenes (at least one) put in the `val` split.
     pub val_fraction: f64,
+    /// Fraction of scenes put in the `test` split (none for 0): held out from every choice of
+    /// settings, which `val` is for, so that a reported score is no validation score.
+    pub test_fraction: f64,
 }
 
 pub const VERSION: &str = "v1.0-synth";
@@ -144,13 +147,16 @@ pub fn synthesize(out: &Path, opts: &SynthOptions, progress: &(dyn Fn(usize, usi
     let total = opts.scenes * opts.samples_per_scene;
     let finished = std::sync::atomic::AtomicUsize::new(0);
     let n_val = ((opts.scenes as f64 * opts.val_fraction).round() as usize).clamp(1, opts.scenes.max(1));
+    let n_test = ((opts.scenes as f64 * opts.test_fraction).round() as usize).min(opts.scenes.saturating_sub(n_val));
     let mut splits = SplitFile::default();
     for s in 0..opts.scenes {
         let scene_seed = opts.seed.wrapping_mul(1_000_003).wrapping_add(s as u64);
         let length = EGO_SPEED * opts.samples_per_scene as f64 * SAMPLE_PERIOD_US as f64 / 1e6 + 20.0;
         let world = World::generate(scene_seed, length);
         let name = format!("scene-synth-{s:04}");
-        if s >= opts.scenes - n_val {
+        if s >= opts.scenes - n_test {
+            splits.test.push(name.clone())
+        } else if s >= opts.scenes - n_test - n_val {
             splits.val.push(name.clone())
         } else {
             splits.train.push(name.clone())

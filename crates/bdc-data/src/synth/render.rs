@@ -266,7 +266,7 @@ pub struct Grid {
 
 impl Grid {
     pub fn dims(&self) -> [usize; 3] {
-        [self.x, self.y, self.z].map(|a| ((a[1] - a[0]) / a[2]).round() as usize)
+        [self.x, self.y, self.z].map(bdc_engine::geometry::cells)
     }
 }
 

@@ -79,6 +79,9 @@ pub struct Gemm<'a> {
 impl Gemm<'_> {
     fn check(&self, c: &[MaybeUninit<f32>]) {
         let (rows, k, co) = (self.rows, self.k, self.co);
+        // k = 0 would leave C unwritten (the first K-block writes it) and the AVX-512 loop's
+        // trip count would wrap to 2^64: refused, so every accepted input is sound.
+        assert!(k > 0, "sgemm: k = 0 (an empty reduction)");
         assert!(rows == 0 || self.a.len() >= (rows - 1) * self.lda + k, "sgemm: A too small");
         assert!(self.lda >= k, "sgemm: lda < k");
         assert_eq!(self.panels.len(), co.div_ceil(NR) * k * NR, "sgemm: weights are not packed k × co");

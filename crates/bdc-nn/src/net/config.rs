@@ -110,6 +110,13 @@ pub struct GridCfg {
     pub depth: [f64; 3],
 }
 
+impl GridCfg {
+    /// The engine's grid (the geometry both graphs pool with).
+    pub fn grid(&self) -> GridConfig {
+        GridConfig { x: self.x, y: self.y, z: self.z, depth: self.depth }
+    }
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ViewTransformerCfg {
@@ -469,7 +476,7 @@ impl ModelConfig {
         let v = &self.img_view_transformer;
         let g = &v.grid_config;
         LssConfig {
-            grid: GridConfig { x: g.x, y: g.y, z: g.z, depth: g.depth },
+            grid: g.grid(),
             input_size: v.input_size,
             in_channels: v.in_channels,
             out_channels: v.out_channels,

@@ -19,22 +19,6 @@ pub enum Family {
 }
 
 impl Family {
-    /// The family an authors' class name belongs to (`Binary_FPN_LSS_BDC_Up`,
-    /// `BinaryResNetBBCUDown`, `BEVOCCHead2DBiSRNet`, …); `None` for full-precision classes.
-    pub fn from_type_name(name: &str) -> Option<Family> {
-        // Longer names first: "BiSRNet" and "BiMatting" before any shorter match.
-        [
-            ("BiMatting", Family::BiMatting),
-            ("BiSRNet", Family::BiSRNet),
-            ("ReActNet", Family::ReActNet),
-            ("BBCU", Family::Bbcu),
-            ("BDC", Family::Bdc),
-        ]
-        .into_iter()
-        .find(|(tag, _)| name.contains(tag))
-        .map(|(_, f)| f)
-    }
-
     pub fn name(self) -> &'static str {
         match self {
             Family::Bdc => "BDC",

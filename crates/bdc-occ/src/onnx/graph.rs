@@ -1,9 +1,9 @@
-//! A small ONNX graph builder over the protobuf messages of `onnx.proto` (the prost types that
-//! `tract-onnx` generates and exports as `tract_onnx::pb`): named values with their static
+//! A small ONNX graph builder over the protobuf messages of `onnx.proto` (`super::proto`,
+//! prost types with the official field numbers): named values with their static
 //! shapes, constants as initializers, and one method per standard operator the export uses.
 //! Every shape is static (batch 1, the config's image size), so each method also computes its
 //! output's shape, which the walk needs (channel splits, resize sizes) and the model declares.
-use tract_onnx::pb;
+use super::proto as pb;
 
 /// A value of the graph and its shape.
 #[derive(Debug, Clone)]

@@ -17,14 +17,16 @@
 //!   structs, so the export computes what `eval` computes.
 pub mod emit;
 pub mod graph;
+pub mod proto;
 pub mod stereo;
 
-use crate::eval::{load_net, test_stream, ModelSource};
+use crate::eval::{load_net, ModelSource};
+use crate::inputs::test_stream;
 use anyhow::{bail, Context, Result};
 use bdc_nn::net::{BevDetOcc, CameraGeometry, OccNet};
 use graph::{Graph, V};
+use proto as pb;
 use std::path::{Path, PathBuf};
-use tract_onnx::pb;
 
 /// The opset every node is written for.
 pub const OPSET: i64 = 17;
@@ -78,7 +80,7 @@ pub fn find_sample(cfg: &bdc_nn::net::NetConfig, data: &Path, split: &str, sampl
         if sample.is_none_or(|t| t == s.token) {
             let (h, w) = s.input_size;
             let n = s.imgs.len() / (3 * (h * w) as usize);
-            let geometry = crate::train::batch_geometry(std::slice::from_ref(&s));
+            let geometry = crate::inputs::batch_geometry(std::slice::from_ref(&s));
             return Ok(ExportSample {
                 token: s.token.clone(),
                 images: s.imgs,
