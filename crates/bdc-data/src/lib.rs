@@ -7,6 +7,7 @@ pub mod error;
 pub use bdc_engine::geometry;
 pub mod loader;
 pub mod metric;
+pub mod npz;
 pub mod nuscenes;
 pub mod occ3d;
 pub mod pipeline;

@@ -3,7 +3,6 @@
 //! class 17 = free. Reading checks names, dtypes and shapes and names the file on any problem;
 //! Fortran-ordered arrays are rearranged into C order.
 use crate::error::{DataError, Result};
-use npyz::WriterBuilder;
 use std::path::Path;
 
 pub const NUM_CLASSES: usize = 18;
@@ -55,11 +54,11 @@ pub const CLASS_NAMES: [&str; NUM_CLASSES] = [
     "free",
 ];
 
-fn open_npz(path: &Path) -> Result<npyz::npz::NpzArchive<std::io::BufReader<std::fs::File>>> {
+fn open_npz(path: &Path) -> Result<crate::npz::Archive> {
     if !path.is_file() {
         return Err(DataError::Labels { path: path.to_path_buf(), reason: "file not found".into() });
     }
-    npyz::npz::NpzArchive::open(path).map_err(|source| DataError::LabelsRead {
+    crate::npz::open(path).map_err(|source| DataError::LabelsRead {
         path: path.to_path_buf(),
         what: "not a readable npz archive".into(),
         source,
@@ -68,21 +67,17 @@ fn open_npz(path: &Path) -> Result<npyz::npz::NpzArchive<std::io::BufReader<std:
 
 /// One uint8 (or bool) array of an npz archive, in C order, with its shape; at most
 /// `expected`'s voxels (or [`MAX_VOXELS`]) before anything is allocated.
-fn read_u8_array(
-    npz: &mut npyz::npz::NpzArchive<std::io::BufReader<std::fs::File>>,
-    path: &Path,
-    name: &str,
-    expected: Option<[usize; 3]>,
-) -> Result<(Vec<usize>, Vec<u8>)> {
+fn read_u8_array(npz: &mut crate::npz::Archive, path: &Path, name: &str, expected: Option<[usize; 3]>) -> Result<(Vec<usize>, Vec<u8>)> {
     let bad = |reason: String| DataError::Labels { path: path.to_path_buf(), reason };
     let unreadable = |what: String| move |source: std::io::Error| DataError::LabelsRead { path: path.to_path_buf(), what, source };
-    let arr = npz
-        .by_name(name)
+    let limit = expected.map_or(MAX_VOXELS, |e| e.iter().product());
+    // The values, one byte each (uint8 or bool), and a header of at most 64 KiB.
+    let bytes = crate::npz::member(npz, name, limit as u64 + 65536)
         .map_err(unreadable(format!("array `{name}` is unreadable")))?
         .ok_or_else(|| bad(format!("array `{name}` is missing")))?;
+    let arr = npyz::NpyFile::new(&bytes[..]).map_err(unreadable(format!("array `{name}` is not a .npy array")))?;
     let shape: Vec<usize> = arr.shape().iter().map(|&v| v as usize).collect();
     let dtype = arr.dtype().descr().trim_matches(|c| c == '\'' || c == '"').to_string();
-    let limit = expected.map_or(MAX_VOXELS, |e| e.iter().product());
     let n = shape
         .iter()
         .try_fold(1usize, |a, &d| a.checked_mul(d))
@@ -166,16 +161,12 @@ impl Occ3dLabels {
             std::fs::create_dir_all(dir).map_err(err)?;
         }
         let tmp = path.with_extension("npz.tmp");
-        {
-            let mut npz = npyz::npz::NpzWriter::create(&tmp).map_err(err)?;
-            let shape: Vec<u64> = self.dims.iter().map(|&d| d as u64).collect();
-            for (name, data) in [("semantics", &self.semantics), ("mask_lidar", &self.mask_lidar), ("mask_camera", &self.mask_camera)] {
-                let mut w =
-                    npz.array::<u8>(name, Default::default()).map_err(err)?.default_dtype().shape(&shape).begin_nd().map_err(err)?;
-                w.extend(data.iter().copied()).map_err(err)?;
-                w.finish().map_err(err)?;
-            }
-        }
+        let shape: Vec<u64> = self.dims.iter().map(|&d| d as u64).collect();
+        crate::npz::write_u8(
+            &tmp,
+            &[("semantics", &shape, &self.semantics), ("mask_lidar", &shape, &self.mask_lidar), ("mask_camera", &shape, &self.mask_camera)],
+        )
+        .map_err(err)?;
         std::fs::rename(&tmp, path).map_err(err)
     }
 }

@@ -192,8 +192,11 @@ where
             let (b, oy) = (row / g.ho, row % g.ho);
             let image = &input.data[b * image_words..(b + 1) * image_words];
             match isa {
+                // SAFETY: `isa` was clamped to a path this CPU supports; `image` is one whole
+                // packed image of the geometry `g`, `buf` holds `g.wo × g.co_pad` dots.
                 #[cfg(target_arch = "x86_64")]
                 Isa::Avx512 | Isa::Amx => unsafe { kernels::avx512::bconv_row(image, &weights.bits, &g, oy, buf) },
+                // SAFETY: as above, for AVX2.
                 #[cfg(target_arch = "x86_64")]
                 Isa::Avx2 => unsafe { kernels::avx2::bconv_row(image, &weights.bits, &g, oy, buf) },
                 _ => kernels::scalar::bconv_row(image, &weights.bits, &g, oy, buf),

@@ -29,8 +29,12 @@ pub fn pack_rows(isa: Isa, x: &[f32], c: usize, scale: &[f32], shift: &[f32], ou
     debug_assert_eq!(shift.len(), c);
     debug_assert_eq!(x.len() / c * words_for(c), out.len());
     match Isa::clamp(isa) {
+        // SAFETY: `Isa::clamp` returned a path this CPU supports; `out` holds
+        // `words_for(c)` words per row of `x` (asserted above in debug builds, and by every
+        // caller's allocation).
         #[cfg(target_arch = "x86_64")]
         Isa::Avx512 | Isa::Amx => unsafe { kernels::avx512::pack(x, c, scale, shift, out) },
+        // SAFETY: as above, for AVX2.
         #[cfg(target_arch = "x86_64")]
         Isa::Avx2 => unsafe { kernels::avx2::pack(x, c, scale, shift, out) },
         _ => kernels::scalar::pack(x, c, scale, shift, out),

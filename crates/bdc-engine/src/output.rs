@@ -47,8 +47,11 @@ impl OutputStep {
     /// operations in the same order (no fused multiply-add), so all paths agree bit for bit.
     pub fn apply_row(&self, isa: Isa, dots: &[i32], co_pad: usize, residual: Option<&[f32]>, out: &mut [f32]) {
         match Isa::clamp(isa) {
+            // SAFETY: `Isa::clamp` returned a path this CPU supports (AVX-512 F/BW), and the
+            // kernel reads `dots` and writes `out` within the lengths it asserts.
             #[cfg(target_arch = "x86_64")]
             Isa::Avx512 | Isa::Amx => unsafe { self.apply_row_avx512(dots, co_pad, residual, out) },
+            // SAFETY: as above, for AVX2 + FMA.
             #[cfg(target_arch = "x86_64")]
             Isa::Avx2 => unsafe { self.apply_row_avx2(dots, co_pad, residual, out) },
             _ => self.apply_row_portable(dots, co_pad, residual, out),
@@ -113,7 +116,11 @@ impl SignStep {
 /// A raw pointer that parallel row workers write disjoint rows through.
 #[derive(Clone, Copy)]
 pub(crate) struct RowPtr<T>(pub *mut T);
+// SAFETY: a `RowPtr` is only dereferenced through `RowPtr::row`, whose callers hand each
+// worker a distinct row of one live buffer (no two threads touch the same elements, and the
+// buffer outlives the parallel loop), so sharing the pointer across threads is sound.
 unsafe impl<T> Send for RowPtr<T> {}
+// SAFETY: as for `Send`: the rows reached through it are disjoint per thread.
 unsafe impl<T> Sync for RowPtr<T> {}
 
 impl<T> RowPtr<T> {

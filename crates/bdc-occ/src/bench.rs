@@ -54,16 +54,8 @@ fn cpu_mhz() -> Option<f64> {
     text.lines().filter(|l| l.starts_with("cpu MHz")).filter_map(|l| l.split(':').nth(1)?.trim().parse().ok()).reduce(f64::max)
 }
 
-struct Lcg(u64);
-impl Lcg {
-    fn next(&mut self) -> f32 {
-        self.0 = self.0.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-        ((self.0 >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
-    }
-    fn vec(&mut self, n: usize) -> Vec<f32> {
-        (0..n).map(|_| self.next()).collect()
-    }
-}
+/// The project's one generator (`bdc_data::synth::world::Rng`, SplitMix64).
+type Rng = bdc_data::synth::world::Rng;
 
 /// ONNX Runtime's time for a float conv (+ bias + ReLU), via the script.
 fn ort_conv_ms(shape: [usize; 7], threads: usize, min_seconds: f64) -> Result<f64> {
@@ -87,7 +79,7 @@ fn ort_conv_ms(shape: [usize; 7], threads: usize, min_seconds: f64) -> Result<f6
 
 /// The standard layer (issue 6): binary 3×3, 128→128, 100×100, with the fused output step
 /// (α, BN, RPReLU, residual, next sign + pack).
-fn standard_layer(rng: &mut Lcg) -> (BinaryLayer, bdc_engine::PackedTensor, Tensor, SignStep) {
+fn standard_layer(rng: &mut Rng) -> (BinaryLayer, bdc_engine::PackedTensor, Tensor, SignStep) {
     let (c, h, w) = (128, 100, 100);
     let x = Tensor::from_vec(1, h, w, c, rng.vec(h * w * c));
     let packed = bitpack::pack(Isa::Scalar, &x, &vec![1.0; c], &vec![0.0; c]);
@@ -102,7 +94,7 @@ fn standard_layer(rng: &mut Lcg) -> (BinaryLayer, bdc_engine::PackedTensor, Tens
     (BinaryLayer { weights, stride: 1, output }, packed, x, sign)
 }
 
-fn float_conv(rng: &mut Lcg, ci: usize, co: usize, k: usize, stride: usize) -> FloatConv {
+fn float_conv(rng: &mut Rng, ci: usize, co: usize, k: usize, stride: usize) -> FloatConv {
     let bn = Affine { scale: rng.vec(co), shift: rng.vec(co) };
     FloatConv::from_oihw(&rng.vec(co * ci * k * k), None, Some(&bn), co, ci, k, stride, k / 2)
 }
@@ -119,7 +111,7 @@ const RESNET50_LAYERS: [(usize, usize, usize, usize, usize, usize); 6] = [
 
 pub fn run(opts: &BenchOptions) -> Result<Vec<Record>> {
     let mut records = Vec::new();
-    let mut rng = Lcg(42);
+    let mut rng = Rng::new(42);
     let mhz = cpu_mhz();
     let (layer, packed, residual, sign) = standard_layer(&mut rng);
     let fconv = float_conv(&mut rng, 128, 128, 3, 1);
@@ -263,7 +255,7 @@ fn random_net(config: &Path) -> Result<(NetConfig, BevDetOcc)> {
 fn bev_part(net: &bdc_engine::net::Network, i: Isa) -> impl FnMut() + '_ {
     let [dx, dy, dz] = net.view_transformer.grid;
     let c = dz * net.view_transformer.out_channels;
-    let mut rng = Lcg(9);
+    let mut rng = Rng::new(9);
     let bev = Tensor::from_vec(1, dy, dx, c, rng.vec(dy * dx * c));
     move || {
         let _ = net.bev_encoder_and_head(i, &bev);
@@ -316,7 +308,7 @@ pub fn run_peers(configs: &Path, threads: usize, min_seconds: f64) -> Result<Vec
     let (_, bdct) = random_net(&configs.join("bdc-t.toml"))?;
     let eb = crate::lower::network(&bdct)?;
     let [h, w] = flash.lss.input_size;
-    let mut rng = Lcg(5);
+    let mut rng = Rng::new(5);
     let cams: Vec<Tensor> = (0..6).map(|_| Tensor::from_vec(1, h, w, 3, rng.vec(h * w * 3))).collect();
     let geometry = rig(1, [h, w]);
     let xe = Tensor::from_vec(6, h, w, 3, cams.iter().flat_map(|c| c.data.iter().copied()).collect());
@@ -342,7 +334,7 @@ pub fn run_peers(configs: &Path, threads: usize, min_seconds: f64) -> Result<Vec
             let _ = eb.forward(isa, &xe, &plan_b, 1);
         });
         // The standard binary layer (fused output step) against one float conv of its shape.
-        let mut lrng = Lcg(42);
+        let mut lrng = Rng::new(42);
         let (layer, packed, residual, sign) = standard_layer(&mut lrng);
         let standard = time_ms(min_seconds, || {
             let _ = layer.forward(isa, &packed, Some(&residual), true, Some(&sign));
@@ -566,7 +558,7 @@ pub fn peak(what: &str, arg: &Path) -> Result<f64> {
             let d = crate::deploy::Deployed::load(arg)?;
             let [h, w] = d.network.input_size;
             let plan = d.plan(&rig(1, [h, w]))?;
-            let mut rng = Lcg(1);
+            let mut rng = Rng::new(1);
             let _ = d.run(Isa::current(), &rng.vec(6 * 3 * h * w), &plan)?;
         }
         "graph" => {

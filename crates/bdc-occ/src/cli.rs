@@ -913,16 +913,17 @@ impl BenchPeakArgs {
     }
 }
 
-/// Synthesize a tiny world, train a small BDC-T on it, evaluate on held-out scenes, render;
-/// ends with `mIoU: NN.NN`. Lays out DIR/data, DIR/run, DIR/eval.json, DIR/predictions,
+/// Synthesize a tiny world (train, validation and test scenes), train a small BDC-T on it,
+/// evaluate on the test scenes (nothing was tuned on them), render; ends with
+/// `mIoU, test split: NN.NN`. Lays out DIR/data, DIR/run, DIR/eval.json, DIR/predictions,
 /// DIR/renders (with --stereo: DIR/data-4d, DIR/run-4d, DIR/eval-4d.json, DIR/predictions-4d,
 /// DIR/renders-4d). Run again on the same DIR, it reuses the world and continues the run.
 #[derive(clap::Args)]
 pub struct DemoArgs {
     #[arg(long, default_value = "demo")]
     pub out: PathBuf,
-    /// Training epochs [default: 17 (as two CPU replicas of one sample, about 8 minutes on
-    /// 2 cores, held-out mIoU 25.8), or 6 with --stereo (about 6 minutes)].
+    /// Training epochs [default: 17 (as two CPU replicas of one sample; about 8–9 minutes on
+    /// 2 cores, BENCHMARKS.md "The demo now"), or 6 with --stereo (about 6 minutes)].
     #[arg(long)]
     pub epochs: Option<usize>,
     /// An optional cap on the training time in seconds (whole epochs; checked at each

@@ -157,7 +157,7 @@ pub fn demo(o: &DemoOptions) -> Result<f64> {
         if o.stereo { ("demo-bdc-t-4d.toml", DEMO_4D_CONFIG, "run-4d") } else { ("demo-bdc-t.toml", DEMO_CONFIG, "run") };
     let config = o.out.join(config_name);
     if !config.exists() {
-        std::fs::write(&config, config_text).with_context(|| format!("cannot write {}", config.display()))?;
+        crate::run_dir::replace_file(&config, config_text.as_bytes())?;
     }
     let epochs = o.epochs.unwrap_or(if o.stereo { DEMO_4D_EPOCHS } else { DEMO_EPOCHS });
     crate::say!("[2/4] training BDC-T{} (demo size) for {epochs} epochs", if o.stereo { "-4D" } else { "" });

@@ -1,6 +1,6 @@
 //! The 4D-stereo fixtures (`../shared/fixtures-4d`, README there): whole `BEVStereo4DOCC`
 //! networks with every recorded intermediate, the stereo cost volume and the SID depth loss.
-use crate::fixtures::{geometry_from_inputs, host, tolerance, Checker, Outcome};
+use crate::fixture_compare::{check_argmax, geometry_from_inputs, host, tolerance, Checker, Outcome};
 use anyhow::{anyhow, bail, Result};
 use bdc_engine::geometry::Mat4;
 use bdc_engine::stereo::{self, StereoCalibration, StereoPlan};
@@ -97,7 +97,7 @@ pub fn run_network(json: &Value, pth: &Path) -> Result<Outcome> {
         c.failures.push("outputs lack `occ_logits`, the main output".into());
     }
     cmp(&mut c, "occ_logits", logits.clone());
-    crate::fixtures::check_argmax(&mut c, "occ_argmax", &logits, &outputs);
+    check_argmax(&mut c, "occ_argmax", &logits, &outputs);
     // Every recorded output must have been compared: a name we do not produce is a failure.
     let missed: Vec<String> = outputs.entries.keys().filter(|k| *k != "occ_argmax" && !c.compared.contains(k)).cloned().collect();
     for k in missed {
@@ -335,7 +335,7 @@ pub fn run_engine_network(json: &Value, pth: &Path) -> Result<Outcome> {
         }
         named("bev_cat", out.bev_cat.to_nchw());
         named("occ_logits", out.logits.clone());
-        crate::fixtures::check_argmax(&mut ck, &format!("occ_argmax ({isa})"), &out.logits, &outputs);
+        check_argmax(&mut ck, &format!("occ_argmax ({isa})"), &out.logits, &outputs);
         match &first {
             None => first = Some(out.logits),
             Some(f) if *f != out.logits => ck.failures.push(format!("{isa}: logits differ from the {} path", Isa::Scalar)),

@@ -8,6 +8,7 @@ pub mod demo;
 pub mod deploy;
 pub mod devices;
 pub mod eval;
+pub mod fixture_compare;
 pub mod fixtures;
 pub mod fixtures4d;
 pub mod init;

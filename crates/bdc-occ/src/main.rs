@@ -2,6 +2,11 @@
 use bdc_occ::cli::*;
 use clap::{Parser, Subcommand};
 
+/// mimalloc rather than the system allocator: the training step's many short-lived tensors
+/// (BENCHMARKS.md, "The demo's step, profiled").
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 #[derive(Parser)]
 #[command(name = "bdc-occ", version, about = "BDC-Occ: binarized 3D occupancy — train, evaluate, reproduce, deploy")]
 struct Cli {

@@ -220,6 +220,7 @@ pub fn plot_losses(metrics: &Path, out: &Path) -> Result<()> {
             .configure_mesh()
             .x_desc("iteration")
             .y_desc("loss")
+            .x_label_formatter(&|v| format!("{v:.0}"))
             .label_style((FAMILY, 13))
             .axis_desc_style((FAMILY, 15))
             .light_line_style(RGBColor(235, 235, 235))

@@ -142,6 +142,80 @@ fn the_command_refuses_what_would_lose_data_or_crash() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(o.status.code() == Some(1) && err.contains("RAYON_NUM_THREADS"), "{err}");
 
+    // Forced engine paths: an unknown name or a path this CPU lacks is refused, not run on
+    // another path in silence.
+    let o = Command::new(env!("CARGO_BIN_EXE_bdc-occ"))
+        .args(["cost", "--config", p(&config)])
+        .env("BDC_ENGINE_ISA", "avx9000")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.code() == Some(1) && err.contains("BDC_ENGINE_ISA=avx9000"), "{err}");
+    for isa in [bdc_engine::Isa::Avx2, bdc_engine::Isa::Avx512, bdc_engine::Isa::Amx] {
+        if !isa.supported() {
+            refused(&["infer", "--model", p(&model), "--data", p(&world), "--isa", isa.name()], &["cannot run the", isa.name()]);
+        }
+    }
+
+    // Every file a command reads is an input: no output lands inside the dataset.
+    refused(
+        &[&["score", "--predictions", p(&preds), "--json", p(&world.join("score.json")), "--overwrite"][..], &common].concat(),
+        &["input folder"],
+    );
+    refused(&["eval", "--run", p(&run), "--data", p(&world), "--json", p(&world.join("splits.json")), "--overwrite"], &["input folder"]);
+    refused(&["eval", "--run", p(&run), "--data", p(&world), "--save-predictions", p(&world.join("preds"))], &["input folder"]);
+    refused(
+        &[
+            "export",
+            "--onnx",
+            "--run",
+            p(&run),
+            "--data",
+            p(&world),
+            "--split",
+            "train",
+            "--out",
+            p(&run.join("x.onnx")),
+            "--check",
+            p(&world.join("check")),
+        ],
+        &["input folder"],
+    );
+    // Only regular files are ever replaced: a FIFO stays a FIFO.
+    let fifo = run.join("a.fifo");
+    if Command::new("mkfifo").arg(&fifo).status().is_ok_and(|s| s.success()) {
+        refused(&["export", "--run", p(&run), "--out", p(&fifo), "--overwrite"], &["not a regular file"]);
+        assert!(std::fs::symlink_metadata(&fifo).map(|m| !m.is_file()).unwrap_or(false), "the FIFO was replaced");
+    } else {
+        eprintln!("skipped the FIFO case: no mkfifo on this system");
+    }
+    // viz with predictions of another dataset renders nothing: an error, not "rendered 0".
+    let other_world = tmp("other-world");
+    ok(&["synth", "--out", p(&other_world), "--scenes", "2", "--samples-per-scene", "2", "--seed", "9"]);
+    refused(
+        &["viz", "--data", p(&other_world), "--predictions", p(&preds), "--split", "train", "--out", p(&tmp("viz"))],
+        &["holds no prediction"],
+    );
+    // demo refuses a folder that is not a demo's; ablate a --configs-from folder that is absent.
+    refused(&["demo", "--out", p(&other_world)], &["not a demo's folder"]);
+    refused(
+        &["ablate", "--data", p(&world), "--out", p(&tmp("study")), "--configs-from", p(&tmp("nowhere"))],
+        &["--configs-from", "no such folder"],
+    );
+    // A truncated camera image and an absurd ego translation are named, not used.
+    for jpeg in std::fs::read_dir(other_world.join("samples/CAM_FRONT")).unwrap() {
+        let jpeg = jpeg.unwrap().path();
+        let bytes = std::fs::read(&jpeg).unwrap();
+        std::fs::write(&jpeg, &bytes[..bytes.len() * 2 / 3]).unwrap();
+    }
+    refused(&["eval", "--run", p(&run), "--data", p(&other_world), "--split", "train"], &["truncated JPEG", "CAM_FRONT"]);
+    let poses = other_world.join("v1.0-synth/ego_pose.json");
+    let text = std::fs::read_to_string(&poses).unwrap();
+    let mut v: serde_json::Value = serde_json::from_str(&text).unwrap();
+    v[0]["translation"][0] = serde_json::json!(1e300);
+    std::fs::write(&poses, serde_json::to_string(&v).unwrap()).unwrap();
+    refused(&["eval", "--run", p(&run), "--data", p(&other_world), "--split", "train"], &["ego_pose", "beyond"]);
+
     // A config typo: named, with the correction.
     let typo = tmp("run.typo.toml");
     std::fs::write(&typo, std::fs::read_to_string(&config).unwrap().replace("base_channels", "base_channel")).unwrap();

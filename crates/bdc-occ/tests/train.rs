@@ -186,25 +186,25 @@ fn a_failure_at_every_step_of_a_new_run_leaves_a_folder_that_continues() {
     // one metric append and its flush, a first commit without a previous epoch (19 steps).
     assert_eq!(steps.len(), 5 + 5 + 1 + 1 + 19, "{steps:?}");
     assert_eq!(steps[0], "create run.tmp");
-    for step in 0..steps.len() {
+    for (step, name) in steps.iter().enumerate() {
         let run = tmp(&format!("create-{step}"));
         let mut o = options(&run);
         o.epochs = 1;
         o.faults = Faults::at(step);
         let e = train(&o).unwrap_err();
-        assert!(format!("{e:#}").contains(&format!("injected fault at step {step}")), "{}: {e:#}", steps[step]);
+        assert!(format!("{e:#}").contains(&format!("injected fault at step {step}")), "{}: {e:#}", name);
         o.faults = Faults::none();
         // Alternately the same command and a resumption with the config (what `demo` and
         // `ablate` run).
         o.resume = step % 2 == 1 && run.join("config.toml").is_file();
         if let Err(e) = train(&o) {
             // Without --resume a created run is refused, as any existing run is.
-            assert!(format!("{e:#}").contains("--resume"), "after a fault at {}: {e:#}", steps[step]);
+            assert!(format!("{e:#}").contains("--resume"), "after a fault at {}: {e:#}", name);
             o.resume = true;
-            train(&o).unwrap_or_else(|e| panic!("after a fault at {}: {e:#}", steps[step]));
+            train(&o).unwrap_or_else(|e| panic!("after a fault at {}: {e:#}", name));
         }
         assert_same_weights(&straight, &run);
-        assert_eq!(metric_iterations(&run), vec![1], "after a fault at {}", steps[step]);
+        assert_eq!(metric_iterations(&run), vec![1], "after a fault at {}", name);
     }
 }
 
@@ -833,9 +833,13 @@ fn two_cpu_replicas_of_one_take_the_step_of_one_batch_of_two() {
         serde_json::from_str(lines[0]).unwrap()
     };
     let (sa, sb) = (step(&a), step(&b));
-    for key in ["loss", "loss_occ", "loss_depth", "grad_norm"] {
+    // The losses within 1e-5 (a replica normalising by its own samples moves them by percents:
+    // the two samples' loss weights differ); the gradient norm, a root of a sum of squares of
+    // gradients accumulated in f32 by GEMMs blocked differently for one sample and for two,
+    // within 1e-4 (on an AVX2-only CPU's gemm kernels the two paths differed by 4.2e-5).
+    for (key, tol) in [("loss", 1e-5), ("loss_occ", 1e-5), ("loss_depth", 1e-5), ("grad_norm", 1e-4)] {
         let (x, y) = (sa[key].as_f64().unwrap(), sb[key].as_f64().unwrap());
-        assert!((x - y).abs() <= 1e-5 * x.abs(), "{key}: batch of 2 {x}, two replicas {y}");
+        assert!((x - y).abs() <= tol * x.abs(), "{key}: batch of 2 {x}, two replicas {y}");
     }
     let wa = bdc_nn::state_dict::StateDict::from_safetensors(&ModelSource::run(&a, false).unwrap().checkpoint).unwrap();
     let wb = bdc_nn::state_dict::StateDict::from_safetensors(&ModelSource::run(&b, false).unwrap().checkpoint).unwrap();

@@ -26,7 +26,9 @@ pub mod class {
 }
 use class::*;
 
-/// A small deterministic generator (SplitMix64), so a seed fixes the whole world.
+/// A small deterministic generator (SplitMix64), so a seed fixes the whole world; the
+/// project's one generator (the loader's augmentation, the epoch order and the benchmarks' random
+/// inputs draw from it too; the tests have their own in `test-support/rng.rs`).
 #[derive(Debug, Clone)]
 pub struct Rng(u64);
 
@@ -53,6 +55,14 @@ impl Rng {
     }
     pub fn pick<T: Copy>(&mut self, items: &[T]) -> T {
         items[(self.next_u64() % items.len() as u64) as usize]
+    }
+    /// Uniform in [−1, 1), as f32 (random weights and inputs of the benchmarks).
+    pub fn uniform_f32(&mut self) -> f32 {
+        (self.next_u64() >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0
+    }
+    /// `n` values of [`Rng::uniform_f32`].
+    pub fn vec(&mut self, n: usize) -> Vec<f32> {
+        (0..n).map(|_| self.uniform_f32()).collect()
     }
 }
 

@@ -34,11 +34,24 @@ impl ActBinarizer {
     /// `sign(x)` in value; the surrogate's gradient in backward. Written as
     /// `sign(x) − s(x).detach() + s(x)` exactly like the authors, so the value is the sign up to
     /// one ulp and the gradient is `s'(x)`. Without autodiff only the sign is computed.
+    ///
+    /// On burn-flex the tanh STE is one fused op with the same gradient (`sign_ste`).
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        let sign = x.clone().sign().detach();
         if !x.is_tracked() && !self.beta.as_ref().is_some_and(|b| b.val().is_tracked()) {
-            return sign;
+            return x.sign().detach();
         }
+        if let (ActBinarizerKind::TanhSte, Some(beta)) = (self.kind, &self.beta) {
+            if super::sign_ste::fused_on(&x.device()) {
+                return super::sign_ste::sign_tanh_ste(x, beta.val());
+            }
+        }
+        self.forward_composed(x)
+    }
+
+    /// The authors' expression built from burn's ops on any backend (what the fused op is
+    /// tested against).
+    pub fn forward_composed(&self, x: Tensor<4>) -> Tensor<4> {
+        let sign = x.clone().sign().detach();
         let surrogate = self.surrogate(x);
         sign - surrogate.clone().detach() + surrogate
     }

@@ -7,6 +7,7 @@ pub mod gemm_conv;
 pub mod learnable_bias;
 pub mod ops;
 pub mod rprelu;
+pub mod sign_ste;
 pub mod sync_batch_norm;
 
 pub use act_binarizer::{ActBinarizer, ActBinarizerKind};

@@ -79,7 +79,6 @@ pub fn f32_tensor(name: &str, shape: &[usize], values: &[f32]) -> pb::TensorProt
         dims: shape.iter().map(|&d| d as i64).collect(),
         data_type: pb::tensor_proto::DataType::Float as i32,
         raw_data: values.iter().flat_map(|v| v.to_le_bytes()).collect(),
-        ..Default::default()
     }
 }
 
@@ -89,21 +88,14 @@ fn i64_tensor(name: &str, shape: &[usize], values: &[i64]) -> pb::TensorProto {
         dims: shape.iter().map(|&d| d as i64).collect(),
         data_type: pb::tensor_proto::DataType::Int64 as i32,
         raw_data: values.iter().flat_map(|v| v.to_le_bytes()).collect(),
-        ..Default::default()
     }
 }
 
 pub fn value_info(name: &str, shape: &[usize]) -> pb::ValueInfoProto {
     use pb::tensor_shape_proto::{dimension::Value as Dim, Dimension};
-    let shape = pb::TensorShapeProto {
-        dim: shape.iter().map(|&d| Dimension { value: Some(Dim::DimValue(d as i64)), ..Default::default() }).collect(),
-    };
+    let shape = pb::TensorShapeProto { dim: shape.iter().map(|&d| Dimension { value: Some(Dim::DimValue(d as i64)) }).collect() };
     let tensor = pb::type_proto::Tensor { elem_type: pb::tensor_proto::DataType::Float as i32, shape: Some(shape) };
-    pb::ValueInfoProto {
-        name: name.to_string(),
-        r#type: Some(pb::TypeProto { value: Some(pb::type_proto::Value::TensorType(tensor)), ..Default::default() }),
-        ..Default::default()
-    }
+    pb::ValueInfoProto { name: name.to_string(), r#type: Some(pb::TypeProto { value: Some(pb::type_proto::Value::TensorType(tensor)) }) }
 }
 
 /// `[b, c, h, w]` of a `k`×`k` window with `stride`, `pad` on each side and `dilation`.

@@ -164,7 +164,6 @@ pub fn model_proto(g: Graph, input: &V, logits: &V, metadata: Vec<(&str, String)
         initializer: g.initializers,
         input: vec![graph::value_info(&input.name, &input.shape)],
         output: vec![graph::value_info(&logits.name, &logits.shape)],
-        ..Default::default()
     };
     pb::ModelProto {
         ir_version: IR_VERSION,
@@ -173,7 +172,6 @@ pub fn model_proto(g: Graph, input: &V, logits: &V, metadata: Vec<(&str, String)
         producer_version: env!("CARGO_PKG_VERSION").into(),
         graph: Some(graph),
         metadata_props: metadata.into_iter().map(|(k, v)| entry(k, v)).collect(),
-        ..Default::default()
     }
 }
 
