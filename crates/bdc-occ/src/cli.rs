@@ -820,9 +820,10 @@ impl CheckEngineArgs {
         crate::say!("{} sample(s); training graph mIoU {:.2}", a.samples, a.miou_graph);
         for p in &a.paths {
             crate::say!(
-                "{:<7} argmax equal {:.4}%  mIoU {:.2} (Δ {:+.3})  max |Δlogit| {:.2e}  identical to scalar: {}",
+                "{:<7} argmax equal {:.4}% ({} beyond near-ties)  mIoU {:.2} (Δ {:+.3})  max |Δlogit| {:.2e}  identical to scalar: {}",
                 p.isa,
                 100.0 * p.argmax_equal,
+                p.argmax_beyond_ties,
                 p.miou_engine,
                 p.miou_engine - a.miou_graph,
                 p.max_abs_logit_diff,

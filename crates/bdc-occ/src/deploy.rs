@@ -226,6 +226,10 @@ pub struct IsaAgreement {
     pub isa: String,
     /// Voxels whose argmax equals the training graph's, over all voxels.
     pub argmax_equal: f64,
+    /// Voxels whose argmax differs where the training graph's own logits for the two labels are
+    /// further apart than float rounding (`TIE_TOLERANCE` of the largest logit): a difference
+    /// that no summation order explains. 0 for a correct engine.
+    pub argmax_beyond_ties: usize,
     pub miou_engine: f64,
     pub max_abs_logit_diff: f64,
     /// Logits bit-identical to the first (portable) path's.
@@ -238,6 +242,12 @@ pub struct Agreement {
     pub miou_graph: f64,
     pub paths: Vec<IsaAgreement>,
 }
+
+/// The relative logit gap under which two labels are a near-tie: the engine's float kernels sum
+/// in another order than burn's, so labels this close may swap (f32 sums of a few hundred
+/// products carry ~1e-6 relative error; 1e-4 leaves a wide margin and still names a real defect,
+/// whose logits differ by whole units).
+pub const TIE_TOLERANCE: f32 = 1e-4;
 
 /// Runs `src` through the training graph (eval) and the engine on every ISA path over a split.
 pub fn agreement(src: &ModelSource, data: &Path, split: &str) -> Result<Agreement> {
@@ -261,6 +271,7 @@ pub fn agreement(src: &ModelSource, data: &Path, split: &str) -> Result<Agreemen
     let mut graph_conf = Confusion::default();
     let mut confs = vec![Confusion::default(); isas.len()];
     let mut equal = vec![0usize; isas.len()];
+    let mut beyond_ties = vec![0usize; isas.len()];
     let mut max_diff = vec![0.0f64; isas.len()];
     let mut identical = vec![true; isas.len()];
     let (mut voxels, mut samples) = (0usize, 0usize);
@@ -276,6 +287,15 @@ pub fn agreement(src: &ModelSource, data: &Path, split: &str) -> Result<Agreemen
             let logits = run(isa, &sample, &geo)?;
             let pred = argmax(&logits, classes);
             equal[k] += pred.iter().zip(&graph_pred).filter(|(a, b)| a == b).count();
+            let scale = graph.iter().fold(1e-6f32, |m, v| m.max(v.abs()));
+            beyond_ties[k] += pred
+                .iter()
+                .zip(&graph_pred)
+                .enumerate()
+                .filter(|(v, (a, b))| {
+                    a != b && graph[v * classes + **b as usize] - graph[v * classes + **a as usize] > TIE_TOLERANCE * scale
+                })
+                .count();
             confs[k].add(&labels.semantics, &pred, &labels.mask_camera)?;
             max_diff[k] = logits.iter().zip(&graph).map(|(a, b)| (a - b).abs() as f64).fold(max_diff[k], f64::max);
             match &first {
@@ -295,6 +315,7 @@ pub fn agreement(src: &ModelSource, data: &Path, split: &str) -> Result<Agreemen
             .map(|(k, isa)| IsaAgreement {
                 isa: isa.name().into(),
                 argmax_equal: equal[k] as f64 / voxels.max(1) as f64,
+                argmax_beyond_ties: beyond_ties[k],
                 miou_engine: confs[k].miou(),
                 max_abs_logit_diff: max_diff[k],
                 identical_to_scalar: identical[k],

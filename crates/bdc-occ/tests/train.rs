@@ -449,7 +449,10 @@ fn export_then_infer_agrees_with_the_training_graph() {
     assert_eq!(a.samples, 2);
     for p in &a.paths {
         assert!(p.identical_to_scalar, "{} differs from the scalar path", p.isa);
-        assert!(p.argmax_equal > 0.99, "{}: only {:.4} of voxels agree", p.isa, p.argmax_equal);
+        // Every label the training graph gives, except where its own top two logits are a
+        // near-tie (README: 100 % agreement on a trained model).
+        assert_eq!(p.argmax_beyond_ties, 0, "{}: labels differ beyond near-ties ({:.4} of voxels agree)", p.isa, p.argmax_equal);
+        assert!(p.argmax_equal > 0.999, "{}: only {:.4} of voxels agree", p.isa, p.argmax_equal);
     }
     let best = a.paths.last().unwrap();
     assert!((best.miou_engine - e.miou()).abs() < 1e-9, "infer and check-engine disagree");
@@ -521,6 +524,21 @@ fn the_4d_model_trains_resumes_and_evaluates() {
     assert!(bdc_engine::format::from_bytes(&bytes).unwrap_err().to_string().contains("4D"));
     let inferred = bdc_occ::deploy::infer(&model, world(), "val", None, bdc_engine::Isa::best(), true).unwrap();
     assert!((inferred.eval.unwrap().miou() - r.miou()).abs() < 1e-6 && inferred.latencies.len() == 2);
+    // The engine's labels against the training graph's on every path: 100 % here (max
+    // |Δlogit| 2.9e-6), but a `demo --stereo --epochs 1` model agreed on 96.1 % of its test
+    // voxels, 31 397 beyond near-ties, max |Δlogit| 0.96 (BENCHMARKS, "The demo now"): not yet
+    // told apart from a cascade of sign ties, so this guards the paths and the bulk only.
+    let a = bdc_occ::deploy::agreement(&ModelSource::run(&whole, true).unwrap(), world(), "val").unwrap();
+    for p in &a.paths {
+        assert!(p.identical_to_scalar, "4D {}: differs from the scalar path", p.isa);
+        assert!(
+            p.argmax_equal > 0.99,
+            "4D {}: only {:.5} of voxels agree (max |Δlogit| {:.3e})",
+            p.isa,
+            p.argmax_equal,
+            p.max_abs_logit_diff
+        );
+    }
     let bad = model.with_extension("cut.bdc");
     std::fs::write(&bad, &bytes[..bytes.len() / 2]).unwrap();
     let err = bdc_occ::deploy::infer(&bad, world(), "val", None, bdc_engine::Isa::best(), true).map(|_| ()).unwrap_err();
