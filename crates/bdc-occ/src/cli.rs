@@ -923,7 +923,7 @@ impl BenchPeakArgs {
 pub struct DemoArgs {
     #[arg(long, default_value = "demo")]
     pub out: PathBuf,
-    /// Training epochs [default: 17 (as two CPU replicas of one sample; about 8–9 minutes on
+    /// Training epochs [default: 17 (as two CPU replicas of one sample; about 7 minutes on
     /// 2 cores, BENCHMARKS.md "The demo now"), or 6 with --stereo (about 6 minutes)].
     #[arg(long)]
     pub epochs: Option<usize>,

@@ -79,21 +79,33 @@ pub struct DemoOptions {
 /// The 4D-stereo demo network (`demo --stereo`).
 pub const DEMO_4D_CONFIG: &str = include_str!("../../../configs/demo-bdc-t-4d.toml");
 
-/// What a demo folder holds; `demo --out` refuses a non-empty folder holding anything else.
-const DEMO_ENTRIES: [&str; 12] = [
-    "data",
-    "data-4d",
-    "demo-bdc-t.toml",
-    "demo-bdc-t-4d.toml",
-    "run",
-    "run-4d",
-    "predictions",
-    "predictions-4d",
-    "eval.json",
-    "eval-4d.json",
-    "renders",
-    "renders-4d",
-];
+/// The names of one demo's outputs in `--out` (the single-frame and the 4D demo share a
+/// folder); a non-empty `--out` holding anything else is refused.
+struct Layout {
+    data: &'static str,
+    config: &'static str,
+    run: &'static str,
+    predictions: &'static str,
+    eval: &'static str,
+    renders: &'static str,
+}
+
+const SINGLE_FRAME: Layout =
+    Layout { data: "data", config: "demo-bdc-t.toml", run: "run", predictions: "predictions", eval: "eval.json", renders: "renders" };
+const STEREO: Layout = Layout {
+    data: "data-4d",
+    config: "demo-bdc-t-4d.toml",
+    run: "run-4d",
+    predictions: "predictions-4d",
+    eval: "eval-4d.json",
+    renders: "renders-4d",
+};
+
+impl Layout {
+    fn names(&self) -> [&'static str; 6] {
+        [self.data, self.config, self.run, self.predictions, self.eval, self.renders]
+    }
+}
 
 fn check_demo_folder(out: &Path) -> Result<()> {
     if !out.exists() {
@@ -105,7 +117,8 @@ fn check_demo_folder(out: &Path) -> Result<()> {
     let mut foreign = Vec::new();
     for e in std::fs::read_dir(out).with_context(|| format!("cannot read {}", out.display()))? {
         let name = e.with_context(|| format!("cannot read {}", out.display()))?.file_name().to_string_lossy().to_string();
-        if !DEMO_ENTRIES.contains(&name.as_str()) && !name.ends_with(".tmp") {
+        let ours = SINGLE_FRAME.names().contains(&name.as_str()) || STEREO.names().contains(&name.as_str());
+        if !ours && !name.ends_with(".tmp") {
             foreign.push(name);
         }
     }
@@ -122,11 +135,9 @@ fn check_demo_folder(out: &Path) -> Result<()> {
 
 pub fn demo(o: &DemoOptions) -> Result<f64> {
     let t0 = std::time::Instant::now();
-    let (data, scenes, samples_per_scene) = if o.stereo {
-        (o.out.join("data-4d"), DEMO_4D_SCENES, DEMO_4D_SAMPLES_PER_SCENE)
-    } else {
-        (o.out.join("data"), DEMO_SCENES, DEMO_SAMPLES_PER_SCENE)
-    };
+    let (layout, scenes, samples_per_scene) =
+        if o.stereo { (&STEREO, DEMO_4D_SCENES, DEMO_4D_SAMPLES_PER_SCENE) } else { (&SINGLE_FRAME, DEMO_SCENES, DEMO_SAMPLES_PER_SCENE) };
+    let data = o.out.join(layout.data);
     check_demo_folder(&o.out)?;
     std::fs::create_dir_all(&o.out).with_context(|| format!("cannot create {}", o.out.display()))?;
     if !data.join("synth.json").is_file() {
@@ -153,15 +164,14 @@ pub fn demo(o: &DemoOptions) -> Result<f64> {
         }
     }
     // The demo's own files: the config is written once (an edited one is kept and used).
-    let (config_name, config_text, run_name) =
-        if o.stereo { ("demo-bdc-t-4d.toml", DEMO_4D_CONFIG, "run-4d") } else { ("demo-bdc-t.toml", DEMO_CONFIG, "run") };
-    let config = o.out.join(config_name);
+    let config_text = if o.stereo { DEMO_4D_CONFIG } else { DEMO_CONFIG };
+    let config = o.out.join(layout.config);
     if !config.exists() {
         crate::run_dir::replace_file(&config, config_text.as_bytes())?;
     }
     let epochs = o.epochs.unwrap_or(if o.stereo { DEMO_4D_EPOCHS } else { DEMO_EPOCHS });
     crate::say!("[2/4] training BDC-T{} (demo size) for {epochs} epochs", if o.stereo { "-4D" } else { "" });
-    let run = o.out.join(run_name);
+    let run = o.out.join(layout.run);
     let mut t = TrainOptions::new(config, data.clone(), run.clone());
     t.epochs = epochs;
     t.batch = 1;
@@ -185,14 +195,14 @@ pub fn demo(o: &DemoOptions) -> Result<f64> {
         crate::say!("      {} iterations, loss {a:.3} -> {b:.3}", losses.len());
     }
     crate::say!("[3/4] evaluating on the {DEMO_REPORT_SPLIT} scenes (held out from training and from every choice of settings)");
-    let predictions = o.out.join(if o.stereo { "predictions-4d" } else { "predictions" });
+    let predictions = o.out.join(layout.predictions);
     let r = evaluate(&ModelSource::run(&run, true)?, &data, DEMO_REPORT_SPLIT, Some(&predictions))?;
     crate::say_text!("{}", r.table());
-    let eval_json = o.out.join(if o.stereo { "eval-4d.json" } else { "eval.json" });
+    let eval_json = o.out.join(layout.eval);
     std::fs::write(&eval_json, serde_json::to_string_pretty(&r.to_json())?)?;
     let baseline = height_majority_baseline(&data, DEMO_REPORT_SPLIT)?;
     crate::say!("[4/4] rendering");
-    let renders = o.out.join(if o.stereo { "renders-4d" } else { "renders" });
+    let renders = o.out.join(layout.renders);
     crate::render::viz(&data, &predictions, DEMO_REPORT_SPLIT, Some(&run), &renders, 3)?;
     crate::say!(
         "world {}\nrun {}\neval {}\npredictions {}\nrenders {}",

@@ -281,13 +281,14 @@ pub fn agreement(src: &ModelSource, data: &Path, split: &str) -> Result<Agreemen
         let (x, geo) = crate::inputs::batch_inputs(std::slice::from_ref(&sample), &device);
         let graph: Vec<f32> = net.forward(x, &geo)?.logits.into_data().convert::<f32>().try_into_vec::<f32>().unwrap_or_default();
         let graph_pred = argmax(&graph, classes);
+        // The largest logit of the sample, the scale of a near-tie.
+        let scale = graph.iter().fold(1e-6f32, |m, v| m.max(v.abs()));
         graph_conf.add(&labels.semantics, &graph_pred, &labels.mask_camera)?;
         let mut first: Option<Vec<f32>> = None;
         for (k, &isa) in isas.iter().enumerate() {
             let logits = run(isa, &sample, &geo)?;
             let pred = argmax(&logits, classes);
             equal[k] += pred.iter().zip(&graph_pred).filter(|(a, b)| a == b).count();
-            let scale = graph.iter().fold(1e-6f32, |m, v| m.max(v.abs()));
             beyond_ties[k] += pred
                 .iter()
                 .zip(&graph_pred)

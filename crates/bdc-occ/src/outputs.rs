@@ -8,11 +8,6 @@ pub fn same(a: &Path, b: &Path) -> bool {
     matches!((std::fs::canonicalize(a), std::fs::canonicalize(b)), (Ok(x), Ok(y)) if x == y)
 }
 
-/// Whether existing `path` lies inside existing `dir` (or is it).
-pub fn within(path: &Path, dir: &Path) -> bool {
-    matches!((std::fs::canonicalize(path), std::fs::canonicalize(dir)), (Ok(p), Ok(d)) if p.starts_with(&d))
-}
-
 /// `path` made absolute through its deepest existing ancestor (symbolic links resolved), so that
 /// a path that does not exist yet can still be placed relative to existing folders.
 fn resolve(path: &Path) -> Option<std::path::PathBuf> {
@@ -32,17 +27,18 @@ fn resolve(path: &Path) -> Option<std::path::PathBuf> {
     }
 }
 
-/// Whether `out` (existing or not) is `input` or lies inside it (an input folder: every file a
-/// command reads from a dataset or run folder is an input, not only the ones it names).
-pub fn inside(out: &Path, input: &Path) -> bool {
-    matches!((resolve(out), std::fs::canonicalize(input)), (Some(o), Ok(i)) if o.starts_with(&i))
+/// Whether `path` (existing or not) is existing `dir` or lies inside it: an output inside an
+/// input folder (every file a command reads from a dataset or run folder is an input, not only
+/// the ones it names), or an input inside a folder a command would clear.
+pub fn within(path: &Path, dir: &Path) -> bool {
+    matches!((resolve(path), std::fs::canonicalize(dir)), (Some(p), Ok(d)) if p.starts_with(&d))
 }
 
 /// An output file: refused when it is one of `inputs` or lies in an input folder, when it
 /// exists and is not a regular file (a device, a FIFO, a socket: replacing it with a file
 /// would destroy it), or when it exists and `overwrite` is off.
 pub fn check_file(flag: &str, out: &Path, overwrite: bool, inputs: &[&Path]) -> Result<()> {
-    if let Some(i) = inputs.iter().find(|i| inside(out, i)) {
+    if let Some(i) = inputs.iter().find(|i| within(out, i)) {
         if same(out, i) {
             bail!("{flag} {} is an input of this command ({}); choose another output", out.display(), i.display());
         }
@@ -70,7 +66,7 @@ pub fn check_dir(flag: &str, out: &Path, overwrite: bool, inputs: &[&Path]) -> R
     if let Some(i) = inputs.iter().find(|i| within(i, out)) {
         bail!("{flag} {} holds {}, an input of this command; choose another folder", out.display(), i.display());
     }
-    if let Some(i) = inputs.iter().find(|i| inside(out, i)) {
+    if let Some(i) = inputs.iter().find(|i| within(out, i)) {
         bail!("{flag} {} lies in {}, an input folder of this command; choose an output elsewhere", out.display(), i.display());
     }
     let non_empty = std::fs::read_dir(out).map(|mut d| d.next().is_some()).unwrap_or(false);

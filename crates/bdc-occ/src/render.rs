@@ -137,9 +137,8 @@ const CAMERA_NAMES: [&str; 6] = ["CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT
 /// Ground truth | prediction as BEV charts with axes in metres, titled with the sample token
 /// and that sample's mIoU, a legend of the classes shown in the paper's colours, and the six
 /// camera images below.
-pub fn render_sample(info: &SampleInfo, pred: &Occ3dLabels, out: &Path) -> Result<()> {
-    let gt = Occ3dLabels::load(&info.labels, None)?;
-    let miou = sample_miou(&gt, pred)?;
+pub fn render_sample(info: &SampleInfo, gt: &Occ3dLabels, pred: &Occ3dLabels, out: &Path) -> Result<()> {
+    let miou = sample_miou(gt, pred)?;
     let cams: Vec<RgbImage> = info.cameras.iter().map(|c| bdc_data::pipeline::load_image(&c.image)).collect::<Result<_, _>>()?;
     let (panel, legend_w, title_h) = (460u32, 210u32, 40u32);
     let thumb_w = (2 * panel + legend_w) / 3;
@@ -153,7 +152,7 @@ pub fn render_sample(info: &SampleInfo, pred: &Occ3dLabels, out: &Path) -> Resul
         let (x, y) = ((i as u32 % 3) * thumb_w, title_h + panel + (i as u32 / 3) * (thumb_h + cam_title) + cam_title);
         image::imageops::overlay(&mut canvas, &t, x as i64, y as i64);
     }
-    let classes = shown_classes(&[&gt, pred]);
+    let classes = shown_classes(&[gt, pred]);
     draw_on(&mut canvas, |root| {
         let title = format!("sample {} — mIoU {miou:.2}", info.token);
         root.draw(&Text::new(title, (10, 10), (FAMILY, 20).into_font().style(FontStyle::Bold))).map_err(plot_err)?;
@@ -162,8 +161,8 @@ pub fn render_sample(info: &SampleInfo, pred: &Occ3dLabels, out: &Path) -> Resul
         let (right, side) = rest.split_horizontally(panel);
         let left = left.shrink((0, 0), (panel, panel));
         let right = right.shrink((0, 0), (panel, panel));
-        draw_bev_chart(&left, "ground truth", &gt, &gt)?;
-        draw_bev_chart(&right, "prediction", pred, &gt)?;
+        draw_bev_chart(&left, "ground truth", gt, gt)?;
+        draw_bev_chart(&right, "prediction", pred, gt)?;
         draw_legend(&side, &classes, 12, 8)?;
         side.draw(&Text::new("dim: outside the", (12, panel as i32 - 52), (FAMILY, 12))).map_err(plot_err)?;
         side.draw(&Text::new("camera mask (not scored)", (12, panel as i32 - 36), (FAMILY, 12))).map_err(plot_err)?;
@@ -364,9 +363,10 @@ pub fn render_oblique(gt: &Occ3dLabels, pred: &Occ3dLabels, title: &str, out: &P
         m
     };
     let px = (400.0 / gt.dims[0].max(gt.dims[1]) as f64).max(2.0);
-    let (a, b) = (oblique_view(&masked(gt), px), oblique_view(&masked(pred), px));
+    let (gt_shown, pred_shown) = (masked(gt), masked(pred));
+    let (a, b) = (oblique_view(&gt_shown, px), oblique_view(&pred_shown, px));
     let (title_h, legend_w) = (64u32, 210u32);
-    let classes = shown_classes(&[&masked(gt), &masked(pred)]);
+    let classes = shown_classes(&[&gt_shown, &pred_shown]);
     let legend_h = 40 + 20 * classes.len() as u32;
     let body_h = a.height().max(b.height()).max(legend_h);
     let mut canvas = RgbImage::from_pixel(a.width() + b.width() + 8 + legend_w, title_h + body_h, Rgb([255, 255, 255]));
@@ -402,7 +402,7 @@ pub fn viz(data: &Path, predictions: &Path, split: &str, run: Option<&Path>, out
         if gt.dims != pred.dims {
             anyhow::bail!("{}: prediction shape {:?}, labels {:?}", pred_path.display(), pred.dims, gt.dims);
         }
-        render_sample(&info, &pred, &out.join(format!("{token}_bev.png")))?;
+        render_sample(&info, &gt, &pred, &out.join(format!("{token}_bev.png")))?;
         render_oblique(&gt, &pred, &format!("sample {token}"), &out.join(format!("{token}_3d.png")))?;
         n += 1;
     }

@@ -88,8 +88,13 @@ fn sync_dir(dir: &Path) -> std::io::Result<()> {
 
 /// Writes `bytes` to `path` and flushes it, in three faultable steps (create, second half,
 /// flush), so a failure can leave no file, a torn file or an unflushed one.
+/// The last component of `path`, for step names.
+fn file_name(path: &Path) -> String {
+    path.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default()
+}
+
 fn write_file(path: &Path, bytes: &[u8], faults: &Faults) -> Result<()> {
-    let name = path.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
+    let name = file_name(path);
     let io = |e: std::io::Error| anyhow!("cannot write {}: {e}", path.display());
     faults.step(&format!("create {name}")).map_err(io)?;
     let mut f = std::fs::File::create(path).map_err(io)?;
@@ -111,7 +116,7 @@ pub fn replace_file(path: &Path, bytes: &[u8]) -> Result<()> {
 pub fn replace_file_with(path: &Path, bytes: &[u8], faults: &Faults) -> Result<()> {
     let tmp = path.with_extension("tmp");
     write_file(&tmp, bytes, faults)?;
-    let name = path.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
+    let name = file_name(path);
     let moved = || format!("cannot move {} into place", path.display());
     faults.step(&format!("rename {name} into place")).with_context(moved)?;
     std::fs::rename(&tmp, path).with_context(moved)?;
