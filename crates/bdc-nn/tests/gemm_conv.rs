@@ -1,11 +1,13 @@
-//! `conv2d_train` (the GEMM weight gradient, `layers/gemm_conv.rs`) against burn's own
-//! `conv2d` on random shapes: the forward bit for bit, the input and weight gradients (and
-//! the bias's) within float rounding, for odd sizes, strides 1–3, paddings 0–3 and kernels
-//! larger than the padded input's border.
+//! `conv2d_train` (im2col GEMMs forward and back, `layers/gemm_conv.rs`) against burn's own
+//! `conv2d` on random shapes: the output, the input and weight gradients (and the bias's)
+//! within float rounding, for odd sizes, strides 1–3, paddings 0–3 and kernels larger than
+//! the padded input's border; im2col and col2im as each other's adjoint; inference is
+//! burn's conv bit for bit.
 use bdc_nn::burn::tensor::module::conv2d;
 use bdc_nn::burn::tensor::ops::ConvOptions;
 use bdc_nn::burn::tensor::{Device, Tensor, TensorData};
 use bdc_nn::layers::gemm_conv::conv2d_train;
+use bdc_nn::layers::gemm_conv::kernels::{col2im_add, im2col, ConvGeometry};
 
 #[path = "../../../test-support/rng.rs"]
 mod rng;
@@ -101,13 +103,10 @@ fn the_gemm_weight_gradient_equals_burns_on_random_shapes() {
             "case {i} (n {} ci {} co {} {}×{} k {} stride {} padding {})",
             case.n, case.ci, case.co, case.h, case.w, case.k, case.stride, case.padding
         );
-        if case.bias {
-            // The bias is added after the convolution rather than inside it.
-            assert!(relative_difference(&ours[0], &burns[0]) < 1e-6, "{what}: output");
-        } else {
-            assert_eq!(ours[0], burns[0], "{what}: the forward must be burn's, bit for bit");
-        }
-        assert_eq!(ours[1], burns[1], "{what}: the input gradient must be burn's, bit for bit");
+        let dy = relative_difference(&ours[0], &burns[0]);
+        assert!(dy < 1e-5, "{what}: output differs by {dy:e} of its largest entry");
+        let dx = relative_difference(&ours[1], &burns[1]);
+        assert!(dx < 1e-5, "{what}: input gradient differs by {dx:e} of its largest entry");
         let dw = relative_difference(&ours[2], &burns[2]);
         assert!(dw < 1e-5, "{what}: weight gradient differs by {dw:e} of its largest entry");
         if case.bias {
@@ -124,4 +123,33 @@ fn without_autodiff_it_is_burns_conv() {
     let weight = random_tensor(&mut rng, [4, 3, 3, 3], &device);
     let options = ConvOptions::new([2, 2], [1, 1], [1, 1], 1);
     assert_eq!(values(conv2d_train(x.clone(), weight.clone(), None, options.clone())), values(conv2d(x, weight, None, options)));
+}
+
+/// `⟨im2col(x), c⟩ = ⟨x, col2im(c)⟩` for random x and c: col2im is exactly im2col's adjoint
+/// (what makes the input gradient right), on odd sizes, strides and paddings.
+#[test]
+fn col2im_is_the_adjoint_of_im2col() {
+    let mut rng = Rng(0xad_301e);
+    for case in 0..40 {
+        let k = [1, 2, 3, 5, 7][rng.below(5)];
+        let g = ConvGeometry {
+            channels: 1 + rng.below(4),
+            height: k + rng.below(9),
+            width: k + rng.below(11),
+            outputs: 1,
+            kernel: [k, k],
+            stride: [1 + rng.below(3); 2],
+            padding: [rng.below(4).min(k); 2],
+        };
+        let x: Vec<f32> = (0..g.input_len()).map(|_| rng.uniform()).collect();
+        let c: Vec<f32> = (0..g.rows() * g.columns()).map(|_| rng.uniform()).collect();
+        let mut cols = vec![f32::NAN; c.len()];
+        im2col(&x, &g, &mut cols);
+        assert!(cols.iter().all(|v| v.is_finite()), "case {case}: im2col writes every entry");
+        let mut back = vec![0f32; x.len()];
+        col2im_add(&c, &g, &mut back);
+        let lhs: f64 = cols.iter().zip(&c).map(|(a, b)| *a as f64 * *b as f64).sum();
+        let rhs: f64 = x.iter().zip(&back).map(|(a, b)| *a as f64 * *b as f64).sum();
+        assert!((lhs - rhs).abs() <= 1e-4 * (1.0 + lhs.abs()), "case {case} {g:?}: {lhs} vs {rhs}");
+    }
 }

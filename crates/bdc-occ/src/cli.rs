@@ -806,12 +806,30 @@ pub struct CheckEngineArgs {
     /// products, f32 accumulation, on AMX-BF16, else AVX512-BF16; binary layers stay exact).
     #[arg(long, default_value = "f32")]
     pub precision: String,
+    /// 4D-stereo models: compare the first N samples stage by stage instead (each stage free,
+    /// from the engine's own upstream, and forced, from the training graph's), to tell a
+    /// defect (a forced stage parts) from a cascade of sign ties (forced stages agree).
+    #[arg(long, value_name = "N")]
+    pub stages: Option<usize>,
 }
 
 impl CheckEngineArgs {
     pub fn run(self) -> Result<()> {
         set_precision(&self.precision)?;
         let src = self.model.source(true)?;
+        if let Some(samples) = self.stages {
+            let isa = bdc_engine::Isa::best();
+            let table = crate::stereo_stages::stereo_stages(&src, &self.data, &self.split, samples.max(1), isa)?;
+            if self.json {
+                crate::say!("{}", serde_json::to_string_pretty(&table)?);
+                return Ok(());
+            }
+            crate::say!("{:<22} {:<7} {:>12} {:>14} {:>10}  ({isa}; parted: |Δ| > {} of the tensor's largest |value|)", "stage", "mode", "elements", "max |Δ|/max", "parted", crate::stereo_stages::PARTED);
+            for d in &table {
+                crate::say!("{:<22} {:<7} {:>12} {:>14.3e} {:>9.4}%", d.stage, d.mode, d.elements, d.max_relative, 100.0 * d.parted_fraction());
+            }
+            return Ok(());
+        }
         let a = crate::deploy::agreement(&src, &self.data, &self.split)?;
         if self.json {
             crate::say!("{}", serde_json::to_string_pretty(&a)?);

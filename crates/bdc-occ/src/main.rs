@@ -7,6 +7,20 @@ use clap::{Parser, Subcommand};
 #[global_allocator]
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
+/// `mi_option_purge_delay` in the vendored mimalloc v3 header (libmimalloc-sys 0.1.49,
+/// `c_src/mimalloc/v3/include/mimalloc.h`; the crate's own constants are v2's and lack it).
+const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
+
+/// Freed memory stays with the process instead of going back to the OS 10 ms later: a
+/// training step frees and reallocates the same large buffers every iteration, and each
+/// return made the kernel zero fresh (huge) pages on the next touch, 6 % of the demo's step
+/// (BENCHMARKS.md, "The demo now"). The resident size stays at the step's peak, which it
+/// reaches every step anyway.
+fn keep_freed_memory() {
+    // SAFETY: mimalloc's documented option setter, called once before any thread starts.
+    unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, -1) };
+}
+
 #[derive(Parser)]
 #[command(name = "bdc-occ", version, about = "BDC-Occ: binarized 3D occupancy — train, evaluate, reproduce, deploy")]
 struct Cli {
@@ -37,6 +51,7 @@ enum Command {
 }
 
 fn main() {
+    keep_freed_memory();
     // Errors are reported as a message with its causes, never as a panic or a backtrace.
     bdc_occ::panics::install_hook();
     if let Err(e) = run() {

@@ -57,9 +57,11 @@ impl BatchNorm2d {
     }
 
     fn forward_train(&self, x: Tensor<4>) -> Tensor<4> {
-        if let Some(sync) = super::sync_batch_norm::current() {
-            return self.forward_train_synchronised(x, sync);
+        if super::channel_ops::fused_on(&x.device()) {
+            return self.forward_train_fused(x, super::sync_batch_norm::current());
         }
+        // Other backends: burn's own batch norm. CPU replica groups exist only on burn-flex,
+        // which takes the fused path above.
         let [b, _, h, w] = x.dims();
         let n = (b * h * w) as f64;
         let out = batch_norm_train(x, self.weight.val(), self.bias.val(), BN_EPS);
@@ -68,14 +70,15 @@ impl BatchNorm2d {
         out.output
     }
 
-    /// Inside a CPU replica group: the statistics of every replica's samples
-    /// (`sync_batch_norm`), the same running statistics on every replica.
-    fn forward_train_synchronised(&self, x: Tensor<4>, sync: super::sync_batch_norm::SyncHandle) -> Tensor<4> {
-        let (mean, var, n) = super::sync_batch_norm::global_statistics(&x, &sync);
+    /// burn-flex training (`channel_ops`): one statistics pass, one pass out, and inside a
+    /// CPU replica group the statistics of every replica's samples, so that every replica
+    /// updates the same running statistics.
+    fn forward_train_fused(&self, x: Tensor<4>, sync: Option<super::sync_batch_norm::SyncHandle>) -> Tensor<4> {
+        let (mean, var, n) = super::channel_ops::batch_statistics(&x, sync.as_ref());
         let device = x.device();
         let c = mean.len();
         let unbiased: Vec<f32> = var.iter().map(|v| v * (n as f32 / (n as f32 - 1.0).max(1.0))).collect();
-        let out = super::sync_batch_norm::sync_batch_norm(x, self.weight.val(), self.bias.val(), &mean, &var, n, BN_EPS, sync);
+        let out = super::channel_ops::batch_norm(x, self.weight.val(), self.bias.val(), &mean, &var, n, BN_EPS, sync);
         self.update_running_statistics(
             Tensor::from_data(burn::tensor::TensorData::new(mean, [c]), &device),
             Tensor::from_data(burn::tensor::TensorData::new(unbiased, [c]), &device),

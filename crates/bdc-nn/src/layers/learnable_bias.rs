@@ -33,7 +33,16 @@ impl ReDistribution {
         }
     }
 
+    /// On burn-flex training one fused op (`channel_ops`), else burn's multiply and add.
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        if super::channel_ops::fused_on(&x.device()) {
+            return super::channel_ops::scale_shift(x, self.k.val(), self.b.val());
+        }
+        self.forward_composed(x)
+    }
+
+    /// `x·k + b` from burn's ops on any backend (what the fused op is tested against).
+    pub fn forward_composed(&self, x: Tensor<4>) -> Tensor<4> {
         x * self.k.val() + self.b.val()
     }
 }

@@ -2,6 +2,7 @@
 pub mod act_binarizer;
 pub mod batch_norm;
 pub mod binary_conv;
+pub mod channel_ops;
 pub mod conv;
 pub mod gemm_conv;
 pub mod learnable_bias;

@@ -40,7 +40,16 @@ impl RPRelu {
         }
     }
 
+    /// On burn-flex training one fused op (`channel_ops`), else the three layers composed.
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        if super::channel_ops::fused_on(&x.device()) {
+            return super::channel_ops::rprelu(x, self.pr_bias0.bias.val(), self.pr_prelu.weight.val(), self.pr_bias1.bias.val());
+        }
+        self.forward_composed(x)
+    }
+
+    /// `PReLU(x + b0) + b1` from burn's ops on any backend (what the fused op is tested against).
+    pub fn forward_composed(&self, x: Tensor<4>) -> Tensor<4> {
         self.pr_bias1.forward(self.pr_prelu.forward(self.pr_bias0.forward(x)))
     }
 }

@@ -5,12 +5,14 @@
 //! training forward (four full-size tensors per binarized activation) and walks four nodes back
 //! (the broadcast multiply reduces a whole tensor for β). In the demo's step that surrogate was
 //! 6.7 % of the time (BENCHMARKS.md, "Training throughput"). Here the forward is `sign(x)` alone
-//! and the backward computes `t = tanh(βx)` once:
+//! and the backward is one pass over `x` and the upstream gradient `g`
+//! (`channel_ops::kernels::tanh_ste_backward`):
 //!
-//! - `∂L/∂x = g · β · (1 − t²)`
-//! - `∂L/∂β = Σ g · x · (1 − t²)`
+//! - `∂L/∂x = g · β · sech²(βx)`
+//! - `∂L/∂β = Σ g · x · sech²(βx)`
 //!
-//! which is the gradient of the authors' expression. Its value is the exact sign, where theirs
+//! which is the gradient of the authors' expression (`sech² = 1 − tanh²`, computed from one
+//! `exp` without the cancellation of `1 − t²`). Its value is the exact sign, where theirs
 //! is the sign up to one ulp of `t` (`1 − t + t`); the unit and gradient fixtures compare both
 //! within their tolerance (`check-fixtures`, tests/act_binarizer.rs).
 //!
@@ -21,10 +23,11 @@ use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
 use burn::backend::autodiff::grads::Gradients;
 use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
 use burn::backend::autodiff::Autodiff;
+use super::channel_ops::ChannelKernels;
 use burn::backend::ops::FloatTensorOps;
 use burn::backend::tensor::FloatTensor;
-use burn::backend::{backend_extension, Backend, Dispatch, Flex, TensorMetadata};
-use burn::tensor::{Device, Shape, Tensor};
+use burn::backend::{backend_extension, Backend, Dispatch, Flex};
+use burn::tensor::{Device, Tensor};
 
 #[backend_extension(Flex, Autodiff)]
 pub trait TanhSteSign: Backend {
@@ -38,30 +41,25 @@ impl TanhSteSign for Flex {
     }
 }
 
-impl<B: Backend + TanhSteSign, C: CheckpointStrategy> TanhSteSign for Autodiff<B, C> {
+impl<B: Backend + TanhSteSign + ChannelKernels, C: CheckpointStrategy> TanhSteSign for Autodiff<B, C> {
     fn sign_tanh_ste(x: FloatTensor<Self>, beta: FloatTensor<Self>) -> FloatTensor<Self> {
         #[derive(Debug)]
         struct SteBackward;
 
-        impl<B: Backend> Backward<B, 2> for SteBackward {
-            type State = (FloatTensor<B>, FloatTensor<B>);
+        impl<B: Backend + ChannelKernels> Backward<B, 2> for SteBackward {
+            type State = (FloatTensor<B>, f32);
 
             fn backward(self, ops: Ops<Self::State, 2>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
                 let [node_x, node_beta] = ops.parents;
                 let grad = grads.consume::<B>(&ops.node);
                 let (x, beta) = ops.state;
-                let rank = x.shape().num_dims();
-                let beta_b = B::float_reshape(beta.clone(), Shape::from(vec![1usize; rank]));
-                let t = B::float_tanh(B::float_mul(x.clone(), beta_b.clone()));
-                // 1 − t², then g · (1 − t²).
-                let slope = B::float_add_scalar(B::float_neg(B::float_mul(t.clone(), t)), 1.0.into());
-                let g_slope = B::float_mul(grad, slope);
+                // One pass: g·β·sech²(βx) and Σ g·x·sech²(βx) (`channel_ops::kernels`).
+                let (dx, d_beta) = B::tanh_ste_backward(x, grad, beta);
                 if let Some(node) = node_beta {
-                    let d_beta = B::float_sum(B::float_mul(g_slope.clone(), x));
-                    grads.register::<B>(node.id, B::float_reshape(d_beta, beta.shape()));
+                    grads.register::<B>(node.id, d_beta);
                 }
                 if let Some(node) = node_x {
-                    grads.register::<B>(node.id, B::float_mul(g_slope, beta_b));
+                    grads.register::<B>(node.id, dx);
                 }
             }
         }
@@ -69,8 +67,9 @@ impl<B: Backend + TanhSteSign, C: CheckpointStrategy> TanhSteSign for Autodiff<B
         match SteBackward.prepare::<C>([x.node(), beta.node()]).compute_bound().stateful() {
             OpsKind::Tracked(prep) => {
                 let (x, beta) = (x.primitive().clone(), beta.primitive().clone());
-                let out = B::sign_tanh_ste(x.clone(), beta.clone());
-                prep.finish((x, beta), out)
+                let beta_value = B::host_values(&beta).first().copied().unwrap_or(1.0);
+                let out = B::sign_tanh_ste(x.clone(), beta);
+                prep.finish((x, beta_value), out)
             }
             OpsKind::UnTracked(prep) => prep.finish(B::sign_tanh_ste(x.into_primitive(), beta.into_primitive())),
         }

@@ -1,0 +1,137 @@
+//! The 4D engine against the training graph stage by stage (`check-engine --stages`): where
+//! their logits part, and whether a stage parts on its own or only inherits a difference.
+//!
+//! Why: a binarized network turns one activation whose pre-sign value sits within rounding of
+//! 0 into a flipped ±1, and the layers after it into differences of order 1, so a logit gap
+//! alone cannot tell a cascade of such ties from a defect (issue 23: a 1-epoch 4D demo model
+//! agreed on 96 % of its argmaxes while the fixtures passed). Each stage is therefore run
+//! twice: **free** (the engine's own upstream, as deployed) and **forced** (the training
+//! graph's upstream tensors fed in). A defect makes its stage part when forced, on many
+//! elements; a tie cascade makes a forced stage agree but for a few elements around each
+//! flipped sign. The report gives, per stage tensor, the largest difference relative to the
+//! tensor's largest value and the fraction of elements beyond 1e-3 of it.
+use crate::deploy::DeployedStereo;
+use crate::eval::load_net;
+use crate::inputs::{batch_inputs, test_stream};
+use anyhow::{anyhow, bail, Result};
+use bdc_engine::stereo_net::ImageFeatures;
+use bdc_engine::{Isa, Tensor as EngineTensor};
+use bdc_nn::burn::tensor::{Device, Tensor};
+use bdc_nn::net::{OccNet, StereoGeometry};
+use serde::Serialize;
+use std::path::Path;
+
+/// Elements beyond this fraction of a tensor's largest |value| count as parted.
+pub const PARTED: f32 = 1e-3;
+
+/// One compared tensor of one stage.
+#[derive(Debug, Clone, Serialize)]
+pub struct StageDiff {
+    pub stage: String,
+    /// `free` (the engine's own upstream) or `forced` (the graph's upstream fed in).
+    pub mode: &'static str,
+    pub elements: usize,
+    /// max |engine − graph| / max |graph|.
+    pub max_relative: f32,
+    /// Elements with |engine − graph| > `PARTED` · max |graph|.
+    pub parted: usize,
+}
+
+impl StageDiff {
+    fn of(stage: &str, mode: &'static str, engine: &[f32], graph: &[f32]) -> Result<Self> {
+        if engine.len() != graph.len() {
+            bail!("stage {stage}: the engine gives {} values, the graph {}", engine.len(), graph.len());
+        }
+        let scale = graph.iter().fold(1e-12f32, |m, v| m.max(v.abs()));
+        let diffs = engine.iter().zip(graph).map(|(a, b)| (a - b).abs());
+        let (max, parted) = diffs.fold((0f32, 0usize), |(m, p), d| (m.max(d), p + usize::from(d > PARTED * scale)));
+        Ok(Self { stage: stage.into(), mode, elements: graph.len(), max_relative: max / scale, parted })
+    }
+
+    pub fn parted_fraction(&self) -> f64 {
+        self.parted as f64 / self.elements.max(1) as f64
+    }
+}
+
+fn host(t: Tensor<4>) -> Vec<f32> {
+    t.into_data().convert::<f32>().try_into_vec::<f32>().unwrap_or_default()
+}
+
+/// A `(N, C, H, W)` graph tensor in the engine's NHWC layout.
+fn engine_tensor(t: &Tensor<4>) -> EngineTensor {
+    let [n, c, h, w] = t.dims();
+    EngineTensor::from_nchw(n, c, h, w, &host(t.clone()))
+}
+
+/// The stage table of the first `samples` samples of `split` (summed over them), on `isa`.
+pub fn stereo_stages(src: &crate::eval::ModelSource, data: &Path, split: &str, samples: usize, isa: Isa) -> Result<Vec<StageDiff>> {
+    let (cfg, net) = load_net(src)?;
+    let OccNet::Stereo(graph_net) = &net else { bail!("--stages compares the stages of a 4D-stereo model; this one is single-frame") };
+    let deployed = DeployedStereo { network: crate::lower::stereo_network(graph_net)?, config: cfg.clone() };
+    let engine = &deployed.network;
+    let device = Device::flex();
+    let mut table: Vec<StageDiff> = Vec::new();
+    let mut add = |d: StageDiff| match table.iter_mut().find(|t| t.stage == d.stage && t.mode == d.mode) {
+        Some(t) => {
+            t.elements += d.elements;
+            t.parted += d.parted;
+            t.max_relative = t.max_relative.max(d.max_relative);
+        }
+        None => table.push(d),
+    };
+    for sample in test_stream(&cfg, data, split, Some(true))?.take(samples) {
+        let sample = sample?;
+        let (x, geo) = batch_inputs(std::slice::from_ref(&sample), &device);
+        let stereo_geo = StereoGeometry::from_frame_major(&geo, 6)?;
+        let g = graph_net.forward(x, &stereo_geo)?;
+        let [h, w] = engine.lss.input_size;
+        let plane = 3 * h * w;
+        let frame = |f: usize| {
+            let v: Vec<f32> = (0..6).flat_map(|n| sample.imgs[(n * 3 + f) * plane..(n * 3 + f + 1) * plane].iter().copied()).collect();
+            EngineTensor::from_nchw(6, 3, h, w, &v)
+        };
+        let imgs = [frame(0), frame(1), frame(2)];
+        let frames = [&stereo_geo.frames[0], &stereo_geo.frames[1], &stereo_geo.frames[2]];
+        let err = |e: String| anyhow!(e);
+
+        // Free: the deployed forward's own intermediates.
+        let free = crate::panics::guard(|| engine.forward(isa, [&imgs[0], &imgs[1], &imgs[2]], frames))
+            .map_err(|m| anyhow!("engine forward: {m}"))?
+            .map_err(err)?;
+        for f in 0..2 {
+            let gf = &g.frames[f];
+            add(StageDiff::of(&format!("frame{f}.stereo_feat"), "free", &free.frames[f].stereo_feat.to_nchw(), &host(gf.stereo_feat.clone()))?);
+            add(StageDiff::of(&format!("frame{f}.neck"), "free", &free.frames[f].neck.to_nchw(), &host(gf.neck.clone()))?);
+            add(StageDiff::of(&format!("frame{f}.cost_volume"), "free", &free.frames[f].cost_volume.to_nchw(), &host(gf.cost_volume.clone()))?);
+            add(StageDiff::of(&format!("frame{f}.bev"), "free", &free.bevs[f].bev.to_nchw(), &host(gf.bev.clone()))?);
+            add(StageDiff::of(&format!("frame{f}.pre_process"), "free", &free.bevs[f].pre_process.to_nchw(), &host(gf.pre_process.clone()))?);
+        }
+        let graph_logits = g.logits.clone().into_data().convert::<f32>().try_into_vec::<f32>().unwrap_or_default();
+        add(StageDiff::of("logits", "free", &free.logits, &graph_logits)?);
+
+        // Forced: each stage from the graph's own upstream tensors.
+        let key = engine.key_frame(frames[0]).map_err(err)?;
+        let adjacent = [g.frames[1].stereo_feat.clone(), g.frame2_stereo_feat.clone()];
+        for f in 0..2 {
+            let gf = &g.frames[f];
+            let plan = engine.stereo_plan(frames[f], frames[f + 1]).map_err(err)?;
+            let im = engine.image_features(isa, &imgs[f], &engine_tensor(&adjacent[f]), &plan).map_err(err)?;
+            add(StageDiff::of(&format!("frame{f}.stereo_feat"), "forced", &im.stereo_feat.to_nchw(), &host(gf.stereo_feat.clone()))?);
+            add(StageDiff::of(&format!("frame{f}.neck"), "forced", &im.neck.to_nchw(), &host(gf.neck.clone()))?);
+            add(StageDiff::of(&format!("frame{f}.cost_volume"), "forced", &im.cost_volume.to_nchw(), &host(gf.cost_volume.clone()))?);
+            let forced_features = ImageFeatures {
+                stereo_feat: engine_tensor(&gf.stereo_feat),
+                neck: engine_tensor(&gf.neck),
+                cost_volume: engine_tensor(&gf.cost_volume),
+            };
+            let pool = engine.pool_plan(frames[f], &key).map_err(err)?;
+            let bev = engine.frame_bev(isa, &forced_features, &key, &pool, 1).map_err(err)?;
+            add(StageDiff::of(&format!("frame{f}.bev"), "forced", &bev.bev.to_nchw(), &host(gf.bev.clone()))?);
+            add(StageDiff::of(&format!("frame{f}.pre_process"), "forced", &bev.pre_process.to_nchw(), &host(gf.pre_process.clone()))?);
+        }
+        let (bev_cat, logits) = engine.fuse(isa, &engine_tensor(&g.frames[1].pre_process), &engine_tensor(&g.frames[0].pre_process));
+        add(StageDiff::of("bev_cat", "forced", &bev_cat.to_nchw(), &host(g.bev_cat.clone()))?);
+        add(StageDiff::of("logits", "forced", &logits, &graph_logits)?);
+    }
+    Ok(table)
+}
