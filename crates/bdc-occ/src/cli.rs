@@ -824,9 +824,24 @@ impl CheckEngineArgs {
                 crate::say!("{}", serde_json::to_string_pretty(&table)?);
                 return Ok(());
             }
-            crate::say!("{:<22} {:<7} {:>12} {:>14} {:>10}  ({isa}; parted: |Δ| > {} of the tensor's largest |value|)", "stage", "mode", "elements", "max |Δ|/max", "parted", crate::stereo_stages::PARTED);
+            crate::say!(
+                "{:<22} {:<7} {:>12} {:>14} {:>10}  ({isa}; parted: |Δ| > {} of the tensor's largest |value|)",
+                "stage",
+                "mode",
+                "elements",
+                "max |Δ|/max",
+                "parted",
+                crate::stereo_stages::PARTED
+            );
             for d in &table {
-                crate::say!("{:<22} {:<7} {:>12} {:>14.3e} {:>9.4}%", d.stage, d.mode, d.elements, d.max_relative, 100.0 * d.parted_fraction());
+                crate::say!(
+                    "{:<22} {:<7} {:>12} {:>14.3e} {:>9.4}%",
+                    d.stage,
+                    d.mode,
+                    d.elements,
+                    d.max_relative,
+                    100.0 * d.parted_fraction()
+                );
             }
             return Ok(());
         }

@@ -28,7 +28,8 @@ pub const PARTED: f32 = 1e-3;
 #[derive(Debug, Clone, Serialize)]
 pub struct StageDiff {
     pub stage: String,
-    /// `free` (the engine's own upstream) or `forced` (the graph's upstream fed in).
+    /// `free` (the engine's own upstream), `forced` (the graph's upstream fed in) or
+    /// `crossed` (the graph's stage on the engine's upstream).
     pub mode: &'static str,
     pub elements: usize,
     /// max |engine − graph| / max |graph|.
@@ -64,6 +65,7 @@ fn engine_tensor(t: &Tensor<4>) -> EngineTensor {
 }
 
 /// The stage table of the first `samples` samples of `split` (summed over them), on `isa`.
+#[allow(clippy::needless_range_loop)] // frame f indexes the graph's, the engine's and the calibration's lists alike
 pub fn stereo_stages(src: &crate::eval::ModelSource, data: &Path, split: &str, samples: usize, isa: Isa) -> Result<Vec<StageDiff>> {
     let (cfg, net) = load_net(src)?;
     let OccNet::Stereo(graph_net) = &net else { bail!("--stages compares the stages of a 4D-stereo model; this one is single-frame") };
@@ -100,14 +102,57 @@ pub fn stereo_stages(src: &crate::eval::ModelSource, data: &Path, split: &str, s
             .map_err(err)?;
         for f in 0..2 {
             let gf = &g.frames[f];
-            add(StageDiff::of(&format!("frame{f}.stereo_feat"), "free", &free.frames[f].stereo_feat.to_nchw(), &host(gf.stereo_feat.clone()))?);
+            add(StageDiff::of(
+                &format!("frame{f}.stereo_feat"),
+                "free",
+                &free.frames[f].stereo_feat.to_nchw(),
+                &host(gf.stereo_feat.clone()),
+            )?);
             add(StageDiff::of(&format!("frame{f}.neck"), "free", &free.frames[f].neck.to_nchw(), &host(gf.neck.clone()))?);
-            add(StageDiff::of(&format!("frame{f}.cost_volume"), "free", &free.frames[f].cost_volume.to_nchw(), &host(gf.cost_volume.clone()))?);
+            add(StageDiff::of(
+                &format!("frame{f}.cost_volume"),
+                "free",
+                &free.frames[f].cost_volume.to_nchw(),
+                &host(gf.cost_volume.clone()),
+            )?);
             add(StageDiff::of(&format!("frame{f}.bev"), "free", &free.bevs[f].bev.to_nchw(), &host(gf.bev.clone()))?);
-            add(StageDiff::of(&format!("frame{f}.pre_process"), "free", &free.bevs[f].pre_process.to_nchw(), &host(gf.pre_process.clone()))?);
+            add(StageDiff::of(
+                &format!("frame{f}.pre_process"),
+                "free",
+                &free.bevs[f].pre_process.to_nchw(),
+                &host(gf.pre_process.clone()),
+            )?);
         }
         let graph_logits = g.logits.clone().into_data().convert::<f32>().try_into_vec::<f32>().unwrap_or_default();
         add(StageDiff::of("logits", "free", &free.logits, &graph_logits)?);
+
+        // The image neck (binary) on the backbone's outputs: forced (the engine's neck on the
+        // graph's backbone features) and crossed (the graph's neck on the engine's).
+        for f in 0..2 {
+            let gf = &g.frames[f];
+            let per_image = |t: &Tensor<4>, i: usize| {
+                let [_, c, h, w] = t.dims();
+                t.clone().slice([i..i + 1, 0..c, 0..h, 0..w])
+            };
+            let (mut forced, mut crossed, mut backbone_engine, mut backbone_graph) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+            for i in 0..6 {
+                let one = EngineTensor::from_vec(1, h, w, 3, imgs[f].data[i * plane..(i + 1) * plane].to_vec());
+                let engine_feats: Vec<EngineTensor> = engine.img_backbone.forward(&one).into_iter().skip(1).collect();
+                let graph_feats: Vec<Tensor<4>> = gf.img_backbone.iter().map(|t| per_image(t, i)).collect();
+                for (e, gt) in engine_feats.iter().zip(&graph_feats) {
+                    backbone_engine.extend(e.to_nchw());
+                    backbone_graph.extend(host(gt.clone()));
+                }
+                forced.extend(engine.img_neck.forward(isa, &graph_feats.iter().map(engine_tensor).collect::<Vec<_>>()).to_nchw());
+                let to_graph = |t: &EngineTensor| {
+                    Tensor::<4>::from_data(bdc_nn::burn::tensor::TensorData::new(t.to_nchw(), [t.n, t.c, t.h, t.w]), &device)
+                };
+                crossed.extend(host(graph_net.img_neck.forward(engine_feats.iter().map(to_graph).collect())));
+            }
+            add(StageDiff::of(&format!("frame{f}.backbone"), "free", &backbone_engine, &backbone_graph)?);
+            add(StageDiff::of(&format!("frame{f}.neck"), "forced", &forced, &host(gf.neck.clone()))?);
+            add(StageDiff::of(&format!("frame{f}.neck"), "crossed", &free.frames[f].neck.to_nchw(), &crossed)?);
+        }
 
         // Forced: each stage from the graph's own upstream tensors.
         let key = engine.key_frame(frames[0]).map_err(err)?;
@@ -117,7 +162,6 @@ pub fn stereo_stages(src: &crate::eval::ModelSource, data: &Path, split: &str, s
             let plan = engine.stereo_plan(frames[f], frames[f + 1]).map_err(err)?;
             let im = engine.image_features(isa, &imgs[f], &engine_tensor(&adjacent[f]), &plan).map_err(err)?;
             add(StageDiff::of(&format!("frame{f}.stereo_feat"), "forced", &im.stereo_feat.to_nchw(), &host(gf.stereo_feat.clone()))?);
-            add(StageDiff::of(&format!("frame{f}.neck"), "forced", &im.neck.to_nchw(), &host(gf.neck.clone()))?);
             add(StageDiff::of(&format!("frame{f}.cost_volume"), "forced", &im.cost_volume.to_nchw(), &host(gf.cost_volume.clone()))?);
             let forced_features = ImageFeatures {
                 stereo_feat: engine_tensor(&gf.stereo_feat),
@@ -132,6 +176,16 @@ pub fn stereo_stages(src: &crate::eval::ModelSource, data: &Path, split: &str, s
         let (bev_cat, logits) = engine.fuse(isa, &engine_tensor(&g.frames[1].pre_process), &engine_tensor(&g.frames[0].pre_process));
         add(StageDiff::of("bev_cat", "forced", &bev_cat.to_nchw(), &host(g.bev_cat.clone()))?);
         add(StageDiff::of("logits", "forced", &logits, &graph_logits)?);
+
+        // Crossed: the training graph's fusion from the engine's own pre-processed BEVs,
+        // against the engine's free logits. Agreement here with free logits that part means
+        // both compute the same function and the parting comes from the rounding of their
+        // inputs alone (a cascade of sign ties), not from either implementation.
+        let to_graph =
+            |t: &EngineTensor| Tensor::<4>::from_data(bdc_nn::burn::tensor::TensorData::new(t.to_nchw(), [t.n, t.c, t.h, t.w]), &device);
+        let crossed = graph_net.fuse(to_graph(&free.bevs[1].pre_process), to_graph(&free.bevs[0].pre_process));
+        let crossed_logits = crossed.head.logits.into_data().convert::<f32>().try_into_vec::<f32>().unwrap_or_default();
+        add(StageDiff::of("logits", "crossed", &free.logits, &crossed_logits)?);
     }
     Ok(table)
 }

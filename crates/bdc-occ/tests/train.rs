@@ -524,10 +524,22 @@ fn the_4d_model_trains_resumes_and_evaluates() {
     assert!(bdc_engine::format::from_bytes(&bytes).unwrap_err().to_string().contains("4D"));
     let inferred = bdc_occ::deploy::infer(&model, world(), "val", None, bdc_engine::Isa::best(), true).unwrap();
     assert!((inferred.eval.unwrap().miou() - r.miou()).abs() < 1e-6 && inferred.latencies.len() == 2);
+    // Stage by stage (`check-engine --stages`): every stage of the engine fed the training
+    // graph's upstream tensors ("forced"), and the graph's fusion fed the engine's own BEVs
+    // ("crossed"), agree within rounding on every element. A defect in any stage fails here
+    // even where a cascade of sign ties would hide it in the free-running logits (as in a
+    // `demo --stereo --epochs 1` model, whose forced and crossed stages agree while 20 % of
+    // its free logits part: BENCHMARKS, "The demo now").
+    let stages =
+        bdc_occ::stereo_stages::stereo_stages(&ModelSource::run(&whole, true).unwrap(), world(), "val", 2, bdc_engine::Isa::best())
+            .unwrap();
+    assert!(stages.iter().any(|d| d.mode == "crossed") && stages.iter().filter(|d| d.mode == "forced").count() >= 11);
+    for d in stages.iter().filter(|d| d.mode != "free") {
+        assert!(d.parted == 0 && d.max_relative < 1e-4, "4D stage {} ({}): {:?}", d.stage, d.mode, d);
+    }
     // The engine's labels against the training graph's on every path: 100 % here (max
-    // |Δlogit| 2.9e-6), but a `demo --stereo --epochs 1` model agreed on 96.1 % of its test
-    // voxels, 31 397 beyond near-ties, max |Δlogit| 0.96 (BENCHMARKS, "The demo now"): not yet
-    // told apart from a cascade of sign ties, so this guards the paths and the bulk only.
+    // |Δlogit| 2.9e-6); the free-running logits may part by sign-tie cascades (above), so
+    // this guards the paths and the bulk.
     let a = bdc_occ::deploy::agreement(&ModelSource::run(&whole, true).unwrap(), world(), "val").unwrap();
     for p in &a.paths {
         assert!(p.identical_to_scalar, "4D {}: differs from the scalar path", p.isa);

@@ -44,6 +44,7 @@ pub mod kernels {
     /// `K` sums over one plane of `f(i)`, each in eight f32 lanes, then f64. `f` may also write
     /// an output element (it is called once per `i`, in order).
     #[inline(always)]
+    #[allow(clippy::needless_range_loop)] // lanes[k][l]: the lane index is the element offset
     fn plane_sums<const K: usize>(len: usize, mut f: impl FnMut(usize) -> [f32; K]) -> [f64; K] {
         let mut lanes = [[0f32; 8]; K];
         let full = len / 8 * 8;
@@ -97,6 +98,8 @@ pub mod kernels {
         let mut dx = vec![0f32; x.len()];
         let (mut db0, mut da, mut db1) = (vec![0f64; channels], vec![0f64; channels], vec![0f64; channels]);
         for (index, ((xs, gs), ds)) in x.chunks_exact(plane).zip(dy.chunks_exact(plane)).zip(dx.chunks_exact_mut(plane)).enumerate() {
+            // Slices of known length, so that the per-element indexing below needs no checks.
+            let (xs, gs, ds) = (&xs[..plane], &gs[..plane], &mut ds[..plane]);
             let c = index % channels;
             let (b0c, ac) = (b0[c], a[c]);
             let [s0, sa, s1] = plane_sums(plane, |i| {
@@ -121,6 +124,8 @@ pub mod kernels {
         let mut dx = vec![0f32; x.len()];
         let mut d_beta = 0f64;
         for ((xs, gs), ds) in x.chunks(4096).zip(dy.chunks(4096)).zip(dx.chunks_mut(4096)) {
+            let n = xs.len();
+            let (xs, gs, ds) = (&xs[..n], &gs[..n], &mut ds[..n]);
             let [s] = plane_sums(xs.len(), |i| {
                 let e = (2.0 * (beta * xs[i]).clamp(-20.0, 20.0)).exp();
                 let sech2 = 4.0 * e / ((e + 1.0) * (e + 1.0));
@@ -151,6 +156,8 @@ pub mod kernels {
         let mut dx = vec![0f32; x.len()];
         let (mut dk, mut db) = (vec![0f64; channels], vec![0f64; channels]);
         for (index, ((xs, gs), ds)) in x.chunks_exact(plane).zip(dy.chunks_exact(plane)).zip(dx.chunks_exact_mut(plane)).enumerate() {
+            // Slices of known length, so that the per-element indexing below needs no checks.
+            let (xs, gs, ds) = (&xs[..plane], &gs[..plane], &mut ds[..plane]);
             let c = index % channels;
             let kc = k[c];
             let [sk, sb] = plane_sums(plane, |i| {
@@ -176,6 +183,7 @@ pub mod kernels {
         let mut centred = vec![[0f64; 2]; channels];
         let mut counts = vec![0f64; channels];
         for (index, xs) in x.chunks_exact(plane).enumerate() {
+            let xs = &xs[..plane];
             let c = index % channels;
             let s = shift[c];
             let [s1, s2] = plane_sums(plane, |i| {
@@ -220,6 +228,7 @@ pub mod kernels {
     pub fn batch_norm_backward_sums(x: &[f32], dy: &[f32], channels: usize, plane: usize, mean: &[f32], inv_std: &[f32]) -> Vec<f64> {
         let mut out = vec![0f64; 2 * channels];
         for (index, (xs, gs)) in x.chunks_exact(plane).zip(dy.chunks_exact(plane)).enumerate() {
+            let (xs, gs) = (&xs[..plane], &gs[..plane]);
             let c = index % channels;
             let (m, s) = (mean[c], inv_std[c]);
             let [sd, sdx] = plane_sums(plane, |i| [gs[i], gs[i] * ((xs[i] - m) * s)]);
@@ -244,6 +253,8 @@ pub mod kernels {
     ) -> Vec<f32> {
         let mut dx = vec![0f32; x.len()];
         for (index, ((xs, gs), ds)) in x.chunks_exact(plane).zip(dy.chunks_exact(plane)).zip(dx.chunks_exact_mut(plane)).enumerate() {
+            // Slices of known length, so that the per-element indexing below needs no checks.
+            let (xs, gs, ds) = (&xs[..plane], &gs[..plane], &mut ds[..plane]);
             let c = index % channels;
             let (m, s, scale, md, mdx) = (mean[c], inv_std[c], weight[c] * inv_std[c], mean_dy[c], mean_dy_xhat[c]);
             for ((d, &x), &g) in ds.iter_mut().zip(xs).zip(gs) {
@@ -264,7 +275,11 @@ pub trait ChannelKernels: Backend {
         b0: &[f32],
         a: &[f32],
     ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>);
-    fn scale_shift_backward(x: FloatTensor<Self>, dy: FloatTensor<Self>, k: &[f32]) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>);
+    fn scale_shift_backward(
+        x: FloatTensor<Self>,
+        dy: FloatTensor<Self>,
+        k: &[f32],
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>);
     /// `(Σdy, Σdy·x̂)` per channel on the host.
     fn batch_norm_backward_sums(x: &FloatTensor<Self>, dy: &FloatTensor<Self>, mean: &[f32], inv_std: &[f32]) -> Vec<f64>;
     #[allow(clippy::too_many_arguments)]
@@ -530,9 +545,15 @@ impl<B: Backend + ChannelOps + ChannelKernels, C: CheckpointStrategy> ChannelOps
                 let out = B::batch_norm_fused(xp.clone(), wp, bp, mean.clone(), inv_std.clone(), count, sync.clone());
                 prep.finish((xp, mean, inv_std, weights, count, sync), out)
             }
-            OpsKind::UnTracked(prep) => {
-                prep.finish(B::batch_norm_fused(x.into_primitive(), weight.into_primitive(), bias.into_primitive(), mean, inv_std, count, sync))
-            }
+            OpsKind::UnTracked(prep) => prep.finish(B::batch_norm_fused(
+                x.into_primitive(),
+                weight.into_primitive(),
+                bias.into_primitive(),
+                mean,
+                inv_std,
+                count,
+                sync,
+            )),
         }
     }
 }

@@ -61,9 +61,8 @@ pub mod kernels {
     impl ConvGeometry {
         /// `None` when the kernel does not fit the padded input or a stride is 0.
         pub fn out_size(&self) -> Option<[usize; 2]> {
-            let axis = |size: usize, k: usize, s: usize, p: usize| {
-                (s > 0 && k > 0 && size + 2 * p >= k).then(|| (size + 2 * p - k) / s + 1)
-            };
+            let axis =
+                |size: usize, k: usize, s: usize, p: usize| (s > 0 && k > 0 && size + 2 * p >= k).then(|| (size + 2 * p - k) / s + 1);
             Some([
                 axis(self.height, self.kernel[0], self.stride[0], self.padding[0])?,
                 axis(self.width, self.kernel[1], self.stride[1], self.padding[1])?,
@@ -325,8 +324,14 @@ fn threaded() -> bool {
 
 /// The kernels on a backend's own tensors, for the autodiff op's backward (burn-flex only).
 pub trait Im2colConvKernels: Backend {
-    fn conv_weight_gradient(x: FloatTensor<Self>, weight_shape: Shape, dy: FloatTensor<Self>, options: &ConvOptions<2>) -> FloatTensor<Self>;
-    fn conv_input_gradient(x_shape: Shape, weight: FloatTensor<Self>, dy: FloatTensor<Self>, options: &ConvOptions<2>) -> FloatTensor<Self>;
+    fn conv_weight_gradient(
+        x: FloatTensor<Self>,
+        weight_shape: Shape,
+        dy: FloatTensor<Self>,
+        options: &ConvOptions<2>,
+    ) -> FloatTensor<Self>;
+    fn conv_input_gradient(x_shape: Shape, weight: FloatTensor<Self>, dy: FloatTensor<Self>, options: &ConvOptions<2>)
+        -> FloatTensor<Self>;
 }
 
 impl Im2colConvKernels for Flex {

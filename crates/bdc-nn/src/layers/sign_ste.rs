@@ -18,12 +18,12 @@
 //!
 //! Only burn-flex under autodiff takes this path; every other backend (CUDA, Vulkan) builds the
 //! authors' expression from burn's own ops, as before.
+use super::channel_ops::ChannelKernels;
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
 use burn::backend::autodiff::grads::Gradients;
 use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
 use burn::backend::autodiff::Autodiff;
-use super::channel_ops::ChannelKernels;
 use burn::backend::ops::FloatTensorOps;
 use burn::backend::tensor::FloatTensor;
 use burn::backend::{backend_extension, Backend, Dispatch, Flex};

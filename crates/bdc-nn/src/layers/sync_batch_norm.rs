@@ -101,4 +101,3 @@ pub fn in_sync_group<R>(group: &Arc<SyncGroup>, rank: usize, f: impl FnOnce() ->
 pub fn current() -> Option<SyncHandle> {
     MEMBERSHIP.with(|m| m.borrow().clone())
 }
-

@@ -21,7 +21,7 @@ use super::bev_neck::BevNeck;
 use super::bevdet_occ::ImgNeck;
 use super::config::ModelConfig;
 use super::depthnet::{DepthNet, DepthNetOutput, MLP_INPUT};
-use super::head::OccHead;
+use super::head::{HeadOutput, OccHead};
 use super::lss::{pool, CameraGeometry, Lifted, LssConfig, Mat4};
 use super::resnet::ImgBackbone;
 use crate::error::{NnError, Result};
@@ -74,6 +74,14 @@ pub struct FrameOutput {
     pub lifted: Lifted,
     pub bev: Tensor<4>,
     pub pre_process: Tensor<4>,
+}
+
+/// What [`BevStereo4DOcc::fuse`] computes from the two frames' pre-processed BEVs.
+pub struct Fused {
+    pub bev_cat: Tensor<4>,
+    pub bev_backbone: Vec<Tensor<4>>,
+    pub bev_neck: Tensor<4>,
+    pub head: HeadOutput,
 }
 
 pub struct StereoNetOutput {
@@ -221,10 +229,7 @@ impl BevStereo4DOcc {
             });
         }
         let frames: Vec<FrameOutput> = frames.into_iter().map(|f| f.expect("both frames ran")).collect();
-        let bev_cat = Tensor::cat(vec![frames[1].pre_process.clone(), frames[0].pre_process.clone()], 1);
-        let bev_backbone = self.img_bev_encoder_backbone.forward(bev_cat.clone());
-        let bev_neck = self.img_bev_encoder_neck.forward(bev_backbone[0].clone(), bev_backbone[bev_backbone.len() - 1].clone());
-        let head = self.occ_head.forward(bev_neck.clone());
+        let Fused { bev_cat, bev_backbone, bev_neck, head } = self.fuse(frames[1].pre_process.clone(), frames[0].pre_process.clone());
         Ok(StereoNetOutput {
             sensor2keyegos: s2k,
             curr2adjsensor: c2a,
@@ -236,6 +241,17 @@ impl BevStereo4DOcc {
             final_conv: head.final_conv,
             logits: head.logits,
         })
+    }
+
+    /// The two frames' pre-processed BEVs fused, the previous frame's channels first (the
+    /// authors' `torch.cat(bev_feat_list, dim=1)` over the reversed frame list): the BEV
+    /// encoder, its neck and the occupancy head.
+    pub fn fuse(&self, prev: Tensor<4>, curr: Tensor<4>) -> Fused {
+        let bev_cat = Tensor::cat(vec![prev, curr], 1);
+        let bev_backbone = self.img_bev_encoder_backbone.forward(bev_cat.clone());
+        let bev_neck = self.img_bev_encoder_neck.forward(bev_backbone[0].clone(), bev_backbone[bev_backbone.len() - 1].clone());
+        let head = self.occ_head.forward(bev_neck.clone());
+        Fused { bev_cat, bev_backbone, bev_neck, head }
     }
 
     /// The cost volume of frame `geo` (its stereo feature `curr`) against the adjacent frame's
