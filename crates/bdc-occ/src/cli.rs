@@ -956,8 +956,8 @@ impl BenchPeakArgs {
 pub struct DemoArgs {
     #[arg(long, default_value = "demo")]
     pub out: PathBuf,
-    /// Training epochs [default: 17 (as two CPU replicas of one sample; about 7 minutes on
-    /// 2 cores, BENCHMARKS.md "The demo now"), or 6 with --stereo (about 6 minutes)].
+    /// Training epochs [default: 17 (as two CPU replicas of one sample; about 5 minutes on
+    /// 2 cores, BENCHMARKS.md "The demo now, faster"), or 6 with --stereo].
     #[arg(long)]
     pub epochs: Option<usize>,
     /// An optional cap on the training time in seconds (whole epochs; checked at each
