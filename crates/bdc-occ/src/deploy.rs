@@ -147,10 +147,7 @@ impl DeployedStereo {
         if sample.frames != 3 || sample.imgs.len() != 18 * plane {
             bail!("{} input values in {} frame(s), the 4D model expects 3 frames × 6 × 3 × {h} × {w}", sample.imgs.len(), sample.frames);
         }
-        let frame = |f: usize| {
-            let v: Vec<f32> = (0..6).flat_map(|n| sample.imgs[(n * 3 + f) * plane..(n * 3 + f + 1) * plane].iter().copied()).collect();
-            Tensor::from_nchw(6, 3, h, w, &v)
-        };
+        let frame = |f: usize| crate::inputs::stereo_frame(sample, [h, w], f);
         let geo = bdc_nn::net::StereoGeometry::from_frame_major(&batch_geometry(std::slice::from_ref(sample)), 6)?;
         let xs = [frame(0), frame(1), frame(2)];
         crate::panics::guard(|| self.network.forward(isa, [&xs[0], &xs[1], &xs[2]], [&geo.frames[0], &geo.frames[1], &geo.frames[2]]))

@@ -25,6 +25,14 @@ pub fn batch_inputs(samples: &[PreparedSample], device: &Device) -> (Tensor<5>, 
     (x, batch_geometry(samples))
 }
 
+/// Frame `f` of a 4D sample's six cameras as one engine batch `(6, H, W, 3)`: the sample's
+/// images are camera-major (`n·3 + f`), as the training graph takes them.
+pub fn stereo_frame(sample: &PreparedSample, [h, w]: [usize; 2], f: usize) -> bdc_engine::Tensor {
+    let plane = 3 * h * w;
+    let v: Vec<f32> = (0..6).flat_map(|n| sample.imgs[(n * 3 + f) * plane..(n * 3 + f + 1) * plane].iter().copied()).collect();
+    bdc_engine::Tensor::from_nchw(6, 3, h, w, &v)
+}
+
 /// The calibration of a batch.
 pub fn batch_geometry(samples: &[PreparedSample]) -> CameraGeometry {
     CameraGeometry {

@@ -64,6 +64,11 @@ fn engine_tensor(t: &Tensor<4>) -> EngineTensor {
     EngineTensor::from_nchw(n, c, h, w, &host(t.clone()))
 }
 
+/// An engine NHWC tensor as a graph `(N, C, H, W)` tensor on `device`.
+fn graph_tensor(t: &EngineTensor, device: &Device) -> Tensor<4> {
+    Tensor::<4>::from_data(bdc_nn::burn::tensor::TensorData::new(t.to_nchw(), [t.n, t.c, t.h, t.w]), device)
+}
+
 /// The stage table of the first `samples` samples of `split` (summed over them), on `isa`.
 #[allow(clippy::needless_range_loop)] // frame f indexes the graph's, the engine's and the calibration's lists alike
 pub fn stereo_stages(src: &crate::eval::ModelSource, data: &Path, split: &str, samples: usize, isa: Isa) -> Result<Vec<StageDiff>> {
@@ -88,11 +93,7 @@ pub fn stereo_stages(src: &crate::eval::ModelSource, data: &Path, split: &str, s
         let g = graph_net.forward(x, &stereo_geo)?;
         let [h, w] = engine.lss.input_size;
         let plane = 3 * h * w;
-        let frame = |f: usize| {
-            let v: Vec<f32> = (0..6).flat_map(|n| sample.imgs[(n * 3 + f) * plane..(n * 3 + f + 1) * plane].iter().copied()).collect();
-            EngineTensor::from_nchw(6, 3, h, w, &v)
-        };
-        let imgs = [frame(0), frame(1), frame(2)];
+        let imgs = [0, 1, 2].map(|f| crate::inputs::stereo_frame(&sample, [h, w], f));
         let frames = [&stereo_geo.frames[0], &stereo_geo.frames[1], &stereo_geo.frames[2]];
         let err = |e: String| anyhow!(e);
 
@@ -144,10 +145,7 @@ pub fn stereo_stages(src: &crate::eval::ModelSource, data: &Path, split: &str, s
                     backbone_graph.extend(host(gt.clone()));
                 }
                 forced.extend(engine.img_neck.forward(isa, &graph_feats.iter().map(engine_tensor).collect::<Vec<_>>()).to_nchw());
-                let to_graph = |t: &EngineTensor| {
-                    Tensor::<4>::from_data(bdc_nn::burn::tensor::TensorData::new(t.to_nchw(), [t.n, t.c, t.h, t.w]), &device)
-                };
-                crossed.extend(host(graph_net.img_neck.forward(engine_feats.iter().map(to_graph).collect())));
+                crossed.extend(host(graph_net.img_neck.forward(engine_feats.iter().map(|t| graph_tensor(t, &device)).collect())));
             }
             add(StageDiff::of(&format!("frame{f}.backbone"), "free", &backbone_engine, &backbone_graph)?);
             add(StageDiff::of(&format!("frame{f}.neck"), "forced", &forced, &host(gf.neck.clone()))?);
@@ -181,9 +179,7 @@ pub fn stereo_stages(src: &crate::eval::ModelSource, data: &Path, split: &str, s
         // against the engine's free logits. Agreement here with free logits that part means
         // both compute the same function and the parting comes from the rounding of their
         // inputs alone (a cascade of sign ties), not from either implementation.
-        let to_graph =
-            |t: &EngineTensor| Tensor::<4>::from_data(bdc_nn::burn::tensor::TensorData::new(t.to_nchw(), [t.n, t.c, t.h, t.w]), &device);
-        let crossed = graph_net.fuse(to_graph(&free.bevs[1].pre_process), to_graph(&free.bevs[0].pre_process));
+        let crossed = graph_net.fuse(graph_tensor(&free.bevs[1].pre_process, &device), graph_tensor(&free.bevs[0].pre_process, &device));
         let crossed_logits = crossed.head.logits.into_data().convert::<f32>().try_into_vec::<f32>().unwrap_or_default();
         add(StageDiff::of("logits", "crossed", &free.logits, &crossed_logits)?);
     }

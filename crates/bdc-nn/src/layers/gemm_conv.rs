@@ -248,6 +248,16 @@ pub mod kernels {
         })
     }
 
+    /// The im2col matrix of one sample `xs`: `xs` itself for a pointwise conv, else written
+    /// into `scratch`.
+    fn columns<'a>(xs: &'a [f32], g: &ConvGeometry, scratch: &'a mut [f32]) -> &'a [f32] {
+        if g.is_pointwise() {
+            return xs;
+        }
+        im2col(xs, g, scratch);
+        scratch
+    }
+
     fn row_major(data: &[f32], cols: usize) -> Operand<'_> {
         Operand { data, row_stride: cols, col_stride: 1 }
     }
@@ -258,12 +268,7 @@ pub mod kernels {
         let mut y = vec![0f32; batch * o * l];
         with_columns(if g.is_pointwise() { 0 } else { k * l }, |scratch| {
             for (xs, ys) in x.chunks_exact(g.input_len()).zip(y.chunks_exact_mut(o * l)).take(batch) {
-                let cols: &[f32] = if g.is_pointwise() {
-                    xs
-                } else {
-                    im2col(xs, g, scratch);
-                    scratch
-                };
+                let cols = columns(xs, g, scratch);
                 matmul(o, l, k, ys, false, row_major(weight, k), row_major(cols, l), threaded);
             }
         });
@@ -276,12 +281,7 @@ pub mod kernels {
         let mut dw = vec![0f32; o * k];
         with_columns(if g.is_pointwise() { 0 } else { k * l }, |scratch| {
             for (n, (xs, gs)) in x.chunks_exact(g.input_len()).zip(dy.chunks_exact(o * l)).take(batch).enumerate() {
-                let cols: &[f32] = if g.is_pointwise() {
-                    xs
-                } else {
-                    im2col(xs, g, scratch);
-                    scratch
-                };
+                let cols = columns(xs, g, scratch);
                 let transposed = Operand { data: cols, row_stride: 1, col_stride: l };
                 matmul(o, k, l, &mut dw, n > 0, row_major(gs, l), transposed, threaded);
             }
@@ -413,8 +413,7 @@ fn takes_gemm_path(device: &Device, options: &ConvOptions<2>) -> bool {
         && options.groups == 1
         && options.dilation == [1, 1]
         && options.padding.iter().all(|&(begin, end)| begin == end)
-        && device.is_autodiff()
-        && device.clone().inner() == Device::flex()
+        && super::channel_ops::fused_on(device)
 }
 
 /// `burn::tensor::module::conv2d`, as im2col GEMMs where it applies (module doc).
