@@ -53,7 +53,7 @@ fn main() {
         let t = Instant::now();
         let mut n = 0;
         while t.elapsed().as_secs_f64() < 1.0 {
-            let _ = conv.forward(&x, bdc_engine::fconv::Epilogue { residual: None, relu: true });
+            let _ = conv.forward(bdc_engine::Isa::current().kernels(), &x, bdc_engine::fconv::Epilogue { residual: None, relu: true });
             n += 1;
         }
         let secs = t.elapsed().as_secs_f64() / n as f64;

@@ -4,6 +4,7 @@
 //! registers before the one store), BN folded into the weights at load. Beside it a
 //! direct-loop reference that the tests compare against.
 use crate::kernels::sgemm;
+use crate::kernels::table::Kernels;
 use crate::tensor::Tensor;
 use rayon::prelude::*;
 
@@ -239,26 +240,29 @@ impl FloatConv {
         ((h + 2 * self.pad - self.span()) / self.stride + 1, (w + 2 * self.pad - self.span()) / self.stride + 1)
     }
 
-    /// Output pixels per GEMM tile for `m` pixels in all: at most 252 (18 register tiles, so a
+    /// Output pixels per GEMM tile for `m` pixels in all: at most `max_rows` (the table's
+    /// `tile_rows`; 252 = 18 register tiles, so a
     /// K-block of them stays in L2 while every weight panel passes), and a number of tiles
     /// that is a multiple of the thread count, so no thread waits on a last odd tile (one
     /// camera's stage 4 is only 176 pixels).
-    fn tile_rows(m: usize) -> usize {
+    fn tile_rows(m: usize, max_rows: usize) -> usize {
         let threads = rayon::current_num_threads().max(1);
-        let tiles = m.div_ceil(252).max(1).div_ceil(threads) * threads;
+        let tiles = m.div_ceil(max_rows.max(14)).max(1).div_ceil(threads) * threads;
         m.div_ceil(tiles).div_ceil(14).max(1) * 14
     }
 
-    pub fn forward(&self, x: &Tensor, epi: Epilogue) -> Tensor {
+    /// The conv on the kernels of `k` (the kernel table's row of the path being run): its
+    /// f32 GEMM and blocking, or its bf16 GEMM when the process runs bf16 and the path can.
+    pub fn forward(&self, k: &Kernels, x: &Tensor, epi: Epilogue) -> Tensor {
         assert_eq!(x.c, self.ci, "conv: input has {} channels, weights expect {}", x.c, self.ci);
         #[cfg(target_arch = "x86_64")]
-        if Precision::current() == Precision::Bf16 {
-            return self.forward_bf16(x, epi);
+        if k.bf16 && Precision::current() == Precision::Bf16 {
+            return self.forward_bf16(k, x, epi);
         }
         let (ho, wo) = self.out_size(x.h, x.w);
         let m_total = x.n * ho * wo;
         let kdim = self.kdim();
-        let tile = Self::tile_rows(m_total);
+        let tile = Self::tile_rows(m_total, k.blocking.tile_rows);
         let direct = self.k == 1 && self.stride == 1 && self.pad == 0;
         let mut data: Vec<f32> = Vec::with_capacity(m_total * self.co);
         data.spare_capacity_mut()[..m_total * self.co].par_chunks_mut(tile * self.co).enumerate().for_each_init(
@@ -272,7 +276,7 @@ impl FloatConv {
                     im2col(x, self, ho, wo, m0, rows, &mut cols[..rows * kdim]);
                     &cols[..rows * kdim]
                 };
-                self.gemm_rows(lhs, rows, epi.residual.map(|r| &r[m0 * self.co..(m0 + rows) * self.co]), epi.relu, dst);
+                self.gemm_rows(k, lhs, rows, epi.residual.map(|r| &r[m0 * self.co..(m0 + rows) * self.co]), epi.relu, dst);
             },
         );
         // SAFETY: the chunks cover all m_total × co values and the GEMM writes every one.
@@ -286,10 +290,10 @@ impl FloatConv {
     /// pixels is im2col'd (or, for a 1×1, read directly), rounded to bf16 and multiplied by the
     /// bf16 weight tiles (made once per conv); bias, residual and ReLU in f32 as in `forward`.
     #[cfg(target_arch = "x86_64")]
-    fn forward_bf16(&self, x: &Tensor, epi: Epilogue) -> Tensor {
+    fn forward_bf16(&self, k: &Kernels, x: &Tensor, epi: Epilogue) -> Tensor {
         use crate::kernels::amx;
         if Bf16Kernel::current() == Bf16Kernel::Avx512Bf16 {
-            return self.forward_bf16_pairs(x, epi);
+            return self.forward_bf16_pairs(k, x, epi);
         }
         let (ho, wo) = self.out_size(x.h, x.w);
         let mut out = Tensor::zeros(x.n, ho, wo, self.co);
@@ -329,19 +333,22 @@ impl FloatConv {
     }
 
     /// `forward_bf16` on AVX512-BF16 (`kernels::avx512bf16`): the same bf16 rows (im2col'd,
-    /// or a 1×1's pixels, rounded once), K padded to pairs.
+    /// or a 1×1's pixels, rounded once), K padded to pairs, K blocks of the table's
+    /// `bf16_kc2`; bias, residual and ReLU applied in registers before the one store, into an
+    /// output that is never zeroed first.
     #[cfg(target_arch = "x86_64")]
-    fn forward_bf16_pairs(&self, x: &Tensor, epi: Epilogue) -> Tensor {
+    fn forward_bf16_pairs(&self, k: &Kernels, x: &Tensor, epi: Epilogue) -> Tensor {
         use crate::kernels::{amx, avx512bf16};
         let (ho, wo) = self.out_size(x.h, x.w);
-        let mut out = Tensor::zeros(x.n, ho, wo, self.co);
+        let m_total = x.n * ho * wo;
         let kdim = self.kdim();
         let (wb, k2) = self.bf16_pairs.get_or_init(|| avx512bf16::pack_weights(&self.weight(), kdim, self.co));
         let (k2, kpad) = (*k2, 2 * *k2);
-        let tile = Self::tile_rows(x.n * ho * wo);
+        let tile = Self::tile_rows(m_total, k.blocking.tile_rows);
         let direct = self.k == 1 && self.stride == 1 && self.pad == 0;
         let co = self.co;
-        out.data.par_chunks_mut(tile * co).enumerate().for_each_init(
+        let mut data: Vec<f32> = Vec::with_capacity(m_total * co);
+        data.spare_capacity_mut()[..m_total * co].par_chunks_mut(tile * co).enumerate().for_each_init(
             || vec![0u16; tile * kpad],
             |a, (t, dst)| {
                 let m0 = t * tile;
@@ -354,22 +361,45 @@ impl FloatConv {
                     } else {
                         im2col_bf16(x, self, ho, wo, m0, rows, kpad, a);
                     }
-                    avx512bf16::gemm(a, kpad, rows, k2, wb, co, &self.bias, dst);
+                    avx512bf16::Bf16Gemm {
+                        a,
+                        lda: kpad,
+                        rows,
+                        k2,
+                        panels: wb,
+                        co,
+                        bias: &self.bias,
+                        residual: epi.residual.map(|r| &r[m0 * co..(m0 + rows) * co]),
+                        relu: epi.relu,
+                    }
+                    .run(k.blocking.bf16_kc2, dst);
                 }
-                finish(dst, epi.residual.map(|r| &r[m0 * co..(m0 + rows) * co]), epi.relu);
             },
         );
-        out
+        // SAFETY: the chunks cover all m_total × co values and the GEMM writes every one.
+        unsafe { data.set_len(m_total * co) };
+        Tensor::from_vec(x.n, ho, wo, co, data)
     }
 
     /// `dst = relu?(bias + lhs · W + residual)` for `rows` output pixels: `lhs` is
     /// `rows × (k·k·ci)` (im2col rows, or the input pixels of a 1×1), `dst` `rows × co`, all
     /// row-major. The one f32 GEMM call of `forward` and `forward_in_place`, so both give the
     /// same bits.
-    fn gemm_rows(&self, lhs: &[f32], rows: usize, residual: Option<&[f32]>, relu: bool, dst: &mut [std::mem::MaybeUninit<f32>]) {
+    fn gemm_rows(
+        &self,
+        k: &Kernels,
+        lhs: &[f32],
+        rows: usize,
+        residual: Option<&[f32]>,
+        relu: bool,
+        dst: &mut [std::mem::MaybeUninit<f32>],
+    ) {
         let kdim = self.kdim();
-        sgemm::Gemm { a: lhs, lda: kdim, rows, k: kdim, co: self.co, panels: &self.panels, bias: &self.bias, residual, relu }
-            .run_uninit(dst);
+        sgemm::Gemm { a: lhs, lda: kdim, rows, k: kdim, co: self.co, panels: &self.panels, bias: &self.bias, residual, relu }.run_with(
+            k.sgemm,
+            k.blocking.f32_kc,
+            dst,
+        );
     }
 
     /// Whether [`forward_in_place`](Self::forward_in_place) applies: a 1×1, stride-1 conv that
@@ -382,21 +412,21 @@ impl FloatConv {
     /// depends only on the same input pixels, so it is computed into a per-task buffer and
     /// copied back. The same GEMM calls as `forward`, so the same bits; one activation of this
     /// size less at the peak (the BDC units' 1×1 stages at the BEV neck's 200 × 200).
-    pub fn forward_in_place(&self, x: &mut Tensor) {
+    pub fn forward_in_place(&self, k: &Kernels, x: &mut Tensor) {
         assert!(self.in_place() && x.c == self.ci, "in-place conv needs a 1×1, stride-1, ci = co conv");
         #[cfg(target_arch = "x86_64")]
-        if Precision::current() == Precision::Bf16 {
-            *x = self.forward_bf16(x, Epilogue::default());
+        if k.bf16 && Precision::current() == Precision::Bf16 {
+            *x = self.forward_bf16(k, x, Epilogue::default());
             return;
         }
         let co = self.co;
-        let tile = Self::tile_rows(x.data.len() / co);
+        let tile = Self::tile_rows(x.data.len() / co, k.blocking.tile_rows);
         x.data.par_chunks_mut(tile * co).for_each_init(
             || vec![0.0f32; tile * co],
             |buf, rows_data| {
                 let rows = rows_data.len() / co;
                 let dst = &mut buf[..rows * co];
-                self.gemm_rows(rows_data, rows, None, false, sgemm::as_uninit(dst));
+                self.gemm_rows(k, rows_data, rows, None, false, sgemm::as_uninit(dst));
                 rows_data.copy_from_slice(dst);
             },
         );

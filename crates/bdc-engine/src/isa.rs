@@ -82,6 +82,11 @@ impl Isa {
         }
     }
 
+    /// The kernel table's row of this path on this CPU (`kernels::table`), built once.
+    pub fn kernels(self) -> &'static crate::kernels::table::Kernels {
+        crate::kernels::table::Kernels::for_isa(self)
+    }
+
     /// `isa` if the CPU has it, else the best it has below.
     pub fn clamp(isa: Isa) -> Isa {
         Isa::available().into_iter().rfind(|&i| i <= isa).unwrap_or(Isa::Scalar)

@@ -5,6 +5,7 @@
 //! test that compares the two. No burn: a deployment can take this crate alone.
 pub mod bconv;
 pub mod bitpack;
+pub mod cpu;
 pub mod fconv;
 pub mod format;
 pub mod geometry;
@@ -20,4 +21,5 @@ pub mod tensor;
 pub mod unit;
 
 pub use isa::Isa;
+pub use kernels::table::Kernels;
 pub use tensor::{PackedTensor, Tensor};

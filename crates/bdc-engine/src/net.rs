@@ -166,15 +166,16 @@ pub struct FloatBlock {
 }
 
 impl FloatBlock {
-    pub fn forward(&self, x: &Tensor) -> Tensor {
-        let identity = self.downsample.as_ref().map(|d| d.forward(x, Epilogue::default()));
+    pub fn forward(&self, isa: Isa, x: &Tensor) -> Tensor {
+        let k = isa.kernels();
+        let identity = self.downsample.as_ref().map(|d| d.forward(k, x, Epilogue::default()));
         let id = identity.as_ref().unwrap_or(x);
         let last = self.convs.len() - 1;
         let mut h: Option<Tensor> = None;
         for (i, c) in self.convs.iter().enumerate() {
             let input = h.as_ref().unwrap_or(x);
             let epi = if i == last { Epilogue { residual: Some(&id.data), relu: true } } else { Epilogue { residual: None, relu: true } };
-            h = Some(c.forward(input, epi));
+            h = Some(c.forward(k, input, epi));
         }
         h.expect("a block has convs")
     }
@@ -189,17 +190,17 @@ pub struct ResNet {
 }
 
 impl ResNet {
-    pub fn forward(&self, x: &Tensor) -> Vec<Tensor> {
-        self.forward_stages(x, &self.out_indices)
+    pub fn forward(&self, isa: Isa, x: &Tensor) -> Vec<Tensor> {
+        self.forward_stages(isa, x, &self.out_indices)
     }
 
     /// The outputs of the stages `indices`, running no stage past the last of them.
-    pub fn forward_stages(&self, x: &Tensor, indices: &[usize]) -> Vec<Tensor> {
-        let mut h = ops::max_pool3s2(&self.stem.forward(x, Epilogue { residual: None, relu: true }));
+    pub fn forward_stages(&self, isa: Isa, x: &Tensor, indices: &[usize]) -> Vec<Tensor> {
+        let mut h = ops::max_pool3s2(&self.stem.forward(isa.kernels(), x, Epilogue { residual: None, relu: true }));
         let mut outs = Vec::new();
         for (k, stage) in self.stages.iter().enumerate() {
             for b in stage {
-                h = b.forward(&h);
+                h = b.forward(isa, &h);
             }
             if indices.contains(&k) {
                 outs.push(h.clone());
@@ -223,7 +224,9 @@ pub enum ImgNeck {
 impl ImgNeck {
     pub fn forward(&self, isa: Isa, feats: &[Tensor]) -> Tensor {
         let lat: Vec<Tensor> = match self {
-            ImgNeck::Float { laterals, .. } => laterals.iter().zip(feats).map(|(l, f)| l.forward(f, Epilogue::default())).collect(),
+            ImgNeck::Float { laterals, .. } => {
+                laterals.iter().zip(feats).map(|(l, f)| l.forward(isa.kernels(), f, Epilogue::default())).collect()
+            }
             ImgNeck::Binary { laterals, .. } => {
                 laterals.iter().zip(feats).map(|(chain, f)| chain.iter().fold(f.clone(), |h, m| m.forward(isa, &h))).collect()
             }
@@ -231,7 +234,7 @@ impl ImgNeck {
         let (fine, coarse) = (&lat[0], &lat[1]);
         let merged = ops::add_scaled(fine, &ops::resize_nearest(coarse, fine.h, fine.w), 1.0);
         match self {
-            ImgNeck::Float { fpn, .. } => fpn.forward(&merged, Epilogue::default()),
+            ImgNeck::Float { fpn, .. } => fpn.forward(isa.kernels(), &merged, Epilogue::default()),
             ImgNeck::Binary { fpn, .. } => fpn.forward(isa, &merged),
         }
     }
@@ -299,13 +302,13 @@ pub struct ViewTransformer {
 
 impl ViewTransformer {
     /// `feat`: `(B·N, fH, fW, C_in)`; returns the BEV map `(B, Dy, Dx, Dz·C)`.
-    pub fn forward(&self, feat: &Tensor, plan: &PoolPlan, batch: usize) -> Tensor {
-        self.pool(&self.depth_and_context(feat), plan, batch)
+    pub fn forward(&self, isa: Isa, feat: &Tensor, plan: &PoolPlan, batch: usize) -> Tensor {
+        self.pool(&self.depth_and_context(isa, feat), plan, batch)
     }
 
     /// The depth net with the softmax over its first `D` channels (the rest is the context).
-    pub fn depth_and_context(&self, feat: &Tensor) -> Tensor {
-        let mut x = self.depth_net.forward(feat, Epilogue::default());
+    pub fn depth_and_context(&self, isa: Isa, feat: &Tensor) -> Tensor {
+        let mut x = self.depth_net.forward(isa.kernels(), feat, Epilogue::default());
         softmax_depth(&mut x, self.depth_bins, self.out_channels);
         x
     }
@@ -378,7 +381,7 @@ pub enum StageBlock {
 impl StageBlock {
     pub fn forward(&self, isa: Isa, x: &Tensor) -> Tensor {
         match self {
-            StageBlock::Float(b) => b.forward(x),
+            StageBlock::Float(b) => b.forward(isa, x),
             StageBlock::Binary(b) => b.forward(isa, x),
             StageBlock::Module(m) => m.forward(isa, x),
         }
@@ -408,7 +411,7 @@ pub struct BevNeck {
 
 fn run_neck(isa: Isa, layers: &[NeckLayer], x: Tensor) -> Tensor {
     layers.iter().fold(x, |h, l| match l {
-        NeckLayer::Conv { conv, relu } => conv.forward(&h, Epilogue { residual: None, relu: *relu }),
+        NeckLayer::Conv { conv, relu } => conv.forward(isa.kernels(), &h, Epilogue { residual: None, relu: *relu }),
         NeckLayer::Module(m) => m.forward_owned(isa, h),
         NeckLayer::Upsample2 => ops::resize_bilinear(&h, 2 * h.h, 2 * h.w, true),
     })
@@ -448,7 +451,7 @@ impl OccHead {
     /// on blocks of BEV rows, so its wide hidden layer never exists for the whole grid.
     pub fn forward(&self, isa: Isa, x: &Tensor) -> Vec<f32> {
         let f = match &self.final_conv {
-            FinalConv::Float(c) => c.forward(x, Epilogue { residual: None, relu: true }),
+            FinalConv::Float(c) => c.forward(isa.kernels(), x, Epilogue { residual: None, relu: true }),
             FinalConv::Binary(m) => m.forward(isa, x),
         };
         let (b, dy, dx, c) = (f.n, f.h, f.w, f.c);
@@ -460,9 +463,9 @@ impl OccHead {
                 let rows = ROWS.min(dy - y0);
                 let start = (bi * dy + y0) * dx * c;
                 let block = Tensor::from_vec(1, rows, dx, c, f.data[start..start + rows * dx * c].to_vec());
-                let mut h = self.hidden.forward(&block, Epilogue::default());
+                let mut h = self.hidden.forward(isa.kernels(), &block, Epilogue::default());
                 ops::softplus_inplace(&mut h);
-                let o = self.out.forward(&h, Epilogue::default());
+                let o = self.out.forward(isa.kernels(), &h, Epilogue::default());
                 // NHWC (rows, Dx, K) → (B, Dx, Dy, K).
                 for y in 0..rows {
                     for xx in 0..dx {
@@ -509,11 +512,11 @@ impl Network {
         let (mut neck, mut lifted): (Option<Tensor>, Option<Tensor>) = (None, None);
         for i in 0..imgs.n {
             let img = Tensor::from_vec(1, imgs.h, imgs.w, imgs.c, imgs.data[i * per_image..(i + 1) * per_image].to_vec());
-            let feats = self.img_backbone.forward(&img);
+            let feats = self.img_backbone.forward(isa, &img);
             drop(img);
             let n = self.img_neck.forward(isa, &feats);
             drop(feats);
-            let l = self.view_transformer.depth_and_context(&n);
+            let l = self.view_transformer.depth_and_context(isa, &n);
             append(&mut neck, n);
             append(&mut lifted, l);
         }

@@ -8,6 +8,7 @@
 //! frame of a stream is its own previous frame, as the authors' pipeline does at a scene start.
 use crate::fconv::{Affine, Epilogue, FloatConv};
 use crate::geometry::{CameraGeometry, LssConfig, Mat4};
+use crate::kernels::table::Kernels;
 use crate::net::{pool_bev, softmax_depth, BevNeck, ImgNeck, OccHead, PoolPlan, ResNet, StageBlock};
 use crate::stereo::{self, StereoCalibration, StereoPlan};
 use crate::tensor::Tensor;
@@ -22,8 +23,8 @@ pub struct TwoLayer {
 }
 
 impl TwoLayer {
-    fn forward(&self, x: &Tensor) -> Tensor {
-        self.second.forward(&self.first.forward(x, Epilogue { residual: None, relu: true }), Epilogue::default())
+    fn forward(&self, k: &Kernels, x: &Tensor) -> Tensor {
+        self.second.forward(k, &self.first.forward(k, x, Epilogue { residual: None, relu: true }), Epilogue::default())
     }
 }
 
@@ -97,7 +98,8 @@ impl StereoDepthNet {
     /// `x` the image neck's output `(B·N, fH, fW, C)`, `mlp_input` `B·N × 27`, `cost_volume`
     /// `(B·N, 4fH, 4fW, D)`; returns `(B·N, fH, fW, D + context)` with the softmax over depth
     /// applied (what the pooling takes).
-    pub fn forward(&self, x: &Tensor, mlp_input: &[f32], cost_volume: &Tensor) -> Tensor {
+    pub fn forward(&self, isa: Isa, x: &Tensor, mlp_input: &[f32], cost_volume: &Tensor) -> Tensor {
+        let kern = isa.kernels();
         let cams = x.n;
         let k = self.camera_bn.scale.len();
         let m: Vec<f32> = mlp_input
@@ -105,23 +107,26 @@ impl StereoDepthNet {
             .flat_map(|r| r.iter().enumerate().map(|(i, &v)| v * self.camera_bn.scale[i] + self.camera_bn.shift[i]))
             .collect();
         let m = Tensor::from_vec(1, 1, cams, k, m);
-        let reduce = self.reduce_conv.forward(x, Epilogue { residual: None, relu: true });
-        let context =
-            self.context_conv.forward(&gated(&reduce, &self.context_se.forward(&self.context_mlp.forward(&m))), Epilogue::default());
-        let depth = gated(&reduce, &self.depth_se.forward(&self.depth_mlp.forward(&m)));
+        let reduce = self.reduce_conv.forward(kern, x, Epilogue { residual: None, relu: true });
+        let context = self.context_conv.forward(
+            kern,
+            &gated(&reduce, &self.context_se.forward(kern, &self.context_mlp.forward(kern, &m))),
+            Epilogue::default(),
+        );
+        let depth = gated(&reduce, &self.depth_se.forward(kern, &self.depth_mlp.forward(kern, &m)));
         drop(reduce);
-        let cv = self.cost_volume_net.iter().fold(cost_volume.clone(), |h, c| c.forward(&h, Epilogue::default()));
+        let cv = self.cost_volume_net.iter().fold(cost_volume.clone(), |h, c| c.forward(kern, &h, Epilogue::default()));
         let mut h = cat_channels(&[&depth, &cv]);
         for b in &self.blocks {
             let identity = match &b.downsample {
-                Some(d) => d.forward(&h, Epilogue::default()),
+                Some(d) => d.forward(kern, &h, Epilogue::default()),
                 None => h.clone(),
             };
-            let t = b.conv1.forward(&h, Epilogue { residual: None, relu: true });
-            h = b.conv2.forward(&t, Epilogue { residual: Some(&identity.data), relu: true });
+            let t = b.conv1.forward(kern, &h, Epilogue { residual: None, relu: true });
+            h = b.conv2.forward(kern, &t, Epilogue { residual: Some(&identity.data), relu: true });
         }
         let relu = Epilogue { residual: None, relu: true };
-        let mut branches: Vec<Tensor> = self.aspp.branches.iter().map(|c| c.forward(&h, relu)).collect();
+        let mut branches: Vec<Tensor> = self.aspp.branches.iter().map(|c| c.forward(kern, &h, relu)).collect();
         // Image pooling: the mean of each camera's map, conv + BN + ReLU, broadcast back.
         let (c, plane) = (h.c, h.h * h.w);
         let mut pooled = vec![0.0f32; cams * c];
@@ -135,7 +140,7 @@ impl StereoDepthNet {
                 *a /= plane as f32;
             }
         }
-        let g = self.aspp.pool_conv.forward(&Tensor::from_vec(1, 1, cams, c, pooled), relu);
+        let g = self.aspp.pool_conv.forward(kern, &Tensor::from_vec(1, 1, cams, c, pooled), relu);
         let gc = g.c;
         let mut broadcast = Tensor::zeros(cams, h.h, h.w, gc);
         broadcast.data.par_chunks_mut(plane * gc).enumerate().for_each(|(cam, img)| {
@@ -145,9 +150,9 @@ impl StereoDepthNet {
         });
         branches.push(broadcast);
         let refs: Vec<&Tensor> = branches.iter().collect();
-        let fused = self.aspp.conv1.forward(&cat_channels(&refs), relu);
+        let fused = self.aspp.conv1.forward(kern, &cat_channels(&refs), relu);
         drop(branches);
-        let logits = self.out.forward(&fused, Epilogue::default());
+        let logits = self.out.forward(kern, &fused, Epilogue::default());
         let mut out = cat_channels(&[&logits, &context]);
         softmax_depth(&mut out, self.depth_bins, self.context);
         out
@@ -253,10 +258,10 @@ impl StereoNetwork {
     }
 
     /// The stereo feature (stem + `layer1`) of every image `(B·N, H, W, 3)`, one at a time.
-    pub fn stereo_feature(&self, imgs: &Tensor) -> Tensor {
+    pub fn stereo_feature(&self, isa: Isa, imgs: &Tensor) -> Tensor {
         let mut out = None;
         for img in split_images(imgs) {
-            append(&mut out, self.img_backbone.forward_stages(&img, &[0]).remove(0));
+            append(&mut out, self.img_backbone.forward_stages(isa, &img, &[0]).remove(0));
         }
         out.expect("at least one image")
     }
@@ -266,7 +271,7 @@ impl StereoNetwork {
     pub fn image_features(&self, isa: Isa, imgs: &Tensor, prev_stereo: &Tensor, plan: &StereoPlan) -> Result<ImageFeatures, String> {
         let (mut stereo_feat, mut neck) = (None, None);
         for img in split_images(imgs) {
-            let mut feats = self.img_backbone.forward(&img);
+            let mut feats = self.img_backbone.forward(isa, &img);
             let s = feats.remove(0);
             append(&mut neck, self.img_neck.forward(isa, &feats));
             append(&mut stereo_feat, s);
@@ -281,7 +286,7 @@ impl StereoNetwork {
     /// A frame's features through the depth net, pooled into the key ego along `pool`, then
     /// `pre_process_net`.
     pub fn frame_bev(&self, isa: Isa, f: &ImageFeatures, key: &KeyFrame, pool: &PoolPlan, batch: usize) -> Result<FrameBev, String> {
-        let depth_net = self.depth_net.forward(&f.neck, &key.mlp_input, &f.cost_volume);
+        let depth_net = self.depth_net.forward(isa, &f.neck, &key.mlp_input, &f.cost_volume);
         let bev = pool_bev(&depth_net, pool, batch, self.depth_net.depth_bins, self.depth_net.context, self.lss.grid.size());
         let pre_process = run_stages(isa, &self.pre_process, &bev).pop().ok_or("pre_process_net has no stages")?;
         Ok(FrameBev { depth_net, bev, pre_process })
@@ -301,7 +306,7 @@ impl StereoNetwork {
     pub fn forward(&self, isa: Isa, imgs: [&Tensor; 3], geometry: [&CameraGeometry; 3]) -> Result<StereoOutput, String> {
         let key = self.key_frame(geometry[0])?;
         let batch = geometry[0].sensor2egos.len();
-        let reference = self.stereo_feature(imgs[2]);
+        let reference = self.stereo_feature(isa, imgs[2]);
         let prev = self.image_features(isa, imgs[1], &reference, &self.stereo_plan(geometry[1], geometry[2])?)?;
         let curr = self.image_features(isa, imgs[0], &prev.stereo_feat, &self.stereo_plan(geometry[0], geometry[1])?)?;
         let prev_bev = self.frame_bev(isa, &prev, &key, &self.pool_plan(geometry[1], &key)?, batch)?;
@@ -347,7 +352,7 @@ impl StereoStream {
             // The first frame is its own previous frame: its features against its own stereo
             // feature serve as both (computing them twice would give the same values).
             None => {
-                let own = net.stereo_feature(imgs);
+                let own = net.stereo_feature(isa, imgs);
                 let f = net.image_features(isa, imgs, &own, &net.stereo_plan(geometry, geometry)?)?;
                 (f.clone(), geometry.clone(), f)
             }

@@ -74,9 +74,9 @@ impl BdcUnit {
         drop(packed);
         for stage in &self.rest {
             if stage.conv.in_place() {
-                stage.conv.forward_in_place(&mut h);
+                stage.conv.forward_in_place(isa.kernels(), &mut h);
             } else {
-                h = stage.conv.forward(&h, Epilogue::default());
+                h = stage.conv.forward(isa.kernels(), &h, Epilogue::default());
             }
             let c = h.c;
             h.data.par_chunks_mut(c * 64).for_each(|rows| rows.chunks_exact_mut(c).for_each(|px| stage.rprelu.apply(px)));

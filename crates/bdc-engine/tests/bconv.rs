@@ -141,18 +141,33 @@ fn float_conv_matches_the_direct_reference() {
         let conv = FloatConv::from_oihw(&rng.vec(co * ci * k * k), Some(&bias), Some(&bn), co, ci, k, stride, pad);
         let (ho, wo) = conv.out_size(h, w);
         let residual = rng.vec(n * ho * wo * co);
-        for epi in [Epilogue::default(), Epilogue { residual: Some(&residual), relu: true }, Epilogue { residual: None, relu: true }] {
-            let want = conv.reference(&x, epi);
-            let got = conv.forward(&x, epi);
-            assert_eq!(got.shape(), want.shape());
-            let worst = got.data.iter().zip(&want.data).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
-            assert!(worst < 1e-4, "conv {n}×{h}×{w}×{ci} → {co} k{k} s{stride}: max diff {worst}");
-        }
-        // The in-place form of a channel-keeping 1×1 gives the same bits as `forward`.
-        if conv.in_place() {
-            let mut y = x.clone();
-            conv.forward_in_place(&mut y);
-            assert!(y == conv.forward(&x, Epilogue::default()), "in-place 1×1 {ci} → {co} differs");
+        // Every path's kernels (the table forces the float GEMM with the path), each within
+        // rounding of the direct reference and all bit-identical to one another.
+        let mut first: Option<(Isa, Vec<f32>)> = None;
+        for isa in Isa::available() {
+            let kern = isa.kernels();
+            for epi in [Epilogue::default(), Epilogue { residual: Some(&residual), relu: true }, Epilogue { residual: None, relu: true }] {
+                let want = conv.reference(&x, epi);
+                let got = conv.forward(kern, &x, epi);
+                assert_eq!(got.shape(), want.shape());
+                let worst = got.data.iter().zip(&want.data).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+                assert!(worst < 1e-4, "{isa} ({}): conv {n}×{h}×{w}×{ci} → {co} k{k} s{stride}: max diff {worst}", kern.sgemm.name());
+                if epi.relu && epi.residual.is_some() {
+                    match &first {
+                        None => first = Some((isa, got.data.clone())),
+                        Some((i0, d0)) => assert!(
+                            d0.iter().zip(&got.data).all(|(a, b)| a.to_bits() == b.to_bits()),
+                            "{isa} and {i0} give different bits for conv {ci} → {co} k{k}"
+                        ),
+                    }
+                }
+            }
+            // The in-place form of a channel-keeping 1×1 gives the same bits as `forward`.
+            if conv.in_place() {
+                let mut y = x.clone();
+                conv.forward_in_place(kern, &mut y);
+                assert!(y == conv.forward(kern, &x, Epilogue::default()), "{isa}: in-place 1×1 {ci} → {co} differs");
+            }
         }
     }
 }

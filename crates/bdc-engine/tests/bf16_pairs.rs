@@ -30,13 +30,34 @@ fn avx512_bf16_kernel_matches_its_reference_and_the_convs_stay_within_bf16_round
             let (panels, got_k2) = avx512bf16::pack_weights(&w, k, co);
             assert_eq!(got_k2, k2);
             let bias = rng.vec(co);
-            let mut want = vec![0.0f32; rows * co];
-            avx512bf16::reference(&a, lda, rows, k2, &panels, co, &bias, &mut want);
-            let mut got = vec![f32::NAN; rows * co];
-            // SAFETY: supported() checked above; the sizes are the documented ones.
-            unsafe { avx512bf16::gemm(&a, lda, rows, k2, &panels, co, &bias, &mut got) };
-            for (i, (g, w)) in got.iter().zip(&want).enumerate() {
-                assert_eq!(g.to_bits(), w.to_bits(), "rows {rows} k {k} co {co}: output {i}: {g} vs reference {w}");
+            let residual = rng.vec(rows * co);
+            for (with_residual, relu) in [(false, false), (true, true), (true, false), (false, true)] {
+                let g = avx512bf16::Bf16Gemm {
+                    a: &a,
+                    lda,
+                    rows,
+                    k2,
+                    panels: &panels,
+                    co,
+                    bias: &bias,
+                    residual: with_residual.then_some(&residual[..]),
+                    relu,
+                };
+                let mut want = vec![0.0f32; rows * co];
+                g.reference(&mut want);
+                // Every K block a kernel table uses, and one that splits the smallest K.
+                for kc2 in [1, 64, 128, 256] {
+                    let mut got = vec![f32::NAN; rows * co];
+                    // SAFETY: supported() checked above; the sizes are the documented ones.
+                    unsafe { g.run(kc2, bdc_engine::kernels::sgemm::as_uninit(&mut got)) };
+                    for (i, (g, w)) in got.iter().zip(&want).enumerate() {
+                        assert_eq!(
+                            g.to_bits(),
+                            w.to_bits(),
+                            "rows {rows} k {k} co {co} kc2 {kc2} residual {with_residual} relu {relu}: output {i}: {g} vs reference {w}"
+                        );
+                    }
+                }
             }
         }
     }

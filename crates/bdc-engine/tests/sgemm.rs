@@ -4,16 +4,12 @@
 //! tile tails), K off the block size, channel counts off the 32-wide panels, with and without
 //! the residual and the ReLU.
 mod common;
-use bdc_engine::kernels::sgemm::{pack, reference, unpack, Gemm, KC, NR};
+use bdc_engine::kernels::sgemm::{as_uninit, pack, reference, unpack, Gemm, KC, NR};
+use bdc_engine::kernels::table::SgemmKernel;
 use common::Rng;
 
-/// Whether `Gemm::run` takes an FMA kernel on this CPU (AVX-512, or AVX2 + FMA).
-fn has_fma() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    return std::arch::is_x86_feature_detected!("avx512f")
-        || (std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma"));
-    #[cfg(not(target_arch = "x86_64"))]
-    false
+fn bits(v: &[f32]) -> Vec<u32> {
+    v.iter().map(|v| v.to_bits()).collect()
 }
 
 #[test]
@@ -44,26 +40,19 @@ fn sgemm_kernels_match_the_reference_bit_for_bit() {
             let g = Gemm { a: &a, lda, rows, k, co, panels: &panels, bias: &bias, residual: with_residual.then_some(&residual[..]), relu };
             let mut want = vec![0.0f32; rows * co];
             reference(&g, &mut want);
-            // Garbage in C first: the kernels must write every output, never read one unset.
+            let what = format!("rows {rows} k {k} co {co} residual {with_residual} relu {relu}");
+            // Every kernel of the table, at every K block a table uses, bit for bit: each
+            // rounds as `fma` in k order (the portable one through `f32::mul_add`). Garbage
+            // in C first: the kernels must write every output, never read one unset.
             let mut got = vec![f32::NAN; rows * co];
             g.run(&mut got);
-            let what = format!("rows {rows} k {k} co {co} residual {with_residual} relu {relu}");
-            // Bit for bit where the kernels fuse multiply-adds (AVX2+FMA, AVX-512); a CPU
-            // without FMA rounds products separately and is checked against f64 below only.
-            if has_fma() {
-                assert_eq!(
-                    got.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
-                    want.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
-                    "{what}"
-                );
-            }
-            let mut portable = vec![f32::NAN; rows * co];
-            if g.run_portable_checked(&mut portable) {
-                assert_eq!(
-                    portable.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
-                    want.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
-                    "portable, {what}"
-                );
+            assert_eq!(bits(&got), bits(&want), "run, {what}");
+            for kernel in [SgemmKernel::Portable, SgemmKernel::Avx2Fma, SgemmKernel::Avx512] {
+                for kc in [64, 128, 192, KC] {
+                    let mut c = vec![f32::NAN; rows * co];
+                    g.run_with(kernel, kc, as_uninit(&mut c));
+                    assert_eq!(bits(&c), bits(&want), "{} kc {kc}, {what}", kernel.name());
+                }
             }
             // And near the f64 sum (the reference is not checking itself), the kernel too.
             for (g, w) in got.iter().zip(&want) {
@@ -120,7 +109,7 @@ fn dilated_float_convs_match_the_reference() {
         let residual = rng.vec(n * h * w * co);
         for epi in [Epilogue::default(), Epilogue { residual: Some(&residual), relu: true }] {
             let want = conv.reference(&x, epi);
-            let got = conv.forward(&x, epi);
+            let got = conv.forward(bdc_engine::Isa::best().kernels(), &x, epi);
             assert_eq!(got.shape(), want.shape());
             let worst = got.data.iter().zip(&want.data).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
             assert!(worst < 1e-4, "dilation {dil}, {h}×{w}×{ci} → {co}: max diff {worst}");

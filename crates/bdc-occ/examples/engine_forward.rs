@@ -53,11 +53,11 @@ fn main() -> anyhow::Result<()> {
             }
             println!("engine {isa}: {:.3} s, peak RSS {:.0} MiB", median(t), peak_rss_mib());
             let t0 = Instant::now();
-            let feats = engine.img_backbone.forward(&xe);
+            let feats = engine.img_backbone.forward(isa, &xe);
             let t1 = Instant::now();
             let neck = engine.img_neck.forward(isa, &feats);
             let t2 = Instant::now();
-            let bev = engine.view_transformer.forward(&neck, &plan, 1);
+            let bev = engine.view_transformer.forward(isa, &neck, &plan, 1);
             let t3 = Instant::now();
             let mut hh = bev.clone();
             let mut stages = Vec::new();

@@ -27,13 +27,13 @@ fn main() -> anyhow::Result<()> {
         (engine.pool_plan(g0, &key).map_err(|e| anyhow::anyhow!(e))?, engine.pool_plan(g1, &key).map_err(|e| anyhow::anyhow!(e))?);
     println!("plans (stereo + 2 pools): {:.0} ms", ms(t));
     let t = std::time::Instant::now();
-    let prev_stereo = engine.stereo_feature(&img);
+    let prev_stereo = engine.stereo_feature(isa, &img);
     println!("(stereo feature alone: {:.0} ms)", ms(t));
     let t = std::time::Instant::now();
     let mut feats = Vec::new();
     for image in 0..6 {
         let one = bdc_engine::Tensor::from_vec(1, h, w, 3, img.data[image * h * w * 3..(image + 1) * h * w * 3].to_vec());
-        feats.push(engine.img_backbone.forward(&one));
+        feats.push(engine.img_backbone.forward(isa, &one));
     }
     println!("ResNet, 6 images: {:.0} ms", ms(t));
     let t = std::time::Instant::now();

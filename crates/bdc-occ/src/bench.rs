@@ -120,7 +120,7 @@ pub fn run(opts: &BenchOptions) -> Result<Vec<Record>> {
         let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build()?;
         pool.install(|| -> Result<()> {
             let float_ms = time_ms(opts.min_seconds, || {
-                let _ = fconv.forward(&residual, Epilogue { residual: None, relu: true });
+                let _ = fconv.forward(Isa::current().kernels(), &residual, Epilogue { residual: None, relu: true });
             });
             let ort_ms = if opts.ort { Some(ort_conv_ms([1, 128, 100, 100, 128, 3, 1], threads, opts.min_seconds)?) } else { None };
             for isa in Isa::available() {
@@ -151,7 +151,7 @@ pub fn run(opts: &BenchOptions) -> Result<Vec<Record>> {
                     let conv = float_conv(&mut rng, c, co, k, s);
                     let x = Tensor::from_vec(1, h, w, c, rng.vec(h * w * c));
                     let ms = time_ms(opts.min_seconds, || {
-                        let _ = conv.forward(&x, Epilogue { residual: None, relu: true });
+                        let _ = conv.forward(Isa::current().kernels(), &x, Epilogue { residual: None, relu: true });
                     });
                     let o = ort_conv_ms([1, c, h, w, co, k, s], threads, opts.min_seconds)?;
                     records.push(Record {
@@ -315,10 +315,10 @@ pub fn run_peers(configs: &Path, threads: usize, min_seconds: f64) -> Result<Vec
     let ours = pool.install(|| -> Result<Vec<(&'static str, f64)>> {
         let resnet = time_ms(min_seconds, || {
             for c in &cams {
-                let _ = ef.img_backbone.forward(c);
+                let _ = ef.img_backbone.forward(isa, c);
             }
         });
-        let feats: Vec<Vec<Tensor>> = cams.iter().map(|c| ef.img_backbone.forward(c)).collect();
+        let feats: Vec<Vec<Tensor>> = cams.iter().map(|c| ef.img_backbone.forward(isa, c)).collect();
         let fpn = time_ms(min_seconds, || {
             for f in &feats {
                 let _ = ef.img_neck.forward(isa, f);

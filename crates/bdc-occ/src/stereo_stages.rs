@@ -138,7 +138,7 @@ pub fn stereo_stages(src: &crate::eval::ModelSource, data: &Path, split: &str, s
             let (mut forced, mut crossed, mut backbone_engine, mut backbone_graph) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
             for i in 0..6 {
                 let one = EngineTensor::from_vec(1, h, w, 3, imgs[f].data[i * plane..(i + 1) * plane].to_vec());
-                let engine_feats: Vec<EngineTensor> = engine.img_backbone.forward(&one).into_iter().skip(1).collect();
+                let engine_feats: Vec<EngineTensor> = engine.img_backbone.forward(isa, &one).into_iter().skip(1).collect();
                 let graph_feats: Vec<Tensor<4>> = gf.img_backbone.iter().map(|t| per_image(t, i)).collect();
                 for (e, gt) in engine_feats.iter().zip(&graph_feats) {
                     backbone_engine.extend(e.to_nchw());

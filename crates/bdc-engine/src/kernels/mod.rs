@@ -11,6 +11,7 @@ pub mod avx512;
 pub mod avx512bf16;
 pub mod scalar;
 pub mod sgemm;
+pub mod table;
 
 /// Geometry of one binary convolution over one image (NHWC, packed input).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -13,16 +13,19 @@
 //!   [`KC`], the partial sums parked in `C` between blocks.
 //!
 //! Every output is `fma(a_k, w_k, …fma(a_0, w_0, bias))` in k order, then `+ residual`, then
-//! the ReLU, on every path that has FMA: the AVX-512 kernel, the portable kernel built for
-//! AVX2 + FMA, and [`reference`] (`f32::mul_add`) give the same bits, which the tests assert.
-//! Only a CPU without FMA (the portable kernel's plain build) rounds products separately.
+//! the ReLU, on every kernel: the AVX-512 kernel, the portable kernel built for AVX2 + FMA, the
+//! portable kernel's plain build (`f32::mul_add`, exact on any CPU) and [`reference`] give the
+//! same bits, which the tests assert. Which kernel and K block a path runs is the kernel
+//! table's choice (`kernels::table`), made once per CPU.
+use super::table::SgemmKernel;
 #[cfg(target_arch = "x86_64")]
 use std::arch::x86_64::*;
 use std::mem::MaybeUninit;
 
 /// Output channels per weight panel.
 pub const NR: usize = 32;
-/// K per block: a `KC × 32` panel slice is 32 KiB, in L1 beside the A rows it meets.
+/// The largest K block a table uses (`kernels::table::Blocking`; Sapphire Rapids' 48 KiB L1d
+/// takes it: a `KC × 32` panel slice is 32 KiB, in L1 beside the A rows it meets).
 pub const KC: usize = 256;
 /// Rows per AVX-512 register tile.
 const MR: usize = 14;
@@ -92,7 +95,8 @@ impl Gemm<'_> {
         }
     }
 
-    /// Runs on the fastest kernel this CPU has (single-threaded; callers split the rows).
+    /// Runs on the kernel and K block of the table's best path for this CPU
+    /// (single-threaded; callers split the rows).
     pub fn run(&self, c: &mut [f32]) {
         self.run_uninit(as_uninit(c))
     }
@@ -101,46 +105,45 @@ impl Gemm<'_> {
     /// every `rows × co` output before any is read, so a conv's output needs no zeroing
     /// first (that memset was 15 % of a ResNet 1×1 expansion).
     pub fn run_uninit(&self, c: &mut [MaybeUninit<f32>]) {
-        self.check(c);
-        #[cfg(target_arch = "x86_64")]
-        {
-            if std::arch::is_x86_feature_detected!("avx512f") {
-                // SAFETY: AVX-512 F is present; the sizes were checked above.
-                return unsafe { self.run_avx512(c) };
-            }
-            if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-                // SAFETY: AVX2 and FMA are present.
-                return unsafe { self.run_portable_fma(c) };
-            }
-        }
-        self.run_portable::<false>(c)
+        let k = super::table::Kernels::for_isa(crate::Isa::best());
+        self.run_with(k.sgemm, k.blocking.f32_kc, c)
     }
 
-    /// The portable kernel with FMA everywhere (what AVX2 CPUs run); public for the tests.
-    pub fn run_portable_checked(&self, c: &mut [f32]) -> bool {
-        let c = as_uninit(c);
+    /// Runs `kernel` (the kernel table's choice for a path) with K blocks of `kc`. A kernel
+    /// this CPU cannot run is clamped to one it can (every kernel gives the same bits).
+    pub fn run_with(&self, kernel: SgemmKernel, kc: usize, c: &mut [MaybeUninit<f32>]) {
         self.check(c);
+        assert!(kc > 0, "sgemm: K block of 0");
         #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-            // SAFETY: as in `run`.
-            unsafe { self.run_portable_fma(c) };
-            return true;
+        {
+            if kernel == SgemmKernel::Avx512 && std::arch::is_x86_feature_detected!("avx512f") {
+                // SAFETY: AVX-512 F is present; the sizes were checked above.
+                return unsafe { self.run_avx512(kc, c) };
+            }
+            if kernel != SgemmKernel::Portable && std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+            {
+                // SAFETY: AVX2 and FMA are present.
+                return unsafe { self.run_portable_fma(kc, c) };
+            }
         }
-        false
+        self.run_portable(kc, c)
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn run_portable_fma(&self, c: &mut [MaybeUninit<f32>]) {
-        self.run_portable::<true>(c)
+    unsafe fn run_portable_fma(&self, kc: usize, c: &mut [MaybeUninit<f32>]) {
+        self.run_portable(kc, c)
     }
 
+    /// The portable loops: `f32::mul_add` per product, so the bits equal the FMA kernels' on
+    /// any CPU (built without FMA it is libm's exact `fmaf`, slow: the scalar path is a
+    /// reference-speed path on x86; ARM builds get NEON's fused multiply-add).
     #[inline(always)]
-    fn run_portable<const FMA: bool>(&self, c: &mut [MaybeUninit<f32>]) {
+    fn run_portable(&self, kc_block: usize, c: &mut [MaybeUninit<f32>]) {
         let (rows, k, co) = (self.rows, self.k, self.co);
-        for k0 in (0..k.max(1)).step_by(KC) {
-            let kc = KC.min(k - k0.min(k));
-            let (first, last) = (k0 == 0, k0 + KC >= k);
+        for k0 in (0..k.max(1)).step_by(kc_block) {
+            let kc = kc_block.min(k - k0.min(k));
+            let (first, last) = (k0 == 0, k0 + kc_block >= k);
             for panel in 0..co.div_ceil(NR) {
                 let o0 = panel * NR;
                 let n = NR.min(co - o0);
@@ -159,7 +162,7 @@ impl Gemm<'_> {
                         for (r, acc) in acc.iter_mut().enumerate().take(m) {
                             let av = self.a[(r0 + r) * self.lda + k0 + kk];
                             for (s, &wv) in acc.iter_mut().zip(w) {
-                                *s = if FMA { av.mul_add(wv, *s) } else { *s + av * wv };
+                                *s = av.mul_add(wv, *s);
                             }
                         }
                     }
@@ -181,13 +184,13 @@ impl Gemm<'_> {
     /// AVX-512 F; sizes checked by [`check`](Self::check).
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f")]
-    unsafe fn run_avx512(&self, c: &mut [MaybeUninit<f32>]) {
+    unsafe fn run_avx512(&self, kc_block: usize, c: &mut [MaybeUninit<f32>]) {
         let (rows, k, co) = (self.rows, self.k, self.co);
         let cp = c.as_mut_ptr() as *mut f32;
-        for k0 in (0..k.max(1)).step_by(KC) {
-            let kc = KC.min(k - k0.min(k));
+        for k0 in (0..k.max(1)).step_by(kc_block) {
+            let kc = kc_block.min(k - k0.min(k));
             let first = k0 == 0;
-            let last = k0 + KC >= k;
+            let last = k0 + kc_block >= k;
             for panel in 0..co.div_ceil(NR) {
                 let o0 = panel * NR;
                 let n = NR.min(co - o0);

@@ -32,6 +32,8 @@ pub fn check_bf16_convs() {
     use bdc_engine::fconv::{Affine, Epilogue, FloatConv};
     use bdc_engine::Tensor;
     let mut rng = Rng::new(11);
+    let kern = bdc_engine::Isa::best().kernels();
+    assert!(kern.bf16, "bf16 is set, so the best path must run it");
     for &(n, h, w, ci, co, k, stride, pad) in &[
         (1usize, 7usize, 9usize, 3usize, 8usize, 3usize, 1usize, 1usize),
         (2, 8, 5, 16, 20, 3, 2, 1),
@@ -41,6 +43,7 @@ pub fn check_bf16_convs() {
         (1, 20, 30, 64, 64, 3, 1, 1),
         (2, 33, 41, 40, 40, 1, 1, 0),
         (1, 5, 70, 96, 70, 3, 1, 1),
+        (1, 30, 17, 300, 45, 3, 1, 1),
     ] {
         let x = Tensor::from_vec(n, h, w, ci, rng.vec(n * h * w * ci));
         let bn = Affine { scale: rng.vec(co), shift: rng.vec(co) };
@@ -49,7 +52,7 @@ pub fn check_bf16_convs() {
         let residual = rng.vec(n * ho * wo * co);
         for epi in [Epilogue::default(), Epilogue { residual: Some(&residual), relu: true }] {
             let want = conv.reference(&x, epi);
-            let got = conv.forward(&x, epi);
+            let got = conv.forward(kern, &x, epi);
             assert_eq!(got.shape(), want.shape());
             // Two bf16 roundings per product (8 significant bits each): measured 1.6–2.8e-3 of
             // the largest output on these shapes.
@@ -60,8 +63,8 @@ pub fn check_bf16_convs() {
         }
         if conv.in_place() {
             let mut y = x.clone();
-            conv.forward_in_place(&mut y);
-            assert!(y == conv.forward(&x, Epilogue::default()));
+            conv.forward_in_place(kern, &mut y);
+            assert!(y == conv.forward(kern, &x, Epilogue::default()));
         }
     }
 }

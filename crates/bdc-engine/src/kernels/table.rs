@@ -1,0 +1,125 @@
+//! The kernel table (issue 24, item 1; tract-linalg's `Ops`, BLIS's per-microarchitecture
+//! configs): for each instruction-set path this CPU can run, which float GEMM, which bf16
+//! GEMM and which blocking the float convs use, filled once per process from CPUID
+//! ([`crate::cpu::Cpu`]) and looked up by the path, never re-detected per call.
+//!
+//! The path is the user's choice (`--isa`, `BDC_ENGINE_ISA`), and it now forces the float
+//! kernels too: `avx2` runs the AVX2 + FMA GEMM even on an AVX-512 CPU, so an `avx2` figure is
+//! what an AVX2-only CPU gets; `scalar` runs the portable GEMM without SIMD. Every f32 GEMM
+//! rounds as `fma(a_k, w_k, …)` in k order (the scalar one through `f32::mul_add`, which is
+//! exact on any CPU), so the f32 outputs of every path stay bit-identical.
+use crate::cpu::{Cpu, Uarch};
+use crate::isa::Isa;
+use std::sync::OnceLock;
+
+/// Which f32 GEMM kernel (`kernels::sgemm`) runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SgemmKernel {
+    /// Plain Rust, `f32::mul_add` per product (no SIMD intrinsics; what a CPU without AVX2
+    /// or an ARM build runs).
+    Portable,
+    /// The portable loops built for AVX2 + FMA (LLVM vectorises them to 8-wide FMAs).
+    Avx2Fma,
+    /// The 14 × 32 AVX-512 register tile with its `asm!` inner loop.
+    Avx512,
+}
+
+impl SgemmKernel {
+    pub fn name(self) -> &'static str {
+        match self {
+            SgemmKernel::Portable => "portable",
+            SgemmKernel::Avx2Fma => "avx2-fma",
+            SgemmKernel::Avx512 => "avx512",
+        }
+    }
+}
+
+/// Cache blocking of the float GEMMs, per microarchitecture.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Blocking {
+    /// K per block of the f32 GEMM: a `kc × 32` f32 weight-panel slice stays in L1d while
+    /// the row tiles stream past it.
+    pub f32_kc: usize,
+    /// K pairs per block of the AVX512-BF16 GEMM (a `kc2 × 32 × 2` bf16 slice, same bytes
+    /// per K pair as f32 per K).
+    pub bf16_kc2: usize,
+    /// Output pixels per GEMM task at most (a multiple of the 14-row register tile): one
+    /// task's im2col rows times a K block stay in L2.
+    pub tile_rows: usize,
+}
+
+impl Blocking {
+    /// The blocking for a CPU: measured values for the classes we ran on (Sapphire Rapids,
+    /// Zen 4), else derived from the L1d size (a weight slice of at most half of it; 32 KiB
+    /// L1d cores take 128, 48 KiB ones 192, none below 64 or above 256).
+    pub fn for_cpu(cpu: &Cpu) -> Blocking {
+        let from_l1 = |l1d: usize| {
+            let l1d = if l1d == 0 { 32 * 1024 } else { l1d };
+            // Bytes per K of one 32-channel f32 panel: 128.
+            ((l1d / 2 / 128) / 32 * 32).clamp(64, 256)
+        };
+        let kc = match cpu.uarch {
+            // Measured on the shared Sapphire Rapids VM (BENCHMARKS.md, issue 11): 256.
+            Uarch::SapphireRapids => 256,
+            _ => from_l1(cpu.l1d),
+        };
+        Blocking { f32_kc: kc, bf16_kc2: kc, tile_rows: 252 }
+    }
+}
+
+/// The kernels one path runs on this CPU.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Kernels {
+    /// The binary-conv, output-step and packing path (`bconv`, `output`, `bitpack`).
+    pub isa: Isa,
+    pub sgemm: SgemmKernel,
+    /// Whether this path can run the bf16 precision (it needs AVX-512 for the rounding and
+    /// AVX512-BF16 or AMX-BF16 for the products; which of the two is `fconv::Bf16Kernel`).
+    pub bf16: bool,
+    pub blocking: Blocking,
+    pub cpu: &'static Cpu,
+}
+
+impl Kernels {
+    /// The table row of `isa` (clamped to what the CPU has), built once per process.
+    pub fn for_isa(isa: Isa) -> &'static Kernels {
+        static TABLE: [OnceLock<Kernels>; 4] = [OnceLock::new(), OnceLock::new(), OnceLock::new(), OnceLock::new()];
+        let isa = Isa::clamp(isa);
+        let slot = match isa {
+            Isa::Scalar => 0,
+            Isa::Avx2 => 1,
+            Isa::Avx512 => 2,
+            Isa::Amx => 3,
+        };
+        TABLE[slot].get_or_init(|| Kernels::build(isa, Cpu::get()))
+    }
+
+    /// The row of the process's default path ([`Isa::current`]).
+    pub fn current() -> &'static Kernels {
+        Kernels::for_isa(Isa::current())
+    }
+
+    fn build(isa: Isa, cpu: &'static Cpu) -> Kernels {
+        let sgemm = match isa {
+            Isa::Scalar => SgemmKernel::Portable,
+            Isa::Avx2 => SgemmKernel::Avx2Fma,
+            Isa::Avx512 | Isa::Amx => SgemmKernel::Avx512,
+        };
+        let bf16 = isa.has_avx512() && crate::fconv::Precision::Bf16.supported();
+        Kernels { isa, sgemm, bf16, blocking: Blocking::for_cpu(cpu), cpu }
+    }
+
+    /// One line for logs and benchmark records.
+    pub fn describe(&self) -> String {
+        format!(
+            "{} path: f32 GEMM {}, bf16 {}, K block {} / {} pairs, tiles of {} pixels, on {}",
+            self.isa,
+            self.sgemm.name(),
+            if self.bf16 { crate::fconv::Bf16Kernel::current().name() } else { "unavailable" },
+            self.blocking.f32_kc,
+            self.blocking.bf16_kc2,
+            self.blocking.tile_rows,
+            self.cpu.describe()
+        )
+    }
+}
