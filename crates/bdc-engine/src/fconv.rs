@@ -85,17 +85,21 @@ impl Bf16Kernel {
         Ok(())
     }
 
+    /// The kernel set with [`set`](Self::set), else the best this CPU has (AMX-BF16, then
+    /// AVX512-BF16).
     pub fn current() -> Bf16Kernel {
-        if BF16_KERNEL.load(std::sync::atomic::Ordering::Relaxed) == Bf16Kernel::Avx512Bf16 as u8 {
-            Bf16Kernel::Avx512Bf16
-        } else {
-            Bf16Kernel::Amx
+        match BF16_KERNEL.load(std::sync::atomic::Ordering::Relaxed) {
+            k if k == Bf16Kernel::Avx512Bf16 as u8 => Bf16Kernel::Avx512Bf16,
+            k if k == Bf16Kernel::Amx as u8 => Bf16Kernel::Amx,
+            _ if Bf16Kernel::Amx.supported() => Bf16Kernel::Amx,
+            _ => Bf16Kernel::Avx512Bf16,
         }
     }
 }
 
 static BF16: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
-static BF16_KERNEL: std::sync::atomic::AtomicU8 = std::sync::atomic::AtomicU8::new(Bf16Kernel::Amx as u8);
+/// `u8::MAX` until [`Bf16Kernel::set`]: the best the CPU has.
+static BF16_KERNEL: std::sync::atomic::AtomicU8 = std::sync::atomic::AtomicU8::new(u8::MAX);
 
 impl Precision {
     pub fn parse(s: &str) -> Option<Precision> {

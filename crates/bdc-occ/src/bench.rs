@@ -26,6 +26,9 @@ pub struct Record {
     pub macs_per_cycle_per_core: Option<f64>,
     /// The float precision of our side (`f32`; binary layers are exact either way).
     pub precision: String,
+    /// The CPU the record was measured on (CPUID brand, microarchitecture, caches): a ratio
+    /// means nothing without it (issue 24).
+    pub cpu: String,
 }
 
 pub struct BenchOptions {
@@ -139,6 +142,7 @@ pub fn run(opts: &BenchOptions) -> Result<Vec<Record>> {
                         ratio: baseline_ms / ms,
                         macs_per_cycle_per_core: per_core,
                         precision: bdc_engine::fconv::Precision::current().name().into(),
+                        cpu: cpu(),
                     })
                 };
                 if let Some(o) = ort_ms {
@@ -164,6 +168,7 @@ pub fn run(opts: &BenchOptions) -> Result<Vec<Record>> {
                         ratio: o / ms,
                         macs_per_cycle_per_core: None,
                         precision: bdc_engine::fconv::Precision::current().name().into(),
+                        cpu: cpu(),
                     });
                 }
             }
@@ -178,14 +183,15 @@ pub fn table(records: &[Record]) -> String {
     let mut s = String::from("| name | isa | threads | ms | baseline | baseline ms | speed-up | binary MACs/cycle/core |\n|---|---|---:|---:|---|---:|---:|---:|\n");
     for r in records {
         s += &format!(
-            "| {} | {} | {} | {:.3} | {} | {:.3} | {:.2}× | {} |\n",
+            "| {} | {} | {} | {:.3} | {} | {} | {} | {} |\n",
             r.name,
             r.isa,
             r.threads,
             r.ms,
             r.baseline,
-            r.baseline_ms,
-            r.ratio,
+            // `--ours-only` records have no baseline: a dash, not NaN.
+            if r.baseline_ms.is_finite() { format!("{:.3}", r.baseline_ms) } else { "–".into() },
+            if r.ratio.is_finite() { format!("{:.2}×", r.ratio) } else { "–".into() },
             r.macs_per_cycle_per_core.map_or("".into(), |v| format!("{v:.0}"))
         );
     }
@@ -273,7 +279,13 @@ fn record(name: &str, isa: &str, threads: usize, ms: f64, baseline: &str, baseli
         ratio: baseline_ms / ms,
         macs_per_cycle_per_core: None,
         precision: bdc_engine::fconv::Precision::current().name().into(),
+        cpu: cpu(),
     }
+}
+
+/// [`Record::cpu`] of this machine.
+pub fn cpu() -> String {
+    bdc_engine::cpu::Cpu::get().describe()
 }
 
 /// One record of `scripts/bench_peers.py`.
@@ -290,7 +302,44 @@ struct PeerRecord {
 /// time for the same part in this run: the image backbone and neck of six cameras, the float
 /// FlashOcc BEV encoder + neck + head, BDC-T's binary one, and whole frames (the peers' parts
 /// summed; the LSS view transform, not an ONNX op, counts on our side only).
-pub fn run_peers(configs: &Path, threads: usize, min_seconds: f64) -> Result<Vec<Record>> {
+///
+/// `rounds` alternates the two sides (ours, the peers, ours, …) and keeps each part's fastest
+/// round on both sides: on a shared VM whose speed swings 2× over minutes, one round of each
+/// can put ours in a slow minute and the peers in a fast one (or the reverse). `ours_only`
+/// times our side alone (records against `none`), to compare two builds of ours.
+pub fn run_peers(configs: &Path, threads: usize, min_seconds: f64, isa: Isa, rounds: usize, ours_only: bool) -> Result<Vec<Record>> {
+    let mut ours: Vec<(&'static str, f64)> = Vec::new();
+    let mut peers: Vec<PeerRecord> = Vec::new();
+    for _ in 0..rounds.max(1) {
+        keep_fastest(&mut ours, our_parts(configs, threads, min_seconds, isa)?, |a, b| a.0 == b.0, |r| r.1);
+        if !ours_only {
+            keep_fastest(
+                &mut peers,
+                peer_parts(threads, min_seconds)?,
+                |a, b| (&a.name, &a.engine, &a.precision) == (&b.name, &b.engine, &b.precision),
+                |r| r.ms,
+            );
+        }
+    }
+    if ours_only {
+        return Ok(ours.into_iter().map(|(name, ms)| record(name, isa.name(), threads, ms, "none", f64::NAN)).collect());
+    }
+    Ok(pair_with_peers(&ours, &peers, isa, threads))
+}
+
+/// Merges a round into the fastest so far, record by record.
+fn keep_fastest<T>(best: &mut Vec<T>, round: Vec<T>, same: impl Fn(&T, &T) -> bool, ms: impl Fn(&T) -> f64) {
+    for r in round {
+        match best.iter_mut().find(|b| same(b, &r)) {
+            Some(b) if ms(&r) < ms(b) => *b = r,
+            Some(_) => {}
+            None => best.push(r),
+        }
+    }
+}
+
+/// One run of `scripts/bench_peers.py`.
+fn peer_parts(threads: usize, min_seconds: f64) -> Result<Vec<PeerRecord>> {
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../scripts/bench_peers.py");
     let o = std::process::Command::new("python3")
         .arg(&script)
@@ -300,9 +349,12 @@ pub fn run_peers(configs: &Path, threads: usize, min_seconds: f64) -> Result<Vec
     if !o.status.success() {
         anyhow::bail!("scripts/bench_peers.py failed: {}", String::from_utf8_lossy(&o.stderr));
     }
-    let peers: Vec<PeerRecord> = serde_json::from_slice(&o.stdout).context("scripts/bench_peers.py printed no JSON list")?;
+    serde_json::from_slice(&o.stdout).context("scripts/bench_peers.py printed no JSON list")
+}
+
+/// Our side of `bench --peers`: each part's time on `isa`'s kernels.
+fn our_parts(configs: &Path, threads: usize, min_seconds: f64, isa: Isa) -> Result<Vec<(&'static str, f64)>> {
     let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build()?;
-    let isa = Isa::current();
     let (_, flash) = random_net(&configs.join("flashocc-r50.toml"))?;
     let ef = crate::lower::network(&flash)?;
     let (_, bdct) = random_net(&configs.join("bdc-t.toml"))?;
@@ -312,7 +364,7 @@ pub fn run_peers(configs: &Path, threads: usize, min_seconds: f64) -> Result<Vec
     let cams: Vec<Tensor> = (0..6).map(|_| Tensor::from_vec(1, h, w, 3, rng.vec(h * w * 3))).collect();
     let geometry = rig(1, [h, w]);
     let xe = Tensor::from_vec(6, h, w, 3, cams.iter().flat_map(|c| c.data.iter().copied()).collect());
-    let ours = pool.install(|| -> Result<Vec<(&'static str, f64)>> {
+    pool.install(|| -> Result<Vec<(&'static str, f64)>> {
         let resnet = time_ms(min_seconds, || {
             for c in &cams {
                 let _ = ef.img_backbone.forward(isa, c);
@@ -348,10 +400,15 @@ pub fn run_peers(configs: &Path, threads: usize, min_seconds: f64) -> Result<Vec
             ("flashocc_network_6x256x704", flash_net),
             ("bdc_t_network_6x256x704", bdct_net),
         ])
-    })?;
+    })
+}
+
+/// Our parts against the peers' same parts (BDC-T's BEV part against FlashOcc's; whole frames
+/// against the peers' three parts summed).
+fn pair_with_peers(ours: &[(&'static str, f64)], peers: &[PeerRecord], isa: Isa, threads: usize) -> Vec<Record> {
     // Each (engine, precision) once, in the script's order.
     let mut engines: Vec<(String, String)> = Vec::new();
-    for p in &peers {
+    for p in peers {
         let e = (p.engine.clone(), p.precision.clone());
         if !engines.contains(&e) {
             engines.push(e);
@@ -360,7 +417,7 @@ pub fn run_peers(configs: &Path, threads: usize, min_seconds: f64) -> Result<Vec
     let peer_ms =
         |part: &str, e: &(String, String)| peers.iter().find(|p| p.name == part && p.engine == e.0 && p.precision == e.1).map(|p| p.ms);
     let mut out = Vec::new();
-    for (name, ms) in ours {
+    for &(name, ms) in ours {
         for e in &engines {
             // Our part against the same part; BDC-T's against FlashOcc's; whole frames against
             // the peers' backbone + neck + BEV parts summed.
@@ -386,15 +443,14 @@ pub fn run_peers(configs: &Path, threads: usize, min_seconds: f64) -> Result<Vec
             }
         }
     }
-    Ok(out)
+    out
 }
 
 /// `bench --full`: see the section comment. `configs` is the folder holding `bdc-t.toml` and
 /// `flashocc-r50.toml`.
-pub fn run_full(configs: &Path, threads: usize, min_seconds: f64, work: &Path) -> Result<Vec<Record>> {
+pub fn run_full(configs: &Path, threads: usize, min_seconds: f64, work: &Path, isa: Isa) -> Result<Vec<Record>> {
     let mut out = Vec::new();
     let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build()?;
-    let isa = Isa::current();
     // Built and lowered once: timed here, then saved for the peak-memory children.
     let (_, bdct) = random_net(&configs.join("bdc-t.toml"))?;
     let eb = crate::lower::network(&bdct)?;
@@ -476,6 +532,7 @@ pub fn run_full(configs: &Path, threads: usize, min_seconds: f64, work: &Path) -
         ratio: graph_mib / engine_mib,
         macs_per_cycle_per_core: None,
         precision: bdc_engine::fconv::Precision::current().name().into(),
+        cpu: cpu(),
     });
     let (mb, cb) = (std::fs::metadata(&model)?.len() as f64 / 1048576.0, std::fs::metadata(&ckpt)?.len() as f64 / 1048576.0);
     out.push(Record {
@@ -488,6 +545,7 @@ pub fn run_full(configs: &Path, threads: usize, min_seconds: f64, work: &Path) -
         ratio: cb / mb,
         macs_per_cycle_per_core: None,
         precision: bdc_engine::fconv::Precision::current().name().into(),
+        cpu: cpu(),
     });
     Ok(out)
 }

@@ -901,11 +901,35 @@ pub struct BenchArgs {
     /// products, f32 accumulation, on AMX-BF16, else AVX512-BF16; binary layers stay exact).
     #[arg(long, default_value = "f32")]
     pub precision: String,
+    /// Instruction-set path of our side in --full and --peers (scalar, avx2, avx512, amx; the
+    /// float GEMMs follow it, so `avx2` is what an AVX2-only CPU gets). Default: the best this
+    /// CPU has, or BDC_ENGINE_ISA.
+    #[arg(long)]
+    pub isa: Option<String>,
+    /// With --peers: rounds of ours-then-peers, each part's fastest round kept on both sides
+    /// (a shared machine's speed swings between minutes).
+    #[arg(long, default_value_t = 2)]
+    pub rounds: usize,
+    /// With --peers: time our side only (no peer engines; records against `none`), to compare
+    /// two builds of ours side by side.
+    #[arg(long)]
+    pub ours_only: bool,
 }
 
 impl BenchArgs {
     pub fn run(self) -> Result<()> {
         set_precision(&self.precision)?;
+        let isa = match &self.isa {
+            Some(s) => bdc_engine::Isa::require("--isa ", s).map_err(|e| anyhow!(e))?,
+            None => bdc_engine::Isa::current(),
+        };
+        if !(1..=20).contains(&self.rounds) {
+            bail!("--rounds {}: expected 1 to 20", self.rounds);
+        }
+        if bdc_engine::fconv::Precision::current() == bdc_engine::fconv::Precision::Bf16 && !isa.kernels().bf16 {
+            bail!("--precision bf16 --isa {isa}: the {isa} path has no bf16 GEMM (it needs AVX-512 with AVX512-BF16 or AMX-BF16)");
+        }
+        crate::warn_line!("CPU: {}\nkernels: {}", crate::bench::cpu(), isa.kernels().describe());
         for &t in &self.threads {
             check_threads("--threads", t)?;
         }
@@ -913,16 +937,16 @@ impl BenchArgs {
             bail!("--min-seconds {}: expected more than 0 and at most 600", self.min_seconds);
         }
         let opts = crate::bench::BenchOptions { threads: self.threads.clone(), ort: self.ort, min_seconds: self.min_seconds };
-        let mut records = crate::bench::run(&opts)?;
+        let mut records = if self.ours_only { Vec::new() } else { crate::bench::run(&opts)? };
         if self.full {
             let t = *self.threads.last().unwrap_or(&2);
             let work = std::env::temp_dir().join(format!("bdc-bench-{}", std::process::id()));
-            records.extend(crate::bench::run_full(&self.configs, t, self.min_seconds, &work)?);
+            records.extend(crate::bench::run_full(&self.configs, t, self.min_seconds, &work, isa)?);
             let _ = std::fs::remove_dir_all(&work);
         }
         if self.peers {
             let t = *self.threads.last().unwrap_or(&2);
-            records.extend(crate::bench::run_peers(&self.configs, t, self.min_seconds)?);
+            records.extend(crate::bench::run_peers(&self.configs, t, self.min_seconds, isa, self.rounds, self.ours_only)?);
         }
         if self.json {
             crate::say!("{}", serde_json::to_string_pretty(&records)?);

@@ -221,3 +221,29 @@ fn the_command_refuses_what_would_lose_data_or_crash() {
     std::fs::write(&typo, std::fs::read_to_string(&config).unwrap().replace("base_channels", "base_channel")).unwrap();
     refused(&["cost", "--config", p(&typo)], &["base_channel", "did you mean `base_channels`"]);
 }
+
+/// `bench`'s choices are checked before anything is timed: an unknown path or one this CPU
+/// lacks, a round count out of range, bf16 on a path without a bf16 GEMM; and `--ours-only`
+/// times our side of `--peers` (no peer engines needed) with the CPU named in every record.
+#[test]
+fn bench_checks_its_choices_and_names_the_cpu() {
+    refused(&["bench", "--isa", "avx9000"], &["--isa avx9000", "expected scalar, avx2, avx512 or amx"]);
+    refused(&["bench", "--peers", "--rounds", "0"], &["--rounds 0"]);
+    refused(&["bench", "--peers", "--rounds", "21"], &["--rounds 21"]);
+    if bdc_engine::fconv::Precision::Bf16.supported() && bdc_engine::Isa::Avx2.supported() {
+        refused(&["bench", "--precision", "bf16", "--isa", "avx2"], &["--isa avx2", "no bf16 GEMM"]);
+    } else if !bdc_engine::fconv::Precision::Bf16.supported() {
+        refused(&["bench", "--precision", "bf16"], &["--precision bf16"]);
+    }
+    let o = bdc(&["bench", "--threads", "1", "--min-seconds", "0.01", "--json"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let records: serde_json::Value = serde_json::from_slice(&o.stdout).expect("--json prints only JSON on stdout");
+    let cpu = bdc_engine::cpu::Cpu::get().describe();
+    let records = records.as_array().expect("a list of records");
+    assert!(!records.is_empty());
+    for r in records {
+        assert_eq!(r["cpu"].as_str(), Some(cpu.as_str()), "{r}");
+    }
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains(&format!("CPU: {cpu}")) && err.contains("kernels: "), "the header names the CPU and the kernels:\n{err}");
+}

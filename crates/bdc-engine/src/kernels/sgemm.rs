@@ -125,7 +125,21 @@ impl Gemm<'_> {
                 // SAFETY: AVX2 and FMA are present.
                 return unsafe { self.run_portable_fma(kc, c) };
             }
+            if std::arch::is_x86_feature_detected!("fma") {
+                // SAFETY: FMA is present.
+                return unsafe { self.run_portable_fma_only(kc, c) };
+            }
         }
+        self.run_portable(kc, c)
+    }
+
+    /// The portable loops with the `fma` instruction but not AVX2: what the scalar path runs
+    /// on an x86 CPU with FMA. Without the instruction every `mul_add` is a libm call (exact,
+    /// but a whole scalar-path network then took minutes), and an exact fused product is what
+    /// keeps every path's f32 bits identical.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "fma")]
+    unsafe fn run_portable_fma_only(&self, kc: usize, c: &mut [MaybeUninit<f32>]) {
         self.run_portable(kc, c)
     }
 

@@ -50,7 +50,7 @@ pub struct Blocking {
 
 impl Blocking {
     /// The blocking for a CPU: measured values for the classes we ran on (Sapphire Rapids,
-    /// Zen 4), else derived from the L1d size (a weight slice of at most half of it; 32 KiB
+    /// Zen 4: 256), else derived from the L1d size (a weight slice of at most half of it; 32 KiB
     /// L1d cores take 128, 48 KiB ones 192, none below 64 or above 256).
     pub fn for_cpu(cpu: &Cpu) -> Blocking {
         let from_l1 = |l1d: usize| {
@@ -59,8 +59,12 @@ impl Blocking {
             ((l1d / 2 / 128) / 32 * 32).clamp(64, 256)
         };
         let kc = match cpu.uarch {
-            // Measured on the shared Sapphire Rapids VM (BENCHMARKS.md, issue 11): 256.
-            Uarch::SapphireRapids => 256,
+            // Measured: on the shared Sapphire Rapids VM (BENCHMARKS.md, issue 11), and on the
+            // 2-core Zen 4 VM (issue 24: 256 against 128, side by side, twice: the BEV parts
+            // 2–4 % faster, ResNet-50 within the run-to-run spread). Zen 4's 32 KiB L1d then
+            // holds nothing but the 32 KiB weight slice; the A rows arrive by broadcast
+            // loads from L2, which its load pipes hide.
+            Uarch::SapphireRapids | Uarch::Zen4 => 256,
             _ => from_l1(cpu.l1d),
         };
         Blocking { f32_kc: kc, bf16_kc2: kc, tile_rows: 252 }
