@@ -5,8 +5,8 @@
 //!
 //! The path is the user's choice (`--isa`, `BDC_ENGINE_ISA`), and it now forces the float
 //! kernels too: `avx2` runs the AVX2 + FMA GEMM even on an AVX-512 CPU, so an `avx2` figure is
-//! what an AVX2-only CPU gets; `scalar` runs the portable GEMM without SIMD. Every f32 GEMM
-//! rounds as `fma(a_k, w_k, …)` in k order (the scalar one through `f32::mul_add`, which is
+//! what an AVX2-only CPU gets; `scalar` runs the portable GEMM (no SIMD intrinsics). Every
+//! f32 GEMM rounds as `fma(a_k, w_k, …)` in k order (the portable one through `f32::mul_add`,
 //! exact on any CPU), so the f32 outputs of every path stay bit-identical.
 use crate::cpu::{Cpu, Uarch};
 use crate::isa::Isa;
@@ -15,8 +15,9 @@ use std::sync::OnceLock;
 /// Which f32 GEMM kernel (`kernels::sgemm`) runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum SgemmKernel {
-    /// Plain Rust, `f32::mul_add` per product (no SIMD intrinsics; what a CPU without AVX2
-    /// or an ARM build runs).
+    /// Plain Rust, `f32::mul_add` per product, no SIMD intrinsics (what a CPU without AVX2
+    /// or an ARM build runs); on x86 built with the FMA instruction where the CPU has it, as
+    /// without it each product is a libm call.
     Portable,
     /// The portable loops built for AVX2 + FMA (LLVM vectorises them to 8-wide FMAs).
     Avx2Fma,
@@ -113,17 +114,17 @@ impl Kernels {
         Kernels { isa, sgemm, bf16, blocking: Blocking::for_cpu(cpu), cpu }
     }
 
-    /// One line for logs and benchmark records.
+    /// One line for logs and benchmark records (the CPU itself: [`Cpu::describe`]).
     pub fn describe(&self) -> String {
         format!(
-            "{} path: f32 GEMM {}, bf16 {}, K block {} / {} pairs, tiles of {} pixels, on {}",
+            "{} path: f32 GEMM {}, bf16 {}, K blocks of {} (f32) / {} pairs (bf16), tiles of up to {} pixels ({} blocking)",
             self.isa,
             self.sgemm.name(),
             if self.bf16 { crate::fconv::Bf16Kernel::current().name() } else { "unavailable" },
             self.blocking.f32_kc,
             self.blocking.bf16_kc2,
             self.blocking.tile_rows,
-            self.cpu.describe()
+            self.cpu.uarch.name()
         )
     }
 }
