@@ -43,7 +43,37 @@ fn with_shifts(net: BevDetOcc, device: &Device) -> BevDetOcc {
     use bdc_nn::state_dict::{collect, load, LoadMode};
     let mut sd = collect(&net);
     let mut state = 0x2545_f491_4f6c_dd1du64;
+    // Convs and linears: their weights (≥ 2 dims) and their 1-D biases.
+    let layers: std::collections::HashSet<String> = sd
+        .entries
+        .iter()
+        .filter(|(k, e)| k.ends_with(".weight") && e.shape.len() >= 2)
+        .map(|(k, _)| k.trim_end_matches(".weight").to_string())
+        .collect();
     for (k, e) in sd.entries.iter_mut() {
+        if k.ends_with(".bias") && e.shape.len() == 1 && layers.contains(k.trim_end_matches(".bias")) {
+            for v in e.values.iter_mut() {
+                state ^= state << 13;
+                state ^= state >> 7;
+                state ^= state << 17;
+                *v = ((state >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 0.2;
+            }
+            continue;
+        }
+        // Every weight matrix redrawn here too (uniform ±1/√fan-in, PyTorch's default
+        // bound), not left to the device's global generator: the other tests of this binary
+        // draw from that generator at the same time, so the network would differ from run to
+        // run, and an unlucky one chains sign ties (once 98.2 % of reactnet-t's labels).
+        if k.ends_with(".weight") && e.shape.len() >= 2 {
+            let bound = 1.0 / (e.shape[1..].iter().product::<usize>().max(1) as f32).sqrt();
+            for v in e.values.iter_mut() {
+                state ^= state << 13;
+                state ^= state >> 7;
+                state ^= state << 17;
+                *v = ((state >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 2.0 * bound;
+            }
+            continue;
+        }
         let shift = (k.ends_with(".bias") && e.shape.len() == 4) || k.ends_with(".b");
         if shift {
             for v in e.values.iter_mut() {
