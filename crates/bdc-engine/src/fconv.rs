@@ -260,7 +260,7 @@ impl FloatConv {
     pub fn forward(&self, k: &Kernels, x: &Tensor, epi: Epilogue) -> Tensor {
         assert_eq!(x.c, self.ci, "conv: input has {} channels, weights expect {}", x.c, self.ci);
         #[cfg(target_arch = "x86_64")]
-        if k.bf16 && Precision::current() == Precision::Bf16 {
+        if runs_bf16(k) {
             return self.forward_bf16(k, x, epi);
         }
         let (ho, wo) = self.out_size(x.h, x.w);
@@ -419,7 +419,7 @@ impl FloatConv {
     pub fn forward_in_place(&self, k: &Kernels, x: &mut Tensor) {
         assert!(self.in_place() && x.c == self.ci, "in-place conv needs a 1×1, stride-1, ci = co conv");
         #[cfg(target_arch = "x86_64")]
-        if k.bf16 && Precision::current() == Precision::Bf16 {
+        if runs_bf16(k) {
             *x = self.forward_bf16(k, x, Epilogue::default());
             return;
         }
@@ -470,6 +470,13 @@ impl FloatConv {
         }
         out
     }
+}
+
+/// Whether a conv on `k`'s kernels runs bf16: the process runs that precision and the path
+/// has a bf16 GEMM (else it runs f32).
+#[cfg(target_arch = "x86_64")]
+fn runs_bf16(k: &Kernels) -> bool {
+    k.bf16 && Precision::current() == Precision::Bf16
 }
 
 fn finish(dst: &mut [f32], residual: Option<&[f32]>, relu: bool) {

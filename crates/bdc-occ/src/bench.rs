@@ -133,16 +133,8 @@ pub fn run(opts: &BenchOptions) -> Result<Vec<Record>> {
                 let per_core = mhz.map(|f| macs / (ms * 1e-3) / (f * 1e6) / threads as f64);
                 let mut push = |baseline: &str, baseline_ms: f64| {
                     records.push(Record {
-                        name: "standard_layer".into(),
-                        isa: isa.name().into(),
-                        threads,
-                        ms,
-                        baseline: baseline.into(),
-                        baseline_ms,
-                        ratio: baseline_ms / ms,
                         macs_per_cycle_per_core: per_core,
-                        precision: bdc_engine::fconv::Precision::current().name().into(),
-                        cpu: cpu(),
+                        ..record("standard_layer", isa.name(), threads, ms, baseline, baseline_ms)
                     })
                 };
                 if let Some(o) = ort_ms {
@@ -158,18 +150,7 @@ pub fn run(opts: &BenchOptions) -> Result<Vec<Record>> {
                         let _ = conv.forward(Isa::current().kernels(), &x, Epilogue { residual: None, relu: true });
                     });
                     let o = ort_conv_ms([1, c, h, w, co, k, s], threads, opts.min_seconds)?;
-                    records.push(Record {
-                        name: format!("resnet50_conv_{c}x{h}x{w}_to_{co}_k{k}s{s}"),
-                        isa: "sgemm".into(),
-                        threads,
-                        ms,
-                        baseline: "onnxruntime".into(),
-                        baseline_ms: o,
-                        ratio: o / ms,
-                        macs_per_cycle_per_core: None,
-                        precision: bdc_engine::fconv::Precision::current().name().into(),
-                        cpu: cpu(),
-                    });
+                    records.push(record(&format!("resnet50_conv_{c}x{h}x{w}_to_{co}_k{k}s{s}"), "sgemm", threads, ms, "onnxruntime", o));
                 }
             }
             Ok(())
@@ -522,31 +503,9 @@ pub fn run_full(configs: &Path, threads: usize, min_seconds: f64, work: &Path, i
     };
     let engine_mib = child("engine", &model)?;
     let graph_mib = child("graph", &configs.join("bdc-t.toml"))?;
-    out.push(Record {
-        name: "bdc_t_network_peak_rss_mib".into(),
-        isa: isa.name().into(),
-        threads,
-        ms: engine_mib,
-        baseline: "training_graph_eval_peak_rss_mib".into(),
-        baseline_ms: graph_mib,
-        ratio: graph_mib / engine_mib,
-        macs_per_cycle_per_core: None,
-        precision: bdc_engine::fconv::Precision::current().name().into(),
-        cpu: cpu(),
-    });
+    out.push(record("bdc_t_network_peak_rss_mib", isa.name(), threads, engine_mib, "training_graph_eval_peak_rss_mib", graph_mib));
     let (mb, cb) = (std::fs::metadata(&model)?.len() as f64 / 1048576.0, std::fs::metadata(&ckpt)?.len() as f64 / 1048576.0);
-    out.push(Record {
-        name: "bdc_t_deploy_file_mib".into(),
-        isa: "-".into(),
-        threads,
-        ms: mb,
-        baseline: "float_checkpoint_mib".into(),
-        baseline_ms: cb,
-        ratio: cb / mb,
-        macs_per_cycle_per_core: None,
-        precision: bdc_engine::fconv::Precision::current().name().into(),
-        cpu: cpu(),
-    });
+    out.push(record("bdc_t_deploy_file_mib", "-", threads, mb, "float_checkpoint_mib", cb));
     Ok(out)
 }
 

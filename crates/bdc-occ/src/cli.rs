@@ -923,6 +923,9 @@ impl BenchArgs {
             Some(s) => bdc_engine::Isa::require("--isa ", s).map_err(|e| anyhow!(e))?,
             None => bdc_engine::Isa::current(),
         };
+        if self.ours_only && !self.peers {
+            bail!("--ours-only times our side of --peers: add --peers");
+        }
         if !(1..=20).contains(&self.rounds) {
             bail!("--rounds {}: expected 1 to 20", self.rounds);
         }

@@ -230,6 +230,7 @@ fn bench_checks_its_choices_and_names_the_cpu() {
     refused(&["bench", "--isa", "avx9000"], &["--isa avx9000", "expected scalar, avx2, avx512 or amx"]);
     refused(&["bench", "--peers", "--rounds", "0"], &["--rounds 0"]);
     refused(&["bench", "--peers", "--rounds", "21"], &["--rounds 21"]);
+    refused(&["bench", "--ours-only"], &["--ours-only", "--peers"]);
     if bdc_engine::fconv::Precision::Bf16.supported() && bdc_engine::Isa::Avx2.supported() {
         refused(&["bench", "--precision", "bf16", "--isa", "avx2"], &["--isa avx2", "no bf16 GEMM"]);
     } else if !bdc_engine::fconv::Precision::Bf16.supported() {

@@ -12,6 +12,7 @@
 //! Per pair the instruction adds the odd product, then the even one, each product exact in f32
 //! (8-bit significands) and each sum rounded to nearest even, denormals flushed; [`reference`]
 //! does the same, so the kernel and the reference agree bit for bit (the tests assert it).
+use super::sgemm::{lane_mask, Tile};
 use std::arch::x86_64::*;
 
 /// Output channels per weight panel.
@@ -89,7 +90,7 @@ impl Bf16Gemm<'_> {
                     b: self.panels.as_ptr().add((panel * k2 + j0) * NR * 2),
                     kc,
                     ldc: co,
-                    masks: [mask(n.min(16)), mask(n.saturating_sub(16))],
+                    masks: [lane_mask(n.min(16)), lane_mask(n.saturating_sub(16))],
                     bias: if j0 == 0 { Some(self.bias.as_ptr().add(o0)) } else { None },
                     residual: if last { self.residual.map(|r| r.as_ptr().add(o0)) } else { None },
                     relu: last && self.relu,
@@ -143,26 +144,10 @@ impl Bf16Gemm<'_> {
     }
 }
 
-/// What one panel × K-block pass shares across its row blocks (as `sgemm`'s).
-struct Tile {
-    b: *const u16,
-    kc: usize,
-    ldc: usize,
-    masks: [__mmask16; 2],
-    bias: Option<*const f32>,
-    residual: Option<*const f32>,
-    relu: bool,
-}
-
-#[inline(always)]
-fn mask(n: usize) -> __mmask16 {
-    ((1u32 << n) - 1) as __mmask16
-}
-
 /// `M × 32` outputs over `t.kc` K pairs; `lda2` is A's row stride in pairs.
 #[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
 #[inline]
-unsafe fn micro<const M: usize>(a: *const u32, lda2: usize, c: *mut f32, residual: Option<*const f32>, t: &Tile) {
+unsafe fn micro<const M: usize>(a: *const u32, lda2: usize, c: *mut f32, residual: Option<*const f32>, t: &Tile<u16>) {
     let [m0, m1] = t.masks;
     // Separate lo/hi arrays keep the accumulators in registers (see `sgemm::micro`).
     let mut lo = [_mm512_setzero_ps(); M];

@@ -98,19 +98,15 @@ impl Gemm<'_> {
     /// Runs on the kernel and K block of the table's best path for this CPU
     /// (single-threaded; callers split the rows).
     pub fn run(&self, c: &mut [f32]) {
-        self.run_uninit(as_uninit(c))
-    }
-
-    /// [`run`](Self::run) into memory that need not be initialised: the first K-block writes
-    /// every `rows × co` output before any is read, so a conv's output needs no zeroing
-    /// first (that memset was 15 % of a ResNet 1×1 expansion).
-    pub fn run_uninit(&self, c: &mut [MaybeUninit<f32>]) {
         let k = super::table::Kernels::for_isa(crate::Isa::best());
-        self.run_with(k.sgemm, k.blocking.f32_kc, c)
+        self.run_with(k.sgemm, k.blocking.f32_kc, as_uninit(c))
     }
 
     /// Runs `kernel` (the kernel table's choice for a path) with K blocks of `kc`. A kernel
-    /// this CPU cannot run is clamped to one it can (every kernel gives the same bits).
+    /// this CPU cannot run is clamped to one it can (every kernel gives the same bits). `c`
+    /// need not be initialised: the first K-block writes every `rows × co` output before any
+    /// is read, so a conv's output needs no zeroing first (that memset was 15 % of a ResNet
+    /// 1×1 expansion).
     pub fn run_with(&self, kernel: SgemmKernel, kc: usize, c: &mut [MaybeUninit<f32>]) {
         self.check(c);
         assert!(kc > 0, "sgemm: K block of 0");
@@ -150,8 +146,8 @@ impl Gemm<'_> {
     }
 
     /// The portable loops: `f32::mul_add` per product, so the bits equal the FMA kernels' on
-    /// any CPU (built without FMA it is libm's exact `fmaf`, slow: the scalar path is a
-    /// reference-speed path on x86; ARM builds get NEON's fused multiply-add).
+    /// any CPU (on an x86 CPU without the FMA instruction each is libm's exact, slow `fmaf`;
+    /// ARM builds get NEON's fused multiply-add).
     #[inline(always)]
     fn run_portable(&self, kc_block: usize, c: &mut [MaybeUninit<f32>]) {
         let (rows, k, co) = (self.rows, self.k, self.co);
@@ -270,23 +266,25 @@ fn epilogue(acc: &mut [f32], residual: Option<&[f32]>, relu: bool) {
     }
 }
 
-/// What one panel × K-block pass shares across its row blocks.
+/// What one panel × K-block pass shares across its row blocks; `W` is the weights' element
+/// (f32 here, bf16 pairs as `u16` in `avx512bf16`).
 #[cfg(target_arch = "x86_64")]
-struct Tile {
-    b: *const f32,
-    kc: usize,
-    ldc: usize,
-    masks: [__mmask16; 2],
+pub(super) struct Tile<W> {
+    pub(super) b: *const W,
+    pub(super) kc: usize,
+    pub(super) ldc: usize,
+    pub(super) masks: [__mmask16; 2],
     /// Start from the bias (first K-block) instead of the partial sums in C.
-    bias: Option<*const f32>,
+    pub(super) bias: Option<*const f32>,
     /// The residual's first column of this panel (last K-block only).
-    residual: Option<*const f32>,
-    relu: bool,
+    pub(super) residual: Option<*const f32>,
+    pub(super) relu: bool,
 }
 
+/// The lanes of the first `n` of a vector's 16 channels.
 #[cfg(target_arch = "x86_64")]
 #[inline(always)]
-fn lane_mask(n: usize) -> __mmask16 {
+pub(super) fn lane_mask(n: usize) -> __mmask16 {
     ((1u32 << n) - 1) as __mmask16
 }
 
@@ -298,7 +296,7 @@ fn lane_mask(n: usize) -> __mmask16 {
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 #[inline]
-unsafe fn micro<const M: usize>(a: *const f32, lda: usize, c: *mut f32, residual: Option<*const f32>, t: &Tile) {
+unsafe fn micro<const M: usize>(a: *const f32, lda: usize, c: *mut f32, residual: Option<*const f32>, t: &Tile<f32>) {
     let [m0, m1] = t.masks;
     let mut acc = [[_mm512_setzero_ps(); 2]; M];
     match t.bias {

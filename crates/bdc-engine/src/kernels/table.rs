@@ -86,22 +86,18 @@ pub struct Kernels {
 }
 
 impl Kernels {
-    /// The table row of `isa` (clamped to what the CPU has), built once per process.
+    /// The table row of `isa` (clamped to what the CPU has), built once per process. Called
+    /// per conv, so the lookup is an index and an atomic load: the clamp (a feature probe
+    /// and a list) runs once, when the row is built.
     pub fn for_isa(isa: Isa) -> &'static Kernels {
         static TABLE: [OnceLock<Kernels>; 4] = [OnceLock::new(), OnceLock::new(), OnceLock::new(), OnceLock::new()];
-        let isa = Isa::clamp(isa);
         let slot = match isa {
             Isa::Scalar => 0,
             Isa::Avx2 => 1,
             Isa::Avx512 => 2,
             Isa::Amx => 3,
         };
-        TABLE[slot].get_or_init(|| Kernels::build(isa, Cpu::get()))
-    }
-
-    /// The row of the process's default path ([`Isa::current`]).
-    pub fn current() -> &'static Kernels {
-        Kernels::for_isa(Isa::current())
+        TABLE[slot].get_or_init(|| Kernels::build(Isa::clamp(isa), Cpu::get()))
     }
 
     fn build(isa: Isa, cpu: &'static Cpu) -> Kernels {
