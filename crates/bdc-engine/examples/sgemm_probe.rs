@@ -1,6 +1,7 @@
 //! The f32 GEMM alone (one thread): GMAC/s of `kernels::sgemm` on ResNet-like shapes.
 //! `cargo run --release -p bdc-engine --example sgemm_probe`
 use bdc_engine::kernels::sgemm::{pack, Gemm};
+use bdc_engine::kernels::table::SgemmKernel;
 use std::time::Instant;
 
 fn main() {
@@ -23,15 +24,25 @@ fn main() {
             break;
         }
         let g = Gemm { a: &a, lda: k, rows, k, co, panels: &panels, bias: &bias, residual: None, relu: true };
-        g.run(&mut c);
-        let t = Instant::now();
-        let mut n = 0;
-        while t.elapsed().as_secs_f64() < 0.5 {
-            g.run(&mut c);
-            n += 1;
+        // The table's kernel for the path in use, beside the portable loops (the AVX2 path's
+        // kernel before its register tile): same bits, side by side.
+        let table = bdc_engine::Isa::current().kernels();
+        // `BDC_KC=…` tries another K block than the table's (to tune a new CPU class).
+        let kc: usize = std::env::var("BDC_KC").ok().and_then(|v| v.parse().ok()).unwrap_or(table.blocking.f32_kc);
+        let mut line = format!("rows {rows} k {k} co {co}:");
+        for kernel in [table.sgemm, SgemmKernel::Portable] {
+            let c = bdc_engine::kernels::sgemm::as_uninit(&mut c);
+            g.run_with(kernel, kc, c);
+            let t = Instant::now();
+            let mut n = 0;
+            while t.elapsed().as_secs_f64() < 0.5 {
+                g.run_with(kernel, kc, c);
+                n += 1;
+            }
+            let s = t.elapsed().as_secs_f64() / n as f64;
+            line += &format!(" {} {:.1} GMAC/s", kernel.name(), (rows * k * co) as f64 / s / 1e9);
         }
-        let s = t.elapsed().as_secs_f64() / n as f64;
-        println!("rows {rows} k {k} co {co}: {:.1} GMAC/s", (rows * k * co) as f64 / s / 1e9);
+        println!("{line}");
     }
     let shapes = [
         (3usize, 256usize, 704usize, 64usize, 7usize, 2usize),

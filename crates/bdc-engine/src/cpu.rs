@@ -18,6 +18,10 @@ pub enum Vendor {
 /// gets [`Uarch::Other`], whose blocking is derived from its cache sizes alone.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Uarch {
+    /// AMD family 0x17, models 0x30–0x3F, 0x47, 0x60–0x7F, 0x84, 0x90–0xAF (Rome, Renoir,
+    /// Matisse, Lucienne, Van Gogh, Mendocino): AVX2 only, two 256-bit FMA pipes, 32 KiB L1d,
+    /// 512 KiB L2.
+    Zen2,
     /// AMD family 0x19, models 0x00–0x0F and 0x20–0x5F: AVX2 only, 32 KiB L1d.
     Zen3,
     /// AMD family 0x19, models 0x10–0x1F, 0x60–0x7F, 0xA0–0xAF: AVX-512 on 256-bit units
@@ -35,6 +39,7 @@ pub enum Uarch {
 impl Uarch {
     pub fn name(self) -> &'static str {
         match self {
+            Uarch::Zen2 => "zen2",
             Uarch::Zen3 => "zen3",
             Uarch::Zen4 => "zen4",
             Uarch::Zen5 => "zen5",
@@ -47,6 +52,10 @@ impl Uarch {
     /// From CPUID's vendor and display family / model.
     pub fn classify(vendor: Vendor, family: u32, model: u32) -> Uarch {
         match (vendor, family) {
+            (Vendor::Amd, 0x17) => match model {
+                0x30..=0x3F | 0x47 | 0x60..=0x7F | 0x84 | 0x90..=0xAF => Uarch::Zen2,
+                _ => Uarch::Other,
+            },
             (Vendor::Amd, 0x19) => match model {
                 0x10..=0x1F | 0x60..=0x7F | 0xA0..=0xAF => Uarch::Zen4,
                 _ => Uarch::Zen3,

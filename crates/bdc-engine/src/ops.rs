@@ -217,23 +217,94 @@ pub fn add_scaled_into(mut x: Tensor, y: &Tensor, scale: f32) -> Tensor {
     x
 }
 
-/// PyTorch `Softplus(β = 1, threshold = 20)`.
+/// PyTorch `Softplus(β = 1, threshold = 20)`. Every CPU computes the same bits: the AVX-512
+/// kernel (`kernels::avx512::softplus`) and, elsewhere, [`softplus_scalar`], which performs
+/// the same IEEE operations in the same order (built for AVX2 + FMA where the CPU has them, so
+/// LLVM vectorises it: libm's `expf` + `log1pf` were 5 % of a Zen 2 frame).
 pub fn softplus_inplace(x: &mut Tensor) {
     #[cfg(target_arch = "x86_64")]
-    if crate::Isa::Avx512.supported() {
-        // SAFETY: AVX-512 F is present (checked above).
-        x.data.par_chunks_mut(4096).for_each(|c| unsafe { crate::kernels::avx512::softplus(c) });
-        return;
+    {
+        if crate::Isa::Avx512.supported() {
+            // SAFETY: AVX-512 F is present (checked above).
+            x.data.par_chunks_mut(4096).for_each(|c| unsafe { crate::kernels::avx512::softplus(c) });
+            return;
+        }
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+            // SAFETY: AVX2 and FMA are present (checked above).
+            x.data.par_chunks_mut(4096).for_each(|c| unsafe { softplus_avx2(c) });
+            return;
+        }
     }
     x.data.par_iter_mut().for_each(|v| *v = softplus_scalar(*v));
 }
 
-/// `ln(1 + eˣ)`, passing `x > 20` through (PyTorch's `threshold`).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn softplus_avx2(v: &mut [f32]) {
+    for x in v {
+        *x = softplus_scalar(*x);
+    }
+}
+
+/// `ln(1 + eˣ)`, passing `x > 20` through (PyTorch's `threshold`), by the AVX-512 kernel's
+/// steps one lane at a time (its doc gives the method): `fmadd` as `mul_add`, `roundscale` as
+/// `round_ties_even`, `scalef` as a multiply by an exact power of two, `getexp` / `getmant`
+/// from the bits. A few ulp from f64 (`tests/ops.rs` bounds it and, on an AVX-512 CPU,
+/// asserts the same bits as the kernel).
+#[inline(always)]
 pub fn softplus_scalar(x: f32) -> f32 {
-    if x <= 20.0 {
-        x.exp().ln_1p()
-    } else {
+    const EP: [f32; 6] = [1.987_569_1e-4, 1.398_199_9e-3, 8.333_452e-3, 4.166_579_6e-2, 1.666_666_5e-1, 0.5];
+    const LP: [f32; 9] = [
+        7.037_683_6e-2,
+        -1.151_461e-1,
+        1.167_699_9e-1,
+        -1.242_014_1e-1,
+        1.424_932_3e-1,
+        -1.666_805_8e-1,
+        2.000_071_5e-1,
+        -2.499_999_4e-1,
+        3.333_333e-1,
+    ];
+    let (ln2_hi, ln2_lo) = (0.693_359_4f32, -2.121_944_4e-4f32);
+    // As `vmaxps(x, −88)`: a NaN gives −88 there too. The upper clamp only keeps the power of
+    // two below in range for lanes the threshold passes through anyway (x > 20).
+    let xc = if x > -88.0 { x } else { -88.0 }.min(21.0);
+    let n = (xc * std::f32::consts::LOG2_E).round_ties_even();
+    let r = (xc - n * ln2_hi) - n * ln2_lo;
+    let mut p = EP[0];
+    for &k in &EP[1..] {
+        p = p.mul_add(r, k);
+    }
+    let r2 = r * r;
+    let a = p.mul_add(r2, r) + 1.0;
+    // `scalef(a, n)`: one rounding of a·2ⁿ. n ≥ −127 here; 2⁻¹²⁷ is not a normal f32, so that
+    // case halves `a` first (exact: `a` is normal) and scales by 2⁻¹²⁶.
+    let (a, n) = if n < -126.0 { (a * 0.5, n + 1.0) } else { (a, n) };
+    let e = a * f32::from_bits(((n as i32 + 127) as u32) << 23);
+    let u = 1.0 + e;
+    // u ≥ 1 is normal: getexp is its unbiased exponent, getmant its significand in [1, 2).
+    let bits = u.to_bits();
+    let mut k = ((bits >> 23) as i32 - 127) as f32;
+    let mut m = f32::from_bits((bits & 0x007F_FFFF) | 0x3F80_0000);
+    if m > std::f32::consts::SQRT_2 {
+        m *= 0.5;
+        k += 1.0;
+    }
+    let z = m - 1.0;
+    let mut q = LP[0];
+    for &c in &LP[1..] {
+        q = q.mul_add(z, c);
+    }
+    let z2 = z * z;
+    let mut y = (q * z2) * z;
+    y = k.mul_add(ln2_lo, y);
+    y = (-0.5f32).mul_add(z2, y);
+    let mut l = k.mul_add(ln2_hi, z + y);
+    l += (e - (u - 1.0)) / u;
+    if x > 20.0 {
         x
+    } else {
+        l
     }
 }
 

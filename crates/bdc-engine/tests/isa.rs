@@ -81,6 +81,9 @@ fn microarchitectures_and_their_blocking() {
     use bdc_engine::cpu::{Cpu, Uarch, Vendor};
     use bdc_engine::kernels::table::Blocking;
     for (vendor, family, model, want) in [
+        (Vendor::Amd, 0x17, 0x31, Uarch::Zen2),
+        (Vendor::Amd, 0x17, 0x71, Uarch::Zen2),
+        (Vendor::Amd, 0x17, 0x01, Uarch::Other),
         (Vendor::Amd, 0x19, 0x11, Uarch::Zen4),
         (Vendor::Amd, 0x19, 0x61, Uarch::Zen4),
         (Vendor::Amd, 0x19, 0x01, Uarch::Zen3),

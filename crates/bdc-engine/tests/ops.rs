@@ -1,4 +1,5 @@
-//! Elementwise ops against f64: the vectorised softplus of the head's MLP.
+//! Elementwise ops against f64: the vectorised softplus of the head's MLP, the same bits on
+//! every CPU.
 mod common;
 use bdc_engine::{ops, Tensor};
 use common::Rng;
@@ -16,5 +17,23 @@ fn softplus_matches_f64_to_a_few_ulp() {
         let want = if x > 20.0 { x as f64 } else { (x as f64).exp().ln_1p() };
         let err = (y as f64 - want).abs();
         assert!(err <= 4.0 * f32::EPSILON as f64 * want.abs() + 1e-30, "softplus({x}) = {y}, f64 gives {want} (error {err:e})");
+    }
+}
+
+/// The kernel this CPU runs (AVX-512, or the portable steps built for AVX2 + FMA) gives the
+/// bits of the plain portable function, so an AVX2-only CPU's head equals an AVX-512 one's.
+#[test]
+fn softplus_is_the_same_bits_on_every_path() {
+    let mut rng = Rng::new(11);
+    let mut xs: Vec<f32> = (-2000..=600).map(|i| i as f32 * 0.05).collect();
+    // Odd length: the AVX-512 kernel's tail lanes too.
+    xs.extend((0..5003).map(|_| rng.f32() * 60.0 - 30.0));
+    xs.extend([-87.9, -88.0, -88.1, -126.9, 20.0, 20.000002, f32::NAN, f32::INFINITY, f32::NEG_INFINITY]);
+    let n = xs.len();
+    let mut t = Tensor::from_vec(1, 1, 1, n, xs.clone());
+    ops::softplus_inplace(&mut t);
+    for (&x, &y) in xs.iter().zip(&t.data) {
+        let want = ops::softplus_scalar(x);
+        assert_eq!(y.to_bits(), want.to_bits(), "softplus({x}): this CPU's kernel gives {y}, the portable steps {want}");
     }
 }

@@ -239,9 +239,8 @@ pub unsafe fn softplus(v: &mut [f32]) {
         l = _mm512_add_ps(l, _mm512_div_ps(_mm512_sub_ps(e, _mm512_sub_ps(u, one)), u));
         _mm512_storeu_ps(c.as_mut_ptr(), _mm512_mask_blend_ps(keep, l, x));
     }
+    // The tail by the same steps one lane at a time (same bits as the vector lanes).
     for x in chunks.into_remainder() {
-        if *x <= 20.0 {
-            *x = x.exp().ln_1p();
-        }
+        *x = crate::ops::softplus_scalar(*x);
     }
 }

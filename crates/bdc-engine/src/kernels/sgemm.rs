@@ -29,6 +29,8 @@ pub const NR: usize = 32;
 pub const KC: usize = 256;
 /// Rows per AVX-512 register tile.
 const MR: usize = 14;
+/// Rows per AVX2 register tile.
+const MR_AVX2: usize = 6;
 /// Rows per portable register tile.
 const MR_PORTABLE: usize = 4;
 
@@ -118,8 +120,8 @@ impl Gemm<'_> {
             }
             if kernel != SgemmKernel::Portable && std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
             {
-                // SAFETY: AVX2 and FMA are present.
-                return unsafe { self.run_portable_fma(kc, c) };
+                // SAFETY: AVX2 and FMA are present; the sizes were checked above.
+                return unsafe { self.run_avx2(kc, c) };
             }
             if std::arch::is_x86_feature_detected!("fma") {
                 // SAFETY: FMA is present.
@@ -139,10 +141,62 @@ impl Gemm<'_> {
         self.run_portable(kc, c)
     }
 
+    /// The AVX2 + FMA kernel: each 32-channel panel as two 16-channel halves, 6 rows × 16
+    /// channels per register tile (12 accumulators, two weight vectors, two broadcasts: all 16
+    /// ymm registers, BLIS's Haswell shape), both halves of a row block in turn so that its A
+    /// rows are read from L1 the second time. LLVM's vectorisation of the portable loops (a 4 ×
+    /// 32 tile: 16 accumulators and no register left for the weights) ran at about half of
+    /// this kernel's rate on Zen 2.
+    ///
+    /// # Safety
+    /// AVX2 and FMA; sizes checked by [`check`](Self::check).
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn run_portable_fma(&self, kc: usize, c: &mut [MaybeUninit<f32>]) {
-        self.run_portable(kc, c)
+    unsafe fn run_avx2(&self, kc_block: usize, c: &mut [MaybeUninit<f32>]) {
+        let (rows, k, co) = (self.rows, self.k, self.co);
+        let cp = c.as_mut_ptr() as *mut f32;
+        for k0 in (0..k.max(1)).step_by(kc_block) {
+            let kc = kc_block.min(k - k0.min(k));
+            let first = k0 == 0;
+            let last = k0 + kc_block >= k;
+            for panel in 0..co.div_ceil(NR) {
+                let o0 = panel * NR;
+                let n = NR.min(co - o0);
+                let b = self.panels.as_ptr().add((panel * k + k0) * NR);
+                let half = |h: usize| {
+                    let nh = n.saturating_sub(h * 16).min(16);
+                    Tile8 {
+                        b: b.add(h * 16),
+                        kc,
+                        ldc: co,
+                        masks: if nh == 16 { None } else { Some([lane_mask8(nh.min(8)), lane_mask8(nh.saturating_sub(8))]) },
+                        bias: if first { Some(self.bias.as_ptr().wrapping_add(o0 + h * 16)) } else { None },
+                        relu: last && self.relu,
+                    }
+                };
+                let halves = [half(0), half(1)];
+                let halves = &halves[..n.div_ceil(16)];
+                let mut r0 = 0;
+                while r0 < rows {
+                    let m = MR_AVX2.min(rows - r0);
+                    let a = self.a.as_ptr().add(r0 * self.lda + k0);
+                    for (h, t) in halves.iter().enumerate() {
+                        let col = r0 * co + o0 + h * 16;
+                        let cr = cp.add(col);
+                        let res = if last { self.residual.map(|r| r.as_ptr().add(col)) } else { None };
+                        match m {
+                            6 => micro_avx2::<6>(a, self.lda, cr, res, t),
+                            5 => micro_avx2::<5>(a, self.lda, cr, res, t),
+                            4 => micro_avx2::<4>(a, self.lda, cr, res, t),
+                            3 => micro_avx2::<3>(a, self.lda, cr, res, t),
+                            2 => micro_avx2::<2>(a, self.lda, cr, res, t),
+                            _ => micro_avx2::<1>(a, self.lda, cr, res, t),
+                        }
+                    }
+                    r0 += m;
+                }
+            }
+        }
     }
 
     /// The portable loops: `f32::mul_add` per product, so the bits equal the FMA kernels' on
@@ -365,6 +419,178 @@ unsafe fn micro<const M: usize>(a: *const f32, lda: usize, c: *mut f32, residual
 unsafe fn inner14(a: *const f32, lda: usize, b: *const f32, kc: usize, acc: &mut [[__m512; 2]; 14]) {
     debug_assert!(kc >= 1);
     super::inner14_asm!("vfmadd231ps", a, lda * 4, b, kc, acc);
+}
+
+/// One 16-channel half of a panel × K-block pass of the AVX2 kernel.
+#[cfg(target_arch = "x86_64")]
+struct Tile8 {
+    /// The half's first weight column (K steps `NR` floats apart).
+    b: *const f32,
+    kc: usize,
+    ldc: usize,
+    /// `None` for all 16 channels (plain loads and stores); the lanes of each 8-channel
+    /// vector otherwise (masked moves are microcoded on AMD cores, so only a ragged last
+    /// panel pays for them).
+    masks: Option<[__m256i; 2]>,
+    bias: Option<*const f32>,
+    relu: bool,
+}
+
+/// The lanes of the first `n` of a ymm vector's 8 channels, as `vmaskmovps` reads them.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+unsafe fn lane_mask8(n: usize) -> __m256i {
+    let lanes = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+    _mm256_cmpgt_epi32(_mm256_set1_epi32(n as i32), lanes)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+unsafe fn load16(p: *const f32, masks: Option<[__m256i; 2]>) -> [__m256; 2] {
+    match masks {
+        None => [_mm256_loadu_ps(p), _mm256_loadu_ps(p.add(8))],
+        Some([m0, m1]) => [_mm256_maskload_ps(p, m0), _mm256_maskload_ps(p.add(8), m1)],
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+unsafe fn store16(p: *mut f32, masks: Option<[__m256i; 2]>, v: [__m256; 2]) {
+    match masks {
+        None => {
+            _mm256_storeu_ps(p, v[0]);
+            _mm256_storeu_ps(p.add(8), v[1]);
+        }
+        Some([m0, m1]) => {
+            _mm256_maskstore_ps(p, m0, v[0]);
+            _mm256_maskstore_ps(p.add(8), m1, v[1]);
+        }
+    }
+}
+
+/// `M × 16` outputs over one K-block (AVX2 + FMA).
+///
+/// # Safety
+/// AVX2 + FMA; `a` has `M` rows of `kc` at stride `lda`, `c` (and `residual`) `M` rows at
+/// stride `ldc` with the (masked) 16 columns in bounds; `t.b` has `kc` rows of 16 at stride `NR`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn micro_avx2<const M: usize>(a: *const f32, lda: usize, c: *mut f32, residual: Option<*const f32>, t: &Tile8) {
+    let mut acc = [[_mm256_setzero_ps(); 2]; M];
+    match t.bias {
+        Some(bias) => {
+            let b = load16(bias, t.masks);
+            for row in acc.iter_mut() {
+                *row = b;
+            }
+        }
+        None => {
+            for (r, row) in acc.iter_mut().enumerate() {
+                *row = load16(c.add(r * t.ldc), t.masks);
+            }
+        }
+    }
+    if M == 6 {
+        // SAFETY: M is 6, so this is the same array.
+        inner6_avx2(a, lda, t.b, t.kc, &mut *(acc.as_mut_ptr() as *mut [[__m256; 2]; 6]));
+    } else {
+        let mut lo = [_mm256_setzero_ps(); M];
+        let mut hi = [_mm256_setzero_ps(); M];
+        for r in 0..M {
+            (lo[r], hi[r]) = (acc[r][0], acc[r][1]);
+        }
+        for kk in 0..t.kc {
+            let (w0, w1) = (_mm256_loadu_ps(t.b.add(kk * NR)), _mm256_loadu_ps(t.b.add(kk * NR + 8)));
+            for r in 0..M {
+                let av = _mm256_broadcast_ss(&*a.add(r * lda + kk));
+                lo[r] = _mm256_fmadd_ps(av, w0, lo[r]);
+                hi[r] = _mm256_fmadd_ps(av, w1, hi[r]);
+            }
+        }
+        for r in 0..M {
+            acc[r] = [lo[r], hi[r]];
+        }
+    }
+    let zero = _mm256_setzero_ps();
+    for (r, row) in acc.iter_mut().enumerate() {
+        if let Some(res) = residual {
+            let x = load16(res.add(r * t.ldc), t.masks);
+            row[0] = _mm256_add_ps(row[0], x[0]);
+            row[1] = _mm256_add_ps(row[1], x[1]);
+        }
+        if t.relu {
+            row[0] = _mm256_max_ps(row[0], zero);
+            row[1] = _mm256_max_ps(row[1], zero);
+        }
+        store16(c.add(r * t.ldc), t.masks, *row);
+    }
+}
+
+/// The 6-row × 16-channel AVX2 inner loop in `asm!`, one K step per iteration: two 32-byte
+/// weight loads, six broadcasts, twelve `vfmadd231ps`; rows 0–2 and 3–5 reached from two bases
+/// with `lda` and `2·lda` addressing (no dependent address chain, as in `inner14_asm`).
+///
+/// # Safety
+/// AVX2 + FMA; `kc ≥ 1`; `a` has 6 rows of `kc` floats at stride `lda`, `b` `kc` rows of 16
+/// floats at stride `NR`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn inner6_avx2(a: *const f32, lda: usize, b: *const f32, kc: usize, acc: &mut [[__m256; 2]; 6]) {
+    debug_assert!(kc >= 1);
+    std::arch::asm!(
+        "lea {a3}, [{a} + 2*{lda}]",
+        "add {a3}, {lda}",
+        "2:",
+        "vmovups ymm12, [{b}]",
+        "vmovups ymm13, [{b} + 32]",
+        "vbroadcastss ymm14, dword ptr [{a}]",
+        "vfmadd231ps ymm0, ymm14, ymm12",
+        "vfmadd231ps ymm1, ymm14, ymm13",
+        "vbroadcastss ymm15, dword ptr [{a} + {lda}]",
+        "vfmadd231ps ymm2, ymm15, ymm12",
+        "vfmadd231ps ymm3, ymm15, ymm13",
+        "vbroadcastss ymm14, dword ptr [{a} + 2*{lda}]",
+        "vfmadd231ps ymm4, ymm14, ymm12",
+        "vfmadd231ps ymm5, ymm14, ymm13",
+        "vbroadcastss ymm15, dword ptr [{a3}]",
+        "vfmadd231ps ymm6, ymm15, ymm12",
+        "vfmadd231ps ymm7, ymm15, ymm13",
+        "vbroadcastss ymm14, dword ptr [{a3} + {lda}]",
+        "vfmadd231ps ymm8, ymm14, ymm12",
+        "vfmadd231ps ymm9, ymm14, ymm13",
+        "vbroadcastss ymm15, dword ptr [{a3} + 2*{lda}]",
+        "vfmadd231ps ymm10, ymm15, ymm12",
+        "vfmadd231ps ymm11, ymm15, ymm13",
+        "add {a}, 4",
+        "add {a3}, 4",
+        "add {b}, 128",
+        "dec {n}",
+        "jnz 2b",
+        a = inout(reg) a => _,
+        lda = in(reg) lda * 4,
+        b = inout(reg) b => _,
+        n = inout(reg) kc => _,
+        a3 = out(reg) _,
+        inout("ymm0") acc[0][0],
+        inout("ymm1") acc[0][1],
+        inout("ymm2") acc[1][0],
+        inout("ymm3") acc[1][1],
+        inout("ymm4") acc[2][0],
+        inout("ymm5") acc[2][1],
+        inout("ymm6") acc[3][0],
+        inout("ymm7") acc[3][1],
+        inout("ymm8") acc[4][0],
+        inout("ymm9") acc[4][1],
+        inout("ymm10") acc[5][0],
+        inout("ymm11") acc[5][1],
+        out("ymm12") _,
+        out("ymm13") _,
+        out("ymm14") _,
+        out("ymm15") _,
+        options(nostack, readonly),
+    );
 }
 
 /// Plain reference: each output `fma` over k in order from the bias (as the kernels do, in

@@ -19,7 +19,7 @@ pub enum SgemmKernel {
     /// or an ARM build runs); on x86 built with the FMA instruction where the CPU has it, as
     /// without it each product is a libm call.
     Portable,
-    /// The portable loops built for AVX2 + FMA (LLVM vectorises them to 8-wide FMAs).
+    /// The 6 × 16 AVX2 + FMA register tile with its `asm!` inner loop.
     Avx2Fma,
     /// The 14 × 32 AVX-512 register tile with its `asm!` inner loop.
     Avx512,
