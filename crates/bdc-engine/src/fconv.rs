@@ -269,18 +269,48 @@ impl FloatConv {
         let tile = Self::tile_rows(m_total, k.blocking.tile_rows);
         let direct = self.k == 1 && self.stride == 1 && self.pad == 0;
         let mut data: Vec<f32> = Vec::with_capacity(m_total * self.co);
+        // A tile's im2col rows whole when they fit in half of L2 (the 7×7 stem: 148 KiB), else
+        // one K block at a time (`Gemm::run_k_block`), so that the block stays in L2 between
+        // its write and the panels' reads (a 3×3 over 256 channels is 2.3 MiB a tile, four
+        // times Zen 2's L2). Both give the same bits.
+        let kc = k.blocking.f32_kc;
+        let l2 = if k.cpu.l2 == 0 { 512 * 1024 } else { k.cpu.l2 };
+        // Measured on Zen 2 (512 KiB L2), side by side, best of four: blocks 3–8 % faster for
+        // K = 1152 … 4608, 13 % slower for K = 576 (ResNet's layer1 3×3), whose whole tile
+        // (580 KiB) is only just over half of L2; so blocks from K = 1024.
+        let whole = kdim < 1024 || tile * kdim * std::mem::size_of::<f32>() <= l2 / 2;
+        let block_cols = if whole { kdim } else { kc.min(kdim) };
         data.spare_capacity_mut()[..m_total * self.co].par_chunks_mut(tile * self.co).enumerate().for_each_init(
-            || vec![0.0f32; if direct { 0 } else { tile * kdim }],
+            || vec![0.0f32; if direct { 0 } else { tile * block_cols }],
             |cols, (t, dst)| {
                 let m0 = t * tile;
                 let rows = dst.len() / self.co;
-                let lhs: &[f32] = if direct {
-                    &x.data[m0 * self.ci..(m0 + rows) * self.ci]
-                } else {
-                    im2col(x, self, ho, wo, m0, rows, &mut cols[..rows * kdim]);
-                    &cols[..rows * kdim]
-                };
-                self.gemm_rows(k, lhs, rows, epi.residual.map(|r| &r[m0 * self.co..(m0 + rows) * self.co]), epi.relu, dst);
+                let residual = epi.residual.map(|r| &r[m0 * self.co..(m0 + rows) * self.co]);
+                if direct {
+                    return self.gemm_rows(k, &x.data[m0 * self.ci..(m0 + rows) * self.ci], rows, residual, epi.relu, dst);
+                }
+                if whole {
+                    let block = &mut cols[..rows * kdim];
+                    im2col_block(x, self, ho, wo, m0, 0..kdim, block);
+                    return self.gemm_rows(k, block, rows, residual, epi.relu, dst);
+                }
+                for k0 in (0..kdim).step_by(kc) {
+                    let kb = kc.min(kdim - k0);
+                    let block = &mut cols[..rows * kb];
+                    im2col_block(x, self, ho, wo, m0, k0..k0 + kb, block);
+                    sgemm::Gemm {
+                        a: block,
+                        lda: kb,
+                        rows,
+                        k: kdim,
+                        co: self.co,
+                        panels: &self.panels,
+                        bias: &self.bias,
+                        residual,
+                        relu: epi.relu,
+                    }
+                    .run_k_block(k.sgemm, kc, k0, dst);
+                }
             },
         );
         // SAFETY: the chunks cover all m_total × co values and the GEMM writes every one.
@@ -558,14 +588,19 @@ fn for_each_run(x: &Tensor, conv: &FloatConv, ho: usize, wo: usize, m: usize, mu
 }
 
 /// Rows `m0..m0+rows` of the im2col matrix (`[tap][ci]` per output pixel, zeros outside).
-fn im2col(x: &Tensor, conv: &FloatConv, ho: usize, wo: usize, m0: usize, rows: usize, cols: &mut [f32]) {
-    let kdim = conv.k * conv.k * conv.ci;
-    for r in 0..rows {
-        let dst = &mut cols[r * kdim..(r + 1) * kdim];
+/// Columns `ks` of the im2col rows `m0 .. m0 + rows` (`cols` is `rows × ks.len()`): the runs
+/// of [`for_each_run`] clipped to the K block.
+fn im2col_block(x: &Tensor, conv: &FloatConv, ho: usize, wo: usize, m0: usize, ks: std::ops::Range<usize>, cols: &mut [f32]) {
+    let kb = ks.len();
+    for (r, dst) in cols.chunks_exact_mut(kb).enumerate() {
         for_each_run(x, conv, ho, wo, m0 + r, |start, len, src| {
-            let seg = &mut dst[start..start + len];
+            let (lo, hi) = (start.max(ks.start), (start + len).min(ks.end));
+            if lo >= hi {
+                return;
+            }
+            let seg = &mut dst[lo - ks.start..hi - ks.start];
             match src {
-                Some(s) => seg.copy_from_slice(s),
+                Some(s) => seg.copy_from_slice(&s[lo - start..hi - start]),
                 None => seg.fill(0.0),
             }
         });

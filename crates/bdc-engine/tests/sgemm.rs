@@ -128,3 +128,41 @@ fn an_empty_reduction_is_refused() {
     let msg = r.expect_err("k = 0 ran").downcast_ref::<&str>().map(|s| s.to_string()).unwrap_or_default();
     assert!(msg.contains("k = 0"), "{msg}");
 }
+
+/// `run_k_block` over K blocks copied out one at a time (as the convs' blocked im2col does)
+/// gives `run_with`'s bits on every kernel, with and without the epilogue; a block start off
+/// the block grid is refused.
+#[test]
+fn k_blocks_from_separate_buffers_give_the_same_bits() {
+    let mut rng = Rng::new(9);
+    for &(rows, k, co, kc) in &[(7usize, 5usize, 3usize, 64usize), (20, 130, 40, 64), (33, 300, 70, 128), (6, 257, 16, KC)] {
+        let lda = k + 1;
+        let a = rng.vec(rows * lda);
+        let w = rng.vec(k * co);
+        let panels = pack(&w, k, co);
+        let bias = rng.vec(co);
+        let residual = rng.vec(rows * co);
+        for relu in [false, true] {
+            let g = Gemm { a: &a, lda, rows, k, co, panels: &panels, bias: &bias, residual: Some(&residual), relu };
+            for kernel in [SgemmKernel::Portable, SgemmKernel::Avx2Fma, SgemmKernel::Avx512] {
+                let mut want = vec![f32::NAN; rows * co];
+                g.run_with(kernel, kc, as_uninit(&mut want));
+                let mut got = vec![f32::NAN; rows * co];
+                for k0 in (0..k).step_by(kc) {
+                    let kb = kc.min(k - k0);
+                    let block: Vec<f32> = (0..rows).flat_map(|r| a[r * lda + k0..r * lda + k0 + kb].iter().copied()).collect();
+                    let gb = Gemm { a: &block, lda: kb, ..g };
+                    gb.run_k_block(kernel, kc, k0, as_uninit(&mut got));
+                }
+                assert_eq!(bits(&got), bits(&want), "{} rows {rows} k {k} co {co} kc {kc} relu {relu}", kernel.name());
+            }
+        }
+    }
+    let (a, panels, bias) = (vec![0.0f32; 4 * 100], pack(&vec![0.0; 100 * 8], 100, 8), vec![0.0f32; 8]);
+    let g = Gemm { a: &a, lda: 100, rows: 4, k: 100, co: 8, panels: &panels, bias: &bias, residual: None, relu: false };
+    let mut c = vec![0.0f32; 4 * 8];
+    let err = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| g.run_k_block(SgemmKernel::Portable, 64, 32, as_uninit(&mut c))))
+        .expect_err("a block start off the grid");
+    let msg = err.downcast_ref::<String>().cloned().unwrap_or_default();
+    assert!(msg.contains("not a multiple of 64"), "{msg}");
+}

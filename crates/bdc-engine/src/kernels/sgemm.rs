@@ -21,6 +21,7 @@ use super::table::SgemmKernel;
 #[cfg(target_arch = "x86_64")]
 use std::arch::x86_64::*;
 use std::mem::MaybeUninit;
+use std::ops::Range;
 
 /// Output channels per weight panel.
 pub const NR: usize = 32;
@@ -112,23 +113,50 @@ impl Gemm<'_> {
     pub fn run_with(&self, kernel: SgemmKernel, kc: usize, c: &mut [MaybeUninit<f32>]) {
         self.check(c);
         assert!(kc > 0, "sgemm: K block of 0");
+        self.dispatch(kernel, kc, 0..self.k, 0, c)
+    }
+
+    /// One K block of [`run_with`](Self::run_with)'s: K rows `k0 .. k0 + min(kc, k − k0)` of
+    /// the weights against `a`, which holds just those K columns (at stride `lda`), into the
+    /// partial sums in `c` (from the bias when `k0 = 0`; the residual and ReLU when it is the
+    /// last block). Called for `k0 = 0, kc, 2·kc, …` it gives `run_with`'s bits: a conv then
+    /// im2cols one K block at a time into a buffer that stays in L2 (a whole 3×3 im2col tile
+    /// of 256 channels is 2.3 MiB, four times Zen 2's L2) instead of all K at once.
+    pub fn run_k_block(&self, kernel: SgemmKernel, kc: usize, k0: usize, c: &mut [MaybeUninit<f32>]) {
+        let (rows, k, co) = (self.rows, self.k, self.co);
+        assert!(kc > 0, "sgemm: K block of 0");
+        assert!(k0 < k && k0.is_multiple_of(kc), "sgemm: K block start {k0} is not a multiple of {kc} below k = {k}");
+        let kb = kc.min(k - k0);
+        assert!(self.lda >= kb, "sgemm: lda < the K block");
+        assert!(rows == 0 || self.a.len() >= (rows - 1) * self.lda + kb, "sgemm: A too small for the K block");
+        assert_eq!(self.panels.len(), co.div_ceil(NR) * k * NR, "sgemm: weights are not packed k × co");
+        assert_eq!(self.bias.len(), co, "sgemm: bias length");
+        assert!(c.len() >= rows * co, "sgemm: C too small");
+        if let Some(r) = self.residual {
+            assert!(r.len() >= rows * co, "sgemm: residual too small");
+        }
+        self.dispatch(kernel, kc, k0..k0 + kb, k0, c)
+    }
+
+    /// The K blocks `ks` (multiples of `kc` from 0), A's column 0 being K index `a_col0`.
+    fn dispatch(&self, kernel: SgemmKernel, kc: usize, ks: Range<usize>, a_col0: usize, c: &mut [MaybeUninit<f32>]) {
         #[cfg(target_arch = "x86_64")]
         {
             if kernel == SgemmKernel::Avx512 && std::arch::is_x86_feature_detected!("avx512f") {
-                // SAFETY: AVX-512 F is present; the sizes were checked above.
-                return unsafe { self.run_avx512(kc, c) };
+                // SAFETY: AVX-512 F is present; the sizes were checked by the caller.
+                return unsafe { self.run_avx512(kc, ks, a_col0, c) };
             }
             if kernel != SgemmKernel::Portable && std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
             {
-                // SAFETY: AVX2 and FMA are present; the sizes were checked above.
-                return unsafe { self.run_avx2(kc, c) };
+                // SAFETY: AVX2 and FMA are present; the sizes were checked by the caller.
+                return unsafe { self.run_avx2(kc, ks, a_col0, c) };
             }
             if std::arch::is_x86_feature_detected!("fma") {
                 // SAFETY: FMA is present.
-                return unsafe { self.run_portable_fma_only(kc, c) };
+                return unsafe { self.run_portable_fma_only(kc, ks, a_col0, c) };
             }
         }
-        self.run_portable(kc, c)
+        self.run_portable(kc, ks, a_col0, c)
     }
 
     /// The portable loops with the `fma` instruction but not AVX2: what the scalar path runs
@@ -137,8 +165,8 @@ impl Gemm<'_> {
     /// keeps every path's f32 bits identical.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "fma")]
-    unsafe fn run_portable_fma_only(&self, kc: usize, c: &mut [MaybeUninit<f32>]) {
-        self.run_portable(kc, c)
+    unsafe fn run_portable_fma_only(&self, kc: usize, ks: Range<usize>, a_col0: usize, c: &mut [MaybeUninit<f32>]) {
+        self.run_portable(kc, ks, a_col0, c)
     }
 
     /// The AVX2 + FMA kernel: each 32-channel panel as two 16-channel halves, 6 rows × 16
@@ -152,10 +180,10 @@ impl Gemm<'_> {
     /// AVX2 and FMA; sizes checked by [`check`](Self::check).
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn run_avx2(&self, kc_block: usize, c: &mut [MaybeUninit<f32>]) {
+    unsafe fn run_avx2(&self, kc_block: usize, ks: Range<usize>, a_col0: usize, c: &mut [MaybeUninit<f32>]) {
         let (rows, k, co) = (self.rows, self.k, self.co);
         let cp = c.as_mut_ptr() as *mut f32;
-        for k0 in (0..k.max(1)).step_by(kc_block) {
+        for k0 in ks.clone().step_by(kc_block) {
             let kc = kc_block.min(k - k0.min(k));
             let first = k0 == 0;
             let last = k0 + kc_block >= k;
@@ -179,7 +207,7 @@ impl Gemm<'_> {
                 let mut r0 = 0;
                 while r0 < rows {
                     let m = MR_AVX2.min(rows - r0);
-                    let a = self.a.as_ptr().add(r0 * self.lda + k0);
+                    let a = self.a.as_ptr().add(r0 * self.lda + k0 - a_col0);
                     for (h, t) in halves.iter().enumerate() {
                         let col = r0 * co + o0 + h * 16;
                         let cr = cp.add(col);
@@ -203,9 +231,9 @@ impl Gemm<'_> {
     /// any CPU (on an x86 CPU without the FMA instruction each is libm's exact, slow `fmaf`;
     /// ARM builds get NEON's fused multiply-add).
     #[inline(always)]
-    fn run_portable(&self, kc_block: usize, c: &mut [MaybeUninit<f32>]) {
+    fn run_portable(&self, kc_block: usize, ks: Range<usize>, a_col0: usize, c: &mut [MaybeUninit<f32>]) {
         let (rows, k, co) = (self.rows, self.k, self.co);
-        for k0 in (0..k.max(1)).step_by(kc_block) {
+        for k0 in ks.clone().step_by(kc_block) {
             let kc = kc_block.min(k - k0.min(k));
             let (first, last) = (k0 == 0, k0 + kc_block >= k);
             for panel in 0..co.div_ceil(NR) {
@@ -224,7 +252,7 @@ impl Gemm<'_> {
                     for kk in 0..kc {
                         let w = &b[kk * NR..(kk + 1) * NR];
                         for (r, acc) in acc.iter_mut().enumerate().take(m) {
-                            let av = self.a[(r0 + r) * self.lda + k0 + kk];
+                            let av = self.a[(r0 + r) * self.lda + k0 - a_col0 + kk];
                             for (s, &wv) in acc.iter_mut().zip(w) {
                                 *s = av.mul_add(wv, *s);
                             }
@@ -248,10 +276,10 @@ impl Gemm<'_> {
     /// AVX-512 F; sizes checked by [`check`](Self::check).
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f")]
-    unsafe fn run_avx512(&self, kc_block: usize, c: &mut [MaybeUninit<f32>]) {
+    unsafe fn run_avx512(&self, kc_block: usize, ks: Range<usize>, a_col0: usize, c: &mut [MaybeUninit<f32>]) {
         let (rows, k, co) = (self.rows, self.k, self.co);
         let cp = c.as_mut_ptr() as *mut f32;
-        for k0 in (0..k.max(1)).step_by(kc_block) {
+        for k0 in ks.clone().step_by(kc_block) {
             let kc = kc_block.min(k - k0.min(k));
             let first = k0 == 0;
             let last = k0 + kc_block >= k;
@@ -272,7 +300,7 @@ impl Gemm<'_> {
                 let mut r0 = 0;
                 while r0 < rows {
                     let m = MR.min(rows - r0);
-                    let a = self.a.as_ptr().add(r0 * self.lda + k0);
+                    let a = self.a.as_ptr().add(r0 * self.lda + k0 - a_col0);
                     let cr = cp.add(r0 * co + o0);
                     let res = tile.residual.map(|p| p.add(r0 * co));
                     match m {
