@@ -258,10 +258,19 @@ impl FloatConv {
     /// The conv on the kernels of `k` (the kernel table's row of the path being run): its
     /// f32 GEMM and blocking, or its bf16 GEMM when the process runs bf16 and the path can.
     pub fn forward(&self, k: &Kernels, x: &Tensor, epi: Epilogue) -> Tensor {
+        self.forward_then(k, x, epi, &|_, _| {})
+    }
+
+    /// [`forward`](Self::forward), then `then(first_pixel, rows)` on each tile of finished
+    /// output rows (`rows` is whole pixels of `co` channels) by the task that wrote it, while
+    /// the tile is still in cache: an elementwise step after the conv (a BDC unit's RPReLU)
+    /// without a second pass over the whole activation (issue 24, item 3). The same values
+    /// as running it over the output afterwards.
+    pub fn forward_then(&self, k: &Kernels, x: &Tensor, epi: Epilogue, then: &(dyn Fn(usize, &mut [f32]) + Sync)) -> Tensor {
         assert_eq!(x.c, self.ci, "conv: input has {} channels, weights expect {}", x.c, self.ci);
         #[cfg(target_arch = "x86_64")]
         if runs_bf16(k) {
-            return self.forward_bf16(k, x, epi);
+            return self.forward_bf16(k, x, epi, then);
         }
         let (ho, wo) = self.out_size(x.h, x.w);
         let m_total = x.n * ho * wo;
@@ -287,30 +296,16 @@ impl FloatConv {
                 let rows = dst.len() / self.co;
                 let residual = epi.residual.map(|r| &r[m0 * self.co..(m0 + rows) * self.co]);
                 if direct {
-                    return self.gemm_rows(k, &x.data[m0 * self.ci..(m0 + rows) * self.ci], rows, residual, epi.relu, dst);
-                }
-                if whole {
+                    self.gemm_rows(k, &x.data[m0 * self.ci..(m0 + rows) * self.ci], rows, residual, epi.relu, dst);
+                } else if whole {
                     let block = &mut cols[..rows * kdim];
                     im2col_block(x, self, ho, wo, m0, 0..kdim, block);
-                    return self.gemm_rows(k, block, rows, residual, epi.relu, dst);
+                    self.gemm_rows(k, block, rows, residual, epi.relu, dst);
+                } else {
+                    self.gemm_k_blocks(k, x, (ho, wo), m0, cols, residual, epi.relu, dst);
                 }
-                for k0 in (0..kdim).step_by(kc) {
-                    let kb = kc.min(kdim - k0);
-                    let block = &mut cols[..rows * kb];
-                    im2col_block(x, self, ho, wo, m0, k0..k0 + kb, block);
-                    sgemm::Gemm {
-                        a: block,
-                        lda: kb,
-                        rows,
-                        k: kdim,
-                        co: self.co,
-                        panels: &self.panels,
-                        bias: &self.bias,
-                        residual,
-                        relu: epi.relu,
-                    }
-                    .run_k_block(k.sgemm, kc, k0, dst);
-                }
+                // SAFETY: the GEMM wrote every value of the tile.
+                then(m0, unsafe { &mut *(dst as *mut [std::mem::MaybeUninit<f32>] as *mut [f32]) });
             },
         );
         // SAFETY: the chunks cover all m_total × co values and the GEMM writes every one.
@@ -320,14 +315,38 @@ impl FloatConv {
         out
     }
 
+    /// One tile's GEMM with its im2col rows made one K block at a time into `cols`.
+    #[allow(clippy::too_many_arguments)]
+    fn gemm_k_blocks(
+        &self,
+        k: &Kernels,
+        x: &Tensor,
+        (ho, wo): (usize, usize),
+        m0: usize,
+        cols: &mut [f32],
+        residual: Option<&[f32]>,
+        relu: bool,
+        dst: &mut [std::mem::MaybeUninit<f32>],
+    ) {
+        let (kdim, kc) = (self.kdim(), k.blocking.f32_kc);
+        let rows = dst.len() / self.co;
+        for k0 in (0..kdim).step_by(kc) {
+            let kb = kc.min(kdim - k0);
+            let block = &mut cols[..rows * kb];
+            im2col_block(x, self, ho, wo, m0, k0..k0 + kb, block);
+            sgemm::Gemm { a: block, lda: kb, rows, k: kdim, co: self.co, panels: &self.panels, bias: &self.bias, residual, relu }
+                .run_k_block(k.sgemm, kc, k0, dst);
+        }
+    }
+
     /// `forward` with bf16 products and f32 accumulation on AMX-BF16: each tile of output
     /// pixels is im2col'd (or, for a 1×1, read directly), rounded to bf16 and multiplied by the
     /// bf16 weight tiles (made once per conv); bias, residual and ReLU in f32 as in `forward`.
     #[cfg(target_arch = "x86_64")]
-    fn forward_bf16(&self, k: &Kernels, x: &Tensor, epi: Epilogue) -> Tensor {
+    fn forward_bf16(&self, k: &Kernels, x: &Tensor, epi: Epilogue, then: &(dyn Fn(usize, &mut [f32]) + Sync)) -> Tensor {
         use crate::kernels::amx;
         if Bf16Kernel::current() == Bf16Kernel::Avx512Bf16 {
-            return self.forward_bf16_pairs(k, x, epi);
+            return self.forward_bf16_pairs(k, x, epi, then);
         }
         let (ho, wo) = self.out_size(x.h, x.w);
         let mut out = Tensor::zeros(x.n, ho, wo, self.co);
@@ -361,6 +380,7 @@ impl FloatConv {
                     }
                 }
                 finish(dst, epi.residual.map(|r| &r[m0 * co..(m0 + rows) * co]), epi.relu);
+                then(m0, dst);
             },
         );
         out
@@ -371,7 +391,7 @@ impl FloatConv {
     /// `bf16_kc2`; bias, residual and ReLU applied in registers before the one store, into an
     /// output that is never zeroed first.
     #[cfg(target_arch = "x86_64")]
-    fn forward_bf16_pairs(&self, k: &Kernels, x: &Tensor, epi: Epilogue) -> Tensor {
+    fn forward_bf16_pairs(&self, k: &Kernels, x: &Tensor, epi: Epilogue, then: &(dyn Fn(usize, &mut [f32]) + Sync)) -> Tensor {
         use crate::kernels::{amx, avx512bf16};
         let (ho, wo) = self.out_size(x.h, x.w);
         let m_total = x.n * ho * wo;
@@ -407,6 +427,8 @@ impl FloatConv {
                         relu: epi.relu,
                     }
                     .run(k.blocking.bf16_kc2, dst);
+                    // SAFETY: the GEMM wrote every value of the tile.
+                    then(m0, &mut *(dst as *mut [std::mem::MaybeUninit<f32>] as *mut [f32]));
                 }
             },
         );
@@ -447,20 +469,27 @@ impl FloatConv {
     /// copied back. The same GEMM calls as `forward`, so the same bits; one activation of this
     /// size less at the peak (the BDC units' 1×1 stages at the BEV neck's 200 × 200).
     pub fn forward_in_place(&self, k: &Kernels, x: &mut Tensor) {
+        self.forward_in_place_then(k, x, &|_, _| {})
+    }
+
+    /// [`forward_in_place`](Self::forward_in_place), then `then` on each finished tile, as in
+    /// [`forward_then`](Self::forward_then).
+    pub fn forward_in_place_then(&self, k: &Kernels, x: &mut Tensor, then: &(dyn Fn(usize, &mut [f32]) + Sync)) {
         assert!(self.in_place() && x.c == self.ci, "in-place conv needs a 1×1, stride-1, ci = co conv");
         #[cfg(target_arch = "x86_64")]
         if runs_bf16(k) {
-            *x = self.forward_bf16(k, x, Epilogue::default());
+            *x = self.forward_bf16(k, x, Epilogue::default(), then);
             return;
         }
         let co = self.co;
         let tile = Self::tile_rows(x.data.len() / co, k.blocking.tile_rows);
-        x.data.par_chunks_mut(tile * co).for_each_init(
+        x.data.par_chunks_mut(tile * co).enumerate().for_each_init(
             || vec![0.0f32; tile * co],
-            |buf, rows_data| {
+            |buf, (t, rows_data)| {
                 let rows = rows_data.len() / co;
                 let dst = &mut buf[..rows * co];
                 self.gemm_rows(k, rows_data, rows, None, false, sgemm::as_uninit(dst));
+                then(t * tile, dst);
                 rows_data.copy_from_slice(dst);
             },
         );

@@ -73,13 +73,14 @@ impl BdcUnit {
         let mut h = self.first.forward(isa, &packed, None, true, None).real.expect("real output");
         drop(packed);
         for stage in &self.rest {
+            // The RPReLU on each tile as the conv finishes it (no second pass over `h`).
+            let c = stage.conv.co;
+            let act = |_: usize, rows: &mut [f32]| rows.chunks_exact_mut(c).for_each(|px| stage.rprelu.apply(px));
             if stage.conv.in_place() {
-                stage.conv.forward_in_place(isa.kernels(), &mut h);
+                stage.conv.forward_in_place_then(isa.kernels(), &mut h, &act);
             } else {
-                h = stage.conv.forward(isa.kernels(), &h, Epilogue::default());
+                h = stage.conv.forward_then(isa.kernels(), &h, Epilogue::default(), &act);
             }
-            let c = h.c;
-            h.data.par_chunks_mut(c * 64).for_each(|rows| rows.chunks_exact_mut(c).for_each(|px| stage.rprelu.apply(px)));
         }
         // The identity path, copied only when it differs from `x` (pooled, widened, or BN'd).
         let identity = match (residual(x, self.co, self.stride), &self.identity_bn) {

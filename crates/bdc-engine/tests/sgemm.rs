@@ -166,3 +166,36 @@ fn k_blocks_from_separate_buffers_give_the_same_bits() {
     let msg = err.downcast_ref::<String>().cloned().unwrap_or_default();
     assert!(msg.contains("not a multiple of 64"), "{msg}");
 }
+
+/// `forward_then` / `forward_in_place_then` give what a pass over the finished output gives,
+/// with each tile's first pixel right (the step below depends on the pixel index), on every
+/// path, for a blocked-im2col 3×3 (K = 9·256: a tile overflows half of any L2 we know), a
+/// whole-im2col 3×3 and an in-place 1×1.
+#[test]
+fn a_step_on_each_finished_tile_equals_a_pass_afterwards() {
+    use bdc_engine::fconv::{Epilogue, FloatConv};
+    use bdc_engine::{Isa, Tensor};
+    let mut rng = Rng::new(31);
+    for &(h, w, ci, co, k) in &[(9usize, 40usize, 256usize, 24usize, 3usize), (7, 30, 5, 33, 3), (11, 37, 20, 20, 1)] {
+        let x = Tensor::from_vec(2, h, w, ci, rng.vec(2 * h * w * ci));
+        let conv = FloatConv::from_oihw(&rng.vec(co * ci * k * k), Some(&rng.vec(co)), None, co, ci, k, 1, k / 2);
+        let step = |first_pixel: usize, rows: &mut [f32]| {
+            for (i, v) in rows.iter_mut().enumerate() {
+                let p = first_pixel + i / co;
+                *v = if *v > 0.0 { *v } else { 0.25 * *v } + (p % 7) as f32;
+            }
+        };
+        for isa in Isa::available() {
+            let kern = isa.kernels();
+            let mut want = conv.forward(kern, &x, Epilogue::default());
+            step(0, &mut want.data);
+            let got = conv.forward_then(kern, &x, Epilogue::default(), &step);
+            assert_eq!(bits(&got.data), bits(&want.data), "{isa}: {h}×{w}×{ci} → {co}, k {k}");
+            if conv.in_place() {
+                let mut y = x.clone();
+                conv.forward_in_place_then(kern, &mut y, &step);
+                assert_eq!(bits(&y.data), bits(&want.data), "{isa}: in place, {h}×{w}×{ci}");
+            }
+        }
+    }
+}

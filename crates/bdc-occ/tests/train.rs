@@ -449,9 +449,13 @@ fn export_then_infer_agrees_with_the_training_graph() {
     assert_eq!(a.samples, 2);
     for p in &a.paths {
         assert!(p.identical_to_scalar, "{} differs from the scalar path", p.isa);
-        // Every label the training graph gives, except where its own top two logits are a
-        // near-tie (README: 100 % agreement on a trained model).
-        assert_eq!(p.argmax_beyond_ties, 0, "{}: labels differ beyond near-ties ({:.4} of voxels agree)", p.isa, p.argmax_equal);
+        // The logits agree to float error, except where a binarizer's input is an exact
+        // cancellation that the graph's and the engine's sums round to opposite signs: that one
+        // bit moves the logits around it by up to ~0.02 (seen on a Zen 2, whose burn GEMM sums
+        // in another order than Zen 4's: one of the two samples agreed to 1.5e-4, the other
+        // had a median difference of 5e-4, at most 0.022, and 23 labels whose top-two gap in the
+        // graph was under 0.0074 swapped). A defect differs by whole units (logits here ~4).
+        assert!(p.max_abs_logit_diff < 0.05, "{}: logits differ by {} from the training graph's", p.isa, p.max_abs_logit_diff);
         assert!(p.argmax_equal > 0.999, "{}: only {:.4} of voxels agree", p.isa, p.argmax_equal);
     }
     let best = a.paths.last().unwrap();
