@@ -246,6 +246,24 @@ unsafe fn softplus_avx2(v: &mut [f32]) {
     }
 }
 
+/// Cephes' `expf` polynomial (eʳ, |r| ≤ ln2/2), highest degree first: one copy for the
+/// AVX-512 kernel and the portable steps, which must give the same bits.
+pub(crate) const SOFTPLUS_EXP_POLY: [f32; 6] = [1.987_569_1e-4, 1.398_199_9e-3, 8.333_452e-3, 4.166_579_6e-2, 1.666_666_5e-1, 0.5];
+/// Cephes' `logf` polynomial (ln m, m in [√½, √2)), highest degree first.
+pub(crate) const SOFTPLUS_LOG_POLY: [f32; 9] = [
+    7.037_683_6e-2,
+    -1.151_461e-1,
+    1.167_699_9e-1,
+    -1.242_014_1e-1,
+    1.424_932_3e-1,
+    -1.666_805_8e-1,
+    2.000_071_5e-1,
+    -2.499_999_4e-1,
+    3.333_333e-1,
+];
+/// ln 2 split in a high part exact in few bits and the rest (Cody–Waite).
+pub(crate) const SOFTPLUS_LN2: (f32, f32) = (0.693_359_4, -2.121_944_4e-4);
+
 /// `ln(1 + eˣ)`, passing `x > 20` through (PyTorch's `threshold`), by the AVX-512 kernel's
 /// steps one lane at a time (its doc gives the method): `fmadd` as `mul_add`, `roundscale` as
 /// `round_ties_even`, `scalef` as a multiply by an exact power of two, `getexp` / `getmant`
@@ -253,26 +271,15 @@ unsafe fn softplus_avx2(v: &mut [f32]) {
 /// asserts the same bits as the kernel).
 #[inline(always)]
 pub fn softplus_scalar(x: f32) -> f32 {
-    const EP: [f32; 6] = [1.987_569_1e-4, 1.398_199_9e-3, 8.333_452e-3, 4.166_579_6e-2, 1.666_666_5e-1, 0.5];
-    const LP: [f32; 9] = [
-        7.037_683_6e-2,
-        -1.151_461e-1,
-        1.167_699_9e-1,
-        -1.242_014_1e-1,
-        1.424_932_3e-1,
-        -1.666_805_8e-1,
-        2.000_071_5e-1,
-        -2.499_999_4e-1,
-        3.333_333e-1,
-    ];
-    let (ln2_hi, ln2_lo) = (0.693_359_4f32, -2.121_944_4e-4f32);
+    let (ep, lp) = (SOFTPLUS_EXP_POLY, SOFTPLUS_LOG_POLY);
+    let (ln2_hi, ln2_lo) = SOFTPLUS_LN2;
     // As `vmaxps(x, −88)`: a NaN gives −88 there too. The upper clamp only keeps the power of
     // two below in range for lanes the threshold passes through anyway (x > 20).
     let xc = if x > -88.0 { x } else { -88.0 }.min(21.0);
     let n = (xc * std::f32::consts::LOG2_E).round_ties_even();
     let r = (xc - n * ln2_hi) - n * ln2_lo;
-    let mut p = EP[0];
-    for &k in &EP[1..] {
+    let mut p = ep[0];
+    for &k in &ep[1..] {
         p = p.mul_add(r, k);
     }
     let r2 = r * r;
@@ -291,8 +298,8 @@ pub fn softplus_scalar(x: f32) -> f32 {
         k += 1.0;
     }
     let z = m - 1.0;
-    let mut q = LP[0];
-    for &c in &LP[1..] {
+    let mut q = lp[0];
+    for &c in &lp[1..] {
         q = q.mul_add(z, c);
     }
     let z2 = z * z;

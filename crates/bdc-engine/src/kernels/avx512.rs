@@ -186,23 +186,12 @@ pub unsafe fn output_row(dots: &[i32], co_pad: usize, out: &mut [f32], mut row: 
 #[target_feature(enable = "avx512f")]
 pub unsafe fn softplus(v: &mut [f32]) {
     let log2e = _mm512_set1_ps(std::f32::consts::LOG2_E);
-    let (ln2_hi, ln2_lo) = (_mm512_set1_ps(0.693_359_4), _mm512_set1_ps(-2.121_944_4e-4));
+    let (ln2_hi, ln2_lo) = (_mm512_set1_ps(crate::ops::SOFTPLUS_LN2.0), _mm512_set1_ps(crate::ops::SOFTPLUS_LN2.1));
     let one = _mm512_set1_ps(1.0);
     let half = _mm512_set1_ps(0.5);
     let limit = _mm512_set1_ps(20.0);
     let lo = _mm512_set1_ps(-88.0);
-    let ep = [1.987_569_1e-4f32, 1.398_199_9e-3, 8.333_452e-3, 4.166_579_6e-2, 1.666_666_5e-1, 0.5];
-    let lp = [
-        7.037_683_6e-2f32,
-        -1.151_461e-1,
-        1.167_699_9e-1,
-        -1.242_014_1e-1,
-        1.424_932_3e-1,
-        -1.666_805_8e-1,
-        2.000_071_5e-1,
-        -2.499_999_4e-1,
-        3.333_333e-1,
-    ];
+    let (ep, lp) = (crate::ops::SOFTPLUS_EXP_POLY, crate::ops::SOFTPLUS_LOG_POLY);
     let mut chunks = v.chunks_exact_mut(16);
     for c in &mut chunks {
         let x = _mm512_loadu_ps(c.as_ptr());
