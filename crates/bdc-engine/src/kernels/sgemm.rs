@@ -172,9 +172,9 @@ impl Gemm<'_> {
     /// The AVX2 + FMA kernel: each 32-channel panel as two 16-channel halves, 6 rows × 16
     /// channels per register tile (12 accumulators, two weight vectors, two broadcasts: all 16
     /// ymm registers, BLIS's Haswell shape), both halves of a row block in turn so that its A
-    /// rows are read from L1 the second time. LLVM's vectorisation of the portable loops (a 4 ×
-    /// 32 tile: 16 accumulators and no register left for the weights) ran at about half of
-    /// this kernel's rate on Zen 2.
+    /// rows are read from L1 the second time. Before it the path ran the portable loops built
+    /// for AVX2 (a 4 × 32 tile: 16 accumulators, no register left for the weights); this one
+    /// runs at 80–90 % of the measured FMA ceiling on one Zen 2 core (BENCHMARKS.md).
     ///
     /// # Safety
     /// AVX2 and FMA; sizes checked by [`check`](Self::check).
