@@ -616,9 +616,8 @@ fn for_each_run(x: &Tensor, conv: &FloatConv, ho: usize, wo: usize, m: usize, mu
     }
 }
 
-/// Rows `m0..m0+rows` of the im2col matrix (`[tap][ci]` per output pixel, zeros outside).
-/// Columns `ks` of the im2col rows `m0 .. m0 + rows` (`cols` is `rows × ks.len()`): the runs
-/// of [`for_each_run`] clipped to the K block.
+/// Columns `ks` of the im2col rows `m0 .. m0 + rows` (`[tap][ci]` per output pixel, zeros
+/// outside; `cols` is `rows × ks.len()`): the runs of [`for_each_run`] clipped to the K block.
 fn im2col_block(x: &Tensor, conv: &FloatConv, ho: usize, wo: usize, m0: usize, ks: std::ops::Range<usize>, cols: &mut [f32]) {
     let kb = ks.len();
     for (r, dst) in cols.chunks_exact_mut(kb).enumerate() {

@@ -83,13 +83,15 @@ pub struct Gemm<'a> {
 }
 
 impl Gemm<'_> {
-    fn check(&self, c: &[MaybeUninit<f32>]) {
+    /// The sizes every run needs; `a_cols` is how many K columns `a` holds (all `k` for
+    /// [`run_with`](Self::run_with), one block's for [`run_k_block`](Self::run_k_block)).
+    fn check(&self, c: &[MaybeUninit<f32>], a_cols: usize) {
         let (rows, k, co) = (self.rows, self.k, self.co);
         // k = 0 would leave C unwritten (the first K-block writes it) and the AVX-512 loop's
         // trip count would wrap to 2^64: refused, so every accepted input is sound.
         assert!(k > 0, "sgemm: k = 0 (an empty reduction)");
-        assert!(rows == 0 || self.a.len() >= (rows - 1) * self.lda + k, "sgemm: A too small");
-        assert!(self.lda >= k, "sgemm: lda < k");
+        assert!(rows == 0 || self.a.len() >= (rows - 1) * self.lda + a_cols, "sgemm: A too small for its {a_cols} K columns");
+        assert!(self.lda >= a_cols, "sgemm: lda {} < the {a_cols} K columns A holds", self.lda);
         assert_eq!(self.panels.len(), co.div_ceil(NR) * k * NR, "sgemm: weights are not packed k × co");
         assert_eq!(self.bias.len(), co, "sgemm: bias length");
         assert!(c.len() >= rows * co, "sgemm: C too small");
@@ -111,7 +113,7 @@ impl Gemm<'_> {
     /// is read, so a conv's output needs no zeroing first (that memset was 15 % of a ResNet
     /// 1×1 expansion).
     pub fn run_with(&self, kernel: SgemmKernel, kc: usize, c: &mut [MaybeUninit<f32>]) {
-        self.check(c);
+        self.check(c, self.k);
         assert!(kc > 0, "sgemm: K block of 0");
         self.dispatch(kernel, kc, 0..self.k, 0, c)
     }
@@ -123,18 +125,11 @@ impl Gemm<'_> {
     /// im2cols one K block at a time into a buffer that stays in L2 (a whole 3×3 im2col tile
     /// of 256 channels is 2.3 MiB, four times Zen 2's L2) instead of all K at once.
     pub fn run_k_block(&self, kernel: SgemmKernel, kc: usize, k0: usize, c: &mut [MaybeUninit<f32>]) {
-        let (rows, k, co) = (self.rows, self.k, self.co);
+        let k = self.k;
         assert!(kc > 0, "sgemm: K block of 0");
         assert!(k0 < k && k0.is_multiple_of(kc), "sgemm: K block start {k0} is not a multiple of {kc} below k = {k}");
         let kb = kc.min(k - k0);
-        assert!(self.lda >= kb, "sgemm: lda < the K block");
-        assert!(rows == 0 || self.a.len() >= (rows - 1) * self.lda + kb, "sgemm: A too small for the K block");
-        assert_eq!(self.panels.len(), co.div_ceil(NR) * k * NR, "sgemm: weights are not packed k × co");
-        assert_eq!(self.bias.len(), co, "sgemm: bias length");
-        assert!(c.len() >= rows * co, "sgemm: C too small");
-        if let Some(r) = self.residual {
-            assert!(r.len() >= rows * co, "sgemm: residual too small");
-        }
+        self.check(c, kb);
         self.dispatch(kernel, kc, k0..k0 + kb, k0, c)
     }
 
@@ -624,7 +619,7 @@ unsafe fn inner6_avx2(a: *const f32, lda: usize, b: *const f32, kc: usize, acc: 
 /// Plain reference: each output `fma` over k in order from the bias (as the kernels do, in
 /// K-blocks whose partial sums round-trip through f32 exactly), then residual, then ReLU.
 pub fn reference(g: &Gemm, c: &mut [f32]) {
-    g.check(as_uninit(c));
+    g.check(as_uninit(c), g.k);
     let w = unpack(g.panels, g.k, g.co);
     for r in 0..g.rows {
         for o in 0..g.co {
