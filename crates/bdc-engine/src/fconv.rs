@@ -10,7 +10,8 @@ use rayon::prelude::*;
 
 /// A float conv with BN already folded in. The weights (`[tap][ci][co]`, the GEMM's K × N) are
 /// kept only as [`sgemm::pack`] panels, so the packed copy costs no memory
-/// ([`weight`](Self::weight) unpacks them).
+/// ([`weight`](Self::weight) unpacks them), or, when every weight is 0 or its output
+/// channel's ±magnitude, as two bit planes (see [`Weights::Signs`]).
 #[derive(Debug, Clone)]
 pub struct FloatConv {
     pub co: usize,
@@ -20,7 +21,7 @@ pub struct FloatConv {
     pub pad: usize,
     /// Tap spacing: 1, except the 4D depth net's ASPP (6, 12, 18 with `pad = dilation`).
     pub dilation: usize,
-    panels: Vec<f32>,
+    weights: Weights,
     pub bias: Vec<f32>,
     /// The weights as bf16 AMX tiles `(tiles, kpad, copad)`, made on the first AMX bf16 run.
     bf16: std::sync::OnceLock<(Vec<u16>, usize, usize)>,
@@ -28,11 +29,111 @@ pub struct FloatConv {
     bf16_pairs: std::sync::OnceLock<(Vec<u16>, usize)>,
 }
 
+/// How a float conv holds its weights.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Weights {
+    /// [`sgemm::pack`] panels.
+    Panels(Vec<f32>),
+    /// Every weight is 0 or `±mags[o]`: a BDC unit's binary-weight 1×1 on real activations
+    /// and its channel-weight branch (spec §1.2, `scaling_factor · sign(W)`), which BDC-T has
+    /// 123 of. Held as they are in the deploy file, sign and zero bits over `[tap][ci][co]`
+    /// (2 bits a weight instead of 32: 4 MiB instead of 66 in BDC-T, issue 24's peak-memory
+    /// target), and expanded into panels for each run (a K × N pass, against the GEMM's
+    /// M × K × N); the expanded values are exactly the f32 weights, so the same bits.
+    Signs { mags: Vec<f32>, neg: Vec<u64>, zero: Vec<u64> },
+}
+
+impl Weights {
+    /// From `[tap][ci][co]` weights: [`Signs`](Self::Signs) when every weight is 0 or its
+    /// output channel's ±magnitude, else panels.
+    fn new(weight: &[f32], kdim: usize, co: usize) -> Self {
+        match binary_magnitudes(weight, co) {
+            Some(mags) => Weights::Signs {
+                mags,
+                neg: pack_bits(weight.iter().map(|&v| v < 0.0), weight.len()),
+                zero: pack_bits(weight.iter().map(|&v| v == 0.0), weight.len()),
+            },
+            None => Weights::Panels(sgemm::pack(weight, kdim, co)),
+        }
+    }
+
+    /// The GEMM's panels: borrowed, or expanded from the bit planes.
+    fn panels(&self, kdim: usize, co: usize) -> std::borrow::Cow<'_, [f32]> {
+        match self {
+            Weights::Panels(p) => std::borrow::Cow::Borrowed(p),
+            Weights::Signs { mags, neg, zero } => {
+                // A panel's row is one u32 of bits (`bits32`).
+                const NR: usize = 32;
+                const _: () = assert!(sgemm::NR == NR);
+                let len = co.div_ceil(NR) * kdim * NR;
+                let mut p: Vec<f32> = Vec::with_capacity(len);
+                p.spare_capacity_mut()[..len].par_chunks_mut(kdim * NR).enumerate().for_each(|(panel, dst)| {
+                    let o0 = panel * NR;
+                    let lanes = NR.min(co - o0);
+                    let live = if lanes == 32 { !0u32 } else { (1u32 << lanes) - 1 };
+                    let mag: [u32; NR] = std::array::from_fn(|l| if l < lanes { mags[o0 + l].to_bits() } else { 0 });
+                    for (kk, out) in dst.chunks_exact_mut(NR).enumerate() {
+                        // The panel's 32 weights of row `kk` are 32 consecutive bits.
+                        let b0 = kk * co + o0;
+                        let (negative, keep) = (bits32(neg, b0), !bits32(zero, b0) & live);
+                        for (l, v) in out.iter_mut().enumerate() {
+                            let bit = 1u32 << l;
+                            let sign = if negative & bit != 0 { 0x8000_0000 } else { 0 };
+                            v.write(f32::from_bits(if keep & bit != 0 { mag[l] | sign } else { 0 }));
+                        }
+                    }
+                });
+                // SAFETY: the panels' chunks cover all `len` values and each is written above.
+                unsafe { p.set_len(len) };
+                std::borrow::Cow::Owned(p)
+            }
+        }
+    }
+}
+
+/// The 32 bits of `bits` from bit `b0` on (bits past the end read as 0).
+#[inline]
+fn bits32(bits: &[u64], b0: usize) -> u32 {
+    let (w, s) = (b0 / 64, b0 % 64);
+    let lo = bits.get(w).map_or(0, |&v| v >> s);
+    let hi = if s > 32 { bits.get(w + 1).map_or(0, |&v| v << (64 - s)) } else { 0 };
+    (lo | hi) as u32
+}
+
+/// Per output channel, the one magnitude all its non-zero weights share, if they do.
+pub fn binary_magnitudes(weight: &[f32], co: usize) -> Option<Vec<f32>> {
+    let mut mags = vec![0.0f32; co];
+    for (idx, &v) in weight.iter().enumerate() {
+        let o = idx % co;
+        let a = v.abs();
+        if a == 0.0 {
+            continue;
+        }
+        if mags[o] == 0.0 {
+            mags[o] = a;
+        } else if mags[o] != a {
+            return None;
+        }
+    }
+    Some(mags)
+}
+
+/// `n` flags as little-endian bits in u64 words.
+pub fn pack_bits(flags: impl Iterator<Item = bool>, n: usize) -> Vec<u64> {
+    let mut bits = vec![0u64; n.div_ceil(64)];
+    for (i, f) in flags.enumerate() {
+        if f {
+            bits[i / 64] |= 1 << (i % 64);
+        }
+    }
+    bits
+}
+
 /// Equal convs are equal whether or not their bf16 copy has been made.
 impl PartialEq for FloatConv {
     fn eq(&self, o: &Self) -> bool {
         (self.co, self.ci, self.k, self.stride, self.pad, self.dilation) == (o.co, o.ci, o.k, o.stride, o.pad, o.dilation)
-            && self.panels == o.panels
+            && self.weights == o.weights
             && self.bias == o.bias
     }
 }
@@ -211,18 +312,66 @@ impl FloatConv {
 
     /// From folded weights `[tap][ci][co]` and the bias (the deploy file).
     pub fn new(co: usize, ci: usize, k: usize, stride: usize, pad: usize, weight: Vec<f32>, bias: Vec<f32>) -> Self {
-        let panels = sgemm::pack(&weight, k * k * ci, co);
-        Self { co, ci, k, stride, pad, dilation: 1, panels, bias, bf16: std::sync::OnceLock::new(), bf16_pairs: std::sync::OnceLock::new() }
+        let weights = Weights::new(&weight, k * k * ci, co);
+        Self {
+            co,
+            ci,
+            k,
+            stride,
+            pad,
+            dilation: 1,
+            weights,
+            bias,
+            bf16: std::sync::OnceLock::new(),
+            bf16_pairs: std::sync::OnceLock::new(),
+        }
+    }
+
+    /// From weights held as the deploy file holds them (its bit planes stay bit planes).
+    pub fn from_weights(co: usize, ci: usize, k: usize, stride: usize, pad: usize, weights: Weights, bias: Vec<f32>) -> Self {
+        let n = k * k * ci * co;
+        match &weights {
+            Weights::Panels(p) => {
+                assert_eq!(p.len(), co.div_ceil(sgemm::NR) * k * k * ci * sgemm::NR, "conv panels do not match the shape")
+            }
+            Weights::Signs { mags, neg, zero } => assert!(
+                mags.len() == co && neg.len() == n.div_ceil(64) && zero.len() == n.div_ceil(64),
+                "conv bit planes do not match the shape"
+            ),
+        }
+        Self {
+            co,
+            ci,
+            k,
+            stride,
+            pad,
+            dilation: 1,
+            weights,
+            bias,
+            bf16: std::sync::OnceLock::new(),
+            bf16_pairs: std::sync::OnceLock::new(),
+        }
     }
 
     /// The folded weights, `[tap][ci][co]` row-major (unpacked from the panels).
     pub fn weight(&self) -> Vec<f32> {
-        sgemm::unpack(&self.panels, self.kdim(), self.co)
+        sgemm::unpack(&self.panels(), self.kdim(), self.co)
     }
 
-    /// Row `i` of the weights (`co` values for input index `i`), panel by panel.
-    pub fn weight_row(&self, i: usize) -> impl Iterator<Item = &[f32]> {
-        sgemm::row(&self.panels, self.kdim(), self.co, i)
+    /// How the weights are held (the deploy file writes bit planes as they are).
+    pub fn weights(&self) -> &Weights {
+        &self.weights
+    }
+
+    /// The GEMM's weight panels ([`sgemm::pack`]): borrowed, or expanded from bit planes.
+    pub fn panels(&self) -> std::borrow::Cow<'_, [f32]> {
+        self.weights.panels(self.kdim(), self.co)
+    }
+
+    /// Row `i` of the weights (`co` values for input index `i`), panel by panel, from
+    /// [`panels`](Self::panels).
+    pub fn weight_row<'a>(&self, panels: &'a [f32], i: usize) -> impl Iterator<Item = &'a [f32]> {
+        sgemm::row(panels, self.kdim(), self.co, i)
     }
 
     fn kdim(&self) -> usize {
@@ -289,6 +438,7 @@ impl FloatConv {
         // (580 KiB) is only just over half of L2; so blocks from K = 1024.
         let whole = kdim < 1024 || tile * kdim * std::mem::size_of::<f32>() <= l2 / 2;
         let block_cols = if whole { kdim } else { kc.min(kdim) };
+        let panels = self.panels();
         data.spare_capacity_mut()[..m_total * self.co].par_chunks_mut(tile * self.co).enumerate().for_each_init(
             || vec![0.0f32; if direct { 0 } else { tile * block_cols }],
             |cols, (t, dst)| {
@@ -296,13 +446,13 @@ impl FloatConv {
                 let rows = dst.len() / self.co;
                 let residual = epi.residual.map(|r| &r[m0 * self.co..(m0 + rows) * self.co]);
                 if direct {
-                    self.gemm_rows(k, &x.data[m0 * self.ci..(m0 + rows) * self.ci], rows, residual, epi.relu, dst);
+                    self.gemm_rows(k, &panels, &x.data[m0 * self.ci..(m0 + rows) * self.ci], rows, residual, epi.relu, dst);
                 } else if whole {
                     let block = &mut cols[..rows * kdim];
                     im2col_block(x, self, ho, wo, m0, 0..kdim, block);
-                    self.gemm_rows(k, block, rows, residual, epi.relu, dst);
+                    self.gemm_rows(k, &panels, block, rows, residual, epi.relu, dst);
                 } else {
-                    self.gemm_k_blocks(k, x, (ho, wo), m0, cols, residual, epi.relu, dst);
+                    self.gemm_k_blocks(k, &panels, x, (ho, wo), m0, cols, residual, epi.relu, dst);
                 }
                 // SAFETY: the GEMM wrote every value of the tile.
                 then(m0, unsafe { &mut *(dst as *mut [std::mem::MaybeUninit<f32>] as *mut [f32]) });
@@ -320,6 +470,7 @@ impl FloatConv {
     fn gemm_k_blocks(
         &self,
         k: &Kernels,
+        panels: &[f32],
         x: &Tensor,
         (ho, wo): (usize, usize),
         m0: usize,
@@ -334,7 +485,7 @@ impl FloatConv {
             let kb = kc.min(kdim - k0);
             let block = &mut cols[..rows * kb];
             im2col_block(x, self, ho, wo, m0, k0..k0 + kb, block);
-            sgemm::Gemm { a: block, lda: kb, rows, k: kdim, co: self.co, panels: &self.panels, bias: &self.bias, residual, relu }
+            sgemm::Gemm { a: block, lda: kb, rows, k: kdim, co: self.co, panels, bias: &self.bias, residual, relu }
                 .run_k_block(k.sgemm, kc, k0, dst);
         }
     }
@@ -441,9 +592,11 @@ impl FloatConv {
     /// `rows × (k·k·ci)` (im2col rows, or the input pixels of a 1×1), `dst` `rows × co`, all
     /// row-major. The one f32 GEMM call of `forward` and `forward_in_place`, so both give the
     /// same bits.
+    #[allow(clippy::too_many_arguments)]
     fn gemm_rows(
         &self,
         k: &Kernels,
+        panels: &[f32],
         lhs: &[f32],
         rows: usize,
         residual: Option<&[f32]>,
@@ -451,7 +604,7 @@ impl FloatConv {
         dst: &mut [std::mem::MaybeUninit<f32>],
     ) {
         let kdim = self.kdim();
-        sgemm::Gemm { a: lhs, lda: kdim, rows, k: kdim, co: self.co, panels: &self.panels, bias: &self.bias, residual, relu }.run_with(
+        sgemm::Gemm { a: lhs, lda: kdim, rows, k: kdim, co: self.co, panels, bias: &self.bias, residual, relu }.run_with(
             k.sgemm,
             k.blocking.f32_kc,
             dst,
@@ -483,12 +636,13 @@ impl FloatConv {
         }
         let co = self.co;
         let tile = Self::tile_rows(x.data.len() / co, k.blocking.tile_rows);
+        let panels = self.panels();
         x.data.par_chunks_mut(tile * co).enumerate().for_each_init(
             || vec![0.0f32; tile * co],
             |buf, (t, rows_data)| {
                 let rows = rows_data.len() / co;
                 let dst = &mut buf[..rows * co];
-                self.gemm_rows(k, rows_data, rows, None, false, sgemm::as_uninit(dst));
+                self.gemm_rows(k, &panels, rows_data, rows, None, false, sgemm::as_uninit(dst));
                 then(t * tile, dst);
                 rows_data.copy_from_slice(dst);
             },

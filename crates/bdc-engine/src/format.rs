@@ -17,7 +17,7 @@
 //! every shape against its neighbours, so a truncated, corrupted or foreign file is an error,
 //! never a panic.
 use crate::bconv::BinaryConvWeights;
-use crate::fconv::{Affine, FloatConv};
+use crate::fconv::{Affine, FloatConv, Weights};
 use crate::geometry::{GridConfig, LssConfig};
 use crate::layer::BinaryLayer;
 use crate::net::*;
@@ -233,56 +233,22 @@ impl Persist for Affine {
     }
 }
 
-/// Per output channel, the one magnitude all its non-zero weights share, if they do.
-fn binary_magnitudes(weight: &[f32], co: usize) -> Option<Vec<f32>> {
-    let mut mags = vec![0.0f32; co];
-    for (idx, &v) in weight.iter().enumerate() {
-        let o = idx % co;
-        let a = v.abs();
-        if a == 0.0 {
-            continue;
-        }
-        if mags[o] == 0.0 {
-            mags[o] = a;
-        } else if mags[o] != a {
-            return None;
-        }
-    }
-    Some(mags)
-}
-
-fn pack_bits(flags: impl Iterator<Item = bool>, n: usize) -> Vec<u64> {
-    let mut bits = vec![0u64; n.div_ceil(64)];
-    for (i, f) in flags.enumerate() {
-        if f {
-            bits[i / 64] |= 1 << (i % 64);
-        }
-    }
-    bits
-}
-
-fn bit(bits: &[u64], i: usize) -> bool {
-    bits[i / 64] >> (i % 64) & 1 == 1
-}
-
 impl Persist for FloatConv {
     fn write(&self, w: &mut Writer) {
         for v in [self.co, self.ci, self.k, self.stride, self.pad] {
             w.usize(v);
         }
         w.f32s(&self.bias);
-        let weight = self.weight();
-        match binary_magnitudes(&weight, self.co) {
-            Some(mags) => {
+        match self.weights() {
+            Weights::Signs { mags, neg, zero } => {
                 w.u8(1);
-                w.f32s(&mags);
-                let n = weight.len();
-                w.u64s(&pack_bits(weight.iter().map(|&v| v < 0.0), n));
-                w.u64s(&pack_bits(weight.iter().map(|&v| v == 0.0), n));
+                w.f32s(mags);
+                w.u64s(neg);
+                w.u64s(zero);
             }
-            None => {
+            Weights::Panels(_) => {
                 w.u8(0);
-                w.f32s(&weight);
+                w.f32s(&self.weight());
             }
         }
     }
@@ -303,17 +269,11 @@ impl Persist for FloatConv {
                 if neg.len() != n.div_ceil(64) || zero.len() != n.div_ceil(64) {
                     return corrupt("conv bit planes do not match the shape");
                 }
-                (0..n)
-                    .map(|i| {
-                        if bit(&zero, i) {
-                            0.0
-                        } else if bit(&neg, i) {
-                            -mags[i % co]
-                        } else {
-                            mags[i % co]
-                        }
-                    })
-                    .collect()
+                // The writer stores |W|: a negative, infinite or NaN magnitude is not one.
+                if let Some(o) = mags.iter().position(|m| !m.is_finite() || m.is_sign_negative()) {
+                    return corrupt(format!("conv weight scale {o} is {}", mags[o]));
+                }
+                return Ok(Self::from_weights(co, ci, k, stride, pad, Weights::Signs { mags, neg, zero }, bias));
             }
             t => return corrupt(format!("conv weight kind {t}")),
         };

@@ -419,12 +419,18 @@ fn run_neck(isa: Isa, layers: &[NeckLayer], x: Tensor) -> Tensor {
 
 impl BevNeck {
     pub fn forward(&self, isa: Isa, first: &Tensor, deepest: &Tensor) -> Tensor {
+        self.forward_owned(isa, first.clone(), deepest.clone())
+    }
+
+    /// As [`forward`](Self::forward), taking its inputs: each is freed once read.
+    pub fn forward_owned(&self, isa: Isa, first: Tensor, deepest: Tensor) -> Tensor {
         let up = if self.up.is_empty() {
-            ops::resize_bilinear(deepest, 4 * deepest.h, 4 * deepest.w, true)
+            ops::resize_bilinear(&deepest, 4 * deepest.h, 4 * deepest.w, true)
         } else {
-            self.up.iter().fold(deepest.clone(), |h, u| u.forward_owned(isa, h))
+            self.up.iter().fold(deepest, |h, u| u.forward_owned(isa, h))
         };
-        let x = ops::concat(first, &up);
+        let x = ops::concat(&first, &up);
+        drop((first, up));
         run_neck(isa, &self.up2, run_neck(isa, &self.conv, x))
     }
 }
@@ -502,28 +508,69 @@ pub struct NetworkOutput {
 }
 
 impl Network {
-    /// `imgs`: `(B·N, H, W, 3)` normalised BGR, NHWC.
-    ///
-    /// The image branch runs one camera at a time (the cameras are independent until the BEV
-    /// pooling), keeping only each camera's small depth-net output: the ResNet's full-resolution
-    /// activations then exist for one image, not six, which bounds the engine's peak memory.
+    /// `imgs`: `(B·N, H, W, 3)` normalised BGR, NHWC. Every intermediate is kept for the
+    /// agreement checks; [`logits`](Self::logits) is the deployment path.
     pub fn forward(&self, isa: Isa, imgs: &Tensor, plan: &PoolPlan, batch: usize) -> NetworkOutput {
         let per_image = imgs.h * imgs.w * imgs.c;
-        let (mut neck, mut lifted): (Option<Tensor>, Option<Tensor>) = (None, None);
-        for i in 0..imgs.n {
-            let img = Tensor::from_vec(1, imgs.h, imgs.w, imgs.c, imgs.data[i * per_image..(i + 1) * per_image].to_vec());
-            let feats = self.img_backbone.forward(isa, &img);
-            drop(img);
-            let n = self.img_neck.forward(isa, &feats);
-            drop(feats);
-            let l = self.view_transformer.depth_and_context(isa, &n);
-            append(&mut neck, n);
-            append(&mut lifted, l);
-        }
-        let neck = neck.expect("at least one image");
-        let bev = self.view_transformer.pool(&lifted.expect("at least one image"), plan, batch);
+        let image = |i: usize| Tensor::from_vec(1, imgs.h, imgs.w, imgs.c, imgs.data[i * per_image..(i + 1) * per_image].to_vec());
+        let (neck, lifted) = self.image_branch(isa, imgs.n, &image, true);
+        let bev = self.view_transformer.pool(&lifted, plan, batch);
+        drop(lifted);
         let (bev_backbone, bev_neck, logits) = self.bev_encoder_and_head(isa, &bev);
-        NetworkOutput { neck, bev, bev_backbone, bev_neck, logits }
+        NetworkOutput { neck: neck.expect("kept"), bev, bev_backbone, bev_neck, logits }
+    }
+
+    /// The logits only, of `images` images (`image(i)`: image `i` as a `(1, H, W, 3)` NHWC
+    /// tensor, made when its turn comes): the same values as [`forward`](Self::forward)'s,
+    /// with every intermediate freed as soon as the next part has read it and none copied
+    /// (the input, the image neck's outputs, the BEV map and the BEV backbone's inner stages
+    /// are not alive at the BEV neck's 200 × 200 peak: issue 24's peak-memory target).
+    pub fn logits(&self, isa: Isa, images: usize, image: &dyn Fn(usize) -> Tensor, plan: &PoolPlan, batch: usize) -> Vec<f32> {
+        let (_, lifted) = self.image_branch(isa, images, image, false);
+        let bev = self.view_transformer.pool(&lifted, plan, batch);
+        drop(lifted);
+        // The neck reads the first stage's output and the deepest; the second stage reads the
+        // first by reference, so neither is copied (one copy for a one-stage backbone).
+        let (first_stage, rest) = self.bev_backbone.split_first().expect("a BEV backbone stage");
+        let first = first_stage.iter().fold(bev, |h, b| b.forward(isa, &h));
+        let mut deepest: Option<Tensor> = None;
+        for stage in rest {
+            let x = deepest.take();
+            let input = x.as_ref().unwrap_or(&first);
+            deepest = Some(match stage.split_first() {
+                Some((b0, more)) => more.iter().fold(b0.forward(isa, input), |h, b| b.forward(isa, &h)),
+                None => input.clone(),
+            });
+        }
+        let deepest = deepest.unwrap_or_else(|| first.clone());
+        let neck = self.bev_neck.forward_owned(isa, first, deepest);
+        self.head.forward(isa, &neck)
+    }
+
+    /// The image branch: the ResNet one camera at a time (its full-resolution activations
+    /// then exist for one image, not six, which bounds the engine's peak memory), keeping only
+    /// the stages the neck reads (4.3 MiB a camera at 256 × 704); then the image neck and the
+    /// depth net on all cameras at once, so that each of their convs runs once per frame with
+    /// six times the rows (the neck's 1 × 1s are small GEMMs: 704 rows a camera, and a BDC
+    /// unit's bit-plane weights are expanded once, not six times). Per-pixel ops and
+    /// per-image pools, so the same values either way. `keep_neck`: also return the neck's
+    /// output (the agreement checks).
+    fn image_branch(&self, isa: Isa, images: usize, image: &dyn Fn(usize) -> Tensor, keep_neck: bool) -> (Option<Tensor>, Tensor) {
+        let mut feats: Vec<Option<Tensor>> = Vec::new();
+        for i in 0..images {
+            let img = image(i);
+            let f = self.img_backbone.forward(isa, &img);
+            drop(img);
+            feats.resize_with(f.len(), || None);
+            for (acc, t) in feats.iter_mut().zip(f) {
+                append(acc, t);
+            }
+        }
+        let feats: Vec<Tensor> = feats.into_iter().map(|f| f.expect("at least one image")).collect();
+        let neck = self.img_neck.forward(isa, &feats);
+        drop(feats);
+        let lifted = self.view_transformer.depth_and_context(isa, &neck);
+        (keep_neck.then_some(neck), lifted)
     }
 
     /// From the BEV map: the BEV backbone's stages, the BEV neck's output and the logits.

@@ -42,8 +42,9 @@ impl ChannelWeightBranch {
             // `weight_row(i)`), so the inner loop is a contiguous axpy instead of a strided
             // gather: the same sums, bit for bit.
             let mut acc = vec![-0.0f32; c];
+            let panels = conv.panels();
             for (i, &zi) in z.iter().enumerate() {
-                for (a, &wv) in acc.iter_mut().zip(conv.weight_row(i).flatten()) {
+                for (a, &wv) in acc.iter_mut().zip(conv.weight_row(&panels, i).flatten()) {
                     *a += wv * zi;
                 }
             }

@@ -199,3 +199,50 @@ fn a_step_on_each_finished_tile_equals_a_pass_afterwards() {
         }
     }
 }
+
+/// A conv whose weights are all 0 or their output channel's ±magnitude (a BDC unit's
+/// binary-weight 1×1, spec §1.2) is held as bit planes, unpacks to exactly its weights, and
+/// runs bit-identically to the same weights held as f32 panels, on every path, for 1×1s and
+/// 3×3s whose channel counts are off the 32-wide panels and the 64-bit words; one weight that
+/// is not ±magnitude keeps the panels.
+#[test]
+fn binary_weight_convs_are_held_as_bit_planes_and_give_the_same_bits() {
+    use bdc_engine::fconv::{Epilogue, FloatConv, Weights};
+    use bdc_engine::{Isa, Tensor};
+    let mut rng = Rng::new(47);
+    for &(h, w, ci, co, k) in &[(6usize, 9usize, 256usize, 256usize, 1usize), (5, 7, 37, 45, 1), (4, 6, 19, 70, 3)] {
+        let kdim = k * k * ci;
+        let mags: Vec<f32> = rng.vec(co).iter().map(|v| v.abs() + 0.01).collect();
+        // `[tap][ci][co]`: signs at random, one weight in 13 exactly 0, one channel all 0.
+        let folded: Vec<f32> = rng
+            .vec(kdim * co)
+            .iter()
+            .enumerate()
+            .map(|(i, &r)| {
+                if i % 13 == 5 || i % co == co - 1 {
+                    0.0
+                } else if r < 0.0 {
+                    -mags[i % co]
+                } else {
+                    mags[i % co]
+                }
+            })
+            .collect();
+        let bias = rng.vec(co);
+        let signs = FloatConv::new(co, ci, k, 1, k / 2, folded.clone(), bias.clone());
+        assert!(matches!(signs.weights(), Weights::Signs { .. }), "{ci} → {co}, k {k}: not held as bit planes");
+        assert_eq!(bits(&signs.weight()), bits(&folded), "{ci} → {co}, k {k}: the weights changed");
+        let panels = FloatConv::from_weights(co, ci, k, 1, k / 2, Weights::Panels(pack(&folded, kdim, co)), bias.clone());
+        let x = Tensor::from_vec(2, h, w, ci, rng.vec(2 * h * w * ci));
+        let residual = rng.vec(2 * h * w * co);
+        for isa in Isa::available() {
+            for epi in [Epilogue::default(), Epilogue { residual: Some(&residual), relu: true }] {
+                let (got, want) = (signs.forward(isa.kernels(), &x, epi), panels.forward(isa.kernels(), &x, epi));
+                assert_eq!(bits(&got.data), bits(&want.data), "{isa}: {ci} → {co}, k {k}");
+            }
+        }
+        let mut not_binary = folded.clone();
+        not_binary[3] *= 1.5;
+        assert!(matches!(FloatConv::new(co, ci, k, 1, k / 2, not_binary, bias).weights(), Weights::Panels(_)));
+    }
+}

@@ -101,8 +101,10 @@ impl Deployed {
         if imgs.len() != 6 * 3 * h * w {
             bail!("{} input values, the model expects 6 × 3 × {h} × {w}", imgs.len());
         }
-        let x = Tensor::from_nchw(6, 3, h, w, imgs);
-        crate::panics::guard(|| self.network.forward(isa, &x, plan, 1).logits)
+        // Each camera made NHWC when its turn comes (no copy of the whole input).
+        let plane = 3 * h * w;
+        let image = |i: usize| Tensor::from_nchw(1, 3, h, w, &imgs[i * plane..(i + 1) * plane]);
+        crate::panics::guard(|| self.network.logits(isa, 6, &image, plan, 1))
             .map_err(|m| anyhow!("the model file's layers do not fit together (a corrupt or hand-edited file): {m}"))
     }
 }

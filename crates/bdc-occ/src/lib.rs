@@ -1,5 +1,6 @@
 //! Library side of the `bdc-occ` command, so that tests can call what the subcommands do.
 pub mod ablate;
+pub mod alloc;
 pub mod bench;
 pub mod cli;
 pub mod console;

@@ -3,9 +3,10 @@ use bdc_occ::cli::*;
 use clap::{Parser, Subcommand};
 
 /// mimalloc rather than the system allocator: the training step's many short-lived tensors
-/// (BENCHMARKS.md, "The demo's step, profiled").
+/// (BENCHMARKS.md, "The demo's step, profiled"); an engine-only command's large blocks go to
+/// the system allocator (`bdc_occ::alloc`, `run`).
 #[global_allocator]
-static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+static ALLOCATOR: bdc_occ::alloc::Hybrid = bdc_occ::alloc::Hybrid;
 
 /// `mi_option_purge_delay` in the vendored mimalloc v3 header (libmimalloc-sys 0.1.49,
 /// `c_src/mimalloc/v3/include/mimalloc.h`; the crate's own constants are v2's and lack it).
@@ -63,6 +64,16 @@ fn main() {
 
 fn run() -> anyhow::Result<()> {
     let command = Cli::parse().command;
+    // Before any large block: the commands that run only the engine keep their frame's peak
+    // memory near its live set (`bdc_occ::alloc`); the training commands keep mimalloc's.
+    let engine_only = match &command {
+        Command::Infer(_) | Command::Bench(_) | Command::CheckEngine(_) | Command::Export(_) => true,
+        Command::BenchPeak(a) => a.what == "engine",
+        _ => false,
+    };
+    if engine_only {
+        bdc_occ::alloc::large_blocks_to_system();
+    }
     bdc_occ::outputs::check_env_threads()?;
     bdc_engine::Isa::from_env().map_err(|e| anyhow::anyhow!(e))?;
     match command {

@@ -244,3 +244,47 @@ fn every_shipped_network_passes_the_shape_check() {
     }
     assert!(checked >= 12, "{checked} networks checked");
 }
+
+/// The deployment path (`Deployed::run` → `Network::logits`: each camera made when its turn
+/// comes, every intermediate freed early, the binary-weight 1×1s held as bit planes) gives
+/// the agreement path's logits (`Network::forward`, every intermediate kept) bit for bit, on
+/// every ISA path this CPU has, for the binary and the float network; and the image neck on
+/// all cameras at once gives what it gives camera by camera.
+#[test]
+fn the_deployment_path_gives_the_agreement_paths_logits() {
+    for name in ["net_bdc_t", "net_fp_flashocc"] {
+        let d = bdc_occ::deploy::Deployed::from_bytes(&deploy_bytes(name)).unwrap();
+        let [h, w] = d.network.input_size;
+        let plan = d.plan(&bdc_occ::bench::rig(1, [h, w])).unwrap();
+        let mut state = 0x9e37_79b9_7f4a_7c15u64;
+        let imgs: Vec<f32> = (0..6 * 3 * h * w)
+            .map(|_| {
+                state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                (state >> 40) as f32 / (1u64 << 23) as f32 - 1.0
+            })
+            .collect();
+        let x = bdc_engine::Tensor::from_nchw(6, 3, h, w, &imgs);
+        for isa in bdc_engine::Isa::available() {
+            let deployed = d.run(isa, &imgs, &plan).unwrap();
+            let out = d.network.forward(isa, &x, &plan, 1);
+            // The image neck runs on all six cameras at once: the same values as camera by camera.
+            let plane = 3 * h * w;
+            let net = &d.network;
+            let mut one_by_one = Vec::new();
+            for i in 0..6 {
+                let img = bdc_engine::Tensor::from_nchw(1, 3, h, w, &imgs[i * plane..(i + 1) * plane]);
+                one_by_one.extend(net.img_neck.forward(isa, &net.img_backbone.forward(isa, &img)).data);
+            }
+            assert_eq!((out.neck.n, out.neck.data.len()), (6, one_by_one.len()));
+            assert!(
+                out.neck.data.iter().zip(&one_by_one).all(|(a, b)| a.to_bits() == b.to_bits()),
+                "{name} on {}: the batched image neck differs from camera by camera",
+                isa.name()
+            );
+            let kept = out.logits;
+            assert_eq!(deployed.len(), kept.len());
+            let differ = deployed.iter().zip(&kept).filter(|(a, b)| a.to_bits() != b.to_bits()).count();
+            assert_eq!(differ, 0, "{name} on {}: {differ} logits differ", isa.name());
+        }
+    }
+}
