@@ -57,7 +57,9 @@ fn main() {
     ];
     let only: Option<usize> = std::env::args().nth(2).and_then(|s| s.parse().ok());
     for &(c, h, w, co, k, s) in shapes.iter().enumerate().filter(|(i, _)| only.is_none_or(|o| o == *i)).map(|(_, s)| s) {
-        let conv = bdc_engine::fconv::FloatConv::from_oihw(&vec![0.01; co * c * k * k], None, None, co, c, k, s, k / 2);
+        // Weights of many magnitudes (equal ones would be held as bit planes).
+        let weight: Vec<f32> = (0..co * c * k * k).map(|i| (i % 13) as f32 * 0.01 - 0.06).collect();
+        let conv = bdc_engine::fconv::FloatConv::from_oihw(&weight, None, None, co, c, k, s, k / 2);
         let x = bdc_engine::Tensor::from_vec(1, h, w, c, (0..h * w * c).map(|i| (i % 97) as f32 * 0.01).collect());
         let (ho, wo) = conv.out_size(h, w);
         let macs = (ho * wo * co * c * k * k) as f64;

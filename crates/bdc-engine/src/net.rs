@@ -181,6 +181,10 @@ impl FloatBlock {
     }
 }
 
+/// The first ResNet stage that [`ResNet::forward_images`] runs on all images at once (the
+/// stride-16 stage).
+pub const BATCHED_FROM: usize = 2;
+
 #[derive(Debug, Clone, PartialEq)]
 pub struct ResNet {
     /// 7×7 stride-2 stem with BN folded (ReLU and the 3×3 max pool follow).
@@ -192,6 +196,54 @@ pub struct ResNet {
 impl ResNet {
     pub fn forward(&self, isa: Isa, x: &Tensor) -> Vec<Tensor> {
         self.forward_stages(isa, x, &self.out_indices)
+    }
+
+    /// [`forward`](Self::forward) of `images` images (`image(i)`: `(1, H, W, 3)` NHWC), the
+    /// outputs batched along `n`: the stem and the stages before [`BATCHED_FROM`] one image
+    /// at a time (at 256 × 704 their activations are 11 MiB a camera and several are alive
+    /// at once), the later ones on all images at once. Those stages are where batching pays:
+    /// one camera is only 704 (stride 16) and 176 (stride 32) rows of GEMM, a handful of
+    /// tiles for two threads, and their weights (88 of ResNet-50's 94 MB) would otherwise
+    /// stream from memory once per camera. Per-pixel convs, so the same values either way.
+    pub fn forward_images(&self, isa: Isa, images: usize, image: &dyn Fn(usize) -> Tensor) -> Vec<Tensor> {
+        let Some(&last) = self.out_indices.iter().max() else { return Vec::new() };
+        let split = BATCHED_FROM.min(last + 1);
+        let early_outs = self.out_indices.iter().filter(|&&i| i < split).count();
+        let mut early: Vec<Option<Tensor>> = vec![None; early_outs];
+        let mut carry: Option<Tensor> = None;
+        for i in 0..images {
+            let img = image(i);
+            let mut h = ops::max_pool3s2(&self.stem.forward(isa.kernels(), &img, Epilogue { residual: None, relu: true }));
+            drop(img);
+            let mut j = 0;
+            for (k, stage) in self.stages.iter().enumerate().take(split) {
+                for b in stage {
+                    h = b.forward(isa, &h);
+                }
+                if self.out_indices.contains(&k) {
+                    append(&mut early[j], h.clone());
+                    j += 1;
+                }
+            }
+            append(&mut carry, h);
+        }
+        let mut outs: Vec<Tensor> = early.into_iter().map(|t| t.expect("at least one image")).collect();
+        if split <= last {
+            let mut h = carry.expect("at least one image");
+            for (k, stage) in self.stages.iter().enumerate().skip(split) {
+                for b in stage {
+                    h = b.forward(isa, &h);
+                }
+                if k >= last {
+                    outs.push(h);
+                    break;
+                }
+                if self.out_indices.contains(&k) {
+                    outs.push(h.clone());
+                }
+            }
+        }
+        outs
     }
 
     /// The outputs of the stages `indices`, running no stage past the last of them.
@@ -547,26 +599,16 @@ impl Network {
         self.head.forward(isa, &neck)
     }
 
-    /// The image branch: the ResNet one camera at a time (its full-resolution activations
-    /// then exist for one image, not six, which bounds the engine's peak memory), keeping only
-    /// the stages the neck reads (4.3 MiB a camera at 256 × 704); then the image neck and the
-    /// depth net on all cameras at once, so that each of their convs runs once per frame with
+    /// The image branch: the ResNet's early stages one camera at a time (their
+    /// full-resolution activations then exist for one image, not six, which bounds the
+    /// engine's peak memory) and its late ones on all cameras at once
+    /// ([`ResNet::forward_images`]); then the image neck and the depth net on all cameras, so that each of their convs runs once per frame with
     /// six times the rows (the neck's 1 × 1s are small GEMMs: 704 rows a camera, and a BDC
     /// unit's bit-plane weights are expanded once, not six times). Per-pixel ops and
     /// per-image pools, so the same values either way. `keep_neck`: also return the neck's
     /// output (the agreement checks).
     fn image_branch(&self, isa: Isa, images: usize, image: &dyn Fn(usize) -> Tensor, keep_neck: bool) -> (Option<Tensor>, Tensor) {
-        let mut feats: Vec<Option<Tensor>> = Vec::new();
-        for i in 0..images {
-            let img = image(i);
-            let f = self.img_backbone.forward(isa, &img);
-            drop(img);
-            feats.resize_with(f.len(), || None);
-            for (acc, t) in feats.iter_mut().zip(f) {
-                append(acc, t);
-            }
-        }
-        let feats: Vec<Tensor> = feats.into_iter().map(|f| f.expect("at least one image")).collect();
+        let feats = self.img_backbone.forward_images(isa, images, image);
         let neck = self.img_neck.forward(isa, &feats);
         drop(feats);
         let lifted = self.view_transformer.depth_and_context(isa, &neck);

@@ -344,27 +344,26 @@ fn our_parts(configs: &Path, threads: usize, min_seconds: f64, isa: Isa) -> Resu
     let mut rng = Rng::new(5);
     let cams: Vec<Tensor> = (0..6).map(|_| Tensor::from_vec(1, h, w, 3, rng.vec(h * w * 3))).collect();
     let geometry = rig(1, [h, w]);
-    let xe = Tensor::from_vec(6, h, w, 3, cams.iter().flat_map(|c| c.data.iter().copied()).collect());
     pool.install(|| -> Result<Vec<(&'static str, f64)>> {
+        // As the network runs them (`Network::logits`): the six cameras through
+        // `ResNet::forward_images`, the neck on all six at once.
+        let camera = |i: usize| cams[i].clone();
         let resnet = time_ms(min_seconds, || {
-            for c in &cams {
-                let _ = ef.img_backbone.forward(isa, c);
-            }
+            let _ = ef.img_backbone.forward_images(isa, cams.len(), &camera);
         });
-        let feats: Vec<Vec<Tensor>> = cams.iter().map(|c| ef.img_backbone.forward(isa, c)).collect();
+        let feats = ef.img_backbone.forward_images(isa, cams.len(), &camera);
         let fpn = time_ms(min_seconds, || {
-            for f in &feats {
-                let _ = ef.img_neck.forward(isa, f);
-            }
+            let _ = ef.img_neck.forward(isa, &feats);
         });
         let flash_bev = time_ms(min_seconds, bev_part(&ef, isa));
         let bdct_bev = time_ms(min_seconds, bev_part(&eb, isa));
         let (plan_f, plan_b) = (crate::lower::pool_plan(&flash, &geometry)?, crate::lower::pool_plan(&bdct, &geometry)?);
+        // The deployment path (`Deployed::run`): logits only, intermediates freed early.
         let flash_net = time_ms(0.0, || {
-            let _ = ef.forward(isa, &xe, &plan_f, 1);
+            let _ = ef.logits(isa, cams.len(), &camera, &plan_f, 1);
         });
         let bdct_net = time_ms(0.0, || {
-            let _ = eb.forward(isa, &xe, &plan_b, 1);
+            let _ = eb.logits(isa, cams.len(), &camera, &plan_b, 1);
         });
         // The standard binary layer (fused output step) against one float conv of its shape.
         let mut lrng = Rng::new(42);

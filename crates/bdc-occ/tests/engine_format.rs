@@ -277,14 +277,35 @@ fn the_deployment_path_gives_the_agreement_paths_logits() {
             }
             assert_eq!((out.neck.n, out.neck.data.len()), (6, one_by_one.len()));
             assert!(
-                out.neck.data.iter().zip(&one_by_one).all(|(a, b)| a.to_bits() == b.to_bits()),
+                bits_equal(&out.neck.data, &one_by_one),
                 "{name} on {}: the batched image neck differs from camera by camera",
                 isa.name()
             );
+            // Any choice of output stages, early ones (one camera at a time) included.
+            let mut backbone = net.img_backbone.clone();
+            for indices in [vec![0, 1, 3], vec![1], vec![2, 3], vec![0]] {
+                backbone.out_indices = indices.clone();
+                let camera = |i: usize| bdc_engine::Tensor::from_nchw(1, 3, h, w, &imgs[i * plane..(i + 1) * plane]);
+                let batched = backbone.forward_images(isa, 6, &camera);
+                let mut each: Vec<Vec<f32>> = vec![Vec::new(); indices.len()];
+                for i in 0..6 {
+                    for (acc, t) in each.iter_mut().zip(backbone.forward(isa, &camera(i))) {
+                        acc.extend(t.data);
+                    }
+                }
+                assert_eq!(batched.len(), indices.len());
+                for (b, e) in batched.iter().zip(&each) {
+                    assert!(b.n == 6 && bits_equal(&b.data, e), "{name} on {}: stages {indices:?} differ batched", isa.name());
+                }
+            }
             let kept = out.logits;
             assert_eq!(deployed.len(), kept.len());
             let differ = deployed.iter().zip(&kept).filter(|(a, b)| a.to_bits() != b.to_bits()).count();
             assert_eq!(differ, 0, "{name} on {}: {differ} logits differ", isa.name());
         }
     }
+}
+
+fn bits_equal(a: &[f32], b: &[f32]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits())
 }
