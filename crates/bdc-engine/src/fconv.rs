@@ -312,19 +312,8 @@ impl FloatConv {
 
     /// From folded weights `[tap][ci][co]` and the bias (the deploy file).
     pub fn new(co: usize, ci: usize, k: usize, stride: usize, pad: usize, weight: Vec<f32>, bias: Vec<f32>) -> Self {
-        let weights = Weights::new(&weight, k * k * ci, co);
-        Self {
-            co,
-            ci,
-            k,
-            stride,
-            pad,
-            dilation: 1,
-            weights,
-            bias,
-            bf16: std::sync::OnceLock::new(),
-            bf16_pairs: std::sync::OnceLock::new(),
-        }
+        assert_eq!(weight.len(), k * k * ci * co, "conv weight does not match its shape");
+        Self::from_weights(co, ci, k, stride, pad, Weights::new(&weight, k * k * ci, co), bias)
     }
 
     /// From weights held as the deploy file holds them (its bit planes stay bit planes).
