@@ -106,6 +106,10 @@ pub fn binary_magnitudes(weight: &[f32], co: usize) -> Option<Vec<f32>> {
     for (idx, &v) in weight.iter().enumerate() {
         let o = idx % co;
         let a = v.abs();
+        // An infinite or NaN weight is not a magnitude (the reader refuses one).
+        if !a.is_finite() {
+            return None;
+        }
         if a == 0.0 {
             continue;
         }
@@ -129,11 +133,12 @@ pub fn pack_bits(flags: impl Iterator<Item = bool>, n: usize) -> Vec<u64> {
     bits
 }
 
-/// Equal convs are equal whether or not their bf16 copy has been made.
+/// Equal convs are equal whether or not their bf16 copy has been made, and whichever way
+/// their weights are held.
 impl PartialEq for FloatConv {
     fn eq(&self, o: &Self) -> bool {
         (self.co, self.ci, self.k, self.stride, self.pad, self.dilation) == (o.co, o.ci, o.k, o.stride, o.pad, o.dilation)
-            && self.weights == o.weights
+            && (self.weights == o.weights || self.weight() == o.weight())
             && self.bias == o.bias
     }
 }

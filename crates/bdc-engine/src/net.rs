@@ -208,7 +208,7 @@ impl ResNet {
     pub fn forward_images(&self, isa: Isa, images: usize, image: &dyn Fn(usize) -> Tensor) -> Vec<Tensor> {
         let Some(&last) = self.out_indices.iter().max() else { return Vec::new() };
         let split = BATCHED_FROM.min(last + 1);
-        let early_outs = self.out_indices.iter().filter(|&&i| i < split).count();
+        let early_outs = (0..split).filter(|k| self.out_indices.contains(k)).count();
         let mut early: Vec<Option<Tensor>> = vec![None; early_outs];
         let mut carry: Option<Tensor> = None;
         for i in 0..images {
@@ -225,7 +225,9 @@ impl ResNet {
                     j += 1;
                 }
             }
-            append(&mut carry, h);
+            if split <= last {
+                append(&mut carry, h);
+            }
         }
         let mut outs: Vec<Tensor> = early.into_iter().map(|t| t.expect("at least one image")).collect();
         if split <= last {

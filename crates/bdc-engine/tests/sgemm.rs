@@ -204,7 +204,7 @@ fn a_step_on_each_finished_tile_equals_a_pass_afterwards() {
 /// binary-weight 1×1, spec §1.2) is held as bit planes, unpacks to exactly its weights, and
 /// runs bit-identically to the same weights held as f32 panels, on every path, for 1×1s and
 /// 3×3s whose channel counts are off the 32-wide panels and the 64-bit words; one weight that
-/// is not ±magnitude keeps the panels.
+/// is not ±magnitude, or a non-finite one, keeps the panels; the two forms compare equal.
 #[test]
 fn binary_weight_convs_are_held_as_bit_planes_and_give_the_same_bits() {
     use bdc_engine::fconv::{Epilogue, FloatConv, Weights};
@@ -243,6 +243,13 @@ fn binary_weight_convs_are_held_as_bit_planes_and_give_the_same_bits() {
         }
         let mut not_binary = folded.clone();
         not_binary[3] *= 1.5;
-        assert!(matches!(FloatConv::new(co, ci, k, 1, k / 2, not_binary, bias).weights(), Weights::Panels(_)));
+        assert!(matches!(FloatConv::new(co, ci, k, 1, k / 2, not_binary, bias.clone()).weights(), Weights::Panels(_)));
+        // A channel whose only non-zero weight is infinite (or NaN) has no finite magnitude.
+        for bad in [f32::INFINITY, f32::NAN] {
+            let mut w = vec![0.0f32; kdim * co];
+            w[co + 2] = bad;
+            assert!(matches!(FloatConv::new(co, ci, k, 1, k / 2, w, bias.clone()).weights(), Weights::Panels(_)), "{bad}");
+        }
+        assert!(signs == panels, "equal weights held two ways compare equal");
     }
 }
