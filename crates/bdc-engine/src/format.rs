@@ -260,8 +260,9 @@ impl Persist for FloatConv {
         let n = k.checked_mul(k).and_then(|v| v.checked_mul(ci)).and_then(|v| v.checked_mul(co)).filter(|&v| v as u64 <= MAX_ELEMS);
         let Some(n) = n else { return corrupt("conv weight size overflows") };
         let bias = r.f32s_n(co, "conv bias")?;
-        let weight = match r.u8("conv weight kind")? {
-            0 => r.f32s_n(n, "conv weight")?,
+        let weights = match r.u8("conv weight kind")? {
+            // f32 weights (`new` still holds them as bit planes if they are binary).
+            0 => return Ok(Self::new(co, ci, k, stride, pad, r.f32s_n(n, "conv weight")?, bias)),
             1 => {
                 let mags = r.f32s_n(co, "conv weight scales")?;
                 let neg = r.u64s("conv sign bits")?;
@@ -273,11 +274,11 @@ impl Persist for FloatConv {
                 if let Some(o) = mags.iter().position(|m| !m.is_finite() || m.is_sign_negative()) {
                     return corrupt(format!("conv weight scale {o} is {}", mags[o]));
                 }
-                return Ok(Self::from_weights(co, ci, k, stride, pad, Weights::Signs { mags, neg, zero }, bias));
+                Weights::Signs { mags, neg, zero }
             }
             t => return corrupt(format!("conv weight kind {t}")),
         };
-        Ok(Self::new(co, ci, k, stride, pad, weight, bias))
+        Ok(Self::from_weights(co, ci, k, stride, pad, weights, bias))
     }
 }
 

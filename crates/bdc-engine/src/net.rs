@@ -206,9 +206,23 @@ impl ResNet {
     /// tiles for two threads, and their weights (88 of ResNet-50's 94 MB) would otherwise
     /// stream from memory once per camera. Per-pixel convs, so the same values either way.
     pub fn forward_images(&self, isa: Isa, images: usize, image: &dyn Fn(usize) -> Tensor) -> Vec<Tensor> {
-        let Some(&last) = self.out_indices.iter().max() else { return Vec::new() };
-        let split = BATCHED_FROM.min(last + 1);
-        let early_outs = (0..split).filter(|k| self.out_indices.contains(k)).count();
+        self.stages_of(isa, images, &|i| Cow::Owned(image(i)), &self.out_indices)
+    }
+
+    /// The outputs of the stages `indices`, running no stage past the last of them.
+    pub fn forward_stages(&self, isa: Isa, x: &Tensor, indices: &[usize]) -> Vec<Tensor> {
+        self.stages_of(isa, 1, &|_| Cow::Borrowed(x), indices)
+    }
+
+    /// The outputs of the stages `indices` (in stage order, each once) for `images` images,
+    /// batched along `n`: stages before [`BATCHED_FROM`] one image at a time, the rest on all
+    /// of them; no stage past the last index runs.
+    fn stages_of<'a>(&self, isa: Isa, images: usize, image: &dyn Fn(usize) -> Cow<'a, Tensor>, indices: &[usize]) -> Vec<Tensor> {
+        let Some(&last) = indices.iter().max() else { return Vec::new() };
+        // Indices past the last stage give no output, as they never did.
+        let (split, top) = (BATCHED_FROM.min(last + 1), self.stages.len());
+        let stage = |k: usize, h: Tensor| self.stages[k].iter().fold(h, |h, b| b.forward(isa, &h));
+        let early_outs = (0..split.min(top)).filter(|k| indices.contains(k)).count();
         let mut early: Vec<Option<Tensor>> = vec![None; early_outs];
         let mut carry: Option<Tensor> = None;
         for i in 0..images {
@@ -216,11 +230,9 @@ impl ResNet {
             let mut h = ops::max_pool3s2(&self.stem.forward(isa.kernels(), &img, Epilogue { residual: None, relu: true }));
             drop(img);
             let mut j = 0;
-            for (k, stage) in self.stages.iter().enumerate().take(split) {
-                for b in stage {
-                    h = b.forward(isa, &h);
-                }
-                if self.out_indices.contains(&k) {
+            for k in 0..split.min(top) {
+                h = stage(k, h);
+                if indices.contains(&k) {
                     append(&mut early[j], h.clone());
                     j += 1;
                 }
@@ -230,37 +242,16 @@ impl ResNet {
             }
         }
         let mut outs: Vec<Tensor> = early.into_iter().map(|t| t.expect("at least one image")).collect();
-        if split <= last {
-            let mut h = carry.expect("at least one image");
-            for (k, stage) in self.stages.iter().enumerate().skip(split) {
-                for b in stage {
-                    h = b.forward(isa, &h);
-                }
-                if k >= last {
+        if let Some(mut h) = carry {
+            for k in split..=last.min(top.saturating_sub(1)) {
+                h = stage(k, h);
+                if k == last {
                     outs.push(h);
                     break;
                 }
-                if self.out_indices.contains(&k) {
+                if indices.contains(&k) {
                     outs.push(h.clone());
                 }
-            }
-        }
-        outs
-    }
-
-    /// The outputs of the stages `indices`, running no stage past the last of them.
-    pub fn forward_stages(&self, isa: Isa, x: &Tensor, indices: &[usize]) -> Vec<Tensor> {
-        let mut h = ops::max_pool3s2(&self.stem.forward(isa.kernels(), x, Epilogue { residual: None, relu: true }));
-        let mut outs = Vec::new();
-        for (k, stage) in self.stages.iter().enumerate() {
-            for b in stage {
-                h = b.forward(isa, &h);
-            }
-            if indices.contains(&k) {
-                outs.push(h.clone());
-            }
-            if indices.iter().all(|&i| i <= k) {
-                break;
             }
         }
         outs
