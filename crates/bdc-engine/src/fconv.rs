@@ -415,6 +415,15 @@ impl FloatConv {
         if runs_bf16(k) {
             return self.forward_bf16(k, x, epi, then);
         }
+        if let Some(tile) = k.winograd.filter(|_| crate::winograd::applies(self, x.h, x.w)) {
+            return crate::winograd::forward(self, k, tile, x, epi, then);
+        }
+        self.forward_im2col(k, x, epi, then)
+    }
+
+    /// [`forward_then`](Self::forward_then) by im2col + GEMM on any conv (f32): what the
+    /// Winograd path is measured and tested against.
+    pub fn forward_im2col(&self, k: &Kernels, x: &Tensor, epi: Epilogue, then: &(dyn Fn(usize, &mut [f32]) + Sync)) -> Tensor {
         let (ho, wo) = self.out_size(x.h, x.w);
         let m_total = x.n * ho * wo;
         let kdim = self.kdim();

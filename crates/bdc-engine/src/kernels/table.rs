@@ -10,6 +10,7 @@
 //! exact on any CPU), so the f32 outputs of every path stay bit-identical.
 use crate::cpu::{Cpu, Uarch};
 use crate::isa::Isa;
+use crate::winograd::Tile;
 use std::sync::OnceLock;
 
 /// Which f32 GEMM kernel (`kernels::sgemm`) runs.
@@ -47,6 +48,9 @@ pub struct Blocking {
     /// Output pixels per GEMM task at most (a multiple of the 14-row register tile): one
     /// task's im2col rows times a K block stay in L2.
     pub tile_rows: usize,
+    /// Output tiles per Winograd block (`crate::winograd`): one transformed value's
+    /// `tiles × ci` inputs and `tiles × co` products stay in L2 while its weight panels pass.
+    pub winograd_tiles: usize,
 }
 
 impl Blocking {
@@ -68,7 +72,7 @@ impl Blocking {
             Uarch::SapphireRapids | Uarch::Zen4 => 256,
             _ => from_l1(cpu.l1d),
         };
-        Blocking { f32_kc: kc, bf16_kc2: kc, tile_rows: 252 }
+        Blocking { f32_kc: kc, bf16_kc2: kc, tile_rows: 252, winograd_tiles: 64 }
     }
 }
 
@@ -82,6 +86,10 @@ pub struct Kernels {
     /// AVX512-BF16 or AMX-BF16 for the products; which of the two is `fconv::Bf16Kernel`).
     pub bf16: bool,
     pub blocking: Blocking,
+    /// The Winograd transform the f32 3 × 3, stride-1 convs run (`crate::winograd`), or
+    /// none (im2col + GEMM). `BDC_ENGINE_WINOGRAD=off|f2|f4` overrides it, read once when
+    /// the row is built (to measure one against the other).
+    pub winograd: Option<Tile>,
     pub cpu: &'static Cpu,
 }
 
@@ -107,15 +115,22 @@ impl Kernels {
             Isa::Avx512 | Isa::Amx => SgemmKernel::Avx512,
         };
         let bf16 = isa.has_avx512() && crate::fconv::Precision::Bf16.supported();
-        Kernels { isa, sgemm, bf16, blocking: Blocking::for_cpu(cpu), cpu }
+        let winograd = match std::env::var("BDC_ENGINE_WINOGRAD").ok().map(|v| v.trim().to_ascii_lowercase()).as_deref() {
+            Some("off" | "0" | "none") => None,
+            Some("f2") => Some(Tile::F2),
+            Some("f4") => Some(Tile::F4),
+            _ => Some(Tile::F2),
+        };
+        Kernels { isa, sgemm, bf16, blocking: Blocking::for_cpu(cpu), winograd, cpu }
     }
 
     /// One line for logs and benchmark records (the CPU itself: [`Cpu::describe`]).
     pub fn describe(&self) -> String {
         format!(
-            "{} path: f32 GEMM {}, bf16 {}, K blocks of {} (f32) / {} pairs (bf16), tiles of up to {} pixels ({} blocking)",
+            "{} path: f32 GEMM {}, 3x3 convs {}, bf16 {}, K blocks of {} (f32) / {} pairs (bf16), tiles of up to {} pixels ({} blocking)",
             self.isa,
             self.sgemm.name(),
+            self.winograd.map_or("im2col", |t| t.name()),
             if self.bf16 { crate::fconv::Bf16Kernel::current().name() } else { "unavailable" },
             self.blocking.f32_kc,
             self.blocking.bf16_kc2,
