@@ -455,11 +455,16 @@ pub struct BevNeck {
 }
 
 fn run_neck(isa: Isa, layers: &[NeckLayer], x: Tensor) -> Tensor {
-    layers.iter().fold(x, |h, l| match l {
+    layers.iter().fold(x, |h, l| run_neck_layer(isa, l, h))
+}
+
+/// One layer of a BEV neck (public for per-layer profiles).
+pub fn run_neck_layer(isa: Isa, layer: &NeckLayer, h: Tensor) -> Tensor {
+    match layer {
         NeckLayer::Conv { conv, relu } => conv.forward(isa.kernels(), &h, Epilogue { residual: None, relu: *relu }),
         NeckLayer::Module(m) => m.forward_owned(isa, h),
         NeckLayer::Upsample2 => ops::resize_bilinear(&h, 2 * h.h, 2 * h.w, true),
-    })
+    }
 }
 
 impl BevNeck {
@@ -514,8 +519,8 @@ impl OccHead {
                 let rows = ROWS.min(dy - y0);
                 let start = (bi * dy + y0) * dx * c;
                 let block = Tensor::from_vec(1, rows, dx, c, f.data[start..start + rows * dx * c].to_vec());
-                let mut h = self.hidden.forward(isa.kernels(), &block, Epilogue::default());
-                ops::softplus_inplace(&mut h);
+                // Softplus on each finished tile while it is in cache (issue 24, item 3).
+                let h = self.hidden.forward_then(isa.kernels(), &block, Epilogue::default(), &|_, rows| ops::softplus_slice(rows));
                 let o = self.out.forward(isa.kernels(), &h, Epilogue::default());
                 // NHWC (rows, Dx, K) → (B, Dx, Dy, K).
                 for y in 0..rows {

@@ -36,4 +36,12 @@ fn softplus_is_the_same_bits_on_every_path() {
         let want = ops::softplus_scalar(x);
         assert_eq!(y.to_bits(), want.to_bits(), "softplus({x}): this CPU's kernel gives {y}, the portable steps {want}");
     }
+    // The one-slice form (the head applies it per GEMM tile) gives the same bits, on any
+    // slice length and offset.
+    for (start, len) in [(0, xs.len()), (3, 4097), (5, 7), (100, 1)] {
+        let mut part = xs[start..start + len].to_vec();
+        ops::softplus_slice(&mut part);
+        let t = &t.data[start..start + len];
+        assert!(part.iter().zip(t).all(|(a, b)| a.to_bits() == b.to_bits()), "softplus_slice on {len} values from {start}");
+    }
 }

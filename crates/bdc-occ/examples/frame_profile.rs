@@ -1,6 +1,7 @@
 //! Runs whole frames of a deploy file at a precision, for profilers:
 //! `cargo run --release -p bdc-occ --example frame_profile -- model.bdc bf16 3`
-//! (`perf record -g target/release/examples/frame_profile model.bdc bf16 3`).
+//! (`perf record -g target/release/examples/frame_profile model.bdc bf16 3`). A fourth argument
+//! `resnet` runs only the image backbone on the six cameras, as the frame does.
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().collect();
     let model = args.get(1).map_or("model.bdc", |s| s);
@@ -11,6 +12,56 @@ fn main() -> anyhow::Result<()> {
     let [h, w] = d.network.input_size;
     let plan = d.plan(&bdc_occ::bench::rig(1, [h, w]))?;
     let imgs: Vec<f32> = (0..6 * 3 * h * w).map(|i| ((i * 7919) % 1000) as f32 / 500.0 - 1.0).collect();
+    if args.get(4).is_some_and(|a| a == "resnet") {
+        let cams: Vec<bdc_engine::Tensor> =
+            (0..6).map(|c| bdc_engine::Tensor::from_vec(1, h, w, 3, imgs[c * 3 * h * w..(c + 1) * 3 * h * w].to_vec())).collect();
+        for f in 0..frames {
+            let t = std::time::Instant::now();
+            let _ = d.network.img_backbone.forward_images(bdc_engine::Isa::current(), 6, &|c| cams[c].clone());
+            println!("resnet {f}: {:.0} ms ({})", t.elapsed().as_secs_f64() * 1e3, precision.name());
+        }
+        return Ok(());
+    }
+    if args.get(4).is_some_and(|a| a == "bev") {
+        // The BEV part layer by layer, on a random BEV map of the network's size.
+        let net = &d.network;
+        let isa = bdc_engine::Isa::current();
+        let c = net.view_transformer.out_channels;
+        let [bw, bh, _] = net.view_transformer.grid;
+        let bev = bdc_engine::Tensor::from_vec(1, bh, bw, c, (0..bh * bw * c).map(|i| ((i * 7919) % 1000) as f32 / 500.0 - 1.0).collect());
+        let time = |what: String, f: &mut dyn FnMut() -> bdc_engine::Tensor| {
+            let t = std::time::Instant::now();
+            let out = f();
+            println!("{:>8.1} ms  {what} -> {}x{}x{}", t.elapsed().as_secs_f64() * 1e3, out.h, out.w, out.c);
+            out
+        };
+        let mut h = bev;
+        let mut stages = Vec::new();
+        for (i, stage) in net.bev_backbone.iter().enumerate() {
+            h = time(format!("BEV backbone stage {i}"), &mut || stage.iter().fold(h.clone(), |x, b| b.forward(isa, &x)));
+            stages.push(h.clone());
+        }
+        let neck = &net.bev_neck;
+        let mut up = stages[stages.len() - 1].clone();
+        for (i, u) in neck.up.iter().enumerate() {
+            up = time(format!("neck up {i}"), &mut || u.forward(isa, &up));
+        }
+        let mut x = bdc_engine::ops::concat(&stages[0], &up);
+        for (i, l) in neck.conv.iter().chain(&neck.up2).enumerate() {
+            let name = match l {
+                bdc_engine::net::NeckLayer::Conv { conv, .. } => {
+                    format!("neck {i}: float conv {}x{} {}->{}", conv.k, conv.k, conv.ci, conv.co)
+                }
+                bdc_engine::net::NeckLayer::Module(_) => format!("neck {i}: binary module"),
+                bdc_engine::net::NeckLayer::Upsample2 => format!("neck {i}: upsample"),
+            };
+            x = time(name, &mut || bdc_engine::net::run_neck_layer(isa, l, x.clone()));
+        }
+        let t = std::time::Instant::now();
+        let _ = net.head.forward(isa, &x);
+        println!("{:>8.1} ms  head", t.elapsed().as_secs_f64() * 1e3);
+        return Ok(());
+    }
     for f in 0..frames {
         let t = std::time::Instant::now();
         d.run(bdc_engine::Isa::current(), &imgs, &plan)?;
