@@ -37,8 +37,8 @@ fn main() {
         (1, 512, 512, 8, 22),
         (1, 640, 512, 100, 100),
     ]
-            .iter()
-            .enumerate()
+    .iter()
+    .enumerate()
     {
         if only.is_some_and(|o| o != idx) {
             continue;

@@ -187,10 +187,10 @@ impl Tile {
     }
 }
 
-/// Whether `conv` can run as Winograd: a 3 × 3, stride 1, undilated, on at least one whole
-/// tile of output.
+/// Whether `conv` can run as Winograd: a 3 × 3, stride 1, undilated, with channels, on an
+/// input whose output is at least 2 × 2 (tiles past the edge are cut).
 pub fn applies(conv: &FloatConv, h: usize, w: usize) -> bool {
-    conv.k == 3 && conv.stride == 1 && conv.dilation == 1 && h + 2 * conv.pad >= 4 && w + 2 * conv.pad >= 4
+    conv.k == 3 && conv.stride == 1 && conv.dilation == 1 && conv.ci > 0 && conv.co > 0 && h + 2 * conv.pad >= 4 && w + 2 * conv.pad >= 4
 }
 
 /// The transformed weights: for each of the `a²` values `e = r·a + s`, the `ci × co` matrix
@@ -305,18 +305,21 @@ fn forward_tiles<const M: usize, const A: usize>(
     let bytes = std::mem::size_of::<f32>();
     let max_tiles = per_block * tw;
     let sub = if A * A * ci * co * bytes <= l2 / 2 { (l2 / 2 / (A * A * (ci + co) * bytes)).max(16).min(max_tiles) } else { max_tiles };
+    // The AVX2 build of the transforms only where the CPU has AVX2: `Kernels` is plain data
+    // a caller could assemble, so the path's name alone is not trusted (a cached probe).
+    #[cfg(target_arch = "x86_64")]
+    let avx2 = k.isa != crate::Isa::Scalar && std::arch::is_x86_feature_detected!("avx2");
     chunks.into_par_iter().for_each_init(
         || (vec![0.0f32; A * A * (sub * ci + SKEW)], vec![0.0f32; A * A * (sub * co + SKEW)]),
         |(v, prod), (r0, r1, dst)| {
             let p0 = first_pixel(r0);
-            let avx2 = k.isa != crate::Isa::Scalar;
             let block_tiles = (r1 - r0) * tw;
             for t0 in (0..block_tiles).step_by(sub) {
                 let tiles = sub.min(block_tiles - t0);
                 let g = Geometry { conv, x, th, tw, ho, wo, tiles, first: r0 * tw + t0 };
                 #[cfg(target_arch = "x86_64")]
                 if avx2 {
-                    // SAFETY: a non-scalar path runs only where the CPU has AVX2.
+                    // SAFETY: `avx2` is set only where the CPU has AVX2 (probed above).
                     unsafe { input_tiles_avx2::<M, A>(&g, v) }
                 } else {
                     input_tiles::<M, A>(&g, v)
@@ -400,7 +403,7 @@ struct Geometry<'a> {
 /// and multiplications in the same order (no fused multiply-adds), so the same bits.
 ///
 /// # Safety
-/// The CPU must have AVX2 (the kernel table gives a non-scalar path only where it does).
+/// The CPU must have AVX2 (`forward_tiles` probes it).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 unsafe fn input_tiles_avx2<const M: usize, const A: usize>(g: &Geometry, v: &mut [f32]) {

@@ -12,8 +12,10 @@ fn bits(v: &[f32]) -> Vec<u32> {
     v.iter().map(|v| v.to_bits()).collect()
 }
 
-/// `(n, h, w, ci, co, pad)`.
-const SHAPES: [(usize, usize, usize, usize, usize, usize); 8] = [
+/// `(n, h, w, ci, co, pad)`. `(3, 7, 9, …)` cuts every image's last tile row for both tile
+/// sizes, so blocks cross cut image bottoms.
+const SHAPES: [(usize, usize, usize, usize, usize, usize); 9] = [
+    (3, 7, 9, 10, 12, 1),
     (1, 4, 4, 1, 1, 0),
     (1, 5, 7, 3, 5, 1),
     (2, 9, 6, 8, 8, 1),
@@ -96,6 +98,38 @@ fn winograd_gives_the_same_bits_on_every_path_and_runs_then_once_per_output() {
                 assert!(seen.into_inner().unwrap().iter().all(|&c| c == 1), "{isa}: then once per pixel");
                 let doubled: Vec<f32> = first.data.iter().map(|v| v * 2.0).collect();
                 assert_eq!(bits(&got.data), bits(&doubled), "{isa} {} n {n} {h}×{w} ci {ci} co {co}", tile.name());
+            }
+        }
+    }
+}
+
+/// Neither the thread count (it sets the blocks) nor the blocking of the table (block and
+/// sub-block sizes, L2) changes a bit: each output's sums run in one fixed order.
+#[test]
+fn winograd_bits_do_not_depend_on_threads_or_blocking() {
+    let mut rng = Rng::new(9);
+    let k = Isa::best().kernels();
+    let small_l2: &'static bdc_engine::cpu::Cpu = Box::leak(Box::new(bdc_engine::cpu::Cpu { l2: 32 * 1024, ..k.cpu.clone() }));
+    for &(n, h, w, ci, co, pad) in &[(3usize, 7usize, 9usize, 10usize, 12usize, 1usize), (2, 13, 30, 24, 40, 1), (1, 16, 44, 40, 24, 1)] {
+        let conv = FloatConv::from_oihw(&rng.vec(co * ci * 9), Some(&rng.vec(co)), None, co, ci, 3, 1, pad);
+        let x = Tensor::from_vec(n, h, w, ci, rng.vec(n * h * w * ci));
+        for tile in [Tile::F2, Tile::F4] {
+            let want = winograd::forward(&conv, k, tile, &x, Epilogue::default(), &|_, _| {});
+            for threads in [1, 3, 7] {
+                let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+                for (tiles, cpu) in [(1, k.cpu), (1000, k.cpu), (64, small_l2), (5, small_l2)] {
+                    let mut kt = *k;
+                    kt.blocking.winograd_tiles = tiles;
+                    kt.cpu = cpu;
+                    let got = pool.install(|| winograd::forward(&conv, &kt, tile, &x, Epilogue::default(), &|_, _| {}));
+                    assert_eq!(
+                        bits(&got.data),
+                        bits(&want.data),
+                        "{} n {n} {h}×{w}: {threads} threads, {tiles} tiles a block, L2 {}",
+                        tile.name(),
+                        cpu.l2
+                    );
+                }
             }
         }
     }
