@@ -806,9 +806,10 @@ pub struct CheckEngineArgs {
     /// products, f32 accumulation, on AMX-BF16, else AVX512-BF16; binary layers stay exact).
     #[arg(long, default_value = "f32")]
     pub precision: String,
-    /// 4D-stereo models: compare the first N samples stage by stage instead (each stage free,
-    /// from the engine's own upstream, and forced, from the training graph's), to tell a
-    /// defect (a forced stage parts) from a cascade of sign ties (forced stages agree).
+    /// Compare the first N samples stage by stage instead (each stage free, from the engine's
+    /// own upstream, and forced, from the training graph's; the logits also crossed, the
+    /// graph's BEV part or fusion on the engine's input), to tell a defect (a forced stage
+    /// parts) from a cascade of sign ties (forced stages agree).
     #[arg(long, value_name = "N")]
     pub stages: Option<usize>,
 }
@@ -819,7 +820,7 @@ impl CheckEngineArgs {
         let src = self.model.source(true)?;
         if let Some(samples) = self.stages {
             let isa = bdc_engine::Isa::best();
-            let table = crate::stereo_stages::stereo_stages(&src, &self.data, &self.split, samples.max(1), isa)?;
+            let table = crate::stages::stages(&src, &self.data, &self.split, samples.max(1), isa)?;
             if self.json {
                 crate::say!("{}", serde_json::to_string_pretty(&table)?);
                 return Ok(());
@@ -831,7 +832,7 @@ impl CheckEngineArgs {
                 "elements",
                 "max |Δ|/max",
                 "parted",
-                crate::stereo_stages::PARTED
+                crate::stages::PARTED
             );
             for d in &table {
                 crate::say!(

@@ -20,5 +20,5 @@ pub mod outputs;
 pub mod panics;
 pub mod render;
 pub mod run_dir;
-pub mod stereo_stages;
+pub mod stages;
 pub mod train;

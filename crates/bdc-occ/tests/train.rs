@@ -460,6 +460,27 @@ fn export_then_infer_agrees_with_the_training_graph() {
     }
     let best = a.paths.last().unwrap();
     assert!((best.miou_engine - e.miou()).abs() < 1e-9, "infer and check-engine disagree");
+    // Stage by stage (`check-engine --stages` on a single-frame model): the engine's image
+    // neck on the graph's backbone features, and its BEV part on the graph's BEV map
+    // ("forced"), and the graph's BEV part on the engine's BEV ("crossed"), agree but for
+    // sign ties: this barely trained model's binarizers see many near-zero inputs, and a
+    // flipped sign parts the outputs around it by ~1 % (its forced image neck: 0.4 % of the
+    // elements, at most 0.0099 of the largest, on a Zen 2); a defect (a wrong tap, weight or
+    // layout) parts most elements by the size of the values.
+    let stages = bdc_occ::stages::stages(&src, world(), "val", 2, bdc_engine::Isa::best()).unwrap();
+    for stage in ["neck", "bev_backbone.0", "bev_neck", "logits"] {
+        assert!(stages.iter().any(|d| d.stage == stage && d.mode == "forced"), "no forced {stage} in {stages:?}");
+    }
+    assert!(stages.iter().any(|d| d.stage == "logits" && d.mode == "crossed") && stages.iter().any(|d| d.mode == "free"));
+    for d in stages.iter().filter(|d| d.mode != "free") {
+        assert!(
+            d.parted_fraction() < 0.02 && d.max_relative < 0.1,
+            "single-frame stage {} ({}): {:?} (all: {stages:?})",
+            d.stage,
+            d.mode,
+            d
+        );
+    }
     // A truncated deploy file is refused with a clear error.
     let bytes = std::fs::read(&model).unwrap();
     let cut = out.join("cut.bdc");
@@ -535,8 +556,7 @@ fn the_4d_model_trains_resumes_and_evaluates() {
     // `demo --stereo --epochs 1` model, whose forced and crossed stages agree while 20 % of
     // its free logits part: BENCHMARKS, "The demo now").
     let stages =
-        bdc_occ::stereo_stages::stereo_stages(&ModelSource::run(&whole, true).unwrap(), world(), "val", 2, bdc_engine::Isa::best())
-            .unwrap();
+        bdc_occ::stages::stereo_stages(&ModelSource::run(&whole, true).unwrap(), world(), "val", 2, bdc_engine::Isa::best()).unwrap();
     assert!(stages.iter().any(|d| d.mode == "crossed") && stages.iter().filter(|d| d.mode == "forced").count() >= 11);
     for d in stages.iter().filter(|d| d.mode != "free") {
         assert!(d.parted == 0 && d.max_relative < 1e-4, "4D stage {} ({}): {:?}", d.stage, d.mode, d);

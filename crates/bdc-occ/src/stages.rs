@@ -1,5 +1,6 @@
-//! The 4D engine against the training graph stage by stage (`check-engine --stages`): where
-//! their logits part, and whether a stage parts on its own or only inherits a difference.
+//! The engine against the training graph stage by stage (`check-engine --stages`), for the
+//! 4D-stereo and the single-frame models: where their logits part, and whether a stage parts
+//! on its own or only inherits a difference.
 //!
 //! Why: a binarized network turns one activation whose pre-sign value sits within rounding of
 //! 0 into a flipped ±1, and the layers after it into differences of order 1, so a logit gap
@@ -10,7 +11,7 @@
 //! elements; a tie cascade makes a forced stage agree but for a few elements around each
 //! flipped sign. The report gives, per stage tensor, the largest difference relative to the
 //! tensor's largest value and the fraction of elements beyond 1e-3 of it.
-use crate::deploy::DeployedStereo;
+use crate::deploy::{Deployed, DeployedStereo};
 use crate::eval::load_net;
 use crate::inputs::{batch_inputs, test_stream};
 use anyhow::{anyhow, bail, Result};
@@ -69,11 +70,81 @@ fn graph_tensor(t: &EngineTensor, device: &Device) -> Tensor<4> {
     Tensor::<4>::from_data(bdc_nn::burn::tensor::TensorData::new(t.to_nchw(), [t.n, t.c, t.h, t.w]), device)
 }
 
+/// The stage table of whichever model `src` holds (see [`single_stages`], [`stereo_stages`]).
+pub fn stages(src: &crate::eval::ModelSource, data: &Path, split: &str, samples: usize, isa: Isa) -> Result<Vec<StageDiff>> {
+    match load_net(src)?.1 {
+        OccNet::Single(_) => single_stages(src, data, split, samples, isa),
+        OccNet::Stereo(_) => stereo_stages(src, data, split, samples, isa),
+    }
+}
+
+/// The single-frame model's stage table over the first `samples` samples of `split`, on
+/// `isa`: free (the deployed forward's intermediates: the image neck, the BEV map, each BEV
+/// backbone stage, the BEV neck, the logits); forced (the engine's image neck on the graph's
+/// backbone features, and its BEV backbone, neck and head on the graph's BEV map); crossed
+/// (the graph's BEV backbone, neck and head on the engine's BEV map, against the engine's
+/// free logits: agreement there with free logits that part means the BEV part computes the
+/// same function in both and the parting comes from the rounding of its input alone).
+pub fn single_stages(src: &crate::eval::ModelSource, data: &Path, split: &str, samples: usize, isa: Isa) -> Result<Vec<StageDiff>> {
+    let (cfg, net) = load_net(src)?;
+    let OccNet::Single(graph_net) = &net else { bail!("single_stages compares a single-frame model; this one is 4D-stereo") };
+    let deployed = Deployed { network: crate::lower::network(graph_net)?, config: cfg.clone() };
+    let engine = &deployed.network;
+    let device = Device::flex();
+    let mut table: Vec<StageDiff> = Vec::new();
+    let mut add = |d: StageDiff| match table.iter_mut().find(|t| t.stage == d.stage && t.mode == d.mode) {
+        Some(t) => {
+            t.elements += d.elements;
+            t.parted += d.parted;
+            t.max_relative = t.max_relative.max(d.max_relative);
+        }
+        None => table.push(d),
+    };
+    let logits_of = |t: Tensor<5>| t.into_data().convert::<f32>().try_into_vec::<f32>().unwrap_or_default();
+    for sample in test_stream(&cfg, data, split, Some(true))?.take(samples) {
+        let sample = sample?;
+        let (x, geo) = batch_inputs(std::slice::from_ref(&sample), &device);
+        let g = graph_net.forward(x, &geo)?;
+        let plan = deployed.plan(&geo)?;
+        let [h, w] = engine.input_size;
+        let imgs = EngineTensor::from_nchw(6, 3, h, w, &sample.imgs);
+        let free = crate::panics::guard(|| engine.forward(isa, &imgs, &plan, 1)).map_err(|m| anyhow!("engine forward: {m}"))?;
+        let graph_logits = logits_of(g.logits.clone());
+        add(StageDiff::of("neck", "free", &free.neck.to_nchw(), &host(g.neck.clone()))?);
+        add(StageDiff::of("bev", "free", &free.bev.to_nchw(), &host(g.bev.clone()))?);
+        for (i, (e, gt)) in free.bev_backbone.iter().zip(&g.bev_backbone).enumerate() {
+            add(StageDiff::of(&format!("bev_backbone.{i}"), "free", &e.to_nchw(), &host(gt.clone()))?);
+        }
+        add(StageDiff::of("bev_neck", "free", &free.bev_neck.to_nchw(), &host(g.bev_neck.clone()))?);
+        add(StageDiff::of("logits", "free", &free.logits, &graph_logits)?);
+
+        // Forced: the engine's image neck on the graph's backbone outputs, and its BEV part
+        // on the graph's BEV map.
+        let feats: Vec<EngineTensor> = g.img_backbone.iter().map(engine_tensor).collect();
+        let neck = crate::panics::guard(|| engine.img_neck.forward(isa, &feats)).map_err(|m| anyhow!("engine neck: {m}"))?;
+        add(StageDiff::of("neck", "forced", &neck.to_nchw(), &host(g.neck.clone()))?);
+        let (stages, bev_neck, logits) = crate::panics::guard(|| engine.bev_encoder_and_head(isa, &engine_tensor(&g.bev)))
+            .map_err(|m| anyhow!("engine BEV part: {m}"))?;
+        for (i, (e, gt)) in stages.iter().zip(&g.bev_backbone).enumerate() {
+            add(StageDiff::of(&format!("bev_backbone.{i}"), "forced", &e.to_nchw(), &host(gt.clone()))?);
+        }
+        add(StageDiff::of("bev_neck", "forced", &bev_neck.to_nchw(), &host(g.bev_neck.clone()))?);
+        add(StageDiff::of("logits", "forced", &logits, &graph_logits)?);
+
+        // Crossed: the graph's BEV part on the engine's own BEV map.
+        let stages = graph_net.img_bev_encoder_backbone.forward(graph_tensor(&free.bev, &device));
+        let bev_neck = graph_net.img_bev_encoder_neck.forward(stages[0].clone(), stages[stages.len() - 1].clone());
+        let crossed = logits_of(graph_net.occ_head.forward(bev_neck).logits);
+        add(StageDiff::of("logits", "crossed", &free.logits, &crossed)?);
+    }
+    Ok(table)
+}
+
 /// The stage table of the first `samples` samples of `split` (summed over them), on `isa`.
 #[allow(clippy::needless_range_loop)] // frame f indexes the graph's, the engine's and the calibration's lists alike
 pub fn stereo_stages(src: &crate::eval::ModelSource, data: &Path, split: &str, samples: usize, isa: Isa) -> Result<Vec<StageDiff>> {
     let (cfg, net) = load_net(src)?;
-    let OccNet::Stereo(graph_net) = &net else { bail!("--stages compares the stages of a 4D-stereo model; this one is single-frame") };
+    let OccNet::Stereo(graph_net) = &net else { bail!("stereo_stages compares a 4D-stereo model; this one is single-frame") };
     let deployed = DeployedStereo { network: crate::lower::stereo_network(graph_net)?, config: cfg.clone() };
     let engine = &deployed.network;
     let device = Device::flex();
