@@ -217,12 +217,17 @@ pub fn add_scaled_into(mut x: Tensor, y: &Tensor, scale: f32) -> Tensor {
     x
 }
 
-/// PyTorch `Softplus(β = 1, threshold = 20)`. Every CPU computes the same bits: the AVX-512
-/// kernel (`kernels::avx512::softplus`) and, elsewhere, [`softplus_scalar`], which performs
-/// the same IEEE operations in the same order (built for AVX2 + FMA where the CPU has them, so
-/// LLVM vectorises it: libm's `expf` + `log1pf` were 5 % of a Zen 2 frame).
-/// [`softplus_inplace`] on one slice, on the calling thread (a GEMM task's finished tile,
-/// through `FloatConv::forward_then`): the same values.
+/// PyTorch `Softplus(β = 1, threshold = 20)` over a tensor, in parallel chunks of
+/// [`softplus_slice`].
+pub fn softplus_inplace(x: &mut Tensor) {
+    x.data.par_chunks_mut(4096).for_each(softplus_slice);
+}
+
+/// PyTorch `Softplus(β = 1, threshold = 20)` on one slice, on the calling thread (a GEMM
+/// task's finished tile, through `FloatConv::forward_then`). Every CPU computes the same bits:
+/// the AVX-512 kernel (`kernels::avx512::softplus`) and, elsewhere, [`softplus_scalar`], which
+/// performs the same IEEE operations in the same order (built for AVX2 + FMA where the CPU has
+/// them, so LLVM vectorises it: libm's `expf` + `log1pf` were 5 % of a Zen 2 frame).
 pub fn softplus_slice(x: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
     {
@@ -238,23 +243,6 @@ pub fn softplus_slice(x: &mut [f32]) {
         }
     }
     x.iter_mut().for_each(|v| *v = softplus_scalar(*v));
-}
-
-pub fn softplus_inplace(x: &mut Tensor) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if crate::Isa::Avx512.supported() {
-            // SAFETY: AVX-512 F is present (checked above).
-            x.data.par_chunks_mut(4096).for_each(|c| unsafe { crate::kernels::avx512::softplus(c) });
-            return;
-        }
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-            // SAFETY: AVX2 and FMA are present (checked above).
-            x.data.par_chunks_mut(4096).for_each(|c| unsafe { softplus_avx2(c) });
-            return;
-        }
-    }
-    x.data.par_iter_mut().for_each(|v| *v = softplus_scalar(*v));
 }
 
 #[cfg(target_arch = "x86_64")]

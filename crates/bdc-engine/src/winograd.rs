@@ -96,6 +96,15 @@ pub enum Tile {
 }
 
 impl Tile {
+    /// The transform of `m × m` output tiles (2 or 4).
+    const fn of_m(m: usize) -> Tile {
+        if m == 2 {
+            Tile::F2
+        } else {
+            Tile::F4
+        }
+    }
+
     /// Output pixels along a tile's side.
     pub fn m(self) -> usize {
         match self {
@@ -429,7 +438,7 @@ unsafe fn output_tiles_avx2<const M: usize, const A: usize>(
 /// Bᵀ d B of every tile of the block, into `v[e][tile][ci]`.
 #[inline(always)]
 fn input_tiles<const M: usize, const A: usize>(g: &Geometry, v: &mut [f32]) {
-    let tile = if M == 2 { Tile::F2 } else { Tile::F4 };
+    let tile = Tile::of_m(M);
     let Geometry { conv, x, th, tw, tiles, first, .. } = *g;
     let ci = conv.ci;
     let (h, w) = (x.h as isize, x.w as isize);
@@ -483,7 +492,7 @@ fn input_tiles<const M: usize, const A: usize>(g: &Geometry, v: &mut [f32]) {
 /// (`dst` from pixel `p0` on).
 #[inline(always)]
 fn output_tiles<const M: usize, const A: usize>(g: &Geometry, prod: &[f32], epi: Epilogue, p0: usize, dst: &mut [MaybeUninit<f32>]) {
-    let tile = if M == 2 { Tile::F2 } else { Tile::F4 };
+    let tile = Tile::of_m(M);
     let Geometry { conv, th, tw, ho, wo, tiles, first, .. } = *g;
     let co = conv.co;
     for t in 0..tiles {

@@ -18,7 +18,7 @@ use anyhow::{anyhow, bail, Result};
 use bdc_engine::stereo_net::ImageFeatures;
 use bdc_engine::{Isa, Tensor as EngineTensor};
 use bdc_nn::burn::tensor::{Device, Tensor};
-use bdc_nn::net::{OccNet, StereoGeometry};
+use bdc_nn::net::{BevDetOcc, BevStereo4DOcc, NetConfig, OccNet, StereoGeometry};
 use serde::Serialize;
 use std::path::Path;
 
@@ -55,6 +55,24 @@ impl StageDiff {
     }
 }
 
+/// Stage diffs summed over samples: one row per (stage, mode), its elements and parted counts
+/// added, its largest relative difference kept.
+#[derive(Default)]
+struct Table(Vec<StageDiff>);
+
+impl Table {
+    fn add(&mut self, d: StageDiff) {
+        match self.0.iter_mut().find(|t| t.stage == d.stage && t.mode == d.mode) {
+            Some(t) => {
+                t.elements += d.elements;
+                t.parted += d.parted;
+                t.max_relative = t.max_relative.max(d.max_relative);
+            }
+            None => self.0.push(d),
+        }
+    }
+}
+
 fn host(t: Tensor<4>) -> Vec<f32> {
     t.into_data().convert::<f32>().try_into_vec::<f32>().unwrap_or_default()
 }
@@ -72,9 +90,10 @@ fn graph_tensor(t: &EngineTensor, device: &Device) -> Tensor<4> {
 
 /// The stage table of whichever model `src` holds (see [`single_stages`], [`stereo_stages`]).
 pub fn stages(src: &crate::eval::ModelSource, data: &Path, split: &str, samples: usize, isa: Isa) -> Result<Vec<StageDiff>> {
-    match load_net(src)?.1 {
-        OccNet::Single(_) => single_stages(src, data, split, samples, isa),
-        OccNet::Stereo(_) => stereo_stages(src, data, split, samples, isa),
+    let (cfg, net) = load_net(src)?;
+    match &net {
+        OccNet::Single(graph_net) => single_stages(&cfg, graph_net, data, split, samples, isa),
+        OccNet::Stereo(graph_net) => stereo_stages(&cfg, graph_net, data, split, samples, isa),
     }
 }
 
@@ -85,23 +104,14 @@ pub fn stages(src: &crate::eval::ModelSource, data: &Path, split: &str, samples:
 /// (the graph's BEV backbone, neck and head on the engine's BEV map, against the engine's
 /// free logits: agreement there with free logits that part means the BEV part computes the
 /// same function in both and the parting comes from the rounding of its input alone).
-pub fn single_stages(src: &crate::eval::ModelSource, data: &Path, split: &str, samples: usize, isa: Isa) -> Result<Vec<StageDiff>> {
-    let (cfg, net) = load_net(src)?;
-    let OccNet::Single(graph_net) = &net else { bail!("single_stages compares a single-frame model; this one is 4D-stereo") };
+fn single_stages(cfg: &NetConfig, graph_net: &BevDetOcc, data: &Path, split: &str, samples: usize, isa: Isa) -> Result<Vec<StageDiff>> {
     let deployed = Deployed { network: crate::lower::network(graph_net)?, config: cfg.clone() };
     let engine = &deployed.network;
     let device = Device::flex();
-    let mut table: Vec<StageDiff> = Vec::new();
-    let mut add = |d: StageDiff| match table.iter_mut().find(|t| t.stage == d.stage && t.mode == d.mode) {
-        Some(t) => {
-            t.elements += d.elements;
-            t.parted += d.parted;
-            t.max_relative = t.max_relative.max(d.max_relative);
-        }
-        None => table.push(d),
-    };
+    let mut table = Table::default();
+    let mut add = |d: StageDiff| table.add(d);
     let logits_of = |t: Tensor<5>| t.into_data().convert::<f32>().try_into_vec::<f32>().unwrap_or_default();
-    for sample in test_stream(&cfg, data, split, Some(true))?.take(samples) {
+    for sample in test_stream(cfg, data, split, Some(true))?.take(samples) {
         let sample = sample?;
         let (x, geo) = batch_inputs(std::slice::from_ref(&sample), &device);
         let g = graph_net.forward(x, &geo)?;
@@ -137,27 +147,25 @@ pub fn single_stages(src: &crate::eval::ModelSource, data: &Path, split: &str, s
         let crossed = logits_of(graph_net.occ_head.forward(bev_neck).logits);
         add(StageDiff::of("logits", "crossed", &free.logits, &crossed)?);
     }
-    Ok(table)
+    Ok(table.0)
 }
 
 /// The stage table of the first `samples` samples of `split` (summed over them), on `isa`.
 #[allow(clippy::needless_range_loop)] // frame f indexes the graph's, the engine's and the calibration's lists alike
-pub fn stereo_stages(src: &crate::eval::ModelSource, data: &Path, split: &str, samples: usize, isa: Isa) -> Result<Vec<StageDiff>> {
-    let (cfg, net) = load_net(src)?;
-    let OccNet::Stereo(graph_net) = &net else { bail!("stereo_stages compares a 4D-stereo model; this one is single-frame") };
+fn stereo_stages(
+    cfg: &NetConfig,
+    graph_net: &BevStereo4DOcc,
+    data: &Path,
+    split: &str,
+    samples: usize,
+    isa: Isa,
+) -> Result<Vec<StageDiff>> {
     let deployed = DeployedStereo { network: crate::lower::stereo_network(graph_net)?, config: cfg.clone() };
     let engine = &deployed.network;
     let device = Device::flex();
-    let mut table: Vec<StageDiff> = Vec::new();
-    let mut add = |d: StageDiff| match table.iter_mut().find(|t| t.stage == d.stage && t.mode == d.mode) {
-        Some(t) => {
-            t.elements += d.elements;
-            t.parted += d.parted;
-            t.max_relative = t.max_relative.max(d.max_relative);
-        }
-        None => table.push(d),
-    };
-    for sample in test_stream(&cfg, data, split, Some(true))?.take(samples) {
+    let mut table = Table::default();
+    let mut add = |d: StageDiff| table.add(d);
+    for sample in test_stream(cfg, data, split, Some(true))?.take(samples) {
         let sample = sample?;
         let (x, geo) = batch_inputs(std::slice::from_ref(&sample), &device);
         let stereo_geo = StereoGeometry::from_frame_major(&geo, 6)?;
@@ -254,5 +262,5 @@ pub fn stereo_stages(src: &crate::eval::ModelSource, data: &Path, split: &str, s
         let crossed_logits = crossed.head.logits.into_data().convert::<f32>().try_into_vec::<f32>().unwrap_or_default();
         add(StageDiff::of("logits", "crossed", &free.logits, &crossed_logits)?);
     }
-    Ok(table)
+    Ok(table.0)
 }

@@ -555,8 +555,7 @@ fn the_4d_model_trains_resumes_and_evaluates() {
     // even where a cascade of sign ties would hide it in the free-running logits (as in a
     // `demo --stereo --epochs 1` model, whose forced and crossed stages agree while 20 % of
     // its free logits part: BENCHMARKS, "The demo now").
-    let stages =
-        bdc_occ::stages::stereo_stages(&ModelSource::run(&whole, true).unwrap(), world(), "val", 2, bdc_engine::Isa::best()).unwrap();
+    let stages = bdc_occ::stages::stages(&ModelSource::run(&whole, true).unwrap(), world(), "val", 2, bdc_engine::Isa::best()).unwrap();
     assert!(stages.iter().any(|d| d.mode == "crossed") && stages.iter().filter(|d| d.mode == "forced").count() >= 11);
     for d in stages.iter().filter(|d| d.mode != "free") {
         assert!(d.parted == 0 && d.max_relative < 1e-4, "4D stage {} ({}): {:?}", d.stage, d.mode, d);
