@@ -55,13 +55,25 @@ pub struct CheckFixturesArgs {
     /// miss the fixtures' f32 tolerances; the report shows by how much.
     #[arg(long, default_value = "f32")]
     pub precision: String,
+    /// Where the training graph runs them: `cpu` (burn's flex, the default), `vulkan`,
+    /// `vulkan:cpu` (a software Vulkan device), `cuda` or `cuda:N` (one device; the binary
+    /// needs the matching `--features`).
+    #[arg(long, default_value = "cpu")]
+    pub device: crate::devices::DeviceChoice,
 }
 
 impl CheckFixturesArgs {
     pub fn run(self) -> Result<()> {
         set_precision(&self.precision)?;
-        let runner = if self.engine { crate::fixtures::Runner::Engine } else { crate::fixtures::Runner::TrainingGraph };
-        let (_, failed, _) = crate::fixtures::check_all_with(&self.dirs, runner, &mut std::io::stdout())?;
+        let runner = if self.engine {
+            if self.device != crate::devices::DeviceChoice::Cpu {
+                anyhow::bail!("--device {}: the engine runs on the CPU; --device is for the training graph", self.device);
+            }
+            crate::fixtures::Runner::Engine
+        } else {
+            crate::fixtures::Runner::TrainingGraph(self.device.single()?)
+        };
+        let (_, failed, _) = crate::fixtures::check_all_with(&self.dirs, &runner, &mut std::io::stdout())?;
         if failed > 0 {
             std::process::exit(1);
         }
@@ -415,6 +427,10 @@ pub struct EvalArgs {
     /// Replace an existing --json file / write into a non-empty --save-predictions folder.
     #[arg(long)]
     pub overwrite: bool,
+    /// Where the network runs: `cpu` (burn's flex, the default), `vulkan`, `vulkan:cpu`,
+    /// `cuda` or `cuda:N` (one device; the binary needs the matching `--features`).
+    #[arg(long, default_value = "cpu")]
+    pub device: crate::devices::DeviceChoice,
 }
 
 impl EvalArgs {
@@ -428,8 +444,16 @@ impl EvalArgs {
             check_dir("--save-predictions", p, self.overwrite, &inputs)?;
         }
         let rayiou = parse_metric(&self.metric)?;
-        let r =
-            crate::eval::evaluate_masked(&src, &self.data, &self.split, self.save_predictions.as_deref(), !self.no_camera_mask, rayiou)?;
+        let device = self.device.single()?;
+        let r = crate::eval::evaluate_masked_on(
+            &src,
+            &self.data,
+            &self.split,
+            self.save_predictions.as_deref(),
+            !self.no_camera_mask,
+            rayiou,
+            &device,
+        )?;
         if self.no_camera_mask {
             crate::say!("mIoU over every voxel (no camera mask)");
         }
@@ -998,6 +1022,10 @@ pub struct DemoArgs {
     /// the cost volume and the SID depth loss) instead of the single-frame one.
     #[arg(long)]
     pub stereo: bool,
+    /// Train and evaluate on `cuda`, `cuda:0,1` or `vulkan` (a binary built with the
+    /// matching `--features`) instead of the CPU; the step is 2 samples either way.
+    #[arg(long)]
+    pub devices: Option<crate::devices::DeviceChoice>,
 }
 
 impl DemoArgs {
@@ -1014,6 +1042,7 @@ impl DemoArgs {
             train_seconds: self.train_seconds,
             seed: self.seed,
             stereo: self.stereo,
+            devices: self.devices,
         })?;
         Ok(())
     }

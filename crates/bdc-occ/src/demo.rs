@@ -1,7 +1,7 @@
 //! `bdc-occ demo`: synthesize a tiny world, train the demo BDC-T on its train scenes, evaluate
 //! on the held-out scenes, render, and compare with the best trivial predictor (the majority
 //! class of each voxel height, learned from the training labels).
-use crate::eval::{evaluate, ModelSource};
+use crate::eval::ModelSource;
 use crate::train::{train, TrainOptions};
 use anyhow::{Context, Result};
 use bdc_data::metric::Confusion;
@@ -74,6 +74,9 @@ pub struct DemoOptions {
     pub seed: u64,
     /// The 4D-stereo demo network (`configs/demo-bdc-t-4d.toml`).
     pub stereo: bool,
+    /// Where to train and evaluate: `None` the demo's two CPU replicas of one sample; a GPU
+    /// (`cuda`, `vulkan`) takes the same batch of 2 on one device, several CUDA GPUs split it.
+    pub devices: Option<crate::devices::DeviceChoice>,
 }
 
 /// The 4D-stereo demo network (`demo --stereo`).
@@ -174,8 +177,26 @@ pub fn demo(o: &DemoOptions) -> Result<f64> {
     let run = o.out.join(layout.run);
     let mut t = TrainOptions::new(config, data.clone(), run.clone());
     t.epochs = epochs;
-    t.batch = 1;
-    t.devices = crate::devices::DeviceChoice::CpuReplicas(DEMO_CPU_REPLICAS);
+    // The demo's step takes 2 samples wherever it runs, so that its schedule and its result
+    // are the same on a CPU and on a GPU.
+    let (batch, devices) = match &o.devices {
+        None | Some(crate::devices::DeviceChoice::Cpu) => (1, crate::devices::DeviceChoice::CpuReplicas(DEMO_CPU_REPLICAS)),
+        Some(crate::devices::DeviceChoice::Cuda(ids)) if ids.len() == 2 => (1, crate::devices::DeviceChoice::Cuda(ids.clone())),
+        Some(crate::devices::DeviceChoice::Cuda(ids)) if ids.len() > 2 => {
+            anyhow::bail!(
+                "--devices {}: the demo's step is 2 samples; name one or two GPUs",
+                crate::devices::DeviceChoice::Cuda(ids.clone())
+            )
+        }
+        Some(crate::devices::DeviceChoice::CpuReplicas(n)) if *n != DEMO_CPU_REPLICAS => {
+            anyhow::bail!("--devices cpu:{n}: the demo's step is 2 samples, as cpu:{DEMO_CPU_REPLICAS} of one each")
+        }
+        Some(other @ crate::devices::DeviceChoice::CpuReplicas(_)) => (1, other.clone()),
+        Some(gpu) => (2, gpu.clone()),
+    };
+    let eval_device = devices.devices()?.remove(0);
+    t.batch = batch;
+    t.devices = devices;
     t.lr = 2e-3;
     t.warmup_iters = 20;
     t.seed = o.seed;
@@ -196,7 +217,15 @@ pub fn demo(o: &DemoOptions) -> Result<f64> {
     }
     crate::say!("[3/4] evaluating on the {DEMO_REPORT_SPLIT} scenes (held out from training and from every choice of settings)");
     let predictions = o.out.join(layout.predictions);
-    let r = evaluate(&ModelSource::run(&run, true)?, &data, DEMO_REPORT_SPLIT, Some(&predictions))?;
+    let r = crate::eval::evaluate_masked_on(
+        &ModelSource::run(&run, true)?,
+        &data,
+        DEMO_REPORT_SPLIT,
+        Some(&predictions),
+        true,
+        false,
+        &eval_device,
+    )?;
     crate::say_text!("{}", r.table());
     let eval_json = o.out.join(layout.eval);
     std::fs::write(&eval_json, serde_json::to_string_pretty(&r.to_json())?)?;

@@ -4,6 +4,11 @@
 //! collective all-reduce (NCCL on CUDA); flex has no collective operations, so multi-device
 //! training across devices is a CUDA-only mode.
 //!
+//! `vulkan` (a binary built with `--features vulkan`) trains on burn's wgpu backend through
+//! Vulkan and SPIR-V: `vulkan` takes the best adapter wgpu finds, `vulkan:cpu` a software
+//! device (Mesa's lavapipe, what CI runs the GPU tests on), `vulkan:N` the N-th discrete GPU.
+//! cubecl's wgpu runtime has no collective operations, so it is one device at a time.
+//!
 //! `cpu:N` trains N data-parallel replicas on the CPU inside one process, one thread each
 //! (`train.rs`, `CpuReplicas`), `--batch` samples each, the gradients averaged and the batch
 //! norms synchronised across the replicas (`bdc_nn::layers::sync_batch_norm`), and each
@@ -23,6 +28,19 @@ pub enum DeviceChoice {
     /// `cpu:N` (N ≥ 2): N replicas on the CPU, one thread each.
     CpuReplicas(usize),
     Cuda(Vec<usize>),
+    /// One Vulkan adapter (wgpu): `None` the best one found, `Some(Cpu)` a software device.
+    Vulkan(VulkanAdapter),
+}
+
+/// Which Vulkan adapter `vulkan…` names.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum VulkanAdapter {
+    /// `vulkan`: wgpu's choice (a high-power GPU first; `CUBECL_WGPU_DEFAULT_DEVICE` overrides).
+    Best,
+    /// `vulkan:cpu`: a software Vulkan device such as Mesa's lavapipe.
+    Cpu,
+    /// `vulkan:N`: the N-th discrete GPU.
+    Discrete(usize),
 }
 
 impl FromStr for DeviceChoice {
@@ -44,6 +62,24 @@ impl FromStr for DeviceChoice {
                 n => Ok(DeviceChoice::CpuReplicas(n)),
             };
         }
+        if s.eq_ignore_ascii_case("vulkan") {
+            return Ok(DeviceChoice::Vulkan(VulkanAdapter::Best));
+        }
+        if let Some(rest) = s.strip_prefix("vulkan:") {
+            let rest = rest.trim();
+            if rest.eq_ignore_ascii_case("cpu") {
+                return Ok(DeviceChoice::Vulkan(VulkanAdapter::Cpu));
+            }
+            return match rest.parse::<usize>() {
+                Ok(i) => Ok(DeviceChoice::Vulkan(VulkanAdapter::Discrete(i))),
+                Err(_) if rest.contains(',') => {
+                    bail!(
+                        "--devices {s:?}: Vulkan trains on one device (cubecl's wgpu runtime has no all-reduce); use CUDA for several GPUs"
+                    )
+                }
+                Err(_) => bail!("--devices {s:?}: expected `vulkan`, `vulkan:cpu` or `vulkan:N` (the N-th discrete GPU)"),
+            };
+        }
         let list = if s.eq_ignore_ascii_case("cuda") {
             "0"
         } else if let Some(rest) = s.strip_prefix("cuda:") {
@@ -56,7 +92,7 @@ impl FromStr for DeviceChoice {
             let id: usize = part
                 .trim()
                 .parse()
-                .map_err(|_| anyhow::anyhow!("--devices {s:?}: expected `cpu`, `cuda`, `cuda:0,1` or GPU indices like `0,1`"))?;
+                .map_err(|_| anyhow::anyhow!("--devices {s:?}: expected `cpu`, `cpu:N`, `cuda`, `cuda:0,1`, GPU indices like `0,1`, or `vulkan`, `vulkan:cpu`, `vulkan:N`"))?;
             if ids.contains(&id) {
                 bail!("--devices {s:?}: GPU {id} is listed twice");
             }
@@ -74,6 +110,9 @@ impl fmt::Display for DeviceChoice {
             DeviceChoice::Cuda(ids) => {
                 write!(f, "cuda:{}", ids.iter().map(|i| i.to_string()).collect::<Vec<_>>().join(","))
             }
+            DeviceChoice::Vulkan(VulkanAdapter::Best) => write!(f, "vulkan"),
+            DeviceChoice::Vulkan(VulkanAdapter::Cpu) => write!(f, "vulkan:cpu"),
+            DeviceChoice::Vulkan(VulkanAdapter::Discrete(i)) => write!(f, "vulkan:{i}"),
         }
     }
 }
@@ -87,16 +126,64 @@ impl DeviceChoice {
         match self {
             DeviceChoice::Cpu | DeviceChoice::CpuReplicas(_) => Ok(vec![Device::flex()]),
             #[cfg(feature = "cuda")]
-            DeviceChoice::Cuda(ids) => Ok(ids.iter().map(|&i| Device::cuda(i)).collect()),
+            DeviceChoice::Cuda(ids) => {
+                let devices: Vec<Device> = ids.iter().map(|&i| Device::cuda(i)).collect();
+                for d in &devices {
+                    probe(d, self)?;
+                }
+                Ok(devices)
+            }
             #[cfg(not(feature = "cuda"))]
             DeviceChoice::Cuda(_) => {
                 bail!("--devices {self}: this bdc-occ was built without CUDA; rebuild with `cargo build --release --features cuda`")
+            }
+            #[cfg(feature = "vulkan")]
+            DeviceChoice::Vulkan(adapter) => {
+                use bdc_nn::burn::tensor::DeviceKind;
+                let kind = match adapter {
+                    VulkanAdapter::Best => DeviceKind::DefaultDevice,
+                    VulkanAdapter::Cpu => DeviceKind::Cpu,
+                    VulkanAdapter::Discrete(i) => DeviceKind::DiscreteGpu(*i),
+                };
+                let device = Device::vulkan(kind);
+                probe(&device, self)?;
+                Ok(vec![device])
+            }
+            #[cfg(not(feature = "vulkan"))]
+            DeviceChoice::Vulkan(_) => {
+                bail!("--devices {self}: this bdc-occ was built without Vulkan; rebuild with `cargo build --release --features vulkan`")
             }
         }
     }
 }
 
+/// Runs one tiny op on `device` and reads it back, so that a missing driver or GPU is an
+/// error naming the device before a run folder is written, not a panic deep inside a step
+/// (wgpu and cubecl panic when no adapter matches).
+pub fn probe(device: &Device, name: &DeviceChoice) -> Result<()> {
+    use bdc_nn::burn::tensor::Tensor;
+    let run = crate::panics::guard(|| (Tensor::<1>::from_floats([1.0, -2.0, 3.5], device) * 2.0).into_data().try_to_vec::<f32>());
+    match run {
+        Ok(Ok(v)) if v == [2.0, -4.0, 7.0] => Ok(()),
+        Ok(Ok(v)) => bail!("device {name}: computed 2·[1, −2, 3.5] as {v:?}"),
+        Ok(Err(e)) => bail!("device {name}: could not read a tensor back: {e:?}"),
+        Err(why) => bail!("device {name} could not start ({why}); is its driver installed (Vulkan: a loader and an ICD such as Mesa's `mesa-vulkan-drivers`; CUDA: the NVIDIA driver)?"),
+    }
+}
+
 impl DeviceChoice {
+    /// The one device of a choice that names one (`cpu:N` and several GPUs are refused).
+    pub fn single(&self) -> Result<Device> {
+        if let DeviceChoice::CpuReplicas(_) = self {
+            bail!("--device {self}: name one device (`cpu`, not CPU replicas)");
+        }
+        let mut devices = self.devices()?;
+        if devices.len() != 1 {
+            bail!("--device {self}: name one device, not {}", devices.len());
+        }
+        Ok(devices.remove(0))
+    }
+
     /// How many replicas share each device: N for `cpu:N`, else 1.
     pub fn replicas_per_device(&self) -> usize {
         match self {

@@ -93,14 +93,18 @@ fn save_prediction(path: &Path, dims: [usize; 3], semantics: Vec<u8>) -> Result<
 
 /// A model source loaded strictly into the training graph (flex).
 pub fn load_net(src: &ModelSource) -> Result<(NetConfig, OccNet)> {
+    load_net_on(src, &Device::flex())
+}
+
+/// [`load_net`] onto `device` (flex, Vulkan or CUDA).
+pub fn load_net_on(src: &ModelSource, device: &Device) -> Result<(NetConfig, OccNet)> {
     let cfg = NetConfig::from_file(&src.config)?;
-    let device = Device::flex();
     let mut sd = StateDict::from_file(&src.checkpoint)?;
     // Inference only: the head's `logit_adjustment` goes into its last bias here, so that
     // eval, the engine lowered from this net and an export all see the same logits.
     bdc_nn::net::head::fold_logit_adjustment(&cfg.model.occ_head, &mut sd)
         .with_context(|| format!("{}: folding occ_head.logit_adjustment", src.checkpoint.display()))?;
-    let (net, _) = state_dict::load(OccNet::new(&cfg.model, &device)?, &sd, LoadMode::Strict, &device)
+    let (net, _) = state_dict::load(OccNet::new(&cfg.model, device)?, &sd, LoadMode::Strict, device)
         .with_context(|| format!("loading {}", src.checkpoint.display()))?;
     Ok((cfg, net))
 }
@@ -146,8 +150,21 @@ pub fn evaluate_masked(
     camera_mask: bool,
     rayiou: bool,
 ) -> Result<EvalResult> {
-    let (cfg, net) = load_net(src)?;
-    let device = Device::flex();
+    evaluate_masked_on(src, data, split, save, camera_mask, rayiou, &Device::flex())
+}
+
+/// [`evaluate_masked`] with the training graph on `device`.
+pub fn evaluate_masked_on(
+    src: &ModelSource,
+    data: &Path,
+    split: &str,
+    save: Option<&Path>,
+    camera_mask: bool,
+    rayiou: bool,
+    device: &Device,
+) -> Result<EvalResult> {
+    let (cfg, net) = load_net_on(src, device)?;
+    let device = device.clone();
     let dims = label_dims(&cfg);
     let mut confusion = Confusion::default();
     let mut n = 0;

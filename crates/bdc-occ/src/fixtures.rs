@@ -49,10 +49,11 @@ fn to_tensor(e: &Entry, device: &Device) -> Tensor<4> {
 }
 
 /// Which implementation runs the fixtures.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone)]
 pub enum Runner {
-    /// The training graph (burn), forward and, for gradient fixtures, backward.
-    TrainingGraph,
+    /// The training graph (burn) on a device (flex, Vulkan, CUDA), forward and, for gradient
+    /// fixtures, backward.
+    TrainingGraph(Device),
     /// The bit-packed engine, on every ISA path this CPU has (eval fixtures only).
     Engine,
 }
@@ -64,16 +65,23 @@ fn read_json(path: &Path) -> Result<Value> {
 
 /// Runs one fixture given its JSON path.
 pub fn check_one(json_path: &Path) -> FixtureResult {
-    check_one_with(json_path, Runner::TrainingGraph)
+    check_one_with(json_path, &Runner::training_graph())
+}
+
+impl Runner {
+    /// The training graph on burn's flex CPU backend (the default).
+    pub fn training_graph() -> Self {
+        Runner::TrainingGraph(Device::flex())
+    }
 }
 
 /// Runs one fixture through `runner`.
-pub fn check_one_with(json_path: &Path, runner: Runner) -> FixtureResult {
+pub fn check_one_with(json_path: &Path, runner: &Runner) -> FixtureResult {
     let name = json_path.file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_default();
     // A module that cannot run the fixture's input (e.g. a channel count the description does
     // not match) must be a failed fixture, not an aborted run.
     let run = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| match runner {
-        Runner::TrainingGraph => run_fixture(json_path),
+        Runner::TrainingGraph(device) => run_fixture(json_path, device),
         Runner::Engine => run_engine_fixture(json_path),
     }));
     let outcome = match run {
@@ -91,20 +99,20 @@ pub fn check_one_with(json_path: &Path, runner: Runner) -> FixtureResult {
     FixtureResult { name, outcome }
 }
 
-fn run_fixture(json_path: &Path) -> Result<Outcome> {
+fn run_fixture(json_path: &Path, device: &Device) -> Result<Outcome> {
     let json = read_json(json_path)?;
     let kind = json.get("kind").and_then(Value::as_str).unwrap_or("");
     let pth = json_path.with_extension("pth");
     match kind {
-        "BEVDetOCC" => return run_network_fixture(&json, &pth),
-        "BEVStereo4DOCC" => return crate::fixtures4d::run_network(&json, &pth),
+        "BEVDetOCC" => return run_network_fixture(&json, &pth, device),
+        "BEVStereo4DOCC" => return crate::fixtures4d::run_network(&json, &pth, device),
         "DepthNet.calculate_cost_volumn" => return crate::fixtures4d::run_cost_volume(&json, &pth),
-        "LSSViewTransformerBEVDepth.get_depth_loss" => return crate::fixtures4d::run_depth_loss(&json, &pth),
+        "LSSViewTransformerBEVDepth.get_depth_loss" => return crate::fixtures4d::run_depth_loss(&json, &pth, device),
         _ => {}
     }
     let spec = ModuleSpec::from_json(&json)?;
     let train = json.get("mode").and_then(Value::as_str) == Some("train");
-    let device = if train { Device::flex().autodiff() } else { Device::flex() };
+    let device = if train { device.clone().autodiff() } else { device.clone() };
     let weights = StateDict::from_pth_key(&pth, Some("state_dict"))?;
     let inputs = StateDict::from_pth_key(&pth, Some("inputs"))?;
     let outputs = StateDict::from_pth_key(&pth, Some("outputs"))?;
@@ -155,25 +163,23 @@ fn run_fixture(json_path: &Path) -> Result<Outcome> {
 /// intermediate compared, and the argmax compared except at near-ties.
 /// A whole-network fixture's network (built from the JSON's reduced config, loaded strictly),
 /// inputs and outputs.
-fn load_network_fixture(json: &Value, pth: &Path) -> Result<(BevDetOcc, StateDict, StateDict)> {
+fn load_network_fixture(json: &Value, pth: &Path, device: &Device) -> Result<(BevDetOcc, StateDict, StateDict)> {
     let cfg = NetConfig::from_fixture_args(json.get("args").unwrap_or(&Value::Null))?;
-    let device = Device::flex();
     let weights = StateDict::from_pth_key(pth, Some("state_dict"))?;
     let inputs = StateDict::from_pth_key(pth, Some("inputs"))?;
     let outputs = StateDict::from_pth_key(pth, Some("outputs"))?;
-    let (net, _) = bdc_nn::state_dict::load(BevDetOcc::new(&cfg.model, &device)?, &weights, LoadMode::Strict, &device)?;
+    let (net, _) = bdc_nn::state_dict::load(BevDetOcc::new(&cfg.model, device)?, &weights, LoadMode::Strict, device)?;
     Ok((net, inputs, outputs))
 }
 
-fn run_network_fixture(json: &Value, pth: &Path) -> Result<Outcome> {
-    let device = Device::flex();
-    let (net, inputs, outputs) = load_network_fixture(json, pth)?;
+fn run_network_fixture(json: &Value, pth: &Path, device: &Device) -> Result<Outcome> {
+    let (net, inputs, outputs) = load_network_fixture(json, pth, device)?;
     let imgs = inputs.get("imgs").ok_or_else(|| anyhow!("inputs lack `imgs`"))?;
     let s = &imgs.shape;
     if s.len() != 5 {
         bail!("imgs must be (B, N, 3, H, W), got {s:?}");
     }
-    let imgs_t = Tensor::<5>::from_data(TensorData::new(imgs.values.clone(), [s[0], s[1], s[2], s[3], s[4]]), &device);
+    let imgs_t = Tensor::<5>::from_data(TensorData::new(imgs.values.clone(), [s[0], s[1], s[2], s[3], s[4]]), device);
     let geometry = geometry_from_inputs(&inputs)?;
     let out = net.forward(imgs_t, &geometry)?;
     let mut c = Checker::new(tolerance(json));
@@ -206,11 +212,11 @@ fn run_network_fixture(json: &Value, pth: &Path) -> Result<Outcome> {
 
 /// Runs all fixtures, printing one line each and the totals; returns (passed, failed, skipped).
 pub fn check_all(paths: &[PathBuf], out: &mut dyn std::io::Write) -> Result<(usize, usize, usize)> {
-    check_all_with(paths, Runner::TrainingGraph, out)
+    check_all_with(paths, &Runner::training_graph(), out)
 }
 
 /// As `check_all`, through `runner`.
-pub fn check_all_with(paths: &[PathBuf], runner: Runner, out: &mut dyn std::io::Write) -> Result<(usize, usize, usize)> {
+pub fn check_all_with(paths: &[PathBuf], runner: &Runner, out: &mut dyn std::io::Write) -> Result<(usize, usize, usize)> {
     let fixtures = discover(paths)?;
     let (mut passed, mut failed, mut skipped) = (0, 0, 0);
     for f in &fixtures {
@@ -291,7 +297,7 @@ fn run_engine_fixture(json_path: &Path) -> Result<Outcome> {
 /// at the reference's near-ties, and the logits identical across ISA paths.
 fn run_engine_network_fixture(json: &Value, pth: &Path) -> Result<Outcome> {
     use bdc_engine::{Isa, Tensor as EngineTensor};
-    let (net, inputs, outputs) = load_network_fixture(json, pth)?;
+    let (net, inputs, outputs) = load_network_fixture(json, pth, &Device::flex())?;
     let engine = match crate::lower::network(&net) {
         Ok(e) => e,
         Err(e) => return Ok(Outcome::Skipped(format!("{e:#}"))),

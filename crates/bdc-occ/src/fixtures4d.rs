@@ -42,9 +42,9 @@ fn batch_major(m: &[Vec<Vec<Mat4>>]) -> Vec<f32> {
 
 /// A whole 4D network: built from the JSON's reduced config, loaded strictly, every recorded
 /// intermediate compared, and the argmax except at near-ties.
-pub fn run_network(json: &Value, pth: &Path) -> Result<Outcome> {
+pub fn run_network(json: &Value, pth: &Path, device: &Device) -> Result<Outcome> {
     let cfg = NetConfig::from_fixture_args(json.get("args").unwrap_or(&Value::Null))?;
-    let device = Device::flex();
+    let device = device.clone();
     let (weights, inputs, outputs) = parts(pth)?;
     let (net, _) = bdc_nn::state_dict::load(BevStereo4DOcc::new(&cfg.model, &device)?, &weights, LoadMode::Strict, &device)?;
     let imgs = inputs.get("imgs").ok_or_else(|| anyhow!("inputs lack `imgs`"))?;
@@ -203,17 +203,17 @@ fn check_cost_volume(json: &Value, case: &CostVolumeCase, outputs: &StateDict) -
 
 /// `get_depth_loss`: the patch minima, SID indices, one-hot labels and foreground mask
 /// (exactly), and the loss.
-pub fn run_depth_loss(json: &Value, pth: &Path) -> Result<Outcome> {
-    run_depth_loss_with(json, pth, false)
+pub fn run_depth_loss(json: &Value, pth: &Path, device: &Device) -> Result<Outcome> {
+    run_depth_loss_with(json, pth, false, device)
 }
 
 /// `--engine`: the same targets, and the loss summed in plain f64 on the host (no burn), as a
 /// deployment that monitors its depth head would compute it.
 pub fn run_engine_depth_loss(json: &Value, pth: &Path) -> Result<Outcome> {
-    run_depth_loss_with(json, pth, true)
+    run_depth_loss_with(json, pth, true, &Device::flex())
 }
 
-fn run_depth_loss_with(json: &Value, pth: &Path, host_sum: bool) -> Result<Outcome> {
+fn run_depth_loss_with(json: &Value, pth: &Path, host_sum: bool, device: &Device) -> Result<Outcome> {
     use bdc_nn::loss::{depth_loss, DepthTargets};
     let (_, inputs, outputs) = parts(pth)?;
     let args = json.get("args").ok_or_else(|| anyhow!("no args"))?;
@@ -237,7 +237,7 @@ fn run_depth_loss_with(json: &Value, pth: &Path, host_sum: bool) -> Result<Outco
         bail!("depth_preds {:?} do not match gt_depth {:?} and D = {}", preds.shape, gt.shape, lss.depth_channels());
     }
     let targets = DepthTargets::new(&gt.values, bn, h, w, downsample, &lss);
-    let device = Device::flex();
+    let device = device.clone();
     let p = Tensor::<4>::from_data(TensorData::new(preds.values.clone(), [bn, d, fh, fw]), &device);
     let loss = if host_sum {
         // BCE over the foreground rows, each log clamped at −100 as PyTorch's.

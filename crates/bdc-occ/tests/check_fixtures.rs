@@ -77,7 +77,7 @@ fn the_engine_passes_every_eval_fixture_on_every_isa() {
     use bdc_occ::fixtures::{check_all_with, Runner};
     let dir = fixtures_dir();
     let mut out = Vec::new();
-    let (passed, failed, _) = check_all_with(std::slice::from_ref(&dir), Runner::Engine, &mut out).unwrap();
+    let (passed, failed, _) = check_all_with(std::slice::from_ref(&dir), &Runner::Engine, &mut out).unwrap();
     let text = String::from_utf8(out).unwrap();
     assert_eq!(failed, 0, "failures:\n{text}");
     let names: Vec<String> = std::fs::read_dir(&dir)

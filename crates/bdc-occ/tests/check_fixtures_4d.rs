@@ -87,7 +87,7 @@ fn every_4d_fixture_passes_through_the_engine_on_every_isa() {
     use bdc_occ::fixtures::{check_all_with, Runner};
     let d = dir();
     let mut out = Vec::new();
-    let (passed, failed, skipped) = check_all_with(std::slice::from_ref(&d), Runner::Engine, &mut out).unwrap();
+    let (passed, failed, skipped) = check_all_with(std::slice::from_ref(&d), &Runner::Engine, &mut out).unwrap();
     let text = String::from_utf8(out).unwrap();
     assert_eq!(failed, 0, "{text}");
     assert_eq!((passed, skipped), (5, 0), "{text}");

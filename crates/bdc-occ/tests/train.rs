@@ -425,6 +425,25 @@ fn devices_parse_and_cuda_needs_the_feature() {
         let err = DeviceChoice::Cuda(vec![0]).devices().unwrap_err().to_string();
         assert!(err.contains("--features cuda"), "{err}");
     }
+    use bdc_occ::devices::VulkanAdapter;
+    assert_eq!("vulkan".parse::<DeviceChoice>().unwrap(), DeviceChoice::Vulkan(VulkanAdapter::Best));
+    assert_eq!("vulkan:cpu".parse::<DeviceChoice>().unwrap(), DeviceChoice::Vulkan(VulkanAdapter::Cpu));
+    assert_eq!("vulkan:1".parse::<DeviceChoice>().unwrap(), DeviceChoice::Vulkan(VulkanAdapter::Discrete(1)));
+    for (choice, text) in [(VulkanAdapter::Best, "vulkan"), (VulkanAdapter::Cpu, "vulkan:cpu"), (VulkanAdapter::Discrete(2), "vulkan:2")] {
+        assert_eq!(DeviceChoice::Vulkan(choice).to_string(), text);
+        assert_eq!(text.parse::<DeviceChoice>().unwrap(), DeviceChoice::Vulkan(choice), "round trip");
+    }
+    let err = "vulkan:0,1".parse::<DeviceChoice>().unwrap_err().to_string();
+    assert!(err.contains("one device"), "{err}");
+    assert!("vulkan:gpu".parse::<DeviceChoice>().is_err());
+    #[cfg(not(feature = "vulkan"))]
+    {
+        let err = DeviceChoice::Vulkan(VulkanAdapter::Cpu).devices().unwrap_err().to_string();
+        assert!(err.contains("--features vulkan"), "{err}");
+    }
+    // One device where one is needed (`eval --device`, `check-fixtures --device`).
+    assert!(DeviceChoice::Cpu.single().is_ok());
+    assert!(DeviceChoice::CpuReplicas(2).single().unwrap_err().to_string().contains("one device"));
 }
 
 #[test]
