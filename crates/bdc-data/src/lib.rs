@@ -1,6 +1,7 @@
 //! `bdc-data`: Occ3D-nuScenes as users have it on disk (nuScenes tables, camera JPEGs, Occ3D
 //! `labels.npz`), the image pipeline of the reference, and a procedural driving world that
 //! writes the very same files.
+pub mod detection;
 pub mod error;
 /// The project's one copy of the rigid-transform helpers lives with the engine (which a
 /// deployment takes alone); the reader and the synthetic world use it.

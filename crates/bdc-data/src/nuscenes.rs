@@ -386,3 +386,162 @@ impl NuScenes {
         Ok(out)
     }
 }
+
+/// One `sample_annotation` record: a box in the global frame (centre, w l h, rotation w x y z)
+/// linked to its instance's previous and next annotation.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct SampleAnnotation {
+    pub token: String,
+    pub sample_token: String,
+    pub instance_token: String,
+    #[serde(default)]
+    pub visibility_token: String,
+    #[serde(default)]
+    pub attribute_tokens: Vec<String>,
+    pub translation: [f64; 3],
+    pub size: [f64; 3],
+    pub rotation: [f64; 4],
+    pub prev: String,
+    pub next: String,
+    pub num_lidar_pts: i64,
+    pub num_radar_pts: i64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Instance {
+    pub token: String,
+    pub category_token: String,
+    pub nbr_annotations: usize,
+    pub first_annotation_token: String,
+    pub last_annotation_token: String,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Category {
+    pub token: String,
+    pub name: String,
+    #[serde(default)]
+    pub description: String,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Attribute {
+    pub token: String,
+    pub name: String,
+    #[serde(default)]
+    pub description: String,
+}
+
+/// The annotation tables (boxes, instances, categories, attributes), read only by the tasks
+/// that need boxes: nuScenes' `sample_annotation.json` is the largest table by far, and the
+/// occupancy task never reads it.
+pub struct AnnotationTables {
+    annotations: Vec<SampleAnnotation>,
+    by_token: HashMap<String, usize>,
+    /// sample token → its annotations in table order (the devkit's `sample['anns']`).
+    by_sample: HashMap<String, Vec<usize>>,
+    instances: HashMap<String, Instance>,
+    categories: HashMap<String, Category>,
+    attributes: HashMap<String, Attribute>,
+}
+
+impl AnnotationTables {
+    /// Reads and checks the four tables of `nusc`'s version folder: every box finite with a
+    /// positive size and a unit rotation, every token it names present.
+    pub fn open(nusc: &NuScenes) -> Result<Self> {
+        let dir = nusc.root.join(&nusc.version);
+        let annotations: Vec<SampleAnnotation> = read_table(&dir, "sample_annotation")?;
+        let instances = by_token(read_table::<Instance>(&dir, "instance")?, |r| r.token.clone());
+        let categories = by_token(read_table::<Category>(&dir, "category")?, |r| r.token.clone());
+        let attributes = by_token(read_table::<Attribute>(&dir, "attribute")?, |r| r.token.clone());
+        let mut by_token_map = HashMap::with_capacity(annotations.len());
+        let mut by_sample: HashMap<String, Vec<usize>> = HashMap::new();
+        for (i, a) in annotations.iter().enumerate() {
+            let from = format!("sample_annotation {}", a.token);
+            check_pose("sample_annotation", &a.token, a.rotation, a.translation, MAX_EGO_TRANSLATION)?;
+            if a.size.iter().any(|v| !v.is_finite() || *v <= 0.0 || *v > 1000.0) {
+                return Err(DataError::Invalid(format!("{from}: size {:?} is not a box size in metres", a.size)));
+            }
+            if a.num_lidar_pts < 0 || a.num_radar_pts < 0 {
+                return Err(DataError::Invalid(format!("{from}: negative point counts")));
+            }
+            get(&nusc.samples, "sample", &a.sample_token, &from)?;
+            let inst = get(&instances, "instance", &a.instance_token, &from)?;
+            get(&categories, "category", &inst.category_token, &format!("instance {}", inst.token))?;
+            for t in &a.attribute_tokens {
+                get(&attributes, "attribute", t, &from)?;
+            }
+            if by_token_map.insert(a.token.clone(), i).is_some() {
+                return Err(DataError::Invalid(format!("{from}: token appears twice")));
+            }
+            by_sample.entry(a.sample_token.clone()).or_default().push(i);
+        }
+        for a in &annotations {
+            for link in [&a.prev, &a.next] {
+                if !link.is_empty() && !by_token_map.contains_key(link) {
+                    return Err(DataError::MissingToken {
+                        table: "sample_annotation".into(),
+                        token: link.clone(),
+                        from: format!("sample_annotation {} (prev/next)", a.token),
+                    });
+                }
+            }
+        }
+        Ok(Self { annotations, by_token: by_token_map, by_sample, instances, categories, attributes })
+    }
+
+    /// The annotations of a sample, in table order.
+    pub fn of_sample(&self, sample_token: &str) -> Vec<&SampleAnnotation> {
+        self.by_sample.get(sample_token).map(|v| v.iter().map(|&i| &self.annotations[i]).collect()).unwrap_or_default()
+    }
+
+    /// The category name of an annotation (through its instance; checked at open).
+    pub fn category(&self, a: &SampleAnnotation) -> &str {
+        &self.categories[&self.instances[&a.instance_token].category_token].name
+    }
+
+    pub fn attribute_name(&self, token: &str) -> &str {
+        &self.attributes[token].name
+    }
+
+    /// The devkit's `box_velocity`: the centre's displacement between the neighbouring
+    /// annotations over their time apart (the annotation itself standing in for a missing
+    /// neighbour); NaN for a lone annotation or neighbours more than 1.5 s (3 s across both)
+    /// apart.
+    pub fn box_velocity(&self, nusc: &NuScenes, token: &str) -> Result<[f64; 3]> {
+        let current = &self.annotations[*self.by_token.get(token).ok_or_else(|| DataError::MissingToken {
+            table: "sample_annotation".into(),
+            token: token.into(),
+            from: "box_velocity".into(),
+        })?];
+        let (has_prev, has_next) = (!current.prev.is_empty(), !current.next.is_empty());
+        if !has_prev && !has_next {
+            return Ok([f64::NAN; 3]);
+        }
+        let first = if has_prev { &self.annotations[self.by_token[&current.prev]] } else { current };
+        let last = if has_next { &self.annotations[self.by_token[&current.next]] } else { current };
+        let time = |a: &SampleAnnotation| -> Result<f64> {
+            Ok(1e-6 * get(&nusc.samples, "sample", &a.sample_token, &format!("sample_annotation {}", a.token))?.timestamp as f64)
+        };
+        let dt = time(last)? - time(first)?;
+        let max_dt = if has_prev && has_next { 3.0 } else { 1.5 };
+        if dt > max_dt {
+            return Ok([f64::NAN; 3]);
+        }
+        Ok(std::array::from_fn(|i| (last.translation[i] - first.translation[i]) / dt))
+    }
+}
+
+impl NuScenes {
+    /// The ego position at a sample's key-frame lidar sweep (the devkit's `add_center_dist`
+    /// measures box distances from it).
+    pub fn lidar_ego_translation(&self, sample_token: &str) -> Result<[f64; 3]> {
+        let sd = self
+            .key_data
+            .get(sample_token)
+            .and_then(|d| d.get("LIDAR_TOP"))
+            .ok_or_else(|| DataError::Invalid(format!("sample {sample_token} has no key-frame LIDAR_TOP sample_data")))?;
+        let sd = &self.sample_data[sd];
+        Ok(get(&self.ego_poses, "ego_pose", &sd.ego_pose_token, &format!("sample_data {}", sd.token))?.translation)
+    }
+}

@@ -727,3 +727,74 @@ pub fn network_cost(net: &BevDetOcc, cameras: usize) -> NetworkCost {
     });
     NetworkCost { parts }
 }
+
+impl Cost for crate::net::center_head::ConvBnRelu {
+    fn cost(&self, x: Shape, c: &mut Counter) -> Shape {
+        let y = self.bn.cost(self.conv.cost(x, c), c);
+        relu(y, c)
+    }
+}
+
+impl Cost for crate::net::center_head::HeadLayer {
+    fn cost(&self, x: Shape, c: &mut Counter) -> Shape {
+        use crate::net::center_head::HeadLayer;
+        match self {
+            HeadLayer::Float(m) => m.cost(x, c),
+            HeadLayer::Unit(u) => u.cost(x, c),
+            HeadLayer::Out(m) => m.cost(x, c),
+        }
+    }
+}
+
+impl Cost for crate::net::center_head::CenterHead {
+    /// The shared conv once, then every output of every task from its output.
+    fn cost(&self, x: Shape, c: &mut Counter) -> Shape {
+        use crate::net::center_head::SharedConv;
+        let s = match &self.shared_conv {
+            SharedConv::Float(m) => m.cost(x, c),
+            SharedConv::Binary(b) => b.shared_conv_1.cost(b.shared_conv_0.cost(x, c), c),
+        };
+        for t in &self.task_heads {
+            for (_, layers) in t.named() {
+                layers.iter().fold(s, |h, l| l.cost(h, c));
+            }
+        }
+        s
+    }
+}
+
+/// The detector's counts for one sample of `cameras` images, in the parts of
+/// [`network_cost`] with the detection head last.
+pub fn detector_cost(net: &crate::net::BevDet, cameras: usize) -> NetworkCost {
+    let [h, w] = net.lss.input_size;
+    let mut parts = Vec::new();
+    let mut part = |name: &str, f: &mut dyn FnMut(&mut Counter)| {
+        let mut c = Counter::default();
+        f(&mut c);
+        parts.push((name.to_string(), c.counts));
+    };
+    let mut feats = Vec::new();
+    part("image backbone", &mut |c| {
+        feats = match &net.img_backbone {
+            crate::net::resnet::ImgBackbone::Float(r) => r.cost([cameras, 3, h, w], c),
+            crate::net::resnet::ImgBackbone::Binary(r) => r.cost([cameras, 3, h, w], c),
+        }
+    });
+    let mut neck = [0; 4];
+    part("image neck", &mut |c| {
+        neck = match &net.img_neck {
+            ImgNeck::Float(n) => n.cost(&feats, c),
+            ImgNeck::Binary(n) => n.cost(&feats, c),
+        }
+    });
+    let mut bev = [0; 4];
+    part("view transformer", &mut |c| bev = net.img_view_transformer.cost(neck, c));
+    let mut stages = Vec::new();
+    part("BEV backbone", &mut |c| stages = net.img_bev_encoder_backbone.cost(bev, c));
+    let mut bev_neck = [0; 4];
+    part("BEV neck", &mut |c| bev_neck = net.img_bev_encoder_neck.cost(stages[0], stages[stages.len() - 1], c));
+    part("detection head", &mut |c| {
+        net.pts_bbox_head.cost(bev_neck, c);
+    });
+    NetworkCost { parts }
+}

@@ -64,7 +64,7 @@ fn logit_adjustment_folds_into_the_predicter_bias() {
     use bdc_nn::net::head::{fold_logit_adjustment, OccHead, PREDICTER_OUT_BIAS};
     use bdc_nn::state_dict::{collect, load, LoadMode, StateDict};
     let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/demo-bdc-t.toml")).unwrap();
-    let mut cfg = bdc_nn::net::NetConfig::from_toml_str(&text).unwrap().model.occ_head;
+    let mut cfg = bdc_nn::net::NetConfig::from_toml_str(&text).unwrap().model.occ_head.expect("an occupancy config");
     let (dz, classes) = (3, cfg.num_classes);
     cfg.dz = dz;
     let tau = cfg.logit_adjustment.expect("the demo config adjusts its logits");

@@ -74,3 +74,28 @@ fn unknown_kinds_and_bad_arguments_are_errors() {
         assert!(build(&spec, &d).is_err(), "{family} {kind} must be refused");
     }
 }
+
+/// The portable bilinear resize (two matmuls with interpolation matrices, what wgpu and CUDA
+/// train with: burn's JIT backends have no bilinear backward) equals burn's kernel, forward and
+/// backward, on odd sizes, in both corner conventions and at the neck's ×2 and ×4.
+#[test]
+fn bilinear_resize_by_matmul_equals_the_kernel_forward_and_back() {
+    use bdc_nn::burn::tensor::module::interpolate;
+    use bdc_nn::burn::tensor::{Device, Distribution, Tensor};
+    use bdc_nn::layers::ops::{bilinear, resize_bilinear_by_matmul};
+    let device = Device::flex().autodiff();
+    for (h, w, ho, wo) in [(5, 7, 10, 14), (3, 4, 12, 16), (6, 5, 12, 10), (1, 3, 2, 6), (4, 4, 7, 9)] {
+        for align in [false, true] {
+            let x = Tensor::<4>::random([2, 3, h, w], Distribution::Normal(0.0, 1.0), &device).require_grad();
+            let g = Tensor::<4>::random([2, 3, ho, wo], Distribution::Normal(0.0, 1.0), &device);
+            let a = interpolate(x.clone(), bilinear(align, [ho, wo]));
+            let b = resize_bilinear_by_matmul(x.clone(), [ho, wo], align);
+            let fwd = (a.clone() - b.clone()).abs().max().into_scalar::<f32>();
+            assert!(fwd < 1e-5, "{h}x{w} -> {ho}x{wo} align {align}: forward differs by {fwd}");
+            let ga = x.grad(&(a * g.clone()).sum().backward()).unwrap();
+            let gb = x.grad(&(b * g).sum().backward()).unwrap();
+            let back = (ga - gb).abs().max().into_scalar::<f32>();
+            assert!(back < 1e-4, "{h}x{w} -> {ho}x{wo} align {align}: gradient differs by {back}");
+        }
+    }
+}

@@ -55,8 +55,8 @@ pub struct CheckFixturesArgs {
     /// miss the fixtures' f32 tolerances; the report shows by how much.
     #[arg(long, default_value = "f32")]
     pub precision: String,
-    /// Where the training graph runs them: `cpu` (burn's flex, the default), `vulkan`,
-    /// `vulkan:cpu` (a software Vulkan device), `cuda` or `cuda:N` (one device; the binary
+    /// Where the training graph runs them: `cpu` (burn's flex, the default), `wgpu`,
+    /// `wgpu:cpu` (a software GPU), `vulkan…`, `cuda` or `cuda:N` (one device; the binary
     /// needs the matching `--features`).
     #[arg(long, default_value = "cpu")]
     pub device: crate::devices::DeviceChoice,
@@ -336,7 +336,9 @@ pub struct TrainArgs {
     /// thread each, --batch samples each, batch norms synchronised and the loss normalised
     /// over the whole step: the steps of one net with N × --batch), or CUDA GPUs: `cuda`,
     /// `cuda:0,1` or `0,1` (data-parallel, --batch samples each, batch norm per GPU as the
-    /// authors' runs). CUDA needs a binary built with `--features cuda`.
+    /// authors' runs). CUDA needs a binary built with `--features cuda`; one wgpu device
+    /// (`wgpu`, `wgpu:cpu`, `wgpu:N`) `--features wgpu`, Vulkan with SPIR-V (`vulkan…`)
+    /// `--features vulkan`.
     #[arg(long, default_value = "cpu")]
     pub devices: crate::devices::DeviceChoice,
     /// Image-loading threads.
@@ -427,7 +429,7 @@ pub struct EvalArgs {
     /// Replace an existing --json file / write into a non-empty --save-predictions folder.
     #[arg(long)]
     pub overwrite: bool,
-    /// Where the network runs: `cpu` (burn's flex, the default), `vulkan`, `vulkan:cpu`,
+    /// Where the network runs: `cpu` (burn's flex, the default), `wgpu`, `wgpu:cpu`, `vulkan…`,
     /// `cuda` or `cuda:N` (one device; the binary needs the matching `--features`).
     #[arg(long, default_value = "cpu")]
     pub device: crate::devices::DeviceChoice,
@@ -552,9 +554,11 @@ impl AblateArgs {
     }
 }
 
-/// Score saved predictions (`PRED/<token>/pred.npz`, `semantics` uint8 (X, Y, Z)) against a
-/// dataset's labels without a model: the same mIoU and RayIoU as `eval`, for predictions from
-/// `eval --save-predictions`, `demo`, or any other tool.
+/// Score saved predictions against a dataset without a model. Occupancy (`--task occ`, the
+/// default): `PRED/<token>/pred.npz` (`semantics` uint8 (X, Y, Z)) against the labels, the same
+/// mIoU and RayIoU as `eval`. Detection (`--task det`): a nuScenes results file
+/// (`results_nusc.json`) against the split's annotations, with the devkit's metric (mAP, the
+/// TP errors, NDS; `scripts/check_det_devkit.py` compares it with the devkit's own).
 #[derive(clap::Args)]
 pub struct ScoreArgs {
     #[arg(long)]
@@ -563,6 +567,9 @@ pub struct ScoreArgs {
     pub predictions: PathBuf,
     #[arg(long, default_value = "val")]
     pub split: String,
+    /// `occ` (occupancy predictions) or `det` (a detection results file).
+    #[arg(long, default_value = "occ")]
+    pub task: String,
     /// mIoU over every voxel instead of the camera-visible ones.
     #[arg(long)]
     pub no_camera_mask: bool,
@@ -579,9 +586,26 @@ pub struct ScoreArgs {
 
 impl ScoreArgs {
     pub fn run(self) -> Result<()> {
+        if !matches!(self.task.as_str(), "occ" | "det") {
+            anyhow::bail!("--task `{}`: expected `occ` or `det`", self.task);
+        }
+        if self.task == "det" && (self.no_camera_mask || self.metric != "miou") {
+            anyhow::bail!("--no-camera-mask and --metric are occupancy options; --task det scores with the nuScenes detection metric");
+        }
         let rayiou = parse_metric(&self.metric)?;
         if let Some(p) = &self.json {
             check_file("--json", p, self.overwrite, &[self.data.as_path(), self.predictions.as_path()])?;
+        }
+        if self.task == "det" {
+            let version = bdc_data::nuscenes::NuScenes::detect_version(&self.data)?;
+            let nusc = bdc_data::nuscenes::NuScenes::open(&self.data, &version)?;
+            let samples = nusc.split_samples(&self.split, None)?;
+            let m = bdc_data::detection::score_results(&nusc, &samples, &self.predictions)?;
+            crate::say_text!("{}", m.table());
+            if let Some(p) = &self.json {
+                write_json(p, &m.summary_json())?;
+            }
+            return Ok(());
         }
         let r = crate::eval::score_predictions(&self.data, &self.predictions, &self.split, !self.no_camera_mask, rayiou)?;
         if self.no_camera_mask {
@@ -1022,7 +1046,7 @@ pub struct DemoArgs {
     /// the cost volume and the SID depth loss) instead of the single-frame one.
     #[arg(long)]
     pub stereo: bool,
-    /// Train and evaluate on `cuda`, `cuda:0,1` or `vulkan` (a binary built with the
+    /// Train and evaluate on `cuda`, `cuda:0,1`, `wgpu` or `vulkan` (a binary built with the
     /// matching `--features`) instead of the CPU; the step is 2 samples either way.
     #[arg(long)]
     pub devices: Option<crate::devices::DeviceChoice>,

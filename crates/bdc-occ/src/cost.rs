@@ -1,8 +1,8 @@
 //! `bdc-occ cost`: the Params/OPs table of a config (spec §6).
 use anyhow::Result;
 use bdc_nn::burn::tensor::Device;
-use bdc_nn::cost::{network_cost, network_cost_4d, Counts, NetworkCost};
-use bdc_nn::net::{BevDetOcc, BevStereo4DOcc, NetConfig};
+use bdc_nn::cost::{detector_cost, network_cost, network_cost_4d, Counts, NetworkCost};
+use bdc_nn::net::{BevDet, BevDetOcc, BevStereo4DOcc, NetConfig};
 use serde_json::{json, Value};
 
 pub struct CostReport {
@@ -19,6 +19,10 @@ pub fn report(cfg: &NetConfig) -> Result<CostReport> {
     if cfg.model.is_stereo() {
         let net = BevStereo4DOcc::new(&cfg.model, &Device::flex())?;
         return Ok(CostReport { name: cfg.name.clone(), cost: network_cost_4d(&net, 6), stereo: true });
+    }
+    if cfg.model.is_detector() {
+        let net = BevDet::new(&cfg.model, &Device::flex())?;
+        return Ok(CostReport { name: cfg.name.clone(), cost: detector_cost(&net, 6), stereo: false });
     }
     let net = BevDetOcc::new(&cfg.model, &Device::flex())?;
     Ok(CostReport { name: cfg.name.clone(), cost: network_cost(&net, 6), stereo: false })

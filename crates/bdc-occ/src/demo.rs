@@ -75,7 +75,7 @@ pub struct DemoOptions {
     /// The 4D-stereo demo network (`configs/demo-bdc-t-4d.toml`).
     pub stereo: bool,
     /// Where to train and evaluate: `None` the demo's two CPU replicas of one sample; a GPU
-    /// (`cuda`, `vulkan`) takes the same batch of 2 on one device, several CUDA GPUs split it.
+    /// (`cuda`, `wgpu`, `vulkan`) takes the same batch of 2 on one device, several CUDA GPUs split it.
     pub devices: Option<crate::devices::DeviceChoice>,
 }
 

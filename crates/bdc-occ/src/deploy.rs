@@ -78,11 +78,12 @@ impl Deployed {
             ));
         }
         let head = &network.head;
-        if head.dz != m.occ_head.dz || head.num_classes != m.occ_head.num_classes {
+        let oh = m.occ_head()?;
+        if head.dz != oh.dz || head.num_classes != oh.num_classes {
             return Err(disagree(
                 "the head",
                 format!("Dz {} × {} classes", head.dz, head.num_classes),
-                format!("Dz {} × {} classes", m.occ_head.dz, m.occ_head.num_classes),
+                format!("Dz {} × {} classes", oh.dz, oh.num_classes),
             ));
         }
         network.check_shapes().map_err(|e| anyhow!("the model file's layers do not fit together (a corrupt or hand-edited file): {e}"))?;
@@ -135,7 +136,8 @@ impl DeployedStereo {
         if !m.is_stereo() {
             bail!("the network is a 4D-stereo one but its embedded config is the single-frame model");
         }
-        if network.lss != m.lss() || network.head.dz != m.occ_head.dz || network.head.num_classes != m.occ_head.num_classes {
+        let oh = m.occ_head()?;
+        if network.lss != m.lss() || network.head.dz != oh.dz || network.head.num_classes != oh.num_classes {
             bail!("the network and its embedded config disagree on the geometry or the head: {:?} vs {:?}", network.lss, m.lss());
         }
         Ok(Self { network, config })
@@ -264,7 +266,7 @@ pub fn agreement(src: &ModelSource, data: &Path, split: &str) -> Result<Agreemen
             _ => unreachable!("one of the two is built"),
         }
     };
-    let classes = cfg.model.occ_head.num_classes;
+    let classes = cfg.model.occ_head()?.num_classes;
     let stream = test_stream(&cfg, data, split, Some(true))?;
     let isas = Isa::available();
     let mut graph_conf = Confusion::default();

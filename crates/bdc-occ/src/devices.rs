@@ -4,9 +4,12 @@
 //! collective all-reduce (NCCL on CUDA); flex has no collective operations, so multi-device
 //! training across devices is a CUDA-only mode.
 //!
-//! `vulkan` (a binary built with `--features vulkan`) trains on burn's wgpu backend through
-//! Vulkan and SPIR-V: `vulkan` takes the best adapter wgpu finds, `vulkan:cpu` a software
-//! device (Mesa's lavapipe, what CI runs the GPU tests on), `vulkan:N` the N-th discrete GPU.
+//! `wgpu` (a binary built with `--features wgpu`) trains on burn's wgpu backend, on whichever
+//! graphics API wgpu finds first (Vulkan on Linux), its kernels compiled from WGSL by naga:
+//! `wgpu` takes the best adapter, `wgpu:cpu` a software device (Mesa's lavapipe, what CI runs
+//! the GPU tests on), `wgpu:N` the N-th discrete GPU. `vulkan`, `vulkan:cpu`, `vulkan:N`
+//! (`--features vulkan`) pin Vulkan and compile cubecl's kernels straight to SPIR-V, the faster
+//! path on a real GPU (lavapipe crashes compiling those; BENCHMARKS.md, "GPU backends").
 //! cubecl's wgpu runtime has no collective operations, so it is one device at a time.
 //!
 //! `cpu:N` trains N data-parallel replicas on the CPU inside one process, one thread each
@@ -28,19 +31,40 @@ pub enum DeviceChoice {
     /// `cpu:N` (N ≥ 2): N replicas on the CPU, one thread each.
     CpuReplicas(usize),
     Cuda(Vec<usize>),
-    /// One Vulkan adapter (wgpu): `None` the best one found, `Some(Cpu)` a software device.
-    Vulkan(VulkanAdapter),
+    /// One adapter of burn's wgpu backend.
+    Wgpu {
+        api: GraphicsApi,
+        adapter: GpuAdapter,
+    },
 }
 
-/// Which Vulkan adapter `vulkan…` names.
+/// The graphics API a wgpu device runs on.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum VulkanAdapter {
-    /// `vulkan`: wgpu's choice (a high-power GPU first; `CUBECL_WGPU_DEFAULT_DEVICE` overrides).
+pub enum GraphicsApi {
+    /// `wgpu…`: wgpu's choice (Vulkan first on Linux), kernels compiled from WGSL.
+    Auto,
+    /// `vulkan…`: Vulkan only, kernels compiled to SPIR-V (`--features vulkan`).
+    Vulkan,
+}
+
+/// Which adapter `wgpu…` / `vulkan…` names.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum GpuAdapter {
+    /// `wgpu`: wgpu's choice (a high-power GPU first; `CUBECL_WGPU_DEFAULT_DEVICE` overrides).
     Best,
-    /// `vulkan:cpu`: a software Vulkan device such as Mesa's lavapipe.
+    /// `wgpu:cpu`: a software device such as Mesa's lavapipe.
     Cpu,
-    /// `vulkan:N`: the N-th discrete GPU.
+    /// `wgpu:N`: the N-th discrete GPU.
     Discrete(usize),
+}
+
+impl GraphicsApi {
+    fn prefix(self) -> &'static str {
+        match self {
+            GraphicsApi::Auto => "wgpu",
+            GraphicsApi::Vulkan => "vulkan",
+        }
+    }
 }
 
 impl FromStr for DeviceChoice {
@@ -62,23 +86,27 @@ impl FromStr for DeviceChoice {
                 n => Ok(DeviceChoice::CpuReplicas(n)),
             };
         }
-        if s.eq_ignore_ascii_case("vulkan") {
-            return Ok(DeviceChoice::Vulkan(VulkanAdapter::Best));
-        }
-        if let Some(rest) = s.strip_prefix("vulkan:") {
-            let rest = rest.trim();
-            if rest.eq_ignore_ascii_case("cpu") {
-                return Ok(DeviceChoice::Vulkan(VulkanAdapter::Cpu));
-            }
-            return match rest.parse::<usize>() {
-                Ok(i) => Ok(DeviceChoice::Vulkan(VulkanAdapter::Discrete(i))),
-                Err(_) if rest.contains(',') => {
-                    bail!(
-                        "--devices {s:?}: Vulkan trains on one device (cubecl's wgpu runtime has no all-reduce); use CUDA for several GPUs"
-                    )
-                }
-                Err(_) => bail!("--devices {s:?}: expected `vulkan`, `vulkan:cpu` or `vulkan:N` (the N-th discrete GPU)"),
+        for api in [GraphicsApi::Auto, GraphicsApi::Vulkan] {
+            let prefix = api.prefix();
+            let rest = if s.eq_ignore_ascii_case(prefix) {
+                None
+            } else if let Some(rest) = s.strip_prefix(prefix).and_then(|r| r.strip_prefix(':')) {
+                Some(rest.trim())
+            } else {
+                continue;
             };
+            let adapter = match rest {
+                None => GpuAdapter::Best,
+                Some(r) if r.eq_ignore_ascii_case("cpu") => GpuAdapter::Cpu,
+                Some(r) => match r.parse::<usize>() {
+                    Ok(i) => GpuAdapter::Discrete(i),
+                    Err(_) if r.contains(',') => {
+                        bail!("--devices {s:?}: {prefix} trains on one device (cubecl's wgpu runtime has no all-reduce); use CUDA for several GPUs")
+                    }
+                    Err(_) => bail!("--devices {s:?}: expected `{prefix}`, `{prefix}:cpu` or `{prefix}:N` (the N-th discrete GPU)"),
+                },
+            };
+            return Ok(DeviceChoice::Wgpu { api, adapter });
         }
         let list = if s.eq_ignore_ascii_case("cuda") {
             "0"
@@ -92,7 +120,7 @@ impl FromStr for DeviceChoice {
             let id: usize = part
                 .trim()
                 .parse()
-                .map_err(|_| anyhow::anyhow!("--devices {s:?}: expected `cpu`, `cpu:N`, `cuda`, `cuda:0,1`, GPU indices like `0,1`, or `vulkan`, `vulkan:cpu`, `vulkan:N`"))?;
+                .map_err(|_| anyhow::anyhow!("--devices {s:?}: expected `cpu`, `cpu:N`, `cuda`, `cuda:0,1`, GPU indices like `0,1`, or `wgpu`, `wgpu:cpu`, `wgpu:N`, `vulkan…`"))?;
             if ids.contains(&id) {
                 bail!("--devices {s:?}: GPU {id} is listed twice");
             }
@@ -110,9 +138,11 @@ impl fmt::Display for DeviceChoice {
             DeviceChoice::Cuda(ids) => {
                 write!(f, "cuda:{}", ids.iter().map(|i| i.to_string()).collect::<Vec<_>>().join(","))
             }
-            DeviceChoice::Vulkan(VulkanAdapter::Best) => write!(f, "vulkan"),
-            DeviceChoice::Vulkan(VulkanAdapter::Cpu) => write!(f, "vulkan:cpu"),
-            DeviceChoice::Vulkan(VulkanAdapter::Discrete(i)) => write!(f, "vulkan:{i}"),
+            DeviceChoice::Wgpu { api, adapter } => match adapter {
+                GpuAdapter::Best => write!(f, "{}", api.prefix()),
+                GpuAdapter::Cpu => write!(f, "{}:cpu", api.prefix()),
+                GpuAdapter::Discrete(i) => write!(f, "{}:{i}", api.prefix()),
+            },
         }
     }
 }
@@ -137,21 +167,29 @@ impl DeviceChoice {
             DeviceChoice::Cuda(_) => {
                 bail!("--devices {self}: this bdc-occ was built without CUDA; rebuild with `cargo build --release --features cuda`")
             }
-            #[cfg(feature = "vulkan")]
-            DeviceChoice::Vulkan(adapter) => {
+            #[cfg(feature = "wgpu")]
+            DeviceChoice::Wgpu { api, adapter } => {
                 use bdc_nn::burn::tensor::DeviceKind;
                 let kind = match adapter {
-                    VulkanAdapter::Best => DeviceKind::DefaultDevice,
-                    VulkanAdapter::Cpu => DeviceKind::Cpu,
-                    VulkanAdapter::Discrete(i) => DeviceKind::DiscreteGpu(*i),
+                    GpuAdapter::Best => DeviceKind::DefaultDevice,
+                    GpuAdapter::Cpu => DeviceKind::Cpu,
+                    GpuAdapter::Discrete(i) => DeviceKind::DiscreteGpu(*i),
                 };
-                let device = Device::vulkan(kind);
+                let device = match api {
+                    GraphicsApi::Auto => Device::wgpu(kind),
+                    #[cfg(feature = "vulkan")]
+                    GraphicsApi::Vulkan => Device::vulkan(kind),
+                    #[cfg(not(feature = "vulkan"))]
+                    GraphicsApi::Vulkan => bail!(
+                        "--devices {self}: this bdc-occ was built without SPIR-V; rebuild with `cargo build --release --features vulkan`, or use `wgpu…` (WGSL, any API)"
+                    ),
+                };
                 probe(&device, self)?;
                 Ok(vec![device])
             }
-            #[cfg(not(feature = "vulkan"))]
-            DeviceChoice::Vulkan(_) => {
-                bail!("--devices {self}: this bdc-occ was built without Vulkan; rebuild with `cargo build --release --features vulkan`")
+            #[cfg(not(feature = "wgpu"))]
+            DeviceChoice::Wgpu { .. } => {
+                bail!("--devices {self}: this bdc-occ was built without the GPU backend; rebuild with `cargo build --release --features wgpu` (or `vulkan`)")
             }
         }
     }

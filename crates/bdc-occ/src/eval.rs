@@ -102,7 +102,7 @@ pub fn load_net_on(src: &ModelSource, device: &Device) -> Result<(NetConfig, Occ
     let mut sd = StateDict::from_file(&src.checkpoint)?;
     // Inference only: the head's `logit_adjustment` goes into its last bias here, so that
     // eval, the engine lowered from this net and an export all see the same logits.
-    bdc_nn::net::head::fold_logit_adjustment(&cfg.model.occ_head, &mut sd)
+    bdc_nn::net::head::fold_logit_adjustment(cfg.model.occ_head()?, &mut sd)
         .with_context(|| format!("{}: folding occ_head.logit_adjustment", src.checkpoint.display()))?;
     let (net, _) = state_dict::load(OccNet::new(&cfg.model, device)?, &sd, LoadMode::Strict, device)
         .with_context(|| format!("loading {}", src.checkpoint.display()))?;

@@ -344,7 +344,9 @@ pub fn with_parts_of(reduced: &bdc_nn::net::ModelConfig, full: &bdc_nn::net::Mod
     m.img_bev_encoder_backbone.with_bn = full.img_bev_encoder_backbone.with_bn;
     m.img_bev_encoder_neck.kind = full.img_bev_encoder_neck.kind.clone();
     m.img_bev_encoder_neck.with_bn = full.img_bev_encoder_neck.with_bn;
-    m.occ_head.kind = full.occ_head.kind.clone();
-    m.occ_head.with_bn = full.occ_head.with_bn;
+    if let (Some(h), Some(f)) = (&mut m.occ_head, &full.occ_head) {
+        h.kind = f.kind.clone();
+        h.with_bn = f.with_bn;
+    }
     m
 }

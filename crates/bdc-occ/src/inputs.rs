@@ -93,7 +93,8 @@ pub fn depth_range(cfg: &NetConfig) -> Option<[f64; 2]> {
 /// The label grid (X, Y, Z) a config predicts: the BEV cells, and the head's height bins.
 pub fn label_dims(cfg: &NetConfig) -> [usize; 3] {
     let [x, y, _] = cfg.model.img_view_transformer.grid_config.grid().size();
-    [x, y, cfg.model.occ_head.dz]
+    // A detector has no height bins (its commands never take occupancy labels).
+    [x, y, cfg.model.occ_head.as_ref().map_or(1, |h| h.dz)]
 }
 
 /// How a config's samples are prepared: its input size, label grid and, for a model trained

@@ -26,11 +26,11 @@ fn every_study_derives_its_rows_from_the_base_and_shares_identical_networks() {
     let m = &by("BiSRNet-B").config.model;
     assert_eq!(m.img_neck.kind, "CustomFPN");
     assert_eq!(m.img_bev_encoder_backbone.kind, "BinaryResNetBiSRNetDown");
-    assert_eq!(m.occ_head.kind, "BEVOCCHead2DBiSRNet");
+    assert_eq!(m.occ_head().unwrap().kind, "BEVOCCHead2DBiSRNet");
     let m = &by("ReActNet-T").config.model;
     assert_eq!((m.img_neck.kind.as_str(), m.img_bev_encoder_backbone.kind.as_str()), ("Binary_CustomFPN_ReActNet", "BinaryResNetReActNet"));
     let m = &by("FlashOcc (float)").config.model;
-    assert_eq!((m.img_bev_encoder_neck.kind.as_str(), m.occ_head.kind.as_str()), ("FPN_LSS", "BEVOCCHead2D"));
+    assert_eq!((m.img_bev_encoder_neck.kind.as_str(), m.occ_head().unwrap().kind.as_str()), ("FPN_LSS", "BEVOCCHead2D"));
     assert!(m.bdc.is_none());
     // Units and kernels: the unit options written out in full.
     let b = by("BDC-V0").config.model.bdc.clone().unwrap();

@@ -425,20 +425,30 @@ fn devices_parse_and_cuda_needs_the_feature() {
         let err = DeviceChoice::Cuda(vec![0]).devices().unwrap_err().to_string();
         assert!(err.contains("--features cuda"), "{err}");
     }
-    use bdc_occ::devices::VulkanAdapter;
-    assert_eq!("vulkan".parse::<DeviceChoice>().unwrap(), DeviceChoice::Vulkan(VulkanAdapter::Best));
-    assert_eq!("vulkan:cpu".parse::<DeviceChoice>().unwrap(), DeviceChoice::Vulkan(VulkanAdapter::Cpu));
-    assert_eq!("vulkan:1".parse::<DeviceChoice>().unwrap(), DeviceChoice::Vulkan(VulkanAdapter::Discrete(1)));
-    for (choice, text) in [(VulkanAdapter::Best, "vulkan"), (VulkanAdapter::Cpu, "vulkan:cpu"), (VulkanAdapter::Discrete(2), "vulkan:2")] {
-        assert_eq!(DeviceChoice::Vulkan(choice).to_string(), text);
-        assert_eq!(text.parse::<DeviceChoice>().unwrap(), DeviceChoice::Vulkan(choice), "round trip");
+    use bdc_occ::devices::{GpuAdapter, GraphicsApi};
+    for (api, prefix) in [(GraphicsApi::Auto, "wgpu"), (GraphicsApi::Vulkan, "vulkan")] {
+        for (adapter, text) in [
+            (GpuAdapter::Best, prefix.to_string()),
+            (GpuAdapter::Cpu, format!("{prefix}:cpu")),
+            (GpuAdapter::Discrete(2), format!("{prefix}:2")),
+        ] {
+            let choice = DeviceChoice::Wgpu { api, adapter };
+            assert_eq!(choice.to_string(), text);
+            assert_eq!(text.parse::<DeviceChoice>().unwrap(), choice, "round trip of {text}");
+        }
+        let err = format!("{prefix}:0,1").parse::<DeviceChoice>().unwrap_err().to_string();
+        assert!(err.contains("one device"), "{err}");
+        assert!(format!("{prefix}:gpu").parse::<DeviceChoice>().is_err());
     }
-    let err = "vulkan:0,1".parse::<DeviceChoice>().unwrap_err().to_string();
-    assert!(err.contains("one device"), "{err}");
-    assert!("vulkan:gpu".parse::<DeviceChoice>().is_err());
+    assert!("wgpux".parse::<DeviceChoice>().is_err(), "a prefix alone is not a device");
+    #[cfg(not(feature = "wgpu"))]
+    {
+        let err = DeviceChoice::Wgpu { api: GraphicsApi::Auto, adapter: GpuAdapter::Cpu }.devices().unwrap_err().to_string();
+        assert!(err.contains("--features wgpu"), "{err}");
+    }
     #[cfg(not(feature = "vulkan"))]
     {
-        let err = DeviceChoice::Vulkan(VulkanAdapter::Cpu).devices().unwrap_err().to_string();
+        let err = DeviceChoice::Wgpu { api: GraphicsApi::Vulkan, adapter: GpuAdapter::Cpu }.devices().unwrap_err().to_string();
         assert!(err.contains("--features vulkan"), "{err}");
     }
     // One device where one is needed (`eval --device`, `check-fixtures --device`).

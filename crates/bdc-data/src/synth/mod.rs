@@ -1,6 +1,7 @@
 //! `bdc-occ synth`: a procedural driving world written in exactly the on-disk layout of
 //! nuScenes + Occ3D (tables, camera JPEGs, lidar `.pcd.bin`, `gts/.../labels.npz`), so that the
 //! same reader serves real and synthetic data and the official devkit opens it.
+pub mod annotations;
 pub mod render;
 pub mod world;
 
@@ -17,6 +18,9 @@ use world::{Rng, World};
 
 /// One sensor file of a sample: channel index, timestamp, ego pose, relative path, image size, format.
 type ChannelFile = (usize, i64, Mat4, String, u32, u32, &'static str);
+/// What one sample's worker hands back: its sensor files and the objects it annotates
+/// (box index, lidar points).
+type SampleFiles = (Vec<ChannelFile>, Vec<(usize, i64)>);
 
 /// Size presets.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -149,6 +153,7 @@ pub fn synthesize(out: &Path, opts: &SynthOptions, progress: &(dyn Fn(usize, usi
     let n_val = ((opts.scenes as f64 * opts.val_fraction).round() as usize).clamp(1, opts.scenes.max(1));
     let n_test = ((opts.scenes as f64 * opts.test_fraction).round() as usize).min(opts.scenes.saturating_sub(n_val));
     let mut splits = SplitFile::default();
+    let mut annotator = annotations::Annotator::new(opts.seed);
     for s in 0..opts.scenes {
         let scene_seed = opts.seed.wrapping_mul(1_000_003).wrapping_add(s as u64);
         let length = EGO_SPEED * opts.samples_per_scene as f64 * SAMPLE_PERIOD_US as f64 / 1e6 + 20.0;
@@ -168,17 +173,18 @@ pub fn synthesize(out: &Path, opts: &SynthOptions, progress: &(dyn Fn(usize, usi
         let mut prev_sd: Vec<Option<usize>> = vec![None; cams.len() + 1];
         // The sensors of every sample, in parallel (they draw nothing from `rng`); the tables
         // are then written in order, so a seed gives the same world on any thread count.
-        let sensor_files: Vec<Vec<ChannelFile>> = sample_tokens
+        let sensor_files: Vec<SampleFiles> = sample_tokens
             .par_iter()
             .enumerate()
-            .map(|(k, st)| -> Result<Vec<ChannelFile>> {
+            .map(|(k, st)| -> Result<SampleFiles> {
                 let ts = start_us + k as i64 * SAMPLE_PERIOD_US;
                 let t = (ts - start_us) as f64 / 1e6;
                 // Labels in the ego frame of the sample (lidar) timestamp.
                 let ego = ego_pose(&world, t, EGO_SPEED);
                 let semantics = voxelize(&world, &grid, &ego, t);
                 let mask_camera = camera_mask(&grid, &semantics, &cams, opts.preset.mask_stride());
-                let (points, mask_lidar) = lidar.sweep(&world, &grid, &semantics, &ego, t);
+                let (points, mask_lidar, hits) = lidar.sweep(&world, &grid, &semantics, &ego, t);
+                let seen = annotations::seen(&world, [ego[0][3], ego[1][3]], t, &hits);
                 let labels = Occ3dLabels { dims: grid.dims(), semantics, mask_lidar, mask_camera };
                 labels.save(&out.join("gts").join(&name).join(st).join("labels.npz"))?;
                 // Sensors: each camera at its own timestamp and ego pose.
@@ -203,11 +209,12 @@ pub fn synthesize(out: &Path, opts: &SynthOptions, progress: &(dyn Fn(usize, usi
                 channel_files.push((cams.len(), ts, ego, rel, 0, 0, "pcd"));
                 let finished = finished.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
                 progress(finished, total);
-                Ok(channel_files)
+                Ok((channel_files, seen))
             })
             .collect::<Result<_>>()?;
-        for ((k, st), channel_files) in sample_tokens.iter().enumerate().zip(sensor_files) {
+        for ((k, st), (channel_files, seen)) in sample_tokens.iter().enumerate().zip(sensor_files) {
             let ts = start_us + k as i64 * SAMPLE_PERIOD_US;
+            annotator.add_sample(s, &world, st, (ts - start_us) as f64 / 1e6, &seen);
             samples.push(Sample {
                 token: st.clone(),
                 timestamp: ts,
@@ -269,12 +276,19 @@ pub fn synthesize(out: &Path, opts: &SynthOptions, progress: &(dyn Fn(usize, usi
         &json!([{"token": log_token, "logfile": "synth", "vehicle": "synth-ego", "date_captured": "2026-12-12", "location": "synth-town"}]),
     )?;
     write_json(&table_dir, "map", &json!([{"token": map_token, "log_tokens": [log_token], "category": "semantic_prior", "filename": ""}]))?;
+    // Object classes under their nuScenes category names (the devkit maps those to its
+    // detection classes), the ground and structure classes under Occ3D's.
     let categories: Vec<_> = crate::occ3d::CLASS_NAMES[..17]
         .iter()
-        .map(|n| json!({"token": token(&mut rng), "name": format!("synth.{n}"), "description": format!("Occ3D class {n}")}))
+        .enumerate()
+        .map(|(c, n)| {
+            let name = annotations::OBJECT_CATEGORIES.get(c).map(|s| s.to_string()).unwrap_or_else(|| format!("synth.{n}"));
+            json!({"token": token(&mut rng), "name": name, "description": format!("Occ3D class {n}")})
+        })
         .collect();
+    let category_tokens: Vec<String> = categories.iter().map(|c| c["token"].as_str().unwrap_or_default().to_string()).collect();
     write_json(&table_dir, "category", &categories)?;
-    write_json(&table_dir, "attribute", &json!([]))?;
+    write_json(&table_dir, "attribute", &annotator.attributes)?;
     write_json(
         &table_dir,
         "visibility",
@@ -285,8 +299,8 @@ pub fn synthesize(out: &Path, opts: &SynthOptions, progress: &(dyn Fn(usize, usi
             {"token": "4", "level": "v80-100", "description": "visibility of whole object is between 80 and 100%"}
         ]),
     )?;
-    write_json(&table_dir, "instance", &json!([]))?;
-    write_json(&table_dir, "sample_annotation", &json!([]))?;
+    write_json(&table_dir, "instance", &annotator.instances(&category_tokens))?;
+    write_json(&table_dir, "sample_annotation", &annotator.annotations)?;
     write_json(out, "splits", &splits)?;
     write_json(
         out,

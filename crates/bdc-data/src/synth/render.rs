@@ -6,6 +6,7 @@ use super::world::{class::*, PosedBox, World};
 use crate::geometry::{apply, mat3_vec, rot_z, Mat3, Mat4};
 use crate::occ3d::FREE;
 use rayon::prelude::*;
+use std::collections::HashMap;
 
 /// One camera of the rig: nuScenes-like mounting and intrinsics.
 #[derive(Debug, Clone)]
@@ -408,22 +409,35 @@ impl Lidar {
 
     /// Points (x, y, z, intensity, ring) in the lidar frame (axes = ego axes), by casting the
     /// world, and the `mask_lidar` of the voxel grid along the same beams.
-    pub fn sweep(&self, world: &World, grid: &Grid, semantics: &[u8], ego2global: &Mat4, t: f64) -> (Vec<[f32; 5]>, Vec<u8>) {
+    /// Also returns, per box of `world.boxes` that any ray hit, its number of points (the
+    /// annotations' `num_lidar_pts`).
+    pub fn sweep(
+        &self,
+        world: &World,
+        grid: &Grid,
+        semantics: &[u8],
+        ego2global: &Mat4,
+        t: f64,
+    ) -> (Vec<[f32; 5]>, Vec<u8>, HashMap<usize, i64>) {
         let og = apply(ego2global, self.origin);
         let rot: Mat3 = [0, 1, 2].map(|i| [ego2global[i][0], ego2global[i][1], ego2global[i][2]]);
         let posed: Vec<PosedBox> = world.near(og[0], og[1], 80.0, t).into_iter().map(|i| world.boxes[i].posed(t, i)).collect();
         let mut points = Vec::new();
         let mut visible = vec![0u8; semantics.len()];
+        let mut hits = HashMap::new();
         for ring in 0..self.beams {
             for a in 0..self.azimuths {
                 let d = self.direction(ring, a);
-                if let Some((dist, class, _, _)) = world.raycast_posed(og, mat3_vec(&rot, d), posed.iter().copied(), 70.0) {
+                if let Some((dist, class, _, hit)) = world.raycast_posed(og, mat3_vec(&rot, d), posed.iter().copied(), 70.0) {
+                    if let Some(i) = hit {
+                        *hits.entry(i).or_insert(0) += 1;
+                    }
                     let intensity = 10.0 + 12.0 * class as f64;
                     points.push([(d[0] * dist) as f32, (d[1] * dist) as f32, (d[2] * dist) as f32, intensity as f32, ring as f32]);
                 }
                 march(grid, semantics, self.origin, d, 70.0, &mut visible);
             }
         }
-        (points, visible)
+        (points, visible, hits)
     }
 }

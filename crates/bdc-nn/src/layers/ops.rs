@@ -37,7 +37,56 @@ pub fn avg_pool2_ceil(x: Tensor<4>) -> Tensor<4> {
 /// default; the binary `_Up` modules use it, spec §7 pitfall 3).
 pub fn upsample_bilinear2(x: Tensor<4>) -> Tensor<4> {
     let [_, _, h, w] = x.dims();
-    interpolate(x, bilinear(false, [2 * h, 2 * w]))
+    resize_bilinear(x, [2 * h, 2 * w], false)
+}
+
+/// Bilinear resize to `size` as PyTorch computes it. burn's own kernel serves flex and every
+/// inference; under autodiff on the other backends (wgpu, CUDA) it is two matmuls with the
+/// interpolation matrices, because burn's JIT backends have no bilinear backward ("Bilinear
+/// interpolation backward is not supported by JIT backend", burn-cubecl 0.22), and a matmul's
+/// backward is the transposed resize. The same weights, so the same values to rounding.
+pub fn resize_bilinear(x: Tensor<4>, size: [usize; 2], align_corners: bool) -> Tensor<4> {
+    let device = x.device();
+    if !device.is_autodiff() || device.clone().inner() == burn::tensor::Device::flex() {
+        return interpolate(x, bilinear(align_corners, size));
+    }
+    resize_bilinear_by_matmul(x, size, align_corners)
+}
+
+/// [`resize_bilinear`]'s portable path, on any backend.
+pub fn resize_bilinear_by_matmul(x: Tensor<4>, size: [usize; 2], align_corners: bool) -> Tensor<4> {
+    let device = x.device();
+    let [b, c, h, w] = x.dims();
+    let [ho, wo] = size;
+    let wx = Tensor::<2>::from_data(TensorData::new(resize_matrix(w, wo, align_corners), [wo, w]), &device);
+    let wy = Tensor::<2>::from_data(TensorData::new(resize_matrix(h, ho, align_corners), [ho, h]), &device);
+    let t = x.reshape([b * c * h, w]).matmul(wx.transpose()); // (B·C·H, Wo)
+    let t = t.reshape([b * c, h, wo]).swap_dims(1, 2).reshape([b * c * wo, h]).matmul(wy.transpose()); // (B·C·Wo, Ho)
+    t.reshape([b * c, wo, ho]).swap_dims(1, 2).reshape([b, c, ho, wo])
+}
+
+/// The `(out, in)` matrix of a 1-D bilinear resize, row `i` holding the two taps of output `i`
+/// (PyTorch's `area_pixel_compute_source_index`: `i·(in−1)/(out−1)` with aligned corners, else
+/// `(i + ½)·in/out − ½` clamped at 0).
+pub fn resize_matrix(n_in: usize, n_out: usize, align_corners: bool) -> Vec<f32> {
+    let mut m = vec![0.0f32; n_out * n_in];
+    for i in 0..n_out {
+        let src = if align_corners {
+            if n_out > 1 {
+                i as f64 * (n_in as f64 - 1.0) / (n_out as f64 - 1.0)
+            } else {
+                0.0
+            }
+        } else {
+            ((i as f64 + 0.5) * n_in as f64 / n_out as f64 - 0.5).max(0.0)
+        };
+        let i0 = (src.floor() as usize).min(n_in - 1);
+        let i1 = (i0 + 1).min(n_in - 1);
+        let l = (src - i0 as f64) as f32;
+        m[i * n_in + i0] += 1.0 - l;
+        m[i * n_in + i1] += l;
+    }
+    m
 }
 
 /// Bilinear resize to `size` with the given corner convention.

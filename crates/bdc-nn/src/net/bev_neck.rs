@@ -5,13 +5,11 @@
 //! ReLU then a unit; then `_Up`, a channel reduction and a unit (built with `kernel_size=1`).
 use super::family::BinaryRecipe;
 use crate::error::{NnError, Result};
-use crate::layers::ops::bilinear;
 use crate::layers::{BatchNorm2d, Conv2d};
 use crate::spec::AnyUnit;
 use crate::units::Forward;
 use burn::module::Module;
 use burn::tensor::activation::relu;
-use burn::tensor::module::interpolate;
 use burn::tensor::{Device, Tensor};
 
 /// A parameter-free step inside a `Sequential` (ReLU, Upsample): it takes an index, no keys.
@@ -52,7 +50,7 @@ impl Forward for NeckLayer {
                 StepKind::GlobalAvgPool => crate::layers::ops::global_avg_pool(x),
                 StepKind::Upsample2 => {
                     let [_, _, h, w] = x.dims();
-                    interpolate(x, bilinear(true, [2 * h, 2 * w]))
+                    crate::layers::ops::resize_bilinear(x, [2 * h, 2 * w], true)
                 }
             },
         }
@@ -146,7 +144,7 @@ impl BevNeck {
     pub fn forward(&self, first: Tensor<4>, deepest: Tensor<4>) -> Tensor<4> {
         let up = if self.up.is_empty() {
             let [_, _, h, w] = deepest.dims();
-            interpolate(deepest, bilinear(true, [4 * h, 4 * w]))
+            crate::layers::ops::resize_bilinear(deepest, [4 * h, 4 * w], true)
         } else {
             self.up.iter().fold(deepest, |h, u| u.forward(h))
         };

@@ -44,15 +44,21 @@ pub(crate) fn image_encoder(cfg: &ModelConfig, device: &Device) -> Result<(ImgBa
     Ok((img_backbone, img_neck))
 }
 
-/// The BEV encoder backbone, neck and occupancy head of a config (both detectors).
+/// The BEV encoder backbone, neck and occupancy head of a config (both occupancy networks).
 pub(crate) fn bev_encoder(cfg: &ModelConfig, device: &Device) -> Result<(BevBackbone, BevNeck, OccHead)> {
+    let (backbone, neck) = bev_encoder_parts(cfg, device)?;
+    let h = cfg.occ_head()?;
+    Ok((backbone, neck, OccHead::new(h.in_dim, h.out_dim, h.dz, h.num_classes, cfg.head_recipe()?.as_ref(), device)?))
+}
+
+/// The BEV encoder backbone and neck of a config (every network).
+pub(crate) fn bev_encoder_parts(cfg: &ModelConfig, device: &Device) -> Result<(BevBackbone, BevNeck)> {
     let bb = &cfg.img_bev_encoder_backbone;
     let bev_backbone_cfg = BevBackboneConfig::new(bb.num_c_input, &bb.num_channels, &bb.num_layer, &bb.stride);
     let nk = &cfg.img_bev_encoder_neck;
     // The binary neck computes its upsampling width as int(in·0.8) (spec §3.3), which
     // `validate` has checked to be the deepest stage's width.
     let in_channels_up = *bb.num_channels.last().ok_or_else(|| NnError::Config("BEV backbone has no stages".into()))?;
-    let h = &cfg.occ_head;
     Ok((
         BevBackbone::new(&bev_backbone_cfg, cfg.bev_backbone_recipe()?.as_ref(), device)?,
         BevNeck::new(
@@ -60,7 +66,6 @@ pub(crate) fn bev_encoder(cfg: &ModelConfig, device: &Device) -> Result<(BevBack
             cfg.bev_neck_recipe()?.as_ref(),
             device,
         )?,
-        OccHead::new(h.in_dim, h.out_dim, h.dz, h.num_classes, cfg.head_recipe()?.as_ref(), device)?,
     ))
 }
 
@@ -100,6 +105,9 @@ impl BevDetOcc {
             return Err(NnError::Config(
                 "model.type = BEVStereo4DOCC: the 4D-stereo model is `BevStereo4DOcc`, not the single-frame network".into(),
             ));
+        }
+        if cfg.is_detector() {
+            return Err(NnError::Config("model.type = BEVDet: the detector is `BevDet`, not an occupancy network".into()));
         }
         let (img_backbone, img_neck) = image_encoder(cfg, device)?;
         let (img_bev_encoder_backbone, img_bev_encoder_neck, occ_head) = bev_encoder(cfg, device)?;

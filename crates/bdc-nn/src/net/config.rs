@@ -6,6 +6,7 @@
 //! bookkeeping fields the authors' configs carry (`num_stages`, `style`, `sid`, …) are accepted
 //! only with the values this implementation follows, and every number is validated
 //! ([`ModelConfig::validate`]) before anything is allocated.
+use super::det_config::{CenterHeadCfg, DetTestCfg, DetTrainCfg};
 use super::family::{BinaryRecipe, Family};
 use super::lss::{GridConfig, LssConfig};
 use crate::error::{NnError, Result};
@@ -332,7 +333,17 @@ pub struct ModelConfig {
     /// 4D only; in the authors' key order it comes after the BEV neck.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub pre_process: Option<PreProcessCfg>,
-    pub occ_head: HeadCfg,
+    /// The occupancy models' head; absent in a detector.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub occ_head: Option<HeadCfg>,
+    /// The detector's head (`type = "BEVDet"`): CenterPoint's, float or binarized.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pts_bbox_head: Option<CenterHeadCfg>,
+    /// The detector's target and decoding settings (CenterPoint's `train_cfg` / `test_cfg`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub train_cfg: Option<DetTrainCfg>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub test_cfg: Option<DetTestCfg>,
     #[serde(default)]
     pub bdc: Option<BdcOptions>,
 }
@@ -458,7 +469,31 @@ impl ModelConfig {
         self.recipe(Slot::BevNeck, &self.img_bev_encoder_neck.kind, self.img_bev_encoder_neck.with_bn)
     }
     pub fn head_recipe(&self) -> Result<Option<BinaryRecipe>> {
-        self.recipe(Slot::Head, &self.occ_head.kind, self.occ_head.with_bn)
+        let h = self.occ_head()?;
+        self.recipe(Slot::Head, &h.kind, h.with_bn)
+    }
+    pub fn det_head_recipe(&self) -> Result<Option<BinaryRecipe>> {
+        let h = self.det_head()?;
+        self.recipe(Slot::DetHead, &h.kind, h.with_bn)
+    }
+
+    /// The occupancy head's config; an error for a detector.
+    pub fn occ_head(&self) -> Result<&HeadCfg> {
+        self.occ_head
+            .as_ref()
+            .ok_or_else(|| NnError::Config("model.occ_head: missing; this is a detector (pts_bbox_head), not an occupancy network".into()))
+    }
+
+    /// The detection head's config; an error for an occupancy network.
+    pub fn det_head(&self) -> Result<&CenterHeadCfg> {
+        self.pts_bbox_head
+            .as_ref()
+            .ok_or_else(|| NnError::Config("model.pts_bbox_head: missing; this is an occupancy network (occ_head), not a detector".into()))
+    }
+
+    /// Whether this is the BEVDet detector (`type = "BEVDet"`).
+    pub fn is_detector(&self) -> bool {
+        self.kind.as_deref() == Some("BEVDet")
     }
     pub fn pre_process_recipe(&self) -> Result<Option<BinaryRecipe>> {
         match &self.pre_process {
@@ -496,13 +531,16 @@ pub enum Slot {
     Head,
     /// The 4D model's `pre_process` (float `CustomResNet`, or `BinaryResNetBDC`).
     PreProcess,
+    /// The detector's `pts_bbox_head` (`CenterHead`, or `BEV_CenterHead<Family>`).
+    DetHead,
 }
 
 const FAMILIES: [Family; 5] = [Family::Bdc, Family::Bbcu, Family::BiSRNet, Family::ReActNet, Family::BiMatting];
 
 impl Slot {
     /// Every place, in the config's order.
-    pub const ALL: [Slot; 6] = [Slot::ImgBackbone, Slot::ImgNeck, Slot::BevBackbone, Slot::BevNeck, Slot::Head, Slot::PreProcess];
+    pub const ALL: [Slot; 7] =
+        [Slot::ImgBackbone, Slot::ImgNeck, Slot::BevBackbone, Slot::BevNeck, Slot::Head, Slot::PreProcess, Slot::DetHead];
 
     /// The class name of this place for `family` (`None`: the float class).
     pub fn class_name(self, family: Option<Family>) -> String {
@@ -518,6 +556,7 @@ impl Slot {
             Slot::BevNeck => "img_bev_encoder_neck",
             Slot::Head => "occ_head",
             Slot::PreProcess => "pre_process",
+            Slot::DetHead => "pts_bbox_head",
         }
     }
 
@@ -530,6 +569,7 @@ impl Slot {
             Slot::BevNeck => "FPN_LSS",
             Slot::Head => "BEVOCCHead2D",
             Slot::PreProcess => "CustomResNet",
+            Slot::DetHead => "CenterHead",
         }
     }
 
@@ -547,6 +587,7 @@ impl Slot {
             Slot::BevNeck => format!("Binary_FPN_LSS_{tag}_Up"),
             Slot::Head => format!("BEVOCCHead2D{tag}"),
             Slot::PreProcess => format!("BinaryResNet{tag}"),
+            Slot::DetHead => format!("BEV_CenterHead{tag}"),
         }
     }
 

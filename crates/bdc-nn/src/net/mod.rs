@@ -1,11 +1,15 @@
-//! Parts of the occupancy network (spec §3.3), one file per part, and the whole network.
+//! Parts of the occupancy networks (spec §3.3) and of the BEVDet detector (docs/bdc-det-spec.md),
+//! one file per part, and the whole networks.
 pub mod bev_backbone;
 pub mod bev_neck;
 pub mod bev_stereo4d;
+pub mod bevdet;
 pub mod bevdet_occ;
 pub mod binary_fpn;
+pub mod center_head;
 pub mod config;
 pub mod depthnet;
+pub mod det_config;
 pub mod family;
 pub mod fpn;
 pub mod head;
@@ -15,6 +19,7 @@ pub mod resnet;
 pub mod validate;
 
 pub use bev_stereo4d::{BevStereo4DOcc, StereoGeometry, StereoNetOutput};
+pub use bevdet::{BevDet, DetOutput};
 pub use bevdet_occ::{BevDetOcc, NetOutput};
 pub use config::{ModelConfig, NetConfig};
 pub use family::{BinaryRecipe, Family};

@@ -61,18 +61,41 @@ fn flag(field: &str, v: Option<bool>, expected: bool, why: &str) -> Result<()> {
 impl ModelConfig {
     /// Checks every field; the first problem is returned, naming the field and the value.
     pub fn validate(&self) -> Result<()> {
-        let stereo = match self.kind.as_deref() {
-            None | Some("BEVDetOCC") => false,
-            Some("BEVStereo4DOCC") => true,
-            Some(k) => return bad("model.type", format!("`{k}`: expected `BEVDetOCC` (single frame) or `BEVStereo4DOCC` (4D stereo)")),
+        let (stereo, detector) = match self.kind.as_deref() {
+            None | Some("BEVDetOCC") => (false, false),
+            Some("BEVStereo4DOCC") => (true, false),
+            Some("BEVDet") => (false, true),
+            Some(k) => {
+                return bad(
+                    "model.type",
+                    format!("`{k}`: expected `BEVDetOCC` (single frame), `BEVStereo4DOCC` (4D stereo) or `BEVDet` (the detector)"),
+                )
+            }
         };
+        match (detector, &self.occ_head, &self.pts_bbox_head) {
+            (false, Some(_), None) | (true, None, Some(_)) => {}
+            (false, None, _) => {
+                return bad("model.occ_head", "missing; an occupancy network needs its head (a detector is model.type = \"BEVDet\")")
+            }
+            (false, Some(_), Some(_)) => return bad("model.pts_bbox_head", "is a detector's head; an occupancy network has occ_head only"),
+            (true, Some(_), _) => return bad("model.occ_head", "model.type = \"BEVDet\" is the detector: its head is pts_bbox_head"),
+            (true, None, None) => return bad("model.pts_bbox_head", "missing; the detector (model.type = \"BEVDet\") needs its head"),
+        }
+        if !detector && (self.train_cfg.is_some() || self.test_cfg.is_some()) {
+            return bad("model.train_cfg / test_cfg", "are the detector's box settings; an occupancy network has none");
+        }
         // Exact class names in every place.
         let b = &self.img_backbone;
         Slot::ImgBackbone.family(&b.kind)?;
         Slot::ImgNeck.family(&self.img_neck.kind)?;
         Slot::BevBackbone.family(&self.img_bev_encoder_backbone.kind)?;
         Slot::BevNeck.family(&self.img_bev_encoder_neck.kind)?;
-        Slot::Head.family(&self.occ_head.kind)?;
+        if let Some(h) = &self.occ_head {
+            Slot::Head.family(&h.kind)?;
+        }
+        if let Some(h) = &self.pts_bbox_head {
+            Slot::DetHead.family(&h.kind)?;
+        }
         let vt_class = if stereo { "LSSViewTransformerBEVStereo" } else { "LSSViewTransformer" };
         if self.img_view_transformer.kind != vt_class {
             return bad(
@@ -236,50 +259,57 @@ impl ModelConfig {
             return bad("img_bev_encoder_neck", format!("{nx} × {ny} cells × {} channels is too large", nk.in_channels));
         }
 
+        if detector {
+            self.validate_det_head(nx, ny, nk.out_channels)?;
+        }
         // Head: Dz·classes outputs per cell.
-        let hd = &self.occ_head;
-        if hd.in_dim != nk.out_channels {
-            return bad("occ_head.in_dim", format!("{}, but the BEV neck gives {}", hd.in_dim, nk.out_channels));
-        }
-        channels("occ_head.out_dim", hd.out_dim)?;
-        if hd.dz == 0 || hd.dz > MAX_DZ {
-            return bad("occ_head.Dz", format!("{}; expected 1 to {MAX_DZ}", hd.dz));
-        }
-        if hd.num_classes != OCC3D_CLASSES {
-            return bad(
-                "occ_head.num_classes",
-                format!("{}; Occ3D has {OCC3D_CLASSES} classes (17 semantic + free), which the loss and the metric need", hd.num_classes),
-            );
-        }
-        if nx as u128 * ny as u128 * (hd.dz * hd.num_classes).max(hd.out_dim * 2) as u128 > MAX_ELEMENTS {
-            return bad("occ_head", format!("{nx} × {ny} cells × {} × {} outputs is too large", hd.dz, hd.num_classes));
-        }
-        flag("occ_head.use_mask", hd.use_mask, true, "the loss is masked by the camera mask")?;
-        flag("occ_head.use_predicter", hd.use_predicter, true, "the head always has its MLP predicter")?;
-        flag("occ_head.class_wise", hd.class_wise, false, "class-wise loss weights are not implemented")?;
-        if let Some(w) = &hd.class_weights {
-            if hd.class_balance == Some(true) {
-                return bad("occ_head.class_weights", "is given with class_balance = true; choose one");
+        if let Some(hd) = &self.occ_head {
+            if hd.in_dim != nk.out_channels {
+                return bad("occ_head.in_dim", format!("{}, but the BEV neck gives {}", hd.in_dim, nk.out_channels));
             }
-            if w.len() != hd.num_classes {
-                return bad("occ_head.class_weights", format!("{} weights for {} classes", w.len(), hd.num_classes));
+            channels("occ_head.out_dim", hd.out_dim)?;
+            if hd.dz == 0 || hd.dz > MAX_DZ {
+                return bad("occ_head.Dz", format!("{}; expected 1 to {MAX_DZ}", hd.dz));
             }
-            if let Some((i, v)) = w.iter().enumerate().find(|(_, v)| !v.is_finite() || !(0.0..=1e3).contains(*v)) {
-                return bad("occ_head.class_weights", format!("weight {i} is {v}; expected a finite weight from 0 to 1000"));
+            if hd.num_classes != OCC3D_CLASSES {
+                return bad(
+                    "occ_head.num_classes",
+                    format!(
+                        "{}; Occ3D has {OCC3D_CLASSES} classes (17 semantic + free), which the loss and the metric need",
+                        hd.num_classes
+                    ),
+                );
             }
-            if w.iter().all(|&v| v == 0.0) {
-                return bad("occ_head.class_weights", "every weight is 0");
+            if nx as u128 * ny as u128 * (hd.dz * hd.num_classes).max(hd.out_dim * 2) as u128 > MAX_ELEMENTS {
+                return bad("occ_head", format!("{nx} × {ny} cells × {} × {} outputs is too large", hd.dz, hd.num_classes));
             }
-        }
-        if let Some(t) = hd.logit_adjustment {
-            if !t.is_finite() || !(0.0..=10.0).contains(&t) {
-                return bad("occ_head.logit_adjustment", format!("{t}; expected a finite τ from 0 to 10"));
+            flag("occ_head.use_mask", hd.use_mask, true, "the loss is masked by the camera mask")?;
+            flag("occ_head.use_predicter", hd.use_predicter, true, "the head always has its MLP predicter")?;
+            flag("occ_head.class_wise", hd.class_wise, false, "class-wise loss weights are not implemented")?;
+            if let Some(w) = &hd.class_weights {
+                if hd.class_balance == Some(true) {
+                    return bad("occ_head.class_weights", "is given with class_balance = true; choose one");
+                }
+                if w.len() != hd.num_classes {
+                    return bad("occ_head.class_weights", format!("{} weights for {} classes", w.len(), hd.num_classes));
+                }
+                if let Some((i, v)) = w.iter().enumerate().find(|(_, v)| !v.is_finite() || !(0.0..=1e3).contains(*v)) {
+                    return bad("occ_head.class_weights", format!("weight {i} is {v}; expected a finite weight from 0 to 1000"));
+                }
+                if w.iter().all(|&v| v == 0.0) {
+                    return bad("occ_head.class_weights", "every weight is 0");
+                }
             }
-            match hd.loss_class_weights() {
-                None => return bad("occ_head.logit_adjustment", "needs class_weights or class_balance = true (it undoes their bias)"),
-                Some(w) => {
-                    if let Some((i, v)) = w.iter().enumerate().find(|(_, v)| **v <= 0.0) {
-                        return bad("occ_head.logit_adjustment", format!("class weight {i} is {v}; ln w needs every weight above 0"));
+            if let Some(t) = hd.logit_adjustment {
+                if !t.is_finite() || !(0.0..=10.0).contains(&t) {
+                    return bad("occ_head.logit_adjustment", format!("{t}; expected a finite τ from 0 to 10"));
+                }
+                match hd.loss_class_weights() {
+                    None => return bad("occ_head.logit_adjustment", "needs class_weights or class_balance = true (it undoes their bias)"),
+                    Some(w) => {
+                        if let Some((i, v)) = w.iter().enumerate().find(|(_, v)| **v <= 0.0) {
+                            return bad("occ_head.logit_adjustment", format!("class weight {i} is {v}; ln w needs every weight above 0"));
+                        }
                     }
                 }
             }
@@ -295,7 +325,11 @@ impl ModelConfig {
         self.img_neck_recipe()?;
         self.bev_backbone_recipe()?;
         self.bev_neck_recipe()?;
-        self.head_recipe()?;
+        if detector {
+            self.det_head_recipe()?;
+        } else {
+            self.head_recipe()?;
+        }
         self.pre_process_recipe()?;
         Ok(())
     }
@@ -312,7 +346,7 @@ impl ModelConfig {
             }
         }
         flag("img_backbone.norm_eval", b.norm_eval, false, "BN is trained")?;
-        if let Some(l) = &self.occ_head.loss_occ {
+        if let Some(l) = self.occ_head.as_ref().and_then(|h| h.loss_occ.as_ref()) {
             let ok = l.kind == "CrossEntropyLoss"
                 && l.use_sigmoid != Some(true)
                 && l.ignore_index.is_none_or(|i| i == 255)
@@ -395,5 +429,131 @@ impl ModelConfig {
             );
         }
         Ok(c)
+    }
+}
+
+/// The detection classes of BEVDet's one task, in the authors' config order (the heatmap's
+/// channel order; docs/bdc-det-spec.md §1.2).
+pub const DET_CLASSES: [&str; 10] =
+    ["car", "truck", "construction_vehicle", "bus", "trailer", "barrier", "motorcycle", "bicycle", "pedestrian", "traffic_cone"];
+
+impl ModelConfig {
+    /// `pts_bbox_head`, `train_cfg` and `test_cfg` of the detector: BEVDet's head layout, and
+    /// numbers that give a sane target map on the BEV grid (`nx × ny` cells).
+    fn validate_det_head(&self, nx: usize, ny: usize, neck_out: usize) -> Result<()> {
+        let h = self.det_head()?;
+        if h.in_channels != neck_out {
+            return bad("pts_bbox_head.in_channels", format!("{}, but the BEV neck gives {neck_out}", h.in_channels));
+        }
+        channels("pts_bbox_head.share_conv_channel", h.share_conv_channel)?;
+        if h.tasks.len() != 1 {
+            return bad("pts_bbox_head.tasks", format!("{} tasks; BEVDet's head has one task of all ten classes", h.tasks.len()));
+        }
+        let t = &h.tasks[0];
+        if t.num_class != t.class_names.len() || t.class_names.iter().map(String::as_str).ne(DET_CLASSES) {
+            return bad(
+                "pts_bbox_head.tasks[0]",
+                format!(
+                    "{} classes {:?}; expected the ten nuScenes classes in the authors' order {DET_CLASSES:?}",
+                    t.num_class, t.class_names
+                ),
+            );
+        }
+        let c = &h.common_heads;
+        if [c.reg, c.height, c.dim, c.rot, c.vel] != [[2, 2], [1, 2], [3, 2], [2, 2], [2, 2]] {
+            return bad(
+                "pts_bbox_head.common_heads",
+                format!("{c:?}; only BEVDet's reg (2, 2), height (1, 2), dim (3, 2), rot (2, 2), vel (2, 2)"),
+            );
+        }
+        let s = &h.separate_head;
+        if s.kind != "SeparateHead" || s.final_kernel != 3 || !s.init_bias.is_finite() {
+            return bad("pts_bbox_head.separate_head", format!("{s:?}; only SeparateHead with final_kernel = 3 and a finite init_bias"));
+        }
+        if h.loss_cls.kind != "GaussianFocalLoss" || h.loss_cls.reduction.as_deref().is_some_and(|r| r != "mean") {
+            return bad("pts_bbox_head.loss_cls", format!("{:?}; only GaussianFocalLoss with mean reduction", h.loss_cls));
+        }
+        if h.loss_bbox.kind != "L1Loss" || h.loss_bbox.reduction.as_deref().is_some_and(|r| r != "mean") {
+            return bad("pts_bbox_head.loss_bbox", format!("{:?}; only L1Loss with mean reduction", h.loss_bbox));
+        }
+        for (f, w) in [("loss_cls", h.loss_cls.loss_weight), ("loss_bbox", h.loss_bbox.loss_weight)] {
+            if w.is_some_and(|w| !w.is_finite() || !(0.0..=1e3).contains(&w)) {
+                return bad(&format!("pts_bbox_head.{f}.loss_weight"), format!("{w:?}; expected 0 to 1000"));
+            }
+        }
+        flag("pts_bbox_head.norm_bbox", h.norm_bbox, true, "sizes are regressed as logarithms")?;
+        let b = &h.bbox_coder;
+        if b.kind != "CenterPointBBoxCoder" || b.code_size != 9 {
+            return bad(
+                "pts_bbox_head.bbox_coder",
+                format!("`{}` with code_size {}; only CenterPointBBoxCoder with 9", b.kind, b.code_size),
+            );
+        }
+        if b.max_num == 0 || b.max_num > 10_000 || !(0.0..1.0).contains(&b.score_threshold) {
+            return bad(
+                "pts_bbox_head.bbox_coder",
+                format!("max_num {} (1 to 10000), score_threshold {} (0 to 1)", b.max_num, b.score_threshold),
+            );
+        }
+        // The head's map is the BEV grid: one cell = out_size_factor · voxel_size.
+        let g = &self.img_view_transformer.grid_config;
+        let cell = [b.out_size_factor as f64 * b.voxel_size[0], b.out_size_factor as f64 * b.voxel_size[1]];
+        if (cell[0] - g.x[2]).abs() > 1e-9
+            || (cell[1] - g.y[2]).abs() > 1e-9
+            || (b.pc_range[0] - g.x[0]).abs() > 1e-9
+            || (b.pc_range[1] - g.y[0]).abs() > 1e-9
+        {
+            return bad(
+                "pts_bbox_head.bbox_coder",
+                format!(
+                    "cells of {cell:?} m from {:?}, but the BEV grid has {} × {} m from ({}, {})",
+                    b.pc_range, g.x[2], g.y[2], g.x[0], g.y[0]
+                ),
+            );
+        }
+        if let Some(tc) = &self.train_cfg {
+            let p = &tc.pts;
+            let map = [p.grid_size[0] / p.out_size_factor.max(1), p.grid_size[1] / p.out_size_factor.max(1)];
+            if p.out_size_factor != b.out_size_factor || map != [nx, ny] {
+                return bad(
+                    "train_cfg.pts",
+                    format!(
+                        "grid_size {:?} / out_size_factor {} gives a {map:?} map; the head's is [{nx}, {ny}]",
+                        p.grid_size, p.out_size_factor
+                    ),
+                );
+            }
+            if p.code_weights.len() != 10 || p.code_weights.iter().any(|w| !w.is_finite() || *w < 0.0) {
+                return bad("train_cfg.pts.code_weights", format!("{:?}; expected ten finite weights ≥ 0", p.code_weights));
+            }
+            if p.max_objs == 0 || p.max_objs > 10_000 || p.dense_reg != 1 || !(0.0..1.0).contains(&p.gaussian_overlap) {
+                return bad(
+                    "train_cfg.pts",
+                    format!(
+                        "max_objs {} (1 to 10000), dense_reg {} (1), gaussian_overlap {} (0 to 1)",
+                        p.max_objs, p.dense_reg, p.gaussian_overlap
+                    ),
+                );
+            }
+        }
+        if let Some(tc) = &self.test_cfg {
+            let p = &tc.pts;
+            if p.nms_type.len() != 1 || !matches!(p.nms_type[0].as_str(), "rotate" | "circle") || p.nms_thr.len() != 1 {
+                return bad(
+                    "test_cfg.pts.nms_type",
+                    format!("{:?} / nms_thr {:?}; one task: `rotate` or `circle` and one threshold", p.nms_type, p.nms_thr),
+                );
+            }
+            if p.nms_rescale_factor.len() != 1
+                || p.nms_rescale_factor[0].len() != 10
+                || p.nms_rescale_factor[0].iter().any(|f| !f.is_finite() || *f <= 0.0)
+            {
+                return bad("test_cfg.pts.nms_rescale_factor", format!("{:?}; one list of ten positive factors", p.nms_rescale_factor));
+            }
+            if p.pre_max_size == 0 || p.post_max_size == 0 || p.pre_max_size > 100_000 {
+                return bad("test_cfg.pts", format!("pre_max_size {} / post_max_size {}", p.pre_max_size, p.post_max_size));
+            }
+        }
+        Ok(())
     }
 }

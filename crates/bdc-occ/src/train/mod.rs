@@ -360,7 +360,7 @@ pub fn train(opts: &TrainOptions) -> Result<Vec<f64>> {
     // parameters again when a later process resumes the run.
     let mut net = state_dict::with_path_ids(OccNet::new(&cfg.model, &device)?);
     let depth_weight = depth_weight(&cfg);
-    let class_weights = cfg.model.occ_head.loss_class_weights();
+    let class_weights = cfg.model.occ_head()?.loss_class_weights();
     let mut optim = new_optimizer(opts);
     let mut state = RunState {
         epoch: 0,

@@ -1,12 +1,13 @@
 //! The training graph on a GPU backend that CI can run (issue 25): burn's wgpu backend on
-//! Vulkan, here on Mesa's software device (lavapipe, `--devices vulkan:cpu`). The same code
+//! Vulkan, here on Mesa's software device (lavapipe, `--devices wgpu:cpu`, kernels compiled from
+//! WGSL by naga; cubecl's own SPIR-V crashes lavapipe's compiler). The same code
 //! paths serve CUDA: on any backend but flex the graph calls burn's own ops (the fused CPU
 //! kernels are taken only on flex, `bdc_nn::layers::channel_ops::fused_on`).
 //!
-//! Built with `--features vulkan` only. Without a Vulkan device each test says so and returns,
-//! unless `BDC_REQUIRE_VULKAN=1` (set by `.ci/run`, which installs Mesa's driver), where a
+//! Built with `--features wgpu` only. Without a wgpu device each test says so and returns,
+//! unless `BDC_REQUIRE_GPU=1` (set by `.ci/run`, which installs Mesa's driver), where a
 //! missing device fails.
-#![cfg(feature = "vulkan")]
+#![cfg(feature = "wgpu")]
 #[path = "../../../test-support/scratch.rs"]
 mod scratch;
 use bdc_data::synth::{synthesize, Preset, SynthOptions};
@@ -20,17 +21,17 @@ use scratch::{scratch, shared_scratch};
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
-/// The software Vulkan device, or `None` (with the reason printed) where this machine has none
+/// The software GPU device, or `None` (with the reason printed) where this machine has none
 /// and CI did not ask for one.
-fn vulkan() -> Option<Device> {
-    let choice: DeviceChoice = "vulkan:cpu".parse().unwrap();
+fn gpu() -> Option<Device> {
+    let choice: DeviceChoice = "wgpu:cpu".parse().unwrap();
     match choice.single() {
         Ok(d) => Some(d),
-        Err(e) if std::env::var("BDC_REQUIRE_VULKAN").as_deref() != Ok("1") => {
-            eprintln!("skipped: no Vulkan device on this machine ({e:#}); set BDC_REQUIRE_VULKAN=1 to make this a failure");
+        Err(e) if std::env::var("BDC_REQUIRE_GPU").as_deref() != Ok("1") => {
+            eprintln!("skipped: no wgpu device on this machine ({e:#}); set BDC_REQUIRE_GPU=1 to make this a failure");
             None
         }
-        Err(e) => panic!("BDC_REQUIRE_VULKAN=1 but no Vulkan device: {e:#}"),
+        Err(e) => panic!("BDC_REQUIRE_GPU=1 but no wgpu device: {e:#}"),
     }
 }
 
@@ -41,16 +42,16 @@ static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
 /// for the gradient fixtures backward, gradients and batch-norm state), within each fixture's
 /// own tolerance, as on flex.
 #[test]
-fn the_golden_fixtures_pass_on_vulkan() {
+fn the_golden_fixtures_pass_on_gpu() {
     let _turn = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
-    let Some(device) = vulkan() else { return };
+    let Some(device) = gpu() else { return };
     let dir = bdc_nn::fixtures_root();
     assert!(dir.is_dir(), "fixtures folder {} not found (set BDC_FIXTURES)", dir.display());
     let mut out = Vec::new();
     let (passed, failed, skipped) = check_all_with(std::slice::from_ref(&dir), &Runner::TrainingGraph(device), &mut out).unwrap();
     let text = String::from_utf8(out).unwrap();
     eprintln!("{text}");
-    assert_eq!(failed, 0, "failures on vulkan:\n{text}");
+    assert_eq!(failed, 0, "failures on wgpu:\n{text}");
     assert_eq!(skipped, 0, "{text}");
     let jsons = std::fs::read_dir(&dir).unwrap().filter(|e| e.as_ref().unwrap().path().extension().is_some_and(|x| x == "json")).count();
     assert_eq!(passed, jsons, "every fixture is run\n{text}");
@@ -61,7 +62,7 @@ fn the_golden_fixtures_pass_on_vulkan() {
 fn world() -> &'static Path {
     static DIR: OnceLock<PathBuf> = OnceLock::new();
     DIR.get_or_init(|| {
-        let d = shared_scratch("vulkan-world");
+        let d = shared_scratch("wgpu-world");
         synthesize(
             &d,
             &SynthOptions { preset: Preset::Tiny, scenes: 2, samples_per_scene: 2, seed: 5, val_fraction: 0.5, test_fraction: 0.0 },
@@ -81,7 +82,7 @@ fn demo_config() -> PathBuf {
 fn initial_weights() -> &'static Path {
     static FILE: OnceLock<PathBuf> = OnceLock::new();
     FILE.get_or_init(|| {
-        let dir = shared_scratch("vulkan-init");
+        let dir = shared_scratch("wgpu-init");
         std::fs::create_dir_all(&dir).unwrap();
         let path = dir.join("init.safetensors");
         let cfg = bdc_nn::net::NetConfig::from_file(&demo_config()).unwrap();
@@ -111,7 +112,7 @@ fn one_step(out: &Path, devices: &str) -> (serde_json::Value, StateDict) {
     (serde_json::from_str(lines[0]).unwrap(), weights)
 }
 
-/// One training step of the demo's BDC-T from the same weights on flex and on Vulkan: the
+/// One training step of the demo's BDC-T from the same weights on flex and on wgpu: the
 /// loss and gradient norm, and every parameter and batch-norm statistic after the AdamW step.
 ///
 /// Tolerances, and why. The two backends sum in different orders, and a binarized net turns
@@ -122,24 +123,24 @@ fn one_step(out: &Path, devices: &str) -> (serde_json::Value, StateDict) {
 /// parameter within 2·lr (plus rounding) of flex's, and at most 1 % of all parameters
 /// farther apart than lr/10. The running statistics within 1e-3 of their tensor's scale.
 #[test]
-fn a_demo_training_step_on_vulkan_matches_flex() {
+fn a_demo_training_step_on_wgpu_matches_flex() {
     let _turn = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
-    if vulkan().is_none() {
+    if gpu().is_none() {
         return;
     }
-    let (a, b) = (scratch("step-flex"), scratch("step-vulkan"));
+    let (a, b) = (scratch("step-flex"), scratch("step-wgpu"));
     let (sa, wa) = one_step(&a, "cpu");
-    let (sb, wb) = one_step(&b, "vulkan:cpu");
+    let (sb, wb) = one_step(&b, "wgpu:cpu");
     for (key, tol) in [("loss", 1e-3), ("loss_occ", 1e-3), ("grad_norm", 5e-2)] {
         let (x, y) = (sa[key].as_f64().unwrap(), sb[key].as_f64().unwrap());
-        assert!(x.is_finite() && y.is_finite(), "{key}: flex {x}, vulkan {y}");
-        assert!((x - y).abs() <= tol * x.abs(), "{key}: flex {x}, vulkan {y}");
+        assert!(x.is_finite() && y.is_finite(), "{key}: flex {x}, wgpu {y}");
+        assert!((x - y).abs() <= tol * x.abs(), "{key}: flex {x}, wgpu {y}");
     }
     let lr = 2e-3f32;
     let (mut total, mut apart, mut statistics) = (0usize, 0usize, 0usize);
     assert_eq!(wa.entries.len(), wb.entries.len(), "the same keys");
     for (k, ea) in &wa.entries {
-        let eb = wb.get(k).unwrap_or_else(|| panic!("{k}: missing on vulkan"));
+        let eb = wb.get(k).unwrap_or_else(|| panic!("{k}: missing on wgpu"));
         assert_eq!(ea.shape, eb.shape, "{k}");
         let is_statistic = k.ends_with("running_mean") || k.ends_with("running_var");
         if is_statistic {
@@ -155,7 +156,7 @@ fn a_demo_training_step_on_vulkan_matches_flex() {
         }
         for (x, y) in ea.values.iter().zip(&eb.values) {
             let d = (x - y).abs();
-            assert!(d <= 2.0 * lr * 1.001 + 1e-6 * x.abs().max(1.0), "{k}: flex {x}, vulkan {y}");
+            assert!(d <= 2.0 * lr * 1.001 + 1e-6 * x.abs().max(1.0), "{k}: flex {x}, wgpu {y}");
             total += 1;
             apart += usize::from(d > lr / 10.0);
         }
@@ -163,16 +164,16 @@ fn a_demo_training_step_on_vulkan_matches_flex() {
     assert!(statistics > 20, "only {statistics} running statistics");
     assert!(total > 100_000, "only {total} parameters");
     assert!(apart * 100 <= total, "{apart} of {total} parameters moved apart by more than lr/10");
-    eprintln!("vulkan step: {apart} of {total} parameters beyond lr/10 of flex's; loss {} / {}", sa["loss"], sb["loss"]);
+    eprintln!("wgpu step: {apart} of {total} parameters beyond lr/10 of flex's; loss {} / {}", sa["loss"], sb["loss"]);
 
     // `eval` on the device: the trained run's validation mIoU as on flex (the predictions are
     // argmaxes of nearly equal logits: within 1 point).
     let src = ModelSource::run(&a, true).unwrap();
     let on_flex = evaluate_masked(&src, world(), "val", None, true, false).unwrap();
-    let device = vulkan().unwrap();
-    let on_vulkan = evaluate_masked_on(&src, world(), "val", None, true, false, &device).unwrap();
-    assert_eq!(on_flex.samples, on_vulkan.samples);
+    let device = gpu().unwrap();
+    let on_gpu = evaluate_masked_on(&src, world(), "val", None, true, false, &device).unwrap();
+    assert_eq!(on_flex.samples, on_gpu.samples);
     assert!(on_flex.samples > 0);
-    let (x, y) = (on_flex.miou(), on_vulkan.miou());
-    assert!((x - y).abs() <= 1.0, "val mIoU: flex {x}, vulkan {y}");
+    let (x, y) = (on_flex.miou(), on_gpu.miou());
+    assert!((x - y).abs() <= 1.0, "val mIoU: flex {x}, wgpu {y}");
 }
