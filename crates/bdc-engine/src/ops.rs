@@ -92,6 +92,25 @@ pub fn sigmoid(v: f32) -> f32 {
 }
 
 /// Bilinear resize (NHWC) to `(ho, wo)`; `align_corners` as PyTorch.
+/// The two source taps of output `o` (of `out`) in a 1-D bilinear resize from `inp` samples, and
+/// the second tap's weight, as PyTorch computes them (`area_pixel_compute_source_index`:
+/// `o·(in−1)/(out−1)` with aligned corners, else `(o + ½)·in/out − ½` clamped at 0). The
+/// training graph's portable resize builds its matrices from these too.
+pub fn bilinear_taps(o: usize, out: usize, inp: usize, align_corners: bool) -> (usize, usize, f32) {
+    let s = if align_corners {
+        if out > 1 {
+            o as f32 * (inp as f32 - 1.0) / (out as f32 - 1.0)
+        } else {
+            0.0
+        }
+    } else {
+        ((o as f32 + 0.5) * inp as f32 / out as f32 - 0.5).max(0.0)
+    };
+    let i0 = (s.floor() as usize).min(inp - 1);
+    let i1 = (i0 + 1).min(inp - 1);
+    (i0, i1, s - i0 as f32)
+}
+
 pub fn resize_bilinear(x: &Tensor, ho: usize, wo: usize, align_corners: bool) -> Tensor {
     resize_bilinear_channels(x, 0, x.c, ho, wo, align_corners)
 }
@@ -101,20 +120,7 @@ pub fn resize_bilinear(x: &Tensor, ho: usize, wo: usize, align_corners: bool) ->
 /// exists beside its halves (the largest transient of the BEV neck's 200 × 200 stage).
 pub fn resize_bilinear_channels(x: &Tensor, c0: usize, c1: usize, ho: usize, wo: usize, align_corners: bool) -> Tensor {
     let (cin, c) = (x.c, c1 - c0);
-    let src_index = |o: usize, out: usize, inp: usize| -> (usize, usize, f32) {
-        let s = if align_corners {
-            if out > 1 {
-                o as f32 * (inp as f32 - 1.0) / (out as f32 - 1.0)
-            } else {
-                0.0
-            }
-        } else {
-            ((o as f32 + 0.5) * inp as f32 / out as f32 - 0.5).max(0.0)
-        };
-        let i0 = (s.floor() as usize).min(inp - 1);
-        let i1 = (i0 + 1).min(inp - 1);
-        (i0, i1, s - i0 as f32)
-    };
+    let src_index = |o: usize, out: usize, inp: usize| bilinear_taps(o, out, inp, align_corners);
     let ys: Vec<_> = (0..ho).map(|o| src_index(o, ho, x.h)).collect();
     let xs: Vec<_> = (0..wo).map(|o| src_index(o, wo, x.w)).collect();
     let mut out = Tensor::zeros(x.n, ho, wo, c);

@@ -695,37 +695,60 @@ impl NetworkCost {
 
 /// Counts the network for one sample of `cameras` images of its configured size.
 pub fn network_cost(net: &BevDetOcc, cameras: usize) -> NetworkCost {
-    let [h, w] = net.lss.input_size;
     let mut parts = Vec::new();
-    let mut part = |name: &str, f: &mut dyn FnMut(&mut Counter)| {
-        let mut c = Counter::default();
-        f(&mut c);
-        parts.push((name.to_string(), c.counts));
+    let encoder = Encoder {
+        img_backbone: &net.img_backbone,
+        img_neck: &net.img_neck,
+        view_transformer: &net.img_view_transformer,
+        bev_backbone: &net.img_bev_encoder_backbone,
+        bev_neck: &net.img_bev_encoder_neck,
     };
-    let mut feats = Vec::new();
-    part("image backbone", &mut |c| {
-        feats = match &net.img_backbone {
-            crate::net::resnet::ImgBackbone::Float(r) => r.cost([cameras, 3, h, w], c),
-            crate::net::resnet::ImgBackbone::Binary(r) => r.cost([cameras, 3, h, w], c),
-        }
-    });
-    let mut neck = [0; 4];
-    part("image neck", &mut |c| {
-        neck = match &net.img_neck {
-            ImgNeck::Float(n) => n.cost(&feats, c),
-            ImgNeck::Binary(n) => n.cost(&feats, c),
-        }
-    });
-    let mut bev = [0; 4];
-    part("view transformer", &mut |c| bev = net.img_view_transformer.cost(neck, c));
-    let mut stages = Vec::new();
-    part("BEV backbone", &mut |c| stages = net.img_bev_encoder_backbone.cost(bev, c));
-    let mut bev_neck = [0; 4];
-    part("BEV neck", &mut |c| bev_neck = net.img_bev_encoder_neck.cost(stages[0], stages[stages.len() - 1], c));
-    part("occupancy head", &mut |c| {
-        net.occ_head.cost(bev_neck, c);
-    });
+    let bev_neck = encoder.cost(net.lss.input_size, cameras, &mut parts);
+    let mut c = Counter::default();
+    net.occ_head.cost(bev_neck, &mut c);
+    parts.push(("occupancy head".to_string(), c.counts));
     NetworkCost { parts }
+}
+
+/// The parts every single-frame network shares, image backbone to BEV neck.
+struct Encoder<'a> {
+    img_backbone: &'a crate::net::resnet::ImgBackbone,
+    img_neck: &'a ImgNeck,
+    view_transformer: &'a LssViewTransformer,
+    bev_backbone: &'a BevBackbone,
+    bev_neck: &'a BevNeck,
+}
+
+impl Encoder<'_> {
+    /// Pushes one entry per part and returns the BEV neck's output shape.
+    fn cost(&self, [h, w]: [usize; 2], cameras: usize, parts: &mut Vec<(String, Counts)>) -> Shape {
+        let mut part = |name: &str, f: &mut dyn FnMut(&mut Counter)| {
+            let mut c = Counter::default();
+            f(&mut c);
+            parts.push((name.to_string(), c.counts));
+        };
+        let mut feats = Vec::new();
+        part("image backbone", &mut |c| {
+            feats = match self.img_backbone {
+                crate::net::resnet::ImgBackbone::Float(r) => r.cost([cameras, 3, h, w], c),
+                crate::net::resnet::ImgBackbone::Binary(r) => r.cost([cameras, 3, h, w], c),
+            }
+        });
+        let mut neck = [0; 4];
+        part("image neck", &mut |c| {
+            neck = match self.img_neck {
+                ImgNeck::Float(n) => n.cost(&feats, c),
+                ImgNeck::Binary(n) => n.cost(&feats, c),
+            }
+        });
+        let mut bev = [0; 4];
+        part("view transformer", &mut |c| bev = self.view_transformer.cost(neck, c));
+        let mut stages = Vec::new();
+        part("BEV backbone", &mut |c| stages = self.bev_backbone.cost(bev, c));
+        let mut bev_neck = [0; 4];
+        part("BEV neck", &mut |c| bev_neck = self.bev_neck.cost(stages[0], stages[stages.len() - 1], c));
+        bev_neck
+    }
 }
 
 impl Cost for crate::net::center_head::ConvBnRelu {
@@ -766,35 +789,17 @@ impl Cost for crate::net::center_head::CenterHead {
 /// The detector's counts for one sample of `cameras` images, in the parts of
 /// [`network_cost`] with the detection head last.
 pub fn detector_cost(net: &crate::net::BevDet, cameras: usize) -> NetworkCost {
-    let [h, w] = net.lss.input_size;
     let mut parts = Vec::new();
-    let mut part = |name: &str, f: &mut dyn FnMut(&mut Counter)| {
-        let mut c = Counter::default();
-        f(&mut c);
-        parts.push((name.to_string(), c.counts));
+    let encoder = Encoder {
+        img_backbone: &net.img_backbone,
+        img_neck: &net.img_neck,
+        view_transformer: &net.img_view_transformer,
+        bev_backbone: &net.img_bev_encoder_backbone,
+        bev_neck: &net.img_bev_encoder_neck,
     };
-    let mut feats = Vec::new();
-    part("image backbone", &mut |c| {
-        feats = match &net.img_backbone {
-            crate::net::resnet::ImgBackbone::Float(r) => r.cost([cameras, 3, h, w], c),
-            crate::net::resnet::ImgBackbone::Binary(r) => r.cost([cameras, 3, h, w], c),
-        }
-    });
-    let mut neck = [0; 4];
-    part("image neck", &mut |c| {
-        neck = match &net.img_neck {
-            ImgNeck::Float(n) => n.cost(&feats, c),
-            ImgNeck::Binary(n) => n.cost(&feats, c),
-        }
-    });
-    let mut bev = [0; 4];
-    part("view transformer", &mut |c| bev = net.img_view_transformer.cost(neck, c));
-    let mut stages = Vec::new();
-    part("BEV backbone", &mut |c| stages = net.img_bev_encoder_backbone.cost(bev, c));
-    let mut bev_neck = [0; 4];
-    part("BEV neck", &mut |c| bev_neck = net.img_bev_encoder_neck.cost(stages[0], stages[stages.len() - 1], c));
-    part("detection head", &mut |c| {
-        net.pts_bbox_head.cost(bev_neck, c);
-    });
+    let bev_neck = encoder.cost(net.lss.input_size, cameras, &mut parts);
+    let mut c = Counter::default();
+    net.pts_bbox_head.cost(bev_neck, &mut c);
+    parts.push(("detection head".to_string(), c.counts));
     NetworkCost { parts }
 }

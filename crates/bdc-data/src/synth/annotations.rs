@@ -29,17 +29,6 @@ pub const OBJECT_CATEGORIES: [&str; 11] = [
     "vehicle.truck",
 ];
 
-const ATTRIBUTES: [&str; 8] = [
-    "pedestrian.moving",
-    "pedestrian.sitting_lying_down",
-    "pedestrian.standing",
-    "cycle.with_rider",
-    "cycle.without_rider",
-    "vehicle.moving",
-    "vehicle.parked",
-    "vehicle.stopped",
-];
-
 /// The attribute an object's motion implies (none for barriers, cones and others).
 fn attribute(b: &Box3) -> Option<&'static str> {
     let moving = b.velocity[0].hypot(b.velocity[1]) > 0.0;
@@ -80,7 +69,7 @@ pub struct Annotator {
 impl Annotator {
     pub fn new(seed: u64) -> Self {
         let mut rng = Rng::new(seed ^ 0x5A17_A77E_0B0C_5E5D);
-        let attributes = ATTRIBUTES
+        let attributes = crate::detection::ATTRIBUTE_NAMES
             .iter()
             .map(|n| Attribute { token: token(&mut rng), name: n.to_string(), description: format!("nuScenes attribute {n}") })
             .collect();

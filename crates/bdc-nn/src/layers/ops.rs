@@ -66,23 +66,11 @@ pub fn resize_bilinear_by_matmul(x: Tensor<4>, size: [usize; 2], align_corners: 
 }
 
 /// The `(out, in)` matrix of a 1-D bilinear resize, row `i` holding the two taps of output `i`
-/// (PyTorch's `area_pixel_compute_source_index`: `i·(in−1)/(out−1)` with aligned corners, else
-/// `(i + ½)·in/out − ½` clamped at 0).
+/// (the engine's [`bdc_engine::ops::bilinear_taps`], PyTorch's source indices).
 pub fn resize_matrix(n_in: usize, n_out: usize, align_corners: bool) -> Vec<f32> {
     let mut m = vec![0.0f32; n_out * n_in];
     for i in 0..n_out {
-        let src = if align_corners {
-            if n_out > 1 {
-                i as f64 * (n_in as f64 - 1.0) / (n_out as f64 - 1.0)
-            } else {
-                0.0
-            }
-        } else {
-            ((i as f64 + 0.5) * n_in as f64 / n_out as f64 - 0.5).max(0.0)
-        };
-        let i0 = (src.floor() as usize).min(n_in - 1);
-        let i1 = (i0 + 1).min(n_in - 1);
-        let l = (src - i0 as f64) as f32;
+        let (i0, i1, l) = bdc_engine::ops::bilinear_taps(i, n_out, n_in, align_corners);
         m[i * n_in + i0] += 1.0 - l;
         m[i * n_in + i1] += l;
     }
