@@ -103,6 +103,11 @@ fn every_config_exports_and_tract_gives_our_logits() {
     let (mut float_seen, mut binary_seen, mut failures) = (0, 0, Vec::new());
     for path in names.iter().filter(|p| p.extension().is_some_and(|e| e == "toml")) {
         let full = NetConfig::from_file(path).unwrap();
+        // The detectors (BEVDet, Table 3) have no export yet (issue 26); an occupancy network
+        // built from their parts would test nothing of theirs.
+        if full.model.is_detector() {
+            continue;
+        }
         let m = bdc_occ::fixtures::with_parts_of(&reduced.model, &full.model);
         let net = with_shifts(BevDetOcc::new(&m, &device).unwrap_or_else(|e| panic!("{}: {e}", path.display())), &device);
         let (g, input, logits, points) = onnx::build_graph(&net, &s, &geometry).unwrap_or_else(|e| panic!("{}: {e:#}", path.display()));
