@@ -1,5 +1,7 @@
 //! From a sample on disk to network inputs, and a prefetching loader that prepares samples on
 //! worker threads so that training never waits on JPEG decoding.
+use crate::detection::boxes::{range_filter, BdaAugConf, BoxAug, DetBox};
+use crate::detection::targets::{center_targets, CenterTargets, TargetConfig};
 use crate::error::Result;
 use crate::geometry::{Mat3, Mat4};
 use crate::nuscenes::SampleInfo;
@@ -32,6 +34,25 @@ pub struct PreparedSample {
     /// The key frame's lidar sweep projected into each augmented camera image, `(6, H, W)`
     /// metres, 0 where no point falls (only with `PrepareOptions::depth_range`).
     pub gt_depth: Option<Vec<f32>>,
+    /// The detector's boxes after the BEV augmentation and the range filter, and their
+    /// targets (only with `PrepareOptions::boxes`).
+    pub det: Option<DetSample>,
+}
+
+/// A detection sample's ground truth as the head is trained on it.
+#[derive(Debug, Clone)]
+pub struct DetSample {
+    pub boxes: Vec<DetBox>,
+    pub targets: CenterTargets,
+}
+
+/// How a detector's samples get their boxes (docs/bdc-det-spec.md §3.2): the BEV augmentation
+/// (training only), `ObjectRangeFilter`'s range `[x_min, y_min, x_max, y_max]`, the targets.
+#[derive(Debug, Clone)]
+pub struct BoxOptions {
+    pub bda: BdaAugConf,
+    pub range: [f64; 4],
+    pub targets: TargetConfig,
 }
 
 /// How to prepare samples.
@@ -47,6 +68,9 @@ pub struct PrepareOptions {
     /// Make the depth maps of the 4D model's depth loss, keeping points with depth in
     /// `[min, max)` (the grid's depth range).
     pub depth_range: Option<[f64; 2]>,
+    /// A detector's boxes and targets (the sample's `gt_boxes`); the BEV augmentation is then
+    /// the detector's (rotation, scale, flips) instead of the occupancy flips.
+    pub boxes: Option<BoxOptions>,
     pub seed: u64,
 }
 
@@ -90,7 +114,19 @@ pub fn prepare(info: &SampleInfo, opts: &PrepareOptions, draw: u64) -> Result<Pr
         post_trans.push(t);
         augs.push(aug);
     }
-    let bev = if opts.train { BevAug { flip_dx: rng.chance(0.5), flip_dy: rng.chance(0.5) } } else { BevAug::default() };
+    let (bda, det) = match &opts.boxes {
+        Some(b) => {
+            let aug = if opts.train { b.bda.sample(&mut rng) } else { BoxAug::IDENTITY };
+            let mut boxes = info.gt_boxes.clone();
+            aug.apply(&mut boxes);
+            let boxes = range_filter(boxes, b.range);
+            let targets = center_targets(&boxes, &b.targets);
+            (aug.matrix(), Some(DetSample { boxes, targets }))
+        }
+        None => (Mat3::default(), None),
+    };
+    let bev =
+        if opts.train && opts.boxes.is_none() { BevAug { flip_dx: rng.chance(0.5), flip_dy: rng.chance(0.5) } } else { BevAug::default() };
     let labels = if opts.with_labels { Some(bev.apply_labels(&Occ3dLabels::load(&info.labels, opts.label_dims)?)) } else { None };
     let gt_depth = match opts.depth_range {
         Some(range) => Some(depth_maps(info, &post_rots, &post_trans, (h as usize, w as usize), range)?),
@@ -108,9 +144,10 @@ pub fn prepare(info: &SampleInfo, opts: &PrepareOptions, draw: u64) -> Result<Pr
         intrins: (0..nf).flat_map(|_| info.cameras.iter().map(|c| c.intrinsic)).collect(),
         post_rots: (0..nf).flat_map(|_| post_rots.iter().copied()).collect(),
         post_trans: (0..nf).flat_map(|_| post_trans.iter().copied()).collect(),
-        bda: bev.matrix(),
+        bda: if det.is_some() { bda } else { bev.matrix() },
         labels,
         gt_depth,
+        det,
     })
 }
 

@@ -117,6 +117,9 @@ pub struct SampleInfo {
     /// The 4D model's adjacent frames, newest first (see [`NuScenes::sample_sequence`]);
     /// empty for the single-frame model.
     pub adjacent: Vec<SampleInfo>,
+    /// The detector's ground truth in the ego frame ([`crate::detection::boxes::gt_boxes`]);
+    /// empty unless the caller attached it (the occupancy task never reads the boxes).
+    pub gt_boxes: Vec<crate::detection::boxes::DetBox>,
 }
 
 fn read_table<T: for<'de> Deserialize<'de>>(dir: &Path, name: &str) -> Result<Vec<T>> {
@@ -290,6 +293,7 @@ impl NuScenes {
             lidar,
             lidar_pose,
             adjacent: Vec::new(),
+            gt_boxes: Vec::new(),
         })
     }
 

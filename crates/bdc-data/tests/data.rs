@@ -58,6 +58,7 @@ fn synthetic_world_reads_back_like_real_data() {
         label_dims: Some([40, 40, 16]),
         with_labels: true,
         depth_range: None,
+        boxes: None,
         seed: 0,
     };
     let p = prepare(&info, &popts, 0).unwrap();
@@ -113,6 +114,7 @@ fn broken_files_give_errors_that_name_them() {
         label_dims: None,
         with_labels: true,
         depth_range: None,
+        boxes: None,
         seed: 1,
     };
     let e = prepare(&missing, &popts, 0).unwrap_err();
@@ -153,6 +155,7 @@ fn bev_flips_are_involutions_and_prefetch_keeps_order() {
         label_dims: Some([40, 40, 16]),
         with_labels: true,
         depth_range: None,
+        boxes: None,
         seed: 3,
     };
     let order = vec![3, 0, 2, 1, 3];
@@ -283,6 +286,7 @@ fn hostile_tables_labels_and_images_are_read_right_or_refused() {
         label_dims: None,
         with_labels: false,
         depth_range: None,
+        boxes: None,
         seed: 0,
     };
     let e = prepare(&resized, &popts, 0).unwrap_err().to_string();

@@ -78,6 +78,7 @@ fn adjacent_frames_share_the_key_frames_augmentation_and_depth_maps_are_sparse_l
         label_dims: None,
         with_labels: true,
         depth_range: depth,
+        boxes: None,
         seed: 5,
     };
     let p = prepare(&seq, &popts(Some([1.0, 45.0])), 9).unwrap();

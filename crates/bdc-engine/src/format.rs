@@ -585,6 +585,30 @@ impl Persist for BbcuShape {
 }
 persist_enum!(StageBlock { 0 => Float(FloatBlock), 1 => Binary(BinaryBlock), 2 => Module(BinModule) });
 persist_enum!(FinalConv { 0 => Float(FloatConv), 1 => Binary(BinModule) });
+persist_enum!(HeadConv { 0 => Float(FloatConv), 1 => Binary(BinModule) });
+
+impl Persist for CenterHead {
+    fn write(&self, w: &mut Writer) {
+        self.shared.write(w);
+        w.usize(self.heads.len());
+        for (first, out) in &self.heads {
+            first.write(w);
+            out.write(w);
+        }
+    }
+    fn read(r: &mut Reader) -> Result<Self> {
+        let shared = Vec::<HeadConv>::read(r)?;
+        let n = r.usize("head outputs")?;
+        if n != CENTER_HEAD_OUTPUTS.len() || shared.len() > 2 {
+            return corrupt(format!("a detection head of {n} outputs and {} shared convs", shared.len()));
+        }
+        let heads = (0..n).map(|_| Ok((HeadConv::read(r)?, FloatConv::read(r)?))).collect::<Result<Vec<_>>>()?;
+        if heads.iter().any(|(_, out)| out.k != 3 || out.co == 0) {
+            return corrupt("detection head output conv shape");
+        }
+        Ok(Self { shared, heads })
+    }
+}
 
 impl Persist for BinaryBlock {
     fn write(&self, w: &mut Writer) {
@@ -771,7 +795,7 @@ impl Persist for OccHead {
     }
 }
 
-impl Persist for Network {
+impl<H: Persist> Persist for Network<H> {
     fn write(&self, w: &mut Writer) {
         self.img_backbone.write(w);
         self.img_neck.write(w);
@@ -789,7 +813,7 @@ impl Persist for Network {
             view_transformer: ViewTransformer::read(r)?,
             bev_backbone: Vec::read(r)?,
             bev_neck: BevNeck::read(r)?,
-            head: OccHead::read(r)?,
+            head: H::read(r)?,
             input_size: [r.usize("input height")?, r.usize("input width")?],
         };
         if net.bev_backbone.is_empty() || net.img_backbone.stem.ci != 3 || net.input_size.iter().any(|&s| s == 0 || s > 8192) {
@@ -988,6 +1012,8 @@ impl Persist for crate::stereo_net::StereoNetwork {
 pub enum Model {
     Single(Network),
     Stereo(crate::stereo_net::StereoNetwork),
+    /// BEVDet (paper Table 3).
+    Detector(DetNetwork),
 }
 
 /// A model to write, borrowed.
@@ -995,6 +1021,7 @@ pub enum Model {
 pub enum ModelRef<'a> {
     Single(&'a Network),
     Stereo(&'a crate::stereo_net::StereoNetwork),
+    Detector(&'a DetNetwork),
 }
 
 /// The file's bytes for `net` with `meta`.
@@ -1032,6 +1059,10 @@ fn encode(model: ModelRef, meta: &str, version: u32) -> Vec<u8> {
             w.u8(1);
             net.write(&mut w);
         }
+        ModelRef::Detector(net) => {
+            w.u8(2);
+            net.write(&mut w);
+        }
     }
     frame(w.buf, version)
 }
@@ -1054,6 +1085,7 @@ pub fn from_bytes(bytes: &[u8]) -> Result<(Network, String)> {
     match model_from_bytes(bytes)? {
         (Model::Single(net), meta) => Ok((net, meta)),
         (Model::Stereo(_), _) => corrupt("this file holds a 4D-stereo model, not a single-frame one"),
+        (Model::Detector(_), _) => corrupt("this file holds a detector (BEVDet), not an occupancy network"),
     }
 }
 
@@ -1093,6 +1125,7 @@ pub fn parse_model_payload(payload: &[u8], version: u32) -> Result<(Model, Strin
     let model = match kind {
         0 => Model::Single(Network::read(&mut r)?),
         1 => Model::Stereo(crate::stereo_net::StereoNetwork::read(&mut r)?),
+        2 => Model::Detector(DetNetwork::read(&mut r)?),
         k => return corrupt(format!("model kind {k}")),
     };
     if r.pos != payload.len() {

@@ -535,15 +535,58 @@ impl OccHead {
     }
 }
 
-/// BEVDetOCC (paper eq. 1): `O = H(E_BEV(T(E_2D(I))))`.
+/// One layer in front of a `CenterHead` output conv, or of its shared conv: a float
+/// `ConvModule` (3×3, BN folded, ReLU) or the binary unit that replaces it.
 #[derive(Debug, Clone, PartialEq)]
-pub struct Network {
+pub enum HeadConv {
+    Float(FloatConv),
+    Binary(BinModule),
+}
+
+impl HeadConv {
+    pub fn forward(&self, isa: Isa, x: &Tensor) -> Tensor {
+        match self {
+            HeadConv::Float(c) => c.forward(isa.kernels(), x, Epilogue { residual: None, relu: true }),
+            HeadConv::Binary(m) => m.forward(isa, x),
+        }
+    }
+}
+
+/// The output maps of BEVDet's head, in the authors' order (docs/bdc-det-spec.md §1.3).
+pub const CENTER_HEAD_OUTPUTS: [&str; 6] = ["reg", "height", "dim", "rot", "vel", "heatmap"];
+
+/// BEVDet's `CenterHead` (one task): the shared conv (one float `ConvModule`, or the binarized
+/// heads' two halving units), then per output its first layer and a float 3×3 conv with bias
+/// (the last layer stays full precision in every variant).
+#[derive(Debug, Clone, PartialEq)]
+pub struct CenterHead {
+    pub shared: Vec<HeadConv>,
+    /// [`CENTER_HEAD_OUTPUTS`] in order.
+    pub heads: Vec<(HeadConv, FloatConv)>,
+}
+
+impl CenterHead {
+    /// The six maps `(B, H, W, c)` (NHWC), raw: heatmap logits, log sizes, (sin, cos).
+    pub fn forward(&self, isa: Isa, x: &Tensor) -> Vec<Tensor> {
+        let mut shared: Option<Tensor> = None;
+        for c in &self.shared {
+            shared = Some(c.forward(isa, shared.as_ref().unwrap_or(x)));
+        }
+        let s = shared.as_ref().unwrap_or(x);
+        self.heads.iter().map(|(first, out)| out.forward(isa.kernels(), &first.forward(isa, s), Epilogue::default())).collect()
+    }
+}
+
+/// BEVDetOCC (paper eq. 1): `O = H(E_BEV(T(E_2D(I))))`; with a [`CenterHead`], BEVDet (paper
+/// Table 3), the same parts up to the BEV neck.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Network<H = OccHead> {
     pub img_backbone: ResNet,
     pub img_neck: ImgNeck,
     pub view_transformer: ViewTransformer,
     pub bev_backbone: Vec<Vec<StageBlock>>,
     pub bev_neck: BevNeck,
-    pub head: OccHead,
+    pub head: H,
     /// `[H, W]` of the network's input images.
     pub input_size: [usize; 2],
 }
@@ -555,6 +598,57 @@ pub struct NetworkOutput {
     pub bev_backbone: Vec<Tensor>,
     pub bev_neck: Tensor,
     pub logits: Vec<f32>,
+}
+
+impl<H> Network<H> {
+    /// The BEV neck's output of `images` images (see [`Network::logits`]): the head's input.
+    pub fn bev_features(&self, isa: Isa, images: usize, image: &dyn Fn(usize) -> Tensor, plan: &PoolPlan, batch: usize) -> Tensor {
+        let (_, lifted) = self.image_branch(isa, images, image, false);
+        let bev = self.view_transformer.pool(&lifted, plan, batch);
+        drop(lifted);
+        // The neck reads the first stage's output and the deepest; the second stage reads the
+        // first by reference, so neither is copied (one copy for a one-stage backbone).
+        let (first_stage, rest) = self.bev_backbone.split_first().expect("a BEV backbone stage");
+        let first = first_stage.iter().fold(bev, |h, b| b.forward(isa, &h));
+        let mut deepest: Option<Tensor> = None;
+        for stage in rest {
+            let x = deepest.take();
+            let input = x.as_ref().unwrap_or(&first);
+            deepest = Some(match stage.split_first() {
+                Some((b0, more)) => more.iter().fold(b0.forward(isa, input), |h, b| b.forward(isa, &h)),
+                None => input.clone(),
+            });
+        }
+        let deepest = deepest.unwrap_or_else(|| first.clone());
+        self.bev_neck.forward_owned(isa, first, deepest)
+    }
+
+    /// The image branch: the ResNet's early stages one camera at a time (their
+    /// full-resolution activations then exist for one image, not six, which bounds the
+    /// engine's peak memory) and its late ones on all cameras at once
+    /// ([`ResNet::forward_images`]); then the image neck and the depth net on all cameras, so that each of their convs runs once per frame with
+    /// six times the rows (the neck's 1 × 1s are small GEMMs: 704 rows a camera, and a BDC
+    /// unit's bit-plane weights are expanded once, not six times). Per-pixel ops and
+    /// per-image pools, so the same values either way. `keep_neck`: also return the neck's
+    /// output (the agreement checks).
+    fn image_branch(&self, isa: Isa, images: usize, image: &dyn Fn(usize) -> Tensor, keep_neck: bool) -> (Option<Tensor>, Tensor) {
+        let feats = self.img_backbone.forward_images(isa, images, image);
+        let neck = self.img_neck.forward(isa, &feats);
+        drop(feats);
+        let lifted = self.view_transformer.depth_and_context(isa, &neck);
+        (keep_neck.then_some(neck), lifted)
+    }
+}
+
+/// BEVDet in the engine.
+pub type DetNetwork = Network<CenterHead>;
+
+impl Network<CenterHead> {
+    /// The head's six maps (NHWC) of `images` images, as [`Network::logits`] runs the rest.
+    pub fn maps(&self, isa: Isa, images: usize, image: &dyn Fn(usize) -> Tensor, plan: &PoolPlan, batch: usize) -> Vec<Tensor> {
+        let neck = self.bev_features(isa, images, image, plan, batch);
+        self.head.forward(isa, &neck)
+    }
 }
 
 impl Network {
@@ -576,41 +670,8 @@ impl Network {
     /// (the input, the image neck's outputs, the BEV map and the BEV backbone's inner stages
     /// are not alive at the BEV neck's 200 × 200 peak: issue 24's peak-memory target).
     pub fn logits(&self, isa: Isa, images: usize, image: &dyn Fn(usize) -> Tensor, plan: &PoolPlan, batch: usize) -> Vec<f32> {
-        let (_, lifted) = self.image_branch(isa, images, image, false);
-        let bev = self.view_transformer.pool(&lifted, plan, batch);
-        drop(lifted);
-        // The neck reads the first stage's output and the deepest; the second stage reads the
-        // first by reference, so neither is copied (one copy for a one-stage backbone).
-        let (first_stage, rest) = self.bev_backbone.split_first().expect("a BEV backbone stage");
-        let first = first_stage.iter().fold(bev, |h, b| b.forward(isa, &h));
-        let mut deepest: Option<Tensor> = None;
-        for stage in rest {
-            let x = deepest.take();
-            let input = x.as_ref().unwrap_or(&first);
-            deepest = Some(match stage.split_first() {
-                Some((b0, more)) => more.iter().fold(b0.forward(isa, input), |h, b| b.forward(isa, &h)),
-                None => input.clone(),
-            });
-        }
-        let deepest = deepest.unwrap_or_else(|| first.clone());
-        let neck = self.bev_neck.forward_owned(isa, first, deepest);
+        let neck = self.bev_features(isa, images, image, plan, batch);
         self.head.forward(isa, &neck)
-    }
-
-    /// The image branch: the ResNet's early stages one camera at a time (their
-    /// full-resolution activations then exist for one image, not six, which bounds the
-    /// engine's peak memory) and its late ones on all cameras at once
-    /// ([`ResNet::forward_images`]); then the image neck and the depth net on all cameras, so that each of their convs runs once per frame with
-    /// six times the rows (the neck's 1 × 1s are small GEMMs: 704 rows a camera, and a BDC
-    /// unit's bit-plane weights are expanded once, not six times). Per-pixel ops and
-    /// per-image pools, so the same values either way. `keep_neck`: also return the neck's
-    /// output (the agreement checks).
-    fn image_branch(&self, isa: Isa, images: usize, image: &dyn Fn(usize) -> Tensor, keep_neck: bool) -> (Option<Tensor>, Tensor) {
-        let feats = self.img_backbone.forward_images(isa, images, image);
-        let neck = self.img_neck.forward(isa, &feats);
-        drop(feats);
-        let lifted = self.view_transformer.depth_and_context(isa, &neck);
-        (keep_neck.then_some(neck), lifted)
     }
 
     /// From the BEV map: the BEV backbone's stages, the BEV neck's output and the logits.

@@ -139,3 +139,28 @@ pub fn depth_loss_over(depth_probs: Tensor<4>, targets: &DepthTargets, weight: f
     let bce = (y.clone() * log_p + (y.neg() + 1.0) * log_q).neg();
     bce.sum() * (weight / avg_factor)
 }
+
+/// CenterPoint's heatmap loss before its normaliser (docs/bdc-det-spec.md §3.4): mmdet's
+/// `GaussianFocalLoss(alpha = 2, gamma = 4)` summed over every cell of every class, on
+/// `clip_sigmoid(logits)` (the sigmoid clamped to [1e-4, 1 − 1e-4]). `positive` is 1 where the
+/// target is exactly 1 and `negative` is `(1 − target)⁴`, both `(B, C, H, W)` (the targets are
+/// data, so their weights are made once on the host).
+pub fn gaussian_focal_loss_sum(logits: Tensor<4>, positive: Tensor<4>, negative: Tensor<4>) -> Tensor<1> {
+    const EPS: f64 = 1e-12;
+    let p = burn::tensor::activation::sigmoid(logits).clamp(1e-4, 1.0 - 1e-4);
+    let q = p.clone().neg() + 1.0;
+    let pos = (p.clone() + EPS).log().neg() * q.clone() * q.clone() * positive;
+    let neg = (q + EPS).log().neg() * p.clone() * p * negative;
+    (pos + neg).sum()
+}
+
+/// CenterPoint's box regression before its normaliser: the 10 regression channels `pred`
+/// `(B, 10, H, W)` (reg, height, dim, rot, vel concatenated) gathered at each object's cell
+/// (`ind` `(B, 10, M)`, the cell index repeated over the channels), against `target`
+/// `(B, 10, M)`, `Σ |pred − target| · weight` with `weight` the object mask times the code
+/// weights.
+pub fn box_l1_sum(pred: Tensor<4>, ind: Tensor<3, Int>, target: Tensor<3>, weight: Tensor<3>) -> Tensor<1> {
+    let [b, c, h, w] = pred.dims();
+    let picked = pred.reshape([b, c, h * w]).gather(2, ind);
+    ((picked - target).abs() * weight).sum()
+}

@@ -112,3 +112,77 @@ fn bdc_b_4d_keys() {
 fn bdc_t_4d_keys() {
     check_4d("bdc-t-4d", "flashocc-r50-4d-stereo_BDC-T");
 }
+
+/// A detector's expected keys: the occupancy network's of the same parts (`body`, the authors'
+/// dumped list) without its `occ_head.*`, the depth net at BEVDet's 59 bins + 64 channels, then
+/// `head` (the `pts_bbox_head.*` keys).
+fn detector_expected(body: &str, head: Vec<String>) -> Vec<String> {
+    let text = std::fs::read_to_string(repo(&format!("../shared/spec/keys/{body}.keys.txt"))).unwrap();
+    let mut out: Vec<String> = text
+        .lines()
+        .filter(|l| !l.trim().is_empty() && !l.starts_with("occ_head."))
+        .map(|l| match l.split('\t').next() {
+            Some("img_view_transformer.depth_net.weight") => "img_view_transformer.depth_net.weight\t[123, 256, 1, 1]".to_string(),
+            Some("img_view_transformer.depth_net.bias") => "img_view_transformer.depth_net.bias\t[123]".to_string(),
+            _ => l.to_string(),
+        })
+        .collect();
+    out.extend(head);
+    out
+}
+
+fn detector_keys(config: &str) -> Vec<String> {
+    let cfg = NetConfig::from_file(&repo(&format!("configs/{config}.toml"))).unwrap();
+    let net = bdc_nn::net::BevDet::new(&cfg.model, &Device::flex()).unwrap();
+    module_keys(&net).into_iter().map(|(k, s)| format!("{k}\t{s:?}")).collect()
+}
+
+fn same_list(ours: &[String], theirs: &[String], what: &str) {
+    let first_diff = ours.iter().zip(theirs).position(|(a, b)| a != b);
+    assert!(
+        ours.len() == theirs.len() && first_diff.is_none(),
+        "{what}: {} keys vs {}; first difference at {first_diff:?}: ours {:?} theirs {:?}",
+        ours.len(),
+        theirs.len(),
+        first_diff.map(|i| &ours[i]),
+        first_diff.map(|i| &theirs[i])
+    );
+}
+
+/// The float BEVDet (`bevdet-r50-cbgs.py`): 478 keys, the head's 54 as mmcv's `ConvModule` and
+/// `SeparateHead` name them (docs/bdc-det-spec.md §2.2).
+#[test]
+fn bevdet_r50_detector_keys() {
+    let mut head = Vec::new();
+    let bn = |p: &str, c: usize, head: &mut Vec<String>| {
+        for t in ["weight", "bias", "running_mean", "running_var"] {
+            head.push(format!("{p}.bn.{t}\t[{c}]"));
+        }
+        head.push(format!("{p}.bn.num_batches_tracked\t[]"));
+    };
+    head.push("pts_bbox_head.shared_conv.conv.weight\t[64, 256, 3, 3]".to_string());
+    bn("pts_bbox_head.shared_conv", 64, &mut head);
+    for (h, c) in [("reg", 2), ("height", 1), ("dim", 3), ("rot", 2), ("vel", 2), ("heatmap", 10)] {
+        let p = format!("pts_bbox_head.task_heads.0.{h}");
+        head.push(format!("{p}.0.conv.weight\t[64, 64, 3, 3]"));
+        bn(&format!("{p}.0"), 64, &mut head);
+        head.push(format!("{p}.1.weight\t[{c}, 64, 3, 3]"));
+        head.push(format!("{p}.1.bias\t[{c}]"));
+    }
+    assert_eq!(head.len(), 54);
+    let want = detector_expected("flashocc-r50", head);
+    assert_eq!(want.len(), 478);
+    same_list(&detector_keys("bevdet-r50"), &want, "bevdet-r50");
+}
+
+/// BDC-T's detector (`bevdet-r50-cbgs_BDC-T.py`): 1156 keys, the head's 172 as the key list
+/// derived from the authors' `BEV_CenterHeadBDC` in docs/bdc-det-spec.md §2.3 gives them.
+#[test]
+fn bdc_t_detector_keys() {
+    let doc = std::fs::read_to_string(repo("docs/bdc-det-spec.md")).unwrap();
+    let head: Vec<String> = doc.lines().filter(|l| l.starts_with("pts_bbox_head.") && l.contains('\t')).map(str::to_string).collect();
+    assert_eq!(head.len(), 172, "the spec's list");
+    let want = detector_expected("flashocc-r50_BDC-T", head);
+    assert_eq!(want.len(), 1156);
+    same_list(&detector_keys("bevdet-r50-bdc-t"), &want, "bevdet-r50-bdc-t");
+}

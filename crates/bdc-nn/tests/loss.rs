@@ -94,3 +94,70 @@ fn logit_adjustment_folds_into_the_predicter_bias() {
     let msg = fold_logit_adjustment(&cfg, &mut sd).unwrap_err().to_string();
     assert!(msg.contains(PREDICTER_OUT_BIAS) && msg.contains("[5]") && msg.contains(&format!("[{}]", dz * classes)), "{msg}");
 }
+
+/// mmdet's `GaussianFocalLoss(α = 2, γ = 4)` on CenterPoint's clamped sigmoid, cell by cell in
+/// f64, and its gradient where the clamp is not active.
+#[test]
+fn gaussian_focal_loss_by_hand() {
+    use bdc_nn::loss::gaussian_focal_loss_sum;
+    let d = Device::flex().autodiff();
+    let x = [2.0f32, -1.0, 0.3, -12.0, 0.0, 1.5];
+    let t = [1.0f32, 0.5, 0.0, 0.0, 1.0, 0.9];
+    let pos: Vec<f32> = t.iter().map(|&v| if v == 1.0 { 1.0 } else { 0.0 }).collect();
+    let neg: Vec<f32> = t.iter().map(|&v| (1.0 - v).powi(4)).collect();
+    let shape = [1, 2, 1, 3];
+    let logits = Tensor::<4>::from_data(TensorData::new(x.to_vec(), shape), &d).require_grad();
+    let l = gaussian_focal_loss_sum(
+        logits.clone(),
+        Tensor::<4>::from_data(TensorData::new(pos.clone(), shape), &d),
+        Tensor::<4>::from_data(TensorData::new(neg.clone(), shape), &d),
+    );
+    let mut want = 0.0f64;
+    for i in 0..6 {
+        let p = (1.0 / (1.0 + (-(x[i] as f64)).exp())).clamp(1e-4, 1.0 - 1e-4);
+        want += -(p + 1e-12).ln() * (1.0 - p).powi(2) * pos[i] as f64 - (1.0 - p + 1e-12).ln() * p * p * neg[i] as f64;
+    }
+    let got = l.clone().into_scalar::<f32>() as f64;
+    assert!((got - want).abs() < 1e-5 * want.abs().max(1.0), "{got} vs {want}");
+    let g = logits.grad(&l.backward()).unwrap().into_data().convert::<f32>().try_into_vec::<f32>().unwrap();
+    // d/dx of −ln(p)(1 − p)² at a positive: (1 − p)²·(−(1 − p)) + 2 ln(p)(1 − p)·p(1 − p).
+    let p = 1.0 / (1.0 + (-2.0f64).exp());
+    let want0 = -(1.0 - p).powi(3) + 2.0 * p.ln() * p * (1.0 - p).powi(2);
+    assert!((g[0] as f64 - want0).abs() < 1e-5, "{} vs {want0}", g[0]);
+    assert_eq!(g[3], 0.0, "the clamp stops the gradient of a saturated cell");
+}
+
+/// The L1 box loss gathers each object's 10-code at its cell and weighs each channel.
+#[test]
+fn box_l1_gathers_at_the_object_cells() {
+    use bdc_nn::loss::box_l1_sum;
+    let d = Device::flex().autodiff();
+    let (c, h, w, m) = (10, 3, 4, 2);
+    let pred: Vec<f32> = (0..c * h * w).map(|i| (i as f32 * 0.37).sin()).collect();
+    let cells = [5i64, 11];
+    let target: Vec<f32> = (0..c * m).map(|i| (i as f32 * 0.11).cos()).collect();
+    let mask = [1.0f32, 0.0];
+    let code_w = [1.0f32, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2];
+    let ind: Vec<i64> = (0..c).flat_map(|_| cells).collect();
+    let weight: Vec<f32> = (0..c).flat_map(|ch| mask.map(|mk| mk * code_w[ch])).collect();
+    let p = Tensor::<4>::from_data(TensorData::new(pred.clone(), [1, c, h, w]), &d).require_grad();
+    let l = box_l1_sum(
+        p.clone(),
+        Tensor::<3, Int>::from_data(TensorData::new(ind, [1, c, m]), &d),
+        Tensor::<3>::from_data(TensorData::new(target.clone(), [1, c, m]), &d),
+        Tensor::<3>::from_data(TensorData::new(weight, [1, c, m]), &d),
+    );
+    let mut want = 0.0f64;
+    for ch in 0..c {
+        // Only object 0 (cell 5) is masked in.
+        want += ((pred[ch * h * w + 5] - target[ch * m]).abs() * code_w[ch]) as f64;
+    }
+    let got = l.clone().into_scalar::<f32>() as f64;
+    assert!((got - want).abs() < 1e-5, "{got} vs {want}");
+    let g = p.grad(&l.backward()).unwrap().into_data().convert::<f32>().try_into_vec::<f32>().unwrap();
+    for ch in 0..c {
+        let sign = if pred[ch * h * w + 5] > target[ch * m] { 1.0 } else { -1.0 };
+        assert!((g[ch * h * w + 5] - sign * code_w[ch]).abs() < 1e-6, "channel {ch}");
+        assert_eq!(g[ch * h * w + 11], 0.0, "the masked-out object's cell");
+    }
+}

@@ -15,8 +15,15 @@ fn main() -> anyhow::Result<()> {
     let tokens: Vec<String> = ns.scenes.iter().flat_map(|s| ns.scene_samples(s).unwrap_or_default()).collect();
     let infos: Vec<_> = tokens.iter().map(|t| ns.sample_info(t)).collect::<Result<_, _>>()?;
     for train in [false, true] {
-        let opts =
-            PrepareOptions { aug: AugConfig::nuscenes((h, w)), train, label_dims: None, with_labels: true, depth_range: None, seed: 0 };
+        let opts = PrepareOptions {
+            aug: AugConfig::nuscenes((h, w)),
+            train,
+            label_dims: None,
+            with_labels: true,
+            depth_range: None,
+            boxes: None,
+            seed: 0,
+        };
         let t = Instant::now();
         for (i, info) in infos.iter().enumerate() {
             prepare(info, &opts, i as u64)?;

@@ -13,8 +13,15 @@ fn main() -> anyhow::Result<()> {
     let tokens = ns.split_samples("train", None)?;
     let info = ns.sample_info(&tokens[3])?;
     let (h, w) = (64u32, 176u32);
-    let opts =
-        PrepareOptions { aug: AugConfig::nuscenes((h, w)), train: true, label_dims: None, with_labels: true, depth_range: None, seed: 1 };
+    let opts = PrepareOptions {
+        aug: AugConfig::nuscenes((h, w)),
+        train: true,
+        label_dims: None,
+        with_labels: true,
+        depth_range: None,
+        boxes: None,
+        seed: 1,
+    };
     let bytes = std::fs::read(info.lidar.as_ref().unwrap())?;
     let pts: Vec<[f32; 5]> =
         bytes.chunks_exact(20).map(|c| std::array::from_fn(|k| f32::from_le_bytes(c[k * 4..k * 4 + 4].try_into().unwrap()))).collect();

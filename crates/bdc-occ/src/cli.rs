@@ -19,10 +19,12 @@ pub struct ModelArgs {
 
 impl ModelArgs {
     /// `--run RUN` (its config and, with `ema`, its EMA weights) or `--checkpoint F --config C`.
-    fn source(self, ema: bool) -> Result<crate::eval::ModelSource> {
-        match (self.run, self.checkpoint, self.config) {
-            (Some(r), _, _) => crate::eval::ModelSource::run(&r, ema),
-            (None, Some(checkpoint), Some(config)) => Ok(crate::eval::ModelSource { config, checkpoint }),
+    fn source(&self, ema: bool) -> Result<crate::eval::ModelSource> {
+        match (&self.run, &self.checkpoint, &self.config) {
+            (Some(r), _, _) => crate::eval::ModelSource::run(r, ema),
+            (None, Some(checkpoint), Some(config)) => {
+                Ok(crate::eval::ModelSource { config: config.clone(), checkpoint: checkpoint.clone() })
+            }
             _ => bail!("give --run RUN, or --checkpoint F with --config C"),
         }
     }
@@ -145,13 +147,21 @@ pub struct LoadArgs {
 
 impl LoadArgs {
     pub fn run(self) -> Result<()> {
-        use bdc_nn::state_dict::{load, LoadMode, StateDict};
         let cfg = bdc_nn::net::NetConfig::from_file(&self.config)?;
         let device = bdc_nn::burn::tensor::Device::flex();
-        let net = bdc_nn::net::BevDetOcc::new(&cfg.model, &device)?;
+        // The network the config builds: a detector, the 4D model or a single-frame one.
+        if cfg.model.is_detector() {
+            self.report(bdc_nn::net::BevDet::new(&cfg.model, &device)?, &device)
+        } else {
+            self.report(bdc_nn::net::OccNet::new(&cfg.model, &device)?, &device)
+        }
+    }
+
+    fn report<M: bdc_nn::burn::module::Module>(&self, net: M, device: &bdc_nn::burn::tensor::Device) -> Result<()> {
+        use bdc_nn::state_dict::{load, LoadMode, StateDict};
         let sd = StateDict::from_file(&self.checkpoint)?;
         let mode = if self.matching_only { LoadMode::MatchingOnly } else { LoadMode::Strict };
-        let (_, report) = load(net, &sd, mode, &device)
+        let (_, report) = load(net, &sd, mode, device)
             .with_context(|| format!("loading {} into {}", self.checkpoint.display(), self.config.display()))?;
         crate::say!("{}: {}", self.checkpoint.display(), report.summary());
         for (k, s) in &report.missing {
@@ -433,12 +443,22 @@ pub struct EvalArgs {
     /// `cuda` or `cuda:N` (one device; the binary needs the matching `--features`).
     #[arg(long, default_value = "cpu")]
     pub device: crate::devices::DeviceChoice,
+    /// A detector's predictions as the nuScenes results file (`results_nusc.json`, which
+    /// `score --task det` and the devkit read); without it they are scored and not kept.
+    #[arg(long)]
+    pub results: Option<PathBuf>,
 }
 
 impl EvalArgs {
     pub fn run(self) -> Result<()> {
         let src = self.model.source(!self.no_ema)?;
+        if bdc_nn::net::NetConfig::from_file(&src.config)?.model.is_detector() {
+            return self.run_detector(&src);
+        }
         let inputs = [src.config.as_path(), src.checkpoint.as_path(), self.data.as_path()];
+        if self.results.is_some() {
+            bail!("--results is a detector's results file; {} is an occupancy network (use --save-predictions)", src.config.display());
+        }
         if let Some(p) = &self.json {
             check_file("--json", p, self.overwrite, &inputs)?;
         }
@@ -467,6 +487,54 @@ impl EvalArgs {
         }
         Ok(())
     }
+}
+
+impl EvalArgs {
+    /// `eval` of a detector: the devkit's detection metric on the split (docs/bdc-det-spec.md §6).
+    fn run_detector(&self, src: &crate::eval::ModelSource) -> Result<()> {
+        if self.save_predictions.is_some() || self.no_camera_mask || self.metric != "miou" {
+            bail!("--save-predictions, --no-camera-mask and --metric are occupancy options; a detector writes --results");
+        }
+        let inputs = [src.config.as_path(), src.checkpoint.as_path(), self.data.as_path()];
+        if let Some(p) = &self.json {
+            check_file("--json", p, self.overwrite, &inputs)?;
+        }
+        if let Some(p) = &self.results {
+            check_file("--results", p, self.overwrite, &inputs)?;
+        }
+        let results = match &self.results {
+            Some(p) => p.clone(),
+            None => tempfile_path("results_nusc.json")?,
+        };
+        let device = self.device.single()?;
+        let r = crate::detect::evaluate_detector(src, &self.data, &self.split, &results, &device);
+        if self.results.is_none() {
+            let _ = std::fs::remove_file(&results);
+            if let Some(d) = results.parent() {
+                let _ = std::fs::remove_dir(d);
+            }
+        }
+        let r = r?;
+        crate::say_text!("{}", r.metrics.table());
+        if let Some(p) = &self.json {
+            let mut v = r.metrics.summary_json();
+            v["samples"] = serde_json::json!(r.samples);
+            write_json(p, &v)?;
+        }
+        Ok(())
+    }
+}
+
+/// A fresh, private folder under the system's temporary directory, and `name` in it.
+fn tempfile_path(name: &str) -> Result<PathBuf> {
+    let base = std::env::temp_dir();
+    for attempt in 0..100u32 {
+        let dir = base.join(format!("bdc-occ-{}-{attempt}", std::process::id()));
+        if std::fs::create_dir(&dir).is_ok() {
+            return Ok(dir.join(name));
+        }
+    }
+    bail!("cannot make a scratch folder under {}", base.display())
 }
 
 /// The paper's comparisons on one dataset: every row of a study (BDC V0–V3; the unit's kernel
@@ -825,14 +893,20 @@ impl InferArgs {
             1e3 * l[l.len() / 2],
             1e3 * l.iter().sum::<f64>() / l.len() as f64
         );
-        match &r.eval {
-            Some(e) => {
+        match (&r.eval, &r.detection) {
+            (Some(e), _) => {
                 crate::say_text!("{}", e.table());
                 if let Some(p) = &self.json {
                     write_json(p, &e.to_json())?;
                 }
             }
-            None => crate::say!("no labels: mIoU not computed"),
+            (None, Some(m)) => {
+                crate::say_text!("{}", m.table());
+                if let Some(p) = &self.json {
+                    write_json(p, &m.summary_json())?;
+                }
+            }
+            (None, None) => crate::say!("no labels: not scored"),
         }
         Ok(())
     }
@@ -890,6 +964,25 @@ impl CheckEngineArgs {
                     d.elements,
                     d.max_relative,
                     100.0 * d.parted_fraction()
+                );
+            }
+            return Ok(());
+        }
+        if bdc_nn::net::NetConfig::from_file(&src.config)?.model.is_detector() {
+            let a = crate::deploy::det_agreement(&src, &self.data, &self.split)?;
+            if self.json {
+                crate::say!("{}", serde_json::to_string_pretty(&a)?);
+                return Ok(());
+            }
+            crate::say!("{} sample(s); the training graph found {} boxes", a.samples, a.boxes_graph);
+            for p in &a.paths {
+                crate::say!(
+                    "{:<7} the same boxes in {}/{} samples ({} boxes)  max |Δmap|/max {:.2e}",
+                    p.isa,
+                    p.same_boxes,
+                    a.samples,
+                    p.boxes,
+                    p.max_relative_map_diff
                 );
             }
             return Ok(());
@@ -1050,6 +1143,11 @@ pub struct DemoArgs {
     /// matching `--features`) instead of the CPU; the step is 2 samples either way.
     #[arg(long)]
     pub devices: Option<crate::devices::DeviceChoice>,
+    /// `occ` (3D occupancy, the default) or `det` (3D object detection: the BDC-T detector on
+    /// the same world, scored with the nuScenes detection metric; DIR/run-det,
+    /// DIR/eval-det.json, DIR/results-det.json).
+    #[arg(long, default_value = "occ")]
+    pub task: String,
 }
 
 impl DemoArgs {
@@ -1060,6 +1158,11 @@ impl DemoArgs {
         if let Some(e) = self.epochs.filter(|e| !(1..=10_000).contains(e)) {
             bail!("--epochs {e}: expected 1 to 10000");
         }
+        let detection = match self.task.as_str() {
+            "occ" => false,
+            "det" => true,
+            t => bail!("--task `{t}`: expected `occ` or `det`"),
+        };
         crate::demo::demo(&crate::demo::DemoOptions {
             out: self.out,
             epochs: self.epochs,
@@ -1067,6 +1170,7 @@ impl DemoArgs {
             seed: self.seed,
             stereo: self.stereo,
             devices: self.devices,
+            detection,
         })?;
         Ok(())
     }

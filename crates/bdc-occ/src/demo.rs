@@ -77,7 +77,14 @@ pub struct DemoOptions {
     /// Where to train and evaluate: `None` the demo's two CPU replicas of one sample; a GPU
     /// (`cuda`, `wgpu`, `vulkan`) takes the same batch of 2 on one device, several CUDA GPUs split it.
     pub devices: Option<crate::devices::DeviceChoice>,
+    /// 3D object detection (`demo --task det`): the BDC-T detector on the same world.
+    pub detection: bool,
 }
+
+/// The detection demo network (`demo --task det`).
+pub const DEMO_DET_CONFIG: &str = include_str!("../../../configs/demo-bevdet-bdc-t.toml");
+/// Epochs of the detection demo (the occupancy demo's schedule).
+pub const DEMO_DET_EPOCHS: usize = 17;
 
 /// The 4D-stereo demo network (`demo --stereo`).
 pub const DEMO_4D_CONFIG: &str = include_str!("../../../configs/demo-bdc-t-4d.toml");
@@ -104,6 +111,16 @@ const STEREO: Layout = Layout {
     renders: "renders-4d",
 };
 
+/// The detection demo shares the single-frame demo's world.
+const DETECTION: Layout = Layout {
+    data: "data",
+    config: "demo-bevdet-bdc-t.toml",
+    run: "run-det",
+    predictions: "results-det.json",
+    eval: "eval-det.json",
+    renders: "baseline-det.json",
+};
+
 impl Layout {
     fn names(&self) -> [&'static str; 6] {
         [self.data, self.config, self.run, self.predictions, self.eval, self.renders]
@@ -120,7 +137,7 @@ fn check_demo_folder(out: &Path) -> Result<()> {
     let mut foreign = Vec::new();
     for e in std::fs::read_dir(out).with_context(|| format!("cannot read {}", out.display()))? {
         let name = e.with_context(|| format!("cannot read {}", out.display()))?.file_name().to_string_lossy().to_string();
-        let ours = SINGLE_FRAME.names().contains(&name.as_str()) || STEREO.names().contains(&name.as_str());
+        let ours = [&SINGLE_FRAME, &STEREO, &DETECTION].iter().any(|l| l.names().contains(&name.as_str()));
         if !ours && !name.ends_with(".tmp") {
             foreign.push(name);
         }
@@ -138,8 +155,16 @@ fn check_demo_folder(out: &Path) -> Result<()> {
 
 pub fn demo(o: &DemoOptions) -> Result<f64> {
     let t0 = std::time::Instant::now();
-    let (layout, scenes, samples_per_scene) =
-        if o.stereo { (&STEREO, DEMO_4D_SCENES, DEMO_4D_SAMPLES_PER_SCENE) } else { (&SINGLE_FRAME, DEMO_SCENES, DEMO_SAMPLES_PER_SCENE) };
+    if o.detection && o.stereo {
+        anyhow::bail!("--task det has no 4D model yet; drop --stereo");
+    }
+    let (layout, scenes, samples_per_scene) = if o.stereo {
+        (&STEREO, DEMO_4D_SCENES, DEMO_4D_SAMPLES_PER_SCENE)
+    } else if o.detection {
+        (&DETECTION, DEMO_SCENES, DEMO_SAMPLES_PER_SCENE)
+    } else {
+        (&SINGLE_FRAME, DEMO_SCENES, DEMO_SAMPLES_PER_SCENE)
+    };
     let data = o.out.join(layout.data);
     check_demo_folder(&o.out)?;
     std::fs::create_dir_all(&o.out).with_context(|| format!("cannot create {}", o.out.display()))?;
@@ -167,13 +192,32 @@ pub fn demo(o: &DemoOptions) -> Result<f64> {
         }
     }
     // The demo's own files: the config is written once (an edited one is kept and used).
-    let config_text = if o.stereo { DEMO_4D_CONFIG } else { DEMO_CONFIG };
+    let config_text = if o.stereo {
+        DEMO_4D_CONFIG
+    } else if o.detection {
+        DEMO_DET_CONFIG
+    } else {
+        DEMO_CONFIG
+    };
     let config = o.out.join(layout.config);
     if !config.exists() {
         crate::run_dir::replace_file(&config, config_text.as_bytes())?;
     }
-    let epochs = o.epochs.unwrap_or(if o.stereo { DEMO_4D_EPOCHS } else { DEMO_EPOCHS });
-    crate::say!("[2/4] training BDC-T{} (demo size) for {epochs} epochs", if o.stereo { "-4D" } else { "" });
+    let epochs = o.epochs.unwrap_or(if o.stereo {
+        DEMO_4D_EPOCHS
+    } else if o.detection {
+        DEMO_DET_EPOCHS
+    } else {
+        DEMO_EPOCHS
+    });
+    let what = if o.stereo {
+        "BDC-T-4D"
+    } else if o.detection {
+        "the BDC-T detector"
+    } else {
+        "BDC-T"
+    };
+    crate::say!("[2/4] training {what} (demo size) for {epochs} epochs");
     let run = o.out.join(layout.run);
     let mut t = TrainOptions::new(config, data.clone(), run.clone());
     t.epochs = epochs;
@@ -216,6 +260,9 @@ pub fn demo(o: &DemoOptions) -> Result<f64> {
         crate::say!("      {} iterations, loss {a:.3} -> {b:.3}", losses.len());
     }
     crate::say!("[3/4] evaluating on the {DEMO_REPORT_SPLIT} scenes (held out from training and from every choice of settings)");
+    if o.detection {
+        return detection_report(o, layout, &data, &run, &eval_device, t0);
+    }
     let predictions = o.out.join(layout.predictions);
     let r = crate::eval::evaluate_masked_on(
         &ModelSource::run(&run, true)?,
@@ -246,4 +293,60 @@ pub fn demo(o: &DemoOptions) -> Result<f64> {
     crate::say!("objects (the ten object classes), {DEMO_REPORT_SPLIT} split: mIoU {:.2}", r.confusion.object_miou());
     crate::say!("mIoU, {DEMO_REPORT_SPLIT} split: {:.2}", r.miou());
     Ok(r.miou())
+}
+
+/// The detection demo's evaluation and report: the devkit's metric on the test scenes, beside
+/// the trivial baseline's.
+fn detection_report(
+    o: &DemoOptions,
+    layout: &Layout,
+    data: &Path,
+    run: &Path,
+    device: &bdc_nn::burn::tensor::Device,
+    t0: std::time::Instant,
+) -> Result<f64> {
+    let results = o.out.join(layout.predictions);
+    let r = crate::detect::evaluate_detector(&ModelSource::run(run, true)?, data, DEMO_REPORT_SPLIT, &results, device)?;
+    crate::say_text!("{}", r.metrics.table());
+    let eval_json = o.out.join(layout.eval);
+    crate::run_dir::replace_file(&eval_json, serde_json::to_string_pretty(&r.metrics.summary_json())?.as_bytes())?;
+    crate::say!("[4/4] scoring the trivial baseline (each test frame given the boxes of a training frame)");
+    let baseline = training_frame_baseline(data, DEMO_REPORT_SPLIT, &o.out.join(layout.renders))?;
+    crate::say!("world {}\nrun {}\neval {}\nresults {}", data.display(), run.display(), eval_json.display(), results.display());
+    crate::say!("trivial baseline (the boxes of a training frame): mAP {:.4}, NDS {:.4}", baseline.mean_ap, baseline.nd_score);
+    crate::say!("total time {:.0} s", t0.elapsed().as_secs_f64());
+    crate::say!("mAP, {DEMO_REPORT_SPLIT} split: {:.4}", r.metrics.mean_ap);
+    crate::say!("NDS, {DEMO_REPORT_SPLIT} split: {:.4}", r.metrics.nd_score);
+    Ok(r.metrics.nd_score)
+}
+
+/// The best predictor that does not look at the images: each test frame gets the ground-truth
+/// boxes of a training frame (the i-th test frame those of training frame i mod n, in the ego
+/// frame, score 0.5), so that it knows where this world puts its objects and how large they
+/// are, but not where they are in this frame. Written to `results` and scored.
+pub fn training_frame_baseline(data: &Path, split: &str, results: &Path) -> Result<bdc_data::detection::metric::DetectionMetrics> {
+    use bdc_data::detection::boxes::{gt_boxes, EGO_CAM};
+    let ns = NuScenes::open(data, &NuScenes::detect_version(data)?)?;
+    let anns = bdc_data::nuscenes::AnnotationTables::open(&ns)?;
+    let names: Vec<String> = bdc_nn::net::validate::DET_CLASSES.iter().map(|s| s.to_string()).collect();
+    let train = ns.split_samples("train", None)?;
+    let test = ns.split_samples(split, None)?;
+    if train.is_empty() {
+        anyhow::bail!("{}: the train split is empty", data.display());
+    }
+    let mut boxes = bdc_data::detection::EvalBoxes::default();
+    for (i, token) in test.iter().enumerate() {
+        let from = ns.sample_info(&train[i % train.len()])?;
+        let mut b = gt_boxes(&ns, &anns, &from, &names)?;
+        for x in &mut b {
+            x.score = 0.5;
+            x.center[2] -= x.dims[2] / 2.0;
+        }
+        let info = ns.sample_info(token)?;
+        let cam = info.cameras.iter().find(|c| c.channel == EGO_CAM).ok_or_else(|| anyhow::anyhow!("sample {token}: no {EGO_CAM}"))?;
+        boxes.add_sample(token, bdc_data::detection::decode::to_eval_boxes(token, &b, &names, &cam.ego2global));
+    }
+    let meta = bdc_data::detection::results::Meta::default();
+    crate::run_dir::replace_file(results, bdc_data::detection::results::results_json(&meta, &boxes).as_bytes())?;
+    Ok(bdc_data::detection::score_results(&ns, &test, results)?)
 }

@@ -25,6 +25,15 @@ pub struct ExportReport {
 /// Lowers `src` (our safetensors run or the authors' `.pth`, loaded strictly) into `out`.
 pub fn export(src: &ModelSource, out: &Path) -> Result<ExportReport> {
     let config_text = std::fs::read_to_string(&src.config).with_context(|| format!("cannot read {}", src.config.display()))?;
+    if NetConfig::from_toml_str(&config_text)?.model.is_detector() {
+        let (_, net) = crate::detect::load_detector_on(src, &Device::flex())?;
+        let engine = crate::lower::detector_network(&net)?;
+        if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+        }
+        bdc_engine::format::save_model(bdc_engine::format::ModelRef::Detector(&engine), &config_text, out)?;
+        return Ok(ExportReport { bytes: std::fs::metadata(out)?.len(), checkpoint_bytes: std::fs::metadata(&src.checkpoint)?.len() });
+    }
     let (_, net) = load_net(src)?;
     if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
@@ -112,6 +121,8 @@ impl Deployed {
 
 pub struct InferResult {
     pub eval: Option<EvalResult>,
+    /// A detector's metric (the split's annotations against its results file).
+    pub detection: Option<bdc_data::detection::metric::DetectionMetrics>,
     /// Engine forward time per sample, seconds.
     pub latencies: Vec<f64>,
     pub isa: Isa,
@@ -163,6 +174,12 @@ impl DeployedStereo {
 
 pub fn infer(model: &Path, data: &Path, split: &str, out: Option<&Path>, isa: Isa, quiet: bool) -> Result<InferResult> {
     let bytes = std::fs::read(model).with_context(|| format!("cannot read {}", model.display()))?;
+    if let (bdc_engine::format::Model::Detector(net), meta) =
+        bdc_engine::format::model_from_bytes(&bytes).with_context(|| format!("cannot load {}", model.display()))?
+    {
+        let deployed = DeployedDet::new(net, &meta).with_context(|| format!("cannot load {}", model.display()))?;
+        return deployed.infer(data, split, out, isa, quiet);
+    }
     if let (bdc_engine::format::Model::Stereo(net), meta) =
         bdc_engine::format::model_from_bytes(&bytes).with_context(|| format!("cannot load {}", model.display()))?
     {
@@ -218,7 +235,7 @@ fn infer_with(
     }
     bar.finish_and_clear();
     let samples = latencies.len();
-    Ok(InferResult { eval: labelled.then_some(EvalResult { confusion, samples, ray: None }), latencies, isa })
+    Ok(InferResult { eval: labelled.then_some(EvalResult { confusion, samples, ray: None }), detection: None, latencies, isa })
 }
 
 /// How the engine agrees with the training graph's eval forward on one ISA path.
@@ -324,4 +341,191 @@ pub fn agreement(src: &ModelSource, data: &Path, split: &str) -> Result<Agreemen
             })
             .collect(),
     })
+}
+
+/// A loaded detector deploy file (BEVDet in the engine) with its embedded config.
+pub struct DeployedDet {
+    pub network: bdc_engine::net::DetNetwork,
+    pub config: NetConfig,
+    pub decode: bdc_data::detection::decode::DecodeConfig,
+}
+
+impl DeployedDet {
+    /// The network and its embedded config, checked against each other.
+    pub fn new(network: bdc_engine::net::DetNetwork, meta: &str) -> Result<Self> {
+        let config = NetConfig::from_toml_str(meta).context("its embedded config is invalid")?;
+        let m = &config.model;
+        if !m.is_detector() {
+            bail!("the network is a detector but its embedded config is an occupancy network's");
+        }
+        let lss = m.lss();
+        if network.input_size != lss.input_size || network.view_transformer.lss != lss {
+            bail!("the network and its embedded config disagree on the input size or the view transformer");
+        }
+        let classes = m.det_head()?.tasks[0].num_class;
+        let widths: Vec<usize> = network.head.heads.iter().map(|(_, out)| out.co).collect();
+        if widths != [2, 1, 3, 2, 2, classes] {
+            bail!("the network's head outputs {widths:?} channels; the config's are [2, 1, 3, 2, 2, {classes}]");
+        }
+        let decode = crate::detect::decode_config(&config)?;
+        Ok(Self { network, config, decode })
+    }
+
+    /// The head's six maps of one sample, each `(c, H, W)` (the training graph's layout).
+    pub fn maps(&self, isa: Isa, imgs: &[f32], geometry: &bdc_nn::net::CameraGeometry) -> Result<Vec<Vec<f32>>> {
+        let [h, w] = self.network.input_size;
+        if imgs.len() != 6 * 3 * h * w {
+            bail!("{} input values, the model expects 6 × 3 × {h} × {w}", imgs.len());
+        }
+        let plan = PoolPlan::from_calibration(&self.network.view_transformer.lss, geometry)?;
+        let plane = 3 * h * w;
+        let image = |i: usize| Tensor::from_nchw(1, 3, h, w, &imgs[i * plane..(i + 1) * plane]);
+        let maps = crate::panics::guard(|| self.network.maps(isa, 6, &image, &plan, 1))
+            .map_err(|m| anyhow!("the model file's layers do not fit together (a corrupt or hand-edited file): {m}"))?;
+        Ok(maps.iter().map(nchw).collect())
+    }
+
+    /// One sample's boxes (ego frame, bottom-centre z), as the training graph's eval decodes them.
+    pub fn boxes(&self, isa: Isa, imgs: &[f32], geometry: &bdc_nn::net::CameraGeometry) -> Result<Vec<bdc_data::detection::boxes::DetBox>> {
+        let maps = self.maps(isa, imgs, geometry)?;
+        Ok(decode_maps(&maps, self.network.view_transformer.grid, &self.decode))
+    }
+
+    /// `infer` of a detector: the results file (`OUT/results_nusc.json`) and, where the split
+    /// has annotations, the devkit's metric.
+    fn infer(&self, data: &Path, split: &str, out: Option<&Path>, isa: Isa, quiet: bool) -> Result<InferResult> {
+        use bdc_data::detection::boxes::EGO_CAM;
+        let names = self.config.model.det_head()?.tasks[0].class_names.clone();
+        let ns = bdc_data::nuscenes::NuScenes::open(data, &bdc_data::nuscenes::NuScenes::detect_version(data)?)?;
+        let stream = test_stream(&self.config, data, split, Some(false))?;
+        let bar = if quiet { indicatif::ProgressBar::hidden() } else { indicatif::ProgressBar::new(stream.len() as u64) };
+        let (mut boxes, mut tokens, mut latencies) = (bdc_data::detection::EvalBoxes::default(), Vec::new(), Vec::new());
+        for sample in stream {
+            let sample = sample?;
+            let info = ns.sample_info(&sample.token)?;
+            let cam = info.cameras.iter().find(|c| c.channel == EGO_CAM).ok_or_else(|| anyhow!("sample {}: no {EGO_CAM}", sample.token))?;
+            let geo = batch_geometry(std::slice::from_ref(&sample));
+            let t = Instant::now();
+            let found = self.boxes(isa, &sample.imgs, &geo)?;
+            latencies.push(t.elapsed().as_secs_f64());
+            boxes.add_sample(&sample.token, bdc_data::detection::decode::to_eval_boxes(&sample.token, &found, &names, &cam.ego2global));
+            tokens.push(sample.token.clone());
+            bar.inc(1);
+        }
+        bar.finish_and_clear();
+        let json = bdc_data::detection::results::results_json(&bdc_data::detection::results::Meta::default(), &boxes);
+        let annotated = ns.root.join(&ns.version).join("sample_annotation.json").is_file();
+        let detection = match out {
+            Some(dir) => {
+                std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+                let path = dir.join("results_nusc.json");
+                crate::run_dir::replace_file(&path, json.as_bytes())?;
+                annotated.then(|| bdc_data::detection::score_results(&ns, &tokens, &path)).transpose()?
+            }
+            None if annotated => {
+                let dir = std::env::temp_dir().join(format!("bdc-occ-infer-{}", std::process::id()));
+                std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
+                let path = dir.join("results_nusc.json");
+                std::fs::write(&path, json.as_bytes()).with_context(|| format!("cannot write {}", path.display()))?;
+                let m = bdc_data::detection::score_results(&ns, &tokens, &path);
+                let _ = std::fs::remove_dir_all(&dir);
+                Some(m?)
+            }
+            None => None,
+        };
+        Ok(InferResult { eval: None, detection, latencies, isa })
+    }
+}
+
+/// An NHWC engine tensor of batch 1 as `(C, H, W)`.
+fn nchw(t: &Tensor) -> Vec<f32> {
+    let (h, w, c) = (t.h, t.w, t.c);
+    let mut out = vec![0.0f32; c * h * w];
+    for y in 0..h {
+        for x in 0..w {
+            for k in 0..c {
+                out[(k * h + y) * w + x] = t.data[(y * w + x) * c + k];
+            }
+        }
+    }
+    out
+}
+
+/// The six maps `(c, H, W)` of one sample decoded and scale-NMS'd (`grid`: the BEV grid, x then y).
+pub fn decode_maps(
+    maps: &[Vec<f32>],
+    grid: [usize; 3],
+    cfg: &bdc_data::detection::decode::DecodeConfig,
+) -> Vec<bdc_data::detection::boxes::DetBox> {
+    use bdc_data::detection::decode::{decode, scale_nms, TaskMaps};
+    let [w, h, _] = grid;
+    let classes = maps[5].len() / (w * h).max(1);
+    let m =
+        TaskMaps { reg: &maps[0], height: &maps[1], dim: &maps[2], rot: &maps[3], vel: &maps[4], heatmap: &maps[5], classes, map: [w, h] };
+    scale_nms(&decode(&m, cfg), cfg)
+}
+
+/// How the engine's boxes agree with the training graph's on one ISA path.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct DetIsaAgreement {
+    pub isa: String,
+    /// Largest |Δ| of any head map value, relative to the map's largest |value|.
+    pub max_relative_map_diff: f64,
+    /// Samples whose boxes are the training graph's: the same count, labels and order, centres
+    /// within 1 mm and scores within 1e-4.
+    pub same_boxes: usize,
+    pub boxes: usize,
+}
+
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct DetAgreement {
+    pub samples: usize,
+    pub boxes_graph: usize,
+    pub paths: Vec<DetIsaAgreement>,
+}
+
+/// Whether two samples' boxes are the same detections.
+pub fn same_boxes(a: &[bdc_data::detection::boxes::DetBox], b: &[bdc_data::detection::boxes::DetBox]) -> bool {
+    a.len() == b.len()
+        && a.iter().zip(b).all(|(x, y)| {
+            x.label == y.label && (x.score - y.score).abs() <= 1e-4 && (0..3).all(|i| (x.center[i] - y.center[i]).abs() <= 1e-3)
+        })
+}
+
+/// A detector through the training graph and the engine on every ISA path over a split.
+pub fn det_agreement(src: &ModelSource, data: &Path, split: &str) -> Result<DetAgreement> {
+    let device = Device::flex();
+    let (cfg, net) = crate::detect::load_detector_on(src, &device)?;
+    let decode = crate::detect::decode_config(&cfg)?;
+    let deployed = DeployedDet { network: crate::lower::detector_network(&net)?, config: cfg.clone(), decode: decode.clone() };
+    let isas = Isa::available();
+    let stream = test_stream(&cfg, data, split, Some(false))?;
+    let mut paths: Vec<DetIsaAgreement> =
+        isas.iter().map(|i| DetIsaAgreement { isa: i.name().into(), max_relative_map_diff: 0.0, same_boxes: 0, boxes: 0 }).collect();
+    let (mut samples, mut boxes_graph) = (0, 0);
+    for sample in stream {
+        let sample = sample?;
+        let (x, geo) = crate::inputs::batch_inputs(std::slice::from_ref(&sample), &device);
+        let out = net.forward(x, &geo)?;
+        let t = out.tasks.into_iter().next().ok_or_else(|| anyhow!("the head has no task"))?;
+        let graph: Vec<Vec<f32>> = [t.reg, t.height, t.dim, t.rot, t.vel, t.heatmap]
+            .into_iter()
+            .map(|m| m.into_data().convert::<f32>().try_into_vec::<f32>().map_err(|e| anyhow!("{e:?}")))
+            .collect::<Result<_>>()?;
+        let graph_boxes = decode_maps(&graph, deployed.network.view_transformer.grid, &decode);
+        boxes_graph += graph_boxes.len();
+        for (k, &isa) in isas.iter().enumerate() {
+            let maps = deployed.maps(isa, &sample.imgs, &geo)?;
+            for (a, b) in maps.iter().zip(&graph) {
+                let scale = b.iter().fold(1e-6f32, |m, v| m.max(v.abs())) as f64;
+                let d = a.iter().zip(b).fold(0f64, |m, (x, y)| m.max((x - y).abs() as f64));
+                paths[k].max_relative_map_diff = paths[k].max_relative_map_diff.max(d / scale);
+            }
+            let engine_boxes = decode_maps(&maps, deployed.network.view_transformer.grid, &decode);
+            paths[k].boxes += engine_boxes.len();
+            paths[k].same_boxes += usize::from(same_boxes(&engine_boxes, &graph_boxes));
+        }
+        samples += 1;
+    }
+    Ok(DetAgreement { samples, boxes_graph, paths })
 }

@@ -4,7 +4,9 @@
 //! calibration, labels and loss weights, depth targets). `train`, `eval`, `deploy` and the ONNX
 //! export all take their inputs from here, so no command imports another command's module.
 use anyhow::{anyhow, bail, Result};
-use bdc_data::loader::{Prefetcher, PrepareOptions, PreparedSample};
+use bdc_data::detection::boxes::BdaAugConf;
+use bdc_data::detection::targets::TargetConfig;
+use bdc_data::loader::{BoxOptions, Prefetcher, PrepareOptions, PreparedSample};
 use bdc_data::nuscenes::NuScenes;
 use bdc_data::pipeline::AugConfig;
 use bdc_nn::burn::tensor::{Device, Int, Tensor, TensorData};
@@ -63,13 +65,103 @@ pub fn batch_labels(samples: &[PreparedSample], class_weights: Option<&[f32]>, d
     ))
 }
 
-/// The samples of `tokens`: with their two earlier frames for the 4D model.
-pub fn sample_infos(ns: &NuScenes, tokens: &[String], cfg: &NetConfig) -> Result<Vec<bdc_data::nuscenes::SampleInfo>> {
+/// The samples of `tokens`: with their two earlier frames for the 4D model, and with their
+/// boxes (`sample_annotation`, in the ego frame) for a detector's training (`with_boxes`).
+pub fn sample_infos(ns: &NuScenes, tokens: &[String], cfg: &NetConfig, with_boxes: bool) -> Result<Vec<bdc_data::nuscenes::SampleInfo>> {
     let adjacent = if cfg.model.is_stereo() { 2 } else { 0 };
-    Ok(tokens
+    let mut infos = tokens
         .iter()
         .map(|t| if adjacent > 0 { ns.sample_sequence(t, adjacent) } else { ns.sample_info(t) })
-        .collect::<Result<Vec<_>, _>>()?)
+        .collect::<Result<Vec<_>, _>>()?;
+    if with_boxes && cfg.model.is_detector() {
+        let anns = bdc_data::nuscenes::AnnotationTables::open(ns)?;
+        let names = &cfg.model.det_head()?.tasks[0].class_names;
+        for info in &mut infos {
+            info.gt_boxes = bdc_data::detection::boxes::gt_boxes(ns, &anns, info, names)?;
+        }
+    }
+    Ok(infos)
+}
+
+/// CenterPoint's target settings of a detector's config (`train_cfg.pts`).
+pub fn target_config(cfg: &NetConfig) -> Result<TargetConfig> {
+    let p = &cfg.model.train_cfg.as_ref().ok_or_else(|| anyhow!("a detector needs model.train_cfg.pts for its training targets"))?.pts;
+    let osf = p.out_size_factor.max(1);
+    Ok(TargetConfig {
+        origin: [p.point_cloud_range[0], p.point_cloud_range[1]],
+        voxel_size: [p.voxel_size[0], p.voxel_size[1]],
+        out_size_factor: osf,
+        map: [p.grid_size[0] / osf, p.grid_size[1] / osf],
+        max_objs: p.max_objs * p.dense_reg.max(1),
+        min_radius: p.min_radius,
+        gaussian_overlap: p.gaussian_overlap,
+        classes: cfg.model.det_head()?.tasks[0].num_class,
+    })
+}
+
+/// How a detector's samples get their boxes: BEVDet's BEV augmentation, the range filter of
+/// `point_cloud_range`, the targets; `None` for the occupancy networks (or a detector's config
+/// without `train_cfg`, which can run but not train).
+pub fn box_options(cfg: &NetConfig) -> Option<BoxOptions> {
+    let targets = target_config(cfg).ok()?;
+    let r = cfg.model.train_cfg.as_ref()?.pts.point_cloud_range;
+    Some(BoxOptions { bda: BdaAugConf::BEVDET, range: [r[0], r[1], r[3], r[4]], targets })
+}
+
+/// The detection targets of a batch as the loss takes them: the heatmap's positive and
+/// negative weights `(B, C, H, W)`, and per object slot the cell index, the 10-code target and
+/// its weight (mask × code weights), channel-major `(B, 10, M)`.
+pub struct DetBatchTargets {
+    pub positive: Tensor<4>,
+    pub negative: Tensor<4>,
+    pub ind: Tensor<3, Int>,
+    pub target: Tensor<3>,
+    pub weight: Tensor<3>,
+    pub positives: usize,
+    pub objects: usize,
+}
+
+pub fn batch_det_targets(samples: &[PreparedSample], code_weights: &[f64], device: &Device) -> Result<DetBatchTargets> {
+    let first = samples[0].det.as_ref().ok_or_else(|| anyhow!("sample {} has no boxes", samples[0].token))?;
+    let (cells, m) = (first.targets.heatmap.len(), first.targets.mask.len());
+    let code = bdc_data::detection::targets::CODE_SIZE;
+    if code_weights.len() != code {
+        bail!("code_weights has {} entries; the box code has {code}", code_weights.len());
+    }
+    let b = samples.len();
+    let (mut pos, mut neg) = (Vec::with_capacity(b * cells), Vec::with_capacity(b * cells));
+    let (mut ind, mut target, mut weight) =
+        (Vec::with_capacity(b * code * m), Vec::with_capacity(b * code * m), Vec::with_capacity(b * code * m));
+    let (mut positives, mut objects) = (0, 0);
+    for s in samples {
+        let t = &s.det.as_ref().ok_or_else(|| anyhow!("sample {} has no boxes", s.token))?.targets;
+        if t.dims != first.targets.dims || t.mask.len() != m {
+            bail!("sample {}: its targets have another shape than the batch's first", s.token);
+        }
+        positives += t.positives();
+        objects += t.objects();
+        for &v in &t.heatmap {
+            pos.push(if v == 1.0 { 1.0f32 } else { 0.0 });
+            neg.push((1.0 - v).powi(4));
+        }
+        for (c, &cw) in code_weights.iter().enumerate() {
+            for k in 0..m {
+                ind.push(t.ind[k]);
+                target.push(t.anno_box[k * code + c]);
+                weight.push(t.mask[k] * cw as f32);
+            }
+        }
+    }
+    let [c, h, w] = first.targets.dims;
+    Ok(DetBatchTargets {
+        positive: Tensor::<4>::from_data(TensorData::new(pos, [b, c, h, w]), device),
+        negative: Tensor::<4>::from_data(TensorData::new(neg, [b, c, h, w]), device),
+        ind: Tensor::<3, Int>::from_data(TensorData::new(ind, [b, code, m]), device),
+        target: Tensor::<3>::from_data(TensorData::new(target, [b, code, m]), device),
+        weight: Tensor::<3>::from_data(TensorData::new(weight, [b, code, m]), device),
+        positives,
+        objects,
+    })
 }
 
 /// The weight of a config's depth loss: the 4D model's (0.05 unless set), a single-frame
@@ -101,12 +193,15 @@ pub fn label_dims(cfg: &NetConfig) -> [usize; 3] {
 /// with a depth loss, the lidar depth maps; `train` adds the authors' augmentation (seeded).
 pub fn prepare_options(cfg: &NetConfig, train: bool, with_labels: bool, seed: u64) -> PrepareOptions {
     let [h, w] = cfg.model.img_view_transformer.input_size;
+    // A detector reads boxes, never occupancy labels.
+    let boxes = if cfg.model.is_detector() { box_options(cfg) } else { None };
     PrepareOptions {
         aug: AugConfig::nuscenes((h as u32, w as u32)),
         train,
         label_dims: Some(label_dims(cfg)),
-        with_labels,
+        with_labels: with_labels && !cfg.model.is_detector(),
         depth_range: if train { depth_range(cfg) } else { None },
+        boxes,
         seed,
     }
 }
@@ -138,9 +233,11 @@ pub fn test_stream(cfg: &NetConfig, data: &Path, split: &str, with_labels: Optio
     if tokens.is_empty() {
         bail!("{}: the {split} split is empty", data.display());
     }
-    let infos = Arc::new(sample_infos(&ns, &tokens, cfg)?);
+    let infos = Arc::new(sample_infos(&ns, &tokens, cfg, false)?);
     // Labels are loaded when asked, or (None) when every sample has them.
     let with_labels = with_labels.unwrap_or_else(|| infos.iter().all(|i| i.labels.is_file()));
-    let popts = prepare_options(cfg, false, with_labels, 0);
+    let mut popts = prepare_options(cfg, false, with_labels, 0);
+    // Inference makes no training targets.
+    popts.boxes = None;
     Ok(Prefetcher::new(infos.clone(), (0..infos.len()).collect(), popts, 2, 4))
 }

@@ -7,6 +7,7 @@ pub mod console;
 pub mod cost;
 pub mod demo;
 pub mod deploy;
+pub mod detect;
 pub mod devices;
 pub mod eval;
 pub mod fixture_compare;

@@ -146,7 +146,8 @@ pub fn bdc_unit(sd: &StateDict, prefix: &str, u: &bdc_nn::units::BdcUnit) -> Res
 // strides, shapes, which parts exist), reading every tensor from the state dict by the key
 // path the walk is at.
 use bdc_engine::net::{
-    BevNeck, BinModule, BinaryBlock, FinalConv, FloatBlock, ImgNeck, NeckLayer, Network, OccHead, Pair, ResNet, StageBlock, ViewTransformer,
+    BevNeck, BinModule, BinaryBlock, CenterHead, DetNetwork, FinalConv, FloatBlock, HeadConv, ImgNeck, NeckLayer, Network, OccHead, Pair,
+    ResNet, StageBlock, ViewTransformer,
 };
 use bdc_nn::layers::Conv2d;
 use bdc_nn::net::bev_backbone::StageBlock as NnStageBlock;
@@ -528,18 +529,73 @@ fn lower_head(sd: &StateDict, head: &bdc_nn::net::head::OccHead) -> Result<OccHe
     Ok(OccHead { final_conv, hidden: linear(0)?, out: linear(2)?, dz: head.dz, num_classes: head.num_classes })
 }
 
-/// Lowers a whole network (its weights as `net` holds them).
-pub fn network(net: &BevDetOcc) -> Result<Network> {
-    let sd = bdc_nn::state_dict::collect(net);
-    let sd = &sd;
-    let vt = &net.img_view_transformer;
-    let view_transformer = ViewTransformer {
+/// The single-frame LSS view transformer (its depth net).
+fn lower_view_transformer(
+    sd: &StateDict,
+    vt: &bdc_nn::net::lss::LssViewTransformer,
+    lss: &bdc_nn::net::lss::LssConfig,
+) -> Result<ViewTransformer> {
+    Ok(ViewTransformer {
         depth_net: float_conv(sd, "img_view_transformer.depth_net", &vt.depth_net, None)?,
         depth_bins: vt.depth_bins,
         out_channels: vt.out_channels,
         grid: vt.grid_size,
-        lss: net.lss.clone(),
+        lss: lss.clone(),
+    })
+}
+
+/// BEVDet's `CenterHead` (docs/bdc-det-spec.md §2): `pts_bbox_head.shared_conv.*`, then per
+/// output `task_heads.0.<name>.0` (a float `ConvModule` or a unit) and `.1` (the float output conv).
+fn lower_center_head(sd: &StateDict, head: &bdc_nn::net::center_head::CenterHead) -> Result<CenterHead> {
+    use bdc_nn::net::center_head::{HeadLayer, SharedConv};
+    let p = "pts_bbox_head";
+    let shared = match &head.shared_conv {
+        SharedConv::Float(c) => {
+            vec![HeadConv::Float(float_conv(sd, &format!("{p}.shared_conv.conv"), &c.conv, Some(&format!("{p}.shared_conv.bn")))?)]
+        }
+        SharedConv::Binary(b) => vec![
+            HeadConv::Binary(any_unit(sd, &format!("{p}.shared_conv.shared_conv_0"), &b.shared_conv_0)?),
+            HeadConv::Binary(any_unit(sd, &format!("{p}.shared_conv.shared_conv_1"), &b.shared_conv_1)?),
+        ],
     };
+    let [task] = &head.task_heads[..] else { bail!("{p}: {} tasks; the engine runs BEVDet's one", head.task_heads.len()) };
+    let mut heads = Vec::new();
+    for (name, layers) in task.named() {
+        let h = format!("{p}.task_heads.0.{name}");
+        let first = match layers.first() {
+            Some(HeadLayer::Float(c)) => HeadConv::Float(float_conv(sd, &format!("{h}.0.conv"), &c.conv, Some(&format!("{h}.0.bn")))?),
+            Some(HeadLayer::Unit(u)) => HeadConv::Binary(any_unit(sd, &format!("{h}.0"), u)?),
+            _ => bail!("`{h}.0` is not a conv module or a unit"),
+        };
+        let Some(HeadLayer::Out(out)) = layers.get(1) else { bail!("`{h}.1` is not the output conv") };
+        if layers.len() != 2 {
+            bail!("`{h}` has {} layers; BEVDet's heads have two", layers.len());
+        }
+        heads.push((first, float_conv(sd, &format!("{h}.1"), out, None)?));
+    }
+    Ok(CenterHead { shared, heads })
+}
+
+/// Lowers the BEVDet detector (its weights as `net` holds them).
+pub fn detector_network(net: &bdc_nn::net::BevDet) -> Result<DetNetwork> {
+    let sd = bdc_nn::state_dict::collect(net);
+    let sd = &sd;
+    Ok(Network {
+        img_backbone: lower_resnet(sd, &net.img_backbone)?,
+        img_neck: lower_img_neck(sd, &net.img_neck)?,
+        view_transformer: lower_view_transformer(sd, &net.img_view_transformer, &net.lss)?,
+        bev_backbone: lower_stages(sd, "img_bev_encoder_backbone", &net.img_bev_encoder_backbone.layers)?,
+        bev_neck: lower_bev_neck(sd, &net.img_bev_encoder_neck)?,
+        head: lower_center_head(sd, &net.pts_bbox_head)?,
+        input_size: net.lss.input_size,
+    })
+}
+
+/// Lowers a whole network (its weights as `net` holds them).
+pub fn network(net: &BevDetOcc) -> Result<Network> {
+    let sd = bdc_nn::state_dict::collect(net);
+    let sd = &sd;
+    let view_transformer = lower_view_transformer(sd, &net.img_view_transformer, &net.lss)?;
     Ok(Network {
         img_backbone: lower_resnet(sd, &net.img_backbone)?,
         img_neck: lower_img_neck(sd, &net.img_neck)?,

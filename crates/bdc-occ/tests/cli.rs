@@ -248,3 +248,34 @@ fn bench_checks_its_choices_and_names_the_cpu() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains(&format!("CPU: {cpu}")) && err.contains("kernels: "), "the header names the CPU and the kernels:\n{err}");
 }
+
+/// The detector through the command line: `train`, `eval --results` (the devkit's results
+/// file, never overwritten unasked), `load` of its checkpoint, `export` and `infer`; the options
+/// of the other task are refused by name.
+#[test]
+fn the_detector_commands_run_and_refuse_the_other_tasks_options() {
+    let world = tmp("det-world");
+    ok(&["synth", "--out", p(&world), "--scenes", "2", "--samples-per-scene", "2"]);
+    let config = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../configs/demo-bevdet-bdc-t.toml");
+    let run = tmp("det-run");
+    ok(&["train", "--config", p(&config), "--data", p(&world), "--out", p(&run), "--epochs", "1", "--batch", "2"]);
+    let results = tmp("det-results.json");
+    let out = ok(&["eval", "--run", p(&run), "--data", p(&world), "--results", p(&results)]);
+    assert!(out.contains("mAP") && out.contains("NDS"), "{out}");
+    assert!(results.is_file());
+    refused(&["eval", "--run", p(&run), "--data", p(&world), "--results", p(&results)], &["--results", "--overwrite"]);
+    refused(&["eval", "--run", p(&run), "--data", p(&world), "--save-predictions", p(&tmp("x"))], &["occupancy options", "--results"]);
+    let scored = ok(&["score", "--task", "det", "--data", p(&world), "--predictions", p(&results)]);
+    assert!(scored.contains("NDS"), "{scored}");
+    let ckpt = run.join("epoch_0001/checkpoint.safetensors");
+    let loaded = ok(&["load", "--config", p(&config), "--checkpoint", p(&ckpt)]);
+    assert!(loaded.contains("loaded"), "{loaded}");
+    let occ = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../configs/demo-bdc-t.toml");
+    refused(&["load", "--config", p(&occ), "--checkpoint", p(&ckpt)], &["loading", "into"]);
+    let model = tmp("det.bdc");
+    ok(&["export", "--run", p(&run), "--out", p(&model)]);
+    let inferred = ok(&["infer", "--model", p(&model), "--data", p(&world)]);
+    assert!(inferred.contains("NDS"), "{inferred}");
+    refused(&["demo", "--task", "segmentation", "--out", p(&tmp("d"))], &["--task", "occ", "det"]);
+    refused(&["demo", "--task", "det", "--stereo", "--out", p(&tmp("d2"))], &["--stereo"]);
+}

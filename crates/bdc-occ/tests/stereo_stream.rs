@@ -36,6 +36,7 @@ fn a_stream_step_equals_the_three_frame_forward() {
         label_dims: None,
         with_labels: false,
         depth_range: None,
+        boxes: None,
         seed: 0,
     };
     // Each sample's three frames, as the data pipeline prepares them.

@@ -780,7 +780,7 @@ fn cpu_replicas_train_what_one_net_trains_on_their_samples_together() {
     let loss = |m: &Tiny, x: Tensor<4>, up: Tensor<4>| {
         let b = x.dims()[0] as f64;
         let l = (m.1.forward(m.0.forward(x)) * up).sum() / b;
-        (StepLosses { loss: l.clone().into_scalar::<f32>() as f64, loss_occ: 0.0, loss_depth: None }, l)
+        (StepLosses { loss: l.clone().into_scalar::<f32>() as f64, loss_occ: 0.0, loss_depth: None, loss_det: None }, l)
     };
 
     /// Every float tensor's values in visit order (parameters, then the running statistics).

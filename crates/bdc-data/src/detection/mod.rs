@@ -2,8 +2,11 @@
 //! the ground truth from the nuScenes tables (`sample_annotation`), the devkit's filters, the
 //! results JSON, and the metric (`metric`). The reference is the nuScenes devkit's
 //! `nuscenes.eval.detection` (docs/bdc-det-spec.md §6); its names are kept.
+pub mod boxes;
+pub mod decode;
 pub mod metric;
 pub mod results;
+pub mod targets;
 
 use crate::error::{DataError, Result};
 use crate::nuscenes::{AnnotationTables, NuScenes};

@@ -523,6 +523,23 @@ impl ModelConfig {
                     ),
                 );
             }
+            // The targets must land on the head's cells: one cell = out_size_factor · voxel_size
+            // from the BEV grid's corner, or every box would be drawn somewhere else.
+            let tcell = [p.out_size_factor as f64 * p.voxel_size[0], p.out_size_factor as f64 * p.voxel_size[1]];
+            if (tcell[0] - g.x[2]).abs() > 1e-9
+                || (tcell[1] - g.y[2]).abs() > 1e-9
+                || (p.point_cloud_range[0] - g.x[0]).abs() > 1e-9
+                || (p.point_cloud_range[1] - g.y[0]).abs() > 1e-9
+                || !(p.point_cloud_range[3] > p.point_cloud_range[0] && p.point_cloud_range[4] > p.point_cloud_range[1])
+            {
+                return bad(
+                    "train_cfg.pts",
+                    format!(
+                        "targets on cells of {tcell:?} m from ({}, {}) (point_cloud_range {:?}), but the BEV grid has {} × {} m from ({}, {})",
+                        p.point_cloud_range[0], p.point_cloud_range[1], p.point_cloud_range, g.x[2], g.y[2], g.x[0], g.y[0]
+                    ),
+                );
+            }
             if p.code_weights.len() != 10 || p.code_weights.iter().any(|w| !w.is_finite() || *w < 0.0) {
                 return bad("train_cfg.pts.code_weights", format!("{:?}; expected ten finite weights ≥ 0", p.code_weights));
             }

@@ -657,3 +657,45 @@ pub fn occ_head(h: &OccHead, g: &mut Graph, x: &V) -> Result<V> {
     }
     Ok(g.reshape_named(super::OUTPUT, &r, &[b, dx, dy, h.dz, h.num_classes]))
 }
+
+/// The detection head's output names, in the authors' order (`CenterHead` / `SeparateHead`).
+pub const DET_OUTPUTS: [&str; 6] = ["reg", "height", "dim", "rot", "vel", "heatmap"];
+
+/// `CenterHead::forward` for BEVDet's one task: the six raw maps `(1, c, Dy, Dx)`, named
+/// [`DET_OUTPUTS`] (heatmap logits, log sizes, sin/cos of the yaw, as the training graph's).
+pub fn center_head(h: &bdc_nn::net::center_head::CenterHead, g: &mut Graph, x: &V) -> Result<Vec<V>> {
+    use bdc_nn::net::center_head::{HeadLayer, SharedConv};
+    let p = "pts_bbox_head";
+    let s = match &h.shared_conv {
+        SharedConv::Float(c) => {
+            let y = c.conv.emit(g, &format!("{p}.shared_conv.conv"), x)?;
+            let y = c.bn.emit(g, &format!("{p}.shared_conv.bn"), &y)?;
+            g.relu(&y)
+        }
+        SharedConv::Binary(b) => {
+            let y = b.shared_conv_0.emit(g, &format!("{p}.shared_conv.shared_conv_0"), x)?;
+            b.shared_conv_1.emit(g, &format!("{p}.shared_conv.shared_conv_1"), &y)?
+        }
+    };
+    let [task] = &h.task_heads[..] else { anyhow::bail!("{p}: {} tasks; the export writes BEVDet's one", h.task_heads.len()) };
+    let mut out = Vec::new();
+    for (name, layers) in task.named() {
+        let hp = format!("{p}.task_heads.0.{name}");
+        let mut y = s.clone();
+        for (i, l) in layers.iter().enumerate() {
+            let lp = format!("{hp}.{i}");
+            y = match l {
+                HeadLayer::Float(c) => {
+                    let z = c.conv.emit(g, &format!("{lp}.conv"), &y)?;
+                    let z = c.bn.emit(g, &format!("{lp}.bn"), &z)?;
+                    g.relu(&z)
+                }
+                HeadLayer::Unit(u) => u.emit(g, &lp, &y)?,
+                HeadLayer::Out(c) => c.emit(g, &lp, &y)?,
+            };
+        }
+        let shape = y.shape.clone();
+        out.push(g.reshape_named(name, &y, &shape));
+    }
+    Ok(out)
+}

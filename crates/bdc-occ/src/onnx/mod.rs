@@ -107,16 +107,43 @@ pub fn build_graph(net: &BevDetOcc, input_shape: &[usize], geometry: &CameraGeom
     let x = g.reshape(&input, &[n, c, h, w]);
     let feats = emit::img_backbone(&net.img_backbone, &mut g, &x)?;
     let neck = emit::img_neck(&net.img_neck, &mut g, &feats)?;
-    let bev = view_transform(net, &mut g, &neck, &lifted)?;
+    let bev = view_transform(&net.img_view_transformer, &mut g, &neck, &lifted)?;
     let logits = emit::bev_encoder_and_head(&net.img_bev_encoder_backbone, &net.img_bev_encoder_neck, &net.occ_head, &mut g, &bev)?;
     Ok((g, input, logits, lifted.point_index.len()))
 }
 
+/// The BEVDet detector as a graph for one calibration: the image encoder, the view transform
+/// and the BEV encoder as the occupancy networks write them, then the detection head's six
+/// maps ([`emit::DET_OUTPUTS`]); the boxes are decoded outside (`bdc_data::detection::decode`).
+pub fn build_det_graph(net: &bdc_nn::net::BevDet, input_shape: &[usize], geometry: &CameraGeometry) -> Result<(Graph, V, Vec<V>, usize)> {
+    let [b, n, c, h, w] = <[usize; 5]>::try_from(input_shape).map_err(|_| anyhow::anyhow!("input shape {input_shape:?}"))?;
+    if b != 1 {
+        bail!("the ONNX export is for batch 1 (its view transform holds one sample's calibration), got {b}");
+    }
+    if [h, w] != net.lss.input_size {
+        bail!("images are {h}×{w}, the config expects {:?}", net.lss.input_size);
+    }
+    let lifted = net.lss.lift(geometry)?;
+    let mut g = Graph::default();
+    let input = V { name: g.fresh(INPUT), shape: input_shape.to_vec() };
+    let x = g.reshape(&input, &[n, c, h, w]);
+    let feats = emit::img_backbone(&net.img_backbone, &mut g, &x)?;
+    let neck = emit::img_neck(&net.img_neck, &mut g, &feats)?;
+    let bev = view_transform(&net.img_view_transformer, &mut g, &neck, &lifted)?;
+    let stages = emit::bev_backbone(&net.img_bev_encoder_backbone, &mut g, &bev)?;
+    let (first, deepest) = match (stages.first(), stages.last()) {
+        (Some(f), Some(d)) => (f.clone(), d.clone()),
+        _ => bail!("the BEV backbone has no stages"),
+    };
+    let bev_neck = emit::bev_neck(&net.img_bev_encoder_neck, &mut g, &first, &deepest)?;
+    let maps = emit::center_head(&net.pts_bbox_head, &mut g, &bev_neck)?;
+    Ok((g, input, maps, lifted.point_index.len()))
+}
+
 /// `LssViewTransformer::forward` + `lss::pool` for a fixed calibration: the depth net, the
 /// depth softmax, and the lift-splat as constant gathers and an add-scatter into the cells.
-fn view_transform(net: &BevDetOcc, g: &mut Graph, feat: &V, lifted: &bdc_nn::net::lss::Lifted) -> Result<V> {
+fn view_transform(vt: &bdc_nn::net::lss::LssViewTransformer, g: &mut Graph, feat: &V, lifted: &bdc_nn::net::lss::Lifted) -> Result<V> {
     use emit::Emit;
-    let vt = &net.img_view_transformer;
     let x = vt.depth_net.emit(g, "img_view_transformer.depth_net", feat)?;
     Ok(splat(g, "img_view_transformer", &x, vt.depth_bins, vt.out_channels, vt.grid_size, lifted))
 }
@@ -158,12 +185,17 @@ fn entry(key: &str, value: String) -> pb::StringStringEntryProto {
 
 /// The model file: the graph, its input and output, and the metadata.
 pub fn model_proto(g: Graph, input: &V, logits: &V, metadata: Vec<(&str, String)>) -> pb::ModelProto {
+    model_proto_outputs(g, input, std::slice::from_ref(logits), metadata)
+}
+
+/// [`model_proto`] with several outputs (the detector's six maps).
+pub fn model_proto_outputs(g: Graph, input: &V, outputs: &[V], metadata: Vec<(&str, String)>) -> pb::ModelProto {
     let graph = pb::GraphProto {
         name: "bdc_occ".into(),
         node: g.nodes,
         initializer: g.initializers,
         input: vec![graph::value_info(&input.name, &input.shape)],
-        output: vec![graph::value_info(&logits.name, &logits.shape)],
+        output: outputs.iter().map(|o| graph::value_info(&o.name, &o.shape)).collect(),
     };
     pb::ModelProto {
         ir_version: IR_VERSION,
@@ -292,6 +324,9 @@ fn write_npy(path: &Path, shape: &[usize], values: &[f32]) -> Result<()> {
 
 /// `export --onnx`: writes `o.out` (and with `check`, the sample's input and our logits).
 pub fn export(src: &ModelSource, o: &OnnxOptions) -> Result<OnnxReport> {
+    if bdc_nn::net::NetConfig::from_file(&src.config)?.model.is_detector() {
+        return export_detector(src, o);
+    }
     // The weights are read once: the graph and the `--check` logits come from the same net.
     let (cfg, net) = load_net(src)?;
     let sample = find_sample(&cfg, &o.data, &o.split, o.sample.as_deref())?;
@@ -308,4 +343,67 @@ pub fn export(src: &ModelSource, o: &OnnxOptions) -> Result<OnnxReport> {
         write_npy(&dir.join(CHECK_LOGITS), &report.output_shape, &logits)?;
     }
     Ok(report)
+}
+
+/// `export --onnx` of a detector: the graph of [`build_det_graph`] for one sample's
+/// calibration; with `check`, the sample's input and the training graph's six maps
+/// (`<name>.npy`).
+fn export_detector(src: &ModelSource, o: &OnnxOptions) -> Result<OnnxReport> {
+    use bdc_nn::burn::tensor::{Device, Tensor, TensorData};
+    let (cfg, net) = crate::detect::load_detector_on(src, &Device::flex())?;
+    let sample = find_sample(&cfg, &o.data, &o.split, o.sample.as_deref())?;
+    let (g, input, maps, points) = build_det_graph(&net, &sample.input_shape, &sample.geometry)?;
+    let (nodes, binary_convs) = (g.nodes.len(), g.binary_convs.len());
+    let binary = serde_json::to_string(&g.binary_convs)?;
+    let config_text = std::fs::read_to_string(&src.config).with_context(|| format!("cannot read {}", src.config.display()))?;
+    let shapes: Vec<String> = maps.iter().map(|m| format!("{} {:?}", m.name, m.shape)).collect();
+    let metadata = vec![
+        ("bdc_occ.config", config_text),
+        ("bdc_occ.checkpoint", src.checkpoint.display().to_string()),
+        (
+            "bdc_occ.calibration",
+            format!(
+                "the view transform holds the calibration of sample {} ({}); other rigs or image augmentations need a new export",
+                sample.token, o.split
+            ),
+        ),
+        ("bdc_occ.binary_convolutions", binary),
+        ("bdc_occ.input", format!("{INPUT} {:?}: the normalised camera images (mmcv BGR mean/std), as `eval` feeds them", input.shape)),
+        (
+            "bdc_occ.output",
+            format!(
+                "{}: CenterPoint's raw maps (1, c, Dy, Dx): sub-cell offset, gravity-centre z, log sizes, (sin, cos) of the yaw, \
+                 velocity, class logits; decode with CenterPointBBoxCoder and BEVDet's scale-NMS (bdc_data::detection::decode)",
+                shapes.join(", ")
+            ),
+        ),
+        ("bdc_occ.model", cfg.name.clone()),
+    ];
+    let (input_shape, output_shape) = (input.shape.clone(), maps[5].shape.clone());
+    let bytes = prost::Message::encode_to_vec(&model_proto_outputs(g, &input, &maps, metadata));
+    if let Some(dir) = o.out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    }
+    crate::run_dir::replace_file(&o.out, &bytes)?;
+    if let Some(dir) = &o.check {
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+        write_npy(&dir.join(CHECK_INPUT), &sample.input_shape, &sample.images)?;
+        let x = Tensor::<5>::from_data(TensorData::new(sample.images.clone(), sample.input_shape.clone()), &Device::flex());
+        let t = net.forward(x, &sample.geometry)?.tasks.into_iter().next().ok_or_else(|| anyhow::anyhow!("the head has no task"))?;
+        for (name, m) in emit::DET_OUTPUTS.iter().zip([t.reg, t.height, t.dim, t.rot, t.vel, t.heatmap]) {
+            let shape = m.dims().to_vec();
+            let v = m.into_data().convert::<f32>().try_into_vec::<f32>().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+            write_npy(&dir.join(format!("{name}.npy")), &shape, &v)?;
+        }
+    }
+    Ok(OnnxReport {
+        bytes: bytes.len() as u64,
+        nodes,
+        binary_convs,
+        sample: sample.token.clone(),
+        points,
+        input_shape,
+        output_shape,
+        stereo: false,
+    })
 }

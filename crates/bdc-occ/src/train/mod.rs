@@ -7,26 +7,27 @@ use anyhow::{anyhow, bail, Context, Result};
 use bdc_data::loader::{Prefetcher, PrepareOptions, PreparedSample};
 use bdc_data::nuscenes::NuScenes;
 use bdc_data::synth::world::Rng;
-use bdc_nn::burn::module::{Module, Param};
+use bdc_nn::burn::module::Param;
 use bdc_nn::burn::optim::{AdamWConfig, GradientsParams};
 use bdc_nn::burn::tensor::{Device, Tensor};
-use bdc_nn::loss::{depth_loss, depth_loss_over, occupancy_loss, occupancy_loss_over};
-use bdc_nn::net::{NetConfig, OccNet};
+use bdc_nn::net::{BevDet, NetConfig, OccNet};
 use bdc_nn::state_dict::{self, LoadMode, StateDict};
 use std::io::Write;
 use std::path::Path;
 use std::sync::Arc;
 
-use crate::inputs::{batch_depth_targets, batch_inputs, batch_labels, depth_weight, prepare_options, sample_infos, voxel_weight};
+use crate::inputs::{depth_weight, prepare_options, sample_infos};
 use crate::outputs::{same, within};
 use crate::run_dir::{self, Existing, RunDir};
 use bdc_nn::burn::module::ModuleMapper;
 use bdc_nn::burn::optim::ModuleOptimizer;
 use bdc_nn::burn::tensor::distributed::{DistributedConfig, DistributedContext, ReduceOperation};
 
+mod nets;
 mod options;
 mod replicas;
 mod schedule;
+use nets::{DetLossSettings, TrainNet};
 pub use options::*;
 pub use replicas::*;
 pub use schedule::*;
@@ -37,6 +38,8 @@ struct StepRecord {
     /// The two terms of the 4D model's loss (occupancy CE, SID depth BCE).
     loss_occ: f64,
     loss_depth: Option<f64>,
+    /// The detector's heatmap and box losses.
+    loss_det: Option<[f64; 2]>,
     lr: f64,
     grad_norm: f64,
     samples_per_s: f64,
@@ -51,6 +54,8 @@ struct EpochPlan {
     depth_weight: Option<f64>,
     /// The head's `class_balance` or `class_weights` weights, `None` when off.
     class_weights: Option<Vec<f32>>,
+    /// A detector's loss settings (`None` for the occupancy networks).
+    det: Option<DetLossSettings>,
     /// The whole run's iterations (`--epochs` × per epoch), the cosine schedule's length.
     total_iterations: usize,
     order: Vec<usize>,
@@ -78,80 +83,6 @@ fn shard(plan: &EpochPlan, rank: usize, world: usize, batch: usize) -> Vec<usize
     plan.order.iter().copied().skip(rank).step_by(world).take(plan.iterations * batch).collect()
 }
 
-/// Forward and masked loss of `batch` on `net`: the values, and the loss tensor to
-/// differentiate.
-/// The forward and loss of one replica's samples. `share`: the divisors of a data-parallel
-/// step and this replica's rank in it (`None`: the batch is the whole step).
-fn replica_loss(
-    net: &OccNet,
-    batch: &[PreparedSample],
-    device: &Device,
-    plan: &EpochPlan,
-    share: Option<(&StepShare, usize)>,
-) -> Result<(StepLosses, Tensor<1>)> {
-    let (x, geo) = batch_inputs(batch, device);
-    let (labels, mask) = batch_labels(batch, plan.class_weights.as_deref(), device)?;
-    let out = net.forward(x, &geo)?;
-    let occ = match share {
-        Some((s, _)) => occupancy_loss_over(out.logits, labels, mask, s.occupancy),
-        None => occupancy_loss(out.logits, labels, mask),
-    };
-    let loss_occ = occ.clone().into_scalar::<f32>() as f64;
-    // The 4D model adds the SID depth loss of its key frame (`loss_depth_weight`); a
-    // single-frame config may ask for the same on its linear bins.
-    let (loss, loss_depth) = match (out.depth, plan.depth_weight) {
-        (Some(depth), Some(weight)) => {
-            let d = match share {
-                // The targets `StepShare` counted the foreground of.
-                Some((s, rank)) => {
-                    let targets = s.depth_targets[rank].as_ref().ok_or_else(|| anyhow!("replica {rank} has no depth targets"))?;
-                    depth_loss_over(depth, targets, weight, s.depth)
-                }
-                None => depth_loss(depth, &batch_depth_targets(batch, net.lss())?, weight),
-            };
-            let v = d.clone().into_scalar::<f32>() as f64;
-            (occ + d, Some(v))
-        }
-        _ => (occ, None),
-    };
-    let value = loss.clone().into_scalar::<f32>() as f64;
-    Ok((StepLosses { loss: value, loss_occ, loss_depth }, loss))
-}
-
-/// What each CPU replica divides its part of the step's loss sums by: the whole step's
-/// `avg_factor`s (Σ of the occupancy weights over the visible voxels; `max(1, n)` of the depth
-/// loss's foreground patches) over the number of replicas. The mean of the replicas' losses,
-/// and so of their gradients, is then one net's on all the step's samples: `cpu:2 --batch 1`
-/// trains as `--batch 2`. (The authors' multi-GPU runs normalise on each GPU over its own
-/// samples, as `--devices cuda:0,cuda:1` does; CPU replicas are a way to run one batch faster.)
-struct StepShare {
-    occupancy: f64,
-    depth: f64,
-    /// Each replica's depth targets, made once here for both the count and the loss (`None`
-    /// without a depth loss).
-    depth_targets: Vec<Option<bdc_nn::loss::DepthTargets>>,
-}
-
-impl StepShare {
-    fn of(chunks: &[&[PreparedSample]], plan: &EpochPlan, lss: &bdc_nn::net::lss::LssConfig) -> Result<Self> {
-        let replicas = chunks.len() as f64;
-        let mut weight = 0f64;
-        let mut foreground = 0usize;
-        let mut depth_targets = Vec::with_capacity(chunks.len());
-        for chunk in chunks {
-            for s in chunk.iter() {
-                let l = s.labels.as_ref().ok_or_else(|| anyhow!("sample {} has no labels", s.token))?;
-                weight +=
-                    l.semantics.iter().zip(&l.mask_camera).map(|(&c, &m)| voxel_weight(plan.class_weights.as_deref(), c, m)).sum::<f64>();
-            }
-            let targets = plan.depth_weight.map(|_| batch_depth_targets(chunk, lss)).transpose()?;
-            foreground += targets.as_ref().map_or(0, |t| t.foreground());
-            depth_targets.push(targets);
-        }
-        Ok(Self { occupancy: (weight + f32::EPSILON as f64) / replicas, depth: foreground.max(1) as f64 / replicas, depth_targets })
-    }
-}
-
 fn check_finite(step: &StepLosses, plan: &EpochPlan, iteration: usize, rank: usize, opts: &TrainOptions) -> Result<()> {
     if !step.loss.is_finite() {
         bail!(
@@ -168,8 +99,8 @@ fn check_finite(step: &StepLosses, plan: &EpochPlan, iteration: usize, rank: usi
 /// Runs one replica through one epoch: forward, masked loss, backward (all-reducing the
 /// gradients when there are several replicas), global-norm clipping, AdamW.
 #[allow(clippy::too_many_arguments)]
-fn run_epoch(
-    mut net: OccNet,
+fn run_epoch<N: TrainNet>(
+    mut net: N,
     optim: &mut ModuleOptimizer,
     device: &Device,
     infos: &Arc<Vec<bdc_data::nuscenes::SampleInfo>>,
@@ -177,9 +108,9 @@ fn run_epoch(
     opts: &TrainOptions,
     plan: &EpochPlan,
     (rank, world): (usize, usize),
-    cpu: &mut CpuReplicas<OccNet>,
-    on_step: &mut dyn FnMut(&OccNet, StepRecord) -> Result<()>,
-) -> Result<OccNet> {
+    cpu: &mut CpuReplicas<N>,
+    on_step: &mut dyn FnMut(&N, StepRecord) -> Result<()>,
+) -> Result<N> {
     // With CPU replicas this rank takes `batch` samples for each of them per step.
     let per_step = opts.batch * cpu.count();
     let mut stream = Prefetcher::new(infos.clone(), shard(plan, rank, world, per_step), popts.clone(), opts.workers, 2 * per_step);
@@ -197,7 +128,7 @@ fn run_epoch(
         let t0 = std::time::Instant::now();
         let iteration = plan.start_iteration + i;
         let (step, mut grads) = if cpu.is_empty() {
-            let (step, loss) = replica_loss(&net, &batch, device, plan, None)?;
+            let (step, loss) = net.replica_loss(&batch, device, plan, None)?;
             check_finite(&step, plan, iteration, rank, opts)?;
             (step, GradientsParams::from_grads(loss.backward(), &net))
         } else {
@@ -205,17 +136,17 @@ fn run_epoch(
             if chunks.len() < cpu.count() {
                 bail!("a data-parallel step got {} samples for {} CPU replicas of --batch {}", batch.len(), cpu.count(), opts.batch);
             }
-            let share = StepShare::of(&chunks, plan, net.lss())?;
-            let (step, grads) = cpu.step(&net, |replica, r| replica_loss(replica, chunks[r], device, plan, Some((&share, r))))?;
+            let share = net.share(&chunks, plan)?;
+            let (step, grads) = cpu.step(&net, |replica, r| replica.replica_loss(chunks[r], device, plan, Some((&share, r))))?;
             check_finite(&step, plan, iteration, rank, opts)?;
             (step, grads)
         };
-        let StepLosses { loss: value, loss_occ, loss_depth } = step;
+        let StepLosses { loss: value, loss_occ, loss_depth, loss_det } = step;
         let grad_norm = clip_global_norm(&net, &mut grads, opts.clip_norm);
         let lr = scheduled_learning_rate(opts.lr_schedule, opts.lr, iteration, plan.total_iterations, opts.warmup_iters, opts.warmup_ratio);
         net = optim.step(lr, net, grads);
         let samples_per_s = (batch.len() * world) as f64 / t0.elapsed().as_secs_f64();
-        on_step(&net, StepRecord { loss: value, loss_occ, loss_depth, lr, grad_norm, samples_per_s })?;
+        on_step(&net, StepRecord { loss: value, loss_occ, loss_depth, loss_det, lr, grad_norm, samples_per_s })?;
     }
     Ok(net)
 }
@@ -234,6 +165,16 @@ fn load_optimizer(optim: ModuleOptimizer, path: &Path) -> Result<ModuleOptimizer
 /// the backward pass, every replica then clips and steps on the same gradients, and device 0
 /// keeps the EMA, the log and the checkpoints.
 pub fn train(opts: &TrainOptions) -> Result<Vec<f64>> {
+    // The network kind from the config the run will use (the given one, else the run's own);
+    // an unreadable config is reported by the occupancy path's own checks.
+    let config = opts.config.clone().unwrap_or_else(|| opts.out.join(run_dir::CONFIG));
+    match NetConfig::from_file(&config) {
+        Ok(cfg) if cfg.model.is_detector() => train_net::<BevDet>(opts),
+        _ => train_net::<OccNet>(opts),
+    }
+}
+
+fn train_net<N: TrainNet>(opts: &TrainOptions) -> Result<Vec<f64>> {
     let run = RunDir::new(&opts.out);
     let existing = run.inspect()?;
     let own_config = opts.out.join(run_dir::CONFIG);
@@ -300,7 +241,8 @@ pub fn train(opts: &TrainOptions) -> Result<Vec<f64>> {
     if tokens.is_empty() {
         bail!("{}: the train split is empty", opts.data.display());
     }
-    let infos = Arc::new(sample_infos(&ns, &tokens, &cfg)?);
+    let infos = Arc::new(sample_infos(&ns, &tokens, &cfg, true)?);
+    let det = DetLossSettings::of(&cfg.model)?;
     let popts = prepare_options(&cfg, true, true, opts.seed);
     // The data is checked before the run folder is written.
     // One replica keeps its last partial batch; several drop it, so that every replica
@@ -358,9 +300,12 @@ pub fn train(opts: &TrainOptions) -> Result<Vec<f64>> {
     device.seed(opts.seed);
     // Ids from key paths: the optimizer state saved with a checkpoint must find its
     // parameters again when a later process resumes the run.
-    let mut net = state_dict::with_path_ids(OccNet::new(&cfg.model, &device)?);
+    let mut net = state_dict::with_path_ids(N::build(&cfg.model, &device)?);
     let depth_weight = depth_weight(&cfg);
-    let class_weights = cfg.model.occ_head()?.loss_class_weights();
+    let class_weights = match &cfg.model.occ_head {
+        Some(h) => h.loss_class_weights(),
+        None => None,
+    };
     let mut optim = new_optimizer(opts);
     let mut state = RunState {
         epoch: 0,
@@ -444,7 +389,9 @@ pub fn train(opts: &TrainOptions) -> Result<Vec<f64>> {
     if world > 1 {
         net = net.map(&mut MarkDistributed);
     }
-    let mut cpu = CpuReplicas::new(&cfg.model, &device, per_device)?;
+    // `count − 1` fresh networks with the trained net's parameter ids (key paths).
+    let extra = (1..per_device).map(|_| Ok(state_dict::with_path_ids(N::build(&cfg.model, &device)?))).collect::<Result<Vec<N>>>()?;
+    let mut cpu = CpuReplicas::from_replicas(extra);
 
     let mut metrics = std::fs::OpenOptions::new()
         .create(true)
@@ -464,6 +411,7 @@ pub fn train(opts: &TrainOptions) -> Result<Vec<f64>> {
             epoch,
             depth_weight,
             class_weights: class_weights.clone(),
+            det: det.clone(),
             total_iterations,
             order,
             iterations,
@@ -491,8 +439,13 @@ pub fn train(opts: &TrainOptions) -> Result<Vec<f64>> {
             ema_update(&mut ema, &state_dict::collect(net), ema_decay(state.ema_init_updates + state.ema_updates));
             losses.push(r.loss);
             let mut line = serde_json::json!({"epoch": epoch + 1, "iter": state.iteration, "loss": r.loss, "lr": r.lr, "grad_norm": r.grad_norm, "samples_per_s": r.samples_per_s, "total_batch": state.total_batch, "devices": state.devices, "iterations_per_epoch": state.iterations_per_epoch});
-            if let Some(d) = r.loss_depth {
+            if let Some([heatmap, bbox]) = r.loss_det {
+                line["loss_heatmap"] = serde_json::json!(heatmap);
+                line["loss_bbox"] = serde_json::json!(bbox);
+            } else if r.loss_depth.is_some() {
                 line["loss_occ"] = serde_json::json!(r.loss_occ);
+            }
+            if let Some(d) = r.loss_depth {
                 line["loss_depth"] = serde_json::json!(d);
             }
             // One write per line, so that a kill tears at most the last line (dropped on

@@ -3,9 +3,7 @@
 use anyhow::{anyhow, Result};
 use bdc_nn::burn::module::{Module, ModuleVisitor, Param, ParamId};
 use bdc_nn::burn::optim::GradientsParams;
-use bdc_nn::burn::tensor::{Device, Tensor};
-use bdc_nn::net::OccNet;
-use bdc_nn::state_dict::{self};
+use bdc_nn::burn::tensor::Tensor;
 
 use bdc_nn::burn::module::ModuleMapper;
 use bdc_nn::layers::sync_batch_norm::{in_sync_group, SyncGroup};
@@ -16,6 +14,8 @@ pub struct StepLosses {
     pub loss: f64,
     pub loss_occ: f64,
     pub loss_depth: Option<f64>,
+    /// The detector's heatmap and box losses.
+    pub loss_det: Option<[f64; 2]>,
 }
 
 /// The extra replicas of `--devices cpu:N` (N − 1 of them; the trained net is replica 0).
@@ -31,14 +31,6 @@ pub struct StepLosses {
 /// the step averages the gradients, in replica order, so that the run stays deterministic.
 pub struct CpuReplicas<M> {
     extra: Vec<M>,
-}
-
-impl CpuReplicas<OccNet> {
-    /// `count − 1` fresh networks of `cfg` with the trained net's parameter ids (key paths).
-    pub fn new(cfg: &bdc_nn::net::config::ModelConfig, device: &Device, count: usize) -> Result<Self> {
-        let extra = (1..count).map(|_| Ok(state_dict::with_path_ids(OccNet::new(cfg, device)?))).collect::<Result<Vec<_>>>()?;
-        Ok(Self { extra })
-    }
 }
 
 impl<M: Module + Sync> CpuReplicas<M> {
@@ -106,6 +98,11 @@ impl<M: Module + Sync> CpuReplicas<M> {
             loss: steps.iter().map(|s| s.loss).sum::<f64>() / n,
             loss_occ: steps.iter().map(|s| s.loss_occ).sum::<f64>() / n,
             loss_depth: steps.iter().map(|s| s.loss_depth).sum::<Option<f64>>().map(|d| d / n),
+            loss_det: steps
+                .iter()
+                .map(|s| s.loss_det)
+                .collect::<Option<Vec<[f64; 2]>>>()
+                .map(|v| [v.iter().map(|d| d[0]).sum::<f64>() / n, v.iter().map(|d| d[1]).sum::<f64>() / n]),
         };
         Ok((mean, mean_gradients(net, grads)))
     }
