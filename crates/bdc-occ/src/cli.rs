@@ -792,8 +792,10 @@ impl ExportArgs {
         let inputs = [src.config.as_path(), src.checkpoint.as_path(), data.as_path()];
         let out = self.out.unwrap_or_else(|| PathBuf::from("model.onnx"));
         check_file("--out", &out, self.overwrite, &inputs)?;
+        let detector = bdc_nn::net::NetConfig::from_file(&src.config)?.model.is_detector();
+        let check_files = crate::onnx::check_files(detector);
         if let Some(dir) = &self.check {
-            for name in [crate::onnx::CHECK_INPUT, crate::onnx::CHECK_LOGITS] {
+            for name in &check_files {
                 check_file("--check", &dir.join(name), self.overwrite, &inputs)?;
             }
         }
@@ -808,7 +810,7 @@ impl ExportArgs {
             r.binary_convs,
             crate::onnx::INPUT,
             r.input_shape,
-            crate::onnx::OUTPUT,
+            if detector { "reg, height, dim, rot, vel, heatmap" } else { crate::onnx::OUTPUT },
             r.output_shape
         );
         let holds = if r.stereo {
@@ -819,9 +821,9 @@ impl ExportArgs {
         crate::say!("{holds} of sample {} ({} frustum points in the grid)", r.sample, r.points);
         if let Some(dir) = &self.check {
             crate::say!(
-                "wrote {} and {} in {}: feed the first to any runtime and compare with the second",
-                crate::onnx::CHECK_INPUT,
-                crate::onnx::CHECK_LOGITS,
+                "wrote {} and {} in {}: feed the first to any runtime and compare with the rest",
+                check_files[0],
+                check_files[1..].join(", "),
                 dir.display()
             );
         }
@@ -940,6 +942,11 @@ impl CheckEngineArgs {
     pub fn run(self) -> Result<()> {
         set_precision(&self.precision)?;
         let src = self.model.source(true)?;
+        if self.stages.is_some() && bdc_nn::net::NetConfig::from_file(&src.config)?.model.is_detector() {
+            bail!(
+                "--stages compares the occupancy networks stage by stage; for a detector, check-engine compares its head's maps and boxes"
+            );
+        }
         if let Some(samples) = self.stages {
             let isa = bdc_engine::Isa::best();
             let table = crate::stages::stages(&src, &self.data, &self.split, samples.max(1), isa)?;

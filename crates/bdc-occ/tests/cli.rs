@@ -276,6 +276,15 @@ fn the_detector_commands_run_and_refuse_the_other_tasks_options() {
     ok(&["export", "--run", p(&run), "--out", p(&model)]);
     let inferred = ok(&["infer", "--model", p(&model), "--data", p(&world)]);
     assert!(inferred.contains("NDS"), "{inferred}");
+    // ONNX: the six maps as outputs; `--check` writes them beside the input, never over old ones.
+    let (onnx, check) = (tmp("det.onnx"), tmp("det-check"));
+    let exported = ok(&["export", "--run", p(&run), "--onnx", "--data", p(&world), "--out", p(&onnx), "--check", p(&check)]);
+    assert!(exported.contains("heatmap") && check.join("heatmap.npy").is_file() && check.join("input.npy").is_file(), "{exported}");
+    refused(
+        &["export", "--run", p(&run), "--onnx", "--data", p(&world), "--out", p(&tmp("det2.onnx")), "--check", p(&check)],
+        &["--check"],
+    );
+    refused(&["check-engine", "--run", p(&run), "--data", p(&world), "--stages", "1"], &["--stages", "detector"]);
     refused(&["demo", "--task", "segmentation", "--out", p(&tmp("d"))], &["--task", "occ", "det"]);
     refused(&["demo", "--task", "det", "--stereo", "--out", p(&tmp("d2"))], &["--stereo"]);
 }

@@ -5,7 +5,7 @@
 //! `BEVDet` names them, `pts_bbox_head.*` for the head.
 use super::bev_backbone::BevBackbone;
 use super::bev_neck::BevNeck;
-use super::bevdet_occ::{bev_encoder_parts, image_encoder, ImgNeck};
+use super::bevdet_occ::{bev_encoder_parts, check_images, image_encoder, ImgNeck};
 use super::center_head::{CenterHead, TaskOutput};
 use super::config::ModelConfig;
 use super::lss::{CameraGeometry, LssConfig, LssViewTransformer};
@@ -59,13 +59,7 @@ impl BevDet {
 
     /// `imgs`: `(B, N, 3, H, W)`, normalised, BGR (spec §3.2).
     pub fn forward(&self, imgs: Tensor<5>, geometry: &CameraGeometry) -> Result<DetOutput> {
-        let [b, n, c, h, w] = imgs.dims();
-        if [h, w] != self.lss.input_size {
-            return Err(NnError::Config(format!("images are {h}×{w}, the config expects {:?}", self.lss.input_size)));
-        }
-        if geometry.sensor2egos.len() != b || geometry.sensor2egos.iter().any(|r| r.len() != n) {
-            return Err(NnError::Config(format!("camera geometry does not match the {b}×{n} images")));
-        }
+        let [b, n, c, h, w] = check_images(imgs.dims(), &self.lss, geometry)?;
         let lifted = self.lss.lift(geometry)?;
         let feats = self.img_backbone.forward(imgs.reshape([b * n, c, h, w]));
         let neck = self.img_neck.forward(feats);

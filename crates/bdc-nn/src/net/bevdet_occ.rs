@@ -69,6 +69,19 @@ pub(crate) fn bev_encoder_parts(cfg: &ModelConfig, device: &Device) -> Result<(B
     ))
 }
 
+/// The images `(B, N, 3, H, W)` of a single-frame network's forward against its input size and
+/// the batch's calibration (every single-frame network checks the same); their dims.
+pub(crate) fn check_images(dims: [usize; 5], lss: &LssConfig, geometry: &CameraGeometry) -> Result<[usize; 5]> {
+    let [b, n, _, h, w] = dims;
+    if [h, w] != lss.input_size {
+        return Err(NnError::Config(format!("images are {h}×{w}, the config expects {:?}", lss.input_size)));
+    }
+    if geometry.sensor2egos.len() != b || geometry.sensor2egos.iter().any(|r| r.len() != n) {
+        return Err(NnError::Config(format!("camera geometry does not match the {b}×{n} images")));
+    }
+    Ok(dims)
+}
+
 #[derive(Module, Debug)]
 pub struct BevDetOcc {
     pub img_backbone: ImgBackbone,
@@ -125,13 +138,7 @@ impl BevDetOcc {
 
     /// `imgs`: `(B, N, 3, H, W)`, normalised, BGR (spec §3.2).
     pub fn forward(&self, imgs: Tensor<5>, geometry: &CameraGeometry) -> Result<NetOutput> {
-        let [b, n, c, h, w] = imgs.dims();
-        if [h, w] != self.lss.input_size {
-            return Err(NnError::Config(format!("images are {h}×{w}, the config expects {:?}", self.lss.input_size)));
-        }
-        if geometry.sensor2egos.len() != b || geometry.sensor2egos.iter().any(|r| r.len() != n) {
-            return Err(NnError::Config(format!("camera geometry does not match the {b}×{n} images")));
-        }
+        let [b, n, c, h, w] = check_images(imgs.dims(), &self.lss, geometry)?;
         let lifted = self.lss.lift(geometry)?;
         let img_backbone = self.img_backbone.forward(imgs.reshape([b * n, c, h, w]));
         let neck = self.img_neck.forward(img_backbone.clone());

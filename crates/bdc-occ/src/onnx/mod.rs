@@ -39,6 +39,18 @@ pub const OUTPUT: &str = "logits";
 pub const CHECK_INPUT: &str = "input.npy";
 pub const CHECK_LOGITS: &str = "logits.npy";
 
+/// The files `--check` writes: the input, then the training graph's outputs (the logits, or a
+/// detector's six maps).
+pub fn check_files(detector: bool) -> Vec<String> {
+    let mut v = vec![CHECK_INPUT.to_string()];
+    if detector {
+        v.extend(emit::DET_OUTPUTS.iter().map(|n| format!("{n}.npy")));
+    } else {
+        v.push(CHECK_LOGITS.to_string());
+    }
+    v
+}
+
 pub struct OnnxOptions {
     pub data: PathBuf,
     pub split: String,
@@ -92,44 +104,47 @@ pub fn find_sample(cfg: &bdc_nn::net::NetConfig, data: &Path, split: &str, sampl
     bail!("--sample {}: not among the {seen} samples of the {split} split of {}", sample.unwrap_or("?"), data.display())
 }
 
-/// The single-frame network as a graph for one calibration.
-pub fn build_graph(net: &BevDetOcc, input_shape: &[usize], geometry: &CameraGeometry) -> Result<(Graph, V, V, usize)> {
+/// The part every single-frame graph shares: the input, the image backbone and neck, and the
+/// view transform for one calibration; `(graph, input, BEV, frustum points in the grid)`.
+fn image_to_bev(
+    backbone: &bdc_nn::net::resnet::ImgBackbone,
+    neck: &bdc_nn::net::bevdet_occ::ImgNeck,
+    vt: &bdc_nn::net::lss::LssViewTransformer,
+    lss: &bdc_nn::net::lss::LssConfig,
+    input_shape: &[usize],
+    geometry: &CameraGeometry,
+) -> Result<(Graph, V, V, usize)> {
     let [b, n, c, h, w] = <[usize; 5]>::try_from(input_shape).map_err(|_| anyhow::anyhow!("input shape {input_shape:?}"))?;
     if b != 1 {
         bail!("the ONNX export is for batch 1 (its view transform holds one sample's calibration), got {b}");
     }
-    if [h, w] != net.lss.input_size {
-        bail!("images are {h}×{w}, the config expects {:?}", net.lss.input_size);
+    if [h, w] != lss.input_size {
+        bail!("images are {h}×{w}, the config expects {:?}", lss.input_size);
     }
-    let lifted = net.lss.lift(geometry)?;
+    let lifted = lss.lift(geometry)?;
     let mut g = Graph::default();
     let input = V { name: g.fresh(INPUT), shape: input_shape.to_vec() };
     let x = g.reshape(&input, &[n, c, h, w]);
-    let feats = emit::img_backbone(&net.img_backbone, &mut g, &x)?;
-    let neck = emit::img_neck(&net.img_neck, &mut g, &feats)?;
-    let bev = view_transform(&net.img_view_transformer, &mut g, &neck, &lifted)?;
+    let feats = emit::img_backbone(backbone, &mut g, &x)?;
+    let neck = emit::img_neck(neck, &mut g, &feats)?;
+    let bev = view_transform(vt, &mut g, &neck, &lifted)?;
+    Ok((g, input, bev, lifted.point_index.len()))
+}
+
+/// The single-frame network as a graph for one calibration.
+pub fn build_graph(net: &BevDetOcc, input_shape: &[usize], geometry: &CameraGeometry) -> Result<(Graph, V, V, usize)> {
+    let (mut g, input, bev, points) =
+        image_to_bev(&net.img_backbone, &net.img_neck, &net.img_view_transformer, &net.lss, input_shape, geometry)?;
     let logits = emit::bev_encoder_and_head(&net.img_bev_encoder_backbone, &net.img_bev_encoder_neck, &net.occ_head, &mut g, &bev)?;
-    Ok((g, input, logits, lifted.point_index.len()))
+    Ok((g, input, logits, points))
 }
 
 /// The BEVDet detector as a graph for one calibration: the image encoder, the view transform
 /// and the BEV encoder as the occupancy networks write them, then the detection head's six
 /// maps ([`emit::DET_OUTPUTS`]); the boxes are decoded outside (`bdc_data::detection::decode`).
 pub fn build_det_graph(net: &bdc_nn::net::BevDet, input_shape: &[usize], geometry: &CameraGeometry) -> Result<(Graph, V, Vec<V>, usize)> {
-    let [b, n, c, h, w] = <[usize; 5]>::try_from(input_shape).map_err(|_| anyhow::anyhow!("input shape {input_shape:?}"))?;
-    if b != 1 {
-        bail!("the ONNX export is for batch 1 (its view transform holds one sample's calibration), got {b}");
-    }
-    if [h, w] != net.lss.input_size {
-        bail!("images are {h}×{w}, the config expects {:?}", net.lss.input_size);
-    }
-    let lifted = net.lss.lift(geometry)?;
-    let mut g = Graph::default();
-    let input = V { name: g.fresh(INPUT), shape: input_shape.to_vec() };
-    let x = g.reshape(&input, &[n, c, h, w]);
-    let feats = emit::img_backbone(&net.img_backbone, &mut g, &x)?;
-    let neck = emit::img_neck(&net.img_neck, &mut g, &feats)?;
-    let bev = view_transform(&net.img_view_transformer, &mut g, &neck, &lifted)?;
+    let (mut g, input, bev, points) =
+        image_to_bev(&net.img_backbone, &net.img_neck, &net.img_view_transformer, &net.lss, input_shape, geometry)?;
     let stages = emit::bev_backbone(&net.img_bev_encoder_backbone, &mut g, &bev)?;
     let (first, deepest) = match (stages.first(), stages.last()) {
         (Some(f), Some(d)) => (f.clone(), d.clone()),
@@ -137,7 +152,7 @@ pub fn build_det_graph(net: &bdc_nn::net::BevDet, input_shape: &[usize], geometr
     };
     let bev_neck = emit::bev_neck(&net.img_bev_encoder_neck, &mut g, &first, &deepest)?;
     let maps = emit::center_head(&net.pts_bbox_head, &mut g, &bev_neck)?;
-    Ok((g, input, maps, lifted.point_index.len()))
+    Ok((g, input, maps, points))
 }
 
 /// `LssViewTransformer::forward` + `lss::pool` for a fixed calibration: the depth net, the
