@@ -2,6 +2,8 @@
 //! world's boxes (the loss goes down, a resumed run equals an uninterrupted one, CPU replicas
 //! take one batch's step), and `eval` writes a results file that covers the split and scores
 //! as `score --task det` scores it.
+#[path = "../../../test-support/float_twin.rs"]
+mod float_twin;
 #[path = "../../../test-support/scratch.rs"]
 mod scratch;
 use bdc_data::synth::{synthesize, Preset, SynthOptions};
@@ -174,17 +176,7 @@ fn two_cpu_replicas_take_the_detector_step_of_a_batch_of_two() {
     let _turn = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let (a, b, config) = (scratch("det-batch-of-two"), scratch("det-two-replicas"), scratch("float-det.toml"));
     let demo = std::fs::read_to_string(self::config()).unwrap();
-    let float = demo
-        .replace("\"Binary_CustomFPN_BDC\"", "\"CustomFPN\"")
-        .replace("\"BinaryResNetBDCDown\"", "\"CustomResNet\"")
-        .replace("\"Binary_FPN_LSS_BDC_Up\"", "\"FPN_LSS\"")
-        .replace("\"BEV_CenterHeadBDC\"", "\"CenterHead\"")
-        .lines()
-        .filter(|l| !l.starts_with("with_bn"))
-        .collect::<Vec<_>>()
-        .join("\n");
-    assert_ne!(float, demo);
-    std::fs::write(&config, float).unwrap();
+    std::fs::write(&config, float_twin::float_twin(&demo, ("BEV_CenterHeadBDC", "CenterHead"))).unwrap();
     let run = |out: &Path, batch: usize, devices: &str| {
         let mut o = options(out);
         o.config = Some(config.to_path_buf());

@@ -2,6 +2,8 @@
 //! failure at every step of an epoch's commit), the run folder is never overwritten unasked,
 //! the metric of `eval` is the Occ3D metric on the saved predictions, and a corrupt checkpoint
 //! is refused.
+#[path = "../../../test-support/float_twin.rs"]
+mod float_twin;
 #[path = "../../../test-support/scratch.rs"]
 mod scratch;
 use bdc_data::synth::{synthesize, Preset, SynthOptions};
@@ -887,17 +889,7 @@ fn two_cpu_replicas_of_one_take_the_step_of_one_batch_of_two() {
     let _turn = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let (a, b, config) = (tmp("one-batch-of-two"), tmp("two-replicas-of-one"), tmp("float-demo.toml"));
     let demo = std::fs::read_to_string(PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../configs/demo-bdc-t.toml")).unwrap();
-    let float = demo
-        .replace("\"Binary_CustomFPN_BDC\"", "\"CustomFPN\"")
-        .replace("\"BinaryResNetBDCDown\"", "\"CustomResNet\"")
-        .replace("\"Binary_FPN_LSS_BDC_Up\"", "\"FPN_LSS\"")
-        .replace("\"BEVOCCHead2DBDC\"", "\"BEVOCCHead2D\"")
-        .lines()
-        .filter(|l| !l.starts_with("with_bn"))
-        .collect::<Vec<_>>()
-        .join("\n");
-    assert_ne!(float, demo);
-    std::fs::write(&config, float).unwrap();
+    std::fs::write(&config, float_twin::float_twin(&demo, ("BEVOCCHead2DBDC", "BEVOCCHead2D"))).unwrap();
     let run = |out: &Path, batch: usize, devices: &str| {
         let mut o = options(out);
         o.config = Some(config.to_path_buf());
