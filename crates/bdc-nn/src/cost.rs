@@ -719,30 +719,49 @@ struct Encoder<'a> {
     bev_neck: &'a BevNeck,
 }
 
+/// The image backbone, image neck and view transformer of a single-frame network: one entry
+/// per part; the BEV feature's shape `(1, Dz·C, Dy, Dx)`.
+fn image_to_bev_cost(
+    img_backbone: &crate::net::resnet::ImgBackbone,
+    img_neck: &ImgNeck,
+    view_transformer: &LssViewTransformer,
+    [h, w]: [usize; 2],
+    cameras: usize,
+    parts: &mut Vec<(String, Counts)>,
+) -> Shape {
+    let mut part = |name: &str, f: &mut dyn FnMut(&mut Counter)| {
+        let mut c = Counter::default();
+        f(&mut c);
+        parts.push((name.to_string(), c.counts));
+    };
+    let mut feats = Vec::new();
+    part("image backbone", &mut |c| {
+        feats = match img_backbone {
+            crate::net::resnet::ImgBackbone::Float(r) => r.cost([cameras, 3, h, w], c),
+            crate::net::resnet::ImgBackbone::Binary(r) => r.cost([cameras, 3, h, w], c),
+        }
+    });
+    let mut neck = [0; 4];
+    part("image neck", &mut |c| {
+        neck = match img_neck {
+            ImgNeck::Float(n) => n.cost(&feats, c),
+            ImgNeck::Binary(n) => n.cost(&feats, c),
+        }
+    });
+    let mut bev = [0; 4];
+    part("view transformer", &mut |c| bev = view_transformer.cost(neck, c));
+    bev
+}
+
 impl Encoder<'_> {
     /// Pushes one entry per part and returns the BEV neck's output shape.
-    fn cost(&self, [h, w]: [usize; 2], cameras: usize, parts: &mut Vec<(String, Counts)>) -> Shape {
+    fn cost(&self, size: [usize; 2], cameras: usize, parts: &mut Vec<(String, Counts)>) -> Shape {
+        let bev = image_to_bev_cost(self.img_backbone, self.img_neck, self.view_transformer, size, cameras, parts);
         let mut part = |name: &str, f: &mut dyn FnMut(&mut Counter)| {
             let mut c = Counter::default();
             f(&mut c);
             parts.push((name.to_string(), c.counts));
         };
-        let mut feats = Vec::new();
-        part("image backbone", &mut |c| {
-            feats = match self.img_backbone {
-                crate::net::resnet::ImgBackbone::Float(r) => r.cost([cameras, 3, h, w], c),
-                crate::net::resnet::ImgBackbone::Binary(r) => r.cost([cameras, 3, h, w], c),
-            }
-        });
-        let mut neck = [0; 4];
-        part("image neck", &mut |c| {
-            neck = match self.img_neck {
-                ImgNeck::Float(n) => n.cost(&feats, c),
-                ImgNeck::Binary(n) => n.cost(&feats, c),
-            }
-        });
-        let mut bev = [0; 4];
-        part("view transformer", &mut |c| bev = self.view_transformer.cost(neck, c));
         let mut stages = Vec::new();
         part("BEV backbone", &mut |c| stages = self.bev_backbone.cost(bev, c));
         let mut bev_neck = [0; 4];
@@ -801,5 +820,77 @@ pub fn detector_cost(net: &crate::net::BevDet, cameras: usize) -> NetworkCost {
     let mut c = Counter::default();
     net.pts_bbox_head.cost(bev_neck, &mut c);
     parts.push(("detection head".to_string(), c.counts));
+    NetworkCost { parts }
+}
+
+/// A voxel feature's shape `(B, C, D, H, W)`.
+type Shape5 = [usize; 5];
+
+fn numel5(s: Shape5) -> u64 {
+    s.iter().map(|&v| v as u64).product()
+}
+
+/// `nn.Conv3d` in mmcv's convention (MACs and bias adds per output position).
+fn conv3d_cost(conv: &crate::layers::conv3d::Conv3d, x: Shape5, c: &mut Counter) -> Shape5 {
+    let [co, ci, k, _, _] = conv.weight.dims();
+    let o = |n: usize| (n + 2 * conv.padding - k) / conv.stride + 1;
+    let y = [x[0], co, o(x[2]), o(x[3]), o(x[4])];
+    let positions = (y[0] * y[2] * y[3] * y[4]) as u64;
+    let bias = conv.bias.is_some() as u64 * co as u64;
+    c.float((k * k * k * ci * co) as u64 * positions + bias * positions, (co * ci * k * k * k) as u64 + bias);
+    y
+}
+
+/// `ConvModule(Conv3d, BN3d)`: the conv, then BN (2 per element, 2 parameters per channel).
+fn conv3d_bn_cost(m: &crate::net::bevdet_occ3d::Conv3dBn, x: Shape5, c: &mut Counter) -> Shape5 {
+    let y = conv3d_cost(&m.conv, x, c);
+    c.float(2 * numel5(y), 2 * y[1] as u64);
+    y
+}
+
+fn relu5(x: Shape5, c: &mut Counter) -> Shape5 {
+    c.float(numel5(x), 0);
+    x
+}
+
+/// BEVDet-Occ's counts (Table 1's other float row): the image parts as the other networks
+/// count them, the view transform into `(1, C, Dz, Dy, Dx)`, then `CustomResNet3D`, `LSSFPN3D`
+/// (its two `nn.Upsample` counted per output element, as mmcv does) and `BEVOCCHead3D`.
+pub fn voxel_cost(net: &crate::net::BevDetOcc3D, cameras: usize) -> NetworkCost {
+    let mut parts = Vec::new();
+    image_to_bev_cost(&net.img_backbone, &net.img_neck, &net.img_view_transformer, net.lss.input_size, cameras, &mut parts);
+    let [dx, dy, dz] = net.img_view_transformer.grid_size;
+    let x = [1, net.img_view_transformer.out_channels, dz, dy, dx];
+    let mut c = Counter::default();
+    let mut h = x;
+    let mut stages = Vec::new();
+    for stage in &net.img_bev_encoder_backbone.layers {
+        for b in stage {
+            if let Some(d) = &b.downsample {
+                conv3d_bn_cost(d, h, &mut c);
+            }
+            let t = relu5(conv3d_bn_cost(&b.conv1, h, &mut c), &mut c);
+            h = relu5(conv3d_bn_cost(&b.conv2, t, &mut c), &mut c);
+        }
+        stages.push(h);
+    }
+    parts.push(("BEV backbone (3D)".to_string(), c.counts));
+    let mut c = Counter::default();
+    let first = stages[0];
+    // Upsampled to the first stage's voxels: output elements each.
+    let up: usize = stages[1..].iter().map(|s| s[1]).sum();
+    c.float(up as u64 * (first[2] * first[3] * first[4]) as u64, 0);
+    let cat = [1, first[1] + up, first[2], first[3], first[4]];
+    let neck = relu5(conv3d_bn_cost(&net.img_bev_encoder_neck.conv, cat, &mut c), &mut c);
+    parts.push(("BEV neck (3D)".to_string(), c.counts));
+    let mut c = Counter::default();
+    let f = relu5(conv3d_cost(&net.occ_head.final_conv.conv, neck, &mut c), &mut c);
+    let mut rows = [f[2] * f[3] * f[4], f[1], 1, 1];
+    for l in &net.occ_head.predicter {
+        if let MlpLayer::Linear(lin) = l {
+            rows = lin.cost(rows, &mut c);
+        }
+    }
+    parts.push(("occupancy head (3D)".to_string(), c.counts));
     NetworkCost { parts }
 }

@@ -186,3 +186,52 @@ fn bdc_t_detector_keys() {
     assert_eq!(want.len(), 1156);
     same_list(&detector_keys("bevdet-r50-bdc-t"), &want, "bevdet-r50-bdc-t");
 }
+
+/// BEVDet-Occ (FlashOcc's `bevdet-occ-r50.py`): 440 keys, as its modules register them
+/// (docs/bdc-det-spec.md §5.3): the image parts of FlashOcc's dumped list, the depth net at
+/// 88 bins + 32 channels, `CustomResNet3D`'s `conv1` / `conv2` / `downsample` ConvModules,
+/// `LSSFPN3D`'s one ConvModule, `BEVOCCHead3D`'s final conv and predicter.
+#[test]
+fn bevdet_occ_keys() {
+    let text = std::fs::read_to_string(repo("../shared/spec/keys/flashocc-r50.keys.txt")).unwrap();
+    let mut want: Vec<String> =
+        text.lines().filter(|l| l.starts_with("img_backbone.") || l.starts_with("img_neck.")).map(str::to_string).collect();
+    want.push("img_view_transformer.depth_net.weight\t[120, 256, 1, 1]".into());
+    want.push("img_view_transformer.depth_net.bias\t[120]".into());
+    let module = |want: &mut Vec<String>, p: &str, co: usize, ci: usize, k: usize| {
+        want.push(format!("{p}.conv.weight\t[{co}, {ci}, {k}, {k}, {k}]"));
+        for t in ["weight", "bias", "running_mean", "running_var"] {
+            want.push(format!("{p}.bn.{t}\t[{co}]"));
+        }
+        want.push(format!("{p}.bn.num_batches_tracked\t[]"));
+    };
+    let mut ci = 32;
+    for (s, (&n, &co)) in [1usize, 2, 4].iter().zip(&[32usize, 64, 128]).enumerate() {
+        for b in 0..n {
+            let p = format!("img_bev_encoder_backbone.layers.{s}.{b}");
+            module(&mut want, &format!("{p}.conv1"), co, if b == 0 { ci } else { co }, 3);
+            module(&mut want, &format!("{p}.conv2"), co, co, 3);
+            if b == 0 {
+                module(&mut want, &format!("{p}.downsample"), co, ci, 3);
+            }
+        }
+        ci = co;
+    }
+    module(&mut want, "img_bev_encoder_neck.conv", 32, 224, 1);
+    want.extend(
+        [
+            "occ_head.final_conv.conv.weight\t[32, 32, 3, 3, 3]",
+            "occ_head.final_conv.conv.bias\t[32]",
+            "occ_head.predicter.0.weight\t[64, 32]",
+            "occ_head.predicter.0.bias\t[64]",
+            "occ_head.predicter.2.weight\t[18, 64]",
+            "occ_head.predicter.2.bias\t[18]",
+        ]
+        .map(str::to_string),
+    );
+    assert_eq!(want.len(), 440);
+    let cfg = NetConfig::from_file(&repo("configs/bevdet-occ-r50.toml")).unwrap();
+    let net = bdc_nn::net::BevDetOcc3D::new(&cfg.model, &Device::flex()).unwrap();
+    let ours: Vec<String> = module_keys(&net).into_iter().map(|(k, s)| format!("{k}\t{s:?}")).collect();
+    same_list(&ours, &want, "bevdet-occ-r50");
+}

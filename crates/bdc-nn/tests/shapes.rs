@@ -99,3 +99,41 @@ fn bilinear_resize_by_matmul_equals_the_kernel_forward_and_back() {
         }
     }
 }
+
+/// `nn.Upsample(mode = 'trilinear', align_corners = True)` as separable matmuls: the corners
+/// are kept, a linear ramp stays linear (trilinear interpolation is exact on it), shapes ×s.
+#[test]
+fn trilinear_upsample_keeps_corners_and_ramps() {
+    use bdc_nn::burn::tensor::{Device, Tensor, TensorData};
+    use bdc_nn::net::bevdet_occ3d::trilinear_align_corners;
+    let d = Device::flex();
+    let (dd, hh, ww) = (2, 3, 4);
+    let ramp = |z: f32, y: f32, x: f32| 1.0 + 2.0 * z - 0.5 * y + 0.25 * x;
+    let mut v = Vec::new();
+    for c in 0..2 {
+        for z in 0..dd {
+            for y in 0..hh {
+                for x in 0..ww {
+                    v.push(ramp(z as f32, y as f32, x as f32) * (c + 1) as f32);
+                }
+            }
+        }
+    }
+    let x = Tensor::<5>::from_data(TensorData::new(v, [1, 2, dd, hh, ww]), &d);
+    let y = trilinear_align_corners(x, 2);
+    assert_eq!(y.dims(), [1, 2, 4, 6, 8]);
+    let out = y.into_data().convert::<f32>().try_into_vec::<f32>().unwrap();
+    for c in 0..2 {
+        for z in 0..4 {
+            for yy in 0..6 {
+                for xx in 0..8 {
+                    // align_corners: output i samples input i·(n − 1)/(2n − 1).
+                    let s = |i: usize, n: usize| i as f32 * (n - 1) as f32 / (2 * n - 1) as f32;
+                    let want = ramp(s(z, dd), s(yy, hh), s(xx, ww)) * (c + 1) as f32;
+                    let got = out[((c * 4 + z) * 6 + yy) * 8 + xx];
+                    assert!((got - want).abs() < 1e-5, "({c}, {z}, {yy}, {xx}): {got} vs {want}");
+                }
+            }
+        }
+    }
+}

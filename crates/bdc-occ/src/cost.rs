@@ -24,6 +24,10 @@ pub fn report(cfg: &NetConfig) -> Result<CostReport> {
         let net = BevDet::new(&cfg.model, &Device::flex())?;
         return Ok(CostReport { name: cfg.name.clone(), cost: detector_cost(&net, 6), stereo: false });
     }
+    if cfg.model.is_voxel() {
+        let net = bdc_nn::net::BevDetOcc3D::new(&cfg.model, &Device::flex())?;
+        return Ok(CostReport { name: cfg.name.clone(), cost: bdc_nn::cost::voxel_cost(&net, 6), stereo: false });
+    }
     let net = BevDetOcc::new(&cfg.model, &Device::flex())?;
     Ok(CostReport { name: cfg.name.clone(), cost: network_cost(&net, 6), stereo: false })
 }

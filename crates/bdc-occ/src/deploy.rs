@@ -17,6 +17,7 @@ use bdc_nn::net::NetConfig;
 use std::path::Path;
 use std::time::Instant;
 
+#[derive(Debug)]
 pub struct ExportReport {
     pub bytes: u64,
     pub checkpoint_bytes: u64,
@@ -40,6 +41,9 @@ pub fn export(src: &ModelSource, out: &Path) -> Result<ExportReport> {
     }
     match &net {
         bdc_nn::net::OccNet::Single(n) => bdc_engine::format::save(&crate::lower::network(n)?, &config_text, out)?,
+        bdc_nn::net::OccNet::Voxel(_) => {
+            bail!("BEVDet-Occ's 3D convolutions are not in the engine yet (issue 26): evaluate it with `eval`")
+        }
         bdc_nn::net::OccNet::Stereo(n) => {
             let engine = crate::lower::stereo_network(n)?;
             bdc_engine::format::save_model(bdc_engine::format::ModelRef::Stereo(&engine), &config_text, out)?
@@ -274,6 +278,9 @@ pub fn agreement(src: &ModelSource, data: &Path, split: &str) -> Result<Agreemen
     // Either model: a run of one sample on one ISA path.
     let (single, stereo) = match &net {
         bdc_nn::net::OccNet::Single(n) => (Some(Deployed { network: crate::lower::network(n)?, config: cfg.clone() }), None),
+        bdc_nn::net::OccNet::Voxel(_) => {
+            bail!("BEVDet-Occ's 3D convolutions are not in the engine yet (issue 26): evaluate it with `eval`")
+        }
         bdc_nn::net::OccNet::Stereo(n) => (None, Some(DeployedStereo { network: crate::lower::stereo_network(n)?, config: cfg.clone() })),
     };
     let run = |isa: Isa, sample: &bdc_data::loader::PreparedSample, geo: &bdc_nn::net::CameraGeometry| -> Result<Vec<f32>> {

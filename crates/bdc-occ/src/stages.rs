@@ -93,6 +93,7 @@ pub fn stages(src: &crate::eval::ModelSource, data: &Path, split: &str, samples:
     let (cfg, net) = load_net(src)?;
     match &net {
         OccNet::Single(graph_net) => single_stages(&cfg, graph_net, data, split, samples, isa),
+        OccNet::Voxel(_) => anyhow::bail!("BEVDet-Occ is not in the engine yet (issue 26): no stages to compare"),
         OccNet::Stereo(graph_net) => stereo_stages(&cfg, graph_net, data, split, samples, isa),
     }
 }

@@ -24,6 +24,8 @@ fn table_1_params_and_ops_within_0_02() {
         ("bimatting-b", 28.17, 134.05),
         ("reactnet-t", 26.80, 129.74),
         ("reactnet-b", 28.17, 133.89),
+        // BEVDet-Occ, the 3D-convolution baseline (FlashOcc's bevdet-occ-r50).
+        ("bevdet-occ-r50", 29.02, 241.76),
     ];
     for (config, params, ops) in table {
         let (p, o) = cost(config).total().paper();

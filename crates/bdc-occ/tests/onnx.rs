@@ -108,6 +108,10 @@ fn every_config_exports_and_tract_gives_our_logits() {
         if full.model.is_detector() {
             continue;
         }
+        // BEVDet-Occ has no ONNX export yet (its 3D convolutions; `export --onnx` refuses it).
+        if full.model.is_voxel() {
+            continue;
+        }
         let m = bdc_occ::fixtures::with_parts_of(&reduced.model, &full.model);
         let net = with_shifts(BevDetOcc::new(&m, &device).unwrap_or_else(|e| panic!("{}: {e}", path.display())), &device);
         let (g, input, logits, points) = onnx::build_graph(&net, &s, &geometry).unwrap_or_else(|e| panic!("{}: {e:#}", path.display()));

@@ -927,3 +927,23 @@ fn two_cpu_replicas_of_one_take_the_step_of_one_batch_of_two() {
     }
     assert!(statistics > 20, "only {statistics} running statistics");
 }
+
+/// BEVDet-Occ (the 3D-convolution baseline, `configs/demo-bevdet-occ.toml` at the world's
+/// geometry) trains with the occupancy loss, evaluates, and is refused by the engine export by
+/// name (its 3D convolutions are not lowered yet).
+#[test]
+fn bevdet_occ_trains_and_evaluates() {
+    let _turn = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let out = tmp("bevdet-occ");
+    let mut o = options(&out);
+    o.config = Some(PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../configs/demo-bevdet-occ.toml"));
+    o.epochs = 3;
+    let losses = train(&o).unwrap();
+    assert_eq!(losses.len(), 3);
+    assert!(losses[2] < losses[0], "BEVDet-Occ's loss did not go down: {losses:?}");
+    let src = ModelSource::run(&out, true).unwrap();
+    let r = evaluate(&src, world(), "val", None).unwrap();
+    assert!(r.samples > 0 && r.miou().is_finite(), "{}", r.table());
+    let e = bdc_occ::deploy::export(&src, &tmp("voxel.bdc")).unwrap_err();
+    assert!(format!("{e:#}").contains("not in the engine"), "{e:#}");
+}

@@ -4,6 +4,7 @@ pub mod batch_norm;
 pub mod binary_conv;
 pub mod channel_ops;
 pub mod conv;
+pub mod conv3d;
 pub mod gemm_conv;
 pub mod learnable_bias;
 pub mod ops;

@@ -122,6 +122,9 @@ impl BevDetOcc {
         if cfg.is_detector() {
             return Err(NnError::Config("model.type = BEVDet: the detector is `BevDet`, not an occupancy network".into()));
         }
+        if cfg.is_voxel() {
+            return Err(NnError::Config("CustomResNet3D: BEVDet-Occ is `BevDetOcc3D`, not the 2D-BEV network".into()));
+        }
         let (img_backbone, img_neck) = image_encoder(cfg, device)?;
         let (img_bev_encoder_backbone, img_bev_encoder_neck, occ_head) = bev_encoder(cfg, device)?;
         let lss = cfg.lss();

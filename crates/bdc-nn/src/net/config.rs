@@ -217,6 +217,12 @@ pub struct BevBackboneCfg {
     pub stride: Vec<usize>,
     #[serde(default)]
     pub with_bn: bool,
+    /// `CustomResNet3D` (BEVDet-Occ): which stages it returns, all three (`[0, 1, 2]`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub backbone_output_ids: Option<Vec<usize>>,
+    /// Gradient checkpointing (memory only; accepted either way).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub with_cp: Option<bool>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -489,6 +495,12 @@ impl ModelConfig {
         self.pts_bbox_head
             .as_ref()
             .ok_or_else(|| NnError::Config("model.pts_bbox_head: missing; this is an occupancy network (occ_head), not a detector".into()))
+    }
+
+    /// BEVDet-Occ: the 3D-convolution BEV encoder and head (`CustomResNet3D`, `LSSFPN3D`,
+    /// `BEVOCCHead3D`) on an uncollapsed voxel feature.
+    pub fn is_voxel(&self) -> bool {
+        self.img_bev_encoder_backbone.kind == "CustomResNet3D"
     }
 
     /// Whether this is the BEVDet detector (`type = "BEVDet"`).

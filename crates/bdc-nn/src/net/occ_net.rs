@@ -14,6 +14,8 @@ use burn::tensor::{Device, Tensor};
 pub enum OccNet {
     Single(BevDetOcc),
     Stereo(BevStereo4DOcc),
+    /// BEVDet-Occ (3D convolutions on the voxel feature).
+    Voxel(super::bevdet_occ3d::BevDetOcc3D),
 }
 
 /// What the losses need of a forward pass.
@@ -26,20 +28,27 @@ pub struct OccOutput {
 
 impl OccNet {
     pub fn new(cfg: &ModelConfig, device: &Device) -> Result<Self> {
-        Ok(if cfg.is_stereo() { OccNet::Stereo(BevStereo4DOcc::new(cfg, device)?) } else { OccNet::Single(BevDetOcc::new(cfg, device)?) })
+        Ok(if cfg.is_stereo() {
+            OccNet::Stereo(BevStereo4DOcc::new(cfg, device)?)
+        } else if cfg.is_voxel() {
+            OccNet::Voxel(super::bevdet_occ3d::BevDetOcc3D::new(cfg, device)?)
+        } else {
+            OccNet::Single(BevDetOcc::new(cfg, device)?)
+        })
     }
 
     pub fn lss(&self) -> &LssConfig {
         match self {
             OccNet::Single(n) => &n.lss,
             OccNet::Stereo(n) => &n.lss,
+            OccNet::Voxel(n) => &n.lss,
         }
     }
 
     /// Frames per camera the inputs carry: 1, or 3 for the 4D model.
     pub fn frames(&self) -> usize {
         match self {
-            OccNet::Single(_) => 1,
+            OccNet::Single(_) | OccNet::Voxel(_) => 1,
             OccNet::Stereo(_) => FRAMES,
         }
     }
@@ -49,6 +58,10 @@ impl OccNet {
     pub fn forward(&self, imgs: Tensor<5>, geometry: &CameraGeometry) -> Result<OccOutput> {
         match self {
             OccNet::Single(n) => {
+                let out = n.forward(imgs, geometry)?;
+                Ok(OccOutput { logits: out.logits, depth: Some(out.depth) })
+            }
+            OccNet::Voxel(n) => {
                 let out = n.forward(imgs, geometry)?;
                 Ok(OccOutput { logits: out.logits, depth: Some(out.depth) })
             }

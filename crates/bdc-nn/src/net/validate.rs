@@ -86,12 +86,29 @@ impl ModelConfig {
         }
         // Exact class names in every place.
         let b = &self.img_backbone;
+        let voxel = self.is_voxel();
         Slot::ImgBackbone.family(&b.kind)?;
         Slot::ImgNeck.family(&self.img_neck.kind)?;
-        Slot::BevBackbone.family(&self.img_bev_encoder_backbone.kind)?;
-        Slot::BevNeck.family(&self.img_bev_encoder_neck.kind)?;
-        if let Some(h) = &self.occ_head {
-            Slot::Head.family(&h.kind)?;
+        if voxel {
+            // BEVDet-Occ: float 3D parts only (docs/bdc-det-spec.md §5).
+            if stereo || detector {
+                return bad("img_bev_encoder_backbone.type", "CustomResNet3D is BEVDet-Occ's (model.type = \"BEVDetOCC\")");
+            }
+            if self.img_bev_encoder_neck.kind != "LSSFPN3D" {
+                return bad(
+                    "img_bev_encoder_neck.type",
+                    format!("`{}`: CustomResNet3D's neck is LSSFPN3D", self.img_bev_encoder_neck.kind),
+                );
+            }
+            if let Some(h) = self.occ_head.as_ref().filter(|h| h.kind != "BEVOCCHead3D") {
+                return bad("occ_head.type", format!("`{}`: CustomResNet3D's head is BEVOCCHead3D", h.kind));
+            }
+        } else {
+            Slot::BevBackbone.family(&self.img_bev_encoder_backbone.kind)?;
+            Slot::BevNeck.family(&self.img_bev_encoder_neck.kind)?;
+            if let Some(h) = &self.occ_head {
+                Slot::Head.family(&h.kind)?;
+            }
         }
         if let Some(h) = &self.pts_bbox_head {
             Slot::DetHead.family(&h.kind)?;
@@ -158,7 +175,11 @@ impl ModelConfig {
         if !stereo {
             flag("img_view_transformer.sid", v.sid, false, "spacing-increasing depth is a 4D-stereo option")?;
         }
-        flag("img_view_transformer.collapse_z", v.collapse_z, true, "the single-frame model collapses z")?;
+        if voxel {
+            flag("img_view_transformer.collapse_z", v.collapse_z.or(Some(true)), false, "BEVDet-Occ keeps z (a voxel feature)")?;
+        } else {
+            flag("img_view_transformer.collapse_z", v.collapse_z, true, "the single-frame model collapses z")?;
+        }
         let [h, w] = v.input_size;
         if h == 0 || w == 0 || h > MAX_IMAGE_SIDE || w > MAX_IMAGE_SIDE {
             return bad("img_view_transformer.input_size", format!("{:?}; each side must be 1 to {MAX_IMAGE_SIDE}", v.input_size));
@@ -189,7 +210,7 @@ impl ModelConfig {
         let nx = axis("grid_config.x", g.x, MAX_CELLS)?;
         let ny = axis("grid_config.y", g.y, MAX_CELLS)?;
         let nz = axis("grid_config.z", g.z, MAX_CELLS)?;
-        if nz != 1 {
+        if nz != 1 && !voxel {
             return bad("grid_config.z", format!("{:?} gives {nz} z cells; the single-frame LSS pools into one BEV plane", g.z));
         }
         let [d0, d1, ds] = g.depth;
@@ -209,6 +230,12 @@ impl ModelConfig {
             return bad("img_view_transformer", format!("{frustum} frustum points × {} channels is too large", v.out_channels));
         }
 
+        if voxel {
+            self.validate_voxel(v.out_channels, [nx, ny, nz])?;
+            self.img_backbone_recipe()?;
+            self.img_neck_recipe()?;
+            return Ok(());
+        }
         // BEV encoder: three stride-2 stages, so that the neck's ×4 upsample meets the first.
         let bb = &self.img_bev_encoder_backbone;
         // The 4D model concatenates two frames' pre-processed BEVs.
@@ -440,6 +467,73 @@ pub const DET_CLASSES: [&str; 10] =
 impl ModelConfig {
     /// `pts_bbox_head`, `train_cfg` and `test_cfg` of the detector: BEVDet's head layout, and
     /// numbers that give a sane target map on the BEV grid (`nx × ny` cells).
+    /// BEVDet-Occ's 3D encoder and head (FlashOcc's `bevdet-occ-r50.py`): three stages of
+    /// strides 1, 2, 2 (the neck upsamples ×2 and ×4 back to the first), the neck over all
+    /// three, the head's final conv to 32 channels (hard-coded in `BEVOCCHead3D`).
+    fn validate_voxel(&self, vt_out: usize, [nx, ny, nz]: [usize; 3]) -> Result<()> {
+        let bb = &self.img_bev_encoder_backbone;
+        if bb.num_c_input != vt_out {
+            return bad("img_bev_encoder_backbone.numC_input", format!("{}, but the view transformer gives {vt_out}", bb.num_c_input));
+        }
+        if bb.num_channels.len() != 3 || bb.num_layer.len() != 3 || bb.stride != [1, 2, 2] {
+            return bad(
+                "img_bev_encoder_backbone",
+                format!(
+                    "num_channels {:?}, num_layer {:?}, stride {:?}: CustomResNet3D has three stages of strides [1, 2, 2]",
+                    bb.num_channels, bb.num_layer, bb.stride
+                ),
+            );
+        }
+        for &c in &bb.num_channels {
+            channels("img_bev_encoder_backbone.num_channels", c)?;
+        }
+        if bb.num_layer.iter().any(|&l| l == 0 || l > 64) {
+            return bad("img_bev_encoder_backbone.num_layer", format!("{:?}; 1 to 64 blocks a stage", bb.num_layer));
+        }
+        if bb.backbone_output_ids.as_ref().is_some_and(|ids| ids != &[0, 1, 2]) {
+            return bad("img_bev_encoder_backbone.backbone_output_ids", "only [0, 1, 2] (the neck reads all three stages)");
+        }
+        if bb.with_bn {
+            return bad("img_bev_encoder_backbone.with_bn", "is a binary unit option; CustomResNet3D is float");
+        }
+        if nx % 4 != 0 || ny % 4 != 0 || nz % 4 != 0 {
+            return bad("grid_config", format!("{nx} × {ny} × {nz} voxels; each must be divisible by 4 (two stride-2 stages)"));
+        }
+        let widest = *bb.num_channels.iter().max().unwrap_or(&1);
+        if nx as u128 * ny as u128 * nz as u128 * widest as u128 > MAX_ELEMENTS {
+            return bad("grid_config", format!("{nx} × {ny} × {nz} voxels × {widest} channels is too large"));
+        }
+        let nk = &self.img_bev_encoder_neck;
+        let sum: usize = bb.num_channels.iter().sum();
+        if nk.in_channels != sum {
+            return bad("img_bev_encoder_neck.in_channels", format!("{}, but the three stages give {sum}", nk.in_channels));
+        }
+        channels("img_bev_encoder_neck.out_channels", nk.out_channels)?;
+        if nk.with_bn {
+            return bad("img_bev_encoder_neck.with_bn", "is a binary unit option; LSSFPN3D is float");
+        }
+        let hd = self.occ_head()?;
+        if hd.in_dim != nk.out_channels {
+            return bad("occ_head.in_dim", format!("{}, but the neck gives {}", hd.in_dim, nk.out_channels));
+        }
+        if hd.out_dim != 32 {
+            return bad("occ_head.out_dim", format!("{}: BEVOCCHead3D hard-codes its final conv's 32 channels", hd.out_dim));
+        }
+        if hd.dz != nz {
+            return bad("occ_head.Dz", format!("{}, but the grid has {nz} z cells (the head predicts every voxel)", hd.dz));
+        }
+        if hd.num_classes != OCC3D_CLASSES {
+            return bad("occ_head.num_classes", format!("{}; Occ3D has {OCC3D_CLASSES} classes", hd.num_classes));
+        }
+        flag("occ_head.use_mask", hd.use_mask, true, "the loss is masked by the camera mask")?;
+        flag("occ_head.use_predicter", hd.use_predicter, true, "the head always has its MLP predicter")?;
+        flag("occ_head.class_wise", hd.class_wise, false, "class-wise loss weights are not implemented")?;
+        if hd.with_bn || hd.class_weights.is_some() || hd.logit_adjustment.is_some() {
+            return bad("occ_head", "with_bn, class_weights and logit_adjustment are not BEVOCCHead3D options");
+        }
+        Ok(())
+    }
+
     fn validate_det_head(&self, nx: usize, ny: usize, neck_out: usize) -> Result<()> {
         let h = self.det_head()?;
         if h.in_channels != neck_out {

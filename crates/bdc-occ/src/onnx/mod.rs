@@ -227,6 +227,7 @@ pub fn model_proto_outputs(g: Graph, input: &V, outputs: &[V], metadata: Vec<(&s
 pub fn build_any_graph(net: &OccNet, sample: &ExportSample) -> Result<(Graph, V, V, usize)> {
     match net {
         OccNet::Single(n) => build_graph(n, &sample.input_shape, &sample.geometry),
+        OccNet::Voxel(_) => bail!("BEVDet-Occ's 3D convolutions have no ONNX export yet (issue 26)"),
         OccNet::Stereo(n) => {
             let cameras = sample.input_shape[1] / bdc_nn::net::bev_stereo4d::FRAMES;
             let geometry = bdc_nn::net::StereoGeometry::from_frame_major(&sample.geometry, cameras)?;
