@@ -108,7 +108,8 @@ fn every_config_exports_and_tract_gives_our_logits() {
         if full.model.is_detector() {
             continue;
         }
-        // BEVDet-Occ has no ONNX export yet (its 3D convolutions; `export --onnx` refuses it).
+        // BEVDet-Occ's 3D parts do not fit the fixture's 2D network; its export runs in tract in
+        // tests/train.rs (`bevdet_occ_trains_and_evaluates`).
         if full.model.is_voxel() {
             continue;
         }

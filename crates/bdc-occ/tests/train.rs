@@ -929,8 +929,9 @@ fn two_cpu_replicas_of_one_take_the_step_of_one_batch_of_two() {
 }
 
 /// BEVDet-Occ (the 3D-convolution baseline, `configs/demo-bevdet-occ.toml` at the world's
-/// geometry) trains with the occupancy loss, evaluates, and is refused by the engine export by
-/// name (its 3D convolutions are not lowered yet).
+/// geometry) trains with the occupancy loss, evaluates, exports to ONNX (tract gives its
+/// logits), and is refused by the engine export by name (its 3D convolutions are not lowered
+/// yet).
 #[test]
 fn bevdet_occ_trains_and_evaluates() {
     let _turn = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
@@ -946,4 +947,21 @@ fn bevdet_occ_trains_and_evaluates() {
     assert!(r.samples > 0 && r.miou().is_finite(), "{}", r.table());
     let e = bdc_occ::deploy::export(&src, &tmp("voxel.bdc")).unwrap_err();
     assert!(format!("{e:#}").contains("not in the engine"), "{e:#}");
+    // ONNX: the 3D convolutions, trilinear resizes and the voxel head as standard operators;
+    // tract gives the training graph's logits.
+    let (cfg, net) = bdc_occ::eval::load_net(&src).unwrap();
+    let sample = bdc_occ::onnx::find_sample(&cfg, world(), "val", None).unwrap();
+    let (g, input, logits, points) = bdc_occ::onnx::build_any_graph(&net, &sample).unwrap();
+    assert!(points > 0);
+    let bytes = prost::Message::encode_to_vec(&bdc_occ::onnx::model_proto(g, &input, &logits, vec![]));
+    let ours = bdc_occ::onnx::reference_logits(&net, &sample).unwrap();
+    use tract_onnx::prelude::*;
+    let plan = tract_onnx::onnx().model_for_read(&mut &bytes[..]).unwrap().into_optimized().unwrap().into_runnable().unwrap();
+    let x: tract_onnx::prelude::Tensor =
+        tract_ndarray::ArrayD::from_shape_vec(sample.input_shape.clone(), sample.images.clone()).unwrap().into();
+    let theirs: Vec<f32> = plan.run(tvec!(x.into())).unwrap()[0].to_plain_array_view::<f32>().unwrap().iter().copied().collect();
+    assert_eq!(theirs.len(), ours.len());
+    let largest = ours.iter().fold(0f32, |m, v| m.max(v.abs()));
+    let worst = ours.iter().zip(&theirs).fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+    assert!(worst <= 1e-4 * largest, "tract's logits differ by {worst} (largest {largest})");
 }

@@ -699,3 +699,54 @@ pub fn center_head(h: &bdc_nn::net::center_head::CenterHead, g: &mut Graph, x: &
     }
     Ok(out)
 }
+
+/// BEVDet-Occ's 3D part on the voxel feature `(1, C, Dz, Dy, Dx)`: `CustomResNet3D`, `LSSFPN3D`
+/// and `BEVOCCHead3D`, op for op as `BevDetOcc3D::forward` runs them; the logits named `logits`
+/// `(1, Dx, Dy, Dz, classes)`.
+pub fn voxel_encoder_and_head(net: &bdc_nn::net::BevDetOcc3D, g: &mut Graph, x: &V) -> Result<V> {
+    use bdc_nn::net::bevdet_occ3d::Conv3dBn;
+    let conv = |g: &mut Graph, c: &bdc_nn::layers::conv3d::Conv3d, p: &str, x: &V| -> V {
+        let w = param(g, &key(p, "weight"), c.weight.val());
+        let b = c.bias.as_ref().map(|b| param(g, &key(p, "bias"), b.val()));
+        g.conv3d(p, x, &w, b.as_ref(), c.stride, c.padding)
+    };
+    let module = |g: &mut Graph, m: &Conv3dBn, p: &str, x: &V| -> Result<V> {
+        let y = conv(g, &m.conv, &format!("{p}.conv"), x);
+        m.bn.emit(g, &format!("{p}.bn"), &y)
+    };
+    let mut h = x.clone();
+    let mut stages = Vec::new();
+    for (s, stage) in net.img_bev_encoder_backbone.layers.iter().enumerate() {
+        for (i, b) in stage.iter().enumerate() {
+            let p = format!("img_bev_encoder_backbone.layers.{s}.{i}");
+            let identity = match &b.downsample {
+                Some(d) => module(g, d, &format!("{p}.downsample"), &h)?,
+                None => h.clone(),
+            };
+            let t = module(g, &b.conv1, &format!("{p}.conv1"), &h)?;
+            let t = g.relu(&t);
+            let t = module(g, &b.conv2, &format!("{p}.conv2"), &t)?;
+            let t = g.add(&t, &identity);
+            h = g.relu(&t);
+        }
+        stages.push(h.clone());
+    }
+    let [x8, x16, x32] = <[V; 3]>::try_from(stages).map_err(|_| anyhow::anyhow!("CustomResNet3D has three stages"))?;
+    let up1 = g.resize3d_align_corners(&x16, 2);
+    let up2 = g.resize3d_align_corners(&x32, 4);
+    let cat = g.concat(&[x8, up1, up2], 1);
+    let y = module(g, &net.img_bev_encoder_neck.conv, "img_bev_encoder_neck.conv", &cat)?;
+    let neck = g.relu(&y);
+    let f = conv(g, &net.occ_head.final_conv.conv, "occ_head.final_conv.conv", &neck);
+    let f = g.relu(&f);
+    let (c, dz, dy, dx) = (f.dim(1), f.dim(2), f.dim(3), f.dim(4));
+    let t = g.transpose(&f, &[0, 4, 3, 2, 1]);
+    let mut r = g.reshape(&t, &[dx * dy * dz, c]);
+    for (i, layer) in net.occ_head.predicter.iter().enumerate() {
+        r = match layer {
+            MlpLayer::Linear(l) => linear(l, g, &format!("occ_head.predicter.{i}"), &r),
+            MlpLayer::Softplus(_) => g.softplus(&r),
+        };
+    }
+    Ok(g.reshape_named(super::OUTPUT, &r, &[1, dx, dy, dz, net.occ_head.num_classes]))
+}

@@ -249,6 +249,35 @@ impl Graph {
         self.node("Conv", hint, &inputs, attrs, shape)
     }
 
+    /// A 3-D convolution (`nn.Conv3d`, cubic kernel, equal strides and pads): `x` and the
+    /// output are `(N, C, D, H, W)`.
+    pub fn conv3d(&mut self, hint: &str, x: &V, w: &V, b: Option<&V>, stride: usize, pad: usize) -> V {
+        let (co, k) = (w.dim(0), w.dim(2));
+        let o = |n: usize| (n + 2 * pad - k) / stride + 1;
+        let shape = vec![x.dim(0), co, o(x.dim(2)), o(x.dim(3)), o(x.dim(4))];
+        let mut inputs = vec![x.name.as_str(), w.name.as_str()];
+        if let Some(b) = b {
+            inputs.push(&b.name);
+        }
+        let attrs = vec![
+            ("kernel_shape", Attr::Ints(vec![k as i64; 3])),
+            ("strides", Attr::Ints(vec![stride as i64; 3])),
+            ("pads", Attr::Ints(vec![pad as i64; 6])),
+            ("dilations", Attr::Ints(vec![1; 3])),
+            ("group", Attr::Int(1)),
+        ];
+        self.node("Conv", hint, &inputs, attrs, shape)
+    }
+
+    /// `nn.Upsample(scale_factor = s, mode = 'trilinear', align_corners = True)` of a
+    /// `(N, C, D, H, W)` tensor.
+    pub fn resize3d_align_corners(&mut self, x: &V, s: usize) -> V {
+        let shape = vec![x.dim(0), x.dim(1), s * x.dim(2), s * x.dim(3), s * x.dim(4)];
+        let sizes = self.ints(&format!("{}/sizes", x.name), &shape.iter().map(|&d| d as i64).collect::<Vec<_>>());
+        let attrs = vec![("mode", Attr::Str("linear")), ("coordinate_transformation_mode", Attr::Str("align_corners"))];
+        self.node("Resize", &format!("{}/resize3d", x.name), &[&x.name, "", "", &sizes.name], attrs, shape)
+    }
+
     /// Inference batch norm with the running statistics (`BN_EPS`).
     pub fn batch_norm(&mut self, hint: &str, x: &V, gamma: &V, beta: &V, mean: &V, var: &V, eps: f64) -> V {
         let inputs = [x.name.as_str(), &gamma.name, &beta.name, &mean.name, &var.name];

@@ -139,6 +139,20 @@ pub fn build_graph(net: &BevDetOcc, input_shape: &[usize], geometry: &CameraGeom
     Ok((g, input, logits, points))
 }
 
+/// BEVDet-Occ as a graph for one calibration: the image parts and the view transform as the
+/// single-frame network writes them, the BEV feature unfolded into voxels `(1, C, Dz, Dy, Dx)`,
+/// then the 3D encoder and head ([`emit::voxel_encoder_and_head`]).
+pub fn build_voxel_graph(net: &bdc_nn::net::BevDetOcc3D, input_shape: &[usize], geometry: &CameraGeometry) -> Result<(Graph, V, V, usize)> {
+    let (mut g, input, bev, points) =
+        image_to_bev(&net.img_backbone, &net.img_neck, &net.img_view_transformer, &net.lss, input_shape, geometry)?;
+    let [dx, dy, dz] = net.img_view_transformer.grid_size;
+    let c = net.img_view_transformer.out_channels;
+    let v = g.reshape(&bev, &[1, dz, c, dy, dx]);
+    let voxels = g.transpose(&v, &[0, 2, 1, 3, 4]);
+    let logits = emit::voxel_encoder_and_head(net, &mut g, &voxels)?;
+    Ok((g, input, logits, points))
+}
+
 /// The BEVDet detector as a graph for one calibration: the image encoder, the view transform
 /// and the BEV encoder as the occupancy networks write them, then the detection head's six
 /// maps ([`emit::DET_OUTPUTS`]); the boxes are decoded outside (`bdc_data::detection::decode`).
@@ -227,7 +241,7 @@ pub fn model_proto_outputs(g: Graph, input: &V, outputs: &[V], metadata: Vec<(&s
 pub fn build_any_graph(net: &OccNet, sample: &ExportSample) -> Result<(Graph, V, V, usize)> {
     match net {
         OccNet::Single(n) => build_graph(n, &sample.input_shape, &sample.geometry),
-        OccNet::Voxel(_) => bail!("BEVDet-Occ's 3D convolutions have no ONNX export yet (issue 26)"),
+        OccNet::Voxel(n) => build_voxel_graph(n, &sample.input_shape, &sample.geometry),
         OccNet::Stereo(n) => {
             let cameras = sample.input_shape[1] / bdc_nn::net::bev_stereo4d::FRAMES;
             let geometry = bdc_nn::net::StereoGeometry::from_frame_major(&sample.geometry, cameras)?;
