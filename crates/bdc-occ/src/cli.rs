@@ -504,15 +504,12 @@ impl EvalArgs {
         }
         let results = match &self.results {
             Some(p) => p.clone(),
-            None => tempfile_path("results_nusc.json")?,
+            None => crate::outputs::scratch_file("results_nusc.json")?,
         };
         let device = self.device.single()?;
         let r = crate::detect::evaluate_detector(src, &self.data, &self.split, &results, &device);
         if self.results.is_none() {
-            let _ = std::fs::remove_file(&results);
-            if let Some(d) = results.parent() {
-                let _ = std::fs::remove_dir(d);
-            }
+            crate::outputs::remove_scratch(&results);
         }
         let r = r?;
         crate::say_text!("{}", r.metrics.table());
@@ -523,18 +520,6 @@ impl EvalArgs {
         }
         Ok(())
     }
-}
-
-/// A fresh, private folder under the system's temporary directory, and `name` in it.
-fn tempfile_path(name: &str) -> Result<PathBuf> {
-    let base = std::env::temp_dir();
-    for attempt in 0..100u32 {
-        let dir = base.join(format!("bdc-occ-{}-{attempt}", std::process::id()));
-        if std::fs::create_dir(&dir).is_ok() {
-            return Ok(dir.join(name));
-        }
-    }
-    bail!("cannot make a scratch folder under {}", base.display())
 }
 
 /// The paper's comparisons on one dataset: every row of a study (BDC V0–V3; the unit's kernel

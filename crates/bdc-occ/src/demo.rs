@@ -325,7 +325,7 @@ fn detection_report(
 /// frame, score 0.5), so that it knows where this world puts its objects and how large they
 /// are, but not where they are in this frame. Written to `results` and scored.
 pub fn training_frame_baseline(data: &Path, split: &str, results: &Path) -> Result<bdc_data::detection::metric::DetectionMetrics> {
-    use bdc_data::detection::boxes::{gt_boxes, EGO_CAM};
+    use bdc_data::detection::boxes::{ego_camera, gt_boxes};
     let ns = NuScenes::open(data, &NuScenes::detect_version(data)?)?;
     let anns = bdc_data::nuscenes::AnnotationTables::open(&ns)?;
     let names: Vec<String> = bdc_nn::net::validate::DET_CLASSES.iter().map(|s| s.to_string()).collect();
@@ -343,7 +343,7 @@ pub fn training_frame_baseline(data: &Path, split: &str, results: &Path) -> Resu
             x.center[2] -= x.dims[2] / 2.0;
         }
         let info = ns.sample_info(token)?;
-        let cam = info.cameras.iter().find(|c| c.channel == EGO_CAM).ok_or_else(|| anyhow::anyhow!("sample {token}: no {EGO_CAM}"))?;
+        let cam = ego_camera(&info)?;
         boxes.add_sample(token, bdc_data::detection::decode::to_eval_boxes(token, &b, &names, &cam.ego2global));
     }
     let meta = bdc_data::detection::results::Meta::default();

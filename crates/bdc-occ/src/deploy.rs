@@ -401,41 +401,25 @@ impl DeployedDet {
     /// `infer` of a detector: the results file (`OUT/results_nusc.json`) and, where the split
     /// has annotations, the devkit's metric.
     fn infer(&self, data: &Path, split: &str, out: Option<&Path>, isa: Isa, quiet: bool) -> Result<InferResult> {
-        use bdc_data::detection::boxes::EGO_CAM;
-        let names = self.config.model.det_head()?.tasks[0].class_names.clone();
-        let ns = bdc_data::nuscenes::NuScenes::open(data, &bdc_data::nuscenes::NuScenes::detect_version(data)?)?;
-        let stream = test_stream(&self.config, data, split, Some(false))?;
-        let bar = if quiet { indicatif::ProgressBar::hidden() } else { indicatif::ProgressBar::new(stream.len() as u64) };
-        let (mut boxes, mut tokens, mut latencies) = (bdc_data::detection::EvalBoxes::default(), Vec::new(), Vec::new());
-        for sample in stream {
-            let sample = sample?;
-            let info = ns.sample_info(&sample.token)?;
-            let cam = info.cameras.iter().find(|c| c.channel == EGO_CAM).ok_or_else(|| anyhow!("sample {}: no {EGO_CAM}", sample.token))?;
-            let geo = batch_geometry(std::slice::from_ref(&sample));
+        let mut latencies = Vec::new();
+        let d = crate::detect::detect_split(&self.config, data, split, quiet, |s| {
+            let geo = batch_geometry(std::slice::from_ref(s));
             let t = Instant::now();
-            let found = self.boxes(isa, &sample.imgs, &geo)?;
+            let found = self.boxes(isa, &s.imgs, &geo)?;
             latencies.push(t.elapsed().as_secs_f64());
-            boxes.add_sample(&sample.token, bdc_data::detection::decode::to_eval_boxes(&sample.token, &found, &names, &cam.ego2global));
-            tokens.push(sample.token.clone());
-            bar.inc(1);
-        }
-        bar.finish_and_clear();
-        let json = bdc_data::detection::results::results_json(&bdc_data::detection::results::Meta::default(), &boxes);
-        let annotated = ns.root.join(&ns.version).join("sample_annotation.json").is_file();
+            Ok(found)
+        })?;
+        let annotated = d.nusc.root.join(&d.nusc.version).join("sample_annotation.json").is_file();
         let detection = match out {
             Some(dir) => {
-                std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
                 let path = dir.join("results_nusc.json");
-                crate::run_dir::replace_file(&path, json.as_bytes())?;
-                annotated.then(|| bdc_data::detection::score_results(&ns, &tokens, &path)).transpose()?
+                d.write(&path)?;
+                annotated.then(|| d.score(&path)).transpose()?
             }
             None if annotated => {
-                let dir = std::env::temp_dir().join(format!("bdc-occ-infer-{}", std::process::id()));
-                std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
-                let path = dir.join("results_nusc.json");
-                std::fs::write(&path, json.as_bytes()).with_context(|| format!("cannot write {}", path.display()))?;
-                let m = bdc_data::detection::score_results(&ns, &tokens, &path);
-                let _ = std::fs::remove_dir_all(&dir);
+                let path = crate::outputs::scratch_file("results_nusc.json")?;
+                let m = d.write(&path).and_then(|_| d.score(&path));
+                crate::outputs::remove_scratch(&path);
                 Some(m?)
             }
             None => None,

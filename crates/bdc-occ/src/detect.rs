@@ -4,7 +4,7 @@
 use crate::eval::ModelSource;
 use crate::inputs::{batch_inputs, test_stream};
 use anyhow::{anyhow, bail, Context, Result};
-use bdc_data::detection::boxes::{DetBox, EGO_CAM};
+use bdc_data::detection::boxes::{ego_camera, DetBox};
 use bdc_data::detection::decode::{decode, scale_nms, to_eval_boxes, DecodeConfig, TaskMaps};
 use bdc_data::detection::metric::DetectionMetrics;
 use bdc_data::detection::results::{results_json, Meta};
@@ -70,36 +70,65 @@ pub struct DetEvalResult {
     pub samples: usize,
 }
 
-/// Runs the detector over `split`, writes the results file to `results` (the devkit's
-/// `results_nusc.json`) and scores it as `score --task det` does.
-pub fn evaluate_detector(src: &ModelSource, data: &Path, split: &str, results: &Path, device: &Device) -> Result<DetEvalResult> {
-    let (cfg, net) = load_detector_on(src, device)?;
-    let dc = decode_config(&cfg)?;
+/// A split's detections: every sample's boxes as the devkit's records, in split order.
+pub struct Detections {
+    pub nusc: NuScenes,
+    pub boxes: EvalBoxes,
+    pub tokens: Vec<String>,
+}
+
+impl Detections {
+    /// Writes the results file (`results_nusc.json`) to `path`, its folder made if need be.
+    pub fn write(&self, path: &Path) -> Result<()> {
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+        }
+        crate::run_dir::replace_file(path, results_json(&Meta::default(), &self.boxes).as_bytes())
+    }
+
+    /// The devkit's metric on the results file at `path` (as `score --task det` scores it).
+    pub fn score(&self, path: &Path) -> Result<DetectionMetrics> {
+        Ok(bdc_data::detection::score_results(&self.nusc, &self.tokens, path)?)
+    }
+}
+
+/// Runs `find` (ego-frame boxes, bottom-centre z) on every sample of `split`, prepared for test
+/// as `cfg` says, and turns its boxes into the devkit's global records at each sample's
+/// CAM_FRONT pose; the one loop of `eval` (the training graph) and `infer` (the engine).
+pub fn detect_split(
+    cfg: &NetConfig,
+    data: &Path,
+    split: &str,
+    quiet: bool,
+    mut find: impl FnMut(&bdc_data::loader::PreparedSample) -> Result<Vec<DetBox>>,
+) -> Result<Detections> {
     let names = cfg.model.det_head()?.tasks[0].class_names.clone();
-    let ns = NuScenes::open(data, &NuScenes::detect_version(data)?)?;
-    let stream = test_stream(&cfg, data, split, Some(false))?;
-    let bar = indicatif::ProgressBar::new(stream.len() as u64);
-    let mut boxes = EvalBoxes::default();
-    let mut tokens = Vec::new();
+    let nusc = NuScenes::open(data, &NuScenes::detect_version(data)?)?;
+    let stream = test_stream(cfg, data, split, Some(false))?;
+    let bar = if quiet { indicatif::ProgressBar::hidden() } else { indicatif::ProgressBar::new(stream.len() as u64) };
+    let (mut boxes, mut tokens) = (EvalBoxes::default(), Vec::new());
     for s in stream {
         let s = s?;
-        let info = ns.sample_info(&s.token)?;
-        let cam = info
-            .cameras
-            .iter()
-            .find(|c| c.channel == EGO_CAM)
-            .ok_or_else(|| anyhow!("sample {}: no {EGO_CAM}, whose ego pose the results are in", s.token))?;
-        let (x, geo) = batch_inputs(std::slice::from_ref(&s), device);
-        let found = detect(&net, x, &geo, &dc)?;
+        let info = nusc.sample_info(&s.token)?;
+        let cam = ego_camera(&info)?;
+        let found = find(&s)?;
         boxes.add_sample(&s.token, to_eval_boxes(&s.token, &found, &names, &cam.ego2global));
         tokens.push(s.token.clone());
         bar.inc(1);
     }
     bar.finish_and_clear();
-    if let Some(dir) = results.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
-    }
-    crate::run_dir::replace_file(results, results_json(&Meta::default(), &boxes).as_bytes())?;
-    let metrics = bdc_data::detection::score_results(&ns, &tokens, results)?;
-    Ok(DetEvalResult { metrics, samples: tokens.len() })
+    Ok(Detections { nusc, boxes, tokens })
+}
+
+/// Runs the detector over `split`, writes the results file to `results` (the devkit's
+/// `results_nusc.json`) and scores it as `score --task det` does.
+pub fn evaluate_detector(src: &ModelSource, data: &Path, split: &str, results: &Path, device: &Device) -> Result<DetEvalResult> {
+    let (cfg, net) = load_detector_on(src, device)?;
+    let dc = decode_config(&cfg)?;
+    let d = detect_split(&cfg, data, split, false, |s| {
+        let (x, geo) = batch_inputs(std::slice::from_ref(s), device);
+        detect(&net, x, &geo, &dc)
+    })?;
+    d.write(results)?;
+    Ok(DetEvalResult { metrics: d.score(results)?, samples: d.tokens.len() })
 }

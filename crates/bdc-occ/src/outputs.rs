@@ -102,3 +102,24 @@ pub fn check_env_threads() -> Result<()> {
         _ => Ok(()),
     }
 }
+
+/// `name` in a fresh, private folder under the system's temporary directory (for a file a
+/// command needs only while it runs, such as a results file it scores and does not keep).
+pub fn scratch_file(name: &str) -> Result<std::path::PathBuf> {
+    let base = std::env::temp_dir();
+    for attempt in 0..100u32 {
+        let dir = base.join(format!("bdc-occ-{}-{attempt}", std::process::id()));
+        if std::fs::create_dir(&dir).is_ok() {
+            return Ok(dir.join(name));
+        }
+    }
+    bail!("cannot make a scratch folder under {}", base.display())
+}
+
+/// Removes a [`scratch_file`] and its folder.
+pub fn remove_scratch(path: &Path) {
+    let _ = std::fs::remove_file(path);
+    if let Some(d) = path.parent() {
+        let _ = std::fs::remove_dir(d);
+    }
+}

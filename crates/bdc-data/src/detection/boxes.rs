@@ -8,7 +8,7 @@ use super::category_to_detection_name;
 use super::DETECTION_NAMES;
 use crate::error::{DataError, Result};
 use crate::geometry::{invert4, mat3_mul, mat3_vec, quat_to_mat, Mat3};
-use crate::nuscenes::{AnnotationTables, NuScenes, SampleInfo};
+use crate::nuscenes::{AnnotationTables, CameraInfo, NuScenes, SampleInfo};
 use crate::synth::world::Rng;
 
 /// One box in the ego frame (metres, radians), as BEVDet's 9-code `[x, y, z, dx, dy, dz, yaw,
@@ -30,15 +30,19 @@ pub struct DetBox {
 /// `ego_cam`).
 pub const EGO_CAM: &str = "CAM_FRONT";
 
+/// A sample's [`EGO_CAM`] camera, whose ego pose the ground truth and the results are in.
+pub fn ego_camera(info: &SampleInfo) -> Result<&CameraInfo> {
+    info.cameras
+        .iter()
+        .find(|c| c.channel == EGO_CAM)
+        .ok_or_else(|| DataError::Invalid(format!("sample {}: no {EGO_CAM} camera, whose ego pose the boxes are in", info.token)))
+}
+
 /// The boxes of a sample as `get_gt` keeps them: the config's classes only (through the
 /// devkit's category map, by name), with at least one lidar or radar point, in the ego frame of
 /// [`EGO_CAM`]'s pose; a velocity the devkit cannot compute (a lone annotation) is 0.
 pub fn gt_boxes(nusc: &NuScenes, anns: &AnnotationTables, info: &SampleInfo, class_names: &[String]) -> Result<Vec<DetBox>> {
-    let cam = info
-        .cameras
-        .iter()
-        .find(|c| c.channel == EGO_CAM)
-        .ok_or_else(|| DataError::Invalid(format!("sample {}: no {EGO_CAM} camera, whose ego pose the boxes are in", info.token)))?;
+    let cam = ego_camera(info)?;
     let global2ego =
         invert4(&cam.ego2global).ok_or_else(|| DataError::Invalid(format!("sample {}: {EGO_CAM}'s ego pose is singular", info.token)))?;
     let rot: Mat3 = std::array::from_fn(|i| std::array::from_fn(|j| global2ego[i][j]));
