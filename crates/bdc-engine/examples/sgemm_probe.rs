@@ -1,11 +1,15 @@
 //! The f32 GEMM alone (one thread): GMAC/s of `kernels::sgemm` on ResNet-like shapes.
-//! `cargo run --release -p bdc-engine --example sgemm_probe`
+//! `cargo run --release -p bdc-engine --example sgemm_probe [convs] [bf16]`
 use bdc_engine::kernels::sgemm::{pack, Gemm};
 use bdc_engine::kernels::table::SgemmKernel;
 use std::time::Instant;
 
 fn main() {
     let convs_only = std::env::args().any(|a| a == "convs");
+    // `bf16`: the convs in bf16 (products in bf16, f32 sums), as `--precision bf16` runs them.
+    if std::env::args().any(|a| a == "bf16") {
+        bdc_engine::fconv::Precision::Bf16.set().expect("bf16 on this CPU");
+    }
     for &(rows, k, co) in &[
         (356usize, 64usize, 64usize),
         (252usize, 147usize, 64usize),

@@ -412,7 +412,7 @@ impl FloatConv {
     pub fn forward_then(&self, k: &Kernels, x: &Tensor, epi: Epilogue, then: &(dyn Fn(usize, &mut [f32]) + Sync)) -> Tensor {
         assert_eq!(x.c, self.ci, "conv: input has {} channels, weights expect {}", x.c, self.ci);
         #[cfg(target_arch = "x86_64")]
-        if runs_bf16(k) {
+        if runs_bf16(k, self, x) {
             return self.forward_bf16(k, x, epi, then);
         }
         if let Some(tile) = k.winograd.filter(|_| crate::winograd::applies(self, x.h, x.w)) {
@@ -633,7 +633,7 @@ impl FloatConv {
     pub fn forward_in_place_then(&self, k: &Kernels, x: &mut Tensor, then: &(dyn Fn(usize, &mut [f32]) + Sync)) {
         assert!(self.in_place() && x.c == self.ci, "in-place conv needs a 1×1, stride-1, ci = co conv");
         #[cfg(target_arch = "x86_64")]
-        if runs_bf16(k) {
+        if runs_bf16(k, self, x) {
             *x = self.forward_bf16(k, x, Epilogue::default(), then);
             return;
         }
@@ -691,8 +691,22 @@ impl FloatConv {
 /// Whether a conv on `k`'s kernels runs bf16: the process runs that precision and the path
 /// has a bf16 GEMM (else it runs f32).
 #[cfg(target_arch = "x86_64")]
-fn runs_bf16(k: &Kernels) -> bool {
-    k.bf16 && Precision::current() == Precision::Bf16
+/// Whether `conv` on `x` runs its bf16 GEMM: the process runs bf16, the path can, and (for the
+/// AVX512-BF16 kernel) the conv gains by it. A conv with few K values per output (a 1 × 1 over
+/// 64 channels) is bound by writing its output and by rounding its input to bf16, not by its
+/// products, and a 3 × 3 over few channels runs faster in f32 by Winograd (2.25× fewer MACs) than
+/// by bf16 im2col (2× the MACs per instruction): those stay f32, which is also nearer the
+/// reference. The thresholds are the kernel table's (`Blocking::bf16_min_k`,
+/// `bf16_min_winograd_ci`); AMX's tiles are not held to them (not measured there).
+fn runs_bf16(k: &Kernels, conv: &FloatConv, x: &Tensor) -> bool {
+    if !(k.bf16 && Precision::current() == Precision::Bf16) {
+        return false;
+    }
+    if Bf16Kernel::current() == Bf16Kernel::Amx {
+        return true;
+    }
+    let winograd = k.winograd.is_some() && crate::winograd::applies(conv, x.h, x.w);
+    conv.kdim() >= k.blocking.bf16_min_k && !(winograd && conv.ci < k.blocking.bf16_min_winograd_ci)
 }
 
 fn finish(dst: &mut [f32], residual: Option<&[f32]>, relu: bool) {

@@ -6,6 +6,9 @@ use bdc_engine::fconv::{Bf16Kernel, Precision};
 
 #[test]
 fn bf16_convs_match_the_reference_within_bf16_rounding() {
+    // Every conv through the bf16 kernels, small ones included (the table keeps convs with
+    // few K values in f32 by default: `tests/bf16_choice.rs`); before the table is built.
+    std::env::set_var("BDC_ENGINE_BF16_MIN_K", "0");
     if Precision::Bf16.set().is_err() {
         eprintln!("no AMX-BF16 on this CPU: the bf16 path is refused, as it must be");
         assert!(!Precision::Bf16.supported());

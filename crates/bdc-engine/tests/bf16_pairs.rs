@@ -7,6 +7,9 @@ use common::Rng;
 
 #[test]
 fn avx512_bf16_kernel_matches_its_reference_and_the_convs_stay_within_bf16_rounding() {
+    // Every conv through the bf16 kernels, small ones included (the table keeps convs with
+    // few K values in f32 by default: `tests/bf16_choice.rs`); before the table is built.
+    std::env::set_var("BDC_ENGINE_BF16_MIN_K", "0");
     if !Bf16Kernel::Avx512Bf16.supported() {
         eprintln!("no AVX512-BF16 on this CPU: the kernel is refused, as it must be");
         assert!(Bf16Kernel::Avx512Bf16.set().is_err());

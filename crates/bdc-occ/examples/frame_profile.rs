@@ -3,6 +3,9 @@
 //! (`perf record -g target/release/examples/frame_profile model.bdc bf16 3`). A fourth argument
 //! `resnet` runs only the image backbone on the six cameras, as the frame does.
 fn main() -> anyhow::Result<()> {
+    // The allocator settings of the engine-only commands (`bench`, `infer`), so that a profile
+    // shows the frames they run (without them every large block is a fresh mapping).
+    bdc_occ::alloc::large_blocks_to_system();
     let args: Vec<String> = std::env::args().collect();
     let model = args.get(1).map_or("model.bdc", |s| s);
     let precision = bdc_engine::fconv::Precision::parse(args.get(2).map_or("f32", |s| s)).ok_or_else(|| anyhow::anyhow!("f32 or bf16"))?;
@@ -35,31 +38,53 @@ fn main() -> anyhow::Result<()> {
             println!("{:>8.1} ms  {what} -> {}x{}x{}", t.elapsed().as_secs_f64() * 1e3, out.h, out.w, out.c);
             out
         };
-        let mut h = bev;
-        let mut stages = Vec::new();
-        for (i, stage) in net.bev_backbone.iter().enumerate() {
-            h = time(format!("BEV backbone stage {i}"), &mut || stage.iter().fold(h.clone(), |x, b| b.forward(isa, &x)));
-            stages.push(h.clone());
-        }
-        let neck = &net.bev_neck;
-        let mut up = stages[stages.len() - 1].clone();
-        for (i, u) in neck.up.iter().enumerate() {
-            up = time(format!("neck up {i}"), &mut || u.forward(isa, &up));
-        }
-        let mut x = bdc_engine::ops::concat(&stages[0], &up);
-        for (i, l) in neck.conv.iter().chain(&neck.up2).enumerate() {
-            let name = match l {
-                bdc_engine::net::NeckLayer::Conv { conv, .. } => {
-                    format!("neck {i}: float conv {}x{} {}->{}", conv.k, conv.k, conv.ci, conv.co)
+        // Twice: the first pass also makes each conv's bf16 weight copy and meets cold weights.
+        for pass in 0..2 {
+            println!("pass {pass}");
+            let bev = bev.clone();
+            let mut h = bev;
+            let mut stages = Vec::new();
+            for (i, stage) in net.bev_backbone.iter().enumerate() {
+                h = time(format!("BEV backbone stage {i}"), &mut || stage.iter().fold(h.clone(), |x, b| b.forward(isa, &x)));
+                stages.push(h.clone());
+            }
+            let neck = &net.bev_neck;
+            let mut up = stages[stages.len() - 1].clone();
+            for (i, u) in neck.up.iter().enumerate() {
+                up = time(format!("neck up {i}"), &mut || u.forward(isa, &up));
+            }
+            let mut x = bdc_engine::ops::concat(&stages[0], &up);
+            for (i, l) in neck.conv.iter().chain(&neck.up2).enumerate() {
+                let name = match l {
+                    bdc_engine::net::NeckLayer::Conv { conv, .. } => {
+                        format!("neck {i}: float conv {}x{} {}->{}", conv.k, conv.k, conv.ci, conv.co)
+                    }
+                    bdc_engine::net::NeckLayer::Module(_) => format!("neck {i}: binary module"),
+                    bdc_engine::net::NeckLayer::Upsample2 => format!("neck {i}: upsample"),
+                };
+                x = time(name, &mut || bdc_engine::net::run_neck_layer(isa, l, x.clone()));
+            }
+            let t = std::time::Instant::now();
+            let _ = net.head.forward(isa, &x);
+            println!("{:>8.1} ms  head", t.elapsed().as_secs_f64() * 1e3);
+            // The head's two parts apart: its final conv (a BDC unit in BDC-T), then the MLP with
+            // the logits' transposition.
+            let f = time("head final conv".into(), &mut || match &net.head.final_conv {
+                bdc_engine::net::FinalConv::Float(c) => {
+                    c.forward(isa.kernels(), &x, bdc_engine::fconv::Epilogue { residual: None, relu: true })
                 }
-                bdc_engine::net::NeckLayer::Module(_) => format!("neck {i}: binary module"),
-                bdc_engine::net::NeckLayer::Upsample2 => format!("neck {i}: upsample"),
-            };
-            x = time(name, &mut || bdc_engine::net::run_neck_layer(isa, l, x.clone()));
+                bdc_engine::net::FinalConv::Binary(m) => m.forward(isa, &x),
+            });
+            let head = &net.head;
+            let t = std::time::Instant::now();
+            for y0 in (0..f.h).step_by(16) {
+                let rows = 16.min(f.h - y0);
+                let block = bdc_engine::Tensor::from_vec(1, rows, f.w, f.c, f.data[y0 * f.w * f.c..(y0 + rows) * f.w * f.c].to_vec());
+                let h = head.hidden.forward_then(isa.kernels(), &block, Default::default(), &|_, r| bdc_engine::ops::softplus_slice(r));
+                std::hint::black_box(head.out.forward(isa.kernels(), &h, Default::default()));
+            }
+            println!("{:>8.1} ms  head MLP (without the logits' transposition)", t.elapsed().as_secs_f64() * 1e3);
         }
-        let t = std::time::Instant::now();
-        let _ = net.head.forward(isa, &x);
-        println!("{:>8.1} ms  head", t.elapsed().as_secs_f64() * 1e3);
         return Ok(());
     }
     for f in 0..frames {

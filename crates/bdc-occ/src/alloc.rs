@@ -28,8 +28,44 @@ static LARGE_BLOCKS: AtomicU8 = AtomicU8::new(UNDECIDED);
 /// Sends this process's large blocks to the C library's allocator. Takes effect only before
 /// the first large block (after it, the choice is fixed and this returns `false`).
 pub fn large_blocks_to_system() -> bool {
-    LARGE_BLOCKS.compare_exchange(UNDECIDED, SYSTEM, Ordering::AcqRel, Ordering::Acquire).is_ok()
-        || LARGE_BLOCKS.load(Ordering::Acquire) == SYSTEM
+    let now = LARGE_BLOCKS.compare_exchange(UNDECIDED, SYSTEM, Ordering::AcqRel, Ordering::Acquire).is_ok();
+    if now {
+        keep_large_blocks_resident();
+    }
+    now || LARGE_BLOCKS.load(Ordering::Acquire) == SYSTEM
+}
+
+/// glibc: large blocks from the heap instead of one `mmap` each, and freed heap memory kept
+/// instead of trimmed back to the kernel. glibc maps every block over its mmap threshold
+/// (at most 32 MiB) by itself and unmaps it on free, so each frame's 82 MiB BEV-neck
+/// activations (200 × 200 × 512 f32) and every block above the threshold came back as fresh
+/// pages that the kernel zeroed on first touch: 15–20 % of a BDC-T frame's BEV part was page
+/// faults and `munmap` (`perf`, Zen 5, 2026-12-24). From the heap, a freed block coalesces
+/// with its neighbours and the next frame's blocks reuse it; the resident peak rises by what
+/// fragmentation leaves (BENCHMARKS.md, "Issue 24, fifth step"). Other C libraries: nothing.
+/// Called once, before the first large block (`tests/alloc.rs` checks it on glibc).
+fn keep_large_blocks_resident() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        // glibc's `malloc.h`.
+        const M_TRIM_THRESHOLD: std::ffi::c_int = -1;
+        const M_MMAP_MAX: std::ffi::c_int = -4;
+        const M_ARENA_MAX: std::ffi::c_int = -8;
+        extern "C" {
+            fn mallopt(param: std::ffi::c_int, value: std::ffi::c_int) -> std::ffi::c_int;
+        }
+        // SAFETY: glibc's documented tuning call with two of its documented parameters; it
+        // takes the allocator's own lock, and changes no block already made.
+        unsafe {
+            // One arena: a thread's own arena grows by heaps of at most 64 MiB and maps any
+            // larger block by itself whatever `M_MMAP_MAX` says (glibc's `sysmalloc`), and the
+            // network runs on rayon's threads. Only large blocks come here (mimalloc serves
+            // the rest), so the one lock is taken a few hundred times a frame.
+            mallopt(M_ARENA_MAX, 1);
+            mallopt(M_MMAP_MAX, 0);
+            mallopt(M_TRIM_THRESHOLD, std::ffi::c_int::MAX);
+        }
+    }
 }
 
 /// Whether a block of `size` bytes is (or was) made by the C library's allocator. The first

@@ -306,7 +306,17 @@ pub unsafe fn to_bf16(src: &[f32], dst: &mut [u16]) {
         let v = _mm512_maskz_loadu_epi32(m, src.as_ptr().add(c) as *const i32);
         let lsb = _mm512_and_si512(_mm512_srli_epi32::<16>(v), one);
         let b = _mm512_srli_epi32::<16>(_mm512_add_epi32(_mm512_add_epi32(v, round), lsb));
-        _mm256_mask_storeu_epi16(dst.as_mut_ptr().add(c) as *mut i16, m, _mm512_cvtepi32_epi16(b));
+        let packed = _mm512_cvtepi32_epi16(b);
+        if n == 16 {
+            // A plain 256-bit store: the masked one (`_mm256_mask_storeu_epi16`) needs
+            // AVX512-VL, and without it enabled here it was not inlined (a call per 16 values:
+            // 2 % of a bf16 frame on Zen 5, beside this loop's own 3 %).
+            _mm256_storeu_si256(dst.as_mut_ptr().add(c) as *mut __m256i, packed);
+        } else {
+            let mut tail = [0u16; 16];
+            _mm256_storeu_si256(tail.as_mut_ptr() as *mut __m256i, packed);
+            dst[c..c + n].copy_from_slice(&tail[..n]);
+        }
         c += 16;
     }
 }

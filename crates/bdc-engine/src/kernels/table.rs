@@ -51,6 +51,15 @@ pub struct Blocking {
     /// Output tiles per Winograd block (`crate::winograd`): one transformed value's
     /// `tiles × ci` inputs and `tiles × co` products stay in L2 while its weight panels pass.
     pub winograd_tiles: usize,
+    /// Under `--precision bf16` on the AVX512-BF16 kernel, a conv runs bf16 only with at least
+    /// this many K values (`k·k·ci`) per output; below, f32 (`fconv::runs_bf16`). Measured on
+    /// Zen 5 (`sgemm_probe convs [bf16]`, BENCHMARKS.md "Issue 24, fifth step"): a 1 × 1 over 64
+    /// channels 92 G MAC/s in bf16 against 175 in f32, over 256 channels 309 against 163.
+    pub bf16_min_k: usize,
+    /// … and a 3 × 3 that f32 would run by Winograd runs bf16 only from this many input
+    /// channels (64 → 64 at 64 × 176: bf16 im2col 140 G MAC/s against Winograd's 196; 256 → 256:
+    /// 248 against 199).
+    pub bf16_min_winograd_ci: usize,
 }
 
 impl Blocking {
@@ -72,7 +81,11 @@ impl Blocking {
             Uarch::SapphireRapids | Uarch::Zen4 => 256,
             _ => from_l1(cpu.l1d),
         };
-        Blocking { f32_kc: kc, bf16_kc2: kc, tile_rows: 252, winograd_tiles: 64 }
+        // `BDC_ENGINE_BF16_MIN_K=0` runs every conv bf16 (the tests of the bf16 kernels on
+        // small shapes), read once when the row is built.
+        let bf16_min_k = std::env::var("BDC_ENGINE_BF16_MIN_K").ok().and_then(|v| v.trim().parse().ok()).unwrap_or(256);
+        let bf16_min_winograd_ci = if bf16_min_k == 0 { 0 } else { 128 };
+        Blocking { f32_kc: kc, bf16_kc2: kc, tile_rows: 252, winograd_tiles: 64, bf16_min_k, bf16_min_winograd_ci }
     }
 }
 
@@ -127,11 +140,13 @@ impl Kernels {
     /// One line for logs and benchmark records (the CPU itself: [`Cpu::describe`]).
     pub fn describe(&self) -> String {
         format!(
-            "{} path: f32 GEMM {}, 3x3 convs {}, bf16 {}, K blocks of {} (f32) / {} pairs (bf16), tiles of up to {} pixels ({} blocking)",
+            "{} path: f32 GEMM {}, 3x3 convs {}, bf16 {} (from K {}, Winograd 3x3s from {} channels), K blocks of {} (f32) / {} pairs (bf16), tiles of up to {} pixels ({} blocking)",
             self.isa,
             self.sgemm.name(),
             self.winograd.map_or("im2col", |t| t.name()),
             if self.bf16 { crate::fconv::Bf16Kernel::current().name() } else { "unavailable" },
+            self.blocking.bf16_min_k,
+            self.blocking.bf16_min_winograd_ci,
             self.blocking.f32_kc,
             self.blocking.bf16_kc2,
             self.blocking.tile_rows,
