@@ -415,10 +415,16 @@ impl FloatConv {
         if runs_bf16(k, self, x) {
             return self.forward_bf16(k, x, epi, then);
         }
-        if let Some(tile) = k.winograd.filter(|_| crate::winograd::applies(self, x.h, x.w)) {
+        if let Some(tile) = self.winograd_tile(k, x) {
             return crate::winograd::forward(self, k, tile, x, epi, then);
         }
         self.forward_im2col(k, x, epi, then)
+    }
+
+    /// The Winograd transform the f32 path runs this conv on `x` by, if any: the table's, where
+    /// the conv's shape allows it.
+    fn winograd_tile(&self, k: &Kernels, x: &Tensor) -> Option<crate::winograd::Tile> {
+        k.winograd.filter(|_| crate::winograd::applies(self, x.h, x.w))
     }
 
     /// [`forward_then`](Self::forward_then) by im2col + GEMM on any conv (f32): what the
@@ -688,8 +694,6 @@ impl FloatConv {
     }
 }
 
-/// Whether a conv on `k`'s kernels runs bf16: the process runs that precision and the path
-/// has a bf16 GEMM (else it runs f32).
 #[cfg(target_arch = "x86_64")]
 /// Whether `conv` on `x` runs its bf16 GEMM: the process runs bf16, the path can, and (for the
 /// AVX512-BF16 kernel) the conv gains by it. A conv with few K values per output (a 1 × 1 over
@@ -705,7 +709,7 @@ fn runs_bf16(k: &Kernels, conv: &FloatConv, x: &Tensor) -> bool {
     if Bf16Kernel::current() == Bf16Kernel::Amx {
         return true;
     }
-    let winograd = k.winograd.is_some() && crate::winograd::applies(conv, x.h, x.w);
+    let winograd = conv.winograd_tile(k, x).is_some();
     conv.kdim() >= k.blocking.bf16_min_k && !(winograd && conv.ci < k.blocking.bf16_min_winograd_ci)
 }
 
