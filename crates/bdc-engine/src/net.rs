@@ -8,7 +8,7 @@ use crate::isa::Isa;
 use crate::ops;
 use crate::output::RPRelu;
 use crate::tensor::Tensor;
-use crate::unit::{BasicUnit, BbcuShape, BdcUnit, BiMattingUnit};
+use crate::unit::{BasicUnit, BbcuShape, BdcUnit, BiMattingUnit, ChannelView, UnitSink};
 use rayon::prelude::*;
 use std::borrow::Cow;
 
@@ -50,26 +50,67 @@ impl Pair {
 
     pub fn forward(&self, isa: Isa, x: &Tensor) -> Tensor {
         match self.shape {
-            PairShape::Down => {
-                let y = ops::avg_pool2(x);
-                ops::concat(&self.biconv_1.forward(isa, &y), &self.biconv_2.forward(isa, &y))
-            }
+            PairShape::Down => self.both_into_one(isa, &ops::avg_pool2(x), false),
             PairShape::Up | PairShape::FusionDecrease => self.halves(isa, Cow::Borrowed(x)),
-            PairShape::FusionIncrease => ops::concat(&self.biconv_1.forward(isa, x), &self.biconv_2.forward(isa, x)),
-            PairShape::DownConstant => {
-                let y = ops::avg_pool2(x);
-                ops::add_scaled_into(self.biconv_1.forward(isa, &y), &self.biconv_2.forward(isa, &y), 1.0)
-            }
+            PairShape::FusionIncrease => self.both_into_one(isa, x, false),
+            PairShape::DownConstant => self.both_into_one(isa, &ops::avg_pool2(x), true),
         }
     }
 
+    /// The two units, where both are BDC units: they write their results where the pair
+    /// wants them ([`UnitSink`]), so no concatenation, split or sum pass runs after them.
+    fn bdc_units(&self) -> Option<(&BdcUnit, &BdcUnit)> {
+        match (&*self.biconv_1, &*self.biconv_2) {
+            (BinModule::Unit(a), BinModule::Unit(b)) => Some((a, b)),
+            _ => None,
+        }
+    }
+
+    /// Both units on `y`, concatenated (`_Down`, `_Fusion_Increase`) or summed (`_Down_Constant`).
+    fn both_into_one(&self, isa: Isa, y: &Tensor, sum: bool) -> Tensor {
+        let Some((u1, u2)) = self.bdc_units() else {
+            let (a, b) = (self.biconv_1.forward(isa, y), self.biconv_2.forward(isa, y));
+            return if sum { ops::add_scaled_into(a, &b, 1.0) } else { ops::concat(&a, &b) };
+        };
+        let view = ChannelView::all(y);
+        if sum {
+            let mut out = u1.forward_view(isa, view, UnitSink::Own).expect("an owned result");
+            u2.forward_view(isa, view, UnitSink::Mean { out: &mut out, scale: 1.0 });
+            return out;
+        }
+        let g = u1.first.weights.geometry(y.h, y.w, u1.stride);
+        let mut out = Tensor::zeros(y.n, g.ho, g.wo, u1.co + u2.co);
+        u1.forward_view(isa, view, UnitSink::Channels { out: &mut out, c0: 0 });
+        u2.forward_view(isa, view, UnitSink::Channels { out: &mut out, c0: u1.co });
+        out
+    }
+
     /// `_Up` (each channel half upsampled ×2, concatenated) and `_Fusion_Decrease` (each half,
-    /// averaged). The halves are made one at a time and dropped once their unit has run, and an
-    /// owned input is dropped once the second half exists, so the peak holds one half input,
-    /// not the whole split input beside both halves.
+    /// averaged). The halves are made (`_Up`) or read (`_Fusion_Decrease`) one at a time; an
+    /// owned input is dropped as soon as it is no longer read, so the peak holds one half
+    /// input beside the output, not the whole split input beside both halves. BDC units write
+    /// into their half of `_Up`'s output and read their half of `_Fusion_Decrease`'s input in
+    /// place, the second averaging into the first's result (issue 24, item 3: at the BEV
+    /// neck's 200 × 200 stage each of those passes moves 41–82 MiB).
     fn halves(&self, isa: Isa, x: Cow<'_, Tensor>) -> Tensor {
         let up = self.shape == PairShape::Up;
         let (half, c, h2, w2) = if up { (x.c / 2, x.c, 2 * x.h, 2 * x.w) } else { (x.c / 2, x.c, x.h, x.w) };
+        if let Some((u1, u2)) = self.bdc_units() {
+            if !up {
+                let mut out = u1.forward_view(isa, ChannelView { x: &x, c0: 0, c: half }, UnitSink::Own).expect("an owned result");
+                u2.forward_view(isa, ChannelView { x: &x, c0: half, c: c - half }, UnitSink::Mean { out: &mut out, scale: 0.5 });
+                return out;
+            }
+            let g = u1.first.weights.geometry(h2, w2, u1.stride);
+            let mut out = Tensor::zeros(x.n, g.ho, g.wo, u1.co + u2.co);
+            let a = ops::resize_bilinear_channels(&x, 0, half, h2, w2, false);
+            u1.forward_view(isa, ChannelView::all(&a), UnitSink::Channels { out: &mut out, c0: 0 });
+            drop(a);
+            let b = ops::resize_bilinear_channels(&x, half, c, h2, w2, false);
+            drop(x);
+            u2.forward_view(isa, ChannelView::all(&b), UnitSink::Channels { out: &mut out, c0: u1.co });
+            return out;
+        }
         let split = |x: &Tensor, c0: usize, c1: usize| {
             if up {
                 ops::resize_bilinear_channels(x, c0, c1, h2, w2, false)

@@ -68,9 +68,59 @@ pub struct BdcUnit {
     pub identity_bn: Option<Affine>,
 }
 
+/// Channels `c0..c0 + c` of `x`: the channel half a `_Fusion_Decrease` hands each of its
+/// units (spec §1.3), read in place instead of copied out (two passes over a 41 MiB half at
+/// the BEV neck's 200 × 200 stage, issue 24 item 3).
+#[derive(Debug, Clone, Copy)]
+pub struct ChannelView<'a> {
+    pub x: &'a Tensor,
+    pub c0: usize,
+    pub c: usize,
+}
+
+impl<'a> ChannelView<'a> {
+    pub fn all(x: &'a Tensor) -> Self {
+        Self { x, c0: 0, c: x.c }
+    }
+
+    fn is_all(&self) -> bool {
+        self.c0 == 0 && self.c == self.x.c
+    }
+}
+
+/// Where a unit's last pass (branch weights, residual) writes: its own buffer, or straight
+/// into what a pair makes of its two units' results (spec §1.3): a channel slice of the
+/// concatenation (`_Up`, `_Down`), or the average with the first unit's result
+/// (`_Fusion_Decrease`, in `ops::add_scaled_into`'s order: `(first + second)·scale`). So the
+/// pair never copies, concatenates or adds whole activations after its units.
+pub enum UnitSink<'a> {
+    Own,
+    /// Channels `c0..c0 + co` of `out` (same pixels as the unit's output).
+    Channels { out: &'a mut Tensor, c0: usize },
+    /// `out = (out + y)·scale`, `out` holding the first unit's result.
+    Mean { out: &'a mut Tensor, scale: f32 },
+}
+
+/// Pixels per task of the unit's last pass.
+const LAST_PASS_PIXELS: usize = 256;
+
 impl BdcUnit {
     pub fn forward(&self, isa: Isa, x: &Tensor) -> Tensor {
-        let packed = bitpack::pack(isa, x, &self.sign.scale, &self.sign.shift);
+        self.forward_view(isa, ChannelView::all(x), UnitSink::Own).expect("an owned result")
+    }
+
+    /// [`forward`](Self::forward) on a channel slice, into `sink`; returns the result for
+    /// `UnitSink::Own` (else `None`: it is in the sink).
+    pub fn forward_view(&self, isa: Isa, view: ChannelView<'_>, sink: UnitSink<'_>) -> Option<Tensor> {
+        assert_eq!(view.c, self.ci, "BDC unit: input has {} channels, weights expect {}", view.c, self.ci);
+        // A slice is read in place only where it is the identity itself; otherwise (pooled,
+        // widened or BN'd identity) it is copied out first, as before.
+        if !view.is_all() && (self.stride != 1 || self.co != self.ci || self.identity_bn.is_some()) {
+            let copy = crate::ops::channels(view.x, view.c0, view.c0 + view.c);
+            return self.forward_view(isa, ChannelView::all(&copy), sink);
+        }
+        let x = view.x;
+        let packed = bitpack::pack_channels(isa, x, view.c0, view.c, &self.sign.scale, &self.sign.shift);
         let mut h = self.first.forward(isa, &packed, None, true, None).real.expect("real output");
         drop(packed);
         for stage in &self.rest {
@@ -84,7 +134,9 @@ impl BdcUnit {
             }
         }
         // The identity path, copied only when it differs from `x` (pooled, widened, or BN'd).
-        let identity = match (residual(x, self.co, self.stride), &self.identity_bn) {
+        // (A slice reaches here only as the identity itself: see the copy above.)
+        let plain = if view.is_all() { residual(x, self.co, self.stride) } else { None };
+        let identity = match (plain, &self.identity_bn) {
             (None, None) => None,
             (id, Some(bn)) => {
                 let mut t = id.unwrap_or_else(|| x.clone());
@@ -97,22 +149,78 @@ impl BdcUnit {
             }
             (id, None) => id,
         };
-        let id = identity.as_ref().unwrap_or(x);
+        // The identity's pixel `p` is `id[p·id_stride + id_c0..][..co]`.
+        let (id, id_stride, id_c0) = match &identity {
+            Some(t) => (t, t.c, 0),
+            None => (x, x.c, view.c0),
+        };
         let weights = self.branch.as_ref().map(|br| {
             let pooled = global_avg_pool(&h);
             (0..h.n).flat_map(|b| br.weights(&pooled[b * self.co..(b + 1) * self.co])).collect::<Vec<f32>>()
         });
         let (hw, co) = (h.h * h.w, self.co);
-        h.data.par_chunks_mut(co).zip(id.data.par_chunks(co)).enumerate().for_each(|(p, (px, idp))| match &weights {
-            Some(wv) => {
-                let s = &wv[(p / hw) * co..][..co];
-                for ((v, &i), &s) in px.iter_mut().zip(idp).zip(s) {
-                    *v = *v * s + i;
-                }
+        // Pixel `p`'s identity values and branch weights.
+        let id_at = |p: usize| &id.data[p * id_stride + id_c0..][..co];
+        let w_at = |p: usize| weights.as_ref().map(|wv| &wv[(p / hw) * co..][..co]);
+        match sink {
+            UnitSink::Own => {
+                h.data.par_chunks_mut(LAST_PASS_PIXELS * co).enumerate().for_each(|(t, block)| {
+                    for (q, px) in block.chunks_exact_mut(co).enumerate() {
+                        let p = t * LAST_PASS_PIXELS + q;
+                        finish(px, id_at(p), w_at(p));
+                    }
+                });
+                Some(h)
             }
-            None => px.iter_mut().zip(idp).for_each(|(v, &i)| *v += i),
-        });
-        h
+            UnitSink::Channels { out, c0 } => {
+                assert!(
+                    out.shape()[..3] == h.shape()[..3] && c0 + co <= out.c,
+                    "BDC unit: sink {:?} at channel {c0} for a {:?} result",
+                    out.shape(),
+                    h.shape()
+                );
+                let oc = out.c;
+                out.data.par_chunks_mut(LAST_PASS_PIXELS * oc).zip(h.data.par_chunks(LAST_PASS_PIXELS * co)).enumerate().for_each(
+                    |(t, (dst, src))| {
+                        for (q, (o, px)) in dst.chunks_exact_mut(oc).zip(src.chunks_exact(co)).enumerate() {
+                            let p = t * LAST_PASS_PIXELS + q;
+                            let o = &mut o[c0..c0 + co];
+                            o.copy_from_slice(px);
+                            finish(o, id_at(p), w_at(p));
+                        }
+                    },
+                );
+                None
+            }
+            UnitSink::Mean { out, scale } => {
+                assert_eq!(out.shape(), h.shape(), "BDC unit: averaged sink");
+                out.data.par_chunks_mut(LAST_PASS_PIXELS * co).zip(h.data.par_chunks_mut(LAST_PASS_PIXELS * co)).enumerate().for_each(
+                    |(t, (dst, src))| {
+                        for (q, (o, px)) in dst.chunks_exact_mut(co).zip(src.chunks_exact_mut(co)).enumerate() {
+                            let p = t * LAST_PASS_PIXELS + q;
+                            finish(px, id_at(p), w_at(p));
+                            // `ops::add_scaled_into`'s arithmetic, value for value.
+                            if scale == 1.0 {
+                                o.iter_mut().zip(&*px).for_each(|(o, &y)| *o += y);
+                            } else {
+                                o.iter_mut().zip(&*px).for_each(|(o, &y)| *o = (*o + y) * scale);
+                            }
+                        }
+                    },
+                );
+                None
+            }
+        }
+    }
+}
+
+/// A BDC unit's last step on one pixel, in place: `v·s + i` with the branch weights `s`, else
+/// `v + i` (a multiply, then an add: the training graph's two roundings on every path).
+#[inline(always)]
+fn finish(px: &mut [f32], id: &[f32], weights: Option<&[f32]>) {
+    match weights {
+        Some(s) => px.iter_mut().zip(id).zip(s).for_each(|((v, &i), &s)| *v = *v * s + i),
+        None => px.iter_mut().zip(id).for_each(|(v, &i)| *v += i),
     }
 }
 

@@ -5,13 +5,16 @@
 use super::BconvGeom;
 use std::arch::x86_64::*;
 
+/// As `avx512::pack`: pixel `p` is `x[p·stride..][..c]`.
+///
 /// # Safety
 /// The CPU must have AVX2 and FMA.
 #[target_feature(enable = "avx2,fma")]
-pub unsafe fn pack(x: &[f32], c: usize, scale: &[f32], shift: &[f32], out: &mut [u64]) {
+pub unsafe fn pack(x: &[f32], stride: usize, c: usize, scale: &[f32], shift: &[f32], out: &mut [u64]) {
     let words = c.div_ceil(64);
     let zero = _mm256_setzero_ps();
-    for (px, dst) in x.chunks_exact(c).zip(out.chunks_exact_mut(words)) {
+    for (p, dst) in out.chunks_exact_mut(words).enumerate() {
+        let px = &x[p * stride..][..c];
         for (j, word) in dst.iter_mut().enumerate() {
             let lo = j * 64;
             let hi = (lo + 64).min(c);

@@ -6,13 +6,17 @@
 use super::BconvGeom;
 use std::arch::x86_64::*;
 
+/// Packs one pixel per `words` of `out`, pixel `p` being `x[p·stride..][..c]` (`stride > c`:
+/// a channel slice of a wider tensor, see `bitpack::pack_channels`).
+///
 /// # Safety
 /// The CPU must have AVX-512 F.
 #[target_feature(enable = "avx512f")]
-pub unsafe fn pack(x: &[f32], c: usize, scale: &[f32], shift: &[f32], out: &mut [u64]) {
+pub unsafe fn pack(x: &[f32], stride: usize, c: usize, scale: &[f32], shift: &[f32], out: &mut [u64]) {
     let words = c.div_ceil(64);
     let zero = _mm512_setzero_ps();
-    for (px, dst) in x.chunks_exact(c).zip(out.chunks_exact_mut(words)) {
+    for (p, dst) in out.chunks_exact_mut(words).enumerate() {
+        let px = &x[p * stride..][..c];
         for (j, word) in dst.iter_mut().enumerate() {
             let mut bits = 0u64;
             for q in 0..4 {

@@ -2,9 +2,11 @@
 //! references and the SIMD paths (same loop order as the SIMD kernels).
 use super::BconvGeom;
 
-pub fn pack(x: &[f32], c: usize, scale: &[f32], shift: &[f32], out: &mut [u64]) {
+/// As `avx512::pack`: pixel `p` is `x[p·stride..][..c]`.
+pub fn pack(x: &[f32], stride: usize, c: usize, scale: &[f32], shift: &[f32], out: &mut [u64]) {
     let words = c.div_ceil(64);
-    for (px, dst) in x.chunks_exact(c).zip(out.chunks_exact_mut(words)) {
+    for (p, dst) in out.chunks_exact_mut(words).enumerate() {
+        let px = &x[p * stride..][..c];
         for (j, word) in dst.iter_mut().enumerate() {
             let lo = j * 64;
             let hi = (lo + 64).min(c);
