@@ -38,7 +38,11 @@ pub fn pack_strided(isa: Isa, x: &[f32], stride: usize, c: usize, scale: &[f32],
     debug_assert_eq!(scale.len(), c);
     debug_assert_eq!(shift.len(), c);
     let pixels = out.len() / words_for(c).max(1);
-    assert!(stride >= c && (pixels == 0 || x.len() >= (pixels - 1) * stride + c), "pack: {pixels} pixels of {c} channels (stride {stride}) need more than {} values", x.len());
+    assert!(
+        stride >= c && (pixels == 0 || x.len() >= (pixels - 1) * stride + c),
+        "pack: {pixels} pixels of {c} channels (stride {stride}) need more than {} values",
+        x.len()
+    );
     match Isa::clamp(isa) {
         // SAFETY: `Isa::clamp` returned a path this CPU supports; every pixel lies in `x`
         // (asserted above) and `out` holds `words_for(c)` words per pixel.

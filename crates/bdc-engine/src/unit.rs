@@ -96,9 +96,15 @@ impl<'a> ChannelView<'a> {
 pub enum UnitSink<'a> {
     Own,
     /// Channels `c0..c0 + co` of `out` (same pixels as the unit's output).
-    Channels { out: &'a mut Tensor, c0: usize },
+    Channels {
+        out: &'a mut Tensor,
+        c0: usize,
+    },
     /// `out = (out + y)·scale`, `out` holding the first unit's result.
-    Mean { out: &'a mut Tensor, scale: f32 },
+    Mean {
+        out: &'a mut Tensor,
+        scale: f32,
+    },
 }
 
 /// Pixels per task of the unit's last pass.

@@ -36,7 +36,10 @@ fn unit(rng: &mut Rng, c: usize, branch: bool, bn: bool) -> BdcUnit {
     };
     let rest = vec![RealBinaryStage { conv: FloatConv::from_oihw(&ones(rng), None, None, c, c, 1, 1, 0), rprelu: rprelu(rng, c) }];
     let branch = branch.then(|| ChannelWeightBranch {
-        convs: vec![FloatConv::from_oihw(&ones(rng), None, None, c, c, 1, 1, 0), FloatConv::from_oihw(&ones(rng), None, None, c, c, 1, 1, 0)],
+        convs: vec![
+            FloatConv::from_oihw(&ones(rng), None, None, c, c, 1, 1, 0),
+            FloatConv::from_oihw(&ones(rng), None, None, c, c, 1, 1, 0),
+        ],
         acts: vec![rprelu(rng, c)],
         channels: c,
     });
@@ -79,8 +82,7 @@ fn composed(isa: Isa, shape: PairShape, u1: &BdcUnit, u2: &BdcUnit, x: &Tensor) 
 #[test]
 fn pairs_of_bdc_units_write_what_concatenating_or_averaging_their_results_gives() {
     let mut rng = Rng::new(24);
-    let shapes =
-        [PairShape::Up, PairShape::FusionDecrease, PairShape::Down, PairShape::FusionIncrease, PairShape::DownConstant];
+    let shapes = [PairShape::Up, PairShape::FusionDecrease, PairShape::Down, PairShape::FusionIncrease, PairShape::DownConstant];
     for (case, &(c, h, w)) in [(8usize, 5usize, 7usize), (70, 4, 3), (128, 3, 6)].iter().enumerate() {
         for &shape in &shapes {
             for (branch, bn) in [(true, false), (false, false), (true, true)] {

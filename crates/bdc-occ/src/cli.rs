@@ -1167,3 +1167,83 @@ impl DemoArgs {
         Ok(())
     }
 }
+
+/// Decode a detector's six head maps, saved as `.npy` by any runtime (ONNX Runtime,
+/// OpenVINO, TensorRT running `export --onnx`'s graph), into boxes with the config's
+/// decoding and scale-NMS, as `eval` and the engine decode them; with `--against`, check
+/// that a second set of maps (`export --onnx --check`'s, the training graph's) gives the
+/// same boxes. The box decoding is not in the ONNX graph (it is data-dependent: top-k and
+/// NMS), so this is how a runtime's outputs become boxes.
+#[derive(clap::Args)]
+pub struct DecodeDetArgs {
+    /// The detector's config (its head, BEV grid and `test_cfg`).
+    #[arg(long)]
+    pub config: PathBuf,
+    /// Folder with reg.npy, height.npy, dim.npy, rot.npy, vel.npy and heatmap.npy, each
+    /// float32 (1, c, Dy, Dx).
+    #[arg(long)]
+    pub maps: PathBuf,
+    /// A second folder of maps whose boxes must be the same (count, labels and order, centres
+    /// within 1 mm, scores within 1e-4); the command fails when they are not.
+    #[arg(long)]
+    pub against: Option<PathBuf>,
+    /// Write the boxes (ego frame, bottom centre, as `DetBox`) as JSON here.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Replace an existing --out file.
+    #[arg(long)]
+    pub overwrite: bool,
+}
+
+impl DecodeDetArgs {
+    pub fn run(self) -> Result<()> {
+        let cfg = bdc_nn::net::NetConfig::from_file(&self.config)?;
+        if !cfg.model.is_detector() {
+            bail!("{}: not a detector's config (model.type = \"BEVDet\" with a pts_bbox_head)", self.config.display());
+        }
+        if let Some(out) = &self.out {
+            let mut inputs = vec![self.config.as_path(), self.maps.as_path()];
+            inputs.extend(self.against.as_deref());
+            check_file("--out", out, self.overwrite, &inputs)?;
+        }
+        let decode = crate::detect::decode_config(&cfg)?;
+        let grid = cfg.model.lss().grid.size();
+        let classes = &cfg.model.det_head()?.tasks.first().ok_or_else(|| anyhow!("the head has no task"))?.class_names;
+        let maps = crate::deploy::read_det_maps(&self.maps, &cfg)?;
+        let boxes = crate::deploy::decode_maps(&maps, grid, &decode);
+        crate::say!("{}: {} boxes", self.maps.display(), boxes.len());
+        if let Some(out) = &self.out {
+            let list: Vec<serde_json::Value> = boxes
+                .iter()
+                .map(|b| {
+                    serde_json::json!({
+                        "class": classes.get(b.label), "label": b.label, "score": b.score, "center": b.center,
+                        "dims": b.dims, "yaw": b.yaw, "velocity": b.velocity,
+                    })
+                })
+                .collect();
+            let json = serde_json::to_string_pretty(&serde_json::json!({ "maps": self.maps, "boxes": list }))?;
+            crate::run_dir::replace_file(out, json.as_bytes())?;
+            crate::say!("wrote {}", out.display());
+        }
+        if let Some(other) = &self.against {
+            let theirs = crate::deploy::decode_maps(&crate::deploy::read_det_maps(other, &cfg)?, grid, &decode);
+            if !crate::deploy::same_boxes(&boxes, &theirs) {
+                let first = boxes
+                    .iter()
+                    .zip(&theirs)
+                    .position(|(a, b)| !crate::deploy::same_boxes(std::slice::from_ref(a), std::slice::from_ref(b)));
+                bail!(
+                    "the boxes differ: {} from {} against {} from {}{}",
+                    boxes.len(),
+                    self.maps.display(),
+                    theirs.len(),
+                    other.display(),
+                    first.map_or(String::new(), |i| format!(" (first difference at box {i})"))
+                );
+            }
+            crate::say!("the same {} boxes as {}", boxes.len(), other.display());
+        }
+        Ok(())
+    }
+}

@@ -456,6 +456,39 @@ pub fn decode_maps(
     scale_nms(&decode(&m, cfg), cfg)
 }
 
+/// A detector's six head maps read from `.npy` files in `dir` (`reg.npy`, `height.npy`,
+/// `dim.npy`, `rot.npy`, `vel.npy`, `heatmap.npy`, each f32 `(1, c, Dy, Dx)` or `(c, Dy, Dx)`):
+/// what `export --onnx --check` writes for the training graph, and what any runtime's outputs
+/// give saved with numpy. Each header is checked against the config's head and BEV grid
+/// before its values are read, so a wrong or hostile file is named, not allocated.
+pub fn read_det_maps(dir: &Path, cfg: &NetConfig) -> Result<Vec<Vec<f32>>> {
+    let head = cfg.model.det_head()?;
+    let [w, h, _] = cfg.model.lss().grid.size();
+    // The head runs on the BEV map itself (BEVDet's `out_size_factor` is relative to the
+    // coder's voxel size, not to this grid).
+    let (dy, dx) = (h, w);
+    let ch = &head.common_heads;
+    let classes = head.tasks.first().map_or(0, |t| t.num_class);
+    let channels = [ch.reg[0], ch.height[0], ch.dim[0], ch.rot[0], ch.vel[0], classes];
+    let mut maps = Vec::with_capacity(6);
+    for (name, c) in bdc_engine::net::CENTER_HEAD_OUTPUTS.iter().zip(channels) {
+        let path = dir.join(format!("{name}.npy"));
+        let file = std::fs::File::open(&path).with_context(|| format!("{}: the `{name}` map", path.display()))?;
+        let npy = npyz::NpyFile::new(std::io::BufReader::new(file)).with_context(|| format!("{}: not a .npy array", path.display()))?;
+        let shape: Vec<u64> = npy.shape().to_vec();
+        let want = [c as u64, dy as u64, dx as u64];
+        if shape != [1, want[0], want[1], want[2]] && shape[..] != want[..] {
+            bail!("{}: shape {shape:?}, the config's head makes `{name}` (1, {c}, {dy}, {dx})", path.display());
+        }
+        if npy.order() != npyz::Order::C {
+            bail!("{}: Fortran order; save the array in C order (numpy's default)", path.display());
+        }
+        let dtype = npy.dtype().descr();
+        maps.push(npy.into_vec::<f32>().with_context(|| format!("{}: dtype {dtype}, expected float32 ('<f4')", path.display()))?);
+    }
+    Ok(maps)
+}
+
 /// How the engine's boxes agree with the training graph's on one ISA path.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct DetIsaAgreement {

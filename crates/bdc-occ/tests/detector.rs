@@ -158,6 +158,68 @@ fn the_detector_trains_resumes_and_evaluates() {
     let (ours_boxes, their_boxes) = (bdc_occ::deploy::decode_maps(&ours, grid, &dc), bdc_occ::deploy::decode_maps(&theirs, grid, &dc));
     assert!(bdc_occ::deploy::same_boxes(&ours_boxes, &their_boxes), "{} boxes vs tract's {}", ours_boxes.len(), their_boxes.len());
 
+    // `decode-det`: a runtime's maps saved as .npy (here tract's) decode to the boxes of
+    // `export --onnx --check`'s training-graph maps; a changed map, a wrong shape and an
+    // existing --out are refused by name.
+    let (check, onnx_file) = (scratch("det-onnx-check"), scratch("det.onnx"));
+    let o = bdc_occ::onnx::OnnxOptions {
+        data: world().to_path_buf(),
+        split: "val".into(),
+        sample: None,
+        out: onnx_file.to_path_buf(),
+        check: Some(check.to_path_buf()),
+    };
+    bdc_occ::onnx::export(&src, &o).unwrap();
+    let runtime = scratch("det-tract-maps");
+    std::fs::create_dir_all(&runtime).unwrap();
+    let names = bdc_engine::net::CENTER_HEAD_OUTPUTS;
+    let channels = [2, 1, 3, 2, 2, ours[5].len() / (grid[0] * grid[1])];
+    let save = |dir: &Path, k: usize, shape: &[u64], values: &[f32]| {
+        use npyz::WriterBuilder;
+        let mut bytes = Vec::new();
+        let mut w = npyz::WriteOptions::new().default_dtype().shape(shape).writer(&mut bytes).begin_nd().unwrap();
+        w.extend(values.iter().copied()).unwrap();
+        w.finish().unwrap();
+        std::fs::write(dir.join(format!("{}.npy", names[k])), bytes).unwrap();
+    };
+    for (k, m) in theirs.iter().enumerate() {
+        save(&runtime, k, &[1, channels[k] as u64, grid[1] as u64, grid[0] as u64], m);
+    }
+    let boxes_json = scratch("det-boxes.json");
+    let decode = |maps: &Path, against: Option<&Path>, out: Option<&Path>| {
+        bdc_occ::cli::DecodeDetArgs {
+            config: src.config.clone(),
+            maps: maps.to_path_buf(),
+            against: against.map(Path::to_path_buf),
+            out: out.map(Path::to_path_buf),
+            overwrite: false,
+        }
+        .run()
+    };
+    decode(&runtime, Some(&check), Some(&boxes_json)).unwrap();
+    let written: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&boxes_json).unwrap()).unwrap();
+    assert_eq!(written["boxes"].as_array().unwrap().len(), their_boxes.len());
+    let e = format!("{:#}", decode(&runtime, None, Some(&boxes_json)).unwrap_err());
+    assert!(e.contains("--out") && e.contains("exists"), "{e}");
+    let changed = scratch("det-changed-maps");
+    std::fs::create_dir_all(&changed).unwrap();
+    for (k, m) in theirs.iter().enumerate() {
+        let mut m = m.clone();
+        if k == 5 {
+            m.iter_mut().for_each(|v| *v += 3.0); // every cell more confident: more boxes
+        }
+        save(&changed, k, &[1, channels[k] as u64, grid[1] as u64, grid[0] as u64], &m);
+    }
+    let e = format!("{:#}", decode(&changed, Some(&check), None).unwrap_err());
+    assert!(e.contains("the boxes differ"), "{e}");
+    save(&changed, 2, &[1, 2, grid[1] as u64, grid[0] as u64], &theirs[2][..2 * grid[0] * grid[1]]);
+    let e = format!("{:#}", decode(&changed, None, None).unwrap_err());
+    assert!(e.contains("dim.npy") && e.contains("(1, 3,"), "{e}");
+    std::fs::remove_file(changed.join("vel.npy")).unwrap();
+    save(&changed, 2, &[1, 3, grid[1] as u64, grid[0] as u64], &theirs[2]);
+    let e = format!("{:#}", decode(&changed, None, None).unwrap_err());
+    assert!(e.contains("vel.npy"), "{e}");
+
     // An occupancy checkpoint is not a detector's.
     let wrong = ModelSource {
         config: PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../configs/demo-bdc-t.toml"),

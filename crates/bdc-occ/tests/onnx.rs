@@ -222,7 +222,11 @@ fn the_command_writes_a_model_and_check_files_that_agree() {
     }
     assert!(popcount > 0 && popcount < listed.len(), "{popcount} of {} take a Sign output", listed.len());
     assert!(graph.node.iter().all(|n| n.domain.is_empty()), "a node outside the default domain");
-    assert!(graph.node.iter().any(|n| n.op_type == "ScatterND"), "the view transform's scatter is missing");
+    // The view transform's cell sums are gathers and adds: no ScatterND (ONNX Runtime's races
+    // on repeated indices with more than one thread; TensorRT has no scatter reduction).
+    assert!(graph.node.iter().all(|n| n.op_type != "ScatterND" && n.op_type != "ScatterElements"), "a scatter in the graph");
+    let levels = graph.node.iter().filter(|n| n.op_type == "Gather" && n.input.iter().any(|i| i.contains("bev_sum"))).count();
+    assert!(levels > 1, "{levels} cell-sum levels: the demo's cells hold more than eight points");
 
     // Another sample by token; an unknown one is named; the 4D network is refused with the reason.
     let o2 = onnx::OnnxOptions { sample: Some("no-such-token".into()), out: dir.join("b.onnx"), check: None, ..o };

@@ -413,10 +413,4 @@ impl Graph {
         let value = f32_tensor("value", &[1], &[0.0]);
         self.node("ConstantOfShape", hint, &[&s.name], vec![("value", Attr::Tensor(value))], shape.to_vec())
     }
-
-    /// `data[indices[k]] += updates[k]` for every k (ScatterND, `reduction = "add"`, opset 16+).
-    pub fn scatter_add_rows(&mut self, hint: &str, data: &V, indices: &V, updates: &V) -> V {
-        let inputs = [data.name.as_str(), &indices.name, &updates.name];
-        self.node("ScatterND", hint, &inputs, vec![("reduction", Attr::Str("add"))], data.shape.clone())
-    }
 }

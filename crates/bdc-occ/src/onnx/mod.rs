@@ -8,8 +8,9 @@
 //! - The view transform (`bev_pool`, a custom CUDA op in the authors' code that no runtime
 //!   has) depends on the calibration only, so it is lowered for one sample's calibration to
 //!   standard operators: the kept frustum points' depth and pixel indices as constant
-//!   `Gather`s, and their BEV cells as a constant `ScatterND` with `reduction = "add"`
-//!   (opset 16+). The model's metadata says which sample's calibration it holds.
+//!   `Gather`s, and the sums over their BEV cells as a tree of constant `Gather`s and `ReduceSum`s
+//!   (`cell_sums`: no `ScatterND`, whose reduction races in ONNX Runtime and is missing
+//!   in TensorRT). The model's metadata says which sample's calibration it holds.
 //! - Binary layers are written as their float simulation (`Sign`, a convolution with sign(W)
 //!   weights and zero padding after the sign, then × α; `emit`), and the metadata lists every
 //!   binary convolution.
@@ -195,18 +196,81 @@ pub(crate) fn splat(g: &mut Graph, p: &str, x: &V, d: usize, c: usize, grid_size
     } else {
         let point = g.ints(&format!("{p}/point_index"), &lifted.point_index);
         let pixel = g.ints(&format!("{p}/pixel_index"), &lifted.pixel_index);
-        let cell = g.ints_shaped(&format!("{p}/cell_index"), &[k, 1], &lifted.cell_index);
         let weight = g.gather_rows(&depth_flat, &point);
         let weight = g.reshape(&weight, &[k, 1]);
         let picked = g.gather_rows(&context_rows, &pixel);
         let values = g.mul(&picked, &weight);
-        let zeros = g.zeros(&format!("{p}/bev_zeros"), &[cells, c]);
-        g.scatter_add_rows(&format!("{p}/bev_rows"), &zeros, &cell, &values)
+        cell_sums(g, p, &values, &lifted.cell_index, cells)
     };
     let bev = g.reshape(&rows, &[1, dz, dy, dx, c]);
     let bev = g.transpose(&bev, &[0, 1, 4, 2, 3]);
     g.reshape(&bev, &[1, dz * c, dy, dx])
 }
+
+/// Each BEV cell's sum of its points' rows (`values`, one row per kept frustum point;
+/// `cell_index` its cell), written with Gather, Concat, Reshape and ReduceSum only: no
+/// `ScatterND`. ONNX Runtime's CPU `ScatterND` with `reduction = "add"` races on repeated
+/// indices when it runs on more than one thread (microsoft/onnxruntime#18048): two runs of the
+/// same session on the same input differed by 2–15 % of a map's largest value on the demo
+/// detector, where every cell holds several points; and TensorRT's scatter has no reduction.
+///
+/// A sum tree of fan-in [`CELL_SUM_FAN_IN`]: each level gathers every cell's items (its points,
+/// then the previous level's partial sums) in groups of the fan-in, a zero row padding the last
+/// group, and sums each group (`ReduceSum`); a cell of `n` points is done after
+/// `⌈log_fan_in n⌉` levels (three for the densest cell of a full-size BEV grid). The values
+/// differ from the training graph's sequential scatter by the summation order only (runtime
+/// rounding, ~1e-7 relative). One Gather finally puts the sums, or a zero row for an empty
+/// cell, in cell order.
+fn cell_sums(g: &mut Graph, p: &str, values: &V, cell_index: &[i64], cells: usize) -> V {
+    let c = values.dim(1);
+    // Each used cell's items: rows of the level's input (first, its points in their order).
+    let mut items: Vec<Vec<i64>> = vec![Vec::new(); cells];
+    for (k, &cell) in cell_index.iter().enumerate() {
+        items[cell as usize].push(k as i64);
+    }
+    let used: Vec<usize> = (0..cells).filter(|&cell| !items[cell].is_empty()).collect();
+    let mut items: Vec<Vec<i64>> = used.iter().map(|&cell| std::mem::take(&mut items[cell])).collect();
+    let mut rows = values.clone();
+    let mut level = 0;
+    loop {
+        // The level's input with a zero row after it, for the padding of the last groups.
+        let pad = rows.dim(0) as i64;
+        let zero = g.zeros(&format!("{p}/bev_sum{level}_pad"), &[1, c]);
+        let padded = g.concat(&[rows, zero], 0);
+        let mut index = Vec::new();
+        for list in items.iter_mut() {
+            let start = (index.len() / CELL_SUM_FAN_IN) as i64;
+            let groups = list.len().div_ceil(CELL_SUM_FAN_IN);
+            for group in list.chunks(CELL_SUM_FAN_IN) {
+                index.extend_from_slice(group);
+                index.extend(std::iter::repeat_n(pad, CELL_SUM_FAN_IN - group.len()));
+            }
+            *list = (start..start + groups as i64).collect();
+        }
+        let groups = index.len() / CELL_SUM_FAN_IN;
+        let index = g.ints(&format!("{p}/bev_sum{level}_items"), &index);
+        let picked = g.gather_rows(&padded, &index);
+        let picked = g.reshape(&picked, &[groups, CELL_SUM_FAN_IN, c]);
+        rows = g.reduce_sum(&picked, 1);
+        level += 1;
+        if items.iter().all(|l| l.len() == 1) {
+            break;
+        }
+    }
+    // `rows` now holds one sum per used cell, in `used` order; then the zero row.
+    let zero = g.zeros(&format!("{p}/bev_empty"), &[1, c]);
+    let all = g.concat(&[rows, zero], 0);
+    let mut row_of_cell = vec![used.len() as i64; cells];
+    for (r, &cell) in used.iter().enumerate() {
+        row_of_cell[cell] = r as i64;
+    }
+    let index = g.ints(&format!("{p}/bev_cell_rows"), &row_of_cell);
+    g.gather_rows(&all, &index)
+}
+
+/// Items summed per group of [`cell_sums`]' tree: eight keeps the padding small (a cell of one
+/// point gathers seven zero rows beside it) and the tree shallow.
+const CELL_SUM_FAN_IN: usize = 8;
 
 fn entry(key: &str, value: String) -> pb::StringStringEntryProto {
     pb::StringStringEntryProto { key: key.to_string(), value }
