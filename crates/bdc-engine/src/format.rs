@@ -823,6 +823,89 @@ impl<H: Persist> Persist for Network<H> {
     }
 }
 
+impl Persist for crate::voxel_net::Conv3d {
+    fn write(&self, w: &mut Writer) {
+        self.taps.write(w);
+        w.usize(self.stride);
+    }
+    fn read(r: &mut Reader) -> Result<Self> {
+        let taps: Vec<FloatConv> = Vec::read(r)?;
+        let stride = r.usize("conv3d stride")?;
+        let Some(t0) = taps.first() else { return corrupt("a 3-D conv without depth taps") };
+        if taps.len() != t0.k || !matches!(t0.k, 1 | 3) || !matches!(stride, 1 | 2) {
+            return corrupt(format!("a 3-D conv of {} depth taps, kernel {}, stride {stride}", taps.len(), t0.k));
+        }
+        if taps.iter().any(|t| (t.co, t.ci, t.k, t.stride, t.pad) != (t0.co, t0.ci, t0.k, stride, t0.k / 2)) {
+            return corrupt("a 3-D conv whose depth taps differ in shape");
+        }
+        Ok(Self { taps, stride })
+    }
+}
+
+impl Persist for crate::voxel_net::Block3d {
+    fn write(&self, w: &mut Writer) {
+        self.conv1.write(w);
+        self.conv2.write(w);
+        self.downsample.write(w);
+    }
+    fn read(r: &mut Reader) -> Result<Self> {
+        Ok(Self { conv1: Persist::read(r)?, conv2: Persist::read(r)?, downsample: Persist::read(r)? })
+    }
+}
+
+impl Persist for crate::voxel_net::Fpn3d {
+    fn write(&self, w: &mut Writer) {
+        self.conv.write(w);
+    }
+    fn read(r: &mut Reader) -> Result<Self> {
+        Ok(Self { conv: Persist::read(r)? })
+    }
+}
+
+impl Persist for crate::voxel_net::OccHead3d {
+    fn write(&self, w: &mut Writer) {
+        self.final_conv.write(w);
+        self.hidden.write(w);
+        self.out.write(w);
+        w.usize(self.num_classes);
+    }
+    fn read(r: &mut Reader) -> Result<Self> {
+        let final_conv = Persist::read(r)?;
+        let (hidden, out) = (FloatConv::read(r)?, FloatConv::read(r)?);
+        let num_classes = r.usize("classes")?;
+        Ok(Self { final_conv, hidden, out, num_classes })
+    }
+}
+
+impl Persist for crate::voxel_net::VoxelNetwork {
+    fn write(&self, w: &mut Writer) {
+        self.img_backbone.write(w);
+        self.img_neck.write(w);
+        self.view_transformer.write(w);
+        self.bev_backbone.write(w);
+        self.bev_neck.write(w);
+        self.head.write(w);
+        w.usize(self.input_size[0]);
+        w.usize(self.input_size[1]);
+    }
+    fn read(r: &mut Reader) -> Result<Self> {
+        let net = Self {
+            img_backbone: ResNet::read(r)?,
+            img_neck: ImgNeck::read(r)?,
+            view_transformer: ViewTransformer::read(r)?,
+            bev_backbone: Vec::read(r)?,
+            bev_neck: Persist::read(r)?,
+            head: Persist::read(r)?,
+            input_size: [r.usize("input height")?, r.usize("input width")?],
+        };
+        if net.img_backbone.stem.ci != 3 || net.input_size.iter().any(|&s| s == 0 || s > 8192) {
+            return corrupt("network shape");
+        }
+        net.check_shapes().map_err(|e| FormatError::Corrupt(format!("BEVDet-Occ network: {e}")))?;
+        Ok(net)
+    }
+}
+
 /// A conv whose padding may exceed what [`FloatConv`]'s reader allows (the ASPP's dilated
 /// 3×3s: padding = dilation up to 18): dilation and padding are written first.
 struct Dilated(FloatConv);
@@ -1014,6 +1097,8 @@ pub enum Model {
     Stereo(crate::stereo_net::StereoNetwork),
     /// BEVDet (paper Table 3).
     Detector(DetNetwork),
+    /// BEVDet-Occ (paper Table 1's 3-D baseline).
+    Voxel(crate::voxel_net::VoxelNetwork),
 }
 
 /// A model to write, borrowed.
@@ -1022,6 +1107,7 @@ pub enum ModelRef<'a> {
     Single(&'a Network),
     Stereo(&'a crate::stereo_net::StereoNetwork),
     Detector(&'a DetNetwork),
+    Voxel(&'a crate::voxel_net::VoxelNetwork),
 }
 
 /// The file's bytes for `net` with `meta`.
@@ -1063,6 +1149,10 @@ fn encode(model: ModelRef, meta: &str, version: u32) -> Vec<u8> {
             w.u8(2);
             net.write(&mut w);
         }
+        ModelRef::Voxel(net) => {
+            w.u8(3);
+            net.write(&mut w);
+        }
     }
     frame(w.buf, version)
 }
@@ -1086,6 +1176,7 @@ pub fn from_bytes(bytes: &[u8]) -> Result<(Network, String)> {
         (Model::Single(net), meta) => Ok((net, meta)),
         (Model::Stereo(_), _) => corrupt("this file holds a 4D-stereo model, not a single-frame one"),
         (Model::Detector(_), _) => corrupt("this file holds a detector (BEVDet), not an occupancy network"),
+        (Model::Voxel(_), _) => corrupt("this file holds BEVDet-Occ (3-D convolutions), not a single-frame BEV network"),
     }
 }
 
@@ -1126,6 +1217,7 @@ pub fn parse_model_payload(payload: &[u8], version: u32) -> Result<(Model, Strin
         0 => Model::Single(Network::read(&mut r)?),
         1 => Model::Stereo(crate::stereo_net::StereoNetwork::read(&mut r)?),
         2 => Model::Detector(DetNetwork::read(&mut r)?),
+        3 => Model::Voxel(crate::voxel_net::VoxelNetwork::read(&mut r)?),
         k => return corrupt(format!("model kind {k}")),
     };
     if r.pos != payload.len() {

@@ -19,6 +19,7 @@ pub mod stereo;
 pub mod stereo_net;
 pub mod tensor;
 pub mod unit;
+pub mod voxel_net;
 pub mod winograd;
 
 pub use isa::Isa;

@@ -425,24 +425,31 @@ pub fn softmax_depth(x: &mut Tensor, d: usize, c: usize) {
     }
 }
 
+/// The cell rows `(cells, C)` of the pooling (cells in the plan's `(B, Dz, Dy, Dx)` order):
+/// each cell's `Σ depth·context` over its points, gathered per cell in parallel, in the points'
+/// order. A voxel network keeps them as its `Dz` slices (`voxel_net`).
+pub fn pool_cells(x: &Tensor, plan: &PoolPlan, d: usize, c: usize) -> Vec<f32> {
+    let stride = d + c;
+    let mut rows = vec![0.0f32; plan.cells * c];
+    rows.par_chunks_mut(c).enumerate().for_each(|(cell, dst)| {
+        for &(pix, bin) in &plan.points[plan.cell_start[cell]..plan.cell_start[cell + 1]] {
+            let px = &x.data[pix as usize * stride..][..stride];
+            let w = px[bin as usize];
+            for (o, &v) in dst.iter_mut().zip(&px[d..]) {
+                *o += w * v;
+            }
+        }
+    });
+    rows
+}
+
 /// Sum-pools `depth ⊗ context` (`x` from [`softmax_depth`], all cameras) into the BEV grid
 /// `[dx, dy, dz]` along `plan`: the BEV map `(B, Dy, Dx, Dz·C)`.
 pub fn pool_bev(x: &Tensor, plan: &PoolPlan, batch: usize, d: usize, c: usize, grid: [usize; 3]) -> Tensor {
     {
-        let stride = d + c;
         let [dx, dy, dz] = grid;
         assert_eq!(plan.cells, batch * dz * dy * dx, "pool plan does not match the grid");
-        // Cell rows (B, Dz, Dy, Dx) × C, gathered per cell in parallel.
-        let mut rows = vec![0.0f32; plan.cells * c];
-        rows.par_chunks_mut(c).enumerate().for_each(|(cell, dst)| {
-            for &(pix, bin) in &plan.points[plan.cell_start[cell]..plan.cell_start[cell + 1]] {
-                let px = &x.data[pix as usize * stride..][..stride];
-                let w = px[bin as usize];
-                for (o, &v) in dst.iter_mut().zip(&px[d..]) {
-                    *o += w * v;
-                }
-            }
-        });
+        let rows = pool_cells(x, plan, d, c);
         // (B, Dz, Dy, Dx, C) → NHWC (B, Dy, Dx, Dz·C) (`cat(unbind(z), 1)`).
         let mut bev = Tensor::zeros(batch, dy, dx, dz * c);
         for b in 0..batch {

@@ -41,8 +41,9 @@ pub fn export(src: &ModelSource, out: &Path) -> Result<ExportReport> {
     }
     match &net {
         bdc_nn::net::OccNet::Single(n) => bdc_engine::format::save(&crate::lower::network(n)?, &config_text, out)?,
-        bdc_nn::net::OccNet::Voxel(_) => {
-            bail!("BEVDet-Occ's 3D convolutions are not in the engine yet (issue 26): evaluate it with `eval`")
+        bdc_nn::net::OccNet::Voxel(n) => {
+            let engine = crate::lower::voxel_network(n)?;
+            bdc_engine::format::save_model(bdc_engine::format::ModelRef::Voxel(&engine), &config_text, out)?
         }
         bdc_nn::net::OccNet::Stereo(n) => {
             let engine = crate::lower::stereo_network(n)?;
@@ -176,6 +177,45 @@ impl DeployedStereo {
     }
 }
 
+/// A loaded BEVDet-Occ deploy file and its embedded config.
+pub struct DeployedVoxel {
+    pub network: bdc_engine::voxel_net::VoxelNetwork,
+    pub config: NetConfig,
+}
+
+impl DeployedVoxel {
+    /// The network and its embedded config, checked against each other.
+    pub fn new(network: bdc_engine::voxel_net::VoxelNetwork, meta: &str) -> Result<Self> {
+        let config = NetConfig::from_toml_str(meta).context("its embedded config is invalid")?;
+        let m = &config.model;
+        if !m.is_voxel() {
+            bail!("the network is BEVDet-Occ (3-D convolutions) but its embedded config is another model");
+        }
+        let oh = m.occ_head()?;
+        let vt = &network.view_transformer;
+        if vt.lss != m.lss() || network.input_size != m.lss().input_size || network.head.num_classes != oh.num_classes {
+            bail!("the network and its embedded config disagree on the geometry or the head: {:?} vs {:?}", vt.lss, m.lss());
+        }
+        if vt.depth_bins != m.lss().depth_channels() || vt.out_channels != m.lss().out_channels {
+            bail!("the network and its embedded config disagree on the depth bins and context channels");
+        }
+        Ok(Self { network, config })
+    }
+
+    /// One sample (`6 × 3 × H × W` NCHW floats): the logits `(X, Y, Z, classes)`.
+    pub fn run(&self, isa: Isa, imgs: &[f32], geometry: &bdc_nn::net::CameraGeometry) -> Result<Vec<f32>> {
+        let [h, w] = self.network.input_size;
+        if imgs.len() != 6 * 3 * h * w {
+            bail!("{} input values, the model expects 6 × 3 × {h} × {w}", imgs.len());
+        }
+        let plan = PoolPlan::from_calibration(&self.network.view_transformer.lss, geometry)?;
+        let plane = 3 * h * w;
+        let image = |i: usize| Tensor::from_nchw(1, 3, h, w, &imgs[i * plane..(i + 1) * plane]);
+        crate::panics::guard(|| self.network.logits(isa, 6, &image, &plan))
+            .map_err(|m| anyhow!("the model file's layers do not fit together (a corrupt or hand-edited file): {m}"))
+    }
+}
+
 pub fn infer(model: &Path, data: &Path, split: &str, out: Option<&Path>, isa: Isa, quiet: bool) -> Result<InferResult> {
     let bytes = std::fs::read(model).with_context(|| format!("cannot read {}", model.display()))?;
     if let (bdc_engine::format::Model::Detector(net), meta) =
@@ -183,6 +223,16 @@ pub fn infer(model: &Path, data: &Path, split: &str, out: Option<&Path>, isa: Is
     {
         let deployed = DeployedDet::new(net, &meta).with_context(|| format!("cannot load {}", model.display()))?;
         return deployed.infer(data, split, out, isa, quiet);
+    }
+    if let (bdc_engine::format::Model::Voxel(net), meta) =
+        bdc_engine::format::model_from_bytes(&bytes).with_context(|| format!("cannot load {}", model.display()))?
+    {
+        let deployed = DeployedVoxel::new(net, &meta).with_context(|| format!("cannot load {}", model.display()))?;
+        return infer_with(&deployed.config, deployed.network.head.num_classes, data, split, out, isa, quiet, |s| {
+            let geo = batch_geometry(std::slice::from_ref(s));
+            let t = Instant::now();
+            Ok((deployed.run(isa, &s.imgs, &geo)?, t.elapsed().as_secs_f64()))
+        });
     }
     if let (bdc_engine::format::Model::Stereo(net), meta) =
         bdc_engine::format::model_from_bytes(&bytes).with_context(|| format!("cannot load {}", model.display()))?
@@ -276,18 +326,18 @@ pub fn agreement(src: &ModelSource, data: &Path, split: &str) -> Result<Agreemen
     let (cfg, net) = load_net(src)?;
     let device = Device::flex();
     // Either model: a run of one sample on one ISA path.
-    let (single, stereo) = match &net {
-        bdc_nn::net::OccNet::Single(n) => (Some(Deployed { network: crate::lower::network(n)?, config: cfg.clone() }), None),
-        bdc_nn::net::OccNet::Voxel(_) => {
-            bail!("BEVDet-Occ's 3D convolutions are not in the engine yet (issue 26): evaluate it with `eval`")
-        }
-        bdc_nn::net::OccNet::Stereo(n) => (None, Some(DeployedStereo { network: crate::lower::stereo_network(n)?, config: cfg.clone() })),
-    };
+    let (mut single, mut stereo, mut voxel) = (None, None, None);
+    match &net {
+        bdc_nn::net::OccNet::Single(n) => single = Some(Deployed { network: crate::lower::network(n)?, config: cfg.clone() }),
+        bdc_nn::net::OccNet::Voxel(n) => voxel = Some(DeployedVoxel { network: crate::lower::voxel_network(n)?, config: cfg.clone() }),
+        bdc_nn::net::OccNet::Stereo(n) => stereo = Some(DeployedStereo { network: crate::lower::stereo_network(n)?, config: cfg.clone() }),
+    }
     let run = |isa: Isa, sample: &bdc_data::loader::PreparedSample, geo: &bdc_nn::net::CameraGeometry| -> Result<Vec<f32>> {
-        match (&single, &stereo) {
-            (Some(d), _) => d.run(isa, &sample.imgs, &d.plan(geo)?),
-            (_, Some(d)) => d.run(isa, sample),
-            _ => unreachable!("one of the two is built"),
+        match (&single, &stereo, &voxel) {
+            (Some(d), _, _) => d.run(isa, &sample.imgs, &d.plan(geo)?),
+            (_, Some(d), _) => d.run(isa, sample),
+            (_, _, Some(d)) => d.run(isa, &sample.imgs, geo),
+            _ => unreachable!("one of the three is built"),
         }
     };
     let classes = cfg.model.occ_head()?.num_classes;

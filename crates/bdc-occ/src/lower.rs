@@ -709,3 +709,68 @@ pub fn stereo_network(net: &bdc_nn::net::BevStereo4DOcc) -> Result<bdc_engine::s
 pub fn pool_plan(net: &BevDetOcc, geometry: &bdc_nn::net::CameraGeometry) -> Result<bdc_engine::net::PoolPlan> {
     Ok(bdc_engine::net::PoolPlan::from_calibration(&net.lss, geometry)?)
 }
+
+/// `nn.Conv3d` at `prefix` (`weight` `(co, ci, k, k, k)`, optional `bias`), with the BN at
+/// `bn_prefix` folded in, as the engine's per-depth-tap convs.
+fn conv3d(
+    sd: &StateDict,
+    prefix: &str,
+    conv: &bdc_nn::layers::conv3d::Conv3d,
+    bn_prefix: Option<&str>,
+) -> Result<bdc_engine::voxel_net::Conv3d> {
+    let w = get(sd, prefix, "weight", None)?;
+    let (co, ci, k) = match w.shape.as_slice() {
+        [o, i, kd, kh, kw] if kd == kh && kh == kw => (*o, *i, *kd),
+        s => bail!("`{prefix}.weight` has shape {s:?}, expected a cubic conv weight (co, ci, k, k, k)"),
+    };
+    if conv.padding != k / 2 {
+        bail!("`{prefix}`: padding {} with kernel {k}; the engine runs BEVDet-Occ's `k / 2`", conv.padding);
+    }
+    let bias = if conv.bias.is_some() { Some(get(sd, prefix, "bias", Some(&[co]))?.values.as_slice()) } else { None };
+    let affine = bn_prefix.map(|p| bn(sd, p, co)).transpose()?;
+    Ok(bdc_engine::voxel_net::Conv3d::from_oidhw(&w.values, bias, affine.as_ref(), co, ci, k, conv.stride))
+}
+
+/// Lowers BEVDet-Occ (FlashOcc's `bevdet_occ` config; docs/bdc-det-spec.md §5), its weights
+/// as `net` holds them, by the authors' key names.
+pub fn voxel_network(net: &bdc_nn::net::BevDetOcc3D) -> Result<bdc_engine::voxel_net::VoxelNetwork> {
+    use bdc_engine::voxel_net::{Block3d, Fpn3d, OccHead3d, VoxelNetwork};
+    let sd = bdc_nn::state_dict::collect(net);
+    let sd = &sd;
+    let conv_bn = |p: &str, c: &bdc_nn::net::bevdet_occ3d::Conv3dBn| conv3d(sd, &key(p, "conv"), &c.conv, Some(&key(p, "bn")));
+    let mut bev_backbone = Vec::new();
+    for (s, stage) in net.img_bev_encoder_backbone.layers.iter().enumerate() {
+        let mut blocks = Vec::new();
+        for (j, b) in stage.iter().enumerate() {
+            let p = format!("img_bev_encoder_backbone.layers.{s}.{j}");
+            blocks.push(Block3d {
+                conv1: conv_bn(&key(&p, "conv1"), &b.conv1)?,
+                conv2: conv_bn(&key(&p, "conv2"), &b.conv2)?,
+                downsample: b.downsample.as_ref().map(|d| conv_bn(&key(&p, "downsample"), d)).transpose()?,
+            });
+        }
+        bev_backbone.push(blocks);
+    }
+    let h = &net.occ_head;
+    for (i, want) in [(0, true), (1, false), (2, true)] {
+        if matches!(h.predicter.get(i), Some(MlpLayer::Linear(_))) != want {
+            bail!("occ_head.predicter: expected Linear, Softplus, Linear");
+        }
+    }
+    let network = VoxelNetwork {
+        img_backbone: lower_resnet(sd, &net.img_backbone)?,
+        img_neck: lower_img_neck(sd, &net.img_neck)?,
+        view_transformer: lower_view_transformer(sd, &net.img_view_transformer, &net.lss)?,
+        bev_backbone,
+        bev_neck: Fpn3d { conv: conv_bn("img_bev_encoder_neck.conv", &net.img_bev_encoder_neck.conv)? },
+        head: OccHead3d {
+            final_conv: conv3d(sd, "occ_head.final_conv.conv", &h.final_conv.conv, None)?,
+            hidden: linear_conv(sd, "occ_head.predicter.0")?,
+            out: linear_conv(sd, "occ_head.predicter.2")?,
+            num_classes: h.num_classes,
+        },
+        input_size: net.lss.input_size,
+    };
+    network.check_shapes().map_err(|e| anyhow::anyhow!("BEVDet-Occ does not lower: {e}"))?;
+    Ok(network)
+}

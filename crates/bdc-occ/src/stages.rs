@@ -93,7 +93,9 @@ pub fn stages(src: &crate::eval::ModelSource, data: &Path, split: &str, samples:
     let (cfg, net) = load_net(src)?;
     match &net {
         OccNet::Single(graph_net) => single_stages(&cfg, graph_net, data, split, samples, isa),
-        OccNet::Voxel(_) => anyhow::bail!("BEVDet-Occ is not in the engine yet (issue 26): no stages to compare"),
+        OccNet::Voxel(_) => anyhow::bail!(
+            "--stages compares the BEV networks' stages; for BEVDet-Occ, check-engine without --stages compares the engine's logits with the training graph's"
+        ),
         OccNet::Stereo(graph_net) => stereo_stages(&cfg, graph_net, data, split, samples, isa),
     }
 }

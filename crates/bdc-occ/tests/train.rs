@@ -945,8 +945,31 @@ fn bevdet_occ_trains_and_evaluates() {
     let src = ModelSource::run(&out, true).unwrap();
     let r = evaluate(&src, world(), "val", None).unwrap();
     assert!(r.samples > 0 && r.miou().is_finite(), "{}", r.table());
-    let e = bdc_occ::deploy::export(&src, &tmp("voxel.bdc")).unwrap_err();
-    assert!(format!("{e:#}").contains("not in the engine"), "{e:#}");
+    // The engine: export, infer and the agreement with the training graph on every ISA path
+    // (the float network: no sign ties, so the logits agree to float rounding; the paths'
+    // f32 kernels give the same bits).
+    let model = tmp("voxel.bdc");
+    let report = bdc_occ::deploy::export(&src, &model).unwrap();
+    assert!(report.bytes > 0, "an empty deploy file");
+    let bytes = std::fs::read(&model).unwrap();
+    let (loaded, _) = bdc_engine::format::model_from_bytes(&bytes).unwrap();
+    assert!(matches!(loaded, bdc_engine::format::Model::Voxel(_)), "the file holds BEVDet-Occ");
+    let e = bdc_engine::format::from_bytes(&bytes).unwrap_err();
+    assert!(e.to_string().contains("BEVDet-Occ"), "a single-frame reader names what the file holds: {e}");
+    let inferred = bdc_occ::deploy::infer(&model, world(), "val", None, bdc_engine::Isa::best(), true).unwrap();
+    let engine_eval = inferred.eval.expect("the world has labels");
+    let a = bdc_occ::deploy::agreement(&src, world(), "val").unwrap();
+    assert_eq!(a.samples, r.samples);
+    assert!((a.miou_graph - r.miou()).abs() < 1e-9, "check-engine's graph mIoU {} vs eval's {}", a.miou_graph, r.miou());
+    for p in &a.paths {
+        assert!(p.identical_to_scalar, "{} differs from the scalar path", p.isa);
+        assert!(p.argmax_beyond_ties == 0, "{}: {} labels differ beyond near-ties", p.isa, p.argmax_beyond_ties);
+        assert!(p.max_abs_logit_diff < 1e-3, "{}: logits differ by {} from the training graph's", p.isa, p.max_abs_logit_diff);
+        assert!(p.argmax_equal > 0.9999, "{}: only {:.5} of voxels agree", p.isa, p.argmax_equal);
+    }
+    assert!((a.paths.last().unwrap().miou_engine - engine_eval.miou()).abs() < 1e-9, "infer and check-engine disagree");
+    // A truncated file is an error naming the problem, not a panic.
+    assert!(bdc_engine::format::model_from_bytes(&bytes[..bytes.len() - 100]).is_err());
     // ONNX: the 3D convolutions, trilinear resizes and the voxel head as standard operators;
     // tract gives the training graph's logits.
     let (cfg, net) = bdc_occ::eval::load_net(&src).unwrap();
