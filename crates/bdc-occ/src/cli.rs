@@ -362,6 +362,10 @@ pub struct TrainArgs {
     /// anneals it to 10⁻³ of `--lr` over `--epochs`.
     #[arg(long, value_enum, default_value = "step")]
     pub lr_schedule: crate::train::LrSchedule,
+    /// Detectors: resample the train split once by class (CBGS, mmdet3d's `CBGSDataset`), as
+    /// every detection config of the authors does; an epoch becomes ~4.5 × the split on nuScenes.
+    #[arg(long)]
+    pub cbgs: bool,
 }
 
 impl TrainArgs {
@@ -398,6 +402,7 @@ impl TrainArgs {
         }
         o.ema_init_updates = self.ema_init_updates;
         o.lr_schedule = self.lr_schedule;
+        o.cbgs = self.cbgs;
         o.workers = check_threads("--workers", self.workers)?;
         let losses = crate::train::train(&o)?;
         match (losses.first(), losses.last()) {

@@ -254,3 +254,36 @@ fn two_cpu_replicas_take_the_detector_step_of_a_batch_of_two() {
         assert!((x - y).abs() <= 1e-5 * x.abs(), "{key}: batch of 2 {x}, two replicas {y}");
     }
 }
+
+/// `--cbgs`: the detector's train split resampled by class once, recorded in `run.json`, so
+/// that a resumption must repeat it; an occupancy network is refused.
+#[test]
+fn cbgs_resamples_the_train_split_and_a_resumption_must_repeat_it() {
+    let _turn = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let out = scratch("det-cbgs");
+    let mut o = options(&out);
+    o.cbgs = true;
+    o.epochs = 1;
+    o.batch = 1;
+    o.max_iters = Some(1);
+    train(&o).unwrap();
+    let settings: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("run.json")).unwrap()).unwrap();
+    assert_eq!(settings["cbgs"], true, "{settings}");
+    let line = &metric_lines(&out)[0];
+    // The tiny world's two train samples, resampled: every class present draws
+    // ⌊(Σ frames per class) / 10⌋ samples, so the epoch is not the split's two.
+    let per_epoch = line["iterations_per_epoch"].as_u64().unwrap();
+    assert!(per_epoch != 2, "CBGS left the epoch at the split's size: {line}");
+    let mut again = options(&out);
+    again.batch = 1;
+    again.epochs = 2;
+    again.resume = true;
+    let e = format!("{:#}", train(&again).unwrap_err());
+    assert!(e.contains("--cbgs"), "{e}");
+    let occ = scratch("occ-cbgs");
+    let mut o = options(&occ);
+    o.config = Some(PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../configs/demo-bdc-t.toml"));
+    o.cbgs = true;
+    let e = format!("{:#}", train(&o).unwrap_err());
+    assert!(e.contains("--cbgs") && e.contains("detector"), "{e}");
+}

@@ -3,6 +3,7 @@
 //! results JSON, and the metric (`metric`). The reference is the nuScenes devkit's
 //! `nuscenes.eval.detection` (docs/bdc-det-spec.md §6); its names are kept.
 pub mod boxes;
+pub mod cbgs;
 pub mod decode;
 pub mod metric;
 pub mod results;

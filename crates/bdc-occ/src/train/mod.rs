@@ -78,6 +78,24 @@ fn new_optimizer(opts: &TrainOptions) -> ModuleOptimizer {
     AdamWConfig::new().with_weight_decay(opts.weight_decay as f32).with_epsilon(1e-8).init()
 }
 
+/// The samples an epoch shuffles: the train split once each, or with `--cbgs` the CBGS
+/// resampling of it (drawn once, from the run's seed, so that a resumed run draws the same).
+fn training_list(cfg: &bdc_nn::net::NetConfig, infos: &[bdc_data::nuscenes::SampleInfo], opts: &TrainOptions) -> Result<Vec<usize>> {
+    if !opts.cbgs {
+        return Ok((0..infos.len()).collect());
+    }
+    if !cfg.model.is_detector() {
+        bail!("--cbgs resamples the train split by its boxes' classes: a detector's option (the occupancy configs train without CBGS, spec §3.5)");
+    }
+    let classes = cfg.model.det_head()?.tasks.iter().map(|t| t.num_class).sum();
+    let per_sample: Vec<Vec<usize>> = infos.iter().map(|i| i.gt_boxes.iter().map(|b| b.label).collect()).collect();
+    let list = bdc_data::detection::cbgs::cbgs_indices(&per_sample, classes, &mut Rng::new(opts.seed ^ 0xCB65_0000))?;
+    if !opts.quiet {
+        crate::say!("CBGS: {} training samples resampled to {} per epoch", infos.len(), list.len());
+    }
+    Ok(list)
+}
+
 /// Rank `rank` of `world` takes every `world`-th sample of the epoch's order.
 fn shard(plan: &EpochPlan, rank: usize, world: usize, batch: usize) -> Vec<usize> {
     plan.order.iter().copied().skip(rank).step_by(world).take(plan.iterations * batch).collect()
@@ -247,9 +265,10 @@ fn train_net<N: TrainNet>(opts: &TrainOptions) -> Result<Vec<f64>> {
     // The data is checked before the run folder is written.
     // One replica keeps its last partial batch; several drop it, so that every replica
     // takes the same number of steps (each step is a collective).
-    let per_epoch = if replicas == 1 { infos.len().div_ceil(opts.batch) } else { infos.len() / (opts.batch * replicas) };
+    let pool = training_list(&cfg, &infos, opts)?;
+    let per_epoch = if replicas == 1 { pool.len().div_ceil(opts.batch) } else { pool.len() / (opts.batch * replicas) };
     if per_epoch == 0 {
-        bail!("the train split has {} samples, fewer than batch {} × {replicas} devices", infos.len(), opts.batch);
+        bail!("the train split has {} samples, fewer than batch {} × {replicas} devices", pool.len(), opts.batch);
     }
     // The schedule's length is the planned run (`--epochs`); an early stop (`max_iters`, the
     // time cap) ends it without shortening it, so that a resumed run continues the same curve.
@@ -402,7 +421,7 @@ fn train_net<N: TrainNet>(opts: &TrainOptions) -> Result<Vec<f64>> {
     let started = std::time::Instant::now();
     for epoch in state.epoch..opts.epochs {
         let mut rng = Rng::new(opts.seed ^ (epoch as u64 + 1).wrapping_mul(0x9E37));
-        let mut order: Vec<usize> = (0..infos.len()).collect();
+        let mut order = pool.clone();
         for i in (1..order.len()).rev() {
             order.swap(i, (rng.next_u64() % (i as u64 + 1)) as usize);
         }

@@ -40,6 +40,9 @@ pub struct TrainOptions {
     /// authors' configs, a first decay of ≈ 0.994).
     pub ema_init_updates: usize,
     pub lr_schedule: LrSchedule,
+    /// Resample the training split once with CBGS (`bdc_data::detection::cbgs`), as every
+    /// detection config of the authors does (`CBGSDataset`); detectors only.
+    pub cbgs: bool,
     /// An outer progress bar (`ablate`'s, over a whole study) advanced once per iteration,
     /// instead of this run's own bar per epoch.
     pub progress: Option<indicatif::ProgressBar>,
@@ -74,6 +77,7 @@ impl TrainOptions {
             ema_init_updates: EMA_INIT_UPDATES,
             progress: None,
             lr_schedule: LrSchedule::Step,
+            cbgs: false,
         }
     }
 }
@@ -119,6 +123,9 @@ pub struct RunSettings {
     /// The cosine schedule's length in iterations (`--epochs` × iterations per epoch).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub cosine_iterations: Option<usize>,
+    /// The training list resampled by CBGS (`--cbgs`).
+    #[serde(default)]
+    pub cbgs: bool,
 }
 
 /// The learning-rate policy after the linear warm-up.
@@ -157,6 +164,7 @@ impl RunSettings {
             ema_init_updates: o.ema_init_updates,
             lr_schedule: o.lr_schedule,
             cosine_iterations: None,
+            cbgs: o.cbgs,
         }
     }
 
@@ -173,6 +181,7 @@ impl RunSettings {
             ("--devices (count)", self.devices.to_string(), run.devices.to_string()),
             ("--ema-init-updates", self.ema_init_updates.to_string(), run.ema_init_updates.to_string()),
             ("--lr-schedule", self.lr_schedule.name().to_string(), run.lr_schedule.name().to_string()),
+            ("--cbgs", self.cbgs.to_string(), run.cbgs.to_string()),
             (
                 "the cosine schedule's length (--epochs × iterations per epoch)",
                 format!("{:?}", self.cosine_iterations),
