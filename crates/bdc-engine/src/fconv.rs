@@ -620,6 +620,25 @@ impl FloatConv {
         );
     }
 
+    /// Whether [`pointwise_rows`](Self::pointwise_rows) computes this conv on `x` as
+    /// [`forward`](Self::forward) would: a 1 × 1, stride-1 conv that runs in f32 under the
+    /// current precision.
+    pub fn runs_f32_pointwise(&self, k: &Kernels, x: &Tensor) -> bool {
+        self.k == 1 && self.stride == 1 && self.pad == 0 && !runs_bf16(k, self, x)
+    }
+
+    /// A 1 × 1 conv's GEMM (bias, no activation) on `rows` pixels of `lhs` (`rows × ci`) into
+    /// `out` (`rows × co`), on the calling thread, with `panels` from [`panels`](Self::panels):
+    /// the bits of [`forward`](Self::forward)'s tiles (the same kernel and K blocks; rows do not
+    /// change a row's sums), so that a chain of 1 × 1s (the occupancy head's MLP) can run one
+    /// block of pixels through every layer while the block's intermediates stay in L2. Only
+    /// where [`runs_f32_pointwise`](Self::runs_f32_pointwise) holds.
+    pub fn pointwise_rows(&self, k: &Kernels, panels: &[f32], lhs: &[f32], rows: usize, out: &mut [f32]) {
+        assert!(self.k == 1 && self.stride == 1 && self.pad == 0, "pointwise_rows: a {}×{} conv", self.k, self.k);
+        assert!(lhs.len() >= rows * self.ci && out.len() >= rows * self.co, "pointwise_rows: buffers for {rows} pixels");
+        self.gemm_rows(k, panels, &lhs[..rows * self.ci], rows, None, false, sgemm::as_uninit(&mut out[..rows * self.co]));
+    }
+
     /// Whether [`forward_in_place`](Self::forward_in_place) applies: a 1×1, stride-1 conv that
     /// keeps the channel count.
     pub fn in_place(&self) -> bool {

@@ -5,6 +5,7 @@
 use crate::fconv::{Epilogue, FloatConv};
 use crate::geometry::{CameraGeometry, GeometryError, LssConfig};
 use crate::isa::Isa;
+use crate::kernels::table::Kernels;
 use crate::ops;
 use crate::output::RPRelu;
 use crate::tensor::Tensor;
@@ -560,6 +561,10 @@ impl OccHead {
         };
         let (b, dy, dx, c) = (f.n, f.h, f.w, f.c);
         let k = self.out.co;
+        let kern = isa.kernels();
+        if self.hidden.runs_f32_pointwise(kern, &f) && self.out.runs_f32_pointwise(kern, &f) {
+            return self.mlp_fused(kern, &f);
+        }
         let mut logits = vec![0.0f32; b * dy * dx * k];
         const ROWS: usize = 16;
         for bi in 0..b {
@@ -581,7 +586,41 @@ impl OccHead {
         }
         logits
     }
+
+    /// The MLP in f32 on blocks of [`MLP_PIXELS`] output rows at a time, each block through
+    /// both layers on one thread: its input rows gathered in the logits' `(B, Dx, Dy)` order,
+    /// the hidden layer (twice the channels) and its softplus kept in L2, the output layer
+    /// written straight into the logits. The same bits as the two convs run one after the other
+    /// (each row's sums do not depend on the blocking); the wide hidden activation of the whole
+    /// grid never exists, and no pass transposes the logits.
+    fn mlp_fused(&self, k: &Kernels, f: &Tensor) -> Vec<f32> {
+        let (b, dy, dx, c) = (f.n, f.h, f.w, f.c);
+        let (hid, n) = (self.hidden.co, self.out.co);
+        let (hp, op) = (self.hidden.panels(), self.out.panels());
+        let mut logits = vec![0.0f32; b * dy * dx * n];
+        logits.par_chunks_mut(MLP_PIXELS * n).enumerate().for_each_init(
+            || (vec![0.0f32; MLP_PIXELS * c], vec![0.0f32; MLP_PIXELS * hid]),
+            |(a, h), (t, dst)| {
+                let rows = dst.len() / n;
+                for q in 0..rows {
+                    // Logits row r = (bi·Dx + x)·Dy + y reads BEV pixel (bi, y, x).
+                    let r = t * MLP_PIXELS + q;
+                    let (bi, x, y) = (r / (dx * dy), r / dy % dx, r % dy);
+                    a[q * c..(q + 1) * c].copy_from_slice(&f.data[((bi * dy + y) * dx + x) * c..][..c]);
+                }
+                self.hidden.pointwise_rows(k, &hp, a, rows, h);
+                ops::softplus_slice(&mut h[..rows * hid]);
+                self.out.pointwise_rows(k, &op, h, rows, dst);
+            },
+        );
+        logits
+    }
 }
+
+/// Output rows per task of [`OccHead::mlp_fused`]: 128 pixels keep a task's input, hidden
+/// and output rows (256 + 512 + 288 channels: 528 KiB) within a 1 MiB L2, and give the two
+/// threads 625 tasks of a 200 × 200 grid to balance.
+const MLP_PIXELS: usize = 128;
 
 /// One layer in front of a `CenterHead` output conv, or of its shared conv: a float
 /// `ConvModule` (3×3, BN folded, ReLU) or the binary unit that replaces it.
