@@ -27,6 +27,9 @@ pub struct FloatConv {
     bf16: std::sync::OnceLock<(Vec<u16>, usize, usize)>,
     /// The weights as AVX512-BF16 panels `(panels, k2)`, made on the first such run.
     bf16_pairs: std::sync::OnceLock<(Vec<u16>, usize)>,
+    /// A binary-weight 1 × 1's lookup tables (`crate::sign_lut`), made on its first run where
+    /// the kernel table runs them; `None` inside where the conv does not suit them.
+    sign_lut: std::sync::OnceLock<Option<crate::sign_lut::SignLut>>,
 }
 
 /// How a float conv holds its weights.
@@ -344,6 +347,7 @@ impl FloatConv {
             bias,
             bf16: std::sync::OnceLock::new(),
             bf16_pairs: std::sync::OnceLock::new(),
+            sign_lut: std::sync::OnceLock::new(),
         }
     }
 
@@ -411,6 +415,18 @@ impl FloatConv {
     /// as running it over the output afterwards.
     pub fn forward_then(&self, k: &Kernels, x: &Tensor, epi: Epilogue, then: &(dyn Fn(usize, &mut [f32]) + Sync)) -> Tensor {
         assert_eq!(x.c, self.ci, "conv: input has {} channels, weights expect {}", x.c, self.ci);
+        if let Some((lut, kernel)) = self.sign_lut_for(k).filter(|_| epi.residual.is_none() && !epi.relu) {
+            let rows = x.n * x.h * x.w;
+            let mut data: Vec<f32> = Vec::with_capacity(rows * self.co);
+            // SAFETY: the lookups write every one of the `rows × co` values before anyone reads
+            // them (as the GEMM's tiles do in `forward_im2col`).
+            let dst =
+                unsafe { &mut *(&mut data.spare_capacity_mut()[..rows * self.co] as *mut [std::mem::MaybeUninit<f32>] as *mut [f32]) };
+            lut.forward_then(kernel, &x.data, rows, dst, then);
+            // SAFETY: written above.
+            unsafe { data.set_len(rows * self.co) };
+            return Tensor::from_vec(x.n, x.h, x.w, self.co, data);
+        }
         #[cfg(target_arch = "x86_64")]
         if runs_bf16(k, self, x) {
             return self.forward_bf16(k, x, epi, then);
@@ -624,7 +640,26 @@ impl FloatConv {
     /// [`forward`](Self::forward) would: a 1 × 1, stride-1 conv that runs in f32 under the
     /// current precision.
     pub fn runs_f32_pointwise(&self, k: &Kernels, x: &Tensor) -> bool {
-        self.k == 1 && self.stride == 1 && self.pad == 0 && !runs_bf16(k, self, x)
+        self.k == 1 && self.stride == 1 && self.pad == 0 && !runs_bf16(k, self, x) && self.sign_lut_for(k).is_none()
+    }
+
+    /// The lookup tables and kernel this conv runs by on the kernels of `k`, if it does: a
+    /// 1 × 1 whose weights are all `±|w_o|` (a BDC unit's binary-weight conv on real
+    /// activations, held as [`Weights::Signs`] without zeros), where the table runs lookups
+    /// (`Kernels::sign_lut`). Every path that does gives the same bits (`crate::sign_lut`).
+    pub fn sign_lut_for(&self, k: &Kernels) -> Option<(&crate::sign_lut::SignLut, crate::sign_lut::SignLutKernel)> {
+        let kernel = k.sign_lut?;
+        if !(self.k == 1 && self.stride == 1 && self.pad == 0) {
+            return None;
+        }
+        let lut = self.sign_lut.get_or_init(|| match &self.weights {
+            Weights::Signs { mags, neg, zero } if zero.iter().all(|&z| z == 0) => {
+                let co = self.co;
+                crate::sign_lut::SignLut::new(self.ci, co, |i, o| neg[(i * co + o) / 64] >> ((i * co + o) % 64) & 1 == 0, mags, &self.bias)
+            }
+            _ => None,
+        });
+        lut.as_ref().map(|l| (l, kernel))
     }
 
     /// A 1 × 1 conv's GEMM (bias, no activation) on `rows` pixels of `lhs` (`rows × ci`) into
@@ -657,6 +692,11 @@ impl FloatConv {
     /// [`forward_then`](Self::forward_then).
     pub fn forward_in_place_then(&self, k: &Kernels, x: &mut Tensor, then: &(dyn Fn(usize, &mut [f32]) + Sync)) {
         assert!(self.in_place() && x.c == self.ci, "in-place conv needs a 1×1, stride-1, ci = co conv");
+        if let Some((lut, kernel)) = self.sign_lut_for(k) {
+            let rows = x.n * x.h * x.w;
+            lut.forward_in_place_then(kernel, &mut x.data, rows, then);
+            return;
+        }
         #[cfg(target_arch = "x86_64")]
         if runs_bf16(k, self, x) {
             *x = self.forward_bf16(k, x, Epilogue::default(), then);

@@ -15,6 +15,7 @@ pub mod layer;
 pub mod net;
 pub mod ops;
 pub mod output;
+pub mod sign_lut;
 pub mod stereo;
 pub mod stereo_net;
 pub mod tensor;

@@ -231,9 +231,9 @@ pub fn softplus_inplace(x: &mut Tensor) {
 
 /// PyTorch `Softplus(β = 1, threshold = 20)` on one slice, on the calling thread (a GEMM
 /// task's finished tile, through `FloatConv::forward_then`). Every CPU computes the same bits:
-/// the AVX-512 kernel (`kernels::avx512::softplus`) and, elsewhere, [`softplus_scalar`], which
-/// performs the same IEEE operations in the same order (built for AVX2 + FMA where the CPU has
-/// them, so LLVM vectorises it: libm's `expf` + `log1pf` were 5 % of a Zen 2 frame).
+/// the AVX-512 kernel (`kernels::avx512::softplus`), the AVX2 + FMA one (`kernels::avx2::softplus`)
+/// and, elsewhere, [`softplus_scalar`], which performs the same IEEE operations in the same
+/// order (libm's `expf` + `log1pf` were 5 % of a Zen 2 frame).
 pub fn softplus_slice(x: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
     {
@@ -244,19 +244,11 @@ pub fn softplus_slice(x: &mut [f32]) {
         }
         if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
             // SAFETY: AVX2 and FMA are present (checked above).
-            x.chunks_mut(4096).for_each(|c| unsafe { softplus_avx2(c) });
+            x.chunks_mut(4096).for_each(|c| unsafe { crate::kernels::avx2::softplus(c) });
             return;
         }
     }
     x.iter_mut().for_each(|v| *v = softplus_scalar(*v));
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn softplus_avx2(v: &mut [f32]) {
-    for x in v {
-        *x = softplus_scalar(*x);
-    }
 }
 
 /// Cephes' `expf` polynomial (eʳ, |r| ≤ ln2/2), highest degree first: one copy for the

@@ -45,3 +45,30 @@ fn softplus_is_the_same_bits_on_every_path() {
         assert!(part.iter().zip(t).all(|(a, b)| a.to_bits() == b.to_bits()), "softplus_slice on {len} values from {start}");
     }
 }
+
+/// The AVX2 + FMA kernel itself, on any CPU that has those (an AVX-512 CPU runs its own kernel
+/// in `softplus_slice`, so this is where the AVX2 one is checked there): the portable bits.
+#[test]
+fn softplus_avx2_kernel_gives_the_portable_bits() {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if !(std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")) {
+            eprintln!("skipped: this CPU has no AVX2 + FMA (the AVX2 softplus kernel cannot run)");
+            return;
+        }
+        let mut rng = Rng::new(23);
+        let mut xs: Vec<f32> = (-2000..=600).map(|i| i as f32 * 0.05).collect();
+        xs.extend((0..5003).map(|_| rng.f32() * 240.0 - 200.0));
+        xs.extend([-87.9, -88.0, -88.1, -126.9, -87.33655, -87.33654, 20.0, 20.000002, 21.0, 1e30, -1e30]);
+        xs.extend([f32::NAN, f32::INFINITY, f32::NEG_INFINITY, 0.0, -0.0, 1e-8, -1e-8, f32::MIN_POSITIVE]);
+        for len in [xs.len(), 8, 7, 1] {
+            let mut got = xs[..len].to_vec();
+            // SAFETY: AVX2 and FMA are present (checked above).
+            unsafe { bdc_engine::kernels::avx2::softplus(&mut got) };
+            for (&x, &y) in xs.iter().zip(&got) {
+                let want = ops::softplus_scalar(x);
+                assert_eq!(y.to_bits(), want.to_bits(), "softplus({x}): the AVX2 kernel gives {y}, the portable steps {want}");
+            }
+        }
+    }
+}

@@ -126,3 +126,114 @@ pub unsafe fn bconv_row(input: &[u64], weights: &[u64], g: &BconvGeom, oy: usize
         }
     });
 }
+
+/// PyTorch's `Softplus(β = 1, threshold = 20)` in place, by exactly the steps of
+/// [`crate::ops::softplus_scalar`] (the same IEEE operations in the same order, so the same
+/// bits as the portable function and the AVX-512 kernel; `tests/ops.rs`). Four vectors go
+/// through each step together: one vector's steps are a chain of about 140 cycles of latency
+/// (two polynomials, a division) in 80 instructions, so the reorder buffer held three vectors
+/// at a time and the kernel ran at 50 cycles a vector on Zen 3 (issue 24; BENCHMARKS.md).
+///
+/// # Safety
+/// The CPU must have AVX2 and FMA.
+#[target_feature(enable = "avx2,fma")]
+pub unsafe fn softplus(v: &mut [f32]) {
+    const VECTORS: usize = 4;
+    let mut chunks = v.chunks_exact_mut(8 * VECTORS);
+    for c in &mut chunks {
+        let p = c.as_mut_ptr();
+        let mut x: [__m256; VECTORS] =
+            [_mm256_loadu_ps(p), _mm256_loadu_ps(p.add(8)), _mm256_loadu_ps(p.add(16)), _mm256_loadu_ps(p.add(24))];
+        for x in &mut x {
+            opaque(x);
+        }
+        let y = softplus_vectors(x);
+        for (i, y) in y.into_iter().enumerate() {
+            _mm256_storeu_ps(p.add(8 * i), y);
+        }
+    }
+    let mut rest = chunks.into_remainder().chunks_exact_mut(8);
+    for c in &mut rest {
+        let mut x = _mm256_loadu_ps(c.as_ptr());
+        opaque(&mut x);
+        let [y] = softplus_vectors([x]);
+        _mm256_storeu_ps(c.as_mut_ptr(), y);
+    }
+    for x in rest.into_remainder() {
+        *x = crate::ops::softplus_scalar(*x);
+    }
+}
+
+/// Hides from LLVM that `x` is what the slice holds: else it turns [`softplus`]'s final blend
+/// of `x` and the store into a masked store of the other lanes (`vmaskmovps`, microcoded on
+/// AMD).
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn opaque(x: &mut __m256) {
+    std::arch::asm!("/* {0} */", inout(ymm_reg) * x, options(pure, nomem, nostack, preserves_flags));
+}
+
+/// [`softplus`]'s steps on `N` vectors, each step over all of them before the next.
+#[inline(always)]
+unsafe fn softplus_vectors<const N: usize>(x: [__m256; N]) -> [__m256; N] {
+    let (ep, lp) = (crate::ops::SOFTPLUS_EXP_POLY, crate::ops::SOFTPLUS_LOG_POLY);
+    let (ln2_hi, ln2_lo) = (_mm256_set1_ps(crate::ops::SOFTPLUS_LN2.0), _mm256_set1_ps(crate::ops::SOFTPLUS_LN2.1));
+    let one = _mm256_set1_ps(1.0);
+    let half = _mm256_set1_ps(0.5);
+    let zero = _mm256_setzero_ps();
+    let (mut n, mut r, mut p, mut e, mut u) = ([zero; N], [zero; N], [zero; N], [zero; N], [zero; N]);
+    let (mut k, mut m, mut z, mut q) = ([zero; N], [zero; N], [zero; N], [zero; N]);
+    for i in 0..N {
+        // `if x > −88 { x } else { −88 }` (a NaN gives −88: vmaxps returns its second operand
+        // when the first is NaN), then `min(21)`.
+        let xc = _mm256_min_ps(_mm256_max_ps(x[i], _mm256_set1_ps(-88.0)), _mm256_set1_ps(21.0));
+        n[i] = _mm256_round_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(_mm256_mul_ps(
+            xc,
+            _mm256_set1_ps(std::f32::consts::LOG2_E),
+        ));
+        r[i] = _mm256_sub_ps(_mm256_sub_ps(xc, _mm256_mul_ps(n[i], ln2_hi)), _mm256_mul_ps(n[i], ln2_lo));
+        p[i] = _mm256_set1_ps(ep[0]);
+    }
+    for &c in &ep[1..] {
+        for i in 0..N {
+            p[i] = _mm256_fmadd_ps(p[i], r[i], _mm256_set1_ps(c));
+        }
+    }
+    for i in 0..N {
+        let a = _mm256_add_ps(_mm256_fmadd_ps(p[i], _mm256_mul_ps(r[i], r[i]), r[i]), one);
+        // 2ⁿ is normal from n = −126; n = −127 halves `a` and scales by 2⁻¹²⁶.
+        let sub = _mm256_cmp_ps::<_CMP_LT_OQ>(n[i], _mm256_set1_ps(-126.0));
+        let a = _mm256_blendv_ps(a, _mm256_mul_ps(a, half), sub);
+        let ni = _mm256_blendv_ps(n[i], _mm256_add_ps(n[i], one), sub);
+        let pow2 = _mm256_castsi256_ps(_mm256_slli_epi32::<23>(_mm256_add_epi32(_mm256_cvtps_epi32(ni), _mm256_set1_epi32(127))));
+        e[i] = _mm256_mul_ps(a, pow2);
+        u[i] = _mm256_add_ps(one, e[i]);
+        // u ≥ 1: its unbiased exponent and its significand in [1, 2).
+        let bits = _mm256_castps_si256(u[i]);
+        let ki = _mm256_cvtepi32_ps(_mm256_sub_epi32(_mm256_srli_epi32::<23>(bits), _mm256_set1_epi32(127)));
+        let mi =
+            _mm256_castsi256_ps(_mm256_or_si256(_mm256_and_si256(bits, _mm256_set1_epi32(0x007F_FFFF)), _mm256_set1_epi32(0x3F80_0000)));
+        let big = _mm256_cmp_ps::<_CMP_GT_OQ>(mi, _mm256_set1_ps(std::f32::consts::SQRT_2));
+        m[i] = _mm256_blendv_ps(mi, _mm256_mul_ps(mi, half), big);
+        k[i] = _mm256_blendv_ps(ki, _mm256_add_ps(ki, one), big);
+        z[i] = _mm256_sub_ps(m[i], one);
+        q[i] = _mm256_set1_ps(lp[0]);
+    }
+    for &c in &lp[1..] {
+        for i in 0..N {
+            q[i] = _mm256_fmadd_ps(q[i], z[i], _mm256_set1_ps(c));
+        }
+    }
+    let mut out = [zero; N];
+    for i in 0..N {
+        let z2 = _mm256_mul_ps(z[i], z[i]);
+        let mut y = _mm256_mul_ps(_mm256_mul_ps(q[i], z2), z[i]);
+        y = _mm256_fmadd_ps(k[i], ln2_lo, y);
+        y = _mm256_fmadd_ps(_mm256_set1_ps(-0.5), z2, y);
+        let mut l = _mm256_fmadd_ps(k[i], ln2_hi, _mm256_add_ps(z[i], y));
+        l = _mm256_add_ps(l, _mm256_div_ps(_mm256_sub_ps(e[i], _mm256_sub_ps(u[i], one)), u[i]));
+        let keep = _mm256_cmp_ps::<_CMP_GT_OQ>(x[i], _mm256_set1_ps(20.0));
+        out[i] = _mm256_blendv_ps(l, x[i], keep);
+    }
+    out
+}

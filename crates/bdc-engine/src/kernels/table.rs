@@ -10,6 +10,7 @@
 //! exact on any CPU), so the f32 outputs of every path stay bit-identical.
 use crate::cpu::{Cpu, Uarch};
 use crate::isa::Isa;
+use crate::sign_lut::SignLutKernel;
 use crate::winograd::Tile;
 use std::sync::OnceLock;
 
@@ -103,6 +104,12 @@ pub struct Kernels {
     /// none (im2col + GEMM). `BDC_ENGINE_WINOGRAD=off|f2|f4` overrides it, read once when
     /// the row is built (to measure one against the other).
     pub winograd: Option<Tile>,
+    /// The kernel of the binary-weight 1 × 1s on real activations (`crate::sign_lut`), or none
+    /// (their GEMM). Every path runs lookups, so that their f32 outputs stay bit-identical:
+    /// the portable loops on `scalar`, the AVX2 kernel on the others.
+    /// `BDC_ENGINE_SIGN_LUT=off` runs the GEMM instead (to measure one against the other),
+    /// read once when the row is built.
+    pub sign_lut: Option<SignLutKernel>,
     pub cpu: &'static Cpu,
 }
 
@@ -134,16 +141,24 @@ impl Kernels {
             Some("f4") => Some(Tile::F4),
             _ => Some(Tile::F2),
         };
-        Kernels { isa, sgemm, bf16, blocking: Blocking::for_cpu(cpu), winograd, cpu }
+        let sign_lut = match std::env::var("BDC_ENGINE_SIGN_LUT").ok().map(|v| v.trim().to_ascii_lowercase()).as_deref() {
+            Some("off" | "0" | "none") => None,
+            _ => Some(match isa {
+                Isa::Scalar => SignLutKernel::Portable,
+                Isa::Avx2 | Isa::Avx512 | Isa::Amx => SignLutKernel::Avx2,
+            }),
+        };
+        Kernels { isa, sgemm, bf16, blocking: Blocking::for_cpu(cpu), winograd, sign_lut, cpu }
     }
 
     /// One line for logs and benchmark records (the CPU itself: [`Cpu::describe`]).
     pub fn describe(&self) -> String {
         format!(
-            "{} path: f32 GEMM {}, 3x3 convs {}, bf16 {} (from K {}, Winograd 3x3s from {} channels), K blocks of {} (f32) / {} pairs (bf16), tiles of up to {} pixels ({} blocking)",
+            "{} path: f32 GEMM {}, 3x3 convs {}, binary-weight 1x1s {}, bf16 {} (from K {}, Winograd 3x3s from {} channels), K blocks of {} (f32) / {} pairs (bf16), tiles of up to {} pixels ({} blocking)",
             self.isa,
             self.sgemm.name(),
             self.winograd.map_or("im2col", |t| t.name()),
+            self.sign_lut.map_or("GEMM", |l| l.name()),
             if self.bf16 { crate::fconv::Bf16Kernel::current().name() } else { "unavailable" },
             self.blocking.bf16_min_k,
             self.blocking.bf16_min_winograd_ci,

@@ -171,7 +171,7 @@ pub fn build_det_graph(net: &bdc_nn::net::BevDet, input_shape: &[usize], geometr
 }
 
 /// `LssViewTransformer::forward` + `lss::pool` for a fixed calibration: the depth net, the
-/// depth softmax, and the lift-splat as constant gathers and an add-scatter into the cells.
+/// depth softmax, and the lift-splat as constant gathers and a constant sum per cell (`cell_sums`).
 fn view_transform(vt: &bdc_nn::net::lss::LssViewTransformer, g: &mut Graph, feat: &V, lifted: &bdc_nn::net::lss::Lifted) -> Result<V> {
     use emit::Emit;
     let x = vt.depth_net.emit(g, "img_view_transformer.depth_net", feat)?;

@@ -5,7 +5,7 @@
 //!
 //! What the poses fix is lowered to constants, as the single-frame view transform is:
 //! - each frame's lift into the key ego (`lift_with_key`): the same constant gathers and
-//!   add-scatter as the single-frame export (`super::splat`);
+//!   per-cell sums as the single-frame export (`super::splat`);
 //! - the stereo cost volume (`bdc_engine::stereo::cost_volume`, BEVStereo's
 //!   `calculate_cost_volumn` under `grid_sample`): the warp of the older frame's stage-0
 //!   feature is four constant `Gather`s of its pixels times constant bilinear weights (the

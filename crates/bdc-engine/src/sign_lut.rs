@@ -1,0 +1,329 @@
+//! Binary-weight 1 × 1 convs on real activations by table lookup (issue 24): a BDC unit's second
+//! conv sees real activations with `±α` weights (spec §1.2, pitfall 1: "binconv1x1 … input is
+//! REAL-valued"), so every output is `α_o · Σ_i s_oi x_i` with `s_oi = ±1`. A GEMM spends one
+//! multiply-add per weight on it. Here each pixel's inputs are taken four channels at a time and
+//! all sixteen signed sums `±x₀ ± x₁ ± x₂ ± x₃` are made once (a table of 16 per group), so an
+//! output costs one table read and one add per four inputs instead of four multiply-adds: a
+//! quarter of the arithmetic, and no multiplies, so the adds run on the pipes the GEMM's FMAs
+//! leave idle. BDC-T has 21.9 G MACs of these convs, about 40 % of each BDC unit's work after
+//! its popcount 3 × 3 (BENCHMARKS.md, "Issue 24, seventh step"). The idea is that of LUT-GEMM
+//! (Park et al., 2022) for binary-coded weights, at the engine's f32 precision.
+//!
+//! **The arithmetic, which every path performs in this order** (so the scalar, AVX2 and AVX-512
+//! paths give the same bits, as the engine's f32 paths must): for group `g` (channels
+//! `4g … 4g + 3`) and entry `j` (bit `b` of `j` set: `+x_b`, else `−x_b`),
+//! `T_g[j] = ((s₀x₀ + s₁x₁) + s₂x₂) + s₃x₃`; the output is
+//! `fma(T_0[j_o0] + T_1[j_o1] + … (summed from group 0 up), |w_o|, bias_o)`. It differs from the
+//! GEMM's `fma` chain by rounding only (`tests/sign_lut.rs` bounds both against f64).
+use rayon::prelude::*;
+
+/// Input channels per table group.
+const GROUP: usize = 4;
+/// Entries per group: every sign pattern of a group's four weights.
+const ENTRIES: usize = 1 << GROUP;
+/// Pixels per SIMD block of the AVX2 kernel (one ymm of f32).
+pub const BLOCK: usize = 8;
+/// Pixels per parallel task (and per call of the conv's `then`).
+const TASK_PIXELS: usize = 256;
+/// Groups per table chunk of the AVX2 kernel: 32 groups of eight pixels are a 16 KiB table,
+/// which stays in L1 beside the offsets and partial sums (a whole table for 256 channels is
+/// 32 KiB, Zen 3's whole L1, and its reads then come from L2 at half the rate).
+const CHUNK_GROUPS: usize = 32;
+
+/// Which implementation runs the lookups (a kernel-table field, `kernels::table`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SignLutKernel {
+    /// Plain loops, one pixel at a time: the reference, and the scalar path's kernel.
+    Portable,
+    /// Eight pixels per ymm, AVX2 (the AVX-512 paths run it too: its adds are the bound, not
+    /// the vector width, and the same bits follow either way).
+    Avx2,
+}
+
+impl SignLutKernel {
+    pub fn name(self) -> &'static str {
+        match self {
+            SignLutKernel::Portable => "portable",
+            SignLutKernel::Avx2 => "avx2",
+        }
+    }
+}
+
+/// A 1 × 1 conv whose weights are all `±|w_o|` (no zeros), ready for lookups.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SignLut {
+    pub ci: usize,
+    pub co: usize,
+    /// Table entry `j` of output `o`, group `g`, at `[o][g]` (the portable kernel).
+    entries: Vec<u8>,
+    /// The same entries as byte offsets into an eight-pixel block's table,
+    /// `(g·16 + j)·32`, stored `[o / 8][g][o % 8]` so that one group's eight outputs are
+    /// adjacent (the AVX2 kernel).
+    offsets: Vec<u32>,
+    mags: Vec<f32>,
+    bias: Vec<f32>,
+}
+
+impl SignLut {
+    /// From the signs of a 1 × 1's weights (`positive(i, o)`: the weight from input `i` to
+    /// output `o` is `+mags[o]`, else `−mags[o]`). `None` where the shape does not suit the
+    /// tables: input channels not a multiple of 4 or output channels not a multiple of 8.
+    pub fn new(ci: usize, co: usize, positive: impl Fn(usize, usize) -> bool, mags: &[f32], bias: &[f32]) -> Option<Self> {
+        if ci == 0 || co == 0 || !ci.is_multiple_of(GROUP) || !co.is_multiple_of(BLOCK) || mags.len() != co || bias.len() != co {
+            return None;
+        }
+        let groups = ci / GROUP;
+        let mut entries = vec![0u8; co * groups];
+        for o in 0..co {
+            for g in 0..groups {
+                entries[o * groups + g] = (0..GROUP).map(|b| (positive(GROUP * g + b, o) as u8) << b).sum();
+            }
+        }
+        let mut offsets = vec![0u32; co * groups];
+        for o in 0..co {
+            for g in 0..groups {
+                let entry = g * ENTRIES + entries[o * groups + g] as usize;
+                offsets[((o / BLOCK) * groups + g) * BLOCK + o % BLOCK] = (entry * BLOCK * 4) as u32;
+            }
+        }
+        Some(SignLut { ci, co, entries, offsets, mags: mags.to_vec(), bias: bias.to_vec() })
+    }
+
+    fn groups(&self) -> usize {
+        self.ci / GROUP
+    }
+
+    /// The conv on `rows` pixels of `x` (`rows × ci`) into `out` (`rows × co`), on all
+    /// threads, then `then(first_pixel, rows)` on each finished task's rows, as
+    /// `FloatConv::forward_then` does.
+    pub fn forward_then(&self, kernel: SignLutKernel, x: &[f32], rows: usize, out: &mut [f32], then: &(dyn Fn(usize, &mut [f32]) + Sync)) {
+        assert!(x.len() >= rows * self.ci && out.len() >= rows * self.co, "sign LUT: buffers for {rows} pixels");
+        out[..rows * self.co].par_chunks_mut(TASK_PIXELS * self.co).enumerate().for_each_init(
+            || vec![0.0f32; self.table_len()],
+            |table, (t, dst)| {
+                let p0 = t * TASK_PIXELS;
+                let n = dst.len() / self.co;
+                // SAFETY: `x` holds the task's `n` pixels from `p0`, `dst` their outputs, and the
+                // two do not overlap (one is borrowed shared, the other exclusively).
+                unsafe { self.run(kernel, x[p0 * self.ci..].as_ptr(), dst.as_mut_ptr(), n, table) };
+                then(p0, dst);
+            },
+        );
+    }
+
+    /// [`forward_then`](Self::forward_then) written over its input (`ci == co`): each block
+    /// of pixels is read into its table before its outputs are written.
+    pub fn forward_in_place_then(&self, kernel: SignLutKernel, data: &mut [f32], rows: usize, then: &(dyn Fn(usize, &mut [f32]) + Sync)) {
+        assert_eq!(self.ci, self.co, "sign LUT in place needs ci = co");
+        assert!(data.len() >= rows * self.ci, "sign LUT: buffer for {rows} pixels");
+        data[..rows * self.co].par_chunks_mut(TASK_PIXELS * self.co).enumerate().for_each_init(
+            || vec![0.0f32; self.table_len()],
+            |table, (t, rows_data)| {
+                let n = rows_data.len() / self.co;
+                let p = rows_data.as_mut_ptr();
+                // SAFETY: input and output are the same `n` pixels; `run` reads a block's inputs
+                // into the table before it writes that block's outputs.
+                unsafe { self.run(kernel, p, p, n, table) };
+                then(t * TASK_PIXELS, rows_data);
+            },
+        );
+    }
+
+    /// Floats of a task's scratch: one block's table (a chunk of groups for the AVX2 kernel,
+    /// every group for the portable one) and the AVX2 kernel's partial sums (`co × 8`).
+    fn table_len(&self) -> usize {
+        self.groups() * ENTRIES * BLOCK + self.co * BLOCK
+    }
+
+    /// `n` pixels from `x` into `out` (which may be `x` itself).
+    ///
+    /// # Safety
+    /// `x` must hold `n · ci` floats and `out` `n · co`; `table` at least `table_len()`.
+    unsafe fn run(&self, kernel: SignLutKernel, x: *const f32, out: *mut f32, n: usize, table: &mut [f32]) {
+        let full = match kernel {
+            SignLutKernel::Portable => 0,
+            SignLutKernel::Avx2 => n / BLOCK * BLOCK,
+        };
+        #[cfg(target_arch = "x86_64")]
+        for b in (0..full).step_by(BLOCK) {
+            // SAFETY: the table row of `Avx2` is only built on a CPU with AVX2 and FMA.
+            block_avx2(self, x.add(b * self.ci), out.add(b * self.co), table.as_mut_ptr());
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        let full = 0;
+        for p in full..n {
+            self.pixel_portable(x.add(p * self.ci), out.add(p * self.co), table);
+        }
+    }
+
+    /// One pixel by the plain steps (the reference every kernel must equal, bit for bit).
+    ///
+    /// # Safety
+    /// `x` must hold `ci` floats and `out` `co` (it may be `x`); `table` `groups · 16`.
+    unsafe fn pixel_portable(&self, x: *const f32, out: *mut f32, table: &mut [f32]) {
+        let groups = self.groups();
+        for g in 0..groups {
+            let v: [f32; GROUP] = std::array::from_fn(|b| *x.add(GROUP * g + b));
+            let t = &mut table[g * ENTRIES..(g + 1) * ENTRIES];
+            // Level by level, as the vector kernel builds them: entry `j` of a level adds
+            // `±x_b` to entry `j mod 2^b` of the level before.
+            let mut level = [0.0f32; ENTRIES];
+            level[0] = -v[0];
+            level[1] = v[0];
+            for (b, &xb) in v.iter().enumerate().skip(1) {
+                let half = 1 << b;
+                for j in 0..half {
+                    level[half + j] = level[j] + xb;
+                    level[j] -= xb;
+                }
+            }
+            t.copy_from_slice(&level);
+        }
+        for o in 0..self.co {
+            let e = &self.entries[o * groups..(o + 1) * groups];
+            let mut s = table[e[0] as usize];
+            for (g, &j) in e.iter().enumerate().skip(1) {
+                s += table[g * ENTRIES + j as usize];
+            }
+            *out.add(o) = s.mul_add(self.mags[o], self.bias[o]);
+        }
+    }
+
+    /// The plain reference over a whole input (`rows × ci` → `rows × co`).
+    pub fn reference(&self, x: &[f32], rows: usize) -> Vec<f32> {
+        let mut out = vec![0.0f32; rows * self.co];
+        let mut table = vec![0.0f32; self.groups() * ENTRIES];
+        for p in 0..rows {
+            // SAFETY: pixel `p`'s input and output rows are in bounds.
+            unsafe { self.pixel_portable(x[p * self.ci..].as_ptr(), out[p * self.co..].as_mut_ptr(), &mut table) };
+        }
+        out
+    }
+}
+
+/// Eight pixels: their tables (`[g][j]` of eight lanes) a chunk of groups at a time, each
+/// chunk's sums for eight outputs at a time (a chain of one load-and-add per group, carried
+/// from chunk to chunk in `partial`), and after the last chunk the outputs transposed back
+/// into the pixels' rows.
+///
+/// # Safety
+/// The CPU must have AVX2 and FMA; `x` must hold 8 pixels of `ci`, `out` 8 of `co` (it may be
+/// `x`: every input is read before the first output is written, which is in the last chunk);
+/// `scratch` [`SignLut::table_len`] floats.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn block_avx2(lut: &SignLut, x: *const f32, out: *mut f32, scratch: *mut f32) {
+    use std::arch::x86_64::*;
+    let (ci, co, groups) = (lut.ci, lut.co, lut.groups());
+    let table = scratch;
+    let partial = scratch.add(CHUNK_GROUPS.min(groups) * ENTRIES * BLOCK);
+    let sign = _mm256_set1_ps(-0.0);
+    for g0 in (0..groups).step_by(CHUNK_GROUPS) {
+        let g1 = (g0 + CHUNK_GROUPS).min(groups);
+        for g in g0..g1 {
+            let at = |p: usize| x.add(p * ci + GROUP * g);
+            // Pixels (0, 4), (1, 5), (2, 6), (3, 7) in the two lanes, then a 4 × 4 transpose per
+            // lane: `c[b]` is channel `4g + b` of pixels 0 … 7.
+            let r0 = _mm256_insertf128_ps::<1>(_mm256_castps128_ps256(_mm_loadu_ps(at(0))), _mm_loadu_ps(at(4)));
+            let r1 = _mm256_insertf128_ps::<1>(_mm256_castps128_ps256(_mm_loadu_ps(at(1))), _mm_loadu_ps(at(5)));
+            let r2 = _mm256_insertf128_ps::<1>(_mm256_castps128_ps256(_mm_loadu_ps(at(2))), _mm_loadu_ps(at(6)));
+            let r3 = _mm256_insertf128_ps::<1>(_mm256_castps128_ps256(_mm_loadu_ps(at(3))), _mm_loadu_ps(at(7)));
+            let (t0, t1) = (_mm256_unpacklo_ps(r0, r1), _mm256_unpackhi_ps(r0, r1));
+            let (t2, t3) = (_mm256_unpacklo_ps(r2, r3), _mm256_unpackhi_ps(r2, r3));
+            let pd = _mm256_castps_pd;
+            let c = [
+                _mm256_castpd_ps(_mm256_unpacklo_pd(pd(t0), pd(t2))),
+                _mm256_castpd_ps(_mm256_unpackhi_pd(pd(t0), pd(t2))),
+                _mm256_castpd_ps(_mm256_unpacklo_pd(pd(t1), pd(t3))),
+                _mm256_castpd_ps(_mm256_unpackhi_pd(pd(t1), pd(t3))),
+            ];
+            let mut level = [_mm256_setzero_ps(); ENTRIES];
+            level[0] = _mm256_xor_ps(c[0], sign);
+            level[1] = c[0];
+            for (b, &xb) in c.iter().enumerate().skip(1) {
+                let half = 1 << b;
+                for j in 0..half {
+                    level[half + j] = _mm256_add_ps(level[j], xb);
+                    level[j] = _mm256_sub_ps(level[j], xb);
+                }
+            }
+            let t = table.add((g - g0) * ENTRIES * BLOCK);
+            for (j, v) in level.iter().enumerate() {
+                _mm256_storeu_ps(t.add(j * BLOCK), *v);
+            }
+        }
+        // The offsets are from group 0's entry: this chunk's table starts `g0` groups in.
+        let base = (table as *const u8).wrapping_sub(g0 * ENTRIES * BLOCK * 4);
+        let last = g1 == groups;
+        for ob in 0..co / BLOCK {
+            let offs = lut.offsets.as_ptr().add(ob * groups * BLOCK);
+            let part = partial.add(ob * BLOCK * BLOCK);
+            let mut acc = [_mm256_setzero_ps(); BLOCK];
+            let from = if g0 == 0 {
+                for (k, a) in acc.iter_mut().enumerate() {
+                    *a = _mm256_loadu_ps(base.add(*offs.add(k) as usize) as *const f32);
+                }
+                1
+            } else {
+                for (k, a) in acc.iter_mut().enumerate() {
+                    *a = _mm256_loadu_ps(part.add(k * BLOCK));
+                }
+                g0
+            };
+            for g in from..g1 {
+                let o = offs.add(g * BLOCK);
+                for (k, a) in acc.iter_mut().enumerate() {
+                    *a = _mm256_add_ps(*a, _mm256_loadu_ps(base.add(*o.add(k) as usize) as *const f32));
+                }
+            }
+            if !last {
+                for (k, a) in acc.iter().enumerate() {
+                    _mm256_storeu_ps(part.add(k * BLOCK), *a);
+                }
+                continue;
+            }
+            let o0 = ob * BLOCK;
+            for (k, a) in acc.iter_mut().enumerate() {
+                *a = _mm256_fmadd_ps(*a, _mm256_set1_ps(lut.mags[o0 + k]), _mm256_set1_ps(lut.bias[o0 + k]));
+            }
+            // 8 × 8 transpose: `acc[k]` is output `o0 + k` of pixels 0 … 7; `rows[p]` pixel `p`'s.
+            let rows = transpose8(acc);
+            for (p, r) in rows.iter().enumerate() {
+                _mm256_storeu_ps(out.add(p * co + o0), *r);
+            }
+        }
+    }
+}
+
+/// The transpose of an 8 × 8 block of f32 held as eight rows.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+unsafe fn transpose8(r: [std::arch::x86_64::__m256; 8]) -> [std::arch::x86_64::__m256; 8] {
+    use std::arch::x86_64::*;
+    let t0 = _mm256_unpacklo_ps(r[0], r[1]);
+    let t1 = _mm256_unpackhi_ps(r[0], r[1]);
+    let t2 = _mm256_unpacklo_ps(r[2], r[3]);
+    let t3 = _mm256_unpackhi_ps(r[2], r[3]);
+    let t4 = _mm256_unpacklo_ps(r[4], r[5]);
+    let t5 = _mm256_unpackhi_ps(r[4], r[5]);
+    let t6 = _mm256_unpacklo_ps(r[6], r[7]);
+    let t7 = _mm256_unpackhi_ps(r[6], r[7]);
+    let s0 = _mm256_shuffle_ps::<0x44>(t0, t2);
+    let s1 = _mm256_shuffle_ps::<0xEE>(t0, t2);
+    let s2 = _mm256_shuffle_ps::<0x44>(t1, t3);
+    let s3 = _mm256_shuffle_ps::<0xEE>(t1, t3);
+    let s4 = _mm256_shuffle_ps::<0x44>(t4, t6);
+    let s5 = _mm256_shuffle_ps::<0xEE>(t4, t6);
+    let s6 = _mm256_shuffle_ps::<0x44>(t5, t7);
+    let s7 = _mm256_shuffle_ps::<0xEE>(t5, t7);
+    [
+        _mm256_permute2f128_ps::<0x20>(s0, s4),
+        _mm256_permute2f128_ps::<0x20>(s1, s5),
+        _mm256_permute2f128_ps::<0x20>(s2, s6),
+        _mm256_permute2f128_ps::<0x20>(s3, s7),
+        _mm256_permute2f128_ps::<0x31>(s0, s4),
+        _mm256_permute2f128_ps::<0x31>(s1, s5),
+        _mm256_permute2f128_ps::<0x31>(s2, s6),
+        _mm256_permute2f128_ps::<0x31>(s3, s7),
+    ]
+}
