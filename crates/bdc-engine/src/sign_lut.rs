@@ -5,9 +5,9 @@
 //! all sixteen signed sums `±x₀ ± x₁ ± x₂ ± x₃` are made once (a table of 16 per group), so an
 //! output costs one table read and one add per four inputs instead of four multiply-adds: a
 //! quarter of the arithmetic, and no multiplies, so the adds run on the pipes the GEMM's FMAs
-//! leave idle. BDC-T has 21.9 G MACs of these convs, about 40 % of each BDC unit's work after
-//! its popcount 3 × 3 (BENCHMARKS.md, "Issue 24, seventh step"). The idea is that of LUT-GEMM
-//! (Park et al., 2022) for binary-coded weights, at the engine's f32 precision.
+//! leave idle. A BDC-T frame has about 22 G MACs of these convs, which the GEMM ran at the FMA
+//! ceiling (BENCHMARKS.md, "Issue 24, seventh step": 1.2–1.9× faster by lookup on a Zen 3). The
+//! idea is that of LUT-GEMM (Park et al., 2022) for binary-coded weights, at f32.
 //!
 //! **The arithmetic, which every path performs in this order** (so the scalar, AVX2 and AVX-512
 //! paths give the same bits, as the engine's f32 paths must): for group `g` (channels
