@@ -54,11 +54,10 @@ impl SignLutKernel {
 pub struct SignLut {
     pub ci: usize,
     pub co: usize,
-    /// Table entry `j` of output `o`, group `g`, at `[o][g]` (the portable kernel).
-    entries: Vec<u8>,
-    /// The same entries as byte offsets into an eight-pixel block's table,
-    /// `(g·16 + j)·32`, stored `[o / 8][g][o % 8]` so that one group's eight outputs are
-    /// adjacent (the AVX2 kernel).
+    /// Table entry `j` of output `o`, group `g` (bit `b` of `j`: the weight from input
+    /// `4g + b` is positive), as the byte offset `(g·16 + j)·32` into an eight-pixel block's
+    /// table, stored `[o / 8][g][o % 8]` so that one group's eight outputs are adjacent (the
+    /// AVX2 kernel); the portable kernel's one-pixel table index `g·16 + j` is the offset / 32.
     offsets: Vec<u32>,
     mags: Vec<f32>,
     bias: Vec<f32>,
@@ -73,20 +72,14 @@ impl SignLut {
             return None;
         }
         let groups = ci / GROUP;
-        let mut entries = vec![0u8; co * groups];
-        for o in 0..co {
-            for g in 0..groups {
-                entries[o * groups + g] = (0..GROUP).map(|b| (positive(GROUP * g + b, o) as u8) << b).sum();
-            }
-        }
         let mut offsets = vec![0u32; co * groups];
         for o in 0..co {
             for g in 0..groups {
-                let entry = g * ENTRIES + entries[o * groups + g] as usize;
-                offsets[((o / BLOCK) * groups + g) * BLOCK + o % BLOCK] = (entry * BLOCK * 4) as u32;
+                let j: usize = (0..GROUP).map(|b| (positive(GROUP * g + b, o) as usize) << b).sum();
+                offsets[slot(groups, o, g)] = ((g * ENTRIES + j) * BLOCK * 4) as u32;
             }
         }
-        Some(SignLut { ci, co, entries, offsets, mags: mags.to_vec(), bias: bias.to_vec() })
+        Some(SignLut { ci, co, offsets, mags: mags.to_vec(), bias: bias.to_vec() })
     }
 
     fn groups(&self) -> usize {
@@ -167,23 +160,21 @@ impl SignLut {
             let t = &mut table[g * ENTRIES..(g + 1) * ENTRIES];
             // Level by level, as the vector kernel builds them: entry `j` of a level adds
             // `±x_b` to entry `j mod 2^b` of the level before.
-            let mut level = [0.0f32; ENTRIES];
-            level[0] = -v[0];
-            level[1] = v[0];
+            t[0] = -v[0];
+            t[1] = v[0];
             for (b, &xb) in v.iter().enumerate().skip(1) {
                 let half = 1 << b;
                 for j in 0..half {
-                    level[half + j] = level[j] + xb;
-                    level[j] -= xb;
+                    t[half + j] = t[j] + xb;
+                    t[j] -= xb;
                 }
             }
-            t.copy_from_slice(&level);
         }
+        let entry = |o: usize, g: usize| table[self.offsets[slot(groups, o, g)] as usize / (BLOCK * 4)];
         for o in 0..self.co {
-            let e = &self.entries[o * groups..(o + 1) * groups];
-            let mut s = table[e[0] as usize];
-            for (g, &j) in e.iter().enumerate().skip(1) {
-                s += table[g * ENTRIES + j as usize];
+            let mut s = entry(o, 0);
+            for g in 1..groups {
+                s += entry(o, g);
             }
             *out.add(o) = s.mul_add(self.mags[o], self.bias[o]);
         }
@@ -199,6 +190,11 @@ impl SignLut {
         }
         out
     }
+}
+
+/// Where output `o`'s offset for group `g` is in [`SignLut`]'s `offsets`.
+fn slot(groups: usize, o: usize, g: usize) -> usize {
+    ((o / BLOCK) * groups + g) * BLOCK + o % BLOCK
 }
 
 /// Eight pixels: their tables (`[g][j]` of eight lanes) a chunk of groups at a time, each
