@@ -7,6 +7,7 @@
 //! The result is an exact integer; α_o (mean |W_o|, spec §1.1) and everything after it are
 //! the output step's job (`output`).
 use crate::isa::Isa;
+use crate::kernels::table::Avx2Bconv;
 use crate::kernels::{self, BconvGeom};
 use crate::tensor::{words_for, PackedTensor};
 use rayon::prelude::*;
@@ -176,12 +177,32 @@ pub fn run_with_scratch<F>(isa: Isa, input: &PackedTensor, weights: &BinaryConvW
 where
     F: Fn(usize, &[i32], &mut [f32]) + Sync,
 {
+    let kernels = Isa::clamp(isa).kernels();
+    let g = weights.geometry(input.h, input.w, stride);
+    let avx2 = match kernels.avx2_bconv {
+        Avx2Bconv::WeightTables if kernels::avx2_tables::pays(&g, kernels.blocking.tables_min_pixels) => Avx2Bconv::WeightTables,
+        _ => Avx2Bconv::Nibbles,
+    };
+    run_by(isa, avx2, input, weights, stride, scratch_len, emit)
+}
+
+/// As [`run_with_scratch`] with the AVX2 path's kernel named rather than chosen by the kernel
+/// table: `WeightTables` runs every conv the kernel can (`avx2_tables::fits`), whatever its
+/// size (tests and probes run both kernels on one CPU).
+pub fn run_by<F>(isa: Isa, avx2: Avx2Bconv, input: &PackedTensor, weights: &BinaryConvWeights, stride: usize, scratch_len: usize, emit: F)
+where
+    F: Fn(usize, &[i32], &mut [f32]) + Sync,
+{
     assert_eq!(input.c, weights.ci, "binary conv: input has {} channels, weights expect {}", input.c, weights.ci);
     let g = weights.geometry(input.h, input.w, stride);
     let isa = Isa::clamp(isa);
     #[cfg(target_arch = "x86_64")]
     if isa == Isa::Amx {
         return run_amx(input, weights, &g, scratch_len, emit);
+    }
+    #[cfg(target_arch = "x86_64")]
+    if isa == Isa::Avx2 && avx2 == Avx2Bconv::WeightTables && kernels::avx2_tables::fits(&g) {
+        return run_tables(input, weights, &g, scratch_len, emit);
     }
     let image_words = input.h * input.w * input.words;
     // One task per output row: fine-grained enough that work stealing evens out a thread
@@ -242,12 +263,89 @@ where
     }
 }
 
+/// The AVX2 weight-table path of [`run_with_scratch`] (`kernels::avx2_tables`): the conv's
+/// tables once per run, each image's nibbles once, then per band of output rows the blocks
+/// of 8 output channels in parallel, then the band's rows to `emit` in parallel. Each block
+/// reads its tables once per band and the band's nibbles once per block, so a band is as
+/// tall as keeps its input rows in half of L2.
+#[cfg(target_arch = "x86_64")]
+fn run_tables<F>(input: &PackedTensor, weights: &BinaryConvWeights, g: &BconvGeom, scratch_len: usize, emit: F)
+where
+    F: Fn(usize, &[i32], &mut [f32]) + Sync,
+{
+    use kernels::avx2_tables as t;
+    let mut s = t::Scratch::take();
+    s.tables.build(&weights.bits, g);
+    let image_words = input.h * input.w * input.words;
+    let row_len = g.wo * g.co_pad;
+    // A band's input rows of nibbles stay in half of L2 while all its blocks pass.
+    let l2 = kernels::table::Kernels::for_isa(Isa::Avx2).cpu.l2.max(256 << 10);
+    let input_row = g.stride * g.wo.div_ceil(t::GROUP) * g.ci.div_ceil(4) * t::RECORD;
+    let band = (l2 / 2 / input_row / g.stride).saturating_sub(g.k - 1).clamp(2, 16).min((8 << 20) / (4 * row_len)).min(g.ho).max(1);
+    let mut buf = vec![0i32; band * row_len];
+    let blocks = g.co_pad / t::OC_BLOCK;
+    for b in 0..input.n {
+        let image = &input.data[b * image_words..(b + 1) * image_words];
+        s.nibbles.build(image, g);
+        let (nib, tables) = (&s.nibbles, &s.tables);
+        for oy0 in (0..g.ho).step_by(band) {
+            let rows = band.min(g.ho - oy0);
+            let out = RowPtr(buf.as_mut_ptr());
+            (0..blocks).into_par_iter().for_each_init(
+                || t::BandCounts::new(band, g),
+                |counts, ob| {
+                    // SAFETY: `Isa::Avx2` was clamped to what this CPU has; the nibbles and
+                    // tables were built for `g`, `fits(g)` was checked, `counts` holds `band`
+                    // rows, and each block writes only its own channels of the band's rows.
+                    unsafe { t::bconv_block(nib, tables, g, oy0, rows, ob, out.get(), counts) };
+                },
+            );
+            buf[..rows * row_len].par_chunks_mut(row_len).enumerate().for_each_init(
+                || vec![0f32; scratch_len],
+                |scratch, (r, dots)| {
+                    if !weights.zeros.is_empty() {
+                        correct_zero_weights(image, &weights.zeros, g, oy0 + r, dots);
+                    }
+                    emit(b * g.ho + oy0 + r, dots, scratch);
+                },
+            );
+        }
+    }
+    s.give_back();
+}
+
+/// A band's dots buffer shared by the blocks that fill disjoint channels of it.
+#[derive(Clone, Copy)]
+struct RowPtr(*mut i32);
+// SAFETY: the blocks write disjoint channels (see `run_tables`).
+unsafe impl Send for RowPtr {}
+unsafe impl Sync for RowPtr {}
+impl RowPtr {
+    fn get(self) -> *mut i32 {
+        self.0
+    }
+}
+
 /// The dot products as a dense NHWC `(n, ho, wo, co)` array (tests; the network fuses).
 pub fn dots(isa: Isa, input: &PackedTensor, weights: &BinaryConvWeights, stride: usize) -> Vec<i32> {
     let g = weights.geometry(input.h, input.w, stride);
     let co = weights.co;
     let out = std::sync::Mutex::new(vec![0i32; input.n * g.ho * g.wo * co]);
     run(isa, input, weights, stride, |row, buf| {
+        let mut o = out.lock().expect("lock");
+        for ox in 0..g.wo {
+            o[(row * g.wo + ox) * co..][..co].copy_from_slice(&buf[ox * g.co_pad..][..co]);
+        }
+    });
+    out.into_inner().expect("lock")
+}
+
+/// As [`dots`], with the AVX2 path's kernel named (see [`run_by`]).
+pub fn dots_by(isa: Isa, avx2: Avx2Bconv, input: &PackedTensor, weights: &BinaryConvWeights, stride: usize) -> Vec<i32> {
+    let g = weights.geometry(input.h, input.w, stride);
+    let co = weights.co;
+    let out = std::sync::Mutex::new(vec![0i32; input.n * g.ho * g.wo * co]);
+    run_by(isa, avx2, input, weights, stride, 0, |row, buf, _| {
         let mut o = out.lock().expect("lock");
         for ox in 0..g.wo {
             o[(row * g.wo + ox) * co..][..co].copy_from_slice(&buf[ox * g.co_pad..][..co]);

@@ -127,6 +127,7 @@ pub(crate) use inner14_asm;
 pub mod amx;
 #[cfg(target_arch = "x86_64")]
 pub mod avx2;
+pub mod avx2_tables;
 #[cfg(target_arch = "x86_64")]
 pub mod avx512;
 #[cfg(target_arch = "x86_64")]

@@ -37,6 +37,30 @@ impl SgemmKernel {
     }
 }
 
+/// Which kernel counts the binary convs' differing bits on the AVX2 path (`crate::bconv`;
+/// the scalar path runs `kernels::scalar`, the AVX-512 paths `vpopcntq` or AMX).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Avx2Bconv {
+    /// The nibble-table popcount of each XOR (`kernels::avx2`, Muła's method): eight vector
+    /// operations per 256 binary MACs.
+    Nibbles,
+    /// `vpshufb` with the weights as tables and 16 pixels as indices
+    /// (`kernels::avx2_tables`): four per 256. Measured on Zen 3, whose two shuffle pipes
+    /// beside four vector ALUs leave the nibble method bound by its operation count
+    /// (BENCHMARKS.md, issue 24, eighth step); on a CPU with one shuffle port both methods
+    /// issue the same `vpshufb`s per MAC, and this one fewer other operations.
+    WeightTables,
+}
+
+impl Avx2Bconv {
+    pub fn name(self) -> &'static str {
+        match self {
+            Avx2Bconv::Nibbles => "nibble popcount",
+            Avx2Bconv::WeightTables => "weight tables",
+        }
+    }
+}
+
 /// Cache blocking of the float GEMMs, per microarchitecture.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Blocking {
@@ -61,6 +85,10 @@ pub struct Blocking {
     /// channels (64 → 64 at 64 × 176: bf16 im2col 140 G MAC/s against Winograd's 196; 256 → 256:
     /// 248 against 199).
     pub bf16_min_winograd_ci: usize,
+    /// The AVX2 binary convs run by weight tables only with at least this many output pixels
+    /// (`kernels::avx2_tables::pays`; measured on Zen 3). `BDC_ENGINE_TABLES_MIN_PIXELS=0`
+    /// runs every conv it can by tables (the tests of the kernel on small shapes).
+    pub tables_min_pixels: usize,
 }
 
 impl Blocking {
@@ -86,7 +114,8 @@ impl Blocking {
         // small shapes), read once when the row is built.
         let bf16_min_k = std::env::var("BDC_ENGINE_BF16_MIN_K").ok().and_then(|v| v.trim().parse().ok()).unwrap_or(256);
         let bf16_min_winograd_ci = if bf16_min_k == 0 { 0 } else { 128 };
-        Blocking { f32_kc: kc, bf16_kc2: kc, tile_rows: 252, winograd_tiles: 64, bf16_min_k, bf16_min_winograd_ci }
+        let tables_min_pixels = std::env::var("BDC_ENGINE_TABLES_MIN_PIXELS").ok().and_then(|v| v.trim().parse().ok()).unwrap_or(8192);
+        Blocking { f32_kc: kc, bf16_kc2: kc, tile_rows: 252, winograd_tiles: 64, bf16_min_k, bf16_min_winograd_ci, tables_min_pixels }
     }
 }
 
@@ -110,6 +139,9 @@ pub struct Kernels {
     /// `BDC_ENGINE_SIGN_LUT=off` runs the GEMM instead (to measure one against the other),
     /// read once when the row is built.
     pub sign_lut: Option<SignLutKernel>,
+    /// The AVX2 binary conv (`Avx2Bconv`); only the `avx2` path reads it.
+    /// `BDC_ENGINE_BCONV=nibbles|tables` overrides it, read once when the row is built.
+    pub avx2_bconv: Avx2Bconv,
     pub cpu: &'static Cpu,
 }
 
@@ -148,17 +180,22 @@ impl Kernels {
                 Isa::Avx2 | Isa::Avx512 | Isa::Amx => SignLutKernel::Avx2,
             }),
         };
-        Kernels { isa, sgemm, bf16, blocking: Blocking::for_cpu(cpu), winograd, sign_lut, cpu }
+        let avx2_bconv = match std::env::var("BDC_ENGINE_BCONV").ok().map(|v| v.trim().to_ascii_lowercase()).as_deref() {
+            Some("nibbles" | "nibble") => Avx2Bconv::Nibbles,
+            _ => Avx2Bconv::WeightTables,
+        };
+        Kernels { isa, sgemm, bf16, blocking: Blocking::for_cpu(cpu), winograd, sign_lut, avx2_bconv, cpu }
     }
 
     /// One line for logs and benchmark records (the CPU itself: [`Cpu::describe`]).
     pub fn describe(&self) -> String {
         format!(
-            "{} path: f32 GEMM {}, 3x3 convs {}, binary-weight 1x1s {}, bf16 {} (from K {}, Winograd 3x3s from {} channels), K blocks of {} (f32) / {} pairs (bf16), tiles of up to {} pixels ({} blocking)",
+            "{} path: f32 GEMM {}, 3x3 convs {}, binary-weight 1x1s {},{} bf16 {} (from K {}, Winograd 3x3s from {} channels), K blocks of {} (f32) / {} pairs (bf16), tiles of up to {} pixels ({} blocking)",
             self.isa,
             self.sgemm.name(),
             self.winograd.map_or("im2col", |t| t.name()),
             self.sign_lut.map_or("GEMM", |l| l.name()),
+            if self.isa == Isa::Avx2 { format!(" binary convs by {},", self.avx2_bconv.name()) } else { String::new() },
             if self.bf16 { crate::fconv::Bf16Kernel::current().name() } else { "unavailable" },
             self.blocking.bf16_min_k,
             self.blocking.bf16_min_winograd_ci,
