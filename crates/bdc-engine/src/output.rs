@@ -21,6 +21,22 @@ impl RPRelu {
             *x = if y > 0.0 { y } else { a * y } + b1;
         }
     }
+
+    /// [`apply`](Self::apply) on every pixel of `rows` (`pixels × c`, `c` the channels), by
+    /// the AVX2 kernel on paths above scalar (the same operations, so the same bits): a BDC
+    /// unit runs it on each tile of its 1 × 1 convs, where the portable loop, built for the
+    /// baseline, was 4 lanes wide.
+    pub fn apply_rows(&self, isa: Isa, rows: &mut [f32]) {
+        let c = self.bias0.len();
+        #[cfg(target_arch = "x86_64")]
+        if Isa::clamp(isa) != Isa::Scalar && c % 8 == 0 {
+            // SAFETY: every path above scalar has AVX2; `c` is a multiple of 8.
+            unsafe { crate::kernels::avx2::rprelu_rows(rows, &self.bias0, &self.slope, &self.bias1) };
+            return;
+        }
+        let _ = isa;
+        rows.chunks_exact_mut(c).for_each(|px| self.apply(px));
+    }
 }
 
 /// Per-channel affine after the popcount: `scale = α_o·bn_scale`, `shift = bn_shift`.

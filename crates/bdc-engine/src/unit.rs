@@ -132,7 +132,10 @@ impl BdcUnit {
         for stage in &self.rest {
             // The RPReLU on each tile as the conv finishes it (no second pass over `h`).
             let c = stage.conv.co;
-            let act = |_: usize, rows: &mut [f32]| rows.chunks_exact_mut(c).for_each(|px| stage.rprelu.apply(px));
+            let act = |_: usize, rows: &mut [f32]| {
+                debug_assert_eq!(stage.rprelu.bias0.len(), c);
+                stage.rprelu.apply_rows(isa, rows)
+            };
             if stage.conv.in_place() {
                 stage.conv.forward_in_place_then(isa.kernels(), &mut h, &act);
             } else {
@@ -165,6 +168,7 @@ impl BdcUnit {
             (0..h.n).flat_map(|b| br.weights(&pooled[b * self.co..(b + 1) * self.co])).collect::<Vec<f32>>()
         });
         let (hw, co) = (h.h * h.w, self.co);
+        let simd = Isa::clamp(isa) != Isa::Scalar;
         // Pixel `p`'s identity values and branch weights.
         let id_at = |p: usize| &id.data[p * id_stride + id_c0..][..co];
         let w_at = |p: usize| weights.as_ref().map(|wv| &wv[(p / hw) * co..][..co]);
@@ -173,7 +177,7 @@ impl BdcUnit {
                 h.data.par_chunks_mut(LAST_PASS_PIXELS * co).enumerate().for_each(|(t, block)| {
                     for (q, px) in block.chunks_exact_mut(co).enumerate() {
                         let p = t * LAST_PASS_PIXELS + q;
-                        finish(px, id_at(p), w_at(p));
+                        finish(simd, px, id_at(p), w_at(p));
                     }
                 });
                 Some(h)
@@ -192,7 +196,7 @@ impl BdcUnit {
                             let p = t * LAST_PASS_PIXELS + q;
                             let o = &mut o[c0..c0 + co];
                             o.copy_from_slice(px);
-                            finish(o, id_at(p), w_at(p));
+                            finish(simd, o, id_at(p), w_at(p));
                         }
                     },
                 );
@@ -204,7 +208,7 @@ impl BdcUnit {
                     |(t, (dst, src))| {
                         for (q, (o, px)) in dst.chunks_exact_mut(co).zip(src.chunks_exact_mut(co)).enumerate() {
                             let p = t * LAST_PASS_PIXELS + q;
-                            finish(px, id_at(p), w_at(p));
+                            finish(simd, px, id_at(p), w_at(p));
                             // `ops::add_scaled_into`'s arithmetic, value for value.
                             if scale == 1.0 {
                                 o.iter_mut().zip(&*px).for_each(|(o, &y)| *o += y);
@@ -223,7 +227,15 @@ impl BdcUnit {
 /// A BDC unit's last step on one pixel, in place: `v·s + i` with the branch weights `s`, else
 /// `v + i` (a multiply, then an add: the training graph's two roundings on every path).
 #[inline(always)]
-fn finish(px: &mut [f32], id: &[f32], weights: Option<&[f32]>) {
+/// `simd`: the path has AVX2 (every path above scalar), and the AVX2 kernel runs the same steps.
+fn finish(simd: bool, px: &mut [f32], id: &[f32], weights: Option<&[f32]>) {
+    #[cfg(target_arch = "x86_64")]
+    if simd {
+        // SAFETY: `simd` says the CPU has AVX2; `id` and the weights hold `co` values.
+        unsafe { crate::kernels::avx2::finish_unit(px, id, weights) };
+        return;
+    }
+    let _ = simd;
     match weights {
         Some(s) => px.iter_mut().zip(id).zip(s).for_each(|((v, &i), &s)| *v = *v * s + i),
         None => px.iter_mut().zip(id).for_each(|(v, &i)| *v += i),

@@ -72,3 +72,44 @@ fn softplus_avx2_kernel_gives_the_portable_bits() {
         }
     }
 }
+
+/// The AVX2 RPReLU of a BDC unit's 1 × 1 tiles (`RPRelu::apply_rows`) and its last step
+/// (`kernels::avx2::finish_unit`) on any AVX2 CPU: the portable steps' bits, NaN, ±0 and the
+/// infinities included, on whole pixels of 8·k channels and on tails.
+#[test]
+fn rprelu_rows_and_the_units_last_step_give_the_portable_bits() {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use bdc_engine::output::RPRelu;
+        use bdc_engine::Isa;
+        if !std::arch::is_x86_feature_detected!("avx2") {
+            eprintln!("skipped: this CPU has no AVX2 (the kernels cannot run)");
+            return;
+        }
+        let mut rng = Rng::new(31);
+        let special = [f32::NAN, f32::INFINITY, f32::NEG_INFINITY, 0.0, -0.0, 1e-38, -1e-38, 3e38];
+        for c in [8usize, 24, 64] {
+            let act = RPRelu { bias0: rng.vec(c), slope: rng.vec(c), bias1: rng.vec(c) };
+            let mut x: Vec<f32> = rng.vec(5 * c).iter().map(|v| v * 4.0).collect();
+            x[..special.len()].copy_from_slice(&special);
+            let mut want = x.clone();
+            want.chunks_exact_mut(c).for_each(|px| act.apply(px));
+            let mut got = x.clone();
+            act.apply_rows(Isa::Avx2, &mut got);
+            assert!(got.iter().zip(&want).all(|(a, b)| a.to_bits() == b.to_bits()), "RPReLU rows, {c} channels");
+        }
+        for n in [1usize, 7, 8, 9, 31, 64] {
+            let (v, id, s) = (rng.vec(n), rng.vec(n), rng.vec(n));
+            for weights in [None, Some(&s[..])] {
+                let want: Vec<f32> = match weights {
+                    Some(s) => v.iter().zip(&id).zip(s).map(|((&v, &i), &s)| v * s + i).collect(),
+                    None => v.iter().zip(&id).map(|(&v, &i)| v + i).collect(),
+                };
+                let mut got = v.clone();
+                // SAFETY: AVX2 is present (checked above); `id` and `s` hold `n` values.
+                unsafe { bdc_engine::kernels::avx2::finish_unit(&mut got, &id, weights) };
+                assert!(got.iter().zip(&want).all(|(a, b)| a.to_bits() == b.to_bits()), "last step, {n} channels");
+            }
+        }
+    }
+}

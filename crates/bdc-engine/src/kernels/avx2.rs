@@ -127,6 +127,59 @@ pub unsafe fn bconv_row(input: &[u64], weights: &[u64], g: &BconvGeom, oy: usize
     });
 }
 
+/// `RPRelu::apply` on each pixel of `rows` (`pixels × c`, `c = b0.len()` a multiple of 8):
+/// `y = x + b0`, then `y` where `y > 0` else `a·y`, plus `b1`: the portable steps, 8 lanes.
+///
+/// # Safety
+/// The CPU must have AVX2; `a` and `b1` hold `c` values, `rows` whole pixels.
+#[target_feature(enable = "avx2")]
+pub unsafe fn rprelu_rows(rows: &mut [f32], b0: &[f32], a: &[f32], b1: &[f32]) {
+    let c = b0.len();
+    debug_assert!(c.is_multiple_of(8) && a.len() == c && b1.len() == c && rows.len().is_multiple_of(c));
+    let zero = _mm256_setzero_ps();
+    for px in rows.chunks_exact_mut(c) {
+        for j in (0..c).step_by(8) {
+            let p = px.as_mut_ptr().add(j);
+            let y = _mm256_add_ps(_mm256_loadu_ps(p), _mm256_loadu_ps(b0.as_ptr().add(j)));
+            let neg = _mm256_mul_ps(_mm256_loadu_ps(a.as_ptr().add(j)), y);
+            let r = _mm256_blendv_ps(neg, y, _mm256_cmp_ps::<_CMP_GT_OQ>(y, zero));
+            _mm256_storeu_ps(p, _mm256_add_ps(r, _mm256_loadu_ps(b1.as_ptr().add(j))));
+        }
+    }
+}
+
+/// A BDC unit's last step on one pixel (`unit::finish`): `v·s + i` with branch weights `s`,
+/// else `v + i`; no fused multiply-add, so the portable steps' bits.
+///
+/// # Safety
+/// The CPU must have AVX2; `id` (and `s`) hold at least `v.len()` values.
+#[target_feature(enable = "avx2")]
+pub unsafe fn finish_unit(v: &mut [f32], id: &[f32], s: Option<&[f32]>) {
+    let n = v.len();
+    debug_assert!(id.len() >= n && s.is_none_or(|s| s.len() >= n));
+    let full = n / 8 * 8;
+    let p = v.as_mut_ptr();
+    match s {
+        Some(s) => {
+            for j in (0..full).step_by(8) {
+                let x = _mm256_mul_ps(_mm256_loadu_ps(p.add(j)), _mm256_loadu_ps(s.as_ptr().add(j)));
+                _mm256_storeu_ps(p.add(j), _mm256_add_ps(x, _mm256_loadu_ps(id.as_ptr().add(j))));
+            }
+            for j in full..n {
+                v[j] = v[j] * s[j] + id[j];
+            }
+        }
+        None => {
+            for j in (0..full).step_by(8) {
+                _mm256_storeu_ps(p.add(j), _mm256_add_ps(_mm256_loadu_ps(p.add(j)), _mm256_loadu_ps(id.as_ptr().add(j))));
+            }
+            for j in full..n {
+                v[j] += id[j];
+            }
+        }
+    }
+}
+
 /// PyTorch's `Softplus(β = 1, threshold = 20)` in place, by exactly the steps of
 /// [`crate::ops::softplus_scalar`] (the same IEEE operations in the same order, so the same
 /// bits as the portable function and the AVX-512 kernel; `tests/ops.rs`). Four vectors go
