@@ -29,7 +29,7 @@ impl RPRelu {
     pub fn apply_rows(&self, isa: Isa, rows: &mut [f32]) {
         let c = self.bias0.len();
         #[cfg(target_arch = "x86_64")]
-        if Isa::clamp(isa) != Isa::Scalar && c % 8 == 0 {
+        if Isa::clamp(isa) != Isa::Scalar && c.is_multiple_of(8) {
             // SAFETY: every path above scalar has AVX2; `c` is a multiple of 8.
             unsafe { crate::kernels::avx2::rprelu_rows(rows, &self.bias0, &self.slope, &self.bias1) };
             return;
