@@ -17,21 +17,24 @@ fn main() {
         s = s.wrapping_mul(6364136223846793005).wrapping_add(1);
         ((s >> 40) as f32 / (1u64 << 24) as f32) - 0.5
     };
-    // (ci, co, h, w, k, stride): the standard layer, then BDC-T's BEV shapes.
-    for (ci, co, h, w, k, stride) in [
-        (128, 128, 100, 100, 3, 1),
-        (128, 128, 100, 100, 3, 2),
-        (256, 256, 50, 50, 3, 1),
-        (512, 512, 25, 25, 3, 1),
-        (512, 512, 100, 100, 3, 1),
-        (512, 512, 200, 200, 3, 1),
-        (256, 256, 200, 200, 3, 1),
+    // (n, ci, co, h, w, k, stride): the standard layer, then BDC-T's BEV shapes, then its image
+    // neck's on the six cameras.
+    for (n, ci, co, h, w, k, stride) in [
+        (1, 128, 128, 100, 100, 3, 1),
+        (1, 128, 128, 100, 100, 3, 2),
+        (1, 256, 256, 50, 50, 3, 1),
+        (1, 512, 512, 25, 25, 3, 1),
+        (1, 512, 512, 100, 100, 3, 1),
+        (1, 512, 512, 200, 200, 3, 1),
+        (1, 256, 256, 200, 200, 3, 1),
+        (6, 256, 256, 16, 44, 3, 1),
+        (6, 512, 512, 16, 44, 3, 1),
     ] {
-        let x = Tensor::from_vec(1, h, w, ci, (0..h * w * ci).map(|_| r()).collect());
+        let x = Tensor::from_vec(n, h, w, ci, (0..n * h * w * ci).map(|_| r()).collect());
         let packed = bitpack::pack(Isa::Scalar, &x, &vec![1.0; ci], &vec![0.0; ci]);
         let weights = BinaryConvWeights::from_latent(&(0..co * ci * k * k).map(|_| r()).collect::<Vec<_>>(), co, ci, k);
         let g = weights.geometry(h, w, stride);
-        let macs = (g.ho * g.wo * ci * co * k * k) as f64;
+        let macs = (n * g.ho * g.wo * ci * co * k * k) as f64;
         let mut best = [f64::MAX; 2];
         pool.install(|| {
             for _ in 0..7 {
@@ -45,7 +48,7 @@ fn main() {
             }
         });
         println!(
-            "{ci:>3} -> {co:>3} {k}x{k} s{stride} at {h:>3} x {w:>3}: nibble popcount {:>8.3} ms ({:>4.0} G binary MAC/s), weight tables {:>8.3} ms ({:>4.0}): {:.2}x",
+            "{n} x {ci:>3} -> {co:>3} {k}x{k} s{stride} at {h:>3} x {w:>3}: nibble popcount {:>8.3} ms ({:>4.0} G binary MAC/s), weight tables {:>8.3} ms ({:>4.0}): {:.2}x",
             best[0],
             macs / best[0] / 1e6,
             best[1],

@@ -180,7 +180,7 @@ where
     let kernels = Isa::clamp(isa).kernels();
     let g = weights.geometry(input.h, input.w, stride);
     let avx2 = match kernels.avx2_bconv {
-        Avx2Bconv::WeightTables if kernels::avx2_tables::pays(&g, kernels.blocking.tables_min_pixels) => Avx2Bconv::WeightTables,
+        Avx2Bconv::WeightTables if kernels::avx2_tables::pays(&g, input.n, kernels.blocking.tables_min_pixels) => Avx2Bconv::WeightTables,
         _ => Avx2Bconv::Nibbles,
     };
     run_by(isa, avx2, input, weights, stride, scratch_len, emit)

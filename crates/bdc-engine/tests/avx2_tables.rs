@@ -93,9 +93,10 @@ fn the_kernel_takes_the_shapes_it_can_count() {
     assert!(tables::fits(&geom(64, 1, 1, 4)));
     assert!(!tables::fits(&geom(64, 5, 1, 8)));
     // The size rule: large stride-1 convs only (measured on Zen 3, see `pays`).
-    assert!(tables::pays(&geom(512, 3, 1, 100), 8192));
-    assert!(!tables::pays(&geom(512, 3, 1, 25), 8192));
-    assert!(!tables::pays(&geom(128, 3, 2, 200), 8192));
+    assert!(tables::pays(&geom(512, 3, 1, 100), 1, 4096));
+    assert!(!tables::pays(&geom(512, 3, 1, 25), 1, 4096));
+    assert!(tables::pays(&geom(512, 3, 1, 25), 7, 4096), "six cameras' worth of pixels");
+    assert!(!tables::pays(&geom(128, 3, 2, 200), 1, 4096));
 }
 
 #[test]

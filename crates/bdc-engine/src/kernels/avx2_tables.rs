@@ -68,13 +68,14 @@ pub fn fits(g: &BconvGeom) -> bool {
 }
 
 /// Whether the conv is better run here than by the nibble popcount on this CPU: stride 1 and
-/// at least `min_pixels` output pixels (`Blocking::tables_min_pixels`). The tables and nibbles
-/// are made per run (about 1 ms for a 512 → 512 3 × 3 on one thread), and a stride-2 conv
-/// reads each record for half as many outputs; measured on Zen 3 (`tables_probe`, 2 threads):
-/// 128 → 128 at 100 × 100 1.08×, 512 → 512 at 100 × 100 1.27×, at 200 × 200 1.18×, but
-/// 256 → 256 at 50 × 50 1.00×, 512 → 512 at 25 × 25 0.78×, stride 2 at 100 × 100 0.82×.
-pub fn pays(g: &BconvGeom, min_pixels: usize) -> bool {
-    fits(g) && g.stride == 1 && g.ho * g.wo >= min_pixels
+/// at least `min_pixels` output pixels over its `images` (`Blocking::tables_min_pixels`): the
+/// tables are made once per run (about 1 ms for a 512 → 512 3 × 3 on one thread), and a
+/// stride-2 conv reads each record for half as many outputs. Measured on Zen 3 (`tables_probe`,
+/// 2 threads, alternating, best of 7): 128 → 128 at 100 × 100 1.11×, 512 → 512 at 100 × 100
+/// 1.37×, at 200 × 200 1.32×, six images of 16 × 44 (the image neck) 1.20–1.34×; but
+/// 256 → 256 at 50 × 50 1.01×, 512 → 512 at 25 × 25 0.96×, stride 2 at 100 × 100 0.85×.
+pub fn pays(g: &BconvGeom, images: usize, min_pixels: usize) -> bool {
+    fits(g) && g.stride == 1 && images * g.ho * g.wo >= min_pixels
 }
 
 /// The buffers of one run (tables, nibbles), kept between runs: a conv's tables are up to
