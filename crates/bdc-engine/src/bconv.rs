@@ -264,8 +264,8 @@ where
 }
 
 /// The AVX2 weight-table path of [`run_with_scratch`] (`kernels::avx2_tables`): the conv's
-/// tables once per run, each image's nibbles once, then per band of output rows the blocks
-/// of 8 output channels in parallel, then the band's rows to `emit` in parallel. Each block
+/// tables once per run, then per band of output rows its input rows' nibbles, the blocks of
+/// 8 output channels in parallel, and the band's rows to `emit` in parallel. Each block
 /// reads its tables once per band and the band's nibbles once per block, so a band is as
 /// tall as keeps its input rows in half of L2.
 #[cfg(target_arch = "x86_64")]
@@ -286,10 +286,13 @@ where
     let blocks = g.co_pad / t::OC_BLOCK;
     for b in 0..input.n {
         let image = &input.data[b * image_words..(b + 1) * image_words];
-        s.nibbles.build(image, g);
-        let (nib, tables) = (&s.nibbles, &s.tables);
         for oy0 in (0..g.ho).step_by(band) {
             let rows = band.min(g.ho - oy0);
+            // Only the band's input rows become records (the peak-memory target: a whole
+            // 512-channel 200 × 200 image's are 10.6 MB).
+            let (iy0, iy1) = t::NibbleImage::rows_for(g, oy0, oy0 + rows);
+            s.nibbles.build_rows(image, g, iy0, iy1);
+            let (nib, tables) = (&s.nibbles, &s.tables);
             let out = RowPtr(buf.as_mut_ptr());
             (0..blocks).into_par_iter().for_each_init(
                 || t::BandCounts::new(band, g),

@@ -74,6 +74,7 @@ pub fn fits(g: &BconvGeom) -> bool {
 /// 2 threads, alternating, best of 7): 128 → 128 at 100 × 100 1.11×, 512 → 512 at 100 × 100
 /// 1.37×, at 200 × 200 1.32×, six images of 16 × 44 (the image neck) 1.20–1.34×; but
 /// 256 → 256 at 50 × 50 1.01×, 512 → 512 at 25 × 25 0.96×, stride 2 at 100 × 100 0.85×.
+/// (The kernel table's threshold also leaves the image neck out: see its peak memory there.)
 pub fn pays(g: &BconvGeom, images: usize, min_pixels: usize) -> bool {
     fits(g) && g.stride == 1 && images * g.ho * g.wo >= min_pixels
 }
@@ -117,6 +118,9 @@ impl Scratch {
 pub struct NibbleImage {
     lines: Vec<Line>,
     bytes: usize,
+    /// The first input row held (a band's rows are built, not the whole image's: a 512-channel
+    /// 200 × 200 image's records are 10.6 MB, a band's a few hundred KiB).
+    pub first_row: usize,
     /// Positions per pixel: `ceil(ci / 4)`.
     pub positions: usize,
     /// Groups of 16 output columns: `ceil(wo / 16)`.
@@ -128,10 +132,17 @@ pub struct NibbleImage {
 pub const RECORD: usize = 32;
 
 impl NibbleImage {
-    /// The record of (`iy`, `phase`, `group`, `np`).
+    /// The record of (`iy`, `phase`, `group`, `np`); `iy` must be one of the rows built.
     #[inline(always)]
     pub fn offset(&self, g: &BconvGeom, iy: usize, phase: usize, group: usize, np: usize) -> usize {
-        (((iy * g.stride + phase) * self.groups + group) * self.positions + np) * RECORD
+        ((((iy - self.first_row) * g.stride + phase) * self.groups + group) * self.positions + np) * RECORD
+    }
+
+    /// The input rows that output rows `oy0..oy1` read: `(first, end)`.
+    pub fn rows_for(g: &BconvGeom, oy0: usize, oy1: usize) -> (usize, usize) {
+        let first = (oy0 * g.stride).saturating_sub(g.pad);
+        let end = ((oy1 - 1) * g.stride + g.k).saturating_sub(g.pad).min(g.h);
+        (first.min(end), end)
     }
 
     /// Bytes from a record of phase 0 to the same record of phase `phase`.
@@ -139,18 +150,26 @@ impl NibbleImage {
         self.groups * self.positions * RECORD
     }
 
-    /// Fills `self` from one packed image of geometry `g` (its buffer reused across calls),
-    /// by [`records_avx2`] where the CPU has AVX2, else by [`records_portable`]: the same bytes.
+    /// Fills `self` with the records of all rows of one packed image of geometry `g`.
     pub fn build(&mut self, image: &[u64], g: &BconvGeom) {
+        self.build_rows(image, g, 0, g.h);
+    }
+
+    /// Fills `self` with the records of input rows `iy0..iy1` of one packed image of geometry
+    /// `g` (its buffer reused across calls), by [`records_avx2`] where the CPU has AVX2, else
+    /// by [`records_portable`]: the same bytes.
+    pub fn build_rows(&mut self, image: &[u64], g: &BconvGeom, iy0: usize, iy1: usize) {
         use rayon::prelude::*;
         self.positions = g.ci.div_ceil(4);
         self.groups = g.wo.div_ceil(GROUP);
+        self.first_row = iy0;
         let set_bytes = self.positions * RECORD;
-        self.bytes = g.h * g.stride * self.groups * set_bytes;
+        self.bytes = (iy1 - iy0) * g.stride * self.groups * set_bytes;
         let (positions, groups) = (self.positions, self.groups);
         #[cfg(target_arch = "x86_64")]
         let simd = std::arch::is_x86_feature_detected!("avx2");
-        line_bytes(&mut self.lines, self.bytes).par_chunks_mut(g.stride * groups * set_bytes).enumerate().for_each(|(iy, row)| {
+        line_bytes(&mut self.lines, self.bytes).par_chunks_mut(g.stride * groups * set_bytes).enumerate().for_each(|(r, row)| {
+            let iy = iy0 + r;
             for (pg, records) in row.chunks_exact_mut(set_bytes).enumerate() {
                 let (phase, group) = (pg / groups, pg % groups);
                 let column = |b: usize| {

@@ -86,7 +86,10 @@ pub struct Blocking {
     /// 248 against 199).
     pub bf16_min_winograd_ci: usize,
     /// The AVX2 binary convs run by weight tables only with at least this many output pixels
-    /// over a run's images (`kernels::avx2_tables::pays`; measured on Zen 3: 4096). `BDC_ENGINE_TABLES_MIN_PIXELS=0`
+    /// over a run's images (`kernels::avx2_tables::pays`). 8192: the BEV part's 100 × 100 and
+    /// 200 × 200 convs, not the image neck's six 16 × 44 cameras (4224 pixels), which gain
+    /// 1.2–1.3× on about 25 ms of convs but raised a BDC-T frame's peak memory from 444–450 to
+    /// 483–491 MiB (`bench-peak`, Zen 3; issue 24's target is 480). `BDC_ENGINE_TABLES_MIN_PIXELS=0`
     /// runs every conv it can by tables (the tests of the kernel on small shapes).
     pub tables_min_pixels: usize,
 }
@@ -114,7 +117,7 @@ impl Blocking {
         // small shapes), read once when the row is built.
         let bf16_min_k = std::env::var("BDC_ENGINE_BF16_MIN_K").ok().and_then(|v| v.trim().parse().ok()).unwrap_or(256);
         let bf16_min_winograd_ci = if bf16_min_k == 0 { 0 } else { 128 };
-        let tables_min_pixels = std::env::var("BDC_ENGINE_TABLES_MIN_PIXELS").ok().and_then(|v| v.trim().parse().ok()).unwrap_or(4096);
+        let tables_min_pixels = std::env::var("BDC_ENGINE_TABLES_MIN_PIXELS").ok().and_then(|v| v.trim().parse().ok()).unwrap_or(8192);
         Blocking { f32_kc: kc, bf16_kc2: kc, tile_rows: 252, winograd_tiles: 64, bf16_min_k, bf16_min_winograd_ci, tables_min_pixels }
     }
 }
