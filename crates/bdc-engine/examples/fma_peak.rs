@@ -113,6 +113,54 @@ unsafe fn popcount_lut_ymm(n: u64) {
     );
 }
 
+/// The weight-table binary-dot step of `kernels::avx2_tables`, registers only: per position
+/// (16 pixels × 8 outputs × 4 bits twice = 1024 binary MACs) eight `vpshufb` of four table
+/// registers by two index registers and eight `vpaddb` into eight accumulators (the kernel's
+/// 2 groups × 4 channel pairs). The ceiling of that kernel's instruction mix, loads left out.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn weight_tables_ymm(n: u64) {
+    macro_rules! pair {
+        ($t:literal, $a0:literal, $a1:literal) => {
+            concat!(
+                "vpshufb ymm14, ",
+                $t,
+                ", ymm12\n",
+                "vpaddb ",
+                $a0,
+                ", ",
+                $a0,
+                ", ymm14\n",
+                "vpshufb ymm15, ",
+                $t,
+                ", ymm13\n",
+                "vpaddb ",
+                $a1,
+                ", ",
+                $a1,
+                ", ymm15\n",
+            )
+        };
+    }
+    std::arch::asm!(
+        "vpxor ymm8, ymm8, ymm8",
+        "vpxor ymm9, ymm9, ymm9",
+        "vpxor ymm10, ymm10, ymm10",
+        "vpxor ymm11, ymm11, ymm11",
+        "vpxor ymm12, ymm12, ymm12",
+        "vpxor ymm13, ymm13, ymm13",
+        "2:",
+        pair!("ymm8", "ymm0", "ymm1"), pair!("ymm9", "ymm2", "ymm3"), pair!("ymm10", "ymm4", "ymm5"), pair!("ymm11", "ymm6", "ymm7"),
+        "dec {n}",
+        "jnz 2b",
+        n = inout(reg) n => _,
+        out("ymm0") _, out("ymm1") _, out("ymm2") _, out("ymm3") _, out("ymm4") _, out("ymm5") _, out("ymm6") _,
+        out("ymm7") _, out("ymm8") _, out("ymm9") _, out("ymm10") _, out("ymm11") _, out("ymm12") _, out("ymm13") _,
+        out("ymm14") _, out("ymm15") _,
+        options(nostack, nomem),
+    );
+}
+
 /// The scalar binary-dot step: `xor`, `popcnt`, `add` per 64 binary MACs, eight independent
 /// accumulators, registers only.
 #[cfg(target_arch = "x86_64")]
@@ -169,10 +217,12 @@ fn main() {
                 println!("round {round}: f32 FMA (AVX2, 256-bit) {f1:.1} G MAC/s on 1 thread, {fn_:.1} on {threads}");
                 let l1 = rate(1, 8 * 256, popcount_lut_ymm);
                 let ln = rate(threads, 8 * 256, popcount_lut_ymm);
+                let t1 = rate(1, 1024, weight_tables_ymm);
+                let tn = rate(threads, 1024, weight_tables_ymm);
                 let s1 = rate(1, 8 * 64, popcount_scalar);
                 let sn = rate(threads, 8 * 64, popcount_scalar);
                 println!(
-                    "round {round}: binary MACs, nibble-table vpshufb {l1:.0} G/s on 1 thread, {ln:.0} on {threads}; scalar popcnt {s1:.0} on 1, {sn:.0} on {threads}"
+                    "round {round}: binary MACs, nibble-table vpshufb {l1:.0} G/s on 1 thread, {ln:.0} on {threads}; weight tables {t1:.0} on 1, {tn:.0} on {threads}; scalar popcnt {s1:.0} on 1, {sn:.0} on {threads}"
                 );
             }
             return;
