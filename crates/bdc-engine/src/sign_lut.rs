@@ -122,10 +122,11 @@ impl SignLut {
         );
     }
 
-    /// Floats of a task's scratch: one block's table (a chunk of groups for the AVX2 kernel,
-    /// every group for the portable one) and the AVX2 kernel's partial sums (`co × 8`).
+    /// Floats of a task's scratch: one block's table (a chunk of groups of 8 or 16 pixels for
+    /// the AVX2 kernels, every group for the portable one) and the AVX2 kernels' partial sums
+    /// (`co × 16` at most).
     fn table_len(&self) -> usize {
-        self.groups() * ENTRIES * BLOCK + self.co * BLOCK
+        (self.groups() * ENTRIES * BLOCK).max(CHUNK_GROUPS16.min(self.groups()) * ENTRIES * 2 * BLOCK) + self.co * 2 * BLOCK
     }
 
     /// `n` pixels from `x` into `out` (which may be `x` itself).
@@ -138,9 +139,17 @@ impl SignLut {
             SignLutKernel::Avx2 => n / BLOCK * BLOCK,
         };
         #[cfg(target_arch = "x86_64")]
-        for b in (0..full).step_by(BLOCK) {
-            // SAFETY: the table row of `Avx2` is only built on a CPU with AVX2 and FMA.
-            block_avx2(self, x.add(b * self.ci), out.add(b * self.co), table.as_mut_ptr());
+        {
+            // Sixteen pixels a block, then one block of eight (the same bits either way).
+            let wide = if kernel == SignLutKernel::Avx2 { n / (2 * BLOCK) * 2 * BLOCK } else { 0 };
+            for b in (0..wide).step_by(2 * BLOCK) {
+                // SAFETY: the table row of `Avx2` is only built on a CPU with AVX2 and FMA.
+                block16_avx2(self, x.add(b * self.ci), out.add(b * self.co), table.as_mut_ptr());
+            }
+            for b in (wide..full).step_by(BLOCK) {
+                // SAFETY: as above.
+                block_avx2(self, x.add(b * self.ci), out.add(b * self.co), table.as_mut_ptr());
+            }
         }
         #[cfg(not(target_arch = "x86_64"))]
         let full = 0;
@@ -286,6 +295,123 @@ unsafe fn block_avx2(lut: &SignLut, x: *const f32, out: *mut f32, scratch: *mut 
             let rows = transpose8(acc);
             for (p, r) in rows.iter().enumerate() {
                 _mm256_storeu_ps(out.add(p * co + o0), *r);
+            }
+        }
+    }
+}
+
+/// Groups per table chunk of [`block16_avx2`]: 16 groups of sixteen pixels are the same 16 KiB
+/// as [`CHUNK_GROUPS`] of eight.
+const CHUNK_GROUPS16: usize = 16;
+
+/// Sixteen pixels, the arithmetic of [`block_avx2`] (so the same bits), with the table's
+/// entries 16 pixels wide: each offset read serves two adds (pixels 0–7 and 8–15), four
+/// outputs at a time in eight accumulators. Eight pixels a block spent two loads per add
+/// (the offset and the entry; Zen 3 makes three a cycle): here one and a half, and the adds
+/// (two pipes) bound it (issue 24, eighth step).
+///
+/// # Safety
+/// As [`block_avx2`], for 16 pixels.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn block16_avx2(lut: &SignLut, x: *const f32, out: *mut f32, scratch: *mut f32) {
+    use std::arch::x86_64::*;
+    const W: usize = 2 * BLOCK;
+    let (ci, co, groups) = (lut.ci, lut.co, lut.groups());
+    let table = scratch;
+    let partial = scratch.add(CHUNK_GROUPS16.min(groups) * ENTRIES * W);
+    let sign = _mm256_set1_ps(-0.0);
+    for g0 in (0..groups).step_by(CHUNK_GROUPS16) {
+        let g1 = (g0 + CHUNK_GROUPS16).min(groups);
+        for g in g0..g1 {
+            let t = table.add((g - g0) * ENTRIES * W);
+            for half in 0..2 {
+                let at = |p: usize| x.add((8 * half + p) * ci + GROUP * g);
+                let r0 = _mm256_insertf128_ps::<1>(_mm256_castps128_ps256(_mm_loadu_ps(at(0))), _mm_loadu_ps(at(4)));
+                let r1 = _mm256_insertf128_ps::<1>(_mm256_castps128_ps256(_mm_loadu_ps(at(1))), _mm_loadu_ps(at(5)));
+                let r2 = _mm256_insertf128_ps::<1>(_mm256_castps128_ps256(_mm_loadu_ps(at(2))), _mm_loadu_ps(at(6)));
+                let r3 = _mm256_insertf128_ps::<1>(_mm256_castps128_ps256(_mm_loadu_ps(at(3))), _mm_loadu_ps(at(7)));
+                let (t0, t1) = (_mm256_unpacklo_ps(r0, r1), _mm256_unpackhi_ps(r0, r1));
+                let (t2, t3) = (_mm256_unpacklo_ps(r2, r3), _mm256_unpackhi_ps(r2, r3));
+                let pd = _mm256_castps_pd;
+                let c = [
+                    _mm256_castpd_ps(_mm256_unpacklo_pd(pd(t0), pd(t2))),
+                    _mm256_castpd_ps(_mm256_unpackhi_pd(pd(t0), pd(t2))),
+                    _mm256_castpd_ps(_mm256_unpacklo_pd(pd(t1), pd(t3))),
+                    _mm256_castpd_ps(_mm256_unpackhi_pd(pd(t1), pd(t3))),
+                ];
+                let mut level = [_mm256_setzero_ps(); ENTRIES];
+                level[0] = _mm256_xor_ps(c[0], sign);
+                level[1] = c[0];
+                for (b, &xb) in c.iter().enumerate().skip(1) {
+                    let h = 1 << b;
+                    for j in 0..h {
+                        level[h + j] = _mm256_add_ps(level[j], xb);
+                        level[j] = _mm256_sub_ps(level[j], xb);
+                    }
+                }
+                for (j, v) in level.iter().enumerate() {
+                    _mm256_storeu_ps(t.add(j * W + half * BLOCK), *v);
+                }
+            }
+        }
+        // The offsets are an eight-pixel table's (`(g·16 + j)·32` bytes): twice that here.
+        let base = (table as *const u8).wrapping_sub(g0 * ENTRIES * W * 4);
+        let last = g1 == groups;
+        for ob in 0..co / BLOCK {
+            for quad in 0..2 {
+                let offs = lut.offsets.as_ptr().add(ob * groups * BLOCK + 4 * quad);
+                let part = partial.add((ob * 2 + quad) * 4 * W);
+                let mut acc = [[_mm256_setzero_ps(); 2]; 4];
+                let from = if g0 == 0 {
+                    for (k, a) in acc.iter_mut().enumerate() {
+                        let e = base.add(2 * *offs.add(k) as usize) as *const f32;
+                        *a = [_mm256_loadu_ps(e), _mm256_loadu_ps(e.add(BLOCK))];
+                    }
+                    1
+                } else {
+                    for (k, a) in acc.iter_mut().enumerate() {
+                        *a = [_mm256_loadu_ps(part.add(k * W)), _mm256_loadu_ps(part.add(k * W + BLOCK))];
+                    }
+                    g0
+                };
+                for g in from..g1 {
+                    let o = offs.add(g * BLOCK);
+                    for (k, a) in acc.iter_mut().enumerate() {
+                        let e = base.add(2 * *o.add(k) as usize) as *const f32;
+                        a[0] = _mm256_add_ps(a[0], _mm256_loadu_ps(e));
+                        a[1] = _mm256_add_ps(a[1], _mm256_loadu_ps(e.add(BLOCK)));
+                    }
+                }
+                if !last {
+                    for (k, a) in acc.iter().enumerate() {
+                        _mm256_storeu_ps(part.add(k * W), a[0]);
+                        _mm256_storeu_ps(part.add(k * W + BLOCK), a[1]);
+                    }
+                    continue;
+                }
+                let o0 = ob * BLOCK + 4 * quad;
+                for (k, a) in acc.iter_mut().enumerate() {
+                    let (m, b) = (_mm256_set1_ps(lut.mags[o0 + k]), _mm256_set1_ps(lut.bias[o0 + k]));
+                    a[0] = _mm256_fmadd_ps(a[0], m, b);
+                    a[1] = _mm256_fmadd_ps(a[1], m, b);
+                }
+                // 4 outputs × 8 pixels per half to each pixel's 4 outputs: pixels p and p + 4
+                // in the two lanes of `s[p]`.
+                for half in 0..2 {
+                    let (t0, t1) = (_mm256_unpacklo_ps(acc[0][half], acc[1][half]), _mm256_unpackhi_ps(acc[0][half], acc[1][half]));
+                    let (t2, t3) = (_mm256_unpacklo_ps(acc[2][half], acc[3][half]), _mm256_unpackhi_ps(acc[2][half], acc[3][half]));
+                    let s = [
+                        _mm256_shuffle_ps::<0x44>(t0, t2),
+                        _mm256_shuffle_ps::<0xEE>(t0, t2),
+                        _mm256_shuffle_ps::<0x44>(t1, t3),
+                        _mm256_shuffle_ps::<0xEE>(t1, t3),
+                    ];
+                    for (p, v) in s.iter().enumerate() {
+                        _mm_storeu_ps(out.add((8 * half + p) * co + o0), _mm256_castps256_ps128(*v));
+                        _mm_storeu_ps(out.add((8 * half + p + 4) * co + o0), _mm256_extractf128_ps::<1>(*v));
+                    }
+                }
             }
         }
     }
