@@ -398,6 +398,7 @@ unsafe fn block16_avx2(lut: &SignLut, x: *const f32, out: *mut f32, scratch: *mu
                 }
                 // 4 outputs × 8 pixels per half to each pixel's 4 outputs: pixels p and p + 4
                 // in the two lanes of `s[p]`.
+                #[allow(clippy::needless_range_loop)] // `half` picks a column of `acc` and the pixel rows
                 for half in 0..2 {
                     let (t0, t1) = (_mm256_unpacklo_ps(acc[0][half], acc[1][half]), _mm256_unpackhi_ps(acc[0][half], acc[1][half]));
                     let (t2, t3) = (_mm256_unpacklo_ps(acc[2][half], acc[3][half]), _mm256_unpackhi_ps(acc[2][half], acc[3][half]));
