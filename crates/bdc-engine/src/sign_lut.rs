@@ -222,36 +222,10 @@ unsafe fn block_avx2(lut: &SignLut, x: *const f32, out: *mut f32, scratch: *mut 
     let (ci, co, groups) = (lut.ci, lut.co, lut.groups());
     let table = scratch;
     let partial = scratch.add(CHUNK_GROUPS.min(groups) * ENTRIES * BLOCK);
-    let sign = _mm256_set1_ps(-0.0);
     for g0 in (0..groups).step_by(CHUNK_GROUPS) {
         let g1 = (g0 + CHUNK_GROUPS).min(groups);
         for g in g0..g1 {
-            let at = |p: usize| x.add(p * ci + GROUP * g);
-            // Pixels (0, 4), (1, 5), (2, 6), (3, 7) in the two lanes, then a 4 × 4 transpose per
-            // lane: `c[b]` is channel `4g + b` of pixels 0 … 7.
-            let r0 = _mm256_insertf128_ps::<1>(_mm256_castps128_ps256(_mm_loadu_ps(at(0))), _mm_loadu_ps(at(4)));
-            let r1 = _mm256_insertf128_ps::<1>(_mm256_castps128_ps256(_mm_loadu_ps(at(1))), _mm_loadu_ps(at(5)));
-            let r2 = _mm256_insertf128_ps::<1>(_mm256_castps128_ps256(_mm_loadu_ps(at(2))), _mm_loadu_ps(at(6)));
-            let r3 = _mm256_insertf128_ps::<1>(_mm256_castps128_ps256(_mm_loadu_ps(at(3))), _mm_loadu_ps(at(7)));
-            let (t0, t1) = (_mm256_unpacklo_ps(r0, r1), _mm256_unpackhi_ps(r0, r1));
-            let (t2, t3) = (_mm256_unpacklo_ps(r2, r3), _mm256_unpackhi_ps(r2, r3));
-            let pd = _mm256_castps_pd;
-            let c = [
-                _mm256_castpd_ps(_mm256_unpacklo_pd(pd(t0), pd(t2))),
-                _mm256_castpd_ps(_mm256_unpackhi_pd(pd(t0), pd(t2))),
-                _mm256_castpd_ps(_mm256_unpacklo_pd(pd(t1), pd(t3))),
-                _mm256_castpd_ps(_mm256_unpackhi_pd(pd(t1), pd(t3))),
-            ];
-            let mut level = [_mm256_setzero_ps(); ENTRIES];
-            level[0] = _mm256_xor_ps(c[0], sign);
-            level[1] = c[0];
-            for (b, &xb) in c.iter().enumerate().skip(1) {
-                let half = 1 << b;
-                for j in 0..half {
-                    level[half + j] = _mm256_add_ps(level[j], xb);
-                    level[j] = _mm256_sub_ps(level[j], xb);
-                }
-            }
+            let level = group_levels(|p| x.add(p * ci + GROUP * g));
             let t = table.add((g - g0) * ENTRIES * BLOCK);
             for (j, v) in level.iter().enumerate() {
                 _mm256_storeu_ps(t.add(j * BLOCK), *v);
@@ -300,6 +274,45 @@ unsafe fn block_avx2(lut: &SignLut, x: *const f32, out: *mut f32, scratch: *mut 
     }
 }
 
+/// One group's table for eight pixels (`at(p)`: pixel `p`'s four channels of the group):
+/// entry `j` holds `±x₀ ± x₁ ± x₂ ± x₃` of the eight pixels, built level by level as the
+/// portable steps do (entry `j` of a level adds `±x_b` to entry `j mod 2^b` of the level
+/// before), so every kernel has the same bits.
+///
+/// # Safety
+/// The CPU must have AVX2; each `at(p)` must point at four readable floats.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+unsafe fn group_levels(at: impl Fn(usize) -> *const f32) -> [std::arch::x86_64::__m256; ENTRIES] {
+    use std::arch::x86_64::*;
+    // Pixels (0, 4), (1, 5), (2, 6), (3, 7) in the two lanes, then a 4 × 4 transpose per lane:
+    // `c[b]` is channel `b` of the group for pixels 0 … 7.
+    let r0 = _mm256_insertf128_ps::<1>(_mm256_castps128_ps256(_mm_loadu_ps(at(0))), _mm_loadu_ps(at(4)));
+    let r1 = _mm256_insertf128_ps::<1>(_mm256_castps128_ps256(_mm_loadu_ps(at(1))), _mm_loadu_ps(at(5)));
+    let r2 = _mm256_insertf128_ps::<1>(_mm256_castps128_ps256(_mm_loadu_ps(at(2))), _mm_loadu_ps(at(6)));
+    let r3 = _mm256_insertf128_ps::<1>(_mm256_castps128_ps256(_mm_loadu_ps(at(3))), _mm_loadu_ps(at(7)));
+    let (t0, t1) = (_mm256_unpacklo_ps(r0, r1), _mm256_unpackhi_ps(r0, r1));
+    let (t2, t3) = (_mm256_unpacklo_ps(r2, r3), _mm256_unpackhi_ps(r2, r3));
+    let pd = _mm256_castps_pd;
+    let c = [
+        _mm256_castpd_ps(_mm256_unpacklo_pd(pd(t0), pd(t2))),
+        _mm256_castpd_ps(_mm256_unpackhi_pd(pd(t0), pd(t2))),
+        _mm256_castpd_ps(_mm256_unpacklo_pd(pd(t1), pd(t3))),
+        _mm256_castpd_ps(_mm256_unpackhi_pd(pd(t1), pd(t3))),
+    ];
+    let mut level = [_mm256_setzero_ps(); ENTRIES];
+    level[0] = _mm256_xor_ps(c[0], _mm256_set1_ps(-0.0));
+    level[1] = c[0];
+    for (b, &xb) in c.iter().enumerate().skip(1) {
+        let half = 1 << b;
+        for j in 0..half {
+            level[half + j] = _mm256_add_ps(level[j], xb);
+            level[j] = _mm256_sub_ps(level[j], xb);
+        }
+    }
+    level
+}
+
 /// Groups per table chunk of [`block16_avx2`]: 16 groups of sixteen pixels are the same 16 KiB
 /// as [`CHUNK_GROUPS`] of eight.
 const CHUNK_GROUPS16: usize = 16;
@@ -320,36 +333,12 @@ unsafe fn block16_avx2(lut: &SignLut, x: *const f32, out: *mut f32, scratch: *mu
     let (ci, co, groups) = (lut.ci, lut.co, lut.groups());
     let table = scratch;
     let partial = scratch.add(CHUNK_GROUPS16.min(groups) * ENTRIES * W);
-    let sign = _mm256_set1_ps(-0.0);
     for g0 in (0..groups).step_by(CHUNK_GROUPS16) {
         let g1 = (g0 + CHUNK_GROUPS16).min(groups);
         for g in g0..g1 {
             let t = table.add((g - g0) * ENTRIES * W);
             for half in 0..2 {
-                let at = |p: usize| x.add((8 * half + p) * ci + GROUP * g);
-                let r0 = _mm256_insertf128_ps::<1>(_mm256_castps128_ps256(_mm_loadu_ps(at(0))), _mm_loadu_ps(at(4)));
-                let r1 = _mm256_insertf128_ps::<1>(_mm256_castps128_ps256(_mm_loadu_ps(at(1))), _mm_loadu_ps(at(5)));
-                let r2 = _mm256_insertf128_ps::<1>(_mm256_castps128_ps256(_mm_loadu_ps(at(2))), _mm_loadu_ps(at(6)));
-                let r3 = _mm256_insertf128_ps::<1>(_mm256_castps128_ps256(_mm_loadu_ps(at(3))), _mm_loadu_ps(at(7)));
-                let (t0, t1) = (_mm256_unpacklo_ps(r0, r1), _mm256_unpackhi_ps(r0, r1));
-                let (t2, t3) = (_mm256_unpacklo_ps(r2, r3), _mm256_unpackhi_ps(r2, r3));
-                let pd = _mm256_castps_pd;
-                let c = [
-                    _mm256_castpd_ps(_mm256_unpacklo_pd(pd(t0), pd(t2))),
-                    _mm256_castpd_ps(_mm256_unpackhi_pd(pd(t0), pd(t2))),
-                    _mm256_castpd_ps(_mm256_unpacklo_pd(pd(t1), pd(t3))),
-                    _mm256_castpd_ps(_mm256_unpackhi_pd(pd(t1), pd(t3))),
-                ];
-                let mut level = [_mm256_setzero_ps(); ENTRIES];
-                level[0] = _mm256_xor_ps(c[0], sign);
-                level[1] = c[0];
-                for (b, &xb) in c.iter().enumerate().skip(1) {
-                    let h = 1 << b;
-                    for j in 0..h {
-                        level[h + j] = _mm256_add_ps(level[j], xb);
-                        level[j] = _mm256_sub_ps(level[j], xb);
-                    }
-                }
+                let level = group_levels(|p| x.add((8 * half + p) * ci + GROUP * g));
                 for (j, v) in level.iter().enumerate() {
                     _mm256_storeu_ps(t.add(j * W + half * BLOCK), *v);
                 }
