@@ -293,14 +293,16 @@ where
             let (iy0, iy1) = t::NibbleImage::rows_for(g, oy0, oy0 + rows);
             s.nibbles.build_rows(image, g, iy0, iy1);
             let (nib, tables) = (&s.nibbles, &s.tables);
-            let out = RowPtr(buf.as_mut_ptr());
+            // The band's dots buffer, shared by the blocks that fill disjoint channels of it.
+            let out = crate::output::RowPtr(buf.as_mut_ptr());
             (0..blocks).into_par_iter().for_each_init(
                 || t::BandCounts::new(band, g),
                 |counts, ob| {
-                    // SAFETY: `Isa::Avx2` was clamped to what this CPU has; the nibbles and
-                    // tables were built for `g`, `fits(g)` was checked, `counts` holds `band`
-                    // rows, and each block writes only its own channels of the band's rows.
-                    unsafe { t::bconv_block(nib, tables, g, oy0, rows, ob, out.get(), counts) };
+                    let out = &out; // the whole pointer, not its field (which is not `Sync`)
+                                    // SAFETY: `Isa::Avx2` was clamped to what this CPU has; the nibbles and
+                                    // tables were built for `g`, `fits(g)` was checked, `counts` holds `band`
+                                    // rows, and each block writes only its own channels of the band's rows.
+                    unsafe { t::bconv_block(nib, tables, g, oy0, rows, ob, out.0, counts) };
                 },
             );
             buf[..rows * row_len].par_chunks_mut(row_len).enumerate().for_each_init(
@@ -315,18 +317,6 @@ where
         }
     }
     s.give_back();
-}
-
-/// A band's dots buffer shared by the blocks that fill disjoint channels of it.
-#[derive(Clone, Copy)]
-struct RowPtr(*mut i32);
-// SAFETY: the blocks write disjoint channels (see `run_tables`).
-unsafe impl Send for RowPtr {}
-unsafe impl Sync for RowPtr {}
-impl RowPtr {
-    fn get(self) -> *mut i32 {
-        self.0
-    }
 }
 
 /// The dot products as a dense NHWC `(n, ho, wo, co)` array (tests; the network fuses).

@@ -129,12 +129,13 @@ impl SignStep {
     }
 }
 
-/// A raw pointer that parallel row workers write disjoint rows through.
+/// A raw pointer that parallel workers write disjoint parts of one buffer through: rows
+/// (`RowPtr::row`), or the channel blocks of a band (`bconv`'s weight-table path).
 #[derive(Clone, Copy)]
 pub(crate) struct RowPtr<T>(pub *mut T);
-// SAFETY: a `RowPtr` is only dereferenced through `RowPtr::row`, whose callers hand each
-// worker a distinct row of one live buffer (no two threads touch the same elements, and the
-// buffer outlives the parallel loop), so sharing the pointer across threads is sound.
+// SAFETY: a `RowPtr`'s users hand each worker a distinct part of one live buffer (no two
+// threads touch the same elements, and the buffer outlives the parallel loop), so sharing the
+// pointer across threads is sound.
 unsafe impl<T> Send for RowPtr<T> {}
 // SAFETY: as for `Send`: the rows reached through it are disjoint per thread.
 unsafe impl<T> Sync for RowPtr<T> {}

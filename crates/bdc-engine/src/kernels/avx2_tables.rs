@@ -1,4 +1,4 @@
-//! The binary conv on AVX2 by per-weight lookup tables (issue 24, seventh step): `vpshufb`
+//! The binary conv on AVX2 by per-weight lookup tables (issue 24, eighth step): `vpshufb`
 //! used as sixteen 4-bit lookups per 128-bit lane whose *table is the weight*.
 //!
 //! Why. AVX2 has no vector popcount, and the nibble-table popcount (`kernels::avx2`, Muła's
@@ -150,11 +150,6 @@ impl NibbleImage {
         self.groups * self.positions * RECORD
     }
 
-    /// Fills `self` with the records of all rows of one packed image of geometry `g`.
-    pub fn build(&mut self, image: &[u64], g: &BconvGeom) {
-        self.build_rows(image, g, 0, g.h);
-    }
-
     /// Fills `self` with the records of input rows `iy0..iy1` of one packed image of geometry
     /// `g` (its buffer reused across calls), by [`records_avx2`] where the CPU has AVX2, else
     /// by [`records_portable`]: the same bytes.
@@ -278,8 +273,6 @@ pub unsafe fn records_avx2<'a>(column: impl Fn(usize) -> Option<&'a [u64]>, word
 pub struct WeightTables {
     lines: Vec<Line>,
     bytes: usize,
-    /// Positions per chunk at most ([`CHUNK`] unless a probe sets another).
-    pub chunk: usize,
     /// The chunks: runs of positions of one kernel row, decoded once (each tile walks them).
     chunks: Vec<Segment>,
     /// Positions per output channel: `k² · ceil(ci / 4)`.
@@ -292,10 +285,7 @@ impl WeightTables {
         use rayon::prelude::*;
         let positions = g.ci.div_ceil(4);
         self.kk = g.k * g.k * positions;
-        if self.chunk == 0 {
-            self.chunk = CHUNK;
-        }
-        let per_chunk = (self.chunk / g.k).max(1);
+        let per_chunk = (CHUNK / g.k).max(1);
         self.chunks = (0..g.k)
             .flat_map(|ky| (0..positions).step_by(per_chunk).map(move |np0| (ky, np0)))
             .map(|(ky, np0)| Segment { kk: (ky * positions + np0) * g.k, ky, np0, nps: per_chunk.min(positions - np0) })
@@ -389,97 +379,103 @@ unsafe fn block<const K: usize>(
     let next_group = nib.positions * RECORD;
     // Tap kx's bytes from its row's phase-0 record.
     let taps: [usize; K] = std::array::from_fn(|kx| kx % g.stride * nib.phase_bytes() + kx / g.stride);
-    // Positions of one record (`K` taps) per run of the byte counters.
-    let run_nps = BYTE_RUN / K;
     let data = nib.data().as_ptr();
-    {
-        let block = &tables.data()[ob * tables.kk * OC_BLOCK * 16..][..tables.kk * OC_BLOCK * 16];
-        counts.counts[..rows * counts.tiles * 16].fill([0; 16]);
-        for seg in &tables.chunks {
-            let w0 = block.as_ptr().add(seg.kk * OC_BLOCK * 16);
-            let valid = |r: usize| {
-                let (ky0, ky1) = g.ky_range(oy0 + r);
-                seg.ky >= ky0 && seg.ky < ky1
-            };
-            let record = |r: usize, group: usize| data.add(nib.offset(g, (oy0 + r) * g.stride + seg.ky - g.pad, 0, group, seg.np0));
-            for r in 0..rows {
-                if !valid(r) {
+    let block = &tables.data()[ob * tables.kk * OC_BLOCK * 16..][..tables.kk * OC_BLOCK * 16];
+    counts.counts[..rows * counts.tiles * 16].fill([0; 16]);
+    for seg in &tables.chunks {
+        let w0 = block.as_ptr().add(seg.kk * OC_BLOCK * 16);
+        let valid = |r: usize| {
+            let (ky0, ky1) = g.ky_range(oy0 + r);
+            seg.ky >= ky0 && seg.ky < ky1
+        };
+        let record = |r: usize, group: usize| data.add(nib.offset(g, (oy0 + r) * g.stride + seg.ky - g.pad, 0, group, seg.np0));
+        for r in 0..rows {
+            if !valid(r) {
+                continue;
+            }
+            for t in 0..groups / 2 {
+                let c = &mut counts.counts[(r * counts.tiles + t) * 16..][..16];
+                segment::<K>(record(r, 2 * t), next_group, &taps, w0, seg.nps, |acc| {
+                    let (c0, c1) = c.split_at_mut(8);
+                    widen(acc, c0, c1);
+                });
+            }
+        }
+        // An odd last group: two rows at a time, the second row's record in place of the
+        // second group's (the same lookups, the tables loaded once for both rows).
+        if !groups.is_multiple_of(2) {
+            let t = groups / 2;
+            let mut r = 0;
+            while r < rows {
+                let pair = r + 1 < rows && valid(r) && valid(r + 1);
+                if !pair && !valid(r) {
+                    r += 1;
                     continue;
                 }
-                for t in 0..groups / 2 {
-                    let c = &mut counts.counts[(r * counts.tiles + t) * 16..][..16];
-                    let (mut a, mut w) = (record(r, 2 * t), w0);
-                    let mut left = seg.nps;
-                    while left > 0 {
-                        let n = left.min(run_nps);
-                        let mut acc = [_mm256_setzero_si256(); 8];
-                        lookups::<K>(&mut acc, a, next_group, &taps, w, n);
-                        let (c0, c1) = c.split_at_mut(8);
-                        widen(&acc, c0, c1);
-                        a = a.add(n * RECORD);
-                        w = w.add(n * K * OC_BLOCK * 16);
-                        left -= n;
+                let a0 = record(r, 2 * t);
+                let second = if pair { record(r + 1, 2 * t) as usize - a0 as usize } else { 0 };
+                let (i0, i1) = ((r * counts.tiles + t) * 16, ((r + 1) * counts.tiles + t) * 16);
+                segment::<K>(a0, second, &taps, w0, seg.nps, |acc| {
+                    if pair {
+                        let (head, tail) = counts.counts.split_at_mut(i1);
+                        widen(acc, &mut head[i0..i0 + 8], &mut tail[..8]);
+                    } else {
+                        widen(acc, &mut counts.counts[i0..i0 + 8], &mut []);
                     }
-                }
+                });
+                r += if pair { 2 } else { 1 };
             }
-            // An odd last group: two rows at a time, the second row's record in place of the
-            // second group's (the same lookups, the tables loaded once for both rows).
-            if !groups.is_multiple_of(2) {
-                let t = groups / 2;
-                let mut r = 0;
-                while r < rows {
-                    let pair = r + 1 < rows && valid(r) && valid(r + 1);
-                    if !pair && !valid(r) {
-                        r += 1;
-                        continue;
-                    }
-                    let a0 = record(r, 2 * t);
-                    let second = if pair { record(r + 1, 2 * t) as usize - a0 as usize } else { 0 };
-                    let (mut a, mut w) = (a0, w0);
-                    let mut left = seg.nps;
-                    while left > 0 {
-                        let n = left.min(run_nps);
-                        let mut acc = [_mm256_setzero_si256(); 8];
-                        lookups::<K>(&mut acc, a, second, &taps, w, n);
-                        let (i0, i1) = ((r * counts.tiles + t) * 16, ((r + 1) * counts.tiles + t) * 16);
-                        if pair {
-                            let (head, tail) = counts.counts.split_at_mut(i1);
-                            widen(&acc, &mut head[i0..i0 + 8], &mut tail[..8]);
-                        } else {
-                            widen(&acc, &mut counts.counts[i0..i0 + 8], &mut []);
-                        }
-                        a = a.add(n * RECORD);
-                        w = w.add(n * K * OC_BLOCK * 16);
-                        left -= n;
-                    }
-                    r += if pair { 2 } else { 1 };
+        }
+    }
+    // The block's dots: valid taps × ci − 2·count, into each row's channels of the block.
+    for r in 0..rows {
+        let dst = out.add(r * g.wo * g.co_pad);
+        let (ky0, ky1) = g.ky_range(oy0 + r);
+        for gi in 0..groups {
+            let c = &counts.counts[(r * counts.tiles + gi / 2) * 16 + (gi % 2) * 8..][..8];
+            for half in 0..2 {
+                let ox0 = gi * GROUP + half * 8;
+                if ox0 >= g.wo {
+                    break;
+                }
+                let mut valid = [0i32; 8];
+                for (p, v) in valid.iter_mut().enumerate() {
+                    let (kx0, kx1) = g.kx_range((ox0 + p).min(g.wo - 1));
+                    *v = ((ky1 - ky0) * (kx1 - kx0) * g.ci) as i32;
+                }
+                let px = transpose_counts(c, half);
+                for (p, v) in px.iter().enumerate().take(g.wo - ox0) {
+                    let d = _mm256_sub_epi32(_mm256_set1_epi32(valid[p]), _mm256_slli_epi32::<1>(*v));
+                    _mm256_storeu_si256(dst.add((ox0 + p) * g.co_pad + ob * OC_BLOCK) as *mut __m256i, d);
                 }
             }
         }
-        // The block's dots: valid taps × ci − 2·count, into each row's channels of the block.
-        for r in 0..rows {
-            let dst = out.add(r * g.wo * g.co_pad);
-            let (ky0, ky1) = g.ky_range(oy0 + r);
-            for gi in 0..groups {
-                let c = &counts.counts[(r * counts.tiles + gi / 2) * 16 + (gi % 2) * 8..][..8];
-                for half in 0..2 {
-                    let ox0 = gi * GROUP + half * 8;
-                    if ox0 >= g.wo {
-                        break;
-                    }
-                    let mut valid = [0i32; 8];
-                    for (p, v) in valid.iter_mut().enumerate() {
-                        let (kx0, kx1) = g.kx_range((ox0 + p).min(g.wo - 1));
-                        *v = ((ky1 - ky0) * (kx1 - kx0) * g.ci) as i32;
-                    }
-                    let px = transpose_counts(c, half);
-                    for (p, v) in px.iter().enumerate().take(g.wo - ox0) {
-                        let d = _mm256_sub_epi32(_mm256_set1_epi32(valid[p]), _mm256_slli_epi32::<1>(*v));
-                        _mm256_storeu_si256(dst.add((ox0 + p) * g.co_pad + ob * OC_BLOCK) as *mut __m256i, d);
-                    }
-                }
-            }
-        }
+    }
+}
+
+/// One chunk's `nps` records from `a` (and `a + second`) against the tables from `w`, in runs
+/// short enough for the byte counters: each run's counters go to `keep` (which widens them).
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+unsafe fn segment<const K: usize>(
+    mut a: *const u8,
+    second: usize,
+    taps: &[usize; K],
+    mut w: *const u8,
+    nps: usize,
+    mut keep: impl FnMut(&[__m256i; 8]),
+) {
+    // Records (`K` taps each) per run of the byte counters.
+    let run = BYTE_RUN / K;
+    let mut left = nps;
+    while left > 0 {
+        let n = left.min(run);
+        let mut acc = [_mm256_setzero_si256(); 8];
+        lookups::<K>(&mut acc, a, second, taps, w, n);
+        keep(&acc);
+        a = a.add(n * RECORD);
+        w = w.add(n * K * OC_BLOCK * 16);
+        left -= n;
     }
 }
 
