@@ -1,7 +1,7 @@
 //! The AVX2 binary conv by weight tables against the nibble popcount on the BEV part's conv
 //! shapes (`bconv::run_by`, tables and nibbles built per run as in a frame, the dots handed
 //! to a no-op), alternating, best of 7 (this VM's speed swings within minutes):
-//! `cargo run --release -p bdc-engine --example tables_probe [threads]`.
+//! `cargo run --release -p bdc-engine --example tables_probe [threads] [shape index]`.
 use bdc_engine::bconv::{self, BinaryConvWeights};
 use bdc_engine::bitpack;
 use bdc_engine::kernels::table::Avx2Bconv;
@@ -10,6 +10,8 @@ use std::time::Instant;
 
 fn main() {
     let threads: usize = std::env::args().nth(1).map_or(2, |a| a.parse().expect("threads"));
+    // An optional second argument runs one shape only (its index in the list below), to profile it.
+    let only: Option<usize> = std::env::args().nth(2).map(|a| a.parse().expect("shape index"));
     let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().expect("pool");
     println!("{}; {threads} threads", Isa::Avx2.kernels().cpu.describe());
     let mut s = 1u64;
@@ -19,7 +21,7 @@ fn main() {
     };
     // (n, ci, co, h, w, k, stride): the standard layer, then BDC-T's BEV shapes, then its image
     // neck's on the six cameras.
-    for (n, ci, co, h, w, k, stride) in [
+    for (index, (n, ci, co, h, w, k, stride)) in [
         (1, 128, 128, 100, 100, 3, 1),
         (1, 128, 128, 100, 100, 3, 2),
         (1, 256, 256, 50, 50, 3, 1),
@@ -29,7 +31,13 @@ fn main() {
         (1, 256, 256, 200, 200, 3, 1),
         (6, 256, 256, 16, 44, 3, 1),
         (6, 512, 512, 16, 44, 3, 1),
-    ] {
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        if only.is_some_and(|o| o != index) {
+            continue;
+        }
         let x = Tensor::from_vec(n, h, w, ci, (0..n * h * w * ci).map(|_| r()).collect());
         let packed = bitpack::pack(Isa::Scalar, &x, &vec![1.0; ci], &vec![0.0; ci]);
         let weights = BinaryConvWeights::from_latent(&(0..co * ci * k * k).map(|_| r()).collect::<Vec<_>>(), co, ci, k);

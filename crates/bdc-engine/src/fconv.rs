@@ -366,6 +366,33 @@ impl FloatConv {
         self.weights.panels(self.kdim(), self.co)
     }
 
+    /// Outputs `o0 .. o0 + dst.len()` of weight row `i` (input index `i` of a 1 × 1, or
+    /// `[tap][ci]` index of a k × k) into `dst`: the values [`panels`](Self::panels) holds,
+    /// read from the bit planes without expanding the whole conv (the channel-weight branch's
+    /// mat-vec needs each row once per frame; expanding all panels for it cost a K × N pass
+    /// per image: 12–14 ms of a 1024-channel BDC unit's 50 in BDC-T's image neck on a Zen 3).
+    pub fn weight_row_into(&self, i: usize, o0: usize, dst: &mut [f32]) {
+        assert!(i < self.kdim() && o0 + dst.len() <= self.co, "weight row {i}, outputs {o0}..{}", o0 + dst.len());
+        match &self.weights {
+            Weights::Panels(p) => {
+                for (j, d) in dst.iter_mut().enumerate() {
+                    let o = o0 + j;
+                    *d = p[((o / sgemm::NR) * self.kdim() + i) * sgemm::NR + o % sgemm::NR];
+                }
+            }
+            Weights::Signs { mags, neg, zero } => {
+                let b0 = i * self.co + o0;
+                for (j, d) in dst.iter_mut().enumerate() {
+                    let b = b0 + j;
+                    let (negative, is_zero) = (neg[b / 64] >> (b % 64) & 1 != 0, zero[b / 64] >> (b % 64) & 1 != 0);
+                    // As `Weights::panels` writes them: `+0.0` for a zero weight, else the
+                    // magnitude with the weight's sign bit.
+                    *d = if is_zero { 0.0 } else { f32::from_bits(mags[o0 + j].to_bits() | if negative { 0x8000_0000 } else { 0 }) };
+                }
+            }
+        }
+    }
+
     /// Row `i` of the weights (`co` values for input index `i`), panel by panel, from
     /// [`panels`](Self::panels).
     pub fn weight_row<'a>(&self, panels: &'a [f32], i: usize) -> impl Iterator<Item = &'a [f32]> {
@@ -645,7 +672,8 @@ impl FloatConv {
 
     /// The lookup tables and kernel this conv runs by on the kernels of `k`, if it does: a
     /// 1 × 1 whose weights are all `±|w_o|` (a BDC unit's binary-weight conv on real
-    /// activations, held as [`Weights::Signs`] without zeros), where the table runs lookups
+    /// activations, held as [`Weights::Signs`]; the outputs with an exactly-zero weight, at most
+    /// one in eight, by plain sums: `SignLut::with_zeros`), where the table runs lookups
     /// (`Kernels::sign_lut`). Every path that does gives the same bits (`crate::sign_lut`).
     pub fn sign_lut_for(&self, k: &Kernels) -> Option<(&crate::sign_lut::SignLut, crate::sign_lut::SignLutKernel)> {
         let kernel = k.sign_lut?;
@@ -653,9 +681,10 @@ impl FloatConv {
             return None;
         }
         let lut = self.sign_lut.get_or_init(|| match &self.weights {
-            Weights::Signs { mags, neg, zero } if zero.iter().all(|&z| z == 0) => {
+            Weights::Signs { mags, neg, zero } => {
                 let co = self.co;
-                crate::sign_lut::SignLut::new(self.ci, co, |i, o| neg[(i * co + o) / 64] >> ((i * co + o) % 64) & 1 == 0, mags, &self.bias)
+                let bit = |plane: &[u64], i: usize, o: usize| plane[(i * co + o) / 64] >> ((i * co + o) % 64) & 1 != 0;
+                crate::sign_lut::SignLut::with_zeros(self.ci, co, |i, o| !bit(neg, i, o), |i, o| bit(zero, i, o), mags, &self.bias)
             }
             _ => None,
         });

@@ -49,7 +49,8 @@ impl SignLutKernel {
     }
 }
 
-/// A 1 × 1 conv whose weights are all `±|w_o|` (no zeros), ready for lookups.
+/// A 1 × 1 conv whose weights are all `±|w_o|` (or exactly 0 in a few outputs), ready for
+/// lookups.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SignLut {
     pub ci: usize,
@@ -61,25 +62,88 @@ pub struct SignLut {
     offsets: Vec<u32>,
     mags: Vec<f32>,
     bias: Vec<f32>,
+    /// The outputs with an exactly-zero weight (`sign(0) = 0` in the authors' binarizer, spec
+    /// §1.2), which no table entry holds: the kernels compute them as if the zeros were `+`,
+    /// and [`direct`](Self::direct) then overwrites them with their plain signed sums.
+    direct: Vec<DirectOutput>,
 }
+
+/// One output computed by its plain signed sum: `Σ ±x_i` over its non-zero weights in input
+/// order (`0.0` when it has none), then `fma(·, |w_o|, bias_o)`, the same steps on every path.
+#[derive(Debug, Clone, PartialEq)]
+struct DirectOutput {
+    o: usize,
+    /// `(input, positive)` of each non-zero weight, by input.
+    terms: Vec<(u32, bool)>,
+}
+
+/// At most one output in this many may have zero weights: each costs `ci` adds a pixel beside
+/// the tables' `ci / 4`, so a conv with more runs its GEMM instead.
+const DIRECT_SHARE: usize = 8;
 
 impl SignLut {
     /// From the signs of a 1 × 1's weights (`positive(i, o)`: the weight from input `i` to
     /// output `o` is `+mags[o]`, else `−mags[o]`). `None` where the shape does not suit the
     /// tables: input channels not a multiple of 4 or output channels not a multiple of 8.
     pub fn new(ci: usize, co: usize, positive: impl Fn(usize, usize) -> bool, mags: &[f32], bias: &[f32]) -> Option<Self> {
+        Self::with_zeros(ci, co, positive, |_, _| false, mags, bias)
+    }
+
+    /// As [`new`](Self::new), where `zero(i, o)` marks the weights that are exactly 0 (their
+    /// `positive` is not read). Their outputs run by plain sums ([`DirectOutput`]); `None`
+    /// also where more than one output in [`DIRECT_SHARE`] has a zero (the GEMM is then the
+    /// faster way).
+    pub fn with_zeros(
+        ci: usize,
+        co: usize,
+        positive: impl Fn(usize, usize) -> bool,
+        zero: impl Fn(usize, usize) -> bool,
+        mags: &[f32],
+        bias: &[f32],
+    ) -> Option<Self> {
         if ci == 0 || co == 0 || !ci.is_multiple_of(GROUP) || !co.is_multiple_of(BLOCK) || mags.len() != co || bias.len() != co {
             return None;
         }
         let groups = ci / GROUP;
         let mut offsets = vec![0u32; co * groups];
+        let mut direct = Vec::new();
         for o in 0..co {
+            let has_zero = (0..ci).any(|i| zero(i, o));
+            if has_zero {
+                if (direct.len() + 1) * DIRECT_SHARE > co {
+                    return None;
+                }
+                let terms = (0..ci).filter(|&i| !zero(i, o)).map(|i| (i as u32, positive(i, o))).collect();
+                direct.push(DirectOutput { o, terms });
+            }
             for g in 0..groups {
-                let j: usize = (0..GROUP).map(|b| (positive(GROUP * g + b, o) as usize) << b).sum();
+                let j: usize = (0..GROUP).map(|b| ((zero(GROUP * g + b, o) || positive(GROUP * g + b, o)) as usize) << b).sum();
                 offsets[slot(groups, o, g)] = ((g * ENTRIES + j) * BLOCK * 4) as u32;
             }
         }
-        Some(SignLut { ci, co, offsets, mags: mags.to_vec(), bias: bias.to_vec() })
+        Some(SignLut { ci, co, offsets, mags: mags.to_vec(), bias: bias.to_vec(), direct })
+    }
+
+    /// The outputs with zero weights of one pixel, by their plain sums, over what the kernels
+    /// wrote there.
+    ///
+    /// # Safety
+    /// `x` must hold the pixel's `ci` inputs (not overwritten by its outputs) and `out` its `co`
+    /// outputs.
+    unsafe fn direct(&self, x: *const f32, out: *mut f32) {
+        for d in &self.direct {
+            let mut terms = d.terms.iter().map(|&(i, positive)| {
+                let v = *x.add(i as usize);
+                if positive {
+                    v
+                } else {
+                    -v
+                }
+            });
+            let first = terms.next().unwrap_or(0.0);
+            let s = terms.fold(first, |s, v| s + v);
+            *out.add(d.o) = s.mul_add(self.mags[d.o], self.bias[d.o]);
+        }
     }
 
     fn groups(&self) -> usize {
@@ -134,6 +198,23 @@ impl SignLut {
     /// # Safety
     /// `x` must hold `n · ci` floats and `out` `n · co`; `table` at least `table_len()`.
     unsafe fn run(&self, kernel: SignLutKernel, x: *const f32, out: *mut f32, n: usize, table: &mut [f32]) {
+        // The outputs with zero weights read the inputs after the kernels: in place, a copy.
+        let saved: Vec<f32> =
+            if !self.direct.is_empty() && std::ptr::eq(x, out) { std::slice::from_raw_parts(x, n * self.ci).to_vec() } else { Vec::new() };
+        let src = if saved.is_empty() { x } else { saved.as_ptr() };
+        self.run_tables(kernel, x, out, n, table);
+        if !self.direct.is_empty() {
+            for p in 0..n {
+                self.direct(src.add(p * self.ci), out.add(p * self.co));
+            }
+        }
+    }
+
+    /// [`run`](Self::run) without the outputs of zero weights (the tables' values there).
+    ///
+    /// # Safety
+    /// As [`run`](Self::run).
+    unsafe fn run_tables(&self, kernel: SignLutKernel, x: *const f32, out: *mut f32, n: usize, table: &mut [f32]) {
         let full = match kernel {
             SignLutKernel::Portable => 0,
             SignLutKernel::Avx2 => n / BLOCK * BLOCK,
@@ -195,7 +276,10 @@ impl SignLut {
         let mut table = vec![0.0f32; self.groups() * ENTRIES];
         for p in 0..rows {
             // SAFETY: pixel `p`'s input and output rows are in bounds.
-            unsafe { self.pixel_portable(x[p * self.ci..].as_ptr(), out[p * self.co..].as_mut_ptr(), &mut table) };
+            unsafe {
+                self.pixel_portable(x[p * self.ci..].as_ptr(), out[p * self.co..].as_mut_ptr(), &mut table);
+                self.direct(x[p * self.ci..].as_ptr(), out[p * self.co..].as_mut_ptr());
+            }
         }
         out
     }

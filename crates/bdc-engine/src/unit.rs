@@ -29,26 +29,58 @@ pub struct ChannelWeightBranch {
     pub channels: usize,
 }
 
+/// Outputs per task of the branch's mat-vecs.
+const BRANCH_OUTPUTS: usize = 64;
+
 impl ChannelWeightBranch {
+    /// The branch's weights of one image's pooled vector (`channels` values).
     pub fn weights(&self, pooled: &[f32]) -> Vec<f32> {
+        self.weights_of_images(pooled, 1)
+    }
+
+    /// The branch's weights of `images` pooled vectors (`images × channels`, image-major), in
+    /// the same layout. Each weight row is read once for all images, straight from the conv's
+    /// bit planes (`FloatConv::weight_row_into`), and the outputs are split across threads.
+    pub fn weights_of_images(&self, pooled: &[f32], images: usize) -> Vec<f32> {
         let c = self.channels;
+        assert_eq!(pooled.len(), images * c, "channel-weight branch: {} pooled values for {images} images of {c} channels", pooled.len());
         let mut z = pooled.to_vec();
         for (i, conv) in self.convs.iter().enumerate() {
             if i > 0 {
-                self.acts[i - 1].apply(&mut z);
-            }
-            // A 1×1 on a single pixel: a mat-vec, each output summed over the inputs in order
-            // (from −0.0, as `Iterator::sum` starts), walking the weights row by row (row `i` is
-            // `weight_row(i)`), so the inner loop is a contiguous axpy instead of a strided
-            // gather: the same sums, bit for bit.
-            let mut acc = vec![-0.0f32; c];
-            let panels = conv.panels();
-            for (i, &zi) in z.iter().enumerate() {
-                for (a, &wv) in acc.iter_mut().zip(conv.weight_row(&panels, i).flatten()) {
-                    *a += wv * zi;
+                for zb in z.chunks_exact_mut(c) {
+                    self.acts[i - 1].apply(zb);
                 }
             }
-            z = acc;
+            // A 1×1 on a single pixel: a mat-vec, each output summed over the inputs in order
+            // (from −0.0, as `Iterator::sum` starts), one weight row at a time: the same sums,
+            // bit for bit, as a walk over the expanded panels.
+            let mut next = vec![-0.0f32; images * c];
+            let tasks: Vec<(usize, Vec<f32>)> = (0..c.div_ceil(BRANCH_OUTPUTS))
+                .into_par_iter()
+                .map(|t| {
+                    let o0 = t * BRANCH_OUTPUTS;
+                    let n = BRANCH_OUTPUTS.min(c - o0);
+                    let mut row = vec![0.0f32; n];
+                    let mut acc = vec![-0.0f32; images * n];
+                    for input in 0..c {
+                        conv.weight_row_into(input, o0, &mut row);
+                        for (b, a) in acc.chunks_exact_mut(n).enumerate() {
+                            let zi = z[b * c + input];
+                            for (a, &wv) in a.iter_mut().zip(&row) {
+                                *a += wv * zi;
+                            }
+                        }
+                    }
+                    (o0, acc)
+                })
+                .collect();
+            for (o0, acc) in tasks {
+                let n = acc.len() / images;
+                for (b, a) in acc.chunks_exact(n).enumerate() {
+                    next[b * c + o0..][..n].copy_from_slice(a);
+                }
+            }
+            z = next;
         }
         z.iter().map(|&v| sigmoid(v)).collect()
     }
@@ -165,7 +197,7 @@ impl BdcUnit {
         };
         let weights = self.branch.as_ref().map(|br| {
             let pooled = global_avg_pool(&h);
-            (0..h.n).flat_map(|b| br.weights(&pooled[b * self.co..(b + 1) * self.co])).collect::<Vec<f32>>()
+            br.weights_of_images(&pooled, h.n)
         });
         let (hw, co) = (h.h * h.w, self.co);
         let simd = Isa::clamp(isa) != Isa::Scalar;

@@ -28,13 +28,14 @@ fn has_avx2() -> bool {
 }
 
 /// Every output against the f64 sum: within a few roundings of the sum of magnitudes.
-fn assert_near_exact(x: &[f32], rows: usize, ci: usize, co: usize, positive: &[bool], mags: &[f32], bias: &[f32], got: &[f32], what: &str) {
+/// `sign[o·ci + i]` is the weight's sign: 1, −1 or 0.
+fn assert_near_exact(x: &[f32], rows: usize, ci: usize, co: usize, sign: &[f32], mags: &[f32], bias: &[f32], got: &[f32], what: &str) {
     for p in 0..rows {
         for o in 0..co {
             let (mut s, mut scale) = (0.0f64, 0.0f64);
             for i in 0..ci {
                 let v = x[p * ci + i] as f64;
-                s += if positive[o * ci + i] { v } else { -v };
+                s += sign[o * ci + i] as f64 * v;
                 scale += v.abs();
             }
             let want = s * mags[o] as f64 + bias[o] as f64;
@@ -69,7 +70,8 @@ fn the_avx2_kernel_gives_the_reference_bits_on_odd_shapes() {
             })
             .collect();
         let want = lut.reference(&x, rows);
-        assert_near_exact(&x, rows, ci, co, &positive, &mags, &bias, &want, &format!("reference {ci}->{co}"));
+        let sign: Vec<f32> = positive.iter().map(|&p| if p { 1.0 } else { -1.0 }).collect();
+        assert_near_exact(&x, rows, ci, co, &sign, &mags, &bias, &want, &format!("reference {ci}->{co}"));
         for &kernel in kernels {
             let mut got = vec![f32::NAN; rows * co];
             let firsts = std::sync::Mutex::new(Vec::new());
@@ -147,7 +149,72 @@ fn float_convs_of_signs_run_by_lookup_on_every_path_with_the_same_bits() {
             }
         }
     }
-    // A zero weight (sign(0) = 0 in the authors' binarizer) is not a sign: the GEMM runs it.
-    let c = conv(&mut rng, 128, 128, Some(77));
-    assert!(c.sign_lut_for(Isa::Scalar.kernels()).is_none(), "a conv with a zero weight runs its GEMM");
+    // A zero weight (sign(0) = 0 in the authors' binarizer) is not a sign: its output runs by
+    // its plain sum, the others by lookup, with the same bits on every path.
+    let c = conv(&mut rng, 128, 128, Some(77 * 128 + 5));
+    let x = Tensor::from_vec(1, 4, 9, 128, rng.vec(36 * 128));
+    let reference = c.reference(&x, Epilogue::default());
+    let mut first: Option<Vec<f32>> = None;
+    for &isa in &paths {
+        let k = isa.kernels();
+        if std::env::var("BDC_ENGINE_SIGN_LUT").is_err() {
+            assert!(c.sign_lut_for(k).is_some(), "{isa}: a conv with one zero weight runs by lookup");
+        }
+        let y = c.forward(k, &x, Epilogue::default());
+        for (&a, &r) in y.data.iter().zip(&reference.data) {
+            assert!((a - r).abs() <= 1e-4 * (1.0 + r.abs()), "{isa}, a zero weight: {a} against the f64 reference {r}");
+        }
+        let mut inplace = x.clone();
+        c.forward_in_place_then(k, &mut inplace, &|_, _| {});
+        assert!(inplace.data.iter().zip(&y.data).all(|(a, b)| a.to_bits() == b.to_bits()), "{isa}, a zero weight: in place");
+        match &first {
+            None => first = Some(y.data),
+            Some(f) => assert!(f.iter().zip(&y.data).all(|(a, b)| a.to_bits() == b.to_bits()), "{isa} differs, a zero weight"),
+        }
+    }
+}
+
+#[test]
+fn outputs_with_zero_weights_run_by_plain_sums_with_the_reference_bits() {
+    let kernels: &[SignLutKernel] = if has_avx2() { &[SignLutKernel::Portable, SignLutKernel::Avx2] } else { &[SignLutKernel::Portable] };
+    let mut rng = Rng::new(43);
+    // (ci, co, rows, outputs with zeros): one output all zeros, zeros in several outputs and
+    // groups, pixel counts off the 8- and 16-pixel blocks.
+    for &(ci, co, rows, zeroed) in &[(8usize, 8usize, 5usize, 1usize), (64, 64, 37, 8), (132, 24, 19, 3), (256, 256, 300, 32)] {
+        let (positive, mags, bias) = signs(&mut rng, ci, co);
+        let mut sign: Vec<f32> = positive.iter().map(|&p| if p { 1.0 } else { -1.0 }).collect();
+        for z in 0..zeroed {
+            let o = (z * 7 + 3) % co;
+            if z == 0 {
+                sign[o * ci..(o + 1) * ci].fill(0.0);
+            } else {
+                for t in 0..1 + z % 5 {
+                    sign[o * ci + (t * 13 + z) % ci] = 0.0;
+                }
+            }
+        }
+        let lut = SignLut::with_zeros(ci, co, |i, o| sign[o * ci + i] > 0.0, |i, o| sign[o * ci + i] == 0.0, &mags, &bias)
+            .expect("one output in eight with zeros is taken");
+        let x: Vec<f32> = (0..rows * ci).map(|i| if i % 11 == 0 { rng.f32() * 1e3 } else { rng.f32() }).collect();
+        let want = lut.reference(&x, rows);
+        assert_near_exact(&x, rows, ci, co, &sign, &mags, &bias, &want, &format!("reference {ci}->{co}, {zeroed} outputs with zeros"));
+        for &kernel in kernels {
+            let mut got = vec![f32::NAN; rows * co];
+            lut.forward_then(kernel, &x, rows, &mut got, &|_, _| {});
+            assert!(want.iter().zip(&got).all(|(a, b)| a.to_bits() == b.to_bits()), "{} kernel, {ci} -> {co} with zeros", kernel.name());
+            if ci == co {
+                let mut inplace = x.clone();
+                lut.forward_in_place_then(kernel, &mut inplace, rows, &|_, _| {});
+                assert!(
+                    inplace.iter().zip(&want).all(|(a, b)| a.to_bits() == b.to_bits()),
+                    "{} kernel in place, with zeros",
+                    kernel.name()
+                );
+            }
+        }
+    }
+    // More than one output in eight with zeros: the tables refuse it (the GEMM is faster).
+    let (positive, mags, bias) = signs(&mut rng, 16, 16);
+    assert!(SignLut::with_zeros(16, 16, |i, o| positive[o * 16 + i], |i, o| i == 0 && o < 3, &mags, &bias).is_none());
+    assert!(SignLut::with_zeros(16, 16, |i, o| positive[o * 16 + i], |i, o| i == 0 && o < 2, &mags, &bias).is_some());
 }

@@ -1,7 +1,9 @@
 //! Runs whole frames of a deploy file at a precision, for profilers:
 //! `cargo run --release -p bdc-occ --example frame_profile -- model.bdc bf16 3`
 //! (`perf record -g target/release/examples/frame_profile model.bdc bf16 3`). A fourth argument
-//! `resnet` runs only the image backbone on the six cameras, as the frame does.
+//! `resnet` runs only the image backbone on the six cameras, as the frame does; `neck` the
+//! image neck module by module on random features of the backbone's output shapes; `bev` the
+//! BEV part layer by layer.
 fn main() -> anyhow::Result<()> {
     // The allocator settings of the engine-only commands (`bench`, `infer`), so that a profile
     // shows the frames they run (without them every large block is a fresh mapping).
@@ -22,6 +24,45 @@ fn main() -> anyhow::Result<()> {
             let t = std::time::Instant::now();
             let _ = d.network.img_backbone.forward_images(bdc_engine::Isa::current(), 6, &|c| cams[c].clone());
             println!("resnet {f}: {:.0} ms ({})", t.elapsed().as_secs_f64() * 1e3, precision.name());
+        }
+        return Ok(());
+    }
+    if args.get(4).is_some_and(|a| a == "neck") {
+        let net = &d.network;
+        let isa = bdc_engine::Isa::current();
+        let (fh, fw) = (h / 16, w / 16);
+        // The backbone's outputs the neck reads: stride 16 and 32, 1024 and 2048 channels
+        // (ResNet-50's stages 3 and 4).
+        let feats: Vec<bdc_engine::Tensor> = [(fh, fw, 1024), (fh / 2, fw / 2, 2048)]
+            .iter()
+            .map(|&(fh, fw, c)| {
+                bdc_engine::Tensor::from_vec(6, fh, fw, c, (0..6 * fh * fw * c).map(|i| ((i * 7919) % 1000) as f32 / 500.0 - 1.0).collect())
+            })
+            .collect();
+        for pass in 0..frames.max(2) {
+            println!("pass {pass}");
+            if let bdc_engine::net::ImgNeck::Binary { laterals, .. } = &net.img_neck {
+                for (level, (chain, f)) in laterals.iter().zip(&feats).enumerate() {
+                    let mut x = f.clone();
+                    for (i, m) in chain.iter().enumerate() {
+                        let t = std::time::Instant::now();
+                        let y = m.forward(isa, &x);
+                        println!(
+                            "{:>8.1} ms  lateral {level}.{i}: {}x{}x{}x{} -> {}",
+                            t.elapsed().as_secs_f64() * 1e3,
+                            x.n,
+                            x.h,
+                            x.w,
+                            x.c,
+                            y.c
+                        );
+                        x = y;
+                    }
+                }
+            }
+            let t = std::time::Instant::now();
+            let _ = net.img_neck.forward(isa, &feats);
+            println!("{:>8.1} ms  whole image neck", t.elapsed().as_secs_f64() * 1e3);
         }
         return Ok(());
     }
