@@ -36,6 +36,16 @@ impl BinaryLayer {
         LayerOutput { real, packed }
     }
 
+    /// The real output only, with `then(row, values)` run on each output row as soon as its
+    /// output step has written it (while the row is still in cache): a BDC unit runs its
+    /// binary-weight 1 × 1 there, instead of a second pass over the whole output.
+    pub fn forward_then(&self, isa: Isa, input: &PackedTensor, then: &(dyn Fn(usize, &mut [f32]) + Sync)) -> Tensor {
+        let g = self.weights.geometry(input.h, input.w, self.stride);
+        let mut real = Tensor::zeros(input.n, g.ho, g.wo, self.weights.co);
+        self.forward_into_then(isa, input, None, Some(&mut real), None, Some(then));
+        real
+    }
+
     /// As `forward`, into buffers the caller owns (an engine reuses its activation buffers:
     /// fresh allocations cost page faults comparable to the popcount work itself).
     pub fn forward_into(
@@ -43,8 +53,22 @@ impl BinaryLayer {
         isa: Isa,
         input: &PackedTensor,
         residual: Option<&Tensor>,
+        real: Option<&mut Tensor>,
+        next: Option<(&SignStep, &mut PackedTensor)>,
+    ) {
+        self.forward_into_then(isa, input, residual, real, next, None)
+    }
+
+    /// [`forward_into`](Self::forward_into), then `then(row, values)` on each real output row
+    /// (after the next sign was packed from the output step's values).
+    fn forward_into_then(
+        &self,
+        isa: Isa,
+        input: &PackedTensor,
+        residual: Option<&Tensor>,
         mut real: Option<&mut Tensor>,
         mut next: Option<(&SignStep, &mut PackedTensor)>,
+        then: Option<&(dyn Fn(usize, &mut [f32]) + Sync)>,
     ) {
         let g = self.weights.geometry(input.h, input.w, self.stride);
         let co = self.weights.co;
@@ -88,6 +112,9 @@ impl BinaryLayer {
                 };
                 // SAFETY: the ISA was checked by `Isa::clamp`; the slices have the documented sizes.
                 unsafe { crate::kernels::avx512::output_row(dots, g.co_pad, dst, fused) };
+                if let Some(then) = then.filter(|_| keep_real) {
+                    then(row, dst);
+                }
                 return;
             }
             self.output.apply_row(isa, dots, g.co_pad, res, dst);
@@ -95,6 +122,9 @@ impl BinaryLayer {
                 // SAFETY: as above, one packed row per output row.
                 let bits = unsafe { packed_ptr.row(row * wo * words, wo * words) };
                 sign.pack_row(isa, dst, bits);
+            }
+            if let Some(then) = then.filter(|_| keep_real) {
+                then(row, dst);
             }
         });
     }

@@ -186,6 +186,29 @@ impl SignLut {
         );
     }
 
+    /// The conv written over `rows` pixels of `data` (`ci == co`) on the calling thread (its
+    /// table in a per-thread buffer): for a caller that already runs in parallel, row by row
+    /// (a BDC unit's first conv hands each output row here while it is in cache). The same
+    /// per-pixel steps as [`forward_in_place_then`](Self::forward_in_place_then), so the same
+    /// bits.
+    pub fn rows_in_place(&self, kernel: SignLutKernel, data: &mut [f32], rows: usize) {
+        assert_eq!(self.ci, self.co, "sign LUT in place needs ci = co");
+        assert!(data.len() >= rows * self.ci, "sign LUT: buffer for {rows} pixels");
+        thread_local! {
+            static TABLE: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+        }
+        TABLE.with(|t| {
+            let mut table = t.borrow_mut();
+            if table.len() < self.table_len() {
+                table.resize(self.table_len(), 0.0);
+            }
+            let p = data.as_mut_ptr();
+            // SAFETY: input and output are the same `rows` pixels (see `forward_in_place_then`);
+            // the table holds `table_len()` floats.
+            unsafe { self.run(kernel, p, p, rows, &mut table) };
+        });
+    }
+
     /// Floats of a task's scratch: one block's table (a chunk of groups of 8 or 16 pixels for
     /// the AVX2 kernels, every group for the portable one) and the AVX2 kernels' partial sums
     /// (`co × 16` at most).
@@ -231,6 +254,20 @@ impl SignLut {
                 // SAFETY: as above.
                 block_avx2(self, x.add(b * self.ci), out.add(b * self.co), table.as_mut_ptr());
             }
+        }
+        #[cfg(target_arch = "x86_64")]
+        if kernel == SignLutKernel::Avx2 && full < n {
+            // The last pixels (fewer than eight) as one block padded with zeros: each pixel's
+            // outputs depend on its own inputs only, so the same bits as the portable steps, at
+            // the block's speed (a BDC unit hands 100-pixel rows here: four pixels a row).
+            let left = n - full;
+            let mut pad_in = vec![0.0f32; BLOCK * self.ci];
+            let mut pad_out = vec![0.0f32; BLOCK * self.co];
+            std::ptr::copy_nonoverlapping(x.add(full * self.ci), pad_in.as_mut_ptr(), left * self.ci);
+            // SAFETY: as above; the padded buffers hold one block.
+            block_avx2(self, pad_in.as_ptr(), pad_out.as_mut_ptr(), table.as_mut_ptr());
+            std::ptr::copy_nonoverlapping(pad_out.as_ptr(), out.add(full * self.co), left * self.co);
+            return;
         }
         #[cfg(not(target_arch = "x86_64"))]
         let full = 0;

@@ -159,9 +159,23 @@ impl BdcUnit {
         }
         let x = view.x;
         let packed = bitpack::pack_channels(isa, x, view.c0, view.c, &self.sign.scale, &self.sign.shift);
-        let mut h = self.first.forward(isa, &packed, None, true, None).real.expect("real output");
+        // A first real stage that is a binary-weight 1 × 1 by lookup runs on each output row of
+        // the first conv as its output step writes it (then its RPReLU): the same per-pixel
+        // steps as the in-place conv below, without two more passes over the whole output
+        // (41 MB each in the BEV neck's 200 × 200 units).
+        let fused = self.rest.first().and_then(|stage| {
+            let lut = stage.conv.in_place().then(|| stage.conv.sign_lut_for(isa.kernels())).flatten()?;
+            (stage.conv.ci == self.first.weights.co).then_some((stage, lut))
+        });
+        let mut h = match fused {
+            Some((stage, (lut, kernel))) => self.first.forward_then(isa, &packed, &|_, row: &mut [f32]| {
+                lut.rows_in_place(kernel, row, row.len() / lut.co);
+                stage.rprelu.apply_rows(isa, row);
+            }),
+            None => self.first.forward(isa, &packed, None, true, None).real.expect("real output"),
+        };
         drop(packed);
-        for stage in &self.rest {
+        for stage in &self.rest[fused.is_some() as usize..] {
             // The RPReLU on each tile as the conv finishes it (no second pass over `h`).
             let c = stage.conv.co;
             let act = |_: usize, rows: &mut [f32]| {

@@ -123,3 +123,45 @@ fn a_channel_slice_packs_like_the_copied_slice_on_every_path() {
         }
     }
 }
+
+/// A unit's steps one after another, each over the whole activation: the sign, the first
+/// conv, its 1 × 1 in place with the RPReLU on each tile, the branch weights, `v·s + x`.
+fn unit_by_passes(isa: Isa, u: &BdcUnit, x: &Tensor) -> Tensor {
+    let packed = bitpack::pack(isa, x, &u.sign.scale, &u.sign.shift);
+    let mut h = u.first.forward(isa, &packed, None, true, None).real.expect("real output");
+    for stage in &u.rest {
+        stage.conv.forward_in_place_then(isa.kernels(), &mut h, &|_, r| stage.rprelu.apply_rows(isa, r));
+    }
+    let c = u.co;
+    let weights = u.branch.as_ref().map(|br| br.weights_of_images(&ops::global_avg_pool(&h), h.n));
+    let hw = h.h * h.w;
+    for (p, (v, i)) in h.data.chunks_exact_mut(c).zip(x.data.chunks_exact(c)).enumerate() {
+        match &weights {
+            Some(s) => v.iter_mut().zip(i).zip(&s[(p / hw) * c..][..c]).for_each(|((v, &i), &s)| *v = *v * s + i),
+            None => v.iter_mut().zip(i).for_each(|(v, &i)| *v += i),
+        }
+    }
+    h
+}
+
+#[test]
+fn a_unit_with_its_1x1_run_on_each_row_of_its_first_conv_gives_the_bits_of_its_passes() {
+    let mut rng = Rng::new(25);
+    for &(c, n, h, w) in &[(8usize, 1usize, 5usize, 7usize), (64, 2, 9, 13), (128, 1, 17, 3), (256, 1, 6, 40)] {
+        for branch in [true, false] {
+            let u = unit(&mut rng, c, branch, false);
+            let x = Tensor::from_vec(n, h, w, c, rng.vec(n * h * w * c));
+            for isa in paths() {
+                assert!(
+                    u.rest[0].conv.sign_lut_for(isa.kernels()).is_some() || std::env::var("BDC_ENGINE_SIGN_LUT").is_ok(),
+                    "{isa}: the unit's 1 × 1 runs by lookup, so the fused path is the one tested"
+                );
+                let want = unit_by_passes(isa, &u, &x);
+                let got = u.forward(isa, &x);
+                assert_eq!(got.shape(), want.shape());
+                let what = format!("{c} channels, {n}×{h}×{w}, branch {branch}, {isa:?}");
+                assert!(got.data.iter().zip(&want.data).all(|(a, b)| a.to_bits() == b.to_bits()), "{what}: values differ");
+            }
+        }
+    }
+}
