@@ -24,32 +24,37 @@ pub fn avg_pool2(x: &Tensor) -> Tensor {
 /// Per-image channel means (`AdaptiveAvgPool2d(1)`), `n × c`, accumulated in f64 per block
 /// of rows and the blocks summed in order (deterministic for any thread count).
 pub fn global_avg_pool(x: &Tensor) -> Vec<f32> {
-    let hw = x.h * x.w;
     let c = x.c;
-    let mut out = vec![0.0f32; x.n * c];
-    const BLOCK: usize = 256;
-    for b in 0..x.n {
-        let img = &x.data[b * hw * c..(b + 1) * hw * c];
-        let partial: Vec<Vec<f64>> = img
-            .par_chunks(BLOCK * c)
-            .map(|rows| {
-                let mut acc = vec![0.0f64; c];
-                for px in rows.chunks_exact(c) {
-                    for (a, &v) in acc.iter_mut().zip(px) {
-                        *a += v as f64;
-                    }
-                }
-                acc
-            })
-            .collect();
+    let mut sums = vec![0.0f64; x.n * x.h * c];
+    sums.par_chunks_mut(c).zip(x.data.par_chunks(x.w * c)).for_each(|(s, row)| add_row_sums(row, s));
+    mean_of_row_sums(&sums, x.n, x.h, x.w, c)
+}
+
+/// Adds each channel of a row of pixels (`pixels × c`) to `sums` (`c`) in f64: the first
+/// half of [`global_avg_pool`], for a caller that has each row in cache anyway (a BDC unit's
+/// fused first stage).
+pub fn add_row_sums(row: &[f32], sums: &mut [f64]) {
+    for px in row.chunks_exact(sums.len()) {
+        for (a, &v) in sums.iter_mut().zip(px) {
+            *a += v as f64;
+        }
+    }
+}
+
+/// The per-image channel means from per-row sums (`n · h` rows of `c`, [`add_row_sums`]),
+/// the rows of an image added in order: the second half of [`global_avg_pool`].
+pub fn mean_of_row_sums(sums: &[f64], n: usize, h: usize, w: usize, c: usize) -> Vec<f32> {
+    assert_eq!(sums.len(), n * h * c, "row sums of {n} images of {h} rows and {c} channels");
+    let mut out = vec![0.0f32; n * c];
+    for (b, o) in out.chunks_exact_mut(c).enumerate() {
         let mut acc = vec![0.0f64; c];
-        for p in partial {
-            for (a, v) in acc.iter_mut().zip(p) {
+        for row in sums[b * h * c..(b + 1) * h * c].chunks_exact(c) {
+            for (a, &v) in acc.iter_mut().zip(row) {
                 *a += v;
             }
         }
-        for (o, a) in out[b * c..(b + 1) * c].iter_mut().zip(acc) {
-            *o = (a / hw as f64) as f32;
+        for (o, a) in o.iter_mut().zip(acc) {
+            *o = (a / (h * w) as f64) as f32;
         }
     }
     out

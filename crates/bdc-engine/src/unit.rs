@@ -167,10 +167,23 @@ impl BdcUnit {
             let lut = stage.conv.in_place().then(|| stage.conv.sign_lut_for(isa.kernels())).flatten()?;
             (stage.conv.ci == self.first.weights.co).then_some((stage, lut))
         });
+        // With it, the branch's channel sums of each row while the row is in cache (the
+        // pool's own row sums: `ops::global_avg_pool`'s bits).
+        let g = self.first.weights.geometry(x.h, x.w, self.stride);
+        let mut row_sums = match (fused, &self.branch) {
+            (Some(_), Some(_)) if self.rest.len() == 1 => vec![0.0f64; x.n * g.ho * self.co],
+            _ => Vec::new(),
+        };
+        let sums_ptr = crate::output::RowPtr(row_sums.as_mut_ptr());
         let mut h = match fused {
-            Some((stage, (lut, kernel))) => self.first.forward_then(isa, &packed, &|_, row: &mut [f32]| {
+            Some((stage, (lut, kernel))) => self.first.forward_then(isa, &packed, &|r, row: &mut [f32]| {
                 lut.rows_in_place(kernel, row, row.len() / lut.co);
                 stage.rprelu.apply_rows(isa, row);
+                if !row_sums.is_empty() {
+                    // SAFETY: each output row is handed here once, and its sums are its own.
+                    let sums = unsafe { sums_ptr.row(r * self.co, self.co) };
+                    crate::ops::add_row_sums(row, sums);
+                }
             }),
             None => self.first.forward(isa, &packed, None, true, None).real.expect("real output"),
         };
@@ -210,7 +223,8 @@ impl BdcUnit {
             None => (x, x.c, view.c0),
         };
         let weights = self.branch.as_ref().map(|br| {
-            let pooled = global_avg_pool(&h);
+            let pooled =
+                if row_sums.is_empty() { global_avg_pool(&h) } else { crate::ops::mean_of_row_sums(&row_sums, h.n, h.h, h.w, h.c) };
             br.weights_of_images(&pooled, h.n)
         });
         let (hw, co) = (h.h * h.w, self.co);
