@@ -428,9 +428,11 @@ unsafe fn block<const K: usize>(
         }
     }
     // The block's dots: valid taps × ci − 2·count, into each row's channels of the block.
+    let (in0, in1) = g.interior_columns();
     for r in 0..rows {
         let dst = out.add(r * g.wo * g.co_pad);
         let (ky0, ky1) = g.ky_range(oy0 + r);
+        let interior = [((ky1 - ky0) * g.k * g.ci) as i32; 8];
         for gi in 0..groups {
             let c = &counts.counts[(r * counts.tiles + gi / 2) * 16 + (gi % 2) * 8..][..8];
             for half in 0..2 {
@@ -438,10 +440,13 @@ unsafe fn block<const K: usize>(
                 if ox0 >= g.wo {
                     break;
                 }
-                let mut valid = [0i32; 8];
-                for (p, v) in valid.iter_mut().enumerate() {
-                    let (kx0, kx1) = g.kx_range((ox0 + p).min(g.wo - 1));
-                    *v = ((ky1 - ky0) * (kx1 - kx0) * g.ci) as i32;
+                // Eight columns with all their taps inside the image share one count (most).
+                let mut valid = interior;
+                if ox0 < in0 || ox0 + 8 > in1 {
+                    for (p, v) in valid.iter_mut().enumerate() {
+                        let (kx0, kx1) = g.kx_range((ox0 + p).min(g.wo - 1));
+                        *v = ((ky1 - ky0) * (kx1 - kx0) * g.ci) as i32;
+                    }
                 }
                 let px = transpose_counts(c, half);
                 for (p, v) in px.iter().enumerate().take(g.wo - ox0) {
@@ -544,7 +549,8 @@ unsafe fn lookups<const K: usize>(acc: &mut [__m256i; 8], mut a: *const u8, seco
 /// Adds the byte counters into a tile's 16-bit counts: group 0's (`acc[2q]`) into `c0`, group
 /// 1's (`acc[2q + 1]`) into `c1` (empty: not kept).
 #[cfg(target_arch = "x86_64")]
-#[inline(always)]
+#[target_feature(enable = "avx2")]
+#[inline(never)]
 unsafe fn widen(acc: &[__m256i; 8], c0: &mut [[u16; 16]], c1: &mut [[u16; 16]]) {
     let zero = _mm256_setzero_si256();
     for q in 0..4 {
