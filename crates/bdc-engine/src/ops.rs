@@ -128,21 +128,27 @@ pub fn resize_bilinear_channels(x: &Tensor, c0: usize, c1: usize, ho: usize, wo:
     let src_index = |o: usize, out: usize, inp: usize| bilinear_taps(o, out, inp, align_corners);
     let ys: Vec<_> = (0..ho).map(|o| src_index(o, ho, x.h)).collect();
     let xs: Vec<_> = (0..wo).map(|o| src_index(o, wo, x.w)).collect();
-    let mut out = Tensor::zeros(x.n, ho, wo, c);
-    out.data.par_chunks_mut(wo * c).enumerate().for_each(|(row, dst)| {
+    // Every value is written below, so the output is not zeroed first (41 MB at the BEV
+    // neck's 200 × 200 stage); each channel's four taps are whole slices, so the loop runs
+    // in vectors (the same operations in the same order per value: the same bits).
+    let len = x.n * ho * wo * c;
+    let mut data: Vec<f32> = Vec::with_capacity(len);
+    data.spare_capacity_mut()[..len].par_chunks_mut(wo * c).enumerate().for_each(|(row, dst)| {
         let (b, oy) = (row / ho, row % ho);
         let (y0, y1, fy) = ys[oy];
-        for (ox, &(x0, x1, fx)) in xs.iter().enumerate() {
-            let at = |y: usize, xx: usize| ((b * x.h + y) * x.w + xx) * cin + c0;
+        for (&(x0, x1, fx), out) in xs.iter().zip(dst.chunks_exact_mut(c)) {
+            let at = |y: usize, xx: usize| &x.data[((b * x.h + y) * x.w + xx) * cin + c0..][..c];
             let (a, bb, cc, d) = (at(y0, x0), at(y0, x1), at(y1, x0), at(y1, x1));
-            for ch in 0..c {
-                let top = x.data[a + ch] * (1.0 - fx) + x.data[bb + ch] * fx;
-                let bot = x.data[cc + ch] * (1.0 - fx) + x.data[d + ch] * fx;
-                dst[ox * c + ch] = top * (1.0 - fy) + bot * fy;
+            for ((((o, &a), &bb), &cc), &d) in out.iter_mut().zip(a).zip(bb).zip(cc).zip(d) {
+                let top = a * (1.0 - fx) + bb * fx;
+                let bot = cc * (1.0 - fx) + d * fx;
+                o.write(top * (1.0 - fy) + bot * fy);
             }
         }
     });
-    out
+    // SAFETY: the rows above cover all `len` values and each was written.
+    unsafe { data.set_len(len) };
+    Tensor::from_vec(x.n, ho, wo, c, data)
 }
 
 /// `max_pool2d(3, stride 2, padding 1)` (ResNet's stem), padding as −∞.

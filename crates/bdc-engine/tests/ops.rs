@@ -113,3 +113,36 @@ fn rprelu_rows_and_the_units_last_step_give_the_portable_bits() {
         }
     }
 }
+
+/// Bilinear resize of a channel range, value by value as PyTorch's formula reads (the taps of
+/// `ops::bilinear_taps`, `top·(1 − fy) + bottom·fy`): the engine's row-sliced loop gives the
+/// same bits, on odd sizes, both corner conventions, up and down.
+#[test]
+fn bilinear_resize_of_a_channel_range_is_the_formula_value_by_value() {
+    let mut rng = Rng::new(12);
+    for &(n, h, w, c, c0, c1, ho, wo) in
+        &[(1usize, 5usize, 7usize, 6usize, 0usize, 6usize, 10usize, 14usize), (2, 3, 4, 9, 2, 7, 7, 5), (1, 8, 6, 3, 1, 2, 3, 13)]
+    {
+        let x = Tensor::from_vec(n, h, w, c, rng.vec(n * h * w * c));
+        for align in [false, true] {
+            let got = ops::resize_bilinear_channels(&x, c0, c1, ho, wo, align);
+            assert_eq!(got.shape(), [n, ho, wo, c1 - c0]);
+            for b in 0..n {
+                for oy in 0..ho {
+                    let (y0, y1, fy) = ops::bilinear_taps(oy, ho, h, align);
+                    for ox in 0..wo {
+                        let (x0, x1, fx) = ops::bilinear_taps(ox, wo, w, align);
+                        for ch in c0..c1 {
+                            let v = |y: usize, xx: usize| x.data[((b * h + y) * w + xx) * c + ch];
+                            let top = v(y0, x0) * (1.0 - fx) + v(y0, x1) * fx;
+                            let bot = v(y1, x0) * (1.0 - fx) + v(y1, x1) * fx;
+                            let want = top * (1.0 - fy) + bot * fy;
+                            let g = got.data[((b * ho + oy) * wo + ox) * (c1 - c0) + ch - c0];
+                            assert_eq!(g.to_bits(), want.to_bits(), "{h}x{w}x{c} → {ho}x{wo}, channels {c0}..{c1}, align {align}");
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
