@@ -5,20 +5,31 @@ use rayon::prelude::*;
 /// `nn.AvgPool2d(2, 2)` (floor mode: an odd last row/column is dropped).
 pub fn avg_pool2(x: &Tensor) -> Tensor {
     let (ho, wo, c) = (x.h / 2, x.w / 2, x.c);
-    let mut out = Tensor::zeros(x.n, ho, wo, c);
-    out.data.par_chunks_mut(wo * c).enumerate().for_each(|(row, dst)| {
+    filled(x.n, ho, wo, c, |row, dst| {
         let (b, oy) = (row / ho.max(1), row % ho.max(1));
-        for ox in 0..wo {
-            let at = |dy: usize, dx: usize| ((b * x.h + 2 * oy + dy) * x.w + 2 * ox + dx) * c;
+        for (ox, out) in dst.chunks_exact_mut(c).enumerate() {
+            let at = |dy: usize, dx: usize| &x.data[((b * x.h + 2 * oy + dy) * x.w + 2 * ox + dx) * c..][..c];
             let (p0, p1, p2, p3) = (at(0, 0), at(0, 1), at(1, 0), at(1, 1));
-            for ch in 0..c {
+            for ((((o, &a), &b), &cc), &d) in out.iter_mut().zip(p0).zip(p1).zip(p2).zip(p3) {
                 // Summed in the order PyTorch's CPU kernel does, then divided once.
-                let s = x.data[p0 + ch] + x.data[p1 + ch] + x.data[p2 + ch] + x.data[p3 + ch];
-                dst[ox * c + ch] = s / 4.0;
+                o.write((a + b + cc + d) / 4.0);
             }
         }
-    });
-    out
+    })
+}
+
+/// A new `(n, h, w, c)` tensor whose rows (`w × c` values each, over all images) `fill(row,
+/// values)` writes in parallel, every value of its row: no zeroing pass first (the BEV
+/// part's activations are tens of MB each).
+fn filled(n: usize, h: usize, w: usize, c: usize, fill: impl Fn(usize, &mut [std::mem::MaybeUninit<f32>]) + Sync) -> Tensor {
+    let len = n * h * w * c;
+    let mut data: Vec<f32> = Vec::with_capacity(len);
+    if len > 0 {
+        data.spare_capacity_mut()[..len].par_chunks_mut(w * c).enumerate().for_each(|(row, dst)| fill(row, dst));
+    }
+    // SAFETY: the rows cover all `len` values and `fill` writes every value of its row.
+    unsafe { data.set_len(len) };
+    Tensor::from_vec(n, h, w, c, data)
 }
 
 /// Per-image channel means (`AdaptiveAvgPool2d(1)`), `n × c`, accumulated in f64 per block
@@ -131,9 +142,7 @@ pub fn resize_bilinear_channels(x: &Tensor, c0: usize, c1: usize, ho: usize, wo:
     // Every value is written below, so the output is not zeroed first (41 MB at the BEV
     // neck's 200 × 200 stage); each channel's four taps are whole slices, so the loop runs
     // in vectors (the same operations in the same order per value: the same bits).
-    let len = x.n * ho * wo * c;
-    let mut data: Vec<f32> = Vec::with_capacity(len);
-    data.spare_capacity_mut()[..len].par_chunks_mut(wo * c).enumerate().for_each(|(row, dst)| {
+    filled(x.n, ho, wo, c, |row, dst| {
         let (b, oy) = (row / ho, row % ho);
         let (y0, y1, fy) = ys[oy];
         for (&(x0, x1, fx), out) in xs.iter().zip(dst.chunks_exact_mut(c)) {
@@ -145,13 +154,9 @@ pub fn resize_bilinear_channels(x: &Tensor, c0: usize, c1: usize, ho: usize, wo:
                 o.write(top * (1.0 - fy) + bot * fy);
             }
         }
-    });
-    // SAFETY: the rows above cover all `len` values and each was written.
-    unsafe { data.set_len(len) };
-    Tensor::from_vec(x.n, ho, wo, c, data)
+    })
 }
 
-/// `max_pool2d(3, stride 2, padding 1)` (ResNet's stem), padding as −∞.
 pub fn max_pool3s2(x: &Tensor) -> Tensor {
     let (ho, wo, c) = ((x.h + 2 - 3) / 2 + 1, (x.w + 2 - 3) / 2 + 1, x.c);
     let mut out = Tensor::zeros(x.n, ho, wo, c);
@@ -203,19 +208,32 @@ pub fn resize_nearest(x: &Tensor, ho: usize, wo: usize) -> Tensor {
 /// Concatenation along channels.
 pub fn concat(a: &Tensor, b: &Tensor) -> Tensor {
     assert_eq!([a.n, a.h, a.w], [b.n, b.h, b.w], "concat: spatial shapes differ");
-    let mut out = Tensor::zeros(a.n, a.h, a.w, a.c + b.c);
-    out.data.par_chunks_mut(a.c + b.c).zip(a.data.par_chunks(a.c)).zip(b.data.par_chunks(b.c)).for_each(|((dst, pa), pb)| {
-        dst[..a.c].copy_from_slice(pa);
-        dst[a.c..].copy_from_slice(pb);
-    });
-    out
+    let c = a.c + b.c;
+    filled(a.n, a.h, a.w, c, |row, dst| {
+        let (ra, rb) = (&a.data[row * a.w * a.c..][..a.w * a.c], &b.data[row * b.w * b.c..][..b.w * b.c]);
+        for ((d, pa), pb) in dst.chunks_exact_mut(c).zip(ra.chunks_exact(a.c.max(1))).zip(rb.chunks_exact(b.c.max(1))) {
+            write_all(&mut d[..a.c], pa);
+            write_all(&mut d[a.c..], pb);
+        }
+    })
+}
+
+/// Copies `src` into the uninitialised `dst` (the same length).
+fn write_all(dst: &mut [std::mem::MaybeUninit<f32>], src: &[f32]) {
+    for (d, &s) in dst.iter_mut().zip(src) {
+        d.write(s);
+    }
 }
 
 /// Channels `[from, to)`.
 pub fn channels(x: &Tensor, from: usize, to: usize) -> Tensor {
-    let mut out = Tensor::zeros(x.n, x.h, x.w, to - from);
-    out.data.par_chunks_mut(to - from).zip(x.data.par_chunks(x.c)).for_each(|(dst, src)| dst.copy_from_slice(&src[from..to]));
-    out
+    let c = to - from;
+    filled(x.n, x.h, x.w, c, |row, dst| {
+        let src = &x.data[row * x.w * x.c..][..x.w * x.c];
+        for (d, s) in dst.chunks_exact_mut(c.max(1)).zip(src.chunks_exact(x.c)) {
+            write_all(d, &s[from..to]);
+        }
+    })
 }
 
 /// `x + y` elementwise, then `· scale` (skipped when 1).

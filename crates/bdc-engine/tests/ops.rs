@@ -146,3 +146,42 @@ fn bilinear_resize_of_a_channel_range_is_the_formula_value_by_value() {
         }
     }
 }
+
+/// `avg_pool2` (floor mode, `(a + b + c + d) / 4` in PyTorch's order), `concat` and
+/// `channels` value by value, on odd sizes (an odd last row and column dropped by the pool).
+#[test]
+fn pooling_concatenation_and_channel_slices_are_their_formulas() {
+    let mut rng = Rng::new(13);
+    for &(n, h, w, c) in &[(1usize, 5usize, 7usize, 3usize), (2, 4, 6, 10), (1, 9, 2, 1)] {
+        let x = Tensor::from_vec(n, h, w, c, rng.vec(n * h * w * c));
+        let at = |b: usize, y: usize, xx: usize, ch: usize| x.data[((b * h + y) * w + xx) * c + ch];
+        let p = ops::avg_pool2(&x);
+        assert_eq!(p.shape(), [n, h / 2, w / 2, c]);
+        for b in 0..n {
+            for oy in 0..h / 2 {
+                for ox in 0..w / 2 {
+                    for ch in 0..c {
+                        let want = (at(b, 2 * oy, 2 * ox, ch)
+                            + at(b, 2 * oy, 2 * ox + 1, ch)
+                            + at(b, 2 * oy + 1, 2 * ox, ch)
+                            + at(b, 2 * oy + 1, 2 * ox + 1, ch))
+                            / 4.0;
+                        assert_eq!(p.data[((b * (h / 2) + oy) * (w / 2) + ox) * c + ch].to_bits(), want.to_bits(), "avg_pool2 {h}x{w}x{c}");
+                    }
+                }
+            }
+        }
+        let y = Tensor::from_vec(n, h, w, c + 2, rng.vec(n * h * w * (c + 2)));
+        let cat = ops::concat(&x, &y);
+        assert_eq!(cat.shape(), [n, h, w, 2 * c + 2]);
+        for px in 0..n * h * w {
+            assert_eq!(&cat.data[px * (2 * c + 2)..][..c], &x.data[px * c..][..c], "concat: the first part");
+            assert_eq!(&cat.data[px * (2 * c + 2) + c..][..c + 2], &y.data[px * (c + 2)..][..c + 2], "concat: the second part");
+        }
+        let part = ops::channels(&y, 1, c + 1);
+        assert_eq!(part.shape(), [n, h, w, c]);
+        for px in 0..n * h * w {
+            assert_eq!(&part.data[px * c..][..c], &y.data[px * (c + 2) + 1..][..c], "channels 1..{}", c + 1);
+        }
+    }
+}
