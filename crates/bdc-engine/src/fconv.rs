@@ -381,13 +381,17 @@ impl FloatConv {
                 }
             }
             Weights::Signs { mags, neg, zero } => {
-                let b0 = i * self.co + o0;
-                for (j, d) in dst.iter_mut().enumerate() {
-                    let b = b0 + j;
-                    let (negative, is_zero) = (neg[b / 64] >> (b % 64) & 1 != 0, zero[b / 64] >> (b % 64) & 1 != 0);
-                    // As `Weights::panels` writes them: `+0.0` for a zero weight, else the
-                    // magnitude with the weight's sign bit.
-                    *d = if is_zero { 0.0 } else { f32::from_bits(mags[o0 + j].to_bits() | if negative { 0x8000_0000 } else { 0 }) };
+                let (b0, n) = (i * self.co + o0, dst.len());
+                // 32 weights a step from one word of each plane (`bits32`), branch-free so that
+                // the step runs in vectors: `+0.0` for a zero weight, else the magnitude with
+                // the weight's sign bit, as `Weights::panels` writes them.
+                for (j0, (d, m)) in dst.chunks_mut(32).zip(mags[o0..o0 + n].chunks(32)).enumerate() {
+                    let (nw, zw) = (bits32(neg, b0 + 32 * j0), bits32(zero, b0 + 32 * j0));
+                    for (l, (d, m)) in d.iter_mut().zip(m).enumerate() {
+                        let sign = (nw >> l & 1) << 31;
+                        let keep = (zw >> l & 1).wrapping_sub(1);
+                        *d = f32::from_bits((m.to_bits() | sign) & keep);
+                    }
                 }
             }
         }
