@@ -97,6 +97,14 @@ fn the_kernel_takes_the_shapes_it_can_count() {
     assert!(!tables::pays(&geom(512, 3, 1, 25), 1, 4096));
     assert!(tables::pays(&geom(512, 3, 1, 25), 7, 4096), "six cameras' worth of pixels");
     assert!(!tables::pays(&geom(128, 3, 2, 200), 1, 4096));
+    // Tables above 16 MiB stay with the nibble kernel where the table chooses (a 1024 → 1024
+    // 3 × 3's are 38 MB), not where every fitting conv is asked for (`min_pixels` 0).
+    let wide = |c: usize, h: usize| BinaryConvWeights::from_signs(&vec![false; c * c * 9], vec![1.0; c], c, c, 3).geometry(h, h, 1);
+    assert_eq!(tables::table_bytes(&wide(1024, 8)), 1024 * 9 * 256 * 16);
+    assert!(tables::table_bytes(&wide(512, 8)) <= tables::MAX_TABLE_BYTES);
+    assert!(tables::pays(&wide(512, 100), 1, 4096), "512 → 512: 9.4 MB of tables");
+    assert!(!tables::pays(&wide(1024, 100), 1, 4096), "1024 → 1024: 38 MB of tables");
+    assert!(tables::pays(&wide(1024, 100), 1, 0), "every fitting conv when asked");
 }
 
 #[test]

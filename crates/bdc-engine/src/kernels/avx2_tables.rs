@@ -72,11 +72,23 @@ pub fn fits(g: &BconvGeom) -> bool {
 /// tables are made once per run (about 1 ms for a 512 → 512 3 × 3 on one thread), and a
 /// stride-2 conv reads each record for half as many outputs. Measured on Zen 3 (`tables_probe`,
 /// 2 threads, alternating, best of 7): 128 → 128 at 100 × 100 1.11×, 512 → 512 at 100 × 100
-/// 1.37×, at 200 × 200 1.32×, six images of 16 × 44 (the image neck) 1.20–1.34×; but
+/// 1.37×, at 200 × 200 1.32×, six images of 16 × 44 (the image neck) 1.13–1.34×; but
 /// 256 → 256 at 50 × 50 1.01×, 512 → 512 at 25 × 25 0.96×, stride 2 at 100 × 100 0.85×.
-/// (The kernel table's threshold also leaves the image neck out: see its peak memory there.)
+/// Nor where the conv's tables exceed [`MAX_TABLE_BYTES`] (a 1024 → 1024 3 × 3's are 38 MB:
+/// kept in the scratch pool, they raised a BDC-T frame's peak memory from 444–450 to 483–491
+/// MiB, and six 8 × 22 cameras gain only 1.06× by them). `min_pixels == 0` runs every conv
+/// the kernel fits by tables (the tests of the kernel on small shapes).
 pub fn pays(g: &BconvGeom, images: usize, min_pixels: usize) -> bool {
-    fits(g) && g.stride == 1 && images * g.ho * g.wo >= min_pixels
+    fits(g) && g.stride == 1 && images * g.ho * g.wo >= min_pixels && (min_pixels == 0 || table_bytes(g) <= MAX_TABLE_BYTES)
+}
+
+/// The most bytes of tables a conv run by the tables may have (where the kernel table
+/// chooses): 16 MiB, above the BEV part's largest (9.4 MB, 512 → 512).
+pub const MAX_TABLE_BYTES: usize = 16 << 20;
+
+/// Bytes of a conv's [`WeightTables`]: 16 a position (tap × 4 input channels) and output.
+pub fn table_bytes(g: &BconvGeom) -> usize {
+    g.co_pad * g.k * g.k * g.ci.div_ceil(4) * 16
 }
 
 /// The buffers of one run (tables, nibbles), kept between runs: a conv's tables are up to

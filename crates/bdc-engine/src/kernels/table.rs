@@ -86,11 +86,14 @@ pub struct Blocking {
     /// 248 against 199).
     pub bf16_min_winograd_ci: usize,
     /// The AVX2 binary convs run by weight tables only with at least this many output pixels
-    /// over a run's images (`kernels::avx2_tables::pays`). 8192: the BEV part's 100 × 100 and
-    /// 200 × 200 convs, not the image neck's six 16 × 44 cameras (4224 pixels), which gain
-    /// 1.2–1.3× on about 25 ms of convs but raised a BDC-T frame's peak memory from 444–450 to
-    /// 483–491 MiB (`bench-peak`, Zen 3; issue 24's target is 480). `BDC_ENGINE_TABLES_MIN_PIXELS=0`
-    /// runs every conv it can by tables (the tests of the kernel on small shapes).
+    /// over a run's images (`kernels::avx2_tables::pays`, which also caps their tables at 16
+    /// MiB). 8192: the BEV part's 100 × 100 and 200 × 200 convs, not the image neck's six
+    /// 16 × 44 cameras (4224 pixels), although their 256- and 512-channel convs gain
+    /// 1.13–1.28× (`tables_probe`, Zen 3): run there, the tables' pooled scratch, made during
+    /// the image branch, raised a BDC-T frame's peak memory from 450–454 to 487 MiB
+    /// (`bench-peak`, twice each; issue 24's target is 480), by where it sits in the heap.
+    /// `BDC_ENGINE_TABLES_MIN_PIXELS=0` runs every conv it can by tables (the tests of the
+    /// kernel on small shapes).
     pub tables_min_pixels: usize,
 }
 
