@@ -4,6 +4,7 @@ use crate::bconv::{self, BinaryConvWeights};
 use crate::isa::Isa;
 use crate::output::{OutputStep, RowPtr, SignStep};
 use crate::tensor::{PackedTensor, Tensor};
+use std::mem::MaybeUninit;
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct BinaryLayer {
@@ -30,9 +31,18 @@ impl BinaryLayer {
     ) -> LayerOutput {
         let g = self.weights.geometry(input.h, input.w, self.stride);
         let co = self.weights.co;
-        let mut real = keep_real.then(|| Tensor::zeros(input.n, g.ho, g.wo, co));
+        let len = input.n * g.ho * g.wo * co;
+        // The real output is not zeroed first: every value is written by its row's output
+        // step (`run`).
+        let mut real: Option<Vec<f32>> = keep_real.then(|| Vec::with_capacity(len));
         let mut packed = next_sign.map(|_| PackedTensor::zeros(input.n, g.ho, g.wo, co));
-        self.forward_into(isa, input, residual, real.as_mut(), next_sign.zip(packed.as_mut()));
+        let ptr = real.as_mut().map(|v| v.spare_capacity_mut().as_mut_ptr());
+        self.run(isa, input, residual, ptr, next_sign.zip(packed.as_mut()), None);
+        let real = real.map(|mut v| {
+            // SAFETY: `run` wrote all `len` values.
+            unsafe { v.set_len(len) };
+            Tensor::from_vec(input.n, g.ho, g.wo, co, v)
+        });
         LayerOutput { real, packed }
     }
 
@@ -41,9 +51,13 @@ impl BinaryLayer {
     /// binary-weight 1 × 1 there, instead of a second pass over the whole output.
     pub fn forward_then(&self, isa: Isa, input: &PackedTensor, then: &(dyn Fn(usize, &mut [f32]) + Sync)) -> Tensor {
         let g = self.weights.geometry(input.h, input.w, self.stride);
-        let mut real = Tensor::zeros(input.n, g.ho, g.wo, self.weights.co);
-        self.forward_into_then(isa, input, None, Some(&mut real), None, Some(then));
-        real
+        let co = self.weights.co;
+        let len = input.n * g.ho * g.wo * co;
+        let mut real: Vec<f32> = Vec::with_capacity(len);
+        self.run(isa, input, None, Some(real.spare_capacity_mut().as_mut_ptr()), None, Some(then));
+        // SAFETY: `run` wrote all `len` values.
+        unsafe { real.set_len(len) };
+        Tensor::from_vec(input.n, g.ho, g.wo, co, real)
     }
 
     /// As `forward`, into buffers the caller owns (an engine reuses its activation buffers:
@@ -56,17 +70,23 @@ impl BinaryLayer {
         real: Option<&mut Tensor>,
         next: Option<(&SignStep, &mut PackedTensor)>,
     ) {
-        self.forward_into_then(isa, input, residual, real, next, None)
+        let g = self.weights.geometry(input.h, input.w, self.stride);
+        if let Some(t) = real.as_deref() {
+            assert_eq!(t.shape(), [input.n, g.ho, g.wo, self.weights.co], "binary layer: output shape");
+        }
+        let ptr = real.map(|t| t.data.as_mut_ptr() as *mut MaybeUninit<f32>);
+        self.run(isa, input, residual, ptr, next, None)
     }
 
-    /// [`forward_into`](Self::forward_into), then `then(row, values)` on each real output row
-    /// (after the next sign was packed from the output step's values).
-    fn forward_into_then(
+    /// The layer into `real` (`n × ho × wo × co` values from the pointer, each written once,
+    /// none read) and/or the next sign's packed rows, then `then(row, values)` on each real
+    /// output row (after the next sign was packed from the output step's values).
+    fn run(
         &self,
         isa: Isa,
         input: &PackedTensor,
         residual: Option<&Tensor>,
-        mut real: Option<&mut Tensor>,
+        real: Option<*mut MaybeUninit<f32>>,
         mut next: Option<(&SignStep, &mut PackedTensor)>,
         then: Option<&(dyn Fn(usize, &mut [f32]) + Sync)>,
     ) {
@@ -76,25 +96,24 @@ impl BinaryLayer {
         if let Some(r) = residual {
             assert_eq!(r.shape(), [n, ho, wo, co], "binary layer: residual shape");
         }
-        if let Some(t) = real.as_deref_mut() {
-            assert_eq!(t.shape(), [n, ho, wo, co], "binary layer: output shape");
-        }
         if let Some((_, p)) = next.as_mut() {
             assert_eq!([p.n, p.h, p.w, p.c], [n, ho, wo, co], "binary layer: packed output shape");
         }
         let keep_real = real.is_some();
-        let real_ptr = RowPtr(real.map_or(std::ptr::null_mut(), |t| t.data.as_mut_ptr()));
+        let real_ptr = RowPtr(real.unwrap_or(std::ptr::null_mut()));
         let next_sign = next.as_ref().map(|(s, _)| *s);
         let packed_ptr = RowPtr(next.map_or(std::ptr::null_mut(), |(_, p)| p.data.as_mut_ptr()));
         let words = crate::tensor::words_for(co);
         let isa = Isa::clamp(isa);
         let len = wo * co;
         bconv::run_with_scratch(isa, input, &self.weights, self.stride, len, |row, dots, scratch| {
-            let dst: &mut [f32] = if keep_real {
-                // SAFETY: each row index is visited once; rows are disjoint.
+            let dst: &mut [MaybeUninit<f32>] = if keep_real {
+                // SAFETY: each row index is visited once; rows are disjoint and inside the
+                // `n × ho` rows the caller's buffer holds.
                 unsafe { real_ptr.row(row * len, len) }
             } else {
-                scratch
+                // SAFETY: initialised values viewed as possibly uninitialised (written over).
+                unsafe { &mut *(&mut scratch[..len] as *mut [f32] as *mut [MaybeUninit<f32>]) }
             };
             let res = residual.map(|r| &r.data[row * len..(row + 1) * len]);
             #[cfg(target_arch = "x86_64")]
@@ -113,11 +132,14 @@ impl BinaryLayer {
                 // SAFETY: the ISA was checked by `Isa::clamp`; the slices have the documented sizes.
                 unsafe { crate::kernels::avx512::output_row(dots, g.co_pad, dst, fused) };
                 if let Some(then) = then.filter(|_| keep_real) {
-                    then(row, dst);
+                    // SAFETY: `output_row` wrote every value of the row.
+                    then(row, unsafe { &mut *(dst as *mut [MaybeUninit<f32>] as *mut [f32]) });
                 }
                 return;
             }
-            self.output.apply_row(isa, dots, g.co_pad, res, dst);
+            self.output.apply_row_uninit(isa, dots, g.co_pad, res, dst);
+            // SAFETY: `apply_row_uninit` wrote every value of the row.
+            let dst = unsafe { &mut *(dst as *mut [MaybeUninit<f32>] as *mut [f32]) };
             if let Some(sign) = next_sign {
                 // SAFETY: as above, one packed row per output row.
                 let bits = unsafe { packed_ptr.row(row * wo * words, wo * words) };

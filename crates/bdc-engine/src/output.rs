@@ -4,6 +4,7 @@
 //! the residual add, and the next unit's redistribution + sign + pack (`sign(k·x + b)`).
 use crate::bitpack;
 use crate::isa::Isa;
+use std::mem::MaybeUninit;
 
 /// RPReLU: `PReLU(x + b0; a) + b1` per channel (BiSRNet; spec §1.2).
 #[derive(Debug, Clone, PartialEq)]
@@ -62,6 +63,16 @@ impl OutputStep {
     /// `residual` (same layout as `out`) is added last. Every ISA runs the same IEEE
     /// operations in the same order (no fused multiply-add), so all paths agree bit for bit.
     pub fn apply_row(&self, isa: Isa, dots: &[i32], co_pad: usize, residual: Option<&[f32]>, out: &mut [f32]) {
+        // SAFETY: initialised values viewed as possibly uninitialised ones (every value is
+        // written over, none read).
+        let out = unsafe { &mut *(out as *mut [f32] as *mut [MaybeUninit<f32>]) };
+        self.apply_row_uninit(isa, dots, co_pad, residual, out)
+    }
+
+    /// [`apply_row`](Self::apply_row) into a row not yet written (a layer's fresh output,
+    /// which is then never zeroed first: 41 MB a unit at the BEV neck's 200 × 200): every one
+    /// of its `pixels × co` values is written.
+    pub fn apply_row_uninit(&self, isa: Isa, dots: &[i32], co_pad: usize, residual: Option<&[f32]>, out: &mut [MaybeUninit<f32>]) {
         match Isa::clamp(isa) {
             // SAFETY: `Isa::clamp` returned a path this CPU supports (AVX-512 F/BW), and the
             // kernel reads `dots` and writes `out` within the lengths it asserts.
@@ -76,43 +87,50 @@ impl OutputStep {
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f")]
-    unsafe fn apply_row_avx512(&self, dots: &[i32], co_pad: usize, residual: Option<&[f32]>, out: &mut [f32]) {
+    unsafe fn apply_row_avx512(&self, dots: &[i32], co_pad: usize, residual: Option<&[f32]>, out: &mut [MaybeUninit<f32>]) {
         self.apply_row_portable(dots, co_pad, residual, out)
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
-    unsafe fn apply_row_avx2(&self, dots: &[i32], co_pad: usize, residual: Option<&[f32]>, out: &mut [f32]) {
+    unsafe fn apply_row_avx2(&self, dots: &[i32], co_pad: usize, residual: Option<&[f32]>, out: &mut [MaybeUninit<f32>]) {
         self.apply_row_portable(dots, co_pad, residual, out)
     }
 
     /// The loop LLVM vectorises for whichever target features the caller enables (iterators,
-    /// not indices, so that no bounds check blocks it).
+    /// not indices, so that no bounds check blocks it). Each value is made in registers and
+    /// written once: `α·dot` first, then BN, as the reference's conv → BN order rounds; the
+    /// residual before the RPReLU (`residual_first`) or after it.
     #[inline(always)]
-    fn apply_row_portable(&self, dots: &[i32], co_pad: usize, residual: Option<&[f32]>, out: &mut [f32]) {
+    fn apply_row_portable(&self, dots: &[i32], co_pad: usize, residual: Option<&[f32]>, out: &mut [MaybeUninit<f32>]) {
         let co = self.scale.len();
+        let act = self.rprelu.as_ref();
         for (p, dst) in out.chunks_exact_mut(co).enumerate() {
             let d = &dots[p * co_pad..p * co_pad + co];
-            // α·dot first, then BN, as the reference's conv → BN order rounds.
-            for (((y, &dot), &s), &b) in dst.iter_mut().zip(d).zip(&self.scale).zip(&self.shift) {
-                *y = dot as f32 * s + b;
-            }
-            if self.residual_first {
-                if let Some(res) = residual {
-                    for (y, &r) in dst.iter_mut().zip(&res[p * co..(p + 1) * co]) {
-                        *y += r;
-                    }
+            let res = residual.map(|r| &r[p * co..(p + 1) * co]);
+            let affine = d.iter().zip(&self.scale).zip(&self.shift).map(|((&dot, &s), &b)| dot as f32 * s + b);
+            match (res, act) {
+                (None, None) => dst.iter_mut().zip(affine).for_each(|(y, v)| {
+                    y.write(v);
+                }),
+                (Some(res), None) => dst.iter_mut().zip(affine).zip(res).for_each(|((y, v), &r)| {
+                    y.write(v + r);
+                }),
+                (None, Some(a)) => {
+                    dst.iter_mut().zip(affine).zip(&a.bias0).zip(&a.slope).zip(&a.bias1).for_each(|((((y, v), &b0), &k), &b1)| {
+                        let t = v + b0;
+                        y.write((if t > 0.0 { t } else { k * t }) + b1);
+                    })
                 }
-            }
-            if let Some(r) = &self.rprelu {
-                for (((x, &b0), &a), &b1) in dst.iter_mut().zip(&r.bias0).zip(&r.slope).zip(&r.bias1) {
-                    let y = *x + b0;
-                    *x = (if y > 0.0 { y } else { a * y }) + b1;
-                }
-            }
-            if let (false, Some(res)) = (self.residual_first, residual) {
-                for (y, &r) in dst.iter_mut().zip(&res[p * co..(p + 1) * co]) {
-                    *y += r;
+                (Some(res), Some(a)) => {
+                    let first = self.residual_first;
+                    dst.iter_mut().zip(affine).zip(res).zip(&a.bias0).zip(&a.slope).zip(&a.bias1).for_each(
+                        |(((((y, v), &r), &b0), &k), &b1)| {
+                            let t = if first { v + r } else { v } + b0;
+                            let z = (if t > 0.0 { t } else { k * t }) + b1;
+                            y.write(if first { z } else { z + r });
+                        },
+                    )
                 }
             }
         }

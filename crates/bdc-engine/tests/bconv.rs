@@ -194,6 +194,25 @@ fn the_fused_layer_matches_its_reference_on_every_isa() {
             let residual = Tensor::from_vec(1, g.ho, g.wo, c, rng.vec(g.ho * g.wo * c));
             let sign = SignStep { scale: rng.vec(c), shift: rng.vec(c) };
             let want = layer.reference(&packed, Some(&residual), Some(&sign));
+            // The reference's real output is the output step's formula, value by value, on
+            // the reference dots: `α·dot·s + b`, the residual before (or after) the RPReLU.
+            let dots = bdc_engine::bconv::reference(&packed, &layer.weights, stride);
+            let out = &layer.output;
+            for (i, (&got, &dot)) in want.real.as_ref().expect("real").data.iter().zip(&dots).enumerate() {
+                let ch = i % c;
+                let mut v = dot as f32 * out.scale[ch] + out.shift[ch];
+                if residual_first {
+                    v += residual.data[i];
+                }
+                if let Some(a) = &out.rprelu {
+                    let t = v + a.bias0[ch];
+                    v = (if t > 0.0 { t } else { a.slope[ch] * t }) + a.bias1[ch];
+                }
+                if !residual_first {
+                    v += residual.data[i];
+                }
+                assert_eq!(got.to_bits(), v.to_bits(), "the output step's formula at value {i}, residual first {residual_first}");
+            }
             for isa in Isa::available() {
                 let got = layer.forward(isa, &packed, Some(&residual), true, Some(&sign));
                 // Same integers, same float ops in the same order: bit-identical.

@@ -125,7 +125,7 @@ pub struct OutputRow<'a> {
 /// The CPU must have AVX-512 F; `dots` holds `pixels × co_pad`, `out` and `residual`
 /// `pixels × co`, the packed row `pixels × ⌈co/64⌉` words.
 #[target_feature(enable = "avx512f")]
-pub unsafe fn output_row(dots: &[i32], co_pad: usize, out: &mut [f32], mut row: OutputRow) {
+pub unsafe fn output_row(dots: &[i32], co_pad: usize, out: &mut [std::mem::MaybeUninit<f32>], mut row: OutputRow) {
     let co = row.scale.len();
     let pixels = out.len() / co;
     let words = co.div_ceil(64);
@@ -133,7 +133,8 @@ pub unsafe fn output_row(dots: &[i32], co_pad: usize, out: &mut [f32], mut row: 
     let load = |s: &[f32], c0: usize, m: __mmask16| _mm512_maskz_loadu_ps(m, s.as_ptr().add(c0));
     for p in 0..pixels {
         let d = dots.as_ptr().add(p * co_pad);
-        let o = out.as_mut_ptr().add(p * co);
+        // Written through the pointer only (every value of the row, none read).
+        let o = out.as_mut_ptr().add(p * co) as *mut f32;
         let r = row.residual.map(|r| &r[p * co..(p + 1) * co]);
         let mut word = 0u64;
         let mut c0 = 0;
