@@ -176,10 +176,10 @@ pub fn max_pool3s2(x: &Tensor) -> Tensor {
                         continue;
                     }
                     let src = &x.data[((b * x.h + iy as usize) * x.w + ix as usize) * c..][..c];
+                    // A select, not a branch, so that it runs in vectors (the same values:
+                    // `v` where `v > o`, else `o`, as PyTorch's `max_pool2d` keeps).
                     for (o, &v) in d.iter_mut().zip(src) {
-                        if v > *o {
-                            *o = v;
-                        }
+                        *o = if v > *o { v } else { *o };
                     }
                 }
             }

@@ -185,3 +185,30 @@ fn pooling_concatenation_and_channel_slices_are_their_formulas() {
         }
     }
 }
+
+/// `max_pool3s2` (3 × 3, stride 2, padding 1 as −∞) value by value, odd sizes included.
+#[test]
+fn the_stem_max_pool_is_the_maximum_of_its_window() {
+    let mut rng = Rng::new(14);
+    for &(n, h, w, c) in &[(1usize, 7usize, 9usize, 5usize), (2, 4, 4, 8), (1, 1, 3, 2)] {
+        let x = Tensor::from_vec(n, h, w, c, rng.vec(n * h * w * c));
+        let p = ops::max_pool3s2(&x);
+        let (ho, wo) = ((h - 1) / 2 + 1, (w - 1) / 2 + 1);
+        assert_eq!(p.shape(), [n, ho, wo, c]);
+        for b in 0..n {
+            for oy in 0..ho {
+                for ox in 0..wo {
+                    for ch in 0..c {
+                        let mut m = f32::NEG_INFINITY;
+                        for iy in (2 * oy).saturating_sub(1)..(2 * oy + 2).min(h) {
+                            for ix in (2 * ox).saturating_sub(1)..(2 * ox + 2).min(w) {
+                                m = m.max(x.data[((b * h + iy) * w + ix) * c + ch]);
+                            }
+                        }
+                        assert_eq!(p.data[((b * ho + oy) * wo + ox) * c + ch], m, "{h}x{w}x{c}, ({oy}, {ox}, {ch})");
+                    }
+                }
+            }
+        }
+    }
+}
