@@ -275,12 +275,12 @@ impl ResNet {
             for k in 0..split.min(top) {
                 h = stage(k, h);
                 if indices.contains(&k) {
-                    append(&mut early[j], h.clone());
+                    append(&mut early[j], h.clone(), images);
                     j += 1;
                 }
             }
             if split <= last {
-                append(&mut carry, h);
+                append(&mut carry, h, images);
             }
         }
         let mut outs: Vec<Tensor> = early.into_iter().map(|t| t.expect("at least one image")).collect();
@@ -777,10 +777,16 @@ impl Network {
     }
 }
 
-/// Appends `t` to `acc` along the batch axis.
-fn append(acc: &mut Option<Tensor>, t: Tensor) {
+/// Appends `t` to `acc` along the batch axis, `acc` sized for `images` images when it starts.
+fn append(acc: &mut Option<Tensor>, t: Tensor, images: usize) {
     match acc {
-        None => *acc = Some(t),
+        None => {
+            // Room for all `images` at once: growing by doubling copied the batch so far at
+            // each step (the stride-16 stage's 35 MB for six cameras, twice over).
+            let mut t = t;
+            t.data.reserve_exact(t.data.len() * images.saturating_sub(t.n));
+            *acc = Some(t)
+        }
         Some(a) => {
             assert_eq!([a.h, a.w, a.c], [t.h, t.w, t.c], "per-image outputs differ in shape");
             a.data.extend_from_slice(&t.data);
