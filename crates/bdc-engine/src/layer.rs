@@ -13,6 +13,9 @@ pub struct BinaryLayer {
     pub output: OutputStep,
 }
 
+/// What runs on each real output row as soon as its output step wrote it: `(row, values)`.
+pub type RowThen<'a> = &'a (dyn Fn(usize, &mut [f32]) + Sync);
+
 /// What the layer writes: the real output (for a residual or a float consumer) and/or the
 /// next unit's packed signs.
 pub struct LayerOutput {
@@ -49,7 +52,7 @@ impl BinaryLayer {
     /// The real output only, with `then(row, values)` run on each output row as soon as its
     /// output step has written it (while the row is still in cache): a BDC unit runs its
     /// binary-weight 1 × 1 there, instead of a second pass over the whole output.
-    pub fn forward_then(&self, isa: Isa, input: &PackedTensor, then: &(dyn Fn(usize, &mut [f32]) + Sync)) -> Tensor {
+    pub fn forward_then(&self, isa: Isa, input: &PackedTensor, then: RowThen<'_>) -> Tensor {
         let g = self.weights.geometry(input.h, input.w, self.stride);
         let co = self.weights.co;
         let len = input.n * g.ho * g.wo * co;
@@ -88,7 +91,7 @@ impl BinaryLayer {
         residual: Option<&Tensor>,
         real: Option<*mut MaybeUninit<f32>>,
         mut next: Option<(&SignStep, &mut PackedTensor)>,
-        then: Option<&(dyn Fn(usize, &mut [f32]) + Sync)>,
+        then: Option<RowThen<'_>>,
     ) {
         let g = self.weights.geometry(input.h, input.w, self.stride);
         let co = self.weights.co;
