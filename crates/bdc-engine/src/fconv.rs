@@ -375,9 +375,8 @@ impl FloatConv {
         assert!(i < self.kdim() && o0 + dst.len() <= self.co, "weight row {i}, outputs {o0}..{}", o0 + dst.len());
         match &self.weights {
             Weights::Panels(p) => {
-                for (j, d) in dst.iter_mut().enumerate() {
-                    let o = o0 + j;
-                    *d = p[((o / sgemm::NR) * self.kdim() + i) * sgemm::NR + o % sgemm::NR];
+                for (d, &v) in dst.iter_mut().zip(sgemm::row(p, self.kdim(), self.co, i).flatten().skip(o0)) {
+                    *d = v;
                 }
             }
             Weights::Signs { mags, neg, zero } => {

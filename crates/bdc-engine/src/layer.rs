@@ -2,6 +2,7 @@
 //! layer (sign → binary conv → α, BN, RPReLU → + residual → the next sign), run as one pass.
 use crate::bconv::{self, BinaryConvWeights};
 use crate::isa::Isa;
+use crate::kernels::sgemm::{as_uninit, assume_init};
 use crate::output::{OutputStep, RowPtr, SignStep};
 use crate::tensor::{PackedTensor, Tensor};
 use std::mem::MaybeUninit;
@@ -115,8 +116,7 @@ impl BinaryLayer {
                 // `n × ho` rows the caller's buffer holds.
                 unsafe { real_ptr.row(row * len, len) }
             } else {
-                // SAFETY: initialised values viewed as possibly uninitialised (written over).
-                unsafe { &mut *(&mut scratch[..len] as *mut [f32] as *mut [MaybeUninit<f32>]) }
+                as_uninit(&mut scratch[..len])
             };
             let res = residual.map(|r| &r.data[row * len..(row + 1) * len]);
             #[cfg(target_arch = "x86_64")]
@@ -136,13 +136,13 @@ impl BinaryLayer {
                 unsafe { crate::kernels::avx512::output_row(dots, g.co_pad, dst, fused) };
                 if let Some(then) = then.filter(|_| keep_real) {
                     // SAFETY: `output_row` wrote every value of the row.
-                    then(row, unsafe { &mut *(dst as *mut [MaybeUninit<f32>] as *mut [f32]) });
+                    then(row, unsafe { assume_init(dst) });
                 }
                 return;
             }
             self.output.apply_row_uninit(isa, dots, g.co_pad, res, dst);
             // SAFETY: `apply_row_uninit` wrote every value of the row.
-            let dst = unsafe { &mut *(dst as *mut [MaybeUninit<f32>] as *mut [f32]) };
+            let dst = unsafe { assume_init(dst) };
             if let Some(sign) = next_sign {
                 // SAFETY: as above, one packed row per output row.
                 let bits = unsafe { packed_ptr.row(row * wo * words, wo * words) };

@@ -778,12 +778,11 @@ impl Network {
 }
 
 /// Appends `t` to `acc` along the batch axis, `acc` sized for `images` images when it starts.
-fn append(acc: &mut Option<Tensor>, t: Tensor, images: usize) {
+fn append(acc: &mut Option<Tensor>, mut t: Tensor, images: usize) {
     match acc {
         None => {
             // Room for all `images` at once: growing by doubling copied the batch so far at
             // each step (the stride-16 stage's 35 MB for six cameras, twice over).
-            let mut t = t;
             t.data.reserve_exact(t.data.len() * images.saturating_sub(t.n));
             *acc = Some(t)
         }

@@ -10,9 +10,9 @@ pub fn avg_pool2(x: &Tensor) -> Tensor {
         for (ox, out) in dst.chunks_exact_mut(c).enumerate() {
             let at = |dy: usize, dx: usize| &x.data[((b * x.h + 2 * oy + dy) * x.w + 2 * ox + dx) * c..][..c];
             let (p0, p1, p2, p3) = (at(0, 0), at(0, 1), at(1, 0), at(1, 1));
-            for ((((o, &a), &b), &cc), &d) in out.iter_mut().zip(p0).zip(p1).zip(p2).zip(p3) {
+            for ((((o, &v00), &v01), &v10), &v11) in out.iter_mut().zip(p0).zip(p1).zip(p2).zip(p3) {
                 // Summed in the order PyTorch's CPU kernel does, then divided once.
-                o.write((a + b + cc + d) / 4.0);
+                o.write((v00 + v01 + v10 + v11) / 4.0);
             }
         }
     })
@@ -32,8 +32,8 @@ fn filled(n: usize, h: usize, w: usize, c: usize, fill: impl Fn(usize, &mut [std
     Tensor::from_vec(n, h, w, c, data)
 }
 
-/// Per-image channel means (`AdaptiveAvgPool2d(1)`), `n × c`, accumulated in f64 per block
-/// of rows and the blocks summed in order (deterministic for any thread count).
+/// Per-image channel means (`AdaptiveAvgPool2d(1)`), `n × c`, accumulated in f64 per row of
+/// pixels and the rows summed in order (deterministic for any thread count).
 pub fn global_avg_pool(x: &Tensor) -> Vec<f32> {
     let c = x.c;
     let mut sums = vec![0.0f64; x.n * x.h * c];
@@ -157,6 +157,7 @@ pub fn resize_bilinear_channels(x: &Tensor, c0: usize, c1: usize, ho: usize, wo:
     })
 }
 
+/// `max_pool2d(3, stride 2, padding 1)` (ResNet's stem), padding as −∞.
 pub fn max_pool3s2(x: &Tensor) -> Tensor {
     let (ho, wo, c) = ((x.h + 2 - 3) / 2 + 1, (x.w + 2 - 3) / 2 + 1, x.c);
     let mut out = Tensor::zeros(x.n, ho, wo, c);
@@ -212,17 +213,10 @@ pub fn concat(a: &Tensor, b: &Tensor) -> Tensor {
     filled(a.n, a.h, a.w, c, |row, dst| {
         let (ra, rb) = (&a.data[row * a.w * a.c..][..a.w * a.c], &b.data[row * b.w * b.c..][..b.w * b.c]);
         for ((d, pa), pb) in dst.chunks_exact_mut(c).zip(ra.chunks_exact(a.c.max(1))).zip(rb.chunks_exact(b.c.max(1))) {
-            write_all(&mut d[..a.c], pa);
-            write_all(&mut d[a.c..], pb);
+            d[..a.c].write_copy_of_slice(pa);
+            d[a.c..].write_copy_of_slice(pb);
         }
     })
-}
-
-/// Copies `src` into the uninitialised `dst` (the same length).
-fn write_all(dst: &mut [std::mem::MaybeUninit<f32>], src: &[f32]) {
-    for (d, &s) in dst.iter_mut().zip(src) {
-        d.write(s);
-    }
 }
 
 /// Channels `[from, to)`.
@@ -231,7 +225,7 @@ pub fn channels(x: &Tensor, from: usize, to: usize) -> Tensor {
     filled(x.n, x.h, x.w, c, |row, dst| {
         let src = &x.data[row * x.w * x.c..][..x.w * x.c];
         for (d, s) in dst.chunks_exact_mut(c.max(1)).zip(src.chunks_exact(x.c)) {
-            write_all(d, &s[from..to]);
+            d.write_copy_of_slice(&s[from..to]);
         }
     })
 }

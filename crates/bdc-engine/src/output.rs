@@ -63,10 +63,7 @@ impl OutputStep {
     /// `residual` (same layout as `out`) is added last. Every ISA runs the same IEEE
     /// operations in the same order (no fused multiply-add), so all paths agree bit for bit.
     pub fn apply_row(&self, isa: Isa, dots: &[i32], co_pad: usize, residual: Option<&[f32]>, out: &mut [f32]) {
-        // SAFETY: initialised values viewed as possibly uninitialised ones (every value is
-        // written over, none read).
-        let out = unsafe { &mut *(out as *mut [f32] as *mut [MaybeUninit<f32>]) };
-        self.apply_row_uninit(isa, dots, co_pad, residual, out)
+        self.apply_row_uninit(isa, dots, co_pad, residual, crate::kernels::sgemm::as_uninit(out))
     }
 
     /// [`apply_row`](Self::apply_row) into a row not yet written (a layer's fresh output,

@@ -33,11 +33,6 @@ pub struct ChannelWeightBranch {
 const BRANCH_OUTPUTS: usize = 64;
 
 impl ChannelWeightBranch {
-    /// The branch's weights of one image's pooled vector (`channels` values).
-    pub fn weights(&self, pooled: &[f32]) -> Vec<f32> {
-        self.weights_of_images(pooled, 1)
-    }
-
     /// The branch's weights of `images` pooled vectors (`images × channels`, image-major), in
     /// the same layout. Each weight row is read once for all images, straight from the conv's
     /// bit planes (`FloatConv::weight_row_into`), and the outputs are split across threads.

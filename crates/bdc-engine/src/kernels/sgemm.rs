@@ -328,6 +328,14 @@ pub fn as_uninit(c: &mut [f32]) -> &mut [MaybeUninit<f32>] {
     unsafe { &mut *(c as *mut [f32] as *mut [MaybeUninit<f32>]) }
 }
 
+/// The inverse of [`as_uninit`]: a row every value of which has been written, as `f32`s.
+///
+/// # Safety
+/// Every value of `c` must have been written.
+pub unsafe fn assume_init(c: &mut [MaybeUninit<f32>]) -> &mut [f32] {
+    &mut *(c as *mut [MaybeUninit<f32>] as *mut [f32])
+}
+
 /// `+ residual`, then the ReLU (the order of [`reference`]).
 #[inline(always)]
 fn epilogue(acc: &mut [f32], residual: Option<&[f32]>, relu: bool) {
